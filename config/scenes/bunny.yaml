@@ -1,0 +1,23 @@
+# Inhomogeneous bunny under gravity: stiff at the bottom (feet), soft at the top (ears),
+# standing on the ground plane z = 0 (paper, Fig. 8). Takes the mesh as an argument:
+#   tet-adaptive build config/scenes/bunny.yaml --mesh ../shared/data/models/bunny_6.6k.obj --out bunny.tree.npz
+name: bunny
+body:
+  kind: mesh
+  path: ${mesh}              # a watertight surface mesh (OBJ/STL/PLY/OFF), kept as the render mesh
+  up: y                      # the models in shared/data/models are Y-up
+  fit_size: 0.15             # m, the longest extent (about 15 cm)
+  on_ground: true            # lowest point at z = 0, centred in x and y
+  cells_along_longest: 8     # voxel cells (6 tets each) along the longest extent
+levels: 1
+stiffness:
+  kind: gradient
+  axis: z                    # start/end default to the body's bounds along z
+  youngs_start: 2.0e5        # Pa at the bottom
+  youngs_end: 1.0e4          # Pa at the top
+  interpolation: log
+  poisson: 0.35
+  density: 1000.0
+simulation:
+  gravity: [0.0, 0.0, -9.81]
+  ground: {height: 0.0, friction: 0.6}   # plane z = height, contact and Coulomb friction

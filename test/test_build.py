@@ -1,0 +1,169 @@
+"""The offline pipeline and the scene files: box embedding, the four scenes, scene validation."""
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tet_adaptive_ros.build import LEAF_SAMPLE_BARY, build_and_save, build_tree
+from tet_adaptive_ros.errors import InputError
+from tet_adaptive_ros.material import isotropic_C
+from tet_adaptive_ros.scene import (BoxBody, MeshBody, default_box_scene, load_scene,
+                                    scene_from_dict)
+from tet_adaptive_ros.tree import load_tree
+
+SCENES = Path(__file__).resolve().parents[1] / "config" / "scenes"
+
+
+def _check_embedding(tree):
+    R, L = tree.render_tet.shape
+    assert R == len(tree.render_positions) and L == tree.n_levels
+    for lev in range(L):
+        ids = tree.render_tet[:, lev]
+        assert np.all((ids >= tree.level_offsets[lev]) & (ids < tree.level_offsets[lev + 1]))
+        b = tree.render_bary[:, lev]
+        assert b.min() >= -1e-9, f"level {lev}: a render vertex outside its tet ({b.min():.3g})"
+        np.testing.assert_allclose(b.sum(axis=1), 1.0, atol=1e-12)
+        x = np.einsum("rk,rkd->rd", b, tree.rest_positions[tree.tets[ids]])
+        np.testing.assert_allclose(x, tree.render_positions, rtol=0, atol=1e-12)
+
+
+@pytest.fixture(scope="module")
+def small_box():
+    cfg = default_box_scene().with_overrides(body=BoxBody(size=(0.2, 0.05, 0.05), cells=(4, 1, 1)),
+                                             levels=2)
+    return build_tree(cfg, progress=False)
+
+
+def test_box_small_embedding(small_box):
+    tree, summary = small_box
+    assert summary["tets_per_level"] == [24, 192, 1536]
+    _check_embedding(tree)
+    assert len(tree.render_positions) > 0 and tree.render_faces.max() < len(tree.render_positions)
+
+
+def test_box_homogeneous_material(small_box):
+    tree, summary = small_box
+    C0 = isotropic_C(1e6, 0.3)
+    np.testing.assert_allclose(tree.C[tree.level_range(2)], np.broadcast_to(C0, (1536, 6, 6)), rtol=1e-12)
+    # one isotropic material gives back its C at every coarse level
+    err = np.abs(tree.C - C0).max() / np.abs(C0).max()
+    assert err < 1e-6
+    assert np.all(tree.density == 1000.0) and np.allclose(tree.youngs, 1e6)
+    leaves = tree.level_range(2)
+    assert np.all(np.isinf(tree.valid_range[leaves]))
+    for key in ("estimation_seconds", "total_seconds", "vertices", "render_vertices", "quality"):
+        assert key in summary
+
+
+def test_gradient_defaults_to_bounds_and_averages(tmp_path):
+    cfg = default_box_scene().with_overrides(
+        body=BoxBody(size=(0.2, 0.05, 0.05), cells=(4, 1, 1), origin=(0.1, 0, 0)), levels=1,
+        stiffness={"kind": "gradient", "axis": "x", "youngs_start": 1e6, "youngs_end": 1e5,
+                   "density": 1200.0})
+    tree, summary = build_and_save(cfg, tmp_path / "g.npz", progress=False)
+    desc = tree.stiffness_description()
+    assert desc["start"] == pytest.approx(0.1) and desc["end"] == pytest.approx(0.3)
+    leaves = np.arange(tree.level_offsets[1], tree.level_offsets[2])
+    x = tree.rest_positions[tree.tets[leaves]]
+    pts = np.einsum("qk,tkd->tqd", LEAF_SAMPLE_BARY, x)
+    expect = (1e6 + (1e5 - 1e6) * (pts[..., 0] - 0.1) / 0.2).mean(axis=1)
+    np.testing.assert_allclose(tree.youngs[leaves], expect, rtol=1e-12)
+    # coarse youngs = volume average of the children
+    vol = tree.rest_volumes()
+    kids = tree.tet_children[tree.level_range(0)]
+    np.testing.assert_allclose(tree.youngs[tree.level_range(0)],
+                               (vol[kids] * tree.youngs[kids]).sum(1) / vol[kids].sum(1), rtol=1e-12)
+    np.testing.assert_allclose(tree.density, 1200.0, rtol=1e-14)
+    assert summary["file_bytes"] > 0 and summary["bytes_per_leaf"] < 1024
+    load_tree(tmp_path / "g.npz")  # validates
+
+
+MESHES = {"box": None, "bunny": "bunny_6.6k.obj", "armadillo": "armadillo_7k.obj",
+          "liver": "liver_sofa_tet596.msh"}
+
+
+@pytest.mark.parametrize("name", list(MESHES))
+def test_scene_builds_small(name, models_dir):
+    mesh = MESHES[name]
+    cfg = load_scene(SCENES / f"{name}.yaml",
+                     variables={"mesh": str(models_dir / mesh) if mesh else None})
+    body = cfg.body
+    if isinstance(body, BoxBody):
+        body = replace(body, cells=(4, 1, 1))
+    else:
+        body = replace(body, cells_along_longest=4)
+    tree, summary = build_tree(cfg.with_overrides(body=body, levels=1), progress=False)
+    assert summary["levels"] == 2 and summary["leaves"] == 8 * summary["tets_per_level"][0]
+    _check_embedding(tree)
+    assert np.all(tree.rest_volumes() > 0)
+    assert isinstance(cfg.simulation, dict) and cfg.simulation
+    if isinstance(body, MeshBody):
+        lo, hi = tree.render_positions.min(0), tree.render_positions.max(0)
+        assert lo[2] == pytest.approx(0.0, abs=1e-9)          # on the ground, z up
+        assert 0.1 < (hi - lo).max() < 0.25                  # physical size, m
+        assert tree.youngs.max() > 2 * tree.youngs.min()     # inhomogeneous
+
+
+def test_liver_takes_a_surface_mesh(models_dir):
+    cfg = load_scene(SCENES / "liver.yaml", variables={"mesh": str(models_dir / "liver_sofa_5k_remeshed.obj")})
+    assert cfg.body.kind == "tetmesh"  # the CLI switches the kind by extension; here do it by hand
+    cfg = cfg.with_overrides(body=replace(cfg.body, kind="mesh", cells_along_longest=4), levels=1)
+    tree, _ = build_tree(cfg, progress=False)
+    _check_embedding(tree)
+    assert len(tree.render_positions) == 2562
+
+
+# --------------------------------------------------------------------------- scene files
+
+def test_scene_unknown_keys_named():
+    with pytest.raises(InputError, match="'colour'"):
+        scene_from_dict({"body": {"kind": "box"}, "colour": "red"})
+    with pytest.raises(InputError, match="'sise'"):
+        scene_from_dict({"body": {"kind": "box", "sise": [1, 1, 1]}})
+    with pytest.raises(InputError, match="'young'"):
+        scene_from_dict({"stiffness": {"kind": "constant", "young": 1e5}})
+    with pytest.raises(InputError, match="'T3'"):
+        scene_from_dict({"estimation": {"T3": 1}})
+    with pytest.raises(InputError, match=r"regions\[0\].*'centre'"):
+        scene_from_dict({"stiffness": {"kind": "regions", "regions": [
+            {"shape": "sphere", "centre": [0, 0, 0], "radius": 1, "youngs": 1}]}})
+
+
+def test_scene_values_checked():
+    with pytest.raises(InputError, match="levels"):
+        scene_from_dict({"levels": 9})
+    with pytest.raises(InputError, match="body.cells"):
+        scene_from_dict({"body": {"kind": "box", "cells": [0, 1, 1]}})
+    with pytest.raises(InputError, match="body.up"):
+        scene_from_dict({"body": {"kind": "mesh", "path": "x.obj", "up": "x"}})
+    with pytest.raises(InputError, match="youngs"):
+        scene_from_dict({"stiffness": {"kind": "constant", "youngs": -1}})
+
+
+def test_scene_mesh_placeholder(tmp_path):
+    scene = tmp_path / "s.yaml"
+    scene.write_text("body: {kind: mesh, path: '${mesh}', up: y}\nlevels: 1\n")
+    with pytest.raises(InputError, match="--mesh"):
+        load_scene(scene)
+    cfg = load_scene(scene, variables={"mesh": "models/m.obj"})
+    assert cfg.body.path == tmp_path / "models" / "m.obj"  # relative to the scene's folder
+    scene.write_text("body: {kind: mesh, path: '${mesh:-d.obj}'}\n")
+    assert load_scene(scene).body.path == tmp_path / "d.obj"
+
+
+def test_scene_bad_yaml(tmp_path):
+    scene = tmp_path / "bad.yaml"
+    scene.write_text("body: [unclosed\n")
+    with pytest.raises(InputError, match="not valid YAML"):
+        load_scene(scene)
+    with pytest.raises(InputError, match="no such scene file"):
+        load_scene(tmp_path / "none.yaml")
+
+
+def test_box_scene_is_the_paper_cantilever():
+    cfg = load_scene(SCENES / "box.yaml")
+    assert cfg.body == BoxBody(size=(0.4, 0.1, 0.1), cells=(16, 4, 4), origin=(0.0, 0.0, 0.0))
+    assert cfg.levels == 2 and cfg.stiffness["youngs"] == 1e6
+    assert cfg.simulation["gravity"] == [0.0, 0.0, -9.81]

@@ -1,0 +1,172 @@
+"""End-to-end tests of the installed ``tet-adaptive`` command: builds, info and bad inputs."""
+
+import json
+import subprocess
+
+import numpy as np
+import pytest
+
+from tet_adaptive_ros.mesh.box import box_tets
+
+
+def run(exe, *args, cwd=None):
+    return subprocess.run([exe, *map(str, args)], capture_output=True, text=True, timeout=300, cwd=cwd)
+
+
+def assert_clean_error(proc, code, *fragments):
+    assert proc.returncode == code, (proc.returncode, proc.stdout, proc.stderr)
+    assert "Traceback" not in proc.stderr and "Traceback" not in proc.stdout, proc.stderr
+    assert proc.stderr.startswith("tet-adaptive: error:") or code == 2 and "usage:" in proc.stderr, proc.stderr
+    for f in fragments:
+        assert f in proc.stderr, proc.stderr
+
+
+def write_msh(path, verts, tets):
+    lines = ["$MeshFormat", "2.2 0 8", "$EndMeshFormat", "$Nodes", str(len(verts))]
+    lines += [f"{i + 1} {x:.17g} {y:.17g} {z:.17g}" for i, (x, y, z) in enumerate(verts)]
+    lines += ["$EndNodes", "$Elements", str(len(tets))]
+    lines += [f"{i + 1} 4 2 0 1 " + " ".join(str(v + 1) for v in t) for i, t in enumerate(tets)]
+    lines += ["$EndElements", ""]
+    path.write_text("\n".join(lines))
+    return path
+
+
+@pytest.fixture(scope="module")
+def box_tree(tet_adaptive_exe, tmp_path_factory):
+    out = tmp_path_factory.mktemp("cli") / "box.tree.npz"
+    proc = run(tet_adaptive_exe, "build", "--box", "--box-cells", 4, 1, 1, "--levels", 1,
+               "--out", out, "--json", "--no-progress")
+    assert proc.returncode == 0, proc.stderr
+    return out, json.loads(proc.stdout)
+
+
+def test_build_box_summary(box_tree):
+    out, summary = box_tree
+    assert out.exists()
+    assert summary["tets_per_level"] == [24, 192]
+    assert summary["file_bytes"] == out.stat().st_size
+    assert summary["bytes_per_leaf"] == pytest.approx(out.stat().st_size / 192)
+
+
+def test_build_scene_human_table(tet_adaptive_exe, tmp_path):
+    scene = tmp_path / "tiny.yaml"
+    scene.write_text("name: tiny\nbody: {kind: box, size: [0.1, 0.05, 0.05], cells: [2, 1, 1]}\n"
+                     "levels: 1\nstiffness: {kind: gradient, axis: x, youngs_start: 1e5, youngs_end: 1e6}\n")
+    proc = run(tet_adaptive_exe, "build", scene, "--out", tmp_path / "t.npz")
+    assert proc.returncode == 0, proc.stderr
+    for word in ("tiny", "level", "min dihedral", "max aspect", "estimation", "bytes per leaf"):
+        assert word in proc.stdout, proc.stdout
+
+
+def test_info(tet_adaptive_exe, box_tree):
+    out, summary = box_tree
+    proc = run(tet_adaptive_exe, "info", out)
+    assert proc.returncode == 0, proc.stderr
+    assert "content hash " + summary["content_hash"] in proc.stdout
+    proc = run(tet_adaptive_exe, "info", out, "--json")
+    assert json.loads(proc.stdout)["tets_per_level"] == [24, 192]
+
+
+def test_bunny_scene_with_mesh_argument(tet_adaptive_exe, models_dir, tmp_path):
+    proc = run(tet_adaptive_exe, "build", "config/scenes/bunny.yaml", "--mesh", models_dir / "bunny_sofa_2.7k.stl",
+               "--cells", 3, "--levels", 1, "--out", tmp_path / "b.npz", "--json",
+               cwd=str(__import__("pathlib").Path(__file__).resolve().parents[1]))
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout)["render_vertices"] == 1366
+
+
+# ----------------------------------------------------------------------------- bad input
+
+def test_missing_mesh(tet_adaptive_exe, tmp_path):
+    assert_clean_error(run(tet_adaptive_exe, "build", "--mesh", tmp_path / "nope.obj", "--out", tmp_path / "x.npz"),
+                       2, "no such mesh file")
+
+
+def test_scene_needs_mesh(tet_adaptive_exe, tmp_path):
+    import pathlib
+    scene = pathlib.Path(__file__).resolve().parents[1] / "config" / "scenes" / "bunny.yaml"
+    assert_clean_error(run(tet_adaptive_exe, "build", scene, "--out", tmp_path / "x.npz"), 2, "--mesh")
+
+
+def test_non_watertight_mesh(tet_adaptive_exe, tmp_path):
+    # a cube with its top face missing
+    v = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [0, 0, 1], [1, 0, 1], [1, 1, 1], [0, 1, 1]], float)
+    f = [[1, 3, 2], [1, 4, 3], [1, 2, 6], [1, 6, 5], [2, 3, 7], [2, 7, 6], [3, 4, 8], [3, 8, 7], [4, 1, 5], [4, 5, 8]]
+    obj = tmp_path / "open_cube.obj"
+    obj.write_text("".join(f"v {a} {b} {c}\n" for a, b, c in v) + "".join(f"f {a} {b} {c}\n" for a, b, c in f))
+    assert_clean_error(run(tet_adaptive_exe, "build", "--mesh", obj, "--out", tmp_path / "x.npz"),
+                       2, "watertight", "boundary edges")
+
+
+def test_unreadable_tet_file(tet_adaptive_exe, tmp_path):
+    bad = tmp_path / "garbage.msh"
+    bad.write_bytes(b"\x00\x01 this is not a mesh \xff\xfe\n")
+    assert_clean_error(run(tet_adaptive_exe, "build", "--tetmesh", bad, "--out", tmp_path / "x.npz"), 2, "garbage.msh")
+
+
+def test_inverted_tets(tet_adaptive_exe, tmp_path):
+    verts, tets = box_tets(size=(1, 1, 1), cells=(2, 1, 1))
+    tets = tets.copy()
+    tets[3] = tets[3][[0, 2, 1, 3]]  # one tet flipped among good ones
+    msh = write_msh(tmp_path / "flipped.msh", verts, tets)
+    assert_clean_error(run(tet_adaptive_exe, "build", "--mesh", msh, "--out", tmp_path / "x.npz"),
+                       2, "inverted tets", "1 of 12")
+    good = write_msh(tmp_path / "good.msh", verts, box_tets(size=(1, 1, 1), cells=(2, 1, 1))[1])
+    proc = run(tet_adaptive_exe, "build", "--tetmesh", good, "--levels", 1, "--out", tmp_path / "g.npz")
+    assert proc.returncode == 0, proc.stderr
+
+
+@pytest.mark.parametrize("spec, fragment", [("constant:-1e5", "youngs"), ("constant:nan", "youngs"),
+                                            ("gradient:x:1e5:-1e4", "youngs_end"),
+                                            ("constant", "cannot parse")])
+def test_bad_stiffness_flag(tet_adaptive_exe, tmp_path, spec, fragment):
+    assert_clean_error(run(tet_adaptive_exe, "build", "--box", "--stiffness", spec, "--out", tmp_path / "x.npz"),
+                       2, fragment)
+    assert not (tmp_path / "x.npz").exists()
+
+
+def test_nan_somewhere_in_voxel_stiffness(tet_adaptive_exe, tmp_path):
+    grid = np.full((4, 2, 2), 1e5)
+    grid[2, 1, 0] = np.nan
+    np.save(tmp_path / "field.npy", grid)
+    (tmp_path / "stiff.yaml").write_text("kind: voxel\nfile: field.npy\nbounds: [[0, 0, 0], [0.4, 0.1, 0.1]]\n")
+    assert_clean_error(run(tet_adaptive_exe, "build", "--box", "--stiffness", tmp_path / "stiff.yaml",
+                           "--out", tmp_path / "x.npz"), 2, "NaN")
+
+
+def test_region_with_negative_stiffness_in_scene(tet_adaptive_exe, tmp_path):
+    scene = tmp_path / "neg.yaml"
+    scene.write_text("body: {kind: box}\nlevels: 1\nstiffness:\n  kind: regions\n  youngs: 1e5\n  regions:\n"
+                     "    - {name: bad, shape: sphere, center: [0.2, 0.05, 0.05], radius: 0.02, youngs: -1e4}\n")
+    assert_clean_error(run(tet_adaptive_exe, "build", scene, "--out", tmp_path / "x.npz"), 2, "regions[0] (bad).youngs")
+
+
+def test_unknown_scene_key(tet_adaptive_exe, tmp_path):
+    scene = tmp_path / "typo.yaml"
+    scene.write_text("body: {kind: box, cell: [2, 1, 1]}\n")
+    assert_clean_error(run(tet_adaptive_exe, "build", scene, "--out", tmp_path / "x.npz"), 2, "'cell'")
+
+
+def test_corrupt_tree_file(tet_adaptive_exe, box_tree, tmp_path):
+    raw = bytearray(box_tree[0].read_bytes())
+    mid = len(raw) // 2
+    raw[mid:mid + 32] = b"\x00" * 32
+    bad = tmp_path / "corrupt.npz"
+    bad.write_bytes(bytes(raw))
+    assert_clean_error(run(tet_adaptive_exe, "info", bad), 3, "corrupt")
+
+
+def test_truncated_tree_file(tet_adaptive_exe, box_tree, tmp_path):
+    raw = box_tree[0].read_bytes()
+    bad = tmp_path / "truncated.npz"
+    bad.write_bytes(raw[: len(raw) // 2])
+    assert_clean_error(run(tet_adaptive_exe, "info", bad), 3, "truncated")
+    assert_clean_error(run(tet_adaptive_exe, "info", tmp_path / "none.npz"), 3, "no such tree file")
+
+
+def test_usage_errors(tet_adaptive_exe, tmp_path):
+    proc = run(tet_adaptive_exe, "build")  # --out is required
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr and "--out" in proc.stderr
+    assert_clean_error(run(tet_adaptive_exe, "build", "--box", "--levels", 12, "--out", tmp_path / "x.npz"), 2, "levels")
+    assert_clean_error(run(tet_adaptive_exe, "build", "--box", "--out", tmp_path / "no" / "dir" / "x.npz",
+                           "--box-cells", 1, 1, 1, "--levels", 0), 2, "does not exist")

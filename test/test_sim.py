@@ -1,0 +1,208 @@
+"""Simulator physics: cantilever vs an independent FEM solve, conservation laws, switching."""
+
+import numpy as np
+import pytest
+
+from tet_adaptive_ros.build import build_tree
+from tet_adaptive_ros.scene import scene_from_dict
+from tet_adaptive_ros.sim import Simulator
+from tet_adaptive_ros.sim.front import update_front
+
+WALL = [{"shape": "box", "min": [-1, -1, -1], "max": [1e-6, 1, 1]}]
+
+
+def box_tree(cells=(8, 2, 2), levels=1, youngs=1e6, size=(0.4, 0.1, 0.1), stiffness=None):
+    cfg = scene_from_dict({"body": {"kind": "box", "size": list(size), "cells": list(cells)},
+                           "levels": levels,
+                           "stiffness": stiffness or {"kind": "constant", "youngs": youngs, "poisson": 0.3}})
+    return build_tree(cfg, progress=False)[0]
+
+
+@pytest.fixture(scope="module")
+def tree_l1():
+    return box_tree()
+
+
+@pytest.fixture(scope="module")
+def stiff_tree():
+    return box_tree(youngs=2e7)
+
+
+def _skfem_tip_deflection(tree, youngs, nu, rho, g):
+    """Static linear-elastic P1 solve of the leaf mesh (scikit-fem, independent of our code)."""
+    skfem = pytest.importorskip("skfem")
+    from skfem.helpers import dot
+    from skfem.models.elasticity import lame_parameters, linear_elasticity
+
+    leaf = tree.level_tets(tree.n_levels - 1)
+    used = np.unique(leaf)
+    remap = np.full(len(tree.rest_positions), -1)
+    remap[used] = np.arange(len(used))
+    mesh = skfem.MeshTet(tree.rest_positions[used].T.copy(), remap[leaf].T.copy())
+    basis = skfem.Basis(mesh, skfem.ElementVector(skfem.ElementTetP1()))
+    K = skfem.asm(linear_elasticity(*lame_parameters(youngs, nu)), basis)
+
+    @skfem.LinearForm
+    def gravity(v, w):
+        return rho * (-g) * v[2]
+
+    f = skfem.asm(gravity, basis)
+    wall = basis.get_dofs(lambda x: x[0] < 1e-6)
+    u = skfem.solve(*skfem.condense(K, f, D=wall))
+    uz = u[basis.nodal_dofs[2]]
+    tip = mesh.p[0] > 0.4 - 1e-9
+    return uz[tip].mean(), remap
+
+
+def test_cantilever_matches_independent_fem(stiff_tree):
+    """Full resolution box under gravity, damped to rest: tip deflection within 2 % of scikit-fem."""
+    youngs = 2e7
+    ref, remap = _skfem_tip_deflection(stiff_tree, youngs, 0.3, 1000.0, 9.81)
+    sim = Simulator(stiff_tree, {"mode": "finest", "fixed": WALL, "damping": {"mass": 150.0}})
+    for _ in range(40):
+        sim.step(1 / 40)
+    x = sim.vertex_positions()
+    tip = sim.model.rest_positions[:, 0] > 0.4 - 1e-9
+    tip &= remap >= 0
+    ours = (x[tip, 2] - sim.model.rest_positions[tip, 2]).mean()
+    assert ref < 0
+    assert abs(ours - ref) / abs(ref) < 0.02, (ours, ref)
+    assert np.abs(sim.velocities[sim.layout.active]).max() < 1e-3 * abs(ref) * 40
+
+
+def _mixed_front(tree):
+    """Half of the base tets refined: a front with hanging vertices."""
+    base = np.arange(tree.level_offsets[0], tree.level_offsets[1])
+    refine = base[: len(base) // 2]
+    keep = base[len(base) // 2:]
+    return np.sort(np.concatenate([keep, tree.tet_children[refine].reshape(-1)])).astype(np.int32)
+
+
+def _kick(sim, seed=0):
+    rng = np.random.default_rng(seed)
+    lay = sim.layout
+    sim._v[:] = rng.normal(scale=0.05, size=sim._v.shape)
+    sim._x[:] += rng.normal(scale=1e-3, size=sim._x.shape)
+    # constrained vertices follow their edges, as after any substep
+    sim._x[lay.hang] = 0.5 * (sim._x[lay.hang_a] + sim._x[lay.hang_b])
+    sim._v[lay.hang] = 0.5 * (sim._v[lay.hang_a] + sim._v[lay.hang_b])
+
+
+@pytest.mark.parametrize("front", ["finest", "mixed"])
+def test_momentum_conserved_without_external_force(tree_l1, front):
+    sim = Simulator(tree_l1, {"mode": "level", "level": 0, "gravity": [0, 0, 0]})
+    if front == "mixed":
+        sim._set_front(_mixed_front(tree_l1))
+        assert len(sim.layout.hang) > 0
+    else:
+        sim._set_front(np.arange(*tree_l1.level_offsets[1:3]).astype(np.int32))
+    _kick(sim)
+    p0 = sim.momentum()
+    scale = np.sum(sim.layout.mass * np.linalg.norm(sim._v, axis=1))
+    for _ in range(10):
+        sim.step(1 / 60)
+    assert np.abs(sim.momentum() - p0).max() < 1e-12 * scale * 1e3
+
+
+def test_energy_damped_never_increases_and_undamped_bounded(tree_l1):
+    damped = Simulator(tree_l1, {"mode": "finest", "gravity": [0, 0, 0], "damping": {"kelvin_voigt": 2e-3}})
+    _kick(damped, seed=1)
+    energies = [damped.energy()["total"]]
+    for _ in range(30):
+        damped.step(1 / 100)
+        energies.append(damped.energy()["total"])
+    e = np.array(energies)
+    assert np.all(np.diff(e) <= 1e-9 * e[0]), np.diff(e).max()
+    assert e[-1] < 0.5 * e[0]
+
+    free = Simulator(tree_l1, {"mode": "finest", "gravity": [0, 0, 0], "damping": {"kelvin_voigt": 0.0}})
+    _kick(free, seed=2)
+    e0 = free.energy()["total"]
+    steps = 0
+    series = []
+    while steps < 10_000:
+        st = free.step(1 / 100)
+        steps += st.substeps
+        series.append(free.energy()["total"] / e0 - 1.0)
+    series = np.array(series)
+    # symplectic Euler: the energy read at whole steps oscillates but does not drift
+    assert np.abs(series).max() < 0.15, np.abs(series).max()
+    assert abs(series[-20:].mean() - series[:20].mean()) < 0.02, (series[:20].mean(), series[-20:].mean())
+
+
+def test_refine_then_coarsen_at_rest_does_not_move(tree_l1):
+    sim = Simulator(tree_l1, {"mode": "adaptive", "gravity": [0, 0, 0]})
+    rest = sim.model.rest_positions.copy()
+    force = np.ones(len(sim.front_tets), dtype=bool)
+    res = update_front(sim.model, sim.front_tets, np.zeros((len(sim.front_tets), 6)), sim.positions,
+                       sim.config, force_refine=force)
+    sim._initialise_new_vertices(res.front_tets)
+    sim._set_front(res.front_tets)
+    assert np.all(sim.model.tree.tet_level[sim.front_tets] == 1)
+    stats = sim.step(1 / 60)  # at rest every child agrees with its parent: all coarsen back
+    assert stats.coarsenings == len(tree_l1.level_tets(0))
+    assert np.all(sim.model.tree.tet_level[sim.front_tets] == 0)
+    for _ in range(3):
+        sim.step(1 / 60)
+    x = sim.vertex_positions()
+    # only round-off of F = Ds Dm^-1 at rest moves it (1e-17 m on a 0.4 m body)
+    assert np.abs(x[sim.layout.active] - rest[sim.layout.active]).max() < 1e-12
+
+
+def test_handle_force_moves_handle_in_force_direction(tree_l1):
+    cfg = {"mode": "adaptive", "gravity": [0, 0, 0], "fixed": WALL, "damping": {"mass": 20.0},
+           "handles": [{"name": "tip", "shape": "sphere", "center": [0.4, 0.05, 0.05], "radius": 0.03}]}
+    sim = Simulator(tree_l1, cfg)
+    sim.set_handle_force("tip", force=[0.0, 2.0, 0.0])
+    for _ in range(30):
+        sim.step(1 / 60)
+    x = sim.vertex_positions()
+    ids = sim.layout.active[sim._handle_local["tip"]]
+    disp = (x[ids] - sim.model.rest_positions[ids]).mean(axis=0)
+    assert disp[1] > 1e-4
+    assert abs(disp[0]) < 0.2 * disp[1] and abs(disp[2]) < 0.2 * disp[1]
+
+
+def test_deterministic_and_snapshot_restore(tree_l1):
+    cfg = {"mode": "adaptive", "fixed": WALL}
+    a, b = Simulator(tree_l1, cfg), Simulator(tree_l1, cfg)
+    for _ in range(10):
+        a.step(1 / 60)
+        b.step(1 / 60)
+    assert np.array_equal(a.vertex_positions(), b.vertex_positions())
+    snap = a.snapshot()
+    for _ in range(5):
+        a.step(1 / 60)
+    after = a.vertex_positions().copy()
+    b.restore(snap)
+    for _ in range(5):
+        b.step(1 / 60)
+    assert np.array_equal(after, b.vertex_positions())
+    assert np.array_equal(a.front_tets, b.front_tets)
+
+
+def test_step_advances_exactly_frame_dt_and_substeps_follow_front(tree_l1):
+    coarse = Simulator(tree_l1, {"mode": "level", "level": 0, "fixed": WALL})
+    fine = Simulator(tree_l1, {"mode": "finest", "fixed": WALL})
+    sc, sf = coarse.step(0.01), fine.step(0.01)
+    assert sc.substeps * sc.dt == pytest.approx(0.01, rel=1e-12)
+    assert sf.substeps * sf.dt == pytest.approx(0.01, rel=1e-12)
+    assert sc.substeps < sf.substeps  # a coarse front takes larger substeps
+
+
+def test_adversarial_inputs_stay_finite_and_are_counted():
+    stiffness = {"kind": "regions", "youngs": 1e4, "poisson": 0.3,
+                 "regions": [{"name": "hard", "shape": "box", "min": [0.2, -1, -1], "max": [1, 1, 1],
+                              "youngs": 1e8}]}
+    tree = box_tree(stiffness=stiffness)
+    sim = Simulator(tree, {"mode": "adaptive", "fixed": WALL,
+                           "handles": [{"name": "tip", "shape": "sphere", "center": [0.4, 0.05, 0.05],
+                                        "radius": 0.03}]})
+    mass = tree.density[0] * 0.4 * 0.1 * 0.1
+    sim.set_handle_force("tip", force=[0, 0, -1e6 * 9.81 * mass])
+    for _ in range(3):
+        st = sim.step(1.0)
+        x = sim.vertex_positions()[sim.layout.active]
+        assert np.all(np.isfinite(x)) and np.all(np.isfinite(sim.velocities[sim.layout.active]))
+    assert sim.totals["guard_events"] > 0
+    assert st.substeps > 0

@@ -1,0 +1,224 @@
+"""The tetrahedra tree: conformity, volumes, midpoints, links, and the tree file's validation."""
+
+import json
+import zipfile
+
+import numpy as np
+import pytest
+
+from tet_adaptive_ros.build import build_tree
+from tet_adaptive_ros.errors import TreeFileError
+from tet_adaptive_ros.scene import BoxBody, default_box_scene
+from tet_adaptive_ros.tree import CHILD_LOCAL, load_tree, quality_report, save_tree, subdivide
+
+FACES = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]])
+
+
+@pytest.fixture(scope="module")
+def tree():
+    cfg = default_box_scene().with_overrides(
+        body=BoxBody(size=(0.2, 0.1, 0.05), cells=(2, 2, 1), origin=(0.1, -0.05, 0.0)), levels=2)
+    t, _ = build_tree(cfg, progress=False)
+    return t
+
+
+@pytest.fixture(scope="module")
+def tree_file(tree, tmp_path_factory):
+    path = tmp_path_factory.mktemp("tree") / "box.tree.npz"
+    save_tree(tree, path)
+    return path
+
+
+def _volumes(pos, tets):
+    x = pos[tets]
+    return np.einsum("ij,ij->i", x[:, 1] - x[:, 0], np.cross(x[:, 2] - x[:, 0], x[:, 3] - x[:, 0])) / 6.0
+
+
+def test_each_level_conforming(tree):
+    lo, hi = tree.rest_positions.min(0), tree.rest_positions.max(0)
+    for lev in range(tree.n_levels):
+        tets = tree.level_tets(lev)
+        faces = np.sort(tets[:, FACES].reshape(-1, 3), axis=1)
+        uniq, counts = np.unique(faces, axis=0, return_counts=True)
+        assert counts.max() == 2, f"level {lev}: a face shared by more than two tets"
+        # faces used once are exactly the faces on the box's boundary planes
+        centre = tree.rest_positions[uniq].mean(axis=1)
+        on_boundary = np.any(np.isclose(centre, lo) | np.isclose(centre, hi), axis=1)
+        assert np.array_equal(counts == 1, on_boundary), f"level {lev}: hanging or missing faces"
+
+
+def test_volumes_sum_to_base(tree):
+    vols = _volumes(tree.rest_positions, tree.tets)
+    assert np.all(vols > 0)
+    base = vols[tree.level_range(0)].sum()
+    assert base == pytest.approx(0.2 * 0.1 * 0.05, rel=1e-12)
+    for lev in range(1, tree.n_levels):
+        assert vols[tree.level_range(lev)].sum() == pytest.approx(base, rel=1e-12)
+
+
+def test_vertices_are_midpoints_of_parent_edges(tree):
+    lev = tree.vertex_level
+    base = lev == 0
+    assert np.all(tree.vertex_parent_edge[base] == -1)
+    a, b = tree.vertex_parent_edge[~base].T
+    assert np.all(a >= 0) and np.all(b >= 0)
+    mid = 0.5 * (tree.rest_positions[a] + tree.rest_positions[b])
+    np.testing.assert_allclose(tree.rest_positions[~base], mid, rtol=0, atol=1e-15)
+    assert np.all(lev[a] < lev[~base]) and np.all(lev[b] < lev[~base])
+    assert np.all(np.diff(lev) >= 0), "vertices must be ordered by level"
+
+
+def test_parent_child_links(tree):
+    offs = tree.level_offsets
+    L = tree.n_levels
+    vols = _volumes(tree.rest_positions, tree.tets)
+    for lev in range(L):
+        ids = np.arange(offs[lev], offs[lev + 1])
+        assert np.all(tree.tet_level[ids] == lev)
+        if lev == 0:
+            assert np.all(tree.tet_parent[ids] == -1)
+        if lev == L - 1:
+            assert np.all(tree.tet_children[ids] == -1)
+            assert np.all(tree.tet_fine_vertices[ids] == -1)
+            continue
+        kids = tree.tet_children[ids]
+        assert np.all((kids >= offs[lev + 1]) & (kids < offs[lev + 2]))
+        assert np.all(tree.tet_parent[kids] == ids[:, None])
+        # every child is its parent's CHILD_LOCAL pattern over the 10 local vertices
+        local = tree.tet_fine_vertices[ids]
+        expect = np.take_along_axis(local[:, None, :],
+                                    CHILD_LOCAL[tree.child_diagonal[ids]].reshape(len(ids), -1)[:, None, :],
+                                    axis=2).reshape(len(ids), 8, 4)
+        assert np.array_equal(tree.tets[kids], expect)
+        np.testing.assert_allclose(vols[kids].sum(axis=1), vols[ids], rtol=1e-12)
+    # each tet of level >= 1 is the child of exactly one parent
+    kids = tree.tet_children[tree.tet_children[:, 0] >= 0].ravel()
+    assert len(np.unique(kids)) == len(kids) == len(tree.tets) - offs[1]
+
+
+def test_subdivide_zero_levels():
+    v = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
+    d = subdivide(v, np.array([[0, 1, 2, 3]]), 0)
+    assert d["tets"].shape == (1, 4) and list(d["level_offsets"]) == [0, 1]
+
+
+def test_quality_report_levels(tree):
+    q = quality_report(tree)
+    assert [r["tets"] for r in q] == [24, 192, 1536]
+    assert all(r["min_dihedral_deg"] > 20 for r in q)
+
+
+def test_save_load_round_trip(tree, tree_file):
+    back = load_tree(tree_file)
+    for name in ("rest_positions", "vertex_level", "vertex_parent_edge", "tets", "level_offsets",
+                 "tet_level", "tet_parent", "tet_children", "tet_fine_vertices", "child_diagonal",
+                 "valid_range", "density", "youngs", "render_positions", "render_faces",
+                 "render_tet", "render_bary"):
+        assert np.array_equal(getattr(back, name), getattr(tree, name)), name
+        assert getattr(back, name).dtype == getattr(tree, name).dtype, name
+    np.testing.assert_allclose(back.C, tree.C, rtol=1e-15)
+    assert back.stiffness_description() == tree.stiffness_description()
+    assert back.content_hash == tree.content_hash == tree.compute_hash()
+
+
+# ------------------------------------------------------------------------- bad tree files
+
+def _rewrite(src, dst, change):
+    with np.load(src, allow_pickle=False) as npz:
+        data = {k: npz[k] for k in npz.files}
+    change(data)
+    with open(dst, "wb") as fh:
+        np.savez_compressed(fh, **data)
+    return dst
+
+
+def _expect(path, *fragments):
+    with pytest.raises(TreeFileError) as info:
+        load_tree(path)
+    msg = str(info.value)
+    for f in fragments:
+        assert f in msg, msg
+    return msg
+
+
+def test_corrupt_file(tree_file, tmp_path):
+    raw = bytearray(tree_file.read_bytes())
+    mid = len(raw) // 2
+    raw[mid:mid + 64] = bytes(b ^ 0xFF for b in raw[mid:mid + 64])
+    bad = tmp_path / "corrupt.npz"
+    bad.write_bytes(bytes(raw))
+    _expect(bad, "corrupt or truncated")
+
+
+def test_truncated_file(tree_file, tmp_path):
+    raw = tree_file.read_bytes()
+    bad = tmp_path / "truncated.npz"
+    bad.write_bytes(raw[: len(raw) // 2])
+    _expect(bad, "corrupt or truncated")
+
+
+def test_not_a_zip_and_missing_file(tmp_path):
+    bad = tmp_path / "text.npz"
+    bad.write_text("hello")
+    _expect(bad, "not a readable tree file")
+    _expect(tmp_path / "nope.npz", "no such tree file")
+
+
+def test_wrong_version(tree_file, tmp_path):
+    def change(d):
+        meta = json.loads(str(d["meta"]))
+        meta["version"] = 99
+        d["meta"] = np.array(json.dumps(meta))
+    _expect(_rewrite(tree_file, tmp_path / "v99.npz", change), "version 99 is not supported")
+
+
+def test_wrong_format_name(tree_file, tmp_path):
+    def change(d):
+        d["meta"] = np.array(json.dumps({"format": "something_else", "version": 1}))
+    _expect(_rewrite(tree_file, tmp_path / "fmt.npz", change), "format is 'something_else'")
+
+
+def test_missing_array(tree_file, tmp_path):
+    _expect(_rewrite(tree_file, tmp_path / "missing.npz", lambda d: d.pop("youngs")),
+            "missing arrays", "youngs")
+
+
+def test_nan_in_C(tree_file, tmp_path):
+    def change(d):
+        d["C"] = d["C"].copy()
+        d["C"][5, 0] = np.nan
+    _expect(_rewrite(tree_file, tmp_path / "nan.npz", change), "'C'", "non-finite", "[5, 0, 0]")
+
+
+def test_non_spd_C(tree_file, tmp_path):
+    def change(d):
+        d["C"] = d["C"].copy()
+        d["C"][7] = -d["C"][7]  # negative definite, still symmetric
+    _expect(_rewrite(tree_file, tmp_path / "spd.npz", change), "tet 7", "not positive definite")
+
+
+def test_out_of_range_index(tree_file, tmp_path):
+    def change(d):
+        d["tets"] = d["tets"].copy()
+        d["tets"][3, 2] = len(d["rest_positions"]) + 10
+    _expect(_rewrite(tree_file, tmp_path / "index.npz", change), "'tets'", "outside")
+
+
+def test_bad_child_link(tree_file, tmp_path):
+    def change(d):
+        d["tet_children"] = d["tet_children"].copy()
+        d["tet_children"][0, 0] = 10 ** 7
+    _expect(_rewrite(tree_file, tmp_path / "kids.npz", change), "'tet_children'", "outside")
+
+
+def test_modified_contents_fail_hash(tree_file, tmp_path):
+    def change(d):
+        d["density"] = d["density"] * 1.01
+    _expect(_rewrite(tree_file, tmp_path / "hash.npz", change), "content hash mismatch")
+
+
+def test_write_is_atomic(tree, tmp_path):
+    path = tmp_path / "t.npz"
+    save_tree(tree, path)
+    assert not (tmp_path / "t.npz.part").exists()
+    assert zipfile.is_zipfile(path)

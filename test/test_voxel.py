@@ -1,0 +1,70 @@
+import numpy as np
+import pytest
+import trimesh
+
+from tet_adaptive_ros.embedding import locate_points
+from tet_adaptive_ros.errors import InputError
+from tet_adaptive_ros.mesh import (read_surface_mesh, tet_volumes, to_ros_frame,
+                                   voxelize_surface, winding_numbers)
+from tet_adaptive_ros.mesh.topology import face_counts
+
+BUNNY = "/work/shared/data/models/bunny_6.6k.obj"
+
+
+def test_winding_numbers_box():
+    m = trimesh.creation.box(extents=(1, 1, 1))
+    w = winding_numbers([[0, 0, 0], [0.4, -0.3, 0.2], [2, 0, 0], [0, 0, -0.8]],
+                        m.vertices, m.faces)
+    np.testing.assert_allclose(w, [1, 1, 0, 0], atol=1e-9)
+
+
+def test_bunny_covered():
+    sv, sf = read_surface_mesh(BUNNY)
+    sv = to_ros_frame(sv, up="y")
+    tv, tt = voxelize_surface(sv, sf, cells_along_longest=8)
+    assert tv.dtype == np.float64 and tt.dtype == np.int32
+    vol = tet_volumes(tv, tt)
+    assert np.all(vol > 0)
+    assert set(np.unique(face_counts(tt))) <= {1, 2}        # conforming
+    assert vol.sum() >= trimesh.Trimesh(sv, sf).volume
+    # Every surface vertex is inside the solid.
+    tid, bary = locate_points(sv, tv, tt)
+    assert bary.min() >= -1e-9
+    np.testing.assert_allclose(np.einsum("ri,rid->rd", bary, tv[tt[tid]]), sv, atol=1e-12)
+
+
+def test_sphere_five_tets_and_interior():
+    m = trimesh.creation.icosphere(subdivisions=2, radius=0.05)
+    tv, tt = voxelize_surface(m.vertices, m.faces, cells_along_longest=6, tets_per_cell=5)
+    assert np.all(tet_volumes(tv, tt) > 0)
+    locate_points(np.vstack([m.vertices, [[0, 0, 0]]]), tv, tt)
+    assert tet_volumes(tv, tt).sum() >= m.volume
+
+
+def test_bad_input():
+    m = trimesh.creation.box()
+    with pytest.raises(InputError, match="cells_along_longest"):
+        voxelize_surface(m.vertices, m.faces, cells_along_longest=0)
+    with pytest.raises(InputError, match="tets_per_cell"):
+        voxelize_surface(m.vertices, m.faces, tets_per_cell=7)
+
+
+def test_region_inside_test_matches_per_cell():
+    from tet_adaptive_ros.mesh import voxel
+
+    sv, sf = read_surface_mesh(BUNNY)
+    sv = to_ros_frame(sv)
+    h = float(np.max(sv.max(0) - sv.min(0))) / 10
+    dims = np.ceil((sv.max(0) - sv.min(0)) / h + 0.5).astype(np.int64)
+    origin = (sv.max(0) + sv.min(0)) / 2 - dims * h / 2
+    samples = voxel._surface_samples(sv, sf.astype(np.int64), h / 4)
+    ijk = np.floor((samples - origin) / h).astype(np.int64)
+    hit = np.zeros(int(np.prod(dims)), bool)
+    hit[ijk[:, 0] + dims[0] * (ijk[:, 1] + dims[1] * ijk[:, 2])] = True
+    fast = voxel._inside_cells(hit, dims, origin, h, sv, sf)
+    ids = np.flatnonzero(~hit)
+    ijk = np.stack([ids % dims[0], (ids // dims[0]) % dims[1], ids // (dims[0] * dims[1])], 1)
+    slow = np.zeros_like(hit)
+    slow[ids] = winding_numbers(origin + (ijk + 0.5) * h, sv, sf) > 0.5
+    assert fast.any()
+    np.testing.assert_array_equal(fast, slow)

@@ -1,0 +1,310 @@
+"""The offline pipeline: scene config -> :class:`~tet_adaptive_ros.tree.TetTree`.
+
+Steps (METHOD.md §1-2):
+
+1. base tets from the body (built-in box; surface mesh voxelised, the surface kept as the
+   render mesh; tet mesh file, its boundary as the render mesh), transformed to the ROS frame
+   (scale, up axis -> z, optional fit to size and placement on the ground);
+2. ``levels`` rounds of 8-subdivision (``tree.subdivide``);
+3. leaf ``C`` from the stiffness function sampled at 5 points per leaf (the centroid and the 4
+   points of Keast's degree-2 rule), the isotropic matrices averaged (which is the isotropic
+   matrix of the averaged Lame parameters); leaf Young's modulus = the mean of the samples;
+4. bottom-up estimation, level ``n-1`` from ``n``, then ``n-2`` from ``n-1`` ... (``estimate``);
+   coarse density and Young's modulus are the volume averages of the children;
+5. the render mesh embedded at every level (``embedding.embed_hierarchy``).
+"""
+
+from __future__ import annotations
+
+import copy
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+from .material import isotropic_C, stiffness_from_dict
+from .scene import BoxBody, SceneConfig
+from .tree import CHILD_LOCAL, TetTree, quality_report, save_tree, subdivide
+
+#: barycentric sample points per leaf: centroid + Keast's 4-point rule (a, b, b, b)
+_KEAST_A = 0.5854101966249685
+_KEAST_B = 0.1381966011250105
+LEAF_SAMPLE_BARY = np.array([[0.25, 0.25, 0.25, 0.25],
+                             [_KEAST_A, _KEAST_B, _KEAST_B, _KEAST_B],
+                             [_KEAST_B, _KEAST_A, _KEAST_B, _KEAST_B],
+                             [_KEAST_B, _KEAST_B, _KEAST_A, _KEAST_B],
+                             [_KEAST_B, _KEAST_B, _KEAST_B, _KEAST_A]])
+
+
+# ----------------------------------------------------------------------------- base tets
+
+def base_mesh(body):
+    """Base tets and render surface of a body, in the ROS frame (z up, metres).
+
+    Returns ``(vertices (N, 3) f64, tets (M, 4) i32, render_vertices (R, 3), render_faces (F, 3))``.
+    """
+    from .mesh import transform
+    from .mesh.topology import surface_from_tets
+
+    if isinstance(body, BoxBody):
+        from .mesh.box import box_tets
+        verts, tets = box_tets(size=body.size, cells=body.cells, origin=body.origin)
+        verts, tets = transform.orient_tets(verts, tets)
+        rv, rf, _ = surface_from_tets(verts, tets)
+        return verts, tets, rv, rf
+
+    path = Path(body.path)
+    if not path.exists():
+        raise InputError(f"{path}: no such mesh file")
+    if body.kind == "tetmesh":
+        from .mesh.readers import read_tet_mesh
+        verts, tets = read_tet_mesh(path)
+        verts = _place(transform, transform.to_ros_frame(verts, up=body.up, scale=body.scale), body)
+        # the rotation keeps orientation; orient_tets flips an all-negative file and rejects
+        # mixed signs (inverted tets)
+        try:
+            verts, tets = transform.orient_tets(verts, tets)
+        except InputError as exc:
+            raise InputError(f"{path}: {exc}") from None
+        used = np.unique(tets)
+        if len(used) != len(verts):  # drop vertices no tet uses (e.g. surface-only nodes)
+            remap = np.full(len(verts), -1, dtype=np.int64)
+            remap[used] = np.arange(len(used))
+            verts, tets = verts[used], remap[tets].astype(np.int32)
+        rv, rf, _ = surface_from_tets(verts, tets)
+        return verts, tets, rv, rf
+
+    from .mesh.readers import read_surface_mesh
+    from .mesh.voxel import voxelize_surface
+    sv, sf = read_surface_mesh(path)
+    sv = _place(transform, transform.to_ros_frame(sv, up=body.up, scale=body.scale), body)
+    try:
+        verts, tets = voxelize_surface(sv, sf, cells_along_longest=body.cells_along_longest)
+    except InputError as exc:
+        raise InputError(f"{path}: {exc}") from None
+    verts, tets = transform.orient_tets(verts, tets)
+    return verts, tets, np.asarray(sv, dtype=np.float64), np.asarray(sf, dtype=np.int32)
+
+
+def _place(transform, points, body):
+    if body.fit_size is not None:
+        points = transform.fit_to_size(points, body.fit_size)
+    if body.on_ground:
+        points = transform.place_on_ground(points)
+    return points
+
+
+def resolve_stiffness(spec, vertices, base_dir=None):
+    """Build the stiffness function, filling a gradient's missing start/end from the bounds."""
+    spec = copy.deepcopy(spec)
+    if spec.get("kind") == "gradient":
+        ax = {"x": 0, "y": 1, "z": 2}.get(spec.get("axis", "z"))
+        if ax is not None:
+            lo, hi = float(np.min(vertices[:, ax])), float(np.max(vertices[:, ax]))
+            if spec.get("start") is None:
+                spec["start"] = lo
+            if spec.get("end") is None:
+                spec["end"] = hi
+    return stiffness_from_dict(spec, base_dir=base_dir)
+
+
+# ------------------------------------------------------------------------------- stages
+
+def leaf_material(stiffness, positions, leaf_tets):
+    """Leaf ``C`` (n, 6, 6), Young's modulus (n,) and Poisson ratio (n,) from 5 samples per leaf."""
+    pts = np.einsum("qk,tkd->tqd", LEAF_SAMPLE_BARY, positions[leaf_tets])  # (n, 5, 3)
+    E, nu = stiffness(pts.reshape(-1, 3))
+    E = E.reshape(len(leaf_tets), -1)
+    nu = nu.reshape(len(leaf_tets), -1)
+    C = isotropic_C(E, nu).mean(axis=1)
+    return C, E.mean(axis=1), nu.mean(axis=1)
+
+
+class _Progress:
+    """tqdm bar over all parents of all levels (stderr; off when not a tty or not wanted)."""
+
+    def __init__(self, total, enabled):
+        self.bar = None
+        self.base = 0
+        self.last = 0
+        if enabled and total > 0 and sys.stderr.isatty() and not os.environ.get("CI"):
+            try:
+                from tqdm import tqdm
+                self.bar = tqdm(total=total, file=sys.stderr, unit="tet", desc="estimating C",
+                                leave=False, dynamic_ncols=True)
+            except Exception:  # pragma: no cover - tqdm missing or broken terminal
+                self.bar = None
+
+    def start_level(self, level, n):
+        if self.bar is not None:
+            self.bar.set_description(f"estimating C, level {level}")
+        self.last = 0
+
+    def __call__(self, n_done, n_total):
+        if self.bar is not None and n_done > self.last:
+            self.bar.update(n_done - self.last)
+        self.last = n_done
+
+    def end_level(self, n):
+        self(n, n)
+
+    def close(self):
+        if self.bar is not None:
+            self.bar.close()
+
+
+def estimate_all(tree_fields, C, volumes, density, youngs, estimation, progress=True):
+    """Fill ``C``, ``valid_range``, density and youngs of every non-leaf tet, finest first.
+
+    Returns ``(valid_range (T, 6, 2), stats dict)``.
+    """
+    from .estimate import estimate_level
+
+    offs = tree_fields["level_offsets"]
+    L = len(offs) - 1
+    T = int(offs[-1])
+    valid = np.empty((T, 6, 2))
+    valid[:, :, 0] = -np.inf
+    valid[:, :, 1] = np.inf
+    kwargs = {"T1": estimation.T1, "T2": estimation.T2}
+    if estimation.alphas is not None:
+        kwargs["alphas"] = np.asarray(estimation.alphas, dtype=np.float64)
+    n_parents = int(offs[L - 1]) if L > 1 else 0
+    bar = _Progress(n_parents, progress)
+    stats = {"newton_failures": 0, "max_fit_residual": 0.0, "per_level_seconds": []}
+    pos = tree_fields["rest_positions"]
+    try:
+        for lev in range(L - 2, -1, -1):
+            lo, hi = int(offs[lev]), int(offs[lev + 1])
+            kids = tree_fields["tet_children"][lo:hi]                      # (P, 8)
+            fine_rest = pos[tree_fields["tet_fine_vertices"][lo:hi]]       # (P, 10, 3)
+            child_local = CHILD_LOCAL[tree_fields["child_diagonal"][lo:hi]].astype(np.int32)
+            t0 = time.perf_counter()
+            bar.start_level(lev, hi - lo)
+            res = estimate_level(fine_rest, child_local, C[kids], progress=bar, **kwargs)
+            bar.end_level(hi - lo)
+            stats["per_level_seconds"].append({"level": lev, "parents": hi - lo,
+                                               "seconds": time.perf_counter() - t0})
+            C[lo:hi] = res.C
+            valid[lo:hi] = res.valid_range
+            stats["newton_failures"] += int(np.sum(res.n_newton_fail))
+            if np.size(res.fit_residual):
+                stats["max_fit_residual"] = max(stats["max_fit_residual"],
+                                                float(np.max(res.fit_residual)))
+            w = volumes[kids]                                              # (P, 8)
+            density[lo:hi] = np.sum(w * density[kids], axis=1) / np.sum(w, axis=1)
+            youngs[lo:hi] = np.sum(w * youngs[kids], axis=1) / np.sum(w, axis=1)
+    finally:
+        bar.close()
+    return valid, stats
+
+
+# ------------------------------------------------------------------------------ pipeline
+
+def build_tree(config: SceneConfig, progress=True):
+    """Run the offline pipeline on a validated scene. Returns ``(TetTree, summary dict)``.
+
+    The summary holds tets per level, quality per level, estimation and total seconds, vertex
+    counts; ``save`` (or :func:`build_and_save`) adds the file size.
+    """
+    from .embedding import embed_hierarchy
+
+    t_start = time.perf_counter()
+    base_v, base_t, render_v, render_f = base_mesh(config.body)
+    stiffness = resolve_stiffness(config.stiffness, base_v, base_dir=config.base_dir)
+    t_base = time.perf_counter()
+
+    topo = subdivide(base_v, base_t, config.levels)
+    pos, tets, offs = topo["rest_positions"], topo["tets"], topo["level_offsets"]
+    T = len(tets)
+    leaf_lo = int(offs[-2])
+    t_sub = time.perf_counter()
+
+    C = np.empty((T, 6, 6))
+    youngs = np.empty(T)
+    density = np.full(T, stiffness.density)
+    C[leaf_lo:], youngs[leaf_lo:], _ = leaf_material(stiffness, pos, tets[leaf_lo:])
+    t_leaf = time.perf_counter()
+
+    from .tree import _signed_volumes
+    volumes = _signed_volumes(pos, tets)
+    valid, est_stats = estimate_all(topo, C, volumes, density, youngs, config.estimation, progress)
+    t_est = time.perf_counter()
+
+    render_tet, render_bary = embed_hierarchy(render_v, pos, tets, offs, topo["tet_children"])
+    t_embed = time.perf_counter()
+
+    tree = TetTree(**topo, C=C, valid_range=valid, density=density, youngs=youngs,
+                   render_positions=np.ascontiguousarray(render_v, dtype=np.float64),
+                   render_faces=np.ascontiguousarray(render_f, dtype=np.int32),
+                   render_tet=np.ascontiguousarray(render_tet, dtype=np.int32),
+                   render_bary=np.ascontiguousarray(render_bary, dtype=np.float64),
+                   stiffness=stiffness.to_json())
+    tree.content_hash = tree.compute_hash()
+    summary = tree_summary(tree)
+    summary.update({
+        "scene": config.name,
+        "body": config.body.kind,
+        "base_seconds": t_base - t_start,
+        "subdivide_seconds": t_sub - t_base,
+        "leaf_material_seconds": t_leaf - t_sub,
+        "estimation_seconds": t_est - t_leaf,
+        "estimation_per_level": est_stats["per_level_seconds"],
+        "newton_failures": est_stats["newton_failures"],
+        "max_fit_residual": est_stats["max_fit_residual"],
+        "embed_seconds": t_embed - t_est,
+        "total_seconds": time.perf_counter() - t_start,
+    })
+    return tree, summary
+
+
+def tree_summary(tree: TetTree, path=None):
+    """Counts, quality, bounds and (when ``path`` is given) the file size of a tree."""
+    levels = tree.n_levels
+    counts = [int(tree.level_offsets[i + 1] - tree.level_offsets[i]) for i in range(levels)]
+    stiff = tree.stiffness_description()
+    lo, hi = tree.rest_positions.min(axis=0), tree.rest_positions.max(axis=0)
+    out = {
+        "levels": levels,
+        "tets_per_level": counts,
+        "leaves": counts[-1],
+        "tets": int(len(tree.tets)),
+        "vertices": int(len(tree.rest_positions)),
+        "render_vertices": int(len(tree.render_positions)),
+        "render_faces": int(len(tree.render_faces)),
+        "quality": quality_report(tree),
+        "bounds": [lo.tolist(), hi.tolist()],
+        "volume_m3": float(tree.rest_volumes()[tree.level_range(0)].sum()),
+        "youngs_range_pa": [float(tree.youngs.min()), float(tree.youngs.max())],
+        "stiffness_kind": stiff.get("kind"),
+        "content_hash": tree.content_hash,
+    }
+    if path is not None:
+        size = Path(path).stat().st_size
+        out["file"] = str(path)
+        out["file_bytes"] = int(size)
+        out["bytes_per_leaf"] = size / max(counts[-1], 1)
+    return out
+
+
+def build_and_save(config: SceneConfig, out, progress=True):
+    """Build, save to ``out`` and return ``(tree, summary)`` with the file size filled in."""
+    out = Path(out)
+    if not out.parent.is_dir():  # say so before spending the build's time
+        raise InputError(f"{out}: the output folder {out.parent} does not exist")
+    tree, summary = build_tree(config, progress=progress)
+    t0 = time.perf_counter()
+    try:
+        save_tree(tree, out)
+    except OSError as exc:
+        raise InputError(f"cannot write tree file {out}: {exc}") from None
+    size = out.stat().st_size
+    summary["save_seconds"] = time.perf_counter() - t0
+    summary["total_seconds"] += summary["save_seconds"]
+    summary["file"] = str(out)
+    summary["file_bytes"] = int(size)
+    summary["bytes_per_leaf"] = size / max(summary["leaves"], 1)
+    return tree, summary

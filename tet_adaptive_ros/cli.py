@@ -1,0 +1,238 @@
+"""The ``tet-adaptive`` command line.
+
+Each subcommand is a pair of functions, ``add_<name>_args(parser)`` and ``cmd_<name>(args)``
+(returning the exit status), registered in :data:`SUBCOMMANDS`. To add one (e.g. ``run``)::
+
+    def add_run_args(p):
+        p.add_argument("tree")
+    def cmd_run(args):
+        ...
+        return 0
+    SUBCOMMANDS["run"] = (add_run_args, cmd_run, "simulate a tree file")
+
+Every :class:`~tet_adaptive_ros.errors.TetAdaptiveError` is printed as one line on stderr,
+``tet-adaptive: error: ...``, and the process exits with its ``exit_code`` (input 2, tree
+file 3, simulation 4); Ctrl-C exits 130. No tracebacks for user errors.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from . import __version__
+from .errors import InputError, TetAdaptiveError
+
+PROG = "tet-adaptive"
+
+
+# ------------------------------------------------------------------------------- build
+
+def add_build_args(p):
+    p.add_argument("scene", nargs="?", help="scene YAML (config/scenes/*.yaml); default: the paper's box")
+    p.add_argument("--out", "-o", required=True, help="tree file to write (.npz)")
+    body = p.add_argument_group("body (override the scene's)")
+    body.add_argument("--box", action="store_true", help="the built-in box (the paper's cantilever)")
+    body.add_argument("--box-size", nargs=3, type=float, metavar=("X", "Y", "Z"), help="box size, m")
+    body.add_argument("--box-cells", nargs=3, type=int, metavar=("NX", "NY", "NZ"),
+                      help="box cubes along x, y, z (6 tets each)")
+    body.add_argument("--mesh", metavar="PATH",
+                      help="mesh file (surface OBJ/STL/PLY/OFF or tet msh/vtk/vtu/node/ele): "
+                           "fills ${mesh} in the scene and replaces its body's path")
+    body.add_argument("--tetmesh", metavar="PATH", help="tet mesh file (msh v1/v2/v4, vtk, vtu, .node/.ele)")
+    body.add_argument("--up", choices=["y", "z"], help="the mesh file's up axis")
+    body.add_argument("--scale", type=float, help="mesh units -> m")
+    body.add_argument("--fit-size", type=float, metavar="M", help="scale the mesh so its longest extent is M metres")
+    body.add_argument("--cells", type=int, metavar="N", help="voxel cells along the longest extent (surface meshes)")
+    p.add_argument("--levels", type=int, help="subdivision levels (tets grow as 8^N)")
+    p.add_argument("--stiffness", metavar="SPEC",
+                   help="constant:E[,nu] | gradient:AXIS:E_START:E_END[:START:END] | a YAML/JSON file")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
+
+
+def _stiffness_from_flag(text):
+    from .material import parse_stiffness_flag
+    path = Path(text)
+    if path.suffix.lower() in (".yaml", ".yml", ".json") or path.is_file():
+        if not path.is_file():
+            raise InputError(f"--stiffness {text}: no such file")
+        import yaml
+
+        from .scene import read_yaml
+        try:
+            spec = read_yaml(path.read_text(encoding="utf-8"))
+        except (yaml.YAMLError, OSError, UnicodeDecodeError) as exc:
+            raise InputError(f"--stiffness {text}: cannot read: {exc}") from None
+        if isinstance(spec, dict) and "stiffness" in spec and isinstance(spec["stiffness"], dict):
+            spec = spec["stiffness"]
+        return spec, path.resolve().parent
+    return parse_stiffness_flag(text), None
+
+
+def scene_from_args(args):
+    """The scene file (or a default) with the command line's overrides applied."""
+    from dataclasses import replace
+
+    from . import scene as sc
+
+    mesh_arg = args.mesh or args.tetmesh
+    if args.mesh and args.tetmesh:
+        raise InputError("give --mesh or --tetmesh, not both")
+    if args.box and mesh_arg:
+        raise InputError("give --box or a mesh, not both")
+    mesh_path = str(Path(mesh_arg).expanduser().resolve()) if mesh_arg else None
+    if args.scene:
+        cfg = sc.load_scene(args.scene, variables={"mesh": mesh_path, "tetmesh": mesh_path})
+    elif mesh_arg:
+        cfg = sc.scene_from_dict({"name": Path(mesh_arg).stem, "levels": 1,
+                                  "body": {"kind": sc.body_kind_for_path(mesh_arg), "path": mesh_path}})
+    else:
+        cfg = sc.default_box_scene()
+
+    body = cfg.body
+    if args.box:
+        body = body if isinstance(body, sc.BoxBody) else sc.BoxBody()
+    if mesh_arg:
+        kind = "tetmesh" if args.tetmesh else sc.body_kind_for_path(mesh_arg)
+        if isinstance(body, sc.MeshBody):
+            body = replace(body, kind=kind, path=Path(mesh_path))
+        else:
+            body = sc.mesh_body(mesh_path, kind=kind)
+    if args.box_size or args.box_cells:
+        if not isinstance(body, sc.BoxBody):
+            raise InputError("--box-size/--box-cells need a box body (add --box)")
+        d = {"kind": "box", "size": list(args.box_size or body.size),
+             "cells": list(args.box_cells or body.cells), "origin": list(body.origin)}
+        body = sc.parse_body(d, cfg.base_dir, where="--box-size/--box-cells")
+    mesh_changes = {k: v for k, v in (("up", args.up), ("scale", args.scale),
+                                      ("fit_size", args.fit_size),
+                                      ("cells_along_longest", args.cells)) if v is not None}
+    if mesh_changes:
+        if not isinstance(body, sc.MeshBody):
+            raise InputError(f"--{'/--'.join(k.replace('_', '-') for k in mesh_changes)} "
+                             f"only apply to a mesh body")
+        d = {"kind": body.kind, "path": str(body.path), "up": body.up, "scale": body.scale,
+             "fit_size": body.fit_size, "on_ground": body.on_ground,
+             "cells_along_longest": body.cells_along_longest}
+        d.update(mesh_changes)
+        if args.cells is not None:
+            d["cells_along_longest"] = args.cells
+        body = sc.parse_body(d, cfg.base_dir, where="command line")
+    changes = {"body": body}
+    if args.levels is not None:
+        changes["levels"] = args.levels
+    if args.stiffness:
+        spec, base = _stiffness_from_flag(args.stiffness)
+        changes["stiffness"] = sc.check_stiffness(spec, base or cfg.base_dir, where="--stiffness")
+        if base is not None:
+            changes["base_dir"] = base
+    return cfg.with_overrides(**changes)
+
+
+def _fmt_bytes(n):
+    for unit in ("B", "KB", "MB", "GB"):
+        if n < 1024 or unit == "GB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1024.0
+
+
+def format_summary(s):
+    """The human-readable summary table of a build or a tree file."""
+    lines = []
+    head = s.get("scene") or s.get("file") or "tree"
+    lines.append(f"{head}: {s['levels']} levels, {s['tets']} tets, {s['vertices']} vertices, "
+                 f"render mesh {s['render_vertices']} vertices / {s['render_faces']} faces")
+    lines.append(f"  {'level':>5} {'tets':>10} {'min dihedral':>13} {'max aspect':>11} {'mean aspect':>12}")
+    for q in s["quality"]:
+        lines.append(f"  {q['level']:>5} {q['tets']:>10} {q['min_dihedral_deg']:>12.2f}\u00b0 "
+                     f"{q['max_aspect']:>11.3f} {q['mean_aspect']:>12.3f}")
+    lo, hi = s["bounds"]
+    ext = [h - l for l, h in zip(lo, hi)]
+    lines.append(f"  extent {ext[0]:.4g} x {ext[1]:.4g} x {ext[2]:.4g} m, volume {s['volume_m3']:.4g} m^3, "
+                 f"E {s['youngs_range_pa'][0]:.4g}..{s['youngs_range_pa'][1]:.4g} Pa ({s['stiffness_kind']})")
+    if "estimation_seconds" in s:
+        lines.append(f"  estimation {s['estimation_seconds']:.2f} s "
+                     f"(Newton failures {s['newton_failures']}), total {s['total_seconds']:.2f} s")
+    if "file_bytes" in s:
+        lines.append(f"  file {s.get('file')}: {_fmt_bytes(s['file_bytes'])}, "
+                     f"{s['bytes_per_leaf']:.0f} bytes per leaf")
+    return "\n".join(lines)
+
+
+def cmd_build(args):
+    from .build import build_and_save
+
+    cfg = scene_from_args(args)
+    _tree, summary = build_and_save(cfg, args.out, progress=not args.no_progress)
+    if args.json:
+        print(json.dumps(summary, indent=2, default=str))
+    else:
+        print(format_summary(summary))
+    return 0
+
+
+# -------------------------------------------------------------------------------- info
+
+def add_info_args(p):
+    p.add_argument("file", help="tree file (.npz) written by tet-adaptive build")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+
+
+def cmd_info(args):
+    from .build import tree_summary
+    from .tree import load_tree
+
+    tree = load_tree(args.file)
+    summary = tree_summary(tree, path=args.file)
+    summary["stiffness"] = tree.stiffness_description()
+    if args.json:
+        print(json.dumps(summary, indent=2, default=str))
+    else:
+        print(format_summary(summary))
+        print(f"  stiffness {json.dumps(summary['stiffness'], sort_keys=True)}")
+        print(f"  content hash {tree.content_hash}")
+    return 0
+
+
+# ------------------------------------------------------------------------- registration
+
+#: name -> (add_arguments(parser), run(args) -> exit status, one-line help)
+SUBCOMMANDS = {
+    "build": (add_build_args, cmd_build, "build a tetrahedra tree file from a scene, a box or a mesh"),
+    "info": (add_info_args, cmd_info, "summarise a tree file (and validate it)"),
+}
+
+
+def make_parser():
+    parser = argparse.ArgumentParser(
+        prog=PROG, description="Adaptive tetrahedral FEM of inhomogeneous soft bodies.")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    for name, (add_args, run, help_text) in SUBCOMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        add_args(p)
+        p.set_defaults(_run=run)
+    return parser
+
+
+def main(argv=None):
+    parser = make_parser()
+    try:
+        args = parser.parse_args(argv)
+        return int(args._run(args) or 0)
+    except TetAdaptiveError as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        return 141
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

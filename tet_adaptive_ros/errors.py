@@ -1,0 +1,28 @@
+"""Exceptions with messages meant for users; the CLI prints them without a traceback."""
+
+
+class TetAdaptiveError(Exception):
+    """Base class of every error the package reports to a user.
+
+    ``exit_code`` is the process exit status the CLI uses for it.
+    """
+
+    exit_code = 1
+
+
+class InputError(TetAdaptiveError):
+    """Bad user input: a missing or broken mesh, scene or stiffness description."""
+
+    exit_code = 2
+
+
+class TreeFileError(TetAdaptiveError):
+    """A tree file that cannot be read, is truncated, or fails validation."""
+
+    exit_code = 3
+
+
+class SimulationError(TetAdaptiveError):
+    """The simulator cannot proceed (e.g. it could not recover from divergence)."""
+
+    exit_code = 4

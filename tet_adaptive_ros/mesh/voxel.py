@@ -1,0 +1,144 @@
+"""Coarse base tets covering a closed surface: a voxel grid split into Kuhn tets."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import ndimage
+
+from ..errors import InputError
+from .box import grid_cell_tets, lattice_mesh
+
+# Query-triangle pairs evaluated at once by the winding number (bounds memory to ~100 MB).
+_PAIRS_PER_CHUNK = 1_000_000
+
+
+def winding_numbers(points, vertices, faces):
+    """Generalized winding numbers (Q,) of points (Q, 3) w.r.t. a triangle mesh.
+
+    ``vertices`` (N, 3), ``faces`` (F, 3). About 1 inside a closed outward-wound surface,
+    0 outside; robust to small holes. Sum of signed solid angles (Van Oosterom-Strackee)
+    over all triangles, evaluated in chunks.
+    """
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    tri = np.asarray(vertices, dtype=np.float64)[np.asarray(faces)]      # (F, 3, 3)
+    out = np.empty(len(p))
+    step = max(1, _PAIRS_PER_CHUNK // max(len(tri), 1))
+    for s in range(0, len(p), step):
+        q = p[s:s + step, None, None, :]
+        r = tri[None] - q                                                   # (n, F, 3, 3)
+        a, b, c = r[..., 0, :], r[..., 1, :], r[..., 2, :]
+        la, lb, lc = (np.linalg.norm(x, axis=-1) for x in (a, b, c))
+        det = np.einsum("...i,...i->...", a, np.cross(b, c))
+        den = (la * lb * lc + np.einsum("...i,...i->...", a, b) * lc
+               + np.einsum("...i,...i->...", b, c) * la + np.einsum("...i,...i->...", c, a) * lb)
+        out[s:s + step] = np.arctan2(det, den).sum(axis=1) / (2.0 * np.pi)
+    return out
+
+
+def _surface_samples(v, f, spacing):
+    """Vertices plus points on every face on a barycentric lattice finer than ``spacing``."""
+    tri = v[f]
+    longest = np.max(np.linalg.norm(tri - tri[:, [1, 2, 0]], axis=-1), axis=1)
+    k = np.maximum(1, np.ceil(longest / spacing)).astype(np.int64)
+    samples = [v, tri.mean(axis=1)]
+    for kk in np.unique(k):
+        if kk == 1:
+            continue                      # corners and centroid already cover small faces
+        i, j = np.meshgrid(np.arange(kk + 1), np.arange(kk + 1), indexing="ij")
+        keep = i + j <= kk
+        w1, w2 = i[keep] / kk, j[keep] / kk
+        w = np.stack([1 - w1 - w2, w1, w2], axis=1)                        # (S, 3)
+        samples.append(np.einsum("sk,fkd->fsd", w, tri[k == kk]).reshape(-1, 3))
+    return np.concatenate(samples)
+
+
+def _inside_cells(hit, dims, origin, h, v, f, reps=8):
+    """Cells (flat mask) not hit by a surface sample whose centre is inside the surface.
+
+    The cells not hit form face-connected regions that the surface does not cross, so each
+    region is entirely inside or outside: the (costly) winding number is evaluated at up
+    to ``reps`` cells per region, and at every cell of a region only if those disagree.
+    """
+    labels, _ = ndimage.label(~hit.reshape(dims[::-1]))     # flat id = i + nx (j + ny k)
+    labels = labels.ravel()
+    free = np.flatnonzero(labels)
+    order = free[np.argsort(labels[free], kind="stable")]
+    lab = labels[order]
+    first = np.flatnonzero(np.r_[True, lab[1:] != lab[:-1]])
+    size = np.diff(np.r_[first, len(order)])
+
+    def centres(ids):
+        ijk = np.stack([ids % dims[0], (ids // dims[0]) % dims[1],
+                        ids // (dims[0] * dims[1])], axis=1)
+        return origin + (ijk + 0.5) * h
+
+    # Evenly spread representatives of each region.
+    m = np.minimum(size, reps)
+    region = np.repeat(np.arange(len(first)), m)
+    rank = np.arange(m.sum()) - np.repeat(np.cumsum(m) - m, m)
+    rep = order[first[region] + (rank * size[region]) // m[region]]
+    inside_rep = winding_numbers(centres(rep), v, f) > 0.5
+    n_in = np.bincount(region, weights=inside_rep, minlength=len(first))
+    out = np.zeros_like(hit)
+    for r in np.flatnonzero(n_in > 0):                       # loop over regions, not cells
+        ids = order[first[r]:first[r] + size[r]]
+        if n_in[r] == m[r]:
+            out[ids] = True
+        else:
+            out[ids] = winding_numbers(centres(ids), v, f) > 0.5
+    return out
+
+
+def voxelize_surface(vertices, faces, cells_along_longest=8, tets_per_cell=6):
+    """Base tets covering a watertight surface.
+
+    ``vertices`` (N, 3) m and ``faces`` (F, 3) of a closed, outward-wound surface. A grid of
+    cubic cells (edge = longest bbox edge / ``cells_along_longest``, centred on the bbox and
+    padded by at least a quarter cell on every side) is laid over it; a cell is kept when
+    its centre is inside (generalized winding number > 0.5; evaluated on a few cells of
+    each face-connected region of cells that no sample hits) or any surface sample lies in
+    it (all vertices, face centroids and points on every face at spacing < cell/4). Kept
+    cells are split like
+    ``box_tets`` (``tets_per_cell`` 6 = Kuhn, or 5).
+
+    The solid over-covers: it is slightly bigger than the surface, and contains every
+    surface vertex (so the surface, kept as the render mesh by the caller, can be embedded).
+    Cells touching only along an edge or corner are kept as they are (the mesh stays
+    conforming); no component is dropped. Returns ``tet_vertices`` (V, 3) float64 m and
+    ``tets`` (M, 4) int32, positively oriented.
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces)
+    if v.ndim != 2 or v.shape[1] != 3 or len(v) == 0:
+        raise InputError(f"surface vertices must have shape (N, 3) with N > 0, got {v.shape}")
+    if not np.all(np.isfinite(v)):
+        raise InputError("surface vertices contain NaN or infinite coordinates")
+    if f.ndim != 2 or f.shape[1] != 3 or len(f) == 0 or not np.issubdtype(f.dtype, np.integer):
+        raise InputError(f"surface faces must be integers of shape (F, 3), F > 0, got "
+                         f"{f.shape} {f.dtype}")
+    if f.min() < 0 or f.max() >= len(v):
+        raise InputError(f"surface faces reference vertices outside 0..{len(v) - 1}")
+    n = int(cells_along_longest)
+    if n != cells_along_longest or n < 1:
+        raise InputError(f"cells_along_longest must be an integer >= 1, got "
+                         f"{cells_along_longest!r}")
+    lo, hi = v.min(axis=0), v.max(axis=0)
+    extent = hi - lo
+    h = float(extent.max()) / n
+    if not h > 0:
+        raise InputError("surface has zero extent")
+    dims = np.ceil(extent / h + 0.5).astype(np.int64)
+    origin = (lo + hi) / 2 - dims * h / 2
+
+    samples = _surface_samples(v, f.astype(np.int64), h / 4)
+    ijk = np.clip(np.floor((samples - origin) / h).astype(np.int64), 0, dims - 1)
+    flat = ijk[:, 0] + dims[0] * (ijk[:, 1] + dims[1] * ijk[:, 2])
+    keep = np.zeros(int(np.prod(dims)), dtype=bool)
+    keep[flat] = True
+    keep |= _inside_cells(keep, dims, origin, h, v, f)
+
+    cells = np.flatnonzero(keep)
+    cells_ijk = np.stack([cells % dims[0], (cells // dims[0]) % dims[1],
+                          cells // (dims[0] * dims[1])], axis=1)
+    lattice_tets = grid_cell_tets(cells_ijk, dims, tets_per_cell)
+    return lattice_mesh(lattice_tets, dims, origin, np.full(3, h))

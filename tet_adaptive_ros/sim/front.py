@@ -1,0 +1,186 @@
+"""The tetrahedra front: its layout (active and hanging vertices, masses) and switching rules.
+
+A front is a sorted int32 array of global tet ids forming a cut through the tree. Everything
+here is vectorised numpy over the front (METHOD.md 3.2-3.3); nothing loops per tet in Python.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from .model import SimModel
+
+
+@dataclass
+class FrontLayout:
+    """Compact index lists of one front (rebuilt on every front change).
+
+    n active vertices; nF front tets; h hanging vertices.
+    """
+
+    front_tets: np.ndarray     # (nF,) int32 global tet ids, sorted
+    active: np.ndarray         # (n,) int32 global vertex ids of the compact arrays, sorted
+    local_of: np.ndarray       # (V,) int32 global -> compact id, -1 when inactive
+    local_tets: np.ndarray     # (nF, 4) int32 compact vertex ids
+    tet_mat: np.ndarray        # (nF,) int32 material rows (model.C_table) of the front tets
+    rest: np.ndarray           # (n, 3) compact rest positions, m
+    hang: np.ndarray           # (h,) int32 compact ids of hanging vertices, coarsest first
+    hang_a: np.ndarray         # (h,) int32 compact ids of the ends of their parent edges
+    hang_b: np.ndarray         # (h,)
+    mass: np.ndarray           # (n,) kg after hanging elimination (0 on hanging vertices)
+    inv_mass: np.ndarray       # (n,) 1/kg, 0 on hanging and fixed vertices
+    free: np.ndarray           # (n,) bool: integrated (not hanging, not fixed)
+    fixed: np.ndarray          # (n,) bool
+
+
+@njit(cache=True)
+def _eliminate_mass(m, hang, hang_a, hang_b):
+    for k in range(hang.shape[0] - 1, -1, -1):
+        h = hang[k]
+        m[hang_a[k]] += 0.5 * m[h]
+        m[hang_b[k]] += 0.5 * m[h]
+        m[h] = 0.0
+
+
+def _csr_gather(ptr, data, rows):
+    """Concatenate data[ptr[r]:ptr[r+1]] for every r in rows (vectorised)."""
+    starts, ends = ptr[rows], ptr[rows + 1]
+    lengths = ends - starts
+    total = int(lengths.sum())
+    if total == 0:
+        return data[:0]
+    offs = np.repeat(starts - np.cumsum(lengths) + lengths, lengths)
+    return data[np.arange(total) + offs]
+
+
+def build_layout(model: SimModel, front_tets, fixed_mask) -> FrontLayout:
+    """Active vertices, hanging vertices (ordered coarsest first) and lumped masses of a front."""
+    front_tets = np.asarray(front_tets, dtype=np.int32)
+    tree = model.tree
+    tets = model.tets[front_tets]
+    active = np.unique(tets).astype(np.int32)
+    local_of = np.full(len(model.rest_positions), -1, dtype=np.int32)
+    local_of[active] = np.arange(len(active), dtype=np.int32)
+    local_tets = local_of[tets]
+    covered = np.unique(_csr_gather(model.boundary_ptr, model.boundary_vertices, front_tets))
+    hanging = covered[local_of[covered] >= 0]
+    hanging = hanging[np.argsort(tree.vertex_level[hanging], kind="stable")]
+    ends = local_of[tree.vertex_parent_edge[hanging]]
+    if np.any(ends < 0):  # cannot happen for a valid cut; a broken front must not go unnoticed
+        raise RuntimeError("hanging vertex whose edge ends are not on the front")
+    hang = local_of[hanging]
+    n = len(active)
+    mass = np.bincount(local_tets.reshape(-1), weights=np.repeat(model.lumped_mass[front_tets], 4),
+                       minlength=n)
+    _eliminate_mass(mass, hang, ends[:, 0].copy(), ends[:, 1].copy())
+    fixed = fixed_mask[active]
+    is_hang = np.zeros(n, dtype=bool)
+    is_hang[hang] = True
+    free = ~is_hang & ~fixed
+    inv_mass = np.where(free, 1.0 / np.where(mass > 0, mass, 1.0), 0.0)
+    return FrontLayout(front_tets=front_tets, active=active, local_of=local_of, local_tets=local_tets,
+                       tet_mat=model.material_index[front_tets],
+                       rest=np.ascontiguousarray(model.rest_positions[active]), hang=hang.astype(np.int32), hang_a=ends[:, 0].astype(np.int32),
+                       hang_b=ends[:, 1].astype(np.int32), mass=mass, inv_mass=inv_mass,
+                       free=free, fixed=fixed)
+
+
+def front_owner(model: SimModel, front_tets) -> np.ndarray:
+    """(T,) int32: for every tet, the front tet that is it or its ancestor; -1 if it is refined."""
+    tree = model.tree
+    owner = np.full(len(model.tets), -1, dtype=np.int32)
+    owner[front_tets] = front_tets
+    offs = tree.level_offsets
+    for lev in range(1, tree.n_levels):
+        lo, hi = offs[lev], offs[lev + 1]
+        sub = owner[lo:hi]
+        inherit = owner[tree.tet_parent[lo:hi]]
+        owner[lo:hi] = np.where(sub >= 0, sub, inherit)
+    return owner
+
+
+def tet_strain(model: SimModel, tet_ids, positions):
+    """Voigt Green strain (k, 6) of global tets ``tet_ids`` over pool positions (V, 3)."""
+    t = np.asarray(tet_ids)
+    p = positions[model.tets[t]]
+    Ds = np.stack([p[:, j] - p[:, 0] for j in (1, 2, 3)], axis=-1)
+    F = Ds @ model.Dm_inv[t]
+    E = 0.5 * (np.swapaxes(F, 1, 2) @ F - np.eye(3))
+    return np.stack([E[:, 0, 0], E[:, 1, 1], E[:, 2, 2], 2 * E[:, 1, 2], 2 * E[:, 0, 2], 2 * E[:, 0, 1]], axis=1)
+
+
+@dataclass
+class SwitchResult:
+    """Outcome of one front update."""
+
+    front_tets: np.ndarray
+    refined: int
+    coarsened: int
+
+
+def update_front(model: SimModel, front_tets, front_strain, positions, cfg, force_refine=None) -> SwitchResult:
+    """Apply METHOD.md 3.2 to a front: refine out-of-range or high-indicator tets, coarsen safe parents.
+
+    front_tets (nF,) global ids; front_strain (nF, 6) their Voigt strains; positions (V, 3) pool
+    positions (used for parents' strains); cfg a SimConfig; force_refine optional (nF,) bool.
+    Refinement: any ``alpha^(m)`` outside ``valid_range`` or the strain jump to a face neighbour
+    on the front, over the largest strain on the front (floored), above ``T3``. Coarsening needs
+    all three paper conditions plus hysteresis: the parent's strain inside its range shrunk by
+    ``coarsen_hysteresis``, all 8 children on the front, and every child's strain jump to the
+    parent and its own indicator below ``coarsen_indicator * T3``.
+    """
+    tree = model.tree
+    T = len(model.tets)
+    front_tets = np.asarray(front_tets, dtype=np.int32)
+    eps = np.asarray(front_strain)
+    eps_full = np.zeros((T, 6))
+    eps_full[front_tets] = eps
+    vr = tree.valid_range[front_tets]
+    out_of_range = np.any((eps <= vr[:, :, 0]) | (eps >= vr[:, :, 1]), axis=1)
+    scale = max(float(np.sqrt((eps ** 2).sum(axis=1)).max(initial=0.0)), cfg.strain_floor)
+    owner = front_owner(model, front_tets)
+    nbr = model.face_neighbors[front_tets]
+    own = np.where(nbr >= 0, owner[np.maximum(nbr, 0)], -1)
+    has = own >= 0
+    jump = np.where(has, np.sqrt(((eps[:, None, :] - eps_full[np.maximum(own, 0)]) ** 2).sum(axis=2)), 0.0)
+    jump /= scale
+    indicator = np.zeros(T)
+    indicator[front_tets] = jump.max(axis=1)
+    # a jump between a fine tet and its coarser neighbour also flags the coarser one
+    np.maximum.at(indicator, own[has], jump[has])
+    is_leaf = tree.tet_children[front_tets, 0] < 0
+    refine = ~is_leaf & (out_of_range | (indicator[front_tets] > cfg.T3))
+    if force_refine is not None:
+        refine |= ~is_leaf & force_refine
+
+    # fine -> coarse candidates: parents with all 8 children on the front
+    parents = tree.tet_parent[front_tets]
+    counts = np.bincount(parents[parents >= 0], minlength=T)
+    cand = np.flatnonzero(counts == 8).astype(np.int32)
+    coarsen = np.zeros(0, dtype=np.int32)
+    if len(cand):
+        kids = tree.tet_children[cand]
+        refine_full = np.zeros(T, dtype=bool)
+        refine_full[front_tets[refine]] = True
+        eps_parent = tet_strain(model, cand, positions)
+        pr = tree.valid_range[cand] * cfg.coarsen_hysteresis
+        in_range = np.all((eps_parent > pr[:, :, 0]) & (eps_parent < pr[:, :, 1]), axis=1)
+        kid_jump = np.sqrt(((eps_full[kids] - eps_parent[:, None, :]) ** 2).sum(axis=2)).max(axis=1) / scale
+        limit = cfg.coarsen_indicator * cfg.T3
+        ok = (in_range & (kid_jump < limit) & (indicator[kids].max(axis=1) < limit)
+              & ~refine_full[kids].any(axis=1))
+        coarsen = cand[ok]
+
+    n_ref = int(refine.sum())
+    if n_ref == 0 and len(coarsen) == 0:
+        return SwitchResult(front_tets, 0, 0)
+    keep = ~refine
+    if len(coarsen):
+        gone = np.zeros(T, dtype=bool)
+        gone[tree.tet_children[coarsen].reshape(-1)] = True
+        keep &= ~gone[front_tets]
+    new_front = np.concatenate([front_tets[keep], tree.tet_children[front_tets[refine]].reshape(-1), coarsen])
+    return SwitchResult(np.sort(new_front).astype(np.int32), n_ref, int(len(coarsen)))

@@ -1,0 +1,134 @@
+"""SimModel: the static, precomputed data of a tree that the run-time simulator needs.
+
+Everything here is derived once from a :class:`~tet_adaptive_ros.tree.TetTree` at load time
+(vectorised numpy, no per-tet Python loop) and never changes while stepping.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..tree import TetTree
+
+_FACES = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]], dtype=np.int64)
+
+
+@dataclass
+class SimModel:
+    """Static per-tet and per-vertex data over the whole tree (global ids).
+
+    Shapes: V vertices in the pool, T tets over all levels, L levels.
+    """
+
+    tree: TetTree
+    rest_positions: np.ndarray   # (V, 3) m
+    tets: np.ndarray             # (T, 4) int32
+    Dm_inv: np.ndarray           # (T, 3, 3) inverse rest edge matrix, 1/m
+    rest_volume: np.ndarray      # (T,) m^3
+    C: np.ndarray                # (T, 6, 6) Pa
+    material_index: np.ndarray   # (T,) int32 row of each tet in C_table
+    C_table: np.ndarray          # (M, 6, 6) Pa, the distinct elasticity matrices
+    lumped_mass: np.ndarray      # (T,) kg, a quarter of the tet's mass (per node)
+    wave_speed: np.ndarray       # (T,) m/s, sqrt(lambda_max(C) / rho)
+    min_altitude: np.ndarray     # (T,) m
+    face_neighbors: np.ndarray   # (T, 4) int32 same-level neighbour across face k (opposite node k), -1 on the boundary
+    boundary_ptr: np.ndarray     # (T+1,) int64 CSR into boundary_vertices
+    boundary_vertices: np.ndarray  # finer-level vertices on each tet's boundary (not its nodes)
+
+    @property
+    def n_levels(self):
+        """Number of levels."""
+        return self.tree.n_levels
+
+
+def _face_neighbors(tets, level_offsets):
+    """Same-level face adjacency (T, 4): neighbour across the face opposite node k, or -1."""
+    T = len(tets)
+    nbr = np.full((T, 4), -1, dtype=np.int32)
+    for lev in range(len(level_offsets) - 1):
+        lo, hi = int(level_offsets[lev]), int(level_offsets[lev + 1])
+        faces = np.sort(tets[lo:hi][:, _FACES].reshape(-1, 3), axis=1)
+        key = (faces[:, 0].astype(np.int64) * (1 << 21) + faces[:, 1]) * (1 << 21) + faces[:, 2]
+        order = np.argsort(key, kind="stable")
+        ks = key[order]
+        same = np.flatnonzero(ks[1:] == ks[:-1])
+        a, b = order[same], order[same + 1]
+        flat = nbr[lo:hi].reshape(-1)
+        flat[a] = lo + b // 4
+        flat[b] = lo + a // 4
+        nbr[lo:hi] = flat.reshape(-1, 4)
+    return nbr
+
+
+def _boundary_vertices(tree: TetTree):
+    """CSR of the finer vertices lying on each non-leaf tet's boundary (its closure minus nodes).
+
+    Found from the descendants' nodes by barycentric coordinates in the ancestor, which are exact
+    dyadic fractions by construction (so a zero test with 1e-9 slack is safe).
+    """
+    T = len(tree.tets)
+    L = tree.n_levels
+    pos = tree.rest_positions
+    rows, cols = [], []
+    for lev in range(L - 1):
+        anc = np.arange(tree.level_offsets[lev], tree.level_offsets[lev + 1])
+        desc = anc[:, None]
+        for _ in range(L - 1 - lev):
+            desc = tree.tet_children[desc].reshape(len(anc), -1)
+            verts = tree.tets[desc].reshape(len(anc), -1)  # (A, k)
+            x0 = pos[tree.tets[anc, 0]]
+            D = np.stack([pos[tree.tets[anc, j]] - x0 for j in (1, 2, 3)], axis=-1)
+            Dinv = np.linalg.inv(D)
+            rel = pos[verts] - x0[:, None, :]
+            lam = np.einsum("aij,akj->aki", Dinv, rel)
+            bary = np.concatenate([1.0 - lam.sum(axis=2, keepdims=True), lam], axis=2)
+            on_boundary = np.any(np.abs(bary) < 1e-9, axis=2)
+            is_node = np.any(verts[:, :, None] == tree.tets[anc][:, None, :], axis=2)
+            a_idx, k_idx = np.nonzero(on_boundary & ~is_node)
+            rows.append(anc[a_idx])
+            cols.append(verts[a_idx, k_idx])
+    if rows:
+        r = np.concatenate(rows)
+        c = np.concatenate(cols)
+        key = np.unique(r.astype(np.int64) * len(pos) + c)
+        r, c = key // len(pos), key % len(pos)
+    else:
+        r = c = np.zeros(0, dtype=np.int64)
+    ptr = np.zeros(T + 1, dtype=np.int64)
+    np.add.at(ptr, r + 1, 1)
+    return np.cumsum(ptr), c.astype(np.int32)
+
+
+def build_model(tree: TetTree) -> SimModel:
+    """Precompute the simulator's static data from a tree."""
+    pos = tree.rest_positions
+    tets = tree.tets
+    x0 = pos[tets[:, 0]]
+    Dm = np.stack([pos[tets[:, j]] - x0 for j in (1, 2, 3)], axis=-1)  # columns are edges
+    vol = np.linalg.det(Dm) / 6.0
+    Dm_inv = np.ascontiguousarray(np.linalg.inv(Dm))
+    p = pos[tets]
+    normals = np.cross(p[:, _FACES[:, 1]] - p[:, _FACES[:, 0]], p[:, _FACES[:, 2]] - p[:, _FACES[:, 0]])
+    max_area = 0.5 * np.linalg.norm(normals, axis=2).max(axis=1)
+    min_alt = 3.0 * vol / max_area
+    lam_max = np.linalg.eigvalsh(tree.C)[:, -1]
+    wave = np.sqrt(lam_max / tree.density)
+    ptr, bverts = _boundary_vertices(tree)
+    flat = np.ascontiguousarray(tree.C.reshape(len(tets), 36))
+    table, first, inverse = np.unique(flat, axis=0, return_index=True, return_inverse=True)
+    # number the rows in order of first use so that the kernel reads the table sequentially
+    order = np.argsort(first, kind="stable")
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    material_index = rank[inverse.reshape(-1)]
+    table = table[order]
+    return SimModel(
+        tree=tree, rest_positions=np.ascontiguousarray(pos), tets=np.ascontiguousarray(tets),
+        Dm_inv=Dm_inv, rest_volume=vol, C=np.ascontiguousarray(tree.C),
+        material_index=material_index.reshape(-1).astype(np.int32),
+        C_table=np.ascontiguousarray(table.reshape(-1, 6, 6)),
+        lumped_mass=tree.density * vol / 4.0, wave_speed=wave, min_altitude=min_alt,
+        face_neighbors=_face_neighbors(tets, tree.level_offsets),
+        boundary_ptr=ptr, boundary_vertices=bverts)

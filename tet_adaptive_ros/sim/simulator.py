@@ -1,0 +1,315 @@
+"""Simulator: steps a tree on an adaptively chosen tetrahedra front (METHOD.md 3).
+
+``Simulator.step(frame_dt)`` advances exactly ``frame_dt`` seconds in substeps chosen from the
+CFL bound of the current front, applies the commands queued since the last frame at the frame
+boundary, then updates the front. Same inputs give bitwise the same results; ``snapshot()`` and
+``restore()`` capture and reinstate the whole dynamic state.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from ..errors import InputError
+from ..tree import TetTree
+from . import kernels
+from .config import SimConfig, sim_config_from_dict
+from .front import build_layout, front_owner, update_front
+from .loads import fixed_mask, handle_forces
+from .model import SimModel, build_model
+
+
+@dataclass
+class FrameStats:
+    """Statistics of one frame."""
+
+    frame: int
+    time: float                      # s, simulated time at the end of the frame
+    tets_per_level: list
+    front_tets: int
+    refinements: int
+    coarsenings: int
+    hanging: int
+    substeps: int
+    dt: float                        # s, substep length
+    wall_time: float                 # s, wall time of the frame (stepping + front update)
+    step_time: float                 # s, wall time of the substeps alone
+    max_strain: float
+    guard_events: int                # retries or resets this frame
+    guard_resets: int
+
+    def as_dict(self):
+        """Plain dict (JSON-friendly)."""
+        return asdict(self)
+
+
+@dataclass
+class _Pending:
+    handle_forces: dict = field(default_factory=dict)  # name -> (force (3,), torque (3,))
+
+
+class Simulator:
+    """Adaptive explicit FEM on a :class:`TetTree` (ROS-free; arrays in, arrays out).
+
+    Parameters: ``tree`` (a TetTree, or a prebuilt SimModel), ``config`` (SimConfig or the
+    ``simulation:`` dict of a scene). Modes: ``adaptive`` (front chosen every
+    ``update_every`` frames), ``finest`` (pinned to the leaves, the paper's "existing method"),
+    ``level`` (pinned to ``config.level``); one code path for all three.
+    """
+
+    def __init__(self, tree, config=None):
+        self.model = tree if isinstance(tree, SimModel) else build_model(tree)
+        self.config = config if isinstance(config, SimConfig) else sim_config_from_dict(config)
+        m = self.model
+        cfg = self.config
+        L = m.n_levels
+        if cfg.level >= L:
+            raise InputError(f"simulation.level {cfg.level} does not exist: the tree has levels 0..{L - 1}")
+        self.fixed = fixed_mask(m.rest_positions, cfg.fixed)
+        self.handle_masks = {h.name: h.select(m.rest_positions) for h in cfg.handles}
+        for name, mask in self.handle_masks.items():
+            if not mask.any():
+                raise InputError(f"handle '{name}' holds no vertex of the body")
+        self.ground_z = (float(m.rest_positions[:, 2].min()) if cfg.ground_z is None else cfg.ground_z)
+        self.positions = m.rest_positions.copy()
+        self.velocities = np.zeros_like(self.positions)
+        self.time = 0.0
+        self.frame = 0
+        self.handle_commands = {name: (np.zeros(3), np.zeros(3)) for name in self.handle_masks}
+        self._pending = _Pending()
+        self.totals = {"refinements": 0, "coarsenings": 0, "guard_events": 0, "guard_resets": 0,
+                       "substeps": 0}
+        self._set_front(self._initial_front())
+        self.last_stats = None
+
+    # ------------------------------------------------------------------ front bookkeeping
+    def _initial_front(self):
+        tree = self.model.tree
+        level = {"finest": tree.n_levels - 1}.get(self.config.mode, self.config.level)
+        return np.arange(tree.level_offsets[level], tree.level_offsets[level + 1], dtype=np.int32)
+
+    def _set_front(self, front_tets):
+        """Install a front: rebuild the compact layout and gather the compact state."""
+        self.layout = lay = build_layout(self.model, front_tets, self.fixed)
+        self._x = np.ascontiguousarray(self.positions[lay.active])
+        self._v = np.ascontiguousarray(self.velocities[lay.active])
+        n = len(lay.active)
+        self._f = np.zeros((n, 3))
+        self._fbuf = np.zeros((kernels.N_CHUNKS, n, 3))
+        self._strain = np.zeros((len(lay.front_tets), 6))
+        self._handle_local = {}
+        for name, mask in self.handle_masks.items():
+            ids = np.flatnonzero(mask[lay.active] & lay.free)
+            if len(ids) == 0:  # the handle's region is coarser than the front here
+                free = np.flatnonzero(lay.free)
+                centre = self.model.rest_positions[mask].mean(axis=0)
+                d = np.sum((self.model.rest_positions[lay.active[free]] - centre) ** 2, axis=1)
+                ids = free[[int(np.argmin(d))]]
+            self._handle_local[name] = ids.astype(np.int64)
+        self._dt_max = self._stable_dt(lay.front_tets)
+
+    def _stable_dt(self, front_tets):
+        """Largest stable substep [s] of a front: CFL ``h / c`` with Kelvin-Voigt damping.
+
+        ``omega = 2 c / h`` per tet; for strain-rate damping ``zeta = beta omega / 2`` the
+        central-difference bound is ``(2 / omega) (sqrt(1 + zeta^2) - zeta)``.
+        """
+        m = self.model
+        omega = 2.0 * m.wave_speed[front_tets] / m.min_altitude[front_tets]
+        zeta = 0.5 * self.config.kelvin_voigt * omega
+        dt = (2.0 / omega) * (np.sqrt(1.0 + zeta ** 2) - zeta)
+        return self.config.cfl * float(dt.min())
+
+    def _sync_pool(self):
+        """Write the compact state back into the pool arrays."""
+        self.positions[self.layout.active] = self._x
+        self.velocities[self.layout.active] = self._v
+
+    # ------------------------------------------------------------------ commands
+    def set_handle_force(self, name, force=(0.0, 0.0, 0.0), torque=(0.0, 0.0, 0.0)):
+        """Queue a force (3,) [N] and torque (3,) [N m] on a handle, applied from the next frame on."""
+        if name not in self.handle_masks:
+            raise InputError(f"no handle named {name!r}; handles: {sorted(self.handle_masks)}")
+        f = np.asarray(force, dtype=np.float64).reshape(3)
+        t = np.asarray(torque, dtype=np.float64).reshape(3)
+        if not (np.all(np.isfinite(f)) and np.all(np.isfinite(t))):
+            raise InputError(f"handle {name!r}: force and torque must be finite")
+        self._pending.handle_forces[name] = (f.copy(), t.copy())
+
+    @property
+    def front_tets(self):
+        """(nF,) int32 global ids of the current front."""
+        return self.layout.front_tets
+
+    # ------------------------------------------------------------------ stepping
+    def step(self, frame_dt):
+        """Advance exactly ``frame_dt`` seconds; returns this frame's :class:`FrameStats`."""
+        frame_dt = float(frame_dt)
+        if not (frame_dt > 0.0 and math.isfinite(frame_dt)):
+            raise InputError(f"frame_dt must be positive and finite, got {frame_dt!r}")
+        t_frame = time.perf_counter()
+        cfg = self.config
+        self.handle_commands.update(self._pending.handle_forces)
+        self._pending = _Pending()
+        guard_events = guard_resets = 0
+        x0, v0 = self._x.copy(), self._v.copy()
+        substeps = 0
+        step_time = 0.0
+        attempt = 0
+        while True:
+            n_sub = max(1, math.ceil(frame_dt / self._dt_max - 1e-9)) * (2 ** attempt)
+            dt = frame_dt / n_sub
+            f_ext = self._external_forces()
+            t0 = time.perf_counter()
+            done, max_strain = kernels.advance(
+                n_sub, dt, self.layout.local_tets, self.layout.tet_mat, self._x, self._v,
+                self.layout.rest, self.model.C_table, cfg.kelvin_voigt,
+                self._fbuf, self._f, f_ext, self.layout.inv_mass, self.layout.free,
+                self.layout.hang, self.layout.hang_a, self.layout.hang_b, cfg.gravity,
+                cfg.mass_damping, self.ground_z, cfg.friction, cfg.ground_enabled,
+                self._strain, cfg.strain_limit)
+            step_time += time.perf_counter() - t0
+            substeps += done
+            ok = done == n_sub and np.isfinite(self._x).all() and np.isfinite(self._v).all()
+            if ok:
+                break
+            guard_events += 1
+            bad = ~np.all(np.abs(self._strain) <= cfg.strain_limit, axis=1)
+            self._x[:], self._v[:] = x0, v0
+            if attempt >= cfg.max_retries:
+                # could not step it: keep the last good state and stop its motion
+                self._v[:] = 0.0
+                guard_resets += 1
+                max_strain = float("nan")
+                break
+            attempt += 1
+            if cfg.mode == "adaptive" and bad.any():
+                self._sync_pool()
+                res = update_front(self.model, self.layout.front_tets, self._strain, self.positions, cfg,
+                                   force_refine=bad)
+                if res.refined:
+                    self.totals["refinements"] += res.refined
+                    self._set_front(res.front_tets)
+                    x0, v0 = self._x.copy(), self._v.copy()
+        self.time += frame_dt
+        self.frame += 1
+        refined = coarsened = 0
+        if cfg.mode == "adaptive" and self.frame % cfg.update_every == 0:
+            self._sync_pool()
+            res = update_front(self.model, self.layout.front_tets, self._strain, self.positions, cfg)
+            refined, coarsened = res.refined, res.coarsened
+            if refined or coarsened:
+                self._initialise_new_vertices(res.front_tets)
+                self._set_front(res.front_tets)
+        self.totals["refinements"] += refined
+        self.totals["coarsenings"] += coarsened
+        self.totals["guard_events"] += guard_events
+        self.totals["guard_resets"] += guard_resets
+        self.totals["substeps"] += substeps
+        levels = np.bincount(self.model.tree.tet_level[self.layout.front_tets], minlength=self.model.n_levels)
+        self.last_stats = FrameStats(
+            frame=self.frame, time=self.time, tets_per_level=levels.tolist(),
+            front_tets=int(len(self.layout.front_tets)), refinements=refined, coarsenings=coarsened,
+            hanging=int(len(self.layout.hang)), substeps=int(substeps), dt=frame_dt / max(n_sub, 1),
+            wall_time=time.perf_counter() - t_frame, step_time=step_time,
+            max_strain=float(max_strain), guard_events=guard_events, guard_resets=guard_resets)
+        return self.last_stats
+
+    def _external_forces(self):
+        f_ext = np.zeros_like(self._x)
+        for name, (force, torque) in self.handle_commands.items():
+            if np.any(force) or np.any(torque):
+                handle_forces(self._x, self.layout, self._handle_local[name], force, torque, f_ext)
+        return f_ext
+
+    def _initialise_new_vertices(self, new_front):
+        """Give vertices that join the front the position and velocity of their edge midpoint.
+
+        Processed coarsest first so that a new vertex on an edge of new vertices sees them set.
+        Momentum is kept: lumped masses integrate the interpolated (linear) velocity exactly.
+        """
+        tree = self.model.tree
+        was_active = np.zeros(len(self.positions), dtype=bool)
+        was_active[self.layout.active] = True
+        now = np.unique(self.model.tets[new_front])
+        new = now[~was_active[now]]
+        if len(new) == 0:
+            return
+        new = new[np.argsort(tree.vertex_level[new], kind="stable")]
+        levels = tree.vertex_level[new]
+        for lev in np.unique(levels):  # a handful of levels, not a loop per vertex
+            ids = new[levels == lev]
+            a, b = tree.vertex_parent_edge[ids, 0], tree.vertex_parent_edge[ids, 1]
+            self.positions[ids] = 0.5 * (self.positions[a] + self.positions[b])
+            self.velocities[ids] = 0.5 * (self.velocities[a] + self.velocities[b])
+
+    # ------------------------------------------------------------------ outputs
+    def vertex_positions(self):
+        """Pool positions (V, 3) [m] of the active vertices (inactive ones hold stale values)."""
+        self._sync_pool()
+        return self.positions
+
+    def interpolated_positions(self, tet_per_level, bary_per_level):
+        """Positions (R, 3) of embedded points, each placed by the front tet that holds it.
+
+        tet_per_level (R, L) int32 and bary_per_level (R, L, 4) as in the tree's render embedding.
+        """
+        self._sync_pool()
+        owner = front_owner(self.model, self.layout.front_tets)[tet_per_level[:, -1]]
+        lev = self.model.tree.tet_level[owner]
+        bary = bary_per_level[np.arange(len(owner)), lev]
+        corners = self.positions[self.model.tets[owner]]
+        return np.einsum("rk,rkd->rd", bary, corners)
+
+    def render_positions(self):
+        """Deformed render-mesh vertices (R, 3) [m]."""
+        t = self.model.tree
+        return self.interpolated_positions(t.render_tet, t.render_bary)
+
+    def render_fields(self):
+        """Per render vertex scalars for colouring: dict of (R,) arrays: youngs [Pa], level, strain."""
+        t = self.model.tree
+        owner = front_owner(self.model, self.layout.front_tets)[t.render_tet[:, -1]]
+        strain_full = np.zeros(len(self.model.tets))
+        strain_full[self.layout.front_tets] = np.sqrt((self._strain ** 2).sum(axis=1))
+        return {"youngs": t.youngs[t.render_tet[:, -1]], "level": t.tet_level[owner].astype(np.float64),
+                "strain": strain_full[owner]}
+
+    def energy(self):
+        """Dict of kinetic, elastic and gravitational potential energy [J] of the front."""
+        lay = self.layout
+        kinetic = 0.5 * float(np.sum(lay.mass * np.sum(self._v ** 2, axis=1)))
+        elastic = float(kernels.elastic_energy(lay.local_tets, lay.front_tets, lay.tet_mat, self._x,
+                                               self.model.Dm_inv, self.model.rest_volume, self.model.C_table))
+        potential = -float(np.sum(lay.mass * (self._x @ self.config.gravity)))
+        return {"kinetic": kinetic, "elastic": elastic, "potential": potential,
+                "total": kinetic + elastic + potential}
+
+    def momentum(self):
+        """Linear momentum (3,) [kg m/s] of the front."""
+        return (self.layout.mass[:, None] * self._v).sum(axis=0)
+
+    # ------------------------------------------------------------------ snapshot / restore
+    def snapshot(self):
+        """A deep copy of the whole dynamic state (dict of arrays and scalars)."""
+        self._sync_pool()
+        return {"positions": self.positions.copy(), "velocities": self.velocities.copy(),
+                "front_tets": self.layout.front_tets.copy(), "time": self.time, "frame": self.frame,
+                "handle_commands": {k: (f.copy(), t.copy()) for k, (f, t) in self.handle_commands.items()},
+                "pending": {k: (f.copy(), t.copy()) for k, (f, t) in self._pending.handle_forces.items()},
+                "totals": dict(self.totals)}
+
+    def restore(self, snap):
+        """Reinstate a state taken by :meth:`snapshot`; stepping on gives the same results."""
+        self.positions = snap["positions"].copy()
+        self.velocities = snap["velocities"].copy()
+        self.time = float(snap["time"])
+        self.frame = int(snap["frame"])
+        self.handle_commands = {k: (f.copy(), t.copy()) for k, (f, t) in snap["handle_commands"].items()}
+        self._pending = _Pending({k: (f.copy(), t.copy()) for k, (f, t) in snap["pending"].items()})
+        self.totals = dict(snap["totals"])
+        self._set_front(np.asarray(snap["front_tets"], dtype=np.int32))
