@@ -3,21 +3,71 @@
     python bench/kernel.py --json OUT.json [--cells 16 4 4] [--levels 2] [--substeps 200]
 
 Builds the paper's box (0.4 x 0.1 x 0.1 m, 16x4x4 cells x 6 tets, 2 levels = 98304 leaves),
-pins the front to the finest level and times ``kernels.advance`` (strain, sigma = C eps with
+pins the front to the finest level and times ``kernels.advance`` (strain, S = C eps with
 the per-tet 6x6 C, Kelvin-Voigt damping, per-chunk scatter, reduction, hanging elimination,
-integration) after a warm-up, at the current numba thread count.
+integration) after a warm-up, at the current numba thread count; best of ``--repeats``.
+
+Two figures: ``ns_per_tet_substep`` for the homogeneous box (its material table has one row)
+and ``ns_per_tet_substep_distinct_C`` with every front tet given its own, slightly perturbed
+C row (what an inhomogeneous body streams). The tree is cached under ``bench/.cache/``
+(estimating 100k leaves takes ~30 s); delete the file to rebuild it.
 """
 
 import argparse
 import json
+import sys
 import time
+from pathlib import Path
 
-import numba
-import numpy as np
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from tet_adaptive_ros.build import build_box_tree_for_bench
-from tet_adaptive_ros.sim import Simulator
-from tet_adaptive_ros.sim import kernels
+import numba  # noqa: E402
+import numpy as np  # noqa: E402
+
+from tet_adaptive_ros.build import build_tree  # noqa: E402
+from tet_adaptive_ros.scene import scene_from_dict  # noqa: E402
+from tet_adaptive_ros.sim import Simulator, kernels  # noqa: E402
+from tet_adaptive_ros.tree import load_tree, save_tree  # noqa: E402
+
+WALL = [{"shape": "box", "min": [-1, -1, -1], "max": [1e-6, 1, 1]}]
+CACHE = Path(__file__).resolve().parent / ".cache"
+
+
+def box_tree(cells, levels):
+    """The box tree, loaded from bench/.cache/ or built (and cached)."""
+    path = CACHE / f"box_{cells[0]}x{cells[1]}x{cells[2]}_L{levels}.npz"
+    if path.exists():
+        # our own cache: skip the content-hash check (the file round trip is not always hash-exact)
+        return load_tree(path, validate=False)
+    cfg = scene_from_dict({"body": {"kind": "box", "size": [0.4, 0.1, 0.1], "cells": list(cells)},
+                           "levels": levels,
+                           "stiffness": {"kind": "constant", "youngs": 1e6, "poisson": 0.3}})
+    tree = build_tree(cfg, progress=True)[0]
+    CACHE.mkdir(exist_ok=True)
+    save_tree(tree, path)
+    return tree
+
+
+def time_advance(sim, C_table, tet_mat, substeps, repeats):
+    """Best wall time [s] of ``repeats`` calls of ``advance`` for ``substeps`` substeps."""
+    lay, cfg = sim.layout, sim.config
+    f_ext = np.zeros_like(sim._x)
+
+    def run(n):
+        # same arguments as Simulator.step (ground off, a strain limit that never trips)
+        return kernels.advance(n, 1e-5, lay.local_tets, tet_mat, sim._x, sim._v, lay.rest, C_table,
+                               cfg.kelvin_voigt, sim._fbuf, sim._f, f_ext, lay.inv_mass, lay.free,
+                               lay.hang, lay.hang_a, lay.hang_b, cfg.gravity, cfg.mass_damping,
+                               0.0, 0.0, False, sim._strain, 10.0)
+
+    run(5)
+    best = np.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        done, _ = run(substeps)
+        best = min(best, time.perf_counter() - t0)
+        assert done == substeps
+    return best
 
 
 def main():
@@ -26,28 +76,30 @@ def main():
     ap.add_argument("--cells", type=int, nargs=3, default=(16, 4, 4))
     ap.add_argument("--levels", type=int, default=2)
     ap.add_argument("--substeps", type=int, default=200)
+    ap.add_argument("--repeats", type=int, default=5)
     args = ap.parse_args()
-    tree = build_box_tree_for_bench(cells=tuple(args.cells), levels=args.levels)
-    sim = Simulator(tree, {"mode": "finest", "fixed": [{"shape": "box", "min": [-1, -1, -1], "max": [1e-6, 1, 1]}]})
-    lay, cfg, m = sim.layout, sim.config, sim.model
-    f_ext = np.zeros_like(sim._x)
-
-    def run(n):
-        return kernels.advance(n, 1e-5, lay.local_tets, lay.front_tets, sim._x, sim._v, m.Dm_inv,
-                               m.rest_volume, m.C, cfg.kelvin_voigt, sim._fbuf, sim._f, f_ext,
-                               lay.inv_mass, lay.free, lay.hang, lay.hang_a, lay.hang_b, cfg.gravity,
-                               cfg.mass_damping, 0.0, 0.0, False, sim._strain, 10.0)
-
-    run(5)
-    best = np.inf
-    for _ in range(3):
-        t0 = time.perf_counter()
-        run(args.substeps)
-        best = min(best, time.perf_counter() - t0)
+    tree = box_tree(tuple(args.cells), args.levels)
+    sim = Simulator(tree, {"mode": "finest", "fixed": WALL})
+    lay, m = sim.layout, sim.model
     n_front = len(lay.front_tets)
-    ns = best / (args.substeps * n_front) * 1e9
-    out = {"ns_per_tet_substep": ns, "front_tets": n_front, "vertices": int(len(lay.active)),
-           "threads": numba.get_num_threads(), "substeps": args.substeps}
+    # a small random velocity field so that the damping term works on non-zero data
+    rng = np.random.default_rng(0)
+    sim._v[:] = np.where(lay.free[:, None], 1e-3 * rng.standard_normal(sim._v.shape), 0.0)
+    v0, x0 = sim._v.copy(), sim._x.copy()
+
+    t_homog = time_advance(sim, m.C_table, lay.tet_mat, args.substeps, args.repeats)
+    sim._x[:], sim._v[:] = x0, v0
+    # every front tet its own row: C scaled by a distinct factor close to 1 (stays SPD)
+    scale = 1.0 + 1e-3 * rng.random(n_front)
+    C_distinct = np.ascontiguousarray(m.C_table[lay.tet_mat] * scale[:, None, None])
+    mat_distinct = np.arange(n_front, dtype=np.int32)
+    t_dist = time_advance(sim, C_distinct, mat_distinct, args.substeps, args.repeats)
+
+    per = args.substeps * n_front
+    out = {"ns_per_tet_substep": t_homog / per * 1e9,
+           "ns_per_tet_substep_distinct_C": t_dist / per * 1e9,
+           "front_tets": n_front, "vertices": int(len(lay.active)), "materials": int(len(m.C_table)),
+           "threads": numba.get_num_threads(), "substeps": args.substeps, "repeats": args.repeats}
     print(json.dumps(out, indent=2))
     if args.json:
         with open(args.json, "w") as fh:

@@ -84,6 +84,7 @@ class TetTree:
     render_tet: np.ndarray          # (R, L) int32
     render_bary: np.ndarray         # (R, L, 4) float64
     stiffness: str = "{}"           # JSON description of the stiffness function
+    simulation: str = "{}"          # JSON of the scene's simulation: block (run-time settings)
     content_hash: str = ""
 
     # ------------------------------------------------------------------ derived views
@@ -271,6 +272,7 @@ def save_tree(tree: TetTree, path) -> str:
     meta = {"format": FORMAT_NAME, "version": FORMAT_VERSION, "content_hash": tree.content_hash}
     arrays["meta"] = np.array(json.dumps(meta))
     arrays["stiffness"] = np.array(tree.stiffness)
+    arrays["simulation"] = np.array(tree.simulation)
     path = Path(path)
     tmp = path.with_name(path.name + ".part")
     with open(tmp, "wb") as fh:  # write then rename so a crash never leaves a truncated file
@@ -311,7 +313,8 @@ def load_tree(path, validate=True) -> TetTree:
     C[:, _TRIU[1], _TRIU[0]] = packed
     data["C"] = C
     kwargs = {name: data[name] for name in _FIELD_SPECS}
-    tree = TetTree(**kwargs, stiffness=str(data["stiffness"]), content_hash=meta.get("content_hash", ""))
+    tree = TetTree(**kwargs, stiffness=str(data["stiffness"]), simulation=str(data.get("simulation", "{}")),
+                   content_hash=meta.get("content_hash", ""))
     if validate:
         validate_tree(tree, where=str(path))
         actual = tree.compute_hash()
@@ -382,7 +385,8 @@ def validate_tree(tree: TetTree, where="tree") -> None:
         ids = tree.render_tet[:, lev]
         if R and (ids.min() < offs[lev] or ids.max() >= offs[lev + 1]):
             fail(f"'render_tet' level {lev} points at tets outside that level")
-    try:
-        json.loads(tree.stiffness)
-    except ValueError:
-        fail("'stiffness' is not valid JSON")
+    for name in ("stiffness", "simulation"):
+        try:
+            json.loads(getattr(tree, name))
+        except ValueError:
+            fail(f"'{name}' is not valid JSON")

@@ -20,4 +20,4 @@ stiffness:
   density: 1000.0
 simulation:
   gravity: [0.0, 0.0, -9.81]
-  ground: {height: 0.0, friction: 0.6}   # plane z = height, contact and Coulomb friction
+  ground: {enabled: true, z: auto, friction: 0.6}   # plane at the lowest rest point (auto); Coulomb friction

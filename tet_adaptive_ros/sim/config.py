@@ -10,7 +10,7 @@ Schema (all keys optional; SI units)::
     cfl: 0.5                  # fraction of the CFL bound h / c
     fixed: [{shape: box, min: [...], max: [...]}]          # or sphere/capsule, or {vertices: [...]}
     ground: {enabled: false, z: auto, friction: 0.5}       # z: auto = the body's lowest rest point
-    handles: [{name: hand, shape: sphere, center: [...], radius: 0.02}]
+    handles: [{name: hand, shape: sphere, center: [...], radius: 0.02, force: [0, 0, 0], torque: [0, 0, 0]}]
     switching: {T3: 0.12, strain_floor: 2.0e-3, coarsen_hysteresis: 0.8, coarsen_indicator: 0.5,
                 update_every: 1}
     guard: {strain_limit: 1.0, max_retries: 4}
@@ -35,10 +35,14 @@ class RegionSpec:
     name: str
     region: Region | None = None
     vertices: np.ndarray | None = None
+    force: np.ndarray = field(default_factory=lambda: np.zeros(3))   # N, initial command (handles)
+    torque: np.ndarray = field(default_factory=lambda: np.zeros(3))  # N m
 
     def select(self, rest_positions):
         """Boolean mask (V,) of the pool vertices in the region."""
         if self.vertices is not None:
+            if len(self.vertices) and (self.vertices.min() < 0 or self.vertices.max() >= len(rest_positions)):
+                raise InputError(f"region '{self.name}': vertex ids must lie in [0, {len(rest_positions)})")
             mask = np.zeros(len(rest_positions), dtype=bool)
             mask[self.vertices] = True
             return mask
@@ -89,17 +93,24 @@ def _region(spec, what, index):
     for shape in ("box", "sphere", "capsule", "tube"):  # {box: {min, max}} form
         if isinstance(spec.get(shape), dict):
             spec.update(spec.pop(shape), shape=shape)
+    load = {}
+    for key in ("force", "torque"):
+        if key in spec:
+            value = np.asarray(spec.pop(key), dtype=np.float64)
+            if what != "handles" or value.shape != (3,) or not np.all(np.isfinite(value)):
+                raise InputError(f"simulation.{what}[{index}] ({name}).{key} must be three finite numbers"
+                                 + ("" if what == "handles" else " on a handle"))
+            load[key] = value
     if "vertices" in spec:
         ids = np.asarray(spec["vertices"], dtype=np.int64).reshape(-1)
-        return RegionSpec(name=name, vertices=ids)
+        return RegionSpec(name=name, vertices=ids, **load)
     from ..material import stiffness_from_dict  # reuse the region validation of materials
     geometry = {k: v for k, v in spec.items() if k in ("shape", "min", "max", "center", "radius", "a", "b")}
     unknown = set(spec) - set(geometry) - {"name"}
     if unknown:
         raise InputError(f"simulation.{what}[{index}] ({name}): unknown keys {sorted(unknown)}")
     probe = stiffness_from_dict({"kind": "regions", "regions": [dict(geometry, youngs=1.0, name=name)]})
-    r = probe._regions[0]
-    return RegionSpec(name=name, region=r)
+    return RegionSpec(name=name, region=probe._regions[0], **load)
 
 
 def sim_config_from_dict(d: dict | None) -> SimConfig:

@@ -17,19 +17,35 @@ import numpy as np
 from numba import njit, prange
 
 N_CHUNKS = 8  # fixed so results do not depend on the number of threads
+BLOCK = 64    # tets per gather / compute / scatter block (scratch rows stay in L1)
+
+# Rows of the per-chunk scratch (each row BLOCK doubles, one column per tet of the block). One
+# flat array with compile-time row offsets: LLVM then sees constant distances between all the
+# rows and vectorizes the compute loop without runtime alias checks.
+_R = 0        # 9 rows: rest edges X_k - X_0 (Dm), row-major r00 r01 r02 r10 ...
+_D = 9        # 9 rows: deformed edges (Ds)
+_W = 18       # 9 rows: velocity differences (Ds dot)
+_C = 27       # 36 rows: the tet's C, row-major (only for blocks with mixed materials)
+_F = 63       # 12 rows: force on node k component d at _F + 3 k + d
+_E = 75       # 6 rows: Voigt strain
+_M = 81       # 1 row: max |strain component| of the tet, NaN as inf
+_ROWS = 82
+
+_FASTMATH = {"contract"}  # FMA contraction only: deterministic for a build, no reassociation
 
 
-@njit(cache=True, fastmath=False, inline="always")
-def _tet_force(x, v, X, i0, i1, i2, i3, C_all, t, beta, out):
-    """Forces on the 4 nodes of one tet into out (4, 3); returns its Voigt strain (6-tuple).
+@njit(cache=True, fastmath=_FASTMATH, inline="always")
+def _kinematics(G, j, beta, damp):
+    """Dm^-1 (9), volume, F (9), Voigt strain e (6) and the stressed strain s (6) of column j.
 
-    The rest shape inverse is recomputed from the rest positions X (n, 3) rather than loaded:
-    the kernel is memory bound, and 9 doubles per tet streamed from RAM cost more than the
-    ~60 flops of an adjugate inverse on data already in cache.
+    The rest shape inverse is recomputed from the gathered rest edges rather than loaded: 9
+    doubles per tet streamed from RAM cost more than the ~60 flops of an adjugate inverse.
+    ``s = e + beta * d(eps)/dt`` when ``damp`` (a literal, so each caller is specialised).
     """
-    r00 = X[i1, 0] - X[i0, 0]; r01 = X[i2, 0] - X[i0, 0]; r02 = X[i3, 0] - X[i0, 0]
-    r10 = X[i1, 1] - X[i0, 1]; r11 = X[i2, 1] - X[i0, 1]; r12 = X[i3, 1] - X[i0, 1]
-    r20 = X[i1, 2] - X[i0, 2]; r21 = X[i2, 2] - X[i0, 2]; r22 = X[i3, 2] - X[i0, 2]
+    B = BLOCK
+    r00 = G[(_R + 0) * B + j]; r01 = G[(_R + 1) * B + j]; r02 = G[(_R + 2) * B + j]
+    r10 = G[(_R + 3) * B + j]; r11 = G[(_R + 4) * B + j]; r12 = G[(_R + 5) * B + j]
+    r20 = G[(_R + 6) * B + j]; r21 = G[(_R + 7) * B + j]; r22 = G[(_R + 8) * B + j]
     c00 = r11 * r22 - r12 * r21; c01 = r02 * r21 - r01 * r22; c02 = r01 * r12 - r02 * r11
     c10 = r12 * r20 - r10 * r22; c11 = r00 * r22 - r02 * r20; c12 = r02 * r10 - r00 * r12
     c20 = r10 * r21 - r11 * r20; c21 = r01 * r20 - r00 * r21; c22 = r00 * r11 - r01 * r10
@@ -39,10 +55,9 @@ def _tet_force(x, v, X, i0, i1, i2, i3, C_all, t, beta, out):
     b00 = c00 * inv; b01 = c01 * inv; b02 = c02 * inv
     b10 = c10 * inv; b11 = c11 * inv; b12 = c12 * inv
     b20 = c20 * inv; b21 = c21 * inv; b22 = c22 * inv
-    # Ds columns: edges from node 0
-    d00 = x[i1, 0] - x[i0, 0]; d01 = x[i2, 0] - x[i0, 0]; d02 = x[i3, 0] - x[i0, 0]
-    d10 = x[i1, 1] - x[i0, 1]; d11 = x[i2, 1] - x[i0, 1]; d12 = x[i3, 1] - x[i0, 1]
-    d20 = x[i1, 2] - x[i0, 2]; d21 = x[i2, 2] - x[i0, 2]; d22 = x[i3, 2] - x[i0, 2]
+    d00 = G[(_D + 0) * B + j]; d01 = G[(_D + 1) * B + j]; d02 = G[(_D + 2) * B + j]
+    d10 = G[(_D + 3) * B + j]; d11 = G[(_D + 4) * B + j]; d12 = G[(_D + 5) * B + j]
+    d20 = G[(_D + 6) * B + j]; d21 = G[(_D + 7) * B + j]; d22 = G[(_D + 8) * B + j]
     # F = Ds Dm^-1
     f00 = d00 * b00 + d01 * b10 + d02 * b20
     f01 = d00 * b01 + d01 * b11 + d02 * b21
@@ -61,10 +76,10 @@ def _tet_force(x, v, X, i0, i1, i2, i3, C_all, t, beta, out):
     e4 = f00 * f02 + f10 * f12 + f20 * f22
     e5 = f00 * f01 + f10 * f11 + f20 * f21
     s0 = e0; s1 = e1; s2 = e2; s3 = e3; s4 = e4; s5 = e5
-    if beta > 0.0:
-        w00 = v[i1, 0] - v[i0, 0]; w01 = v[i2, 0] - v[i0, 0]; w02 = v[i3, 0] - v[i0, 0]
-        w10 = v[i1, 1] - v[i0, 1]; w11 = v[i2, 1] - v[i0, 1]; w12 = v[i3, 1] - v[i0, 1]
-        w20 = v[i1, 2] - v[i0, 2]; w21 = v[i2, 2] - v[i0, 2]; w22 = v[i3, 2] - v[i0, 2]
+    if damp:
+        w00 = G[(_W + 0) * B + j]; w01 = G[(_W + 1) * B + j]; w02 = G[(_W + 2) * B + j]
+        w10 = G[(_W + 3) * B + j]; w11 = G[(_W + 4) * B + j]; w12 = G[(_W + 5) * B + j]
+        w20 = G[(_W + 6) * B + j]; w21 = G[(_W + 7) * B + j]; w22 = G[(_W + 8) * B + j]
         g00 = w00 * b00 + w01 * b10 + w02 * b20
         g01 = w00 * b01 + w01 * b11 + w02 * b21
         g02 = w00 * b02 + w01 * b12 + w02 * b22
@@ -81,12 +96,42 @@ def _tet_force(x, v, X, i0, i1, i2, i3, C_all, t, beta, out):
         s3 += beta * (g01 * f02 + g11 * f12 + g21 * f22 + f01 * g02 + f11 * g12 + f21 * g22)
         s4 += beta * (g00 * f02 + g10 * f12 + g20 * f22 + f00 * g02 + f10 * g12 + f20 * g22)
         s5 += beta * (g00 * f01 + g10 * f11 + g20 * f21 + f00 * g01 + f10 * g11 + f20 * g21)
-    S00 = C_all[t, 0, 0] * s0 + C_all[t, 0, 1] * s1 + C_all[t, 0, 2] * s2 + C_all[t, 0, 3] * s3 + C_all[t, 0, 4] * s4 + C_all[t, 0, 5] * s5
-    S11 = C_all[t, 1, 0] * s0 + C_all[t, 1, 1] * s1 + C_all[t, 1, 2] * s2 + C_all[t, 1, 3] * s3 + C_all[t, 1, 4] * s4 + C_all[t, 1, 5] * s5
-    S22 = C_all[t, 2, 0] * s0 + C_all[t, 2, 1] * s1 + C_all[t, 2, 2] * s2 + C_all[t, 2, 3] * s3 + C_all[t, 2, 4] * s4 + C_all[t, 2, 5] * s5
-    S12 = C_all[t, 3, 0] * s0 + C_all[t, 3, 1] * s1 + C_all[t, 3, 2] * s2 + C_all[t, 3, 3] * s3 + C_all[t, 3, 4] * s4 + C_all[t, 3, 5] * s5
-    S02 = C_all[t, 4, 0] * s0 + C_all[t, 4, 1] * s1 + C_all[t, 4, 2] * s2 + C_all[t, 4, 3] * s3 + C_all[t, 4, 4] * s4 + C_all[t, 4, 5] * s5
-    S01 = C_all[t, 5, 0] * s0 + C_all[t, 5, 1] * s1 + C_all[t, 5, 2] * s2 + C_all[t, 5, 3] * s3 + C_all[t, 5, 4] * s4 + C_all[t, 5, 5] * s5
+    return (b00, b01, b02, b10, b11, b12, b20, b21, b22, vol,
+            f00, f01, f02, f10, f11, f12, f20, f21, f22,
+            e0, e1, e2, e3, e4, e5, s0, s1, s2, s3, s4, s5)
+
+
+@njit(cache=True, fastmath=_FASTMATH, inline="always")
+def _cmul(c00, c01, c02, c03, c04, c05, c10, c11, c12, c13, c14, c15,
+          c20, c21, c22, c23, c24, c25, c30, c31, c32, c33, c34, c35,
+          c40, c41, c42, c43, c44, c45, c50, c51, c52, c53, c54, c55, s0, s1, s2, s3, s4, s5):
+    """S = C s in Voigt order (S00, S11, S22, S12, S02, S01)."""
+    return (c00 * s0 + c01 * s1 + c02 * s2 + c03 * s3 + c04 * s4 + c05 * s5,
+            c10 * s0 + c11 * s1 + c12 * s2 + c13 * s3 + c14 * s4 + c15 * s5,
+            c20 * s0 + c21 * s1 + c22 * s2 + c23 * s3 + c24 * s4 + c25 * s5,
+            c30 * s0 + c31 * s1 + c32 * s2 + c33 * s3 + c34 * s4 + c35 * s5,
+            c40 * s0 + c41 * s1 + c42 * s2 + c43 * s3 + c44 * s4 + c45 * s5,
+            c50 * s0 + c51 * s1 + c52 * s2 + c53 * s3 + c54 * s4 + c55 * s5)
+
+
+@njit(cache=True, inline="always")
+def _nan_inf(a):
+    return a if a == a else np.inf
+
+
+@njit(cache=True, inline="always")
+def _max(a, b):
+    return b if b > a else a
+
+
+@njit(cache=True, fastmath=_FASTMATH, inline="always")
+def _store(G, j, k, S):
+    """Nodal forces of column j (from kinematics k and stress S) into the _F, _E, _M rows."""
+    B = BLOCK
+    b00, b01, b02, b10, b11, b12, b20, b21, b22 = k[0], k[1], k[2], k[3], k[4], k[5], k[6], k[7], k[8]
+    vol = k[9]
+    f00, f01, f02, f10, f11, f12, f20, f21, f22 = k[10], k[11], k[12], k[13], k[14], k[15], k[16], k[17], k[18]
+    S00, S11, S22, S12, S02, S01 = S
     # P = F S (first Piola-Kirchhoff)
     p00 = f00 * S00 + f01 * S01 + f02 * S02
     p01 = f00 * S01 + f01 * S11 + f02 * S12
@@ -97,19 +142,165 @@ def _tet_force(x, v, X, i0, i1, i2, i3, C_all, t, beta, out):
     p20 = f20 * S00 + f21 * S01 + f22 * S02
     p21 = f20 * S01 + f21 * S11 + f22 * S12
     p22 = f20 * S02 + f21 * S12 + f22 * S22
-    # H = -vol P Dm^-T : column k is the force on node k+1
-    out[1, 0] = -vol * (p00 * b00 + p01 * b01 + p02 * b02)
-    out[1, 1] = -vol * (p10 * b00 + p11 * b01 + p12 * b02)
-    out[1, 2] = -vol * (p20 * b00 + p21 * b01 + p22 * b02)
-    out[2, 0] = -vol * (p00 * b10 + p01 * b11 + p02 * b12)
-    out[2, 1] = -vol * (p10 * b10 + p11 * b11 + p12 * b12)
-    out[2, 2] = -vol * (p20 * b10 + p21 * b11 + p22 * b12)
-    out[3, 0] = -vol * (p00 * b20 + p01 * b21 + p02 * b22)
-    out[3, 1] = -vol * (p10 * b20 + p11 * b21 + p12 * b22)
-    out[3, 2] = -vol * (p20 * b20 + p21 * b21 + p22 * b22)
-    for c in range(3):
-        out[0, c] = -(out[1, c] + out[2, c] + out[3, c])
-    return e0, e1, e2, e3, e4, e5
+    # H = -vol P Dm^-T : column k is the force on node k+1; node 0 takes minus their sum
+    h10 = -vol * (p00 * b00 + p01 * b01 + p02 * b02)
+    h11 = -vol * (p10 * b00 + p11 * b01 + p12 * b02)
+    h12 = -vol * (p20 * b00 + p21 * b01 + p22 * b02)
+    h20 = -vol * (p00 * b10 + p01 * b11 + p02 * b12)
+    h21 = -vol * (p10 * b10 + p11 * b11 + p12 * b12)
+    h22 = -vol * (p20 * b10 + p21 * b11 + p22 * b12)
+    h30 = -vol * (p00 * b20 + p01 * b21 + p02 * b22)
+    h31 = -vol * (p10 * b20 + p11 * b21 + p12 * b22)
+    h32 = -vol * (p20 * b20 + p21 * b21 + p22 * b22)
+    G[(_F + 0) * B + j] = -(h10 + h20 + h30)
+    G[(_F + 1) * B + j] = -(h11 + h21 + h31)
+    G[(_F + 2) * B + j] = -(h12 + h22 + h32)
+    G[(_F + 3) * B + j] = h10
+    G[(_F + 4) * B + j] = h11
+    G[(_F + 5) * B + j] = h12
+    G[(_F + 6) * B + j] = h20
+    G[(_F + 7) * B + j] = h21
+    G[(_F + 8) * B + j] = h22
+    G[(_F + 9) * B + j] = h30
+    G[(_F + 10) * B + j] = h31
+    G[(_F + 11) * B + j] = h32
+    # strains and their largest magnitude, NaN counted as inf (branch-free selects)
+    e0, e1, e2, e3, e4, e5 = k[19], k[20], k[21], k[22], k[23], k[24]
+    G[(_E + 0) * B + j] = e0
+    G[(_E + 1) * B + j] = e1
+    G[(_E + 2) * B + j] = e2
+    G[(_E + 3) * B + j] = e3
+    G[(_E + 4) * B + j] = e4
+    G[(_E + 5) * B + j] = e5
+    m = _nan_inf(abs(e0))
+    m = _max(m, _nan_inf(abs(e1)))
+    m = _max(m, _nan_inf(abs(e2)))
+    m = _max(m, _nan_inf(abs(e3)))
+    m = _max(m, _nan_inf(abs(e4)))
+    m = _max(m, _nan_inf(abs(e5)))
+    G[_M * B + j] = m
+
+
+@njit(cache=True, fastmath=_FASTMATH)
+def _block_uniform(G, nb, C, t, beta, damp):
+    """Forces of the nb gathered tets of a block that all use material row t of C (M, 6, 6)."""
+    c00 = C[t, 0, 0]; c01 = C[t, 0, 1]; c02 = C[t, 0, 2]; c03 = C[t, 0, 3]; c04 = C[t, 0, 4]; c05 = C[t, 0, 5]
+    c10 = C[t, 1, 0]; c11 = C[t, 1, 1]; c12 = C[t, 1, 2]; c13 = C[t, 1, 3]; c14 = C[t, 1, 4]; c15 = C[t, 1, 5]
+    c20 = C[t, 2, 0]; c21 = C[t, 2, 1]; c22 = C[t, 2, 2]; c23 = C[t, 2, 3]; c24 = C[t, 2, 4]; c25 = C[t, 2, 5]
+    c30 = C[t, 3, 0]; c31 = C[t, 3, 1]; c32 = C[t, 3, 2]; c33 = C[t, 3, 3]; c34 = C[t, 3, 4]; c35 = C[t, 3, 5]
+    c40 = C[t, 4, 0]; c41 = C[t, 4, 1]; c42 = C[t, 4, 2]; c43 = C[t, 4, 3]; c44 = C[t, 4, 4]; c45 = C[t, 4, 5]
+    c50 = C[t, 5, 0]; c51 = C[t, 5, 1]; c52 = C[t, 5, 2]; c53 = C[t, 5, 3]; c54 = C[t, 5, 4]; c55 = C[t, 5, 5]
+    if damp:
+        for j in range(nb):
+            k = _kinematics(G, j, beta, True)
+            S = _cmul(c00, c01, c02, c03, c04, c05, c10, c11, c12, c13, c14, c15,
+                      c20, c21, c22, c23, c24, c25, c30, c31, c32, c33, c34, c35,
+                      c40, c41, c42, c43, c44, c45, c50, c51, c52, c53, c54, c55,
+                      k[25], k[26], k[27], k[28], k[29], k[30])
+            _store(G, j, k, S)
+    else:
+        for j in range(nb):
+            k = _kinematics(G, j, beta, False)
+            S = _cmul(c00, c01, c02, c03, c04, c05, c10, c11, c12, c13, c14, c15,
+                      c20, c21, c22, c23, c24, c25, c30, c31, c32, c33, c34, c35,
+                      c40, c41, c42, c43, c44, c45, c50, c51, c52, c53, c54, c55,
+                      k[25], k[26], k[27], k[28], k[29], k[30])
+            _store(G, j, k, S)
+
+
+@njit(cache=True, fastmath=_FASTMATH, inline="always")
+def _cmul_gathered(G, j, s0, s1, s2, s3, s4, s5):
+    B = BLOCK
+    return _cmul(G[(_C + 0) * B + j], G[(_C + 1) * B + j], G[(_C + 2) * B + j], G[(_C + 3) * B + j],
+                 G[(_C + 4) * B + j], G[(_C + 5) * B + j], G[(_C + 6) * B + j], G[(_C + 7) * B + j],
+                 G[(_C + 8) * B + j], G[(_C + 9) * B + j], G[(_C + 10) * B + j], G[(_C + 11) * B + j],
+                 G[(_C + 12) * B + j], G[(_C + 13) * B + j], G[(_C + 14) * B + j], G[(_C + 15) * B + j],
+                 G[(_C + 16) * B + j], G[(_C + 17) * B + j], G[(_C + 18) * B + j], G[(_C + 19) * B + j],
+                 G[(_C + 20) * B + j], G[(_C + 21) * B + j], G[(_C + 22) * B + j], G[(_C + 23) * B + j],
+                 G[(_C + 24) * B + j], G[(_C + 25) * B + j], G[(_C + 26) * B + j], G[(_C + 27) * B + j],
+                 G[(_C + 28) * B + j], G[(_C + 29) * B + j], G[(_C + 30) * B + j], G[(_C + 31) * B + j],
+                 G[(_C + 32) * B + j], G[(_C + 33) * B + j], G[(_C + 34) * B + j], G[(_C + 35) * B + j],
+                 s0, s1, s2, s3, s4, s5)
+
+
+@njit(cache=True, fastmath=_FASTMATH)
+def _block_mixed(G, nb, beta, damp):
+    """Forces of the nb gathered tets of a block whose C rows were gathered into the _C rows."""
+    if damp:
+        for j in range(nb):
+            k = _kinematics(G, j, beta, True)
+            S = _cmul_gathered(G, j, k[25], k[26], k[27], k[28], k[29], k[30])
+            _store(G, j, k, S)
+    else:
+        for j in range(nb):
+            k = _kinematics(G, j, beta, False)
+            S = _cmul_gathered(G, j, k[25], k[26], k[27], k[28], k[29], k[30])
+            _store(G, j, k, S)
+
+
+@njit(cache=True)
+def _chunk_forces(lo, hi, local_tets, tet_mat, x, v, X, C, beta, G, buf, vlo, vhi,
+                  strain_out, write_strain):
+    """Forces of front tets lo..hi-1 into buf (zeroed over vlo..vhi, the vertices they touch).
+
+    Blocks of BLOCK tets: gather (vertex differences, and C rows when materials differ) into
+    the scratch G (_ROWS * BLOCK,), a branch-free vectorised compute loop, then a scatter in tet
+    order (so every vertex sums its contributions in the same order as a plain tet loop).
+    Returns the largest strain component magnitude (NaN as inf); strains go to strain_out only
+    when write_strain.
+    """
+    B = BLOCK
+    for i in range(vlo, vhi + 1):
+        buf[i, 0] = 0.0
+        buf[i, 1] = 0.0
+        buf[i, 2] = 0.0
+    damp = beta > 0.0
+    m = 0.0
+    for start in range(lo, hi, B):
+        nb = min(B, hi - start)
+        t0 = tet_mat[start]
+        uniform = True
+        for j in range(nb):
+            i = start + j
+            i0 = local_tets[i, 0]; i1 = local_tets[i, 1]; i2 = local_tets[i, 2]; i3 = local_tets[i, 3]
+            for d in range(3):
+                G[(_R + 3 * d + 0) * B + j] = X[i1, d] - X[i0, d]
+                G[(_R + 3 * d + 1) * B + j] = X[i2, d] - X[i0, d]
+                G[(_R + 3 * d + 2) * B + j] = X[i3, d] - X[i0, d]
+                G[(_D + 3 * d + 0) * B + j] = x[i1, d] - x[i0, d]
+                G[(_D + 3 * d + 1) * B + j] = x[i2, d] - x[i0, d]
+                G[(_D + 3 * d + 2) * B + j] = x[i3, d] - x[i0, d]
+            if damp:
+                for d in range(3):
+                    G[(_W + 3 * d + 0) * B + j] = v[i1, d] - v[i0, d]
+                    G[(_W + 3 * d + 1) * B + j] = v[i2, d] - v[i0, d]
+                    G[(_W + 3 * d + 2) * B + j] = v[i3, d] - v[i0, d]
+            if tet_mat[i] != t0:
+                uniform = False
+        if uniform:
+            _block_uniform(G, nb, C, t0, beta, damp)
+        else:
+            for j in range(nb):
+                t = tet_mat[start + j]
+                for a in range(6):
+                    for b in range(6):
+                        G[(_C + 6 * a + b) * B + j] = C[t, a, b]
+            _block_mixed(G, nb, beta, damp)
+        for j in range(nb):
+            i = start + j
+            i0 = local_tets[i, 0]; i1 = local_tets[i, 1]; i2 = local_tets[i, 2]; i3 = local_tets[i, 3]
+            for d in range(3):
+                buf[i0, d] += G[(_F + d) * B + j]
+                buf[i1, d] += G[(_F + 3 + d) * B + j]
+                buf[i2, d] += G[(_F + 6 + d) * B + j]
+                buf[i3, d] += G[(_F + 9 + d) * B + j]
+            a = G[_M * B + j]
+            m = a if a > m else m
+        if write_strain:
+            for j in range(nb):
+                for q in range(6):
+                    strain_out[start + j, q] = G[(_E + q) * B + j]
+    return m
 
 
 @njit(parallel=True, cache=True)
@@ -129,46 +320,52 @@ def advance(n_sub, dt, local_tets, tet_mat, x, v, X, C, beta, fbuf, f, f_ext,
     strain_out (nF, 6) receives the Voigt strains of the last substep.
     Returns ``(substeps_done, max_strain)``: fewer than ``n_sub`` when a strain component
     exceeded ``strain_limit`` or was NaN (the divergence guard); the state then holds the
-    last good substep (finite).
+    last good substep (finite) and strain_out the strains of the substep that tripped it.
     """
     n_front = local_tets.shape[0]
     n_chunks = fbuf.shape[0]
     n = x.shape[0]
     chunk_max = np.zeros(n_chunks)
+    # vertex range each chunk touches: only that part of its buffer is zeroed and reduced
+    # (narrow when the compact vertices are numbered by first use along the front)
+    vlo = np.zeros(n_chunks, dtype=np.int64)
+    vhi = np.full(n_chunks, -1, dtype=np.int64)
+    scratch = np.empty((n_chunks, _ROWS * BLOCK))
+    for c in prange(n_chunks):
+        lo = (n_front * c) // n_chunks
+        hi = (n_front * (c + 1)) // n_chunks
+        a = n
+        b = -1
+        for i in range(lo, hi):
+            for k in range(4):
+                q = local_tets[i, k]
+                a = min(a, q)
+                b = max(b, q)
+        vlo[c] = a
+        vhi[c] = b
     max_strain = 0.0
     for s in range(n_sub):
+        last = s == n_sub - 1
         for c in prange(n_chunks):
-            buf = fbuf[c]
-            for i in range(n):
-                buf[i, 0] = 0.0
-                buf[i, 1] = 0.0
-                buf[i, 2] = 0.0
             lo = (n_front * c) // n_chunks
             hi = (n_front * (c + 1)) // n_chunks
-            out = np.empty((4, 3))
-            m = 0.0
-            for i in range(lo, hi):
-                i0 = local_tets[i, 0]; i1 = local_tets[i, 1]; i2 = local_tets[i, 2]; i3 = local_tets[i, 3]
-                e = _tet_force(x, v, X, i0, i1, i2, i3, C, tet_mat[i], beta, out)
-                for k in range(6):
-                    strain_out[i, k] = e[k]
-                    a = abs(e[k])
-                    if not (a <= m):
-                        m = a if a == a else np.inf
-                for d in range(3):
-                    buf[i0, d] += out[0, d]
-                    buf[i1, d] += out[1, d]
-                    buf[i2, d] += out[2, d]
-                    buf[i3, d] += out[3, d]
-            chunk_max[c] = m
+            chunk_max[c] = _chunk_forces(lo, hi, local_tets, tet_mat, x, v, X, C, beta, scratch[c],
+                                         fbuf[c], vlo[c], vhi[c], strain_out, last)
         max_strain = chunk_max.max()
         if not (max_strain <= strain_limit):
+            if not last:  # the same pass again, now keeping this substep's strains for the guard
+                for c in prange(n_chunks):
+                    lo = (n_front * c) // n_chunks
+                    hi = (n_front * (c + 1)) // n_chunks
+                    _chunk_forces(lo, hi, local_tets, tet_mat, x, v, X, C, beta, scratch[c],
+                                  fbuf[c], vlo[c], vhi[c], strain_out, True)
             return s, max_strain
         for i in prange(n):
             for d in range(3):
                 acc = f_ext[i, d]
                 for c in range(n_chunks):
-                    acc += fbuf[c, i, d]
+                    if vlo[c] <= i and i <= vhi[c]:
+                        acc += fbuf[c, i, d]
                 f[i, d] = acc
         for k in range(hang.shape[0] - 1, -1, -1):
             h = hang[k]; a = hang_a[k]; b = hang_b[k]

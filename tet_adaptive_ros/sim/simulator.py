@@ -73,13 +73,15 @@ class Simulator:
         self.handle_masks = {h.name: h.select(m.rest_positions) for h in cfg.handles}
         for name, mask in self.handle_masks.items():
             if not mask.any():
-                raise InputError(f"handle '{name}' holds no vertex of the body")
+                raise InputError(f"handle '{name}' holds no vertex of the body (check its centre and radius "
+                                 f"against the body's bounds {m.rest_positions.min(0).round(4).tolist()} .. "
+                                 f"{m.rest_positions.max(0).round(4).tolist()})")
         self.ground_z = (float(m.rest_positions[:, 2].min()) if cfg.ground_z is None else cfg.ground_z)
         self.positions = m.rest_positions.copy()
         self.velocities = np.zeros_like(self.positions)
         self.time = 0.0
         self.frame = 0
-        self.handle_commands = {name: (np.zeros(3), np.zeros(3)) for name in self.handle_masks}
+        self.handle_commands = {h.name: (h.force.copy(), h.torque.copy()) for h in cfg.handles}
         self._pending = _Pending()
         self.totals = {"refinements": 0, "coarsenings": 0, "guard_events": 0, "guard_resets": 0,
                        "substeps": 0}

@@ -1,0 +1,155 @@
+"""Shared pieces of the run-time benchmarks: cached trees, paired runs, error metric, plots."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from tet_adaptive_ros.build import build_tree  # noqa: E402
+from tet_adaptive_ros.embedding import embed_hierarchy  # noqa: E402
+from tet_adaptive_ros.sim import Simulator, sim_config_from_dict  # noqa: E402
+from tet_adaptive_ros.sim.model import build_model  # noqa: E402
+from tet_adaptive_ros.tree import load_tree, save_tree  # noqa: E402
+
+CACHE = ROOT / "bench" / ".cache"
+
+
+def cached_tree(scene, label):
+    """Build ``scene`` (a SceneConfig) once; later calls load the cached tree file."""
+    key = hashlib.sha256(repr((scene.body, scene.levels, scene.stiffness, scene.estimation)).encode()).hexdigest()[:12]
+    path = CACHE / f"{label}-{key}.tree.npz"
+    if path.exists():
+        return load_tree(path)
+    CACHE.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    tree, _ = build_tree(scene, progress=True)
+    tree.simulation = json.dumps(scene.simulation)
+    save_tree(tree, path)
+    print(f"built {label} tree in {time.perf_counter() - t0:.1f} s -> {path}", file=sys.stderr)
+    return tree
+
+
+def finest_vertices(tree):
+    """Pool ids (K,) of the finest level's vertices and their embedding at every level."""
+    ids = np.unique(tree.level_tets(tree.n_levels - 1))
+    tet, bary = embed_hierarchy(tree.rest_positions[ids], tree.rest_positions, tree.tets,
+                                tree.level_offsets, tree.tet_children)
+    return ids, tet, bary
+
+
+def run(model, simulation, duration, rate, embed, label, setup=None, schedule=None):
+    """Step one simulator; returns per-frame wall times, stats and finest-vertex positions.
+
+    ``schedule(sim, t)`` is called before each frame (commands at frame boundaries).
+    """
+    sim = Simulator(model, sim_config_from_dict(simulation))
+    if setup:
+        setup(sim)
+    n = int(round(duration * rate))
+    walls, stats, positions = [], [], []
+    t_start = time.perf_counter()
+    for k in range(n):
+        if schedule:
+            schedule(sim, k / rate)
+        t0 = time.perf_counter()
+        st = sim.step(1.0 / rate)
+        walls.append(time.perf_counter() - t0)
+        stats.append(st.as_dict())
+        positions.append(sim.interpolated_positions(embed[1], embed[2]).astype(np.float32))
+        if (k + 1) % int(rate) == 0:
+            print(f"  {label}: t={st.time:.2f} s  tets/level={st.tets_per_level}  substeps={st.substeps}  "
+                  f"frame {1e3 * np.mean(walls[-int(rate):]):.1f} ms  wall {time.perf_counter() - t_start:.0f} s",
+                  file=sys.stderr, flush=True)
+    return {"wall": np.array(walls), "stats": stats, "positions": np.stack(positions)}
+
+
+def compare(full, adaptive, length):
+    """The figures of issue 3 from a full-resolution and an adaptive run of the same length."""
+    wf, wa = full["wall"], adaptive["wall"]
+    n = len(wf)
+    tenth = max(1, n // 10)
+    err = np.linalg.norm(adaptive["positions"].astype(np.float64) - full["positions"], axis=2) / length
+    ratios = [wa[i:i + tenth].sum() / wf[i:i + tenth].sum() for i in range(0, n - tenth + 1, tenth)]
+    return {
+        "speedup_first_frames": float(wf[:3].sum() / wa[:3].sum()),
+        "speedup_tenth": float(wf[:tenth].sum() / wa[:tenth].sum()),
+        "speedup_total": float(wf.sum() / wa.sum()),
+        "cost_ratio_worst": float(max(ratios)),
+        "err_avg": float(err.mean()),
+        "err_max": float(err.max()),
+        "tets_start": int(adaptive["stats"][0]["front_tets"]),
+        "tets_end": int(adaptive["stats"][-1]["front_tets"]),
+        "tets_full": int(full["stats"][0]["front_tets"]),
+        "err_avg_per_frame": err.mean(axis=1),
+        "err_max_per_frame": err.max(axis=1),
+    }
+
+
+def plots(outdir, prefix, full, adaptive, cmp, rate, sweep=None):
+    """PNG figures: tets per level over time, time per frame, error over time, the T3 sweep."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    outdir = Path(outdir)
+    outdir.mkdir(parents=True, exist_ok=True)
+    t = np.arange(1, len(full["wall"]) + 1) / rate
+    levels = np.array([s["tets_per_level"] for s in adaptive["stats"]])
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for lev in range(levels.shape[1]):
+        ax.plot(t, levels[:, lev], label=f"adaptive, level {lev}")
+    ax.plot(t, levels.sum(axis=1), "k-", lw=2, label="adaptive, all")
+    ax.plot(t, [s["front_tets"] for s in full["stats"]], "k--", label="full resolution")
+    ax.set(xlabel="time [s]", ylabel="tets on the front", yscale="log", title="Tets per level (Fig. 7a)")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(outdir / f"{prefix}_tets.png", dpi=120)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    ax.plot(t, 1e3 * adaptive["wall"], label="adaptive")
+    ax.plot(t, 1e3 * full["wall"], "--", label="full resolution")
+    ax.set(xlabel="time [s]", ylabel="wall time per frame [ms]", yscale="log", title="Time per frame (Fig. 8)")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(outdir / f"{prefix}_time.png", dpi=120)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    ax.plot(t, 100 * cmp["err_avg_per_frame"], label="average")
+    ax.plot(t, 100 * cmp["err_max_per_frame"], ":", label="maximum")
+    ax.set(xlabel="time [s]", ylabel="error [% of longest edge]", title="Error vs full resolution (Fig. 7b)")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(outdir / f"{prefix}_error.png", dpi=120)
+    plt.close(fig)
+
+    if sweep:
+        fig, ax = plt.subplots(figsize=(6, 4))
+        e = [100 * s["err_max"] for s in sweep]
+        ax.plot(e, [s["speedup_tenth"] for s in sweep], "o-", label="first tenth")
+        ax.plot(e, [s["speedup_total"] for s in sweep], "s-", label="whole run")
+        for s, x in zip(sweep, e):
+            ax.annotate(f"T3={s['T3']:g}", (x, s["speedup_tenth"]), fontsize=7)
+        ax.set(xlabel="max error [% of longest edge]", ylabel="speed-up vs full resolution",
+               xscale="log", yscale="log", title="T3 trade-off")
+        ax.legend()
+        fig.tight_layout()
+        fig.savefig(outdir / f"{prefix}_sweep.png", dpi=120)
+        plt.close(fig)
+
+
+def public(cmp):
+    """The JSON-able part of compare()'s result."""
+    return {k: v for k, v in cmp.items() if not k.endswith("_per_frame")}
+
+
+__all__ = ["cached_tree", "finest_vertices", "run", "compare", "plots", "public", "build_model"]

@@ -1,0 +1,74 @@
+#!/usr/bin/env python3
+"""The paper's box experiment (Figs. 6-8): adaptive vs full resolution, sagging from rest.
+
+    python bench/paper_box.py --json OUT.json --png DIR [--duration 2] [--sweep 0.06 0.12 0.2 0.3]
+
+A 0.4 x 0.1 x 0.1 m box (E 1e6 Pa, nu 0.3, rho 1000), fixed to a wall at x = 0, sags under
+gravity from rest; 16 x 4 x 4 cubes x 6 tets = 1536 base tets, 2 levels = 98304 leaves.
+Both runs use the same tree, 60 Hz frames, the same damping: Kelvin-Voigt 1e-4 s plus a
+mass-proportional 12 /s that only serves to bring the sag to equilibrium within the run
+(the paper's box reaches equilibrium in about 2 s). Errors are METHOD.md 4: every finest-level
+vertex, placed by the front tet that holds it, against the full-resolution run, over the
+box's longest edge.
+"""
+
+import argparse
+import json
+import sys
+
+import numpy as np
+
+from _common import build_model, cached_tree, compare, finest_vertices, plots, public, run
+from tet_adaptive_ros.scene import BoxBody, default_box_scene
+
+RATE = 60.0
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--json", metavar="OUT.json")
+    ap.add_argument("--png", metavar="DIR", help="write the figures here")
+    ap.add_argument("--duration", type=float, default=2.0)
+    ap.add_argument("--cells", type=int, nargs=3, default=[16, 4, 4])
+    ap.add_argument("--levels", type=int, default=2)
+    ap.add_argument("--T3", type=float, default=0.12, help="the default threshold reported at top level")
+    ap.add_argument("--sweep", type=float, nargs="*", default=[0.06, 0.2, 0.3, 0.5])
+    args = ap.parse_args(argv)
+
+    scene = default_box_scene().with_overrides(body=BoxBody(cells=tuple(args.cells)), levels=args.levels)
+    tree = cached_tree(scene, "paper_box")
+    model = build_model(tree)
+    embed = finest_vertices(tree)
+    base = dict(scene.simulation, damping={"kelvin_voigt": 1e-4, "mass": 12.0}, frame_rate=RATE)
+    full = run(model, dict(base, mode="finest"), args.duration, RATE, embed, "full")
+
+    def adaptive(T3):
+        sim = dict(base, mode="adaptive", switching={"T3": T3})
+        res = run(model, sim, args.duration, RATE, embed, f"adaptive T3={T3:g}")
+        cmp = compare(full, res, length=max(scene.body.size))
+        cmp["T3"] = T3
+        return res, cmp
+
+    main_res, main_cmp = adaptive(args.T3)
+    sweep = [main_cmp]
+    for T3 in args.sweep:
+        if T3 != args.T3:
+            sweep.append(adaptive(T3)[1])
+    sweep.sort(key=lambda c: c["T3"])
+    out = public(main_cmp)
+    out["full_seconds"] = float(full["wall"].sum())
+    out["adaptive_seconds"] = float(main_res["wall"].sum())
+    out["final_tip_deflection_m"] = float(
+        (full["positions"][-1, :, 2] - tree.rest_positions[embed[0], 2])[tree.rest_positions[embed[0], 0] > 0.4 - 1e-9].mean())
+    out["sweep"] = [public(c) for c in sweep]
+    print(json.dumps(out, indent=2))
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(out, fh, indent=2)
+    if args.png:
+        plots(args.png, "paper_box", full, main_res, main_cmp, RATE, sweep=sweep)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,106 @@
+"""Headless runs: load a scene or a tree file into a Simulator and step it at a fixed rate.
+
+ROS-free; the CLI's ``run`` subcommand and the benchmarks use it, and the node will drive the
+same :class:`~tet_adaptive_ros.sim.Simulator` from a timer.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+from .sim import Simulator, sim_config_from_dict
+from .tree import load_tree
+
+SCENE_SUFFIXES = (".yaml", ".yml")
+
+
+def load_simulation_source(path, variables=None, sim_overrides=None, progress=True):
+    """``(tree, simulation dict)`` from a scene YAML (built now) or a tree file (.npz).
+
+    A tree file carries the ``simulation:`` block of the scene it was built from.
+    ``sim_overrides`` (dict) are merged over that block (top-level keys and one level deep).
+    """
+    path = Path(path)
+    if path.suffix.lower() in SCENE_SUFFIXES:
+        from .build import build_tree
+        from .scene import load_scene
+        scene = load_scene(path, variables=variables)
+        tree, _ = build_tree(scene, progress=progress)
+        sim = dict(scene.simulation or {})
+    else:
+        tree = load_tree(path)
+        sim = json.loads(getattr(tree, "simulation", "{}") or "{}")
+    for key, value in (sim_overrides or {}).items():
+        if isinstance(value, dict) and isinstance(sim.get(key), dict):
+            sim[key] = {**sim[key], **value}
+        else:
+            sim[key] = value
+    return tree, sim
+
+
+@dataclass
+class RunSummary:
+    """What a headless run did: per-frame stats and per-second aggregates."""
+
+    frames: list = field(default_factory=list)     # FrameStats.as_dict() per frame
+    seconds: list = field(default_factory=list)    # one dict per simulated second
+    wall_seconds: float = 0.0
+    startup_seconds: float = 0.0
+
+
+def _aggregate(frames):
+    return {
+        "time": frames[-1]["time"],
+        "frames": len(frames),
+        "tets_per_level": frames[-1]["tets_per_level"],
+        "substeps": int(sum(f["substeps"] for f in frames)),
+        "wall_per_frame_ms": 1e3 * float(np.mean([f["wall_time"] for f in frames])),
+        "refinements": int(sum(f["refinements"] for f in frames)),
+        "coarsenings": int(sum(f["coarsenings"] for f in frames)),
+        "hanging": frames[-1]["hanging"],
+        "max_strain": float(np.nanmax([f["max_strain"] for f in frames])) if frames else 0.0,
+        "guard_events": int(sum(f["guard_events"] for f in frames)),
+    }
+
+
+def run_headless(sim: Simulator, duration, frame_rate=None, on_second=None, on_frame=None):
+    """Step ``sim`` for ``duration`` s at ``frame_rate`` Hz (default: the config's).
+
+    ``on_second(dict)`` is called once per simulated second with the aggregate of its frames,
+    ``on_frame(FrameStats)`` after every frame. Returns a :class:`RunSummary`.
+    """
+    rate = float(frame_rate or sim.config.frame_rate)
+    if not (rate > 0 and np.isfinite(rate)):
+        raise InputError(f"frame rate must be positive, got {frame_rate!r}")
+    if not (duration > 0 and np.isfinite(duration)):
+        raise InputError(f"duration must be positive, got {duration!r}")
+    n_frames = max(1, int(round(duration * rate)))
+    summary = RunSummary()
+    bucket = []
+    t0 = time.perf_counter()
+    for k in range(n_frames):
+        stats = sim.step(1.0 / rate)
+        d = stats.as_dict()
+        summary.frames.append(d)
+        bucket.append(d)
+        if on_frame:
+            on_frame(stats)
+        if (k + 1) % max(1, int(round(rate))) == 0 or k == n_frames - 1:
+            agg = _aggregate(bucket)
+            summary.seconds.append(agg)
+            if on_second:
+                on_second(agg)
+            bucket = []
+    summary.wall_seconds = time.perf_counter() - t0
+    return summary
+
+
+def make_simulator(tree, simulation):
+    """A Simulator for ``tree`` with a ``simulation:`` dict (validated)."""
+    return Simulator(tree, sim_config_from_dict(simulation))
