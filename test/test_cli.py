@@ -170,3 +170,50 @@ def test_usage_errors(tet_adaptive_exe, tmp_path):
     assert_clean_error(run(tet_adaptive_exe, "build", "--box", "--levels", 12, "--out", tmp_path / "x.npz"), 2, "levels")
     assert_clean_error(run(tet_adaptive_exe, "build", "--box", "--out", tmp_path / "no" / "dir" / "x.npz",
                            "--box-cells", 1, 1, 1, "--levels", 0), 2, "does not exist")
+
+
+# ------------------------------------------------------------------------------- run
+
+def test_run_tree_prints_per_second_summary_and_json(tet_adaptive_exe, box_tree, tmp_path):
+    out, _ = box_tree
+    stats = tmp_path / "run.json"
+    proc = run(tet_adaptive_exe, "run", out, "--duration", 1.0, "--frame-rate", 30, "--json", stats)
+    assert proc.returncode == 0, proc.stderr
+    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("t=")]
+    assert len(lines) == 1 and "tets" in lines[0] and "substeps" in lines[0]
+    assert "real time" in proc.stdout
+    data = json.loads(stats.read_text())
+    assert len(data["frames"]) == 30
+    assert data["frames"][-1]["time"] == pytest.approx(1.0)
+    for f in data["frames"]:
+        assert f["substeps"] * f["dt"] == pytest.approx(1 / 30, rel=1e-9)
+    # the box scene's wall holds it, gravity bends it: the same run twice is bitwise equal
+    again = tmp_path / "again.json"
+    run(tet_adaptive_exe, "run", out, "--duration", 1.0, "--frame-rate", 30, "--json", again)
+    assert json.loads(again.read_text())["frames"][-1]["max_strain"] == data["frames"][-1]["max_strain"]
+
+
+def test_run_scene_in_pinned_mode(tet_adaptive_exe, tmp_path):
+    scene = tmp_path / "small.yaml"
+    scene.write_text("body: {kind: box, size: [0.2, 0.05, 0.05], cells: [4, 1, 1]}\nlevels: 1\n"
+                     "simulation:\n  gravity: [0, 0, -9.81]\n  fixed: [{box: {min: [-1, -1, -1], max: [1.0e-6, 1, 1]}}]\n")
+    proc = run(tet_adaptive_exe, "run", scene, "--duration", 0.5, "--mode", "finest", "--no-progress")
+    assert proc.returncode == 0, proc.stderr
+    assert "finest front" in proc.stderr
+
+
+@pytest.mark.parametrize("args, code, fragment", [
+    (["run", "/nonexistent/tree.npz"], 3, "no such tree file"),
+    (["run", "{tree}", "--duration", "-1"], 2, "duration"),
+    (["run", "{tree}", "--mode", "level", "--level", "7"], 2, "level 7"),
+])
+def test_run_bad_input(tet_adaptive_exe, box_tree, args, code, fragment):
+    out, _ = box_tree
+    args = [a.replace("{tree}", str(out)) for a in args]
+    assert_clean_error(run(tet_adaptive_exe, *args), code, fragment)
+
+
+def test_bad_simulation_block_fails_at_build(tet_adaptive_exe, tmp_path):
+    scene = tmp_path / "bad.yaml"
+    scene.write_text("body: {kind: box, cells: [2, 1, 1]}\nlevels: 1\nsimulation: {mode: fastest}\n")
+    assert_clean_error(run(tet_adaptive_exe, "build", scene, "--out", tmp_path / "x.npz"), 2, "simulation.mode")

@@ -17,6 +17,7 @@ Steps (METHOD.md §1-2):
 from __future__ import annotations
 
 import copy
+import json
 import os
 import sys
 import time
@@ -212,6 +213,9 @@ def build_tree(config: SceneConfig, progress=True):
     """
     from .embedding import embed_hierarchy
 
+    from .sim.config import sim_config_from_dict
+
+    sim_config_from_dict(config.simulation)  # a bad simulation block fails now, not after the build
     t_start = time.perf_counter()
     base_v, base_t, render_v, render_f = base_mesh(config.body)
     stiffness = resolve_stiffness(config.stiffness, base_v, base_dir=config.base_dir)
@@ -242,7 +246,8 @@ def build_tree(config: SceneConfig, progress=True):
                    render_faces=np.ascontiguousarray(render_f, dtype=np.int32),
                    render_tet=np.ascontiguousarray(render_tet, dtype=np.int32),
                    render_bary=np.ascontiguousarray(render_bary, dtype=np.float64),
-                   stiffness=stiffness.to_json())
+                   stiffness=stiffness.to_json(),
+                   simulation=json.dumps(config.simulation or {}, sort_keys=True))
     tree.content_hash = tree.compute_hash()
     summary = tree_summary(tree)
     summary.update({

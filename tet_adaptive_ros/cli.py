@@ -197,12 +197,75 @@ def cmd_info(args):
     return 0
 
 
+# --------------------------------------------------------------------------------- run
+
+def add_run_args(p):
+    p.add_argument("source", help="scene YAML (built first) or tree file (.npz) from tet-adaptive build")
+    p.add_argument("--duration", type=float, default=2.0, help="simulated seconds (default 2)")
+    p.add_argument("--mesh", metavar="PATH", help="fills ${mesh} in a scene file")
+    p.add_argument("--mode", choices=["adaptive", "finest", "level"], help="front selection (default: the scene's)")
+    p.add_argument("--level", type=int, help="the pinned level for --mode level, or the initial front")
+    p.add_argument("--T3", type=float, help="refinement threshold of the strain-jump indicator")
+    p.add_argument("--frame-rate", type=float, help="frames per second (default: the scene's, else 60)")
+    p.add_argument("--json", metavar="OUT.json", help="write per-frame and per-second statistics here")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar while building a scene")
+
+
+def _format_second(s):
+    levels = "/".join(str(n) for n in s["tets_per_level"])
+    return (f"t={s['time']:6.2f} s  tets {levels:>18}  substeps {s['substeps']:6d}  "
+            f"frame {s['wall_per_frame_ms']:8.2f} ms  +{s['refinements']}/-{s['coarsenings']}  "
+            f"hanging {s['hanging']:5d}  max strain {s['max_strain']:.3g}  guard {s['guard_events']}")
+
+
+def cmd_run(args):
+    import time
+
+    from .runner import load_simulation_source, make_simulator, run_headless
+
+    import math
+
+    if not (args.duration > 0 and math.isfinite(args.duration)):
+        raise InputError(f"--duration must be positive, got {args.duration}")
+    if args.frame_rate is not None and not (args.frame_rate > 0 and math.isfinite(args.frame_rate)):
+        raise InputError(f"--frame-rate must be positive, got {args.frame_rate}")
+    overrides = {}
+    if args.mode:
+        overrides["mode"] = args.mode
+    if args.level is not None:
+        overrides["level"] = args.level
+    if args.T3 is not None:
+        overrides["switching"] = {"T3": args.T3}
+    t0 = time.perf_counter()
+    variables = {"mesh": str(Path(args.mesh).expanduser().resolve())} if args.mesh else None
+    tree, simulation = load_simulation_source(args.source, variables=variables, sim_overrides=overrides,
+                                              progress=not args.no_progress)
+    sim = make_simulator(tree, simulation)
+    initial = sim.snapshot()
+    sim.step(1e-6)  # loads (or compiles) the kernels now, so start-up is measured apart
+    sim.restore(initial)
+    startup = time.perf_counter() - t0
+    print(f"{PROG}: {sim.config.mode} front, {len(sim.front_tets)} tets, start-up {startup:.2f} s", file=sys.stderr)
+    summary = run_headless(sim, args.duration, frame_rate=args.frame_rate,
+                           on_second=lambda s: print(_format_second(s), flush=True))
+    rtf = summary.frames[-1]["time"] / summary.wall_seconds if summary.wall_seconds > 0 else float("inf")
+    print(f"simulated {summary.frames[-1]['time']:.2f} s in {summary.wall_seconds:.2f} s wall "
+          f"({rtf:.2f}x real time); refinements {sim.totals['refinements']}, coarsenings "
+          f"{sim.totals['coarsenings']}, guard events {sim.totals['guard_events']}")
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump({"startup_seconds": startup, "wall_seconds": summary.wall_seconds,
+                       "seconds": summary.seconds, "frames": summary.frames, "totals": sim.totals}, fh, indent=1)
+    return 0
+
+
 # ------------------------------------------------------------------------- registration
 
 #: name -> (add_arguments(parser), run(args) -> exit status, one-line help)
 SUBCOMMANDS = {
     "build": (add_build_args, cmd_build, "build a tetrahedra tree file from a scene, a box or a mesh"),
     "info": (add_info_args, cmd_info, "summarise a tree file (and validate it)"),
+    "run": (add_run_args, cmd_run, "simulate a scene or tree file headless, printing a per-second summary"),
 }
 
 

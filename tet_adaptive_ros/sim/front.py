@@ -22,7 +22,7 @@ class FrontLayout:
     """
 
     front_tets: np.ndarray     # (nF,) int32 global tet ids, sorted
-    active: np.ndarray         # (n,) int32 global vertex ids of the compact arrays, sorted
+    active: np.ndarray         # (n,) int32 global vertex ids of the compact arrays, by first use in front_tets
     local_of: np.ndarray       # (V,) int32 global -> compact id, -1 when inactive
     local_tets: np.ndarray     # (nF, 4) int32 compact vertex ids
     tet_mat: np.ndarray        # (nF,) int32 material rows (model.C_table) of the front tets
@@ -61,7 +61,12 @@ def build_layout(model: SimModel, front_tets, fixed_mask) -> FrontLayout:
     front_tets = np.asarray(front_tets, dtype=np.int32)
     tree = model.tree
     tets = model.tets[front_tets]
-    active = np.unique(tets).astype(np.int32)
+    # compact ids in order of first use along the (sorted) front, not by global id: neighbouring
+    # front tets then share nearby compact vertices (cache locality of the kernel's gathers and
+    # scatters), and each fixed chunk of front tets touches a narrow vertex range, the only part
+    # of its force buffer the kernel zeroes and reduces
+    uniq, first = np.unique(tets.reshape(-1), return_index=True)
+    active = uniq[np.argsort(first, kind="stable")].astype(np.int32)
     local_of = np.full(len(model.rest_positions), -1, dtype=np.int32)
     local_of[active] = np.arange(len(active), dtype=np.int32)
     local_tets = local_of[tets]

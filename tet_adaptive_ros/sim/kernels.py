@@ -17,30 +17,33 @@ import numpy as np
 from numba import njit, prange
 
 N_CHUNKS = 8  # fixed so results do not depend on the number of threads
-BLOCK = 64    # tets per gather / compute / scatter block (scratch rows stay in L1)
+BLOCK = 64    # tets per gather / compute / scatter block (its scratch rows stay in L1)
 
-# Rows of the per-chunk scratch (each row BLOCK doubles, one column per tet of the block). One
-# flat array with compile-time row offsets: LLVM then sees constant distances between all the
-# rows and vectorizes the compute loop without runtime alias checks.
+# Rows of the per-chunk scratch, each BLOCK doubles with one column per tet of the block. One
+# flat array with compile-time row offsets: LLVM then sees constant distances between all rows
+# and vectorizes the compute loop without runtime alias checks.
 _R = 0        # 9 rows: rest edges X_k - X_0 (Dm), row-major r00 r01 r02 r10 ...
 _D = 9        # 9 rows: deformed edges (Ds)
-_W = 18       # 9 rows: velocity differences (Ds dot)
-_C = 27       # 36 rows: the tet's C, row-major (only for blocks with mixed materials)
-_F = 63       # 12 rows: force on node k component d at _F + 3 k + d
+_W = 18       # 9 rows: velocity differences (d Ds / dt)
+_C = 27       # 36 rows: the tet's C row-major (only filled for blocks of mixed materials)
+_F = 63       # 12 rows: force on node k, component d at _F + 3 k + d
 _E = 75       # 6 rows: Voigt strain
-_M = 81       # 1 row: max |strain component| of the tet, NaN as inf
+_M = 81       # 1 row: largest |strain component| of the tet, NaN counted as inf
 _ROWS = 82
 
-_FASTMATH = {"contract"}  # FMA contraction only: deterministic for a build, no reassociation
+# FMA contraction only: results stay deterministic for a given build (no reassociation).
+# The compute loops use error_model="numpy": the Python-style ZeroDivisionError check on
+# 1/det is an early exit that blocks vectorization; a degenerate tet now gives inf/NaN
+# strains, which the divergence guard reports.
+_FM = {"contract"}
 
 
-@njit(cache=True, fastmath=_FASTMATH, inline="always")
-def _kinematics(G, j, beta, damp):
-    """Dm^-1 (9), volume, F (9), Voigt strain e (6) and the stressed strain s (6) of column j.
+@njit(cache=True, fastmath=_FM, error_model="numpy", inline="always")
+def _dm_inv(G, j):
+    """Dm^-1 (row-major 9) and rest volume of column j from its gathered rest edges.
 
-    The rest shape inverse is recomputed from the gathered rest edges rather than loaded: 9
-    doubles per tet streamed from RAM cost more than the ~60 flops of an adjugate inverse.
-    ``s = e + beta * d(eps)/dt`` when ``damp`` (a literal, so each caller is specialised).
+    Recomputed rather than loaded: 9 doubles per tet streamed from RAM cost more than the ~60
+    flops of an adjugate inverse on vertex data that stays in cache.
     """
     B = BLOCK
     r00 = G[(_R + 0) * B + j]; r01 = G[(_R + 1) * B + j]; r02 = G[(_R + 2) * B + j]
@@ -51,87 +54,90 @@ def _kinematics(G, j, beta, damp):
     c20 = r10 * r21 - r11 * r20; c21 = r01 * r20 - r00 * r21; c22 = r00 * r11 - r01 * r10
     det = r00 * c00 + r01 * c10 + r02 * c20
     inv = 1.0 / det
-    vol = det / 6.0
-    b00 = c00 * inv; b01 = c01 * inv; b02 = c02 * inv
-    b10 = c10 * inv; b11 = c11 * inv; b12 = c12 * inv
-    b20 = c20 * inv; b21 = c21 * inv; b22 = c22 * inv
-    d00 = G[(_D + 0) * B + j]; d01 = G[(_D + 1) * B + j]; d02 = G[(_D + 2) * B + j]
-    d10 = G[(_D + 3) * B + j]; d11 = G[(_D + 4) * B + j]; d12 = G[(_D + 5) * B + j]
-    d20 = G[(_D + 6) * B + j]; d21 = G[(_D + 7) * B + j]; d22 = G[(_D + 8) * B + j]
-    # F = Ds Dm^-1
-    f00 = d00 * b00 + d01 * b10 + d02 * b20
-    f01 = d00 * b01 + d01 * b11 + d02 * b21
-    f02 = d00 * b02 + d01 * b12 + d02 * b22
-    f10 = d10 * b00 + d11 * b10 + d12 * b20
-    f11 = d10 * b01 + d11 * b11 + d12 * b21
-    f12 = d10 * b02 + d11 * b12 + d12 * b22
-    f20 = d20 * b00 + d21 * b10 + d22 * b20
-    f21 = d20 * b01 + d21 * b11 + d22 * b21
-    f22 = d20 * b02 + d21 * b12 + d22 * b22
-    # Green strain, Voigt with engineering shear
-    e0 = 0.5 * (f00 * f00 + f10 * f10 + f20 * f20 - 1.0)
-    e1 = 0.5 * (f01 * f01 + f11 * f11 + f21 * f21 - 1.0)
-    e2 = 0.5 * (f02 * f02 + f12 * f12 + f22 * f22 - 1.0)
-    e3 = f01 * f02 + f11 * f12 + f21 * f22
-    e4 = f00 * f02 + f10 * f12 + f20 * f22
-    e5 = f00 * f01 + f10 * f11 + f20 * f21
+    return (c00 * inv, c01 * inv, c02 * inv, c10 * inv, c11 * inv, c12 * inv,
+            c20 * inv, c21 * inv, c22 * inv, det / 6.0)
+
+
+@njit(cache=True, fastmath=_FM, error_model="numpy", inline="always")
+def _times_dm_inv(G, j, row, b00, b01, b02, b10, b11, b12, b20, b21, b22):
+    """(gathered 3x3 at rows row..row+8 of column j) @ Dm^-1, row-major 9."""
+    B = BLOCK
+    d00 = G[(row + 0) * B + j]; d01 = G[(row + 1) * B + j]; d02 = G[(row + 2) * B + j]
+    d10 = G[(row + 3) * B + j]; d11 = G[(row + 4) * B + j]; d12 = G[(row + 5) * B + j]
+    d20 = G[(row + 6) * B + j]; d21 = G[(row + 7) * B + j]; d22 = G[(row + 8) * B + j]
+    return (d00 * b00 + d01 * b10 + d02 * b20,
+            d00 * b01 + d01 * b11 + d02 * b21,
+            d00 * b02 + d01 * b12 + d02 * b22,
+            d10 * b00 + d11 * b10 + d12 * b20,
+            d10 * b01 + d11 * b11 + d12 * b21,
+            d10 * b02 + d11 * b12 + d12 * b22,
+            d20 * b00 + d21 * b10 + d22 * b20,
+            d20 * b01 + d21 * b11 + d22 * b21,
+            d20 * b02 + d21 * b12 + d22 * b22)
+
+
+@njit(cache=True, fastmath=_FM, error_model="numpy", inline="always")
+def _green(f00, f01, f02, f10, f11, f12, f20, f21, f22):
+    """Green strain 0.5 (F^T F - I), Voigt with engineering shear."""
+    return (0.5 * (f00 * f00 + f10 * f10 + f20 * f20 - 1.0),
+            0.5 * (f01 * f01 + f11 * f11 + f21 * f21 - 1.0),
+            0.5 * (f02 * f02 + f12 * f12 + f22 * f22 - 1.0),
+            f01 * f02 + f11 * f12 + f21 * f22,
+            f00 * f02 + f10 * f12 + f20 * f22,
+            f00 * f01 + f10 * f11 + f20 * f21)
+
+
+@njit(cache=True, fastmath=_FM, error_model="numpy", inline="always")
+def _rate(f00, f01, f02, f10, f11, f12, f20, f21, f22, g00, g01, g02, g10, g11, g12, g20, g21, g22):
+    """Green strain rate 0.5 (Fdot^T F + F^T Fdot), Voigt (Fdot = g)."""
+    return (g00 * f00 + g10 * f10 + g20 * f20,
+            g01 * f01 + g11 * f11 + g21 * f21,
+            g02 * f02 + g12 * f12 + g22 * f22,
+            g01 * f02 + g11 * f12 + g21 * f22 + f01 * g02 + f11 * g12 + f21 * g22,
+            g00 * f02 + g10 * f12 + g20 * f22 + f00 * g02 + f10 * g12 + f20 * g22,
+            g00 * f01 + g10 * f11 + g20 * f21 + f00 * g01 + f10 * g11 + f20 * g21)
+
+
+@njit(cache=True, fastmath=_FM, error_model="numpy", inline="always")
+def _strain(G, j, damp, beta):
+    """F (9), Voigt strain e (6) and the strain that is stressed, s = e + beta d(eps)/dt (6).
+
+    ``damp`` is a literal at every call site, so each loop is specialised without a branch.
+    """
+    b00, b01, b02, b10, b11, b12, b20, b21, b22, vol = _dm_inv(G, j)
+    f00, f01, f02, f10, f11, f12, f20, f21, f22 = _times_dm_inv(G, j, _D, b00, b01, b02, b10, b11, b12, b20, b21, b22)
+    e0, e1, e2, e3, e4, e5 = _green(f00, f01, f02, f10, f11, f12, f20, f21, f22)
     s0 = e0; s1 = e1; s2 = e2; s3 = e3; s4 = e4; s5 = e5
     if damp:
-        w00 = G[(_W + 0) * B + j]; w01 = G[(_W + 1) * B + j]; w02 = G[(_W + 2) * B + j]
-        w10 = G[(_W + 3) * B + j]; w11 = G[(_W + 4) * B + j]; w12 = G[(_W + 5) * B + j]
-        w20 = G[(_W + 6) * B + j]; w21 = G[(_W + 7) * B + j]; w22 = G[(_W + 8) * B + j]
-        g00 = w00 * b00 + w01 * b10 + w02 * b20
-        g01 = w00 * b01 + w01 * b11 + w02 * b21
-        g02 = w00 * b02 + w01 * b12 + w02 * b22
-        g10 = w10 * b00 + w11 * b10 + w12 * b20
-        g11 = w10 * b01 + w11 * b11 + w12 * b21
-        g12 = w10 * b02 + w11 * b12 + w12 * b22
-        g20 = w20 * b00 + w21 * b10 + w22 * b20
-        g21 = w20 * b01 + w21 * b11 + w22 * b21
-        g22 = w20 * b02 + w21 * b12 + w22 * b22
-        # strain rate 0.5 (Fdot^T F + F^T Fdot), Voigt
-        s0 += beta * (g00 * f00 + g10 * f10 + g20 * f20)
-        s1 += beta * (g01 * f01 + g11 * f11 + g21 * f21)
-        s2 += beta * (g02 * f02 + g12 * f12 + g22 * f22)
-        s3 += beta * (g01 * f02 + g11 * f12 + g21 * f22 + f01 * g02 + f11 * g12 + f21 * g22)
-        s4 += beta * (g00 * f02 + g10 * f12 + g20 * f22 + f00 * g02 + f10 * g12 + f20 * g22)
-        s5 += beta * (g00 * f01 + g10 * f11 + g20 * f21 + f00 * g01 + f10 * g11 + f20 * g21)
-    return (b00, b01, b02, b10, b11, b12, b20, b21, b22, vol,
-            f00, f01, f02, f10, f11, f12, f20, f21, f22,
-            e0, e1, e2, e3, e4, e5, s0, s1, s2, s3, s4, s5)
+        g00, g01, g02, g10, g11, g12, g20, g21, g22 = _times_dm_inv(G, j, _W, b00, b01, b02, b10, b11, b12, b20, b21, b22)
+        r0, r1, r2, r3, r4, r5 = _rate(f00, f01, f02, f10, f11, f12, f20, f21, f22, g00, g01, g02, g10, g11, g12, g20, g21, g22)
+        s0 += beta * r0; s1 += beta * r1; s2 += beta * r2
+        s3 += beta * r3; s4 += beta * r4; s5 += beta * r5
+    return ((b00, b01, b02, b10, b11, b12, b20, b21, b22), vol,
+            (f00, f01, f02, f10, f11, f12, f20, f21, f22), (e0, e1, e2, e3, e4, e5), (s0, s1, s2, s3, s4, s5))
 
 
-@njit(cache=True, fastmath=_FASTMATH, inline="always")
-def _cmul(c00, c01, c02, c03, c04, c05, c10, c11, c12, c13, c14, c15,
-          c20, c21, c22, c23, c24, c25, c30, c31, c32, c33, c34, c35,
-          c40, c41, c42, c43, c44, c45, c50, c51, c52, c53, c54, c55, s0, s1, s2, s3, s4, s5):
-    """S = C s in Voigt order (S00, S11, S22, S12, S02, S01)."""
-    return (c00 * s0 + c01 * s1 + c02 * s2 + c03 * s3 + c04 * s4 + c05 * s5,
-            c10 * s0 + c11 * s1 + c12 * s2 + c13 * s3 + c14 * s4 + c15 * s5,
-            c20 * s0 + c21 * s1 + c22 * s2 + c23 * s3 + c24 * s4 + c25 * s5,
-            c30 * s0 + c31 * s1 + c32 * s2 + c33 * s3 + c34 * s4 + c35 * s5,
-            c40 * s0 + c41 * s1 + c42 * s2 + c43 * s3 + c44 * s4 + c45 * s5,
-            c50 * s0 + c51 * s1 + c52 * s2 + c53 * s3 + c54 * s4 + c55 * s5)
+@njit(cache=True, fastmath=_FM, error_model="numpy", inline="always")
+def _dot6(c0, c1, c2, c3, c4, c5, s):
+    """One Voigt row of S = C s."""
+    return c0 * s[0] + c1 * s[1] + c2 * s[2] + c3 * s[3] + c4 * s[4] + c5 * s[5]
 
 
-@njit(cache=True, inline="always")
-def _nan_inf(a):
-    return a if a == a else np.inf
-
-
-@njit(cache=True, inline="always")
-def _max(a, b):
-    return b if b > a else a
-
-
-@njit(cache=True, fastmath=_FASTMATH, inline="always")
-def _store(G, j, k, S):
-    """Nodal forces of column j (from kinematics k and stress S) into the _F, _E, _M rows."""
+@njit(cache=True, fastmath=_FM, error_model="numpy", inline="always")
+def _dot6_gathered(G, j, a, s):
+    """Row a of S = C s with the tet's C gathered into the _C rows."""
     B = BLOCK
-    b00, b01, b02, b10, b11, b12, b20, b21, b22 = k[0], k[1], k[2], k[3], k[4], k[5], k[6], k[7], k[8]
-    vol = k[9]
-    f00, f01, f02, f10, f11, f12, f20, f21, f22 = k[10], k[11], k[12], k[13], k[14], k[15], k[16], k[17], k[18]
-    S00, S11, S22, S12, S02, S01 = S
+    o = (_C + 6 * a) * B + j
+    return (G[o] * s[0] + G[o + B] * s[1] + G[o + 2 * B] * s[2] + G[o + 3 * B] * s[3]
+            + G[o + 4 * B] * s[4] + G[o + 5 * B] * s[5])
+
+
+@njit(cache=True, fastmath=_FM, error_model="numpy", inline="always")
+def _store(G, j, b, vol, f, e, S00, S11, S22, S12, S02, S01):
+    """Nodal forces f = -V P Dm^-T (P = F S) and strain e of column j into the _F, _E, _M rows."""
+    B = BLOCK
+    b00, b01, b02, b10, b11, b12, b20, b21, b22 = b
+    f00, f01, f02, f10, f11, f12, f20, f21, f22 = f
     # P = F S (first Piola-Kirchhoff)
     p00 = f00 * S00 + f01 * S01 + f02 * S02
     p01 = f00 * S01 + f01 * S11 + f02 * S12
@@ -164,14 +170,14 @@ def _store(G, j, k, S):
     G[(_F + 9) * B + j] = h30
     G[(_F + 10) * B + j] = h31
     G[(_F + 11) * B + j] = h32
-    # strains and their largest magnitude, NaN counted as inf (branch-free selects)
-    e0, e1, e2, e3, e4, e5 = k[19], k[20], k[21], k[22], k[23], k[24]
+    e0, e1, e2, e3, e4, e5 = e
     G[(_E + 0) * B + j] = e0
     G[(_E + 1) * B + j] = e1
     G[(_E + 2) * B + j] = e2
     G[(_E + 3) * B + j] = e3
     G[(_E + 4) * B + j] = e4
     G[(_E + 5) * B + j] = e5
+    # largest magnitude, NaN counted as inf (selects, so the loop stays branch-free)
     m = _nan_inf(abs(e0))
     m = _max(m, _nan_inf(abs(e1)))
     m = _max(m, _nan_inf(abs(e2)))
@@ -181,7 +187,17 @@ def _store(G, j, k, S):
     G[_M * B + j] = m
 
 
-@njit(cache=True, fastmath=_FASTMATH)
+@njit(cache=True, inline="always")
+def _nan_inf(a):
+    return a if a == a else np.inf
+
+
+@njit(cache=True, inline="always")
+def _max(a, b):
+    return b if b > a else a
+
+
+@njit(cache=True, fastmath=_FM, error_model="numpy")
 def _block_uniform(G, nb, C, t, beta, damp):
     """Forces of the nb gathered tets of a block that all use material row t of C (M, 6, 6)."""
     c00 = C[t, 0, 0]; c01 = C[t, 0, 1]; c02 = C[t, 0, 2]; c03 = C[t, 0, 3]; c04 = C[t, 0, 4]; c05 = C[t, 0, 5]
@@ -190,95 +206,118 @@ def _block_uniform(G, nb, C, t, beta, damp):
     c30 = C[t, 3, 0]; c31 = C[t, 3, 1]; c32 = C[t, 3, 2]; c33 = C[t, 3, 3]; c34 = C[t, 3, 4]; c35 = C[t, 3, 5]
     c40 = C[t, 4, 0]; c41 = C[t, 4, 1]; c42 = C[t, 4, 2]; c43 = C[t, 4, 3]; c44 = C[t, 4, 4]; c45 = C[t, 4, 5]
     c50 = C[t, 5, 0]; c51 = C[t, 5, 1]; c52 = C[t, 5, 2]; c53 = C[t, 5, 3]; c54 = C[t, 5, 4]; c55 = C[t, 5, 5]
-    if damp:
+    # isotropic and cubic C: no normal-shear coupling, diagonal shear block. The zero terms
+    # are skipped (12 of 36 products); adding an exact zero changes no finite nonzero sum.
+    ortho = True
+    for a in range(6):
+        for b in range(6):
+            if (a < 3) != (b < 3) or (a >= 3 and b >= 3 and a != b):
+                if C[t, a, b] != 0.0:
+                    ortho = False
+    if ortho and damp:
         for j in range(nb):
-            k = _kinematics(G, j, beta, True)
-            S = _cmul(c00, c01, c02, c03, c04, c05, c10, c11, c12, c13, c14, c15,
-                      c20, c21, c22, c23, c24, c25, c30, c31, c32, c33, c34, c35,
-                      c40, c41, c42, c43, c44, c45, c50, c51, c52, c53, c54, c55,
-                      k[25], k[26], k[27], k[28], k[29], k[30])
-            _store(G, j, k, S)
+            b, vol, f, e, s = _strain(G, j, True, beta)
+            _store(G, j, b, vol, f, e, c00 * s[0] + c01 * s[1] + c02 * s[2],
+                   c10 * s[0] + c11 * s[1] + c12 * s[2], c20 * s[0] + c21 * s[1] + c22 * s[2],
+                   c33 * s[3], c44 * s[4], c55 * s[5])
+    elif ortho:
+        for j in range(nb):
+            b, vol, f, e, s = _strain(G, j, False, beta)
+            _store(G, j, b, vol, f, e, c00 * s[0] + c01 * s[1] + c02 * s[2],
+                   c10 * s[0] + c11 * s[1] + c12 * s[2], c20 * s[0] + c21 * s[1] + c22 * s[2],
+                   c33 * s[3], c44 * s[4], c55 * s[5])
+    elif damp:
+        for j in range(nb):
+            b, vol, f, e, s = _strain(G, j, True, beta)
+            _store(G, j, b, vol, f, e,
+                   _dot6(c00, c01, c02, c03, c04, c05, s), _dot6(c10, c11, c12, c13, c14, c15, s),
+                   _dot6(c20, c21, c22, c23, c24, c25, s), _dot6(c30, c31, c32, c33, c34, c35, s),
+                   _dot6(c40, c41, c42, c43, c44, c45, s), _dot6(c50, c51, c52, c53, c54, c55, s))
     else:
         for j in range(nb):
-            k = _kinematics(G, j, beta, False)
-            S = _cmul(c00, c01, c02, c03, c04, c05, c10, c11, c12, c13, c14, c15,
-                      c20, c21, c22, c23, c24, c25, c30, c31, c32, c33, c34, c35,
-                      c40, c41, c42, c43, c44, c45, c50, c51, c52, c53, c54, c55,
-                      k[25], k[26], k[27], k[28], k[29], k[30])
-            _store(G, j, k, S)
+            b, vol, f, e, s = _strain(G, j, False, beta)
+            _store(G, j, b, vol, f, e,
+                   _dot6(c00, c01, c02, c03, c04, c05, s), _dot6(c10, c11, c12, c13, c14, c15, s),
+                   _dot6(c20, c21, c22, c23, c24, c25, s), _dot6(c30, c31, c32, c33, c34, c35, s),
+                   _dot6(c40, c41, c42, c43, c44, c45, s), _dot6(c50, c51, c52, c53, c54, c55, s))
 
 
-@njit(cache=True, fastmath=_FASTMATH, inline="always")
-def _cmul_gathered(G, j, s0, s1, s2, s3, s4, s5):
-    B = BLOCK
-    return _cmul(G[(_C + 0) * B + j], G[(_C + 1) * B + j], G[(_C + 2) * B + j], G[(_C + 3) * B + j],
-                 G[(_C + 4) * B + j], G[(_C + 5) * B + j], G[(_C + 6) * B + j], G[(_C + 7) * B + j],
-                 G[(_C + 8) * B + j], G[(_C + 9) * B + j], G[(_C + 10) * B + j], G[(_C + 11) * B + j],
-                 G[(_C + 12) * B + j], G[(_C + 13) * B + j], G[(_C + 14) * B + j], G[(_C + 15) * B + j],
-                 G[(_C + 16) * B + j], G[(_C + 17) * B + j], G[(_C + 18) * B + j], G[(_C + 19) * B + j],
-                 G[(_C + 20) * B + j], G[(_C + 21) * B + j], G[(_C + 22) * B + j], G[(_C + 23) * B + j],
-                 G[(_C + 24) * B + j], G[(_C + 25) * B + j], G[(_C + 26) * B + j], G[(_C + 27) * B + j],
-                 G[(_C + 28) * B + j], G[(_C + 29) * B + j], G[(_C + 30) * B + j], G[(_C + 31) * B + j],
-                 G[(_C + 32) * B + j], G[(_C + 33) * B + j], G[(_C + 34) * B + j], G[(_C + 35) * B + j],
-                 s0, s1, s2, s3, s4, s5)
-
-
-@njit(cache=True, fastmath=_FASTMATH)
+@njit(cache=True, fastmath=_FM, error_model="numpy")
 def _block_mixed(G, nb, beta, damp):
     """Forces of the nb gathered tets of a block whose C rows were gathered into the _C rows."""
     if damp:
         for j in range(nb):
-            k = _kinematics(G, j, beta, True)
-            S = _cmul_gathered(G, j, k[25], k[26], k[27], k[28], k[29], k[30])
-            _store(G, j, k, S)
+            b, vol, f, e, s = _strain(G, j, True, beta)
+            _store(G, j, b, vol, f, e, _dot6_gathered(G, j, 0, s), _dot6_gathered(G, j, 1, s),
+                   _dot6_gathered(G, j, 2, s), _dot6_gathered(G, j, 3, s),
+                   _dot6_gathered(G, j, 4, s), _dot6_gathered(G, j, 5, s))
     else:
         for j in range(nb):
-            k = _kinematics(G, j, beta, False)
-            S = _cmul_gathered(G, j, k[25], k[26], k[27], k[28], k[29], k[30])
-            _store(G, j, k, S)
+            b, vol, f, e, s = _strain(G, j, False, beta)
+            _store(G, j, b, vol, f, e, _dot6_gathered(G, j, 0, s), _dot6_gathered(G, j, 1, s),
+                   _dot6_gathered(G, j, 2, s), _dot6_gathered(G, j, 3, s),
+                   _dot6_gathered(G, j, 4, s), _dot6_gathered(G, j, 5, s))
+
+
+@njit(cache=True, inline="always")
+def _gather(G, start, nb, local_tets, tet_mat, t0, state, nq):
+    """Vertex differences of tets start..start+nb-1 into the _R, _D (and _W) rows of G.
+
+    nq (a literal: 6 without, 9 with velocities) state columns; the rows follow the state
+    columns X, x, v. Returns whether all these tets use material row t0.
+    """
+    B = BLOCK
+    uniform = True
+    for j in range(nb):
+        i = start + j
+        # ids are valid compact ids; unsigned indexing skips the negative-index wraparound
+        i0 = np.uint32(local_tets[i, 0]); i1 = np.uint32(local_tets[i, 1])
+        i2 = np.uint32(local_tets[i, 2]); i3 = np.uint32(local_tets[i, 3])
+        for q in range(nq):
+            a = state[i0, q]
+            G[(3 * q + 0) * B + j] = state[i1, q] - a
+            G[(3 * q + 1) * B + j] = state[i2, q] - a
+            G[(3 * q + 2) * B + j] = state[i3, q] - a
+        if tet_mat[i] != t0:
+            uniform = False
+    return uniform
 
 
 @njit(cache=True)
-def _chunk_forces(lo, hi, local_tets, tet_mat, x, v, X, C, beta, G, buf, vlo, vhi,
-                  strain_out, write_strain):
-    """Forces of front tets lo..hi-1 into buf (zeroed over vlo..vhi, the vertices they touch).
+def _chunk_forces(lo, hi, local_tets, tet_mat, state, C, Cp, beta, G, buf, strain_out, write_strain):
+    """Forces of front tets lo..hi-1 added into buf (n, 3), which the caller keeps zeroed.
 
-    Blocks of BLOCK tets: gather (vertex differences, and C rows when materials differ) into
-    the scratch G (_ROWS * BLOCK,), a branch-free vectorised compute loop, then a scatter in tet
-    order (so every vertex sums its contributions in the same order as a plain tet loop).
-    Returns the largest strain component magnitude (NaN as inf); strains go to strain_out only
-    when write_strain.
+    state (n, 9) holds per vertex its rest position, position and velocity (one or two cache
+    lines per vertex gathered instead of three). Blocks of BLOCK tets: a gather of vertex
+    differences (and of the C rows when materials differ: from Cp (M, 21), the packed upper
+    triangles, when it has rows, else from C) into the scratch G (_ROWS * BLOCK,),
+    a branch-free vectorised compute loop, then a scatter in tet order (so every vertex sums
+    its contributions in the same order as a plain tet loop). Returns the largest strain
+    component magnitude (NaN as inf); strains go to strain_out only when write_strain.
     """
     B = BLOCK
-    for i in range(vlo, vhi + 1):
-        buf[i, 0] = 0.0
-        buf[i, 1] = 0.0
-        buf[i, 2] = 0.0
     damp = beta > 0.0
     m = 0.0
     for start in range(lo, hi, B):
         nb = min(B, hi - start)
         t0 = tet_mat[start]
-        uniform = True
-        for j in range(nb):
-            i = start + j
-            i0 = local_tets[i, 0]; i1 = local_tets[i, 1]; i2 = local_tets[i, 2]; i3 = local_tets[i, 3]
-            for d in range(3):
-                G[(_R + 3 * d + 0) * B + j] = X[i1, d] - X[i0, d]
-                G[(_R + 3 * d + 1) * B + j] = X[i2, d] - X[i0, d]
-                G[(_R + 3 * d + 2) * B + j] = X[i3, d] - X[i0, d]
-                G[(_D + 3 * d + 0) * B + j] = x[i1, d] - x[i0, d]
-                G[(_D + 3 * d + 1) * B + j] = x[i2, d] - x[i0, d]
-                G[(_D + 3 * d + 2) * B + j] = x[i3, d] - x[i0, d]
-            if damp:
-                for d in range(3):
-                    G[(_W + 3 * d + 0) * B + j] = v[i1, d] - v[i0, d]
-                    G[(_W + 3 * d + 1) * B + j] = v[i2, d] - v[i0, d]
-                    G[(_W + 3 * d + 2) * B + j] = v[i3, d] - v[i0, d]
-            if tet_mat[i] != t0:
-                uniform = False
+        if damp:  # velocities only feed the damping
+            uniform = _gather(G, start, nb, local_tets, tet_mat, t0, state, 9)
+        else:
+            uniform = _gather(G, start, nb, local_tets, tet_mat, t0, state, 6)
         if uniform:
             _block_uniform(G, nb, C, t0, beta, damp)
+        elif Cp.shape[0] > 0:
+            for j in range(nb):
+                t = tet_mat[start + j]
+                k = 0
+                for a in range(6):
+                    for b in range(a, 6):
+                        c = Cp[t, k]
+                        G[(_C + 6 * a + b) * B + j] = c
+                        G[(_C + 6 * b + a) * B + j] = c
+                        k += 1
+            _block_mixed(G, nb, beta, damp)
         else:
             for j in range(nb):
                 t = tet_mat[start + j]
@@ -288,7 +327,8 @@ def _chunk_forces(lo, hi, local_tets, tet_mat, x, v, X, C, beta, G, buf, vlo, vh
             _block_mixed(G, nb, beta, damp)
         for j in range(nb):
             i = start + j
-            i0 = local_tets[i, 0]; i1 = local_tets[i, 1]; i2 = local_tets[i, 2]; i3 = local_tets[i, 3]
+            i0 = np.uint32(local_tets[i, 0]); i1 = np.uint32(local_tets[i, 1])
+            i2 = np.uint32(local_tets[i, 2]); i3 = np.uint32(local_tets[i, 3])
             for d in range(3):
                 buf[i0, d] += G[(_F + d) * B + j]
                 buf[i1, d] += G[(_F + 3 + d) * B + j]
@@ -301,6 +341,73 @@ def _chunk_forces(lo, hi, local_tets, tet_mat, x, v, X, C, beta, G, buf, vlo, vh
                 for q in range(6):
                     strain_out[start + j, q] = G[(_E + q) * B + j]
     return m
+
+
+@njit(parallel=True, cache=True)
+def _pack_symmetric(C):
+    """(M, 21) upper triangles of C (M, 6, 6) row by row, or (0, 21) when some C is not
+    exactly symmetric. Blocks of mixed materials stream their rows per tet (an inhomogeneous
+    body has a row per tet): 21 doubles instead of 36 of memory traffic, same values."""
+    M = C.shape[0]
+    P = np.empty((M, 21))
+    ok = np.ones(M, dtype=np.bool_)
+    for t in prange(M):
+        k = 0
+        for a in range(6):
+            for b in range(a, 6):
+                P[t, k] = C[t, a, b]
+                if C[t, b, a] != C[t, a, b]:
+                    ok[t] = False
+                k += 1
+    if not ok.all():
+        return np.empty((0, 21))
+    return P
+
+
+@njit(cache=True, inline="always")
+def _gather_force(i, fbuf, f_ext, vlo, vhi, f):
+    """f[i] = f_ext[i] + the chunk buffers in chunk order; the entries read are zeroed for the
+    next substep (while in cache, instead of a separate sweep)."""
+    a0 = f_ext[i, 0]; a1 = f_ext[i, 1]; a2 = f_ext[i, 2]
+    for c in range(fbuf.shape[0]):
+        if vlo[c] <= i and i <= vhi[c]:  # chunks not touching i hold no force on it
+            b = fbuf[c]
+            a0 += b[i, 0]; a1 += b[i, 1]; a2 += b[i, 2]
+            b[i, 0] = 0.0; b[i, 1] = 0.0; b[i, 2] = 0.0
+    f[i, 0] = a0; f[i, 1] = a1; f[i, 2] = a2
+
+
+@njit(cache=True, inline="always")
+def _integrate(i, dt, f, state, inv_mass, free, gravity, mass_damping, ground_z, friction,
+               use_ground):
+    """Symplectic Euler step of vertex i (free vertices only) with ground contact, on the
+    position (state columns 3..5) and velocity (6..8) of the state array."""
+    if not free[i]:
+        return
+    im = inv_mass[i]
+    for d in range(3):
+        state[i, 6 + d] += dt * (f[i, d] * im + gravity[d] - mass_damping * state[i, 6 + d])
+    if use_ground:
+        if state[i, 5] + dt * state[i, 8] < ground_z:
+            # normal impulse that lands the vertex on the plane; Coulomb friction from it
+            dvn = (ground_z - state[i, 5]) / dt - state[i, 8]
+            state[i, 8] += dvn
+            vt = np.sqrt(state[i, 6] ** 2 + state[i, 7] ** 2)
+            if vt > 0.0:
+                scale = max(0.0, 1.0 - friction * abs(dvn) / vt)
+                state[i, 6] *= scale
+                state[i, 7] *= scale
+    for d in range(3):
+        state[i, 3 + d] += dt * state[i, 6 + d]
+
+
+@njit(parallel=True, cache=True, inline="always")
+def _unpack(state, x, v):
+    """Positions and velocities of the state array back into x and v."""
+    for i in prange(x.shape[0]):
+        for d in range(3):
+            x[i, d] = state[i, 3 + d]
+            v[i, d] = state[i, 6 + d]
 
 
 @njit(parallel=True, cache=True)
@@ -331,6 +438,14 @@ def advance(n_sub, dt, local_tets, tet_mat, x, v, X, C, beta, fbuf, f, f_ext,
     vlo = np.zeros(n_chunks, dtype=np.int64)
     vhi = np.full(n_chunks, -1, dtype=np.int64)
     scratch = np.empty((n_chunks, _ROWS * BLOCK))
+    # rest position, position, velocity per vertex: the kernel's working copy of X, x, v
+    # (one or two cache lines per gathered vertex instead of three), written back on return
+    state = np.empty((n, 9))
+    for i in prange(n):
+        for d in range(3):
+            state[i, d] = X[i, d]
+            state[i, 3 + d] = x[i, d]
+            state[i, 6 + d] = v[i, d]
     for c in prange(n_chunks):
         lo = (n_front * c) // n_chunks
         hi = (n_front * (c + 1)) // n_chunks
@@ -343,31 +458,46 @@ def advance(n_sub, dt, local_tets, tet_mat, x, v, X, C, beta, fbuf, f, f_ext,
                 b = max(b, q)
         vlo[c] = a
         vhi[c] = b
+        buf = fbuf[c]
+        for i in range(a, b + 1):  # later substeps find it zeroed by the reduction
+            buf[i, 0] = 0.0
+            buf[i, 1] = 0.0
+            buf[i, 2] = 0.0
+    Cp = _pack_symmetric(C)
+    n_hang = hang.shape[0]
     max_strain = 0.0
     for s in range(n_sub):
         last = s == n_sub - 1
         for c in prange(n_chunks):
             lo = (n_front * c) // n_chunks
             hi = (n_front * (c + 1)) // n_chunks
-            chunk_max[c] = _chunk_forces(lo, hi, local_tets, tet_mat, x, v, X, C, beta, scratch[c],
-                                         fbuf[c], vlo[c], vhi[c], strain_out, last)
+            chunk_max[c] = _chunk_forces(lo, hi, local_tets, tet_mat, state, C, Cp, beta, scratch[c],
+                                         fbuf[c], strain_out, last)
         max_strain = chunk_max.max()
         if not (max_strain <= strain_limit):
             if not last:  # the same pass again, now keeping this substep's strains for the guard
                 for c in prange(n_chunks):
                     lo = (n_front * c) // n_chunks
                     hi = (n_front * (c + 1)) // n_chunks
-                    _chunk_forces(lo, hi, local_tets, tet_mat, x, v, X, C, beta, scratch[c],
-                                  fbuf[c], vlo[c], vhi[c], strain_out, True)
+                    _chunk_forces(lo, hi, local_tets, tet_mat, state, C, Cp, beta, scratch[c],
+                                  fbuf[c], strain_out, True)
+            # the buffers hold this pass's forces: clear them for the next call
+            for c in prange(n_chunks):
+                for i in range(vlo[c], vhi[c] + 1):
+                    fbuf[c, i, 0] = 0.0
+                    fbuf[c, i, 1] = 0.0
+                    fbuf[c, i, 2] = 0.0
+            _unpack(state, x, v)
             return s, max_strain
+        if n_hang == 0:  # nothing couples vertices: reduce and integrate in one sweep
+            for i in prange(n):
+                _gather_force(i, fbuf, f_ext, vlo, vhi, f)
+                _integrate(i, dt, f, state, inv_mass, free, gravity, mass_damping, ground_z,
+                           friction, use_ground)
+            continue
         for i in prange(n):
-            for d in range(3):
-                acc = f_ext[i, d]
-                for c in range(n_chunks):
-                    if vlo[c] <= i and i <= vhi[c]:
-                        acc += fbuf[c, i, d]
-                f[i, d] = acc
-        for k in range(hang.shape[0] - 1, -1, -1):
+            _gather_force(i, fbuf, f_ext, vlo, vhi, f)
+        for k in range(n_hang - 1, -1, -1):
             h = hang[k]; a = hang_a[k]; b = hang_b[k]
             for d in range(3):
                 half = 0.5 * f[h, d]
@@ -375,28 +505,13 @@ def advance(n_sub, dt, local_tets, tet_mat, x, v, X, C, beta, fbuf, f, f_ext,
                 f[b, d] += half
                 f[h, d] = 0.0
         for i in prange(n):
-            if not free[i]:
-                continue
-            im = inv_mass[i]
-            for d in range(3):
-                v[i, d] += dt * (f[i, d] * im + gravity[d] - mass_damping * v[i, d])
-            if use_ground:
-                if x[i, 2] + dt * v[i, 2] < ground_z:
-                    # normal impulse that lands the vertex on the plane; Coulomb friction from it
-                    dvn = (ground_z - x[i, 2]) / dt - v[i, 2]
-                    v[i, 2] += dvn
-                    vt = np.sqrt(v[i, 0] ** 2 + v[i, 1] ** 2)
-                    if vt > 0.0:
-                        scale = max(0.0, 1.0 - friction * abs(dvn) / vt)
-                        v[i, 0] *= scale
-                        v[i, 1] *= scale
-            for d in range(3):
-                x[i, d] += dt * v[i, d]
-        for k in range(hang.shape[0]):
+            _integrate(i, dt, f, state, inv_mass, free, gravity, mass_damping, ground_z,
+                       friction, use_ground)
+        for k in range(n_hang):
             h = hang[k]; a = hang_a[k]; b = hang_b[k]
-            for d in range(3):
-                x[h, d] = 0.5 * (x[a, d] + x[b, d])
-                v[h, d] = 0.5 * (v[a, d] + v[b, d])
+            for q in range(3, 9):
+                state[h, q] = 0.5 * (state[a, q] + state[b, q])
+    _unpack(state, x, v)
     return n_sub, max_strain
 
 

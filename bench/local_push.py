@@ -1,0 +1,72 @@
+#!/usr/bin/env python3
+"""A local push on the inhomogeneous bunny: where adaptivity should shine.
+
+    python bench/local_push.py --json OUT.json --png DIR [--mesh PATH] [--duration 2]
+
+The bunny (``../shared/data/models/bunny_6.6k.obj``, 15 cm, stiff bottom 2e5 Pa to soft top
+1e4 Pa, log gradient) rests on the ground under gravity; a handle on its back (a 2 cm sphere)
+is pushed down with ``--force`` N for 0.5 s, then released; 2 s in all, 60 Hz. Adaptive vs full
+resolution on the same 2-level tree; the figures and keys are those of paper_box.py, errors
+over the bunny's longest bounding-box edge. Damping as in paper_box.py (Kelvin-Voigt 1e-4 s,
+mass 8 /s to settle the drop onto the ground).
+"""
+
+import argparse
+import json
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from _common import ROOT, build_model, cached_tree, compare, finest_vertices, plots, public, run
+from tet_adaptive_ros.scene import load_scene
+
+RATE = 60.0
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--json", metavar="OUT.json")
+    ap.add_argument("--png", metavar="DIR")
+    ap.add_argument("--mesh", default=str(ROOT.parent / "shared" / "data" / "models" / "bunny_6.6k.obj"))
+    ap.add_argument("--duration", type=float, default=2.0)
+    ap.add_argument("--push", type=float, default=0.5, help="seconds of pushing")
+    ap.add_argument("--force", type=float, default=3.0, help="N, downwards")
+    ap.add_argument("--cells", type=int, default=8, help="voxel cells along the longest extent")
+    ap.add_argument("--levels", type=int, default=2)
+    ap.add_argument("--T3", type=float, default=0.12)
+    args = ap.parse_args(argv)
+
+    scene = load_scene(ROOT / "config" / "scenes" / "bunny.yaml", variables={"mesh": str(Path(args.mesh).resolve())})
+    scene = scene.with_overrides(body=replace(scene.body, cells_along_longest=args.cells), levels=args.levels)
+    tree = cached_tree(scene, "bunny")
+    model = build_model(tree)
+    embed = finest_vertices(tree)
+    handle = {"name": "back", "shape": "sphere", "center": [0.03, -0.01, 0.093], "radius": 0.02}
+    base = dict(scene.simulation, damping={"kelvin_voigt": 1e-4, "mass": 8.0}, frame_rate=RATE,
+                handles=[handle])
+
+    def schedule(sim, t):
+        sim.set_handle_force("back", force=[0.0, 0.0, -args.force if t < args.push else 0.0])
+
+    length = float(np.ptp(tree.rest_positions, axis=0).max())
+    full = run(model, dict(base, mode="finest"), args.duration, RATE, embed, "full", schedule=schedule)
+    res = run(model, dict(base, mode="adaptive", switching={"T3": args.T3}), args.duration, RATE, embed,
+              "adaptive", schedule=schedule)
+    cmp = compare(full, res, length)
+    out = public(cmp)
+    out.update({"T3": args.T3, "full_seconds": float(full["wall"].sum()),
+                "adaptive_seconds": float(res["wall"].sum()), "length_m": length,
+                "leaves": int(tree.level_offsets[-1] - tree.level_offsets[-2])})
+    print(json.dumps(out, indent=2))
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(out, fh, indent=2)
+    if args.png:
+        plots(args.png, "local_push", full, res, cmp, RATE)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
