@@ -15,37 +15,22 @@ C row (what an inhomogeneous body streams). The tree is cached under ``bench/.ca
 
 import argparse
 import json
-import sys
 import time
-from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numba  # noqa: E402
 import numpy as np  # noqa: E402
 
-from tet_adaptive_ros.build import build_tree  # noqa: E402
-from tet_adaptive_ros.scene import scene_from_dict  # noqa: E402
+from _common import cached_tree  # noqa: E402
+from tet_adaptive_ros.scene import BoxBody, default_box_scene  # noqa: E402
 from tet_adaptive_ros.sim import Simulator, kernels  # noqa: E402
-from tet_adaptive_ros.tree import load_tree, save_tree  # noqa: E402
 
 WALL = [{"shape": "box", "min": [-1, -1, -1], "max": [1e-6, 1, 1]}]
-CACHE = Path(__file__).resolve().parent / ".cache"
 
 
 def box_tree(cells, levels):
-    """The box tree, loaded from bench/.cache/ or built (and cached)."""
-    path = CACHE / f"box_{cells[0]}x{cells[1]}x{cells[2]}_L{levels}.npz"
-    if path.exists():
-        # our own cache: skip the content-hash check (the file round trip is not always hash-exact)
-        return load_tree(path, validate=False)
-    cfg = scene_from_dict({"body": {"kind": "box", "size": [0.4, 0.1, 0.1], "cells": list(cells)},
-                           "levels": levels,
-                           "stiffness": {"kind": "constant", "youngs": 1e6, "poisson": 0.3}})
-    tree = build_tree(cfg, progress=True)[0]
-    CACHE.mkdir(exist_ok=True)
-    save_tree(tree, path)
-    return tree
+    """The paper's box tree (cached under bench/.cache/ by _common.cached_tree)."""
+    scene = default_box_scene().with_overrides(body=BoxBody(cells=tuple(cells)), levels=levels)
+    return cached_tree(scene, "paper_box")
 
 
 def time_advance(sim, C_table, tet_mat, substeps, repeats):

@@ -3,10 +3,18 @@
 All kernels work on *compact* arrays over the active vertices of the current front
 (``n`` = number of active vertices). Elasticity matrices come from a material table
 ``C (M, 6, 6)`` indexed per front tet (tets with bitwise equal ``C`` share a row, so a
-homogeneous body streams one matrix; an inhomogeneous one has a row per tet). Nodal forces are scattered into ``n_chunks`` private buffers, one per fixed
-contiguous chunk of front tets, and reduced in chunk order: the sum order never depends on
-thread scheduling, so runs are bitwise repeatable for the same inputs and the same chunk
-count (which is fixed, not the thread count).
+homogeneous body streams one matrix; an inhomogeneous one has a row per tet). Nodal forces
+are scattered into ``n_chunks`` private buffers, one per fixed contiguous chunk of front tets,
+and reduced in chunk order: the sum order never depends on thread scheduling, so runs are
+bitwise repeatable for the same inputs and the same chunk count (which is fixed, not the
+thread count).
+
+The force pass is scalar-compute bound (~400 flops per tet with damping), so each chunk works
+in blocks of ``BLOCK`` tets: a gather of vertex differences into a small SoA scratch, a
+branch-free compute loop over the block that LLVM vectorizes (4 tets per AVX2 instruction),
+and a scatter in tet order. Only the vertex range a chunk touches is zeroed and reduced
+(narrow because :func:`~tet_adaptive_ros.sim.front.build_layout` numbers compact vertices by
+first use along the front), and strains are stored only for the substep that is returned.
 
 Strain is Green's ``E = 0.5 (F^T F - I)``, stress second Piola-Kirchhoff ``S = C eps`` with
 the Voigt convention of :mod:`tet_adaptive_ros.material`; damping is Kelvin-Voigt,
