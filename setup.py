@@ -16,6 +16,7 @@ setup(
         ("share/" + package_name + "/config", glob("config/*.yaml") + glob("config/*.xml")),
         ("share/" + package_name + "/config/scenes", glob("config/scenes/*.yaml")),
         ("share/" + package_name + "/launch", glob("launch/*.launch.py")),
+        ("share/" + package_name + "/msg_defs", glob("msg_defs/*.msg")),
     ],
     python_requires=">=3.10",
     # Base requirements only: the ROS wheels live in the 'ros' extra so that a Jazzy machine

@@ -195,6 +195,7 @@ class Simulator:
                                    force_refine=bad)
                 if res.refined:
                     self.totals["refinements"] += res.refined
+                    self._initialise_new_vertices(res.front_tets)
                     self._set_front(res.front_tets)
                     x0, v0 = self._x.copy(), self._v.copy()
         self.time += frame_dt
