@@ -78,6 +78,7 @@ def compare(full, adaptive, length):
     tenth = max(1, n // 10)
     err = np.linalg.norm(adaptive["positions"].astype(np.float64) - full["positions"], axis=2) / length
     ratios = [wa[i:i + tenth].sum() / wf[i:i + tenth].sum() for i in range(0, n - tenth + 1, tenth)]
+    worst_frame, worst_vertex = np.unravel_index(int(np.argmax(err)), err.shape)
     return {
         "speedup_first_frames": float(wf[:3].sum() / wa[:3].sum()),
         "speedup_tenth": float(wf[:tenth].sum() / wa[:tenth].sum()),
@@ -85,6 +86,8 @@ def compare(full, adaptive, length):
         "cost_ratio_worst": float(max(ratios)),
         "err_avg": float(err.mean()),
         "err_max": float(err.max()),
+        "err_max_frame": int(worst_frame),
+        "err_max_vertex": int(worst_vertex),
         "tets_start": int(adaptive["stats"][0]["front_tets"]),
         "tets_end": int(adaptive["stats"][-1]["front_tets"]),
         "tets_full": int(full["stats"][0]["front_tets"]),

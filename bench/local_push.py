@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from _common import ROOT, build_model, cached_tree, compare, finest_vertices, plots, public, run
+from tet_adaptive_ros.mesh.voxel import winding_numbers
 from tet_adaptive_ros.scene import load_scene
 
 RATE = 60.0
@@ -56,6 +57,17 @@ def main(argv=None):
               "adaptive", schedule=schedule)
     cmp = compare(full, res, length)
     out = public(cmp)
+    # METHOD.md 4 measures every finest vertex, including the voxel cover's corners outside the
+    # bunny; the same figures over the vertices inside its surface say how the body itself fares
+    inside = winding_numbers(tree.rest_positions[embed[0]], tree.render_positions, tree.render_faces) > 0.5
+    err = np.linalg.norm(res["positions"][:, inside].astype(np.float64) - full["positions"][:, inside], axis=2) / length
+    out["err_avg_inside_surface"] = float(err.mean())
+    out["err_max_inside_surface"] = float(err.max())
+    worst = embed[0][cmp["err_max_vertex"]]
+    out["err_max_where"] = {"time_s": (cmp["err_max_frame"] + 1) / RATE,
+                            "rest_position_m": tree.rest_positions[worst].round(4).tolist(),
+                            "inside_surface_bbox": bool(np.all((tree.rest_positions[worst] >= tree.render_positions.min(0))
+                                                               & (tree.rest_positions[worst] <= tree.render_positions.max(0))))}
     out.update({"T3": args.T3, "full_seconds": float(full["wall"].sum()),
                 "adaptive_seconds": float(res["wall"].sum()), "length_m": length,
                 "leaves": int(tree.level_offsets[-1] - tree.level_offsets[-2])})

@@ -157,7 +157,7 @@ def test_handle_force_moves_handle_in_force_direction(tree_l1):
     for _ in range(30):
         sim.step(1 / 60)
     x = sim.vertex_positions()
-    ids = sim.layout.active[sim._handle_local["tip"]]
+    ids = sim.layout.active[sim._handle_local["tip"][0]]
     disp = (x[ids] - sim.model.rest_positions[ids]).mean(axis=0)
     assert disp[1] > 1e-4
     assert abs(disp[0]) < 0.2 * disp[1] and abs(disp[2]) < 0.2 * disp[1]

@@ -65,7 +65,7 @@ def test_equal_forces_stretch_the_softer_armadillo_arm_more():
     sim = _settle(tree, simulation, 1.0)
     x = sim.vertex_positions()
     stretch = {}
-    for name, local in sim._handle_local.items():
+    for name, (local, _weights) in sim._handle_local.items():
         ids = sim.layout.active[local]
         stretch[name] = np.linalg.norm((x[ids] - sim.model.rest_positions[ids]).mean(axis=0))
     soft, hard = ("left_hand", "right_hand")

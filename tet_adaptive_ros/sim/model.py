@@ -36,6 +36,8 @@ class SimModel:
     face_neighbors: np.ndarray   # (T, 4) int32 same-level neighbour across face k (opposite node k), -1 on the boundary
     boundary_ptr: np.ndarray     # (T+1,) int64 CSR into boundary_vertices
     boundary_vertices: np.ndarray  # finer-level vertices on each tet's boundary (not its nodes)
+    vertex_leaf_tet: np.ndarray  # (V,) int32 one leaf tet having the vertex as a node
+    vertex_leaf_mass: np.ndarray  # (V,) kg lumped mass of the vertex at the finest level
 
     @property
     def n_levels(self):
@@ -124,6 +126,12 @@ def build_model(tree: TetTree) -> SimModel:
     rank[order] = np.arange(len(order))
     material_index = rank[inverse.reshape(-1)]
     table = table[order]
+    leaf_lo = int(tree.level_offsets[-2])
+    leaf_ids = np.arange(leaf_lo, len(tets), dtype=np.int32)
+    vertex_leaf_tet = np.full(len(pos), -1, dtype=np.int32)
+    vertex_leaf_tet[tets[leaf_lo:].reshape(-1)] = np.repeat(leaf_ids, 4)
+    vertex_leaf_mass = np.bincount(tets[leaf_lo:].reshape(-1), minlength=len(pos),
+                                   weights=np.repeat(tree.density[leaf_lo:] * vol[leaf_lo:] / 4.0, 4))
     return SimModel(
         tree=tree, rest_positions=np.ascontiguousarray(pos), tets=np.ascontiguousarray(tets),
         Dm_inv=Dm_inv, rest_volume=vol, C=np.ascontiguousarray(tree.C),
@@ -131,4 +139,5 @@ def build_model(tree: TetTree) -> SimModel:
         C_table=np.ascontiguousarray(table.reshape(-1, 6, 6)),
         lumped_mass=tree.density * vol / 4.0, wave_speed=wave, min_altitude=min_alt,
         face_neighbors=_face_neighbors(tets, tree.level_offsets),
-        boundary_ptr=ptr, boundary_vertices=bverts)
+        boundary_ptr=ptr, boundary_vertices=bverts,
+        vertex_leaf_tet=vertex_leaf_tet, vertex_leaf_mass=vertex_leaf_mass)

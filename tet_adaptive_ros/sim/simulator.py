@@ -19,7 +19,7 @@ from ..tree import TetTree
 from . import kernels
 from .config import SimConfig, sim_config_from_dict
 from .front import build_layout, front_owner, update_front
-from .loads import fixed_mask, handle_forces
+from .loads import fixed_mask, handle_forces, handle_node_weights
 from .model import SimModel, build_model
 
 
@@ -103,15 +103,12 @@ class Simulator:
         self._f = np.zeros((n, 3))
         self._fbuf = np.zeros((kernels.N_CHUNKS, n, 3))
         self._strain = np.zeros((len(lay.front_tets), 6))
+        owner = front_owner(self.model, lay.front_tets)
         self._handle_local = {}
         for name, mask in self.handle_masks.items():
-            ids = np.flatnonzero(mask[lay.active] & lay.free)
-            if len(ids) == 0:  # the handle's region is coarser than the front here
-                free = np.flatnonzero(lay.free)
-                centre = self.model.rest_positions[mask].mean(axis=0)
-                d = np.sum((self.model.rest_positions[lay.active[free]] - centre) ** 2, axis=1)
-                ids = free[[int(np.argmin(d))]]
-            self._handle_local[name] = ids.astype(np.int64)
+            ids = np.flatnonzero(mask)
+            self._handle_local[name] = handle_node_weights(self.model, owner, ids, self.model.vertex_leaf_mass[ids],
+                                                           lay.local_of)
         self._dt_max = self._stable_dt(lay.front_tets)
 
     def _stable_dt(self, front_tets):
@@ -226,7 +223,8 @@ class Simulator:
         f_ext = np.zeros_like(self._x)
         for name, (force, torque) in self.handle_commands.items():
             if np.any(force) or np.any(torque):
-                handle_forces(self._x, self.layout, self._handle_local[name], force, torque, f_ext)
+                nodes, weights = self._handle_local[name]
+                handle_forces(self._x, nodes, weights, force, torque, f_ext)
         return f_ext
 
     def _initialise_new_vertices(self, new_front):
