@@ -45,14 +45,15 @@ def finest_vertices(tree):
     return ids, tet, bary
 
 
-def run(model, simulation, duration, rate, embed, label, setup=None, schedule=None):
+def run(model, simulation, duration, rate, embed, label, schedule=None, start=None):
     """Step one simulator; returns per-frame wall times, stats and finest-vertex positions.
 
-    ``schedule(sim, t)`` is called before each frame (commands at frame boundaries).
+    ``schedule(sim, t)`` is called before each frame (commands at frame boundaries);
+    ``start`` is a snapshot to start from (its front too, then the mode's own switching).
     """
     sim = Simulator(model, sim_config_from_dict(simulation))
-    if setup:
-        setup(sim)
+    if start is not None:
+        sim.restore(start)
     n = int(round(duration * rate))
     walls, stats, positions = [], [], []
     t_start = time.perf_counter()
@@ -105,35 +106,27 @@ def plots(outdir, prefix, full, adaptive, cmp, rate, sweep=None):
     outdir = Path(outdir)
     outdir.mkdir(parents=True, exist_ok=True)
     t = np.arange(1, len(full["wall"]) + 1) / rate
+
+    def figure(name, curves, **axes):
+        fig, ax = plt.subplots(figsize=(7, 4))
+        for y, style, label in curves:
+            ax.plot(t, y, style, label=label, lw=2 if label == "adaptive, all" else 1.5)
+        ax.set(xlabel="time [s]", **axes)
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(outdir / f"{prefix}_{name}.png", dpi=120)
+        plt.close(fig)
+
     levels = np.array([s["tets_per_level"] for s in adaptive["stats"]])
-    fig, ax = plt.subplots(figsize=(7, 4))
-    for lev in range(levels.shape[1]):
-        ax.plot(t, levels[:, lev], label=f"adaptive, level {lev}")
-    ax.plot(t, levels.sum(axis=1), "k-", lw=2, label="adaptive, all")
-    ax.plot(t, [s["front_tets"] for s in full["stats"]], "k--", label="full resolution")
-    ax.set(xlabel="time [s]", ylabel="tets on the front", yscale="log", title="Tets per level (Fig. 7a)")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(outdir / f"{prefix}_tets.png", dpi=120)
-    plt.close(fig)
-
-    fig, ax = plt.subplots(figsize=(7, 4))
-    ax.plot(t, 1e3 * adaptive["wall"], label="adaptive")
-    ax.plot(t, 1e3 * full["wall"], "--", label="full resolution")
-    ax.set(xlabel="time [s]", ylabel="wall time per frame [ms]", yscale="log", title="Time per frame (Fig. 8)")
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(outdir / f"{prefix}_time.png", dpi=120)
-    plt.close(fig)
-
-    fig, ax = plt.subplots(figsize=(7, 4))
-    ax.plot(t, 100 * cmp["err_avg_per_frame"], label="average")
-    ax.plot(t, 100 * cmp["err_max_per_frame"], ":", label="maximum")
-    ax.set(xlabel="time [s]", ylabel="error [% of longest edge]", title="Error vs full resolution (Fig. 7b)")
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(outdir / f"{prefix}_error.png", dpi=120)
-    plt.close(fig)
+    figure("tets", [(levels[:, lev], "-", f"adaptive, level {lev}") for lev in range(levels.shape[1])]
+           + [(levels.sum(axis=1), "k-", "adaptive, all"),
+              ([s["front_tets"] for s in full["stats"]], "k--", "full resolution")],
+           ylabel="tets on the front", yscale="log", title="Tets per level (Fig. 7a)")
+    figure("time", [(1e3 * adaptive["wall"], "-", "adaptive"), (1e3 * full["wall"], "--", "full resolution")],
+           ylabel="wall time per frame [ms]", yscale="log", title="Time per frame (Fig. 8)")
+    figure("error", [(100 * cmp["err_avg_per_frame"], "-", "average"),
+                     (100 * cmp["err_max_per_frame"], ":", "maximum")],
+           ylabel="error [% of longest edge]", title="Error vs full resolution (Fig. 7b)")
 
     if sweep:
         fig, ax = plt.subplots(figsize=(6, 4))
@@ -155,4 +148,4 @@ def public(cmp):
     return {k: v for k, v in cmp.items() if not k.endswith("_per_frame")}
 
 
-__all__ = ["cached_tree", "finest_vertices", "run", "compare", "plots", "public", "build_model"]
+__all__ = ["cached_tree", "finest_vertices", "run", "compare", "plots", "public", "build_model", "ROOT"]

@@ -5,8 +5,10 @@
 
 The bunny (``../shared/data/models/bunny_6.6k.obj``, 15 cm, stiff bottom 2e5 Pa to soft top
 1e4 Pa, log gradient) rests on the ground under gravity; a handle on its back (a 2 cm sphere)
-is pushed down with ``--force`` N for 0.5 s, then released; 2 s in all, 60 Hz. Adaptive vs full
-resolution on the same 2-level tree; the figures and keys are those of paper_box.py, errors
+is pushed down with ``--force`` N for 0.5 s, then released; 2 s in all, 60 Hz. Both runs start
+from the same state, settled for ``--settle`` s at full resolution (the adaptive front then
+starts at the leaves and coarsens where it may). Adaptive vs full resolution on the same
+2-level tree; the figures and keys are those of paper_box.py, errors
 over the bunny's longest bounding-box edge. Damping as in paper_box.py (Kelvin-Voigt 1e-4 s,
 mass 8 /s to settle the drop onto the ground).
 """
@@ -20,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from _common import ROOT, build_model, cached_tree, compare, finest_vertices, plots, public, run
+from tet_adaptive_ros.sim import Simulator, sim_config_from_dict
 from tet_adaptive_ros.mesh.voxel import winding_numbers
 from tet_adaptive_ros.scene import load_scene
 
@@ -37,6 +40,10 @@ def main(argv=None):
     ap.add_argument("--cells", type=int, default=8, help="voxel cells along the longest extent")
     ap.add_argument("--levels", type=int, default=2)
     ap.add_argument("--T3", type=float, default=0.12)
+    ap.add_argument("--coarsen-indicator", type=float, default=0.5,
+                    help="children coarsen when their jumps stay below this fraction of T3")
+    ap.add_argument("--settle", type=float, default=1.0,
+                    help="seconds of full-resolution settling under gravity before the timed runs (not timed)")
     args = ap.parse_args(argv)
 
     scene = load_scene(ROOT / "config" / "scenes" / "bunny.yaml", variables={"mesh": str(Path(args.mesh).resolve())})
@@ -52,9 +59,16 @@ def main(argv=None):
         sim.set_handle_force("back", force=[0.0, 0.0, -args.force if t < args.push else 0.0])
 
     length = float(np.ptp(tree.rest_positions, axis=0).max())
-    full = run(model, dict(base, mode="finest"), args.duration, RATE, embed, "full", schedule=schedule)
-    res = run(model, dict(base, mode="adaptive", switching={"T3": args.T3}), args.duration, RATE, embed,
-              "adaptive", schedule=schedule)
+    start = None
+    if args.settle > 0:  # the bunny rests on the ground: both runs start from the same settled state
+        settler = Simulator(model, sim_config_from_dict(dict(base, mode="finest")))
+        for _ in range(int(round(args.settle * RATE))):
+            settler.step(1.0 / RATE)
+        start = settler.snapshot()
+        print(f"  settled {args.settle:g} s, max speed {np.abs(settler.velocities).max():.2e} m/s", file=sys.stderr)
+    full = run(model, dict(base, mode="finest"), args.duration, RATE, embed, "full", schedule=schedule, start=start)
+    res = run(model, dict(base, mode="adaptive", switching={"T3": args.T3, "coarsen_indicator": args.coarsen_indicator}), args.duration, RATE, embed,
+              "adaptive", schedule=schedule, start=start)
     cmp = compare(full, res, length)
     out = public(cmp)
     # METHOD.md 4 measures every finest vertex, including the voxel cover's corners outside the
@@ -68,7 +82,7 @@ def main(argv=None):
                             "rest_position_m": tree.rest_positions[worst].round(4).tolist(),
                             "inside_surface_bbox": bool(np.all((tree.rest_positions[worst] >= tree.render_positions.min(0))
                                                                & (tree.rest_positions[worst] <= tree.render_positions.max(0))))}
-    out.update({"T3": args.T3, "full_seconds": float(full["wall"].sum()),
+    out.update({"T3": args.T3, "coarsen_indicator": args.coarsen_indicator, "full_seconds": float(full["wall"].sum()),
                 "adaptive_seconds": float(res["wall"].sum()), "length_m": length,
                 "leaves": int(tree.level_offsets[-1] - tree.level_offsets[-2])})
     print(json.dumps(out, indent=2))

@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
+from .mesh.topology import tet_volumes
 from .material import isotropic_C, stiffness_from_dict
 from .scene import BoxBody, SceneConfig
 from .tree import CHILD_LOCAL, TetTree, quality_report, save_tree, subdivide
@@ -233,8 +234,7 @@ def build_tree(config: SceneConfig, progress=True):
     C[leaf_lo:], youngs[leaf_lo:], _ = leaf_material(stiffness, pos, tets[leaf_lo:])
     t_leaf = time.perf_counter()
 
-    from .tree import _signed_volumes
-    volumes = _signed_volumes(pos, tets)
+    volumes = tet_volumes(pos, tets)
     valid, est_stats = estimate_all(topo, C, volumes, density, youngs, config.estimation, progress)
     t_est = time.perf_counter()
 

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import TreeFileError
+from .mesh.topology import TET_FACES, tet_volumes
 
 FORMAT_NAME = "tet_adaptive_tree"
 FORMAT_VERSION = 1
@@ -25,13 +26,6 @@ FORMAT_VERSION = 1
 LOCAL_EDGES = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]], dtype=np.int64)
 #: the three diagonals of the inner octahedron (pairs of opposite midpoints), local ids
 DIAGONALS = np.array([[4, 9], [5, 8], [6, 7]], dtype=np.int64)
-
-
-def _signed_volumes(pos, tets):
-    """Signed volumes (T,) of tets (T, 4) over positions (V, 3): det([x1-x0, x2-x0, x3-x0]) / 6."""
-    x0 = pos[tets[:, 0]]
-    d = np.stack([pos[tets[:, 1]] - x0, pos[tets[:, 2]] - x0, pos[tets[:, 3]] - x0], axis=-1)
-    return np.linalg.det(d) / 6.0
 
 
 def _child_local_table():
@@ -52,7 +46,7 @@ def _child_local_table():
             kids.append([p, q, cycle[i], cycle[(i + 1) % 4]])
         for c, kid in enumerate(kids):
             kid = list(kid)
-            if _signed_volumes(local, np.array([kid]))[0] < 0:
+            if tet_volumes(local, np.array([kid]))[0] < 0:
                 kid[2], kid[3] = kid[3], kid[2]
             table[d, c] = kid
     return table
@@ -103,7 +97,7 @@ class TetTree:
 
     def rest_volumes(self) -> np.ndarray:
         """Rest volumes (T,) of all tets, m^3."""
-        return _signed_volumes(self.rest_positions, self.tets)
+        return tet_volumes(self.rest_positions, self.tets)
 
     def stiffness_description(self) -> dict:
         """The stiffness description as a dict."""
@@ -194,7 +188,6 @@ def subdivide(base_positions, base_tets, levels):
 
 # ---------------------------------------------------------------------------- quality
 
-_TET_FACES = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]], dtype=np.int64)
 
 
 def tet_quality(positions, tets):
@@ -204,7 +197,7 @@ def tet_quality(positions, tets):
     regular tet gives 1 (longest edge / (2*sqrt(6)*inradius)).
     """
     p = np.asarray(positions)[np.asarray(tets)]  # (T, 4, 3)
-    a, b, c = (p[:, _TET_FACES[:, k]] for k in range(3))
+    a, b, c = (p[:, TET_FACES[:, k]] for k in range(3))
     normals = np.cross(b - a, c - a)  # outward for positive tets, (T, 4, 3)
     areas = 0.5 * np.linalg.norm(normals, axis=2)
     n = normals / np.maximum(np.linalg.norm(normals, axis=2, keepdims=True), 1e-300)

@@ -10,9 +10,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..mesh.topology import TET_FACES as _FACES
+from ..mesh.topology import tet_face_neighbors
 from ..tree import TetTree
 
-_FACES = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]], dtype=np.int64)
 
 
 @dataclass
@@ -46,21 +47,12 @@ class SimModel:
 
 
 def _face_neighbors(tets, level_offsets):
-    """Same-level face adjacency (T, 4): neighbour across the face opposite node k, or -1."""
-    T = len(tets)
-    nbr = np.full((T, 4), -1, dtype=np.int32)
+    """Same-level face adjacency (T, 4) in global ids: neighbour across the face opposite node k, or -1."""
+    nbr = np.full((len(tets), 4), -1, dtype=np.int32)
     for lev in range(len(level_offsets) - 1):
         lo, hi = int(level_offsets[lev]), int(level_offsets[lev + 1])
-        faces = np.sort(tets[lo:hi][:, _FACES].reshape(-1, 3), axis=1)
-        key = (faces[:, 0].astype(np.int64) * (1 << 21) + faces[:, 1]) * (1 << 21) + faces[:, 2]
-        order = np.argsort(key, kind="stable")
-        ks = key[order]
-        same = np.flatnonzero(ks[1:] == ks[:-1])
-        a, b = order[same], order[same + 1]
-        flat = nbr[lo:hi].reshape(-1)
-        flat[a] = lo + b // 4
-        flat[b] = lo + a // 4
-        nbr[lo:hi] = flat.reshape(-1, 4)
+        local = tet_face_neighbors(tets[lo:hi])
+        nbr[lo:hi] = np.where(local >= 0, local + lo, -1)
     return nbr
 
 
