@@ -206,3 +206,33 @@ def test_adversarial_inputs_stay_finite_and_are_counted():
         assert np.all(np.isfinite(x)) and np.all(np.isfinite(sim.velocities[sim.layout.active]))
     assert sim.totals["guard_events"] > 0
     assert st.substeps > 0
+
+
+def test_minimum_dwell_holds_refined_tets_for_that_many_frames(tree_l1):
+    """In a vibrating, undamped cantilever no parent coarsens within min_dwell frames of its refinement."""
+    dwell = 5
+    sim = Simulator(tree_l1, {"mode": "adaptive", "fixed": WALL, "damping": {"kelvin_voigt": 0.0},
+                              "switching": {"min_dwell": dwell}})
+    T = len(tree_l1.tets)
+    on = [np.isin(np.arange(T), sim.front_tets)]
+    for _ in range(60):
+        sim.step(1 / 60)
+        on.append(np.isin(np.arange(T), sim.front_tets))
+    on = np.array(on)  # (frames + 1, T)
+    refined = on[:-1] & ~on[1:]      # left the front at frame k+1 (refined or coarsened away)
+    returned = ~on[:-1] & on[1:]
+    parents = np.arange(tree_l1.level_offsets[1])
+    assert sim.totals["coarsenings"] > 0 and sim.totals["refinements"] > 0
+    for p in parents:
+        r_frames = np.flatnonzero(refined[:, p]) + 1
+        c_frames = np.flatnonzero(returned[:, p]) + 1
+        for c in c_frames:
+            earlier = r_frames[r_frames < c]
+            if len(earlier):
+                assert c - earlier.max() >= dwell, (p, earlier.max(), c)
+    snap = sim.snapshot()
+    sim.step(1 / 60)
+    after = sim.vertex_positions().copy()
+    sim.restore(snap)
+    sim.step(1 / 60)
+    assert np.array_equal(after, sim.vertex_positions())  # the dwell state is in the snapshot

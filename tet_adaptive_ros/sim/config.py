@@ -12,7 +12,7 @@ Schema (all keys optional; SI units)::
     ground: {enabled: false, z: auto, friction: 0.5}       # z: auto = the body's lowest rest point
     handles: [{name: hand, shape: sphere, center: [...], radius: 0.02, force: [0, 0, 0], torque: [0, 0, 0]}]
     switching: {T3: 0.12, strain_floor: 2.0e-3, coarsen_hysteresis: 0.8, coarsen_indicator: 0.5,
-                update_every: 1}
+                update_every: 1, min_dwell: 10}   # frames a refined tet stays refined
     guard: {strain_limit: 1.0, max_retries: 4}
 """
 
@@ -70,6 +70,7 @@ class SimConfig:
     coarsen_hysteresis: float = 0.8
     coarsen_indicator: float = 0.5
     update_every: int = 1
+    min_dwell: int = 10
     strain_limit: float = 1.0
     max_retries: int = 4
 
@@ -151,6 +152,7 @@ def sim_config_from_dict(d: dict | None) -> SimConfig:
     cfg.coarsen_hysteresis = _num(sw, "coarsen_hysteresis", 0.8, "switching.", lo=0.0, hi=1.0)
     cfg.coarsen_indicator = _num(sw, "coarsen_indicator", 0.5, "switching.", lo=0.0, hi=1.0)
     cfg.update_every = _num(sw, "update_every", 1, "switching.", lo=1, integer=True)
+    cfg.min_dwell = _num(sw, "min_dwell", 10, "switching.", lo=0, integer=True)
     guard = d.get("guard", {}) or {}
     cfg.strain_limit = _num(guard, "strain_limit", 1.0, "guard.", lo=1e-6)
     cfg.max_retries = _num(guard, "max_retries", 4, "guard.", lo=0, hi=12, integer=True)

@@ -126,7 +126,8 @@ class SwitchResult:
     coarsened: int
 
 
-def update_front(model: SimModel, front_tets, front_strain, positions, cfg, force_refine=None) -> SwitchResult:
+def update_front(model: SimModel, front_tets, front_strain, positions, cfg, force_refine=None,
+                 may_coarsen=None) -> SwitchResult:
     """Apply METHOD.md 3.2 to a front: refine out-of-range or high-indicator tets, coarsen safe parents.
 
     front_tets (nF,) global ids; front_strain (nF, 6) their Voigt strains; positions (V, 3) pool
@@ -135,7 +136,8 @@ def update_front(model: SimModel, front_tets, front_strain, positions, cfg, forc
     on the front, over the largest strain on the front (floored), above ``T3``. Coarsening needs
     all three paper conditions plus hysteresis: the parent's strain inside its range shrunk by
     ``coarsen_hysteresis``, all 8 children on the front, and every child's strain jump to the
-    parent and its own indicator below ``coarsen_indicator * T3``.
+    parent and its own indicator below ``coarsen_indicator * T3``; ``may_coarsen`` (T,) bool,
+    if given, vetoes parents refined too recently (the simulator's minimum dwell).
     """
     tree = model.tree
     T = len(model.tets)
@@ -177,6 +179,8 @@ def update_front(model: SimModel, front_tets, front_strain, positions, cfg, forc
         limit = cfg.coarsen_indicator * cfg.T3
         ok = (in_range & (kid_jump < limit) & (indicator[kids].max(axis=1) < limit)
               & ~refine_full[kids].any(axis=1))
+        if may_coarsen is not None:
+            ok &= may_coarsen[cand]
         coarsen = cand[ok]
 
     n_ref = int(refine.sum())

@@ -85,6 +85,9 @@ class Simulator:
         self._pending = _Pending()
         self.totals = {"refinements": 0, "coarsenings": 0, "guard_events": 0, "guard_resets": 0,
                        "substeps": 0}
+        # frame at which each tet was last refined: a parent may coarsen only min_dwell frames
+        # later, which stops a vibrating body from flickering between levels every frame
+        self._refined_at = np.full(len(m.tets), -(1 << 30), dtype=np.int64)
         self._set_front(self._initial_front())
         self.last_stats = None
 
@@ -192,6 +195,7 @@ class Simulator:
                                    force_refine=bad)
                 if res.refined:
                     self.totals["refinements"] += res.refined
+                    self._mark_refined(res.front_tets)
                     self._initialise_new_vertices(res.front_tets)
                     self._set_front(res.front_tets)
                     x0, v0 = self._x.copy(), self._v.copy()
@@ -200,8 +204,10 @@ class Simulator:
         refined = coarsened = 0
         if cfg.mode == "adaptive" and self.frame % cfg.update_every == 0:
             self._sync_pool()
-            res = update_front(self.model, self.layout.front_tets, self._strain, self.positions, cfg)
+            res = update_front(self.model, self.layout.front_tets, self._strain, self.positions, cfg,
+                               may_coarsen=self.frame - self._refined_at >= cfg.min_dwell)
             refined, coarsened = res.refined, res.coarsened
+            self._mark_refined(res.front_tets)
             if refined or coarsened:
                 self._initialise_new_vertices(res.front_tets)
                 self._set_front(res.front_tets)
@@ -218,6 +224,15 @@ class Simulator:
             wall_time=time.perf_counter() - t_frame, step_time=step_time,
             max_strain=float(max_strain), guard_events=guard_events, guard_resets=guard_resets)
         return self.last_stats
+
+    def _mark_refined(self, new_front):
+        """Record this frame as the refinement time of the parents of tets new on the front."""
+        was = np.zeros(len(self.model.tets), dtype=bool)
+        was[self.layout.front_tets] = True
+        fresh = new_front[~was[new_front]]
+        parents = self.model.tree.tet_parent[fresh]
+        parents = parents[parents >= 0]
+        self._refined_at[parents[was[parents]]] = self.frame  # parent was on the front: refined
 
     def _external_forces(self):
         f_ext = np.zeros_like(self._x)
@@ -302,7 +317,7 @@ class Simulator:
                 "front_tets": self.layout.front_tets.copy(), "time": self.time, "frame": self.frame,
                 "handle_commands": {k: (f.copy(), t.copy()) for k, (f, t) in self.handle_commands.items()},
                 "pending": {k: (f.copy(), t.copy()) for k, (f, t) in self._pending.handle_forces.items()},
-                "totals": dict(self.totals)}
+                "totals": dict(self.totals), "refined_at": self._refined_at.copy()}
 
     def restore(self, snap):
         """Reinstate a state taken by :meth:`snapshot`; stepping on gives the same results."""
@@ -313,4 +328,5 @@ class Simulator:
         self.handle_commands = {k: (f.copy(), t.copy()) for k, (f, t) in snap["handle_commands"].items()}
         self._pending = _Pending({k: (f.copy(), t.copy()) for k, (f, t) in snap["pending"].items()})
         self.totals = dict(snap["totals"])
+        self._refined_at = snap["refined_at"].copy()
         self._set_front(np.asarray(snap["front_tets"], dtype=np.int32))
