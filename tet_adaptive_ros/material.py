@@ -331,8 +331,8 @@ def stiffness_from_dict(spec, base_dir=None):
 def parse_stiffness_flag(text):
     """Parse the CLI ``--stiffness`` shorthand into a stiffness dict.
 
-    Forms: ``constant:E[,nu]``, ``gradient:AXIS:E0:E1[:START:END]`` (START/END default to the
-    body's bounds, filled in by the caller as ``None``), or a path to a YAML/JSON file.
+    Forms: ``constant:E[,nu]`` and ``gradient:AXIS:E0:E1[:START:END]`` (START/END default to the
+    body's bounds, filled in by the caller as ``None``). A YAML/JSON file is read by the CLI.
     """
     parts = text.split(":")
     try:
