@@ -106,7 +106,8 @@ class Simulator:
         self._f = np.zeros((n, 3))
         self._fbuf = np.zeros((kernels.N_CHUNKS, n, 3))
         self._strain = np.zeros((len(lay.front_tets), 6))
-        owner = front_owner(self.model, lay.front_tets)
+        # (T,) front tet holding each tet; the handles and every output below read it
+        self._owner = owner = front_owner(self.model, lay.front_tets)
         self._handle_local = {}
         for name, mask in self.handle_masks.items():
             ids = np.flatnonzero(mask)
@@ -275,7 +276,7 @@ class Simulator:
         tet_per_level (R, L) int32 and bary_per_level (R, L, 4) as in the tree's render embedding.
         """
         self._sync_pool()
-        owner = front_owner(self.model, self.layout.front_tets)[tet_per_level[:, -1]]
+        owner = self._owner[tet_per_level[:, -1]]
         lev = self.model.tree.tet_level[owner]
         bary = bary_per_level[np.arange(len(owner)), lev]
         corners = self.positions[self.model.tets[owner]]
@@ -289,7 +290,7 @@ class Simulator:
     def render_fields(self):
         """Per render vertex scalars for colouring: dict of (R,) arrays: youngs [Pa], level, strain."""
         t = self.model.tree
-        owner = front_owner(self.model, self.layout.front_tets)[t.render_tet[:, -1]]
+        owner = self._owner[t.render_tet[:, -1]]
         strain_full = np.zeros(len(self.model.tets))
         strain_full[self.layout.front_tets] = np.sqrt((self._strain ** 2).sum(axis=1))
         return {"youngs": t.youngs[t.render_tet[:, -1]], "level": t.tet_level[owner].astype(np.float64),
