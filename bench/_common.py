@@ -72,6 +72,26 @@ def run(model, simulation, duration, rate, embed, label, schedule=None, start=No
     return {"wall": np.array(walls), "stats": stats, "positions": np.stack(positions)}
 
 
+def full_run(model, simulation, duration, rate, embed, schedule=None, start=None, schedule_key="", reuse=False):
+    """The full-resolution reference run; with ``reuse``, loaded from bench/.cache when an
+    identical one (tree, settings, duration, schedule) was run before.
+
+    Reuse is for iterating on the adaptive side only: its wall times are those of the earlier
+    run on this machine, and a change of the simulator's code is not part of the key.
+    """
+    key = hashlib.sha256(json.dumps([model.tree.content_hash, simulation, duration, rate, schedule_key,
+                                     start is not None], sort_keys=True, default=str).encode()).hexdigest()[:16]
+    path = CACHE / f"full-{key}.npz"
+    if reuse and path.exists():
+        data = np.load(path, allow_pickle=False)
+        print(f"  full: reused {path.name} (wall times from that run)", file=sys.stderr)
+        return {"wall": data["wall"], "positions": data["positions"], "stats": json.loads(str(data["stats"]))}
+    res = run(model, dict(simulation, mode="finest"), duration, rate, embed, "full", schedule=schedule, start=start)
+    CACHE.mkdir(parents=True, exist_ok=True)
+    np.savez(path, wall=res["wall"], positions=res["positions"], stats=json.dumps(res["stats"]))
+    return res
+
+
 def compare(full, adaptive, length):
     """The figures of issue 3 from a full-resolution and an adaptive run of the same length."""
     wf, wa = full["wall"], adaptive["wall"]
@@ -148,4 +168,4 @@ def public(cmp):
     return {k: v for k, v in cmp.items() if not k.endswith("_per_frame")}
 
 
-__all__ = ["cached_tree", "finest_vertices", "run", "compare", "plots", "public", "build_model", "ROOT"]
+__all__ = ["cached_tree", "finest_vertices", "run", "full_run", "compare", "plots", "public", "build_model", "ROOT"]

@@ -40,7 +40,7 @@ def time_advance(sim, C_table, tet_mat, substeps, repeats):
 
     def run(n):
         # same arguments as Simulator.step (ground off, a strain limit that never trips)
-        return kernels.advance(n, 1e-5, lay.local_tets, tet_mat, sim._x, sim._v, lay.rest, C_table,
+        return kernels.advance(n, 1e-5, lay.rate_offsets, lay.vert_offsets, lay.vert_rate, lay.local_tets, tet_mat, sim._x, sim._v, lay.rest, C_table,
                                cfg.kelvin_voigt, sim._fbuf, sim._f, f_ext, lay.inv_mass, lay.free,
                                lay.hang, lay.hang_a, lay.hang_b, cfg.gravity, cfg.mass_damping,
                                0.0, 0.0, False, sim._strain, 10.0)

@@ -18,7 +18,7 @@ import sys
 
 import numpy as np
 
-from _common import build_model, cached_tree, compare, finest_vertices, plots, public, run
+from _common import build_model, cached_tree, compare, finest_vertices, full_run, plots, public, run
 from tet_adaptive_ros.scene import BoxBody, default_box_scene
 
 RATE = 60.0
@@ -33,6 +33,10 @@ def main(argv=None):
     ap.add_argument("--levels", type=int, default=2)
     ap.add_argument("--T3", type=float, default=0.12, help="the default threshold reported at top level")
     ap.add_argument("--sweep", type=float, nargs="*", default=[0.06, 0.2, 0.3, 0.5])
+    ap.add_argument("--pinned", type=int, nargs="*", default=[],
+                    help="also run these levels pinned (mode=level) as reference points")
+    ap.add_argument("--reuse-full", action="store_true",
+                    help="reuse a cached full-resolution run with the same settings (for iterating)")
     args = ap.parse_args(argv)
 
     scene = default_box_scene().with_overrides(body=BoxBody(cells=tuple(args.cells)), levels=args.levels)
@@ -40,10 +44,10 @@ def main(argv=None):
     model = build_model(tree)
     embed = finest_vertices(tree)
     base = dict(scene.simulation, damping={"kelvin_voigt": 1e-4, "mass": 12.0}, frame_rate=RATE)
-    full = run(model, dict(base, mode="finest"), args.duration, RATE, embed, "full")
+    full = full_run(model, base, args.duration, RATE, embed, reuse=args.reuse_full)
 
     def adaptive(T3):
-        sim = dict(base, mode="adaptive", switching={"T3": T3})
+        sim = dict(base, mode="adaptive", switching=dict(base.get("switching", {}), T3=T3))
         res = run(model, sim, args.duration, RATE, embed, f"adaptive T3={T3:g}")
         cmp = compare(full, res, length=max(scene.body.size))
         cmp["T3"] = T3
@@ -55,12 +59,18 @@ def main(argv=None):
         if T3 != args.T3:
             sweep.append(adaptive(T3)[1])
     sweep.sort(key=lambda c: c["T3"])
+    pinned = []
+    for level in args.pinned:
+        res = run(model, dict(base, mode="level", level=level), args.duration, RATE, embed, f"level {level}")
+        pinned.append(dict(public(compare(full, res, length=max(scene.body.size))), level=level))
     out = public(main_cmp)
     out["full_seconds"] = float(full["wall"].sum())
     out["adaptive_seconds"] = float(main_res["wall"].sum())
     out["final_tip_deflection_m"] = float(
         (full["positions"][-1, :, 2] - tree.rest_positions[embed[0], 2])[tree.rest_positions[embed[0], 0] > 0.4 - 1e-9].mean())
     out["sweep"] = [public(c) for c in sweep]
+    if pinned:
+        out["pinned_levels"] = pinned
     print(json.dumps(out, indent=2))
     if args.json:
         with open(args.json, "w") as fh:

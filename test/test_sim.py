@@ -94,6 +94,7 @@ def test_momentum_conserved_without_external_force(tree_l1, front):
     if front == "mixed":
         sim._set_front(_mixed_front(tree_l1))
         assert len(sim.layout.hang) > 0
+        assert len(sim.layout.rate_offsets) == 3  # two rate classes: the multi-rate impulses too
     else:
         sim._set_front(np.arange(*tree_l1.level_offsets[1:3]).astype(np.int32))
     _kick(sim)
@@ -236,3 +237,74 @@ def test_minimum_dwell_holds_refined_tets_for_that_many_frames(tree_l1):
     sim.restore(snap)
     sim.step(1 / 60)
     assert np.array_equal(after, sim.vertex_positions())  # the dwell state is in the snapshot
+
+
+def _pinned(tree, front, **cfg):
+    """A simulator pinned (mode=level, no switching) to a given front."""
+    sim = Simulator(tree, dict({"mode": "level", "level": 0}, **cfg))
+    sim._set_front(front)
+    return sim
+
+
+def test_multirate_classes_respect_every_tets_own_cfl_bound(tree_l1):
+    sim = _pinned(tree_l1, _mixed_front(tree_l1), fixed=WALL)
+    lay = sim.layout
+    st = sim.step(1 / 60)
+    rate = np.repeat(np.arange(len(lay.rate_offsets) - 1), np.diff(lay.rate_offsets))
+    level = tree_l1.tet_level[lay.front_tets]
+    # the coarse tets step twice the leaves' step, and no tet steps beyond its own bound
+    assert np.all(rate[level == 0] == 1) and np.all(rate[level == 1] == 0)
+    own = sim._stable_dt(lay.front_tets)
+    assert np.all((2.0 ** rate) * st.dt <= own * (1 + 1e-9))
+    # a vertex steps at least as often as each of its tets and as each hanging vertex it carries
+    vr = lay.vert_rate.astype(int)
+    assert np.all(vr[lay.local_tets] <= rate[:, None])
+    assert np.all(vr[lay.hang_a] <= vr[lay.hang]) and np.all(vr[lay.hang_b] <= vr[lay.hang])
+    assert np.all(np.diff(vr) >= 0)  # the vertices that step at a fine substep are a prefix
+    single = _pinned(tree_l1, _mixed_front(tree_l1), fixed=WALL, multirate=False)
+    ss = single.step(1 / 60)
+    n_fine, n_coarse = np.diff(lay.rate_offsets)
+    assert st.substeps % 2 == 0
+    assert st.tet_updates == st.substeps * n_fine + st.substeps // 2 * n_coarse < ss.tet_updates
+    assert ss.tets_per_rate == [len(lay.front_tets)]
+
+
+def test_multirate_agrees_with_single_rate_in_motion_and_at_rest(tree_l1):
+    """Same mixed front, with and without multi-rate: close while it swings; at rest the
+    asynchronous impulses leave an offset that shrinks with the step (consistent)."""
+    def sag(multirate, cfl):
+        sim = _pinned(tree_l1, _mixed_front(tree_l1), fixed=WALL, multirate=multirate, cfl=cfl)
+        rest = sim.model.rest_positions
+        swing = []
+        for _ in range(12):
+            sim.step(1 / 60)
+            swing.append(sim.vertex_positions() - rest)
+        sim.config.mass_damping = 40.0  # then settle to the static sag (about critical for the sway)
+        for _ in range(90):
+            sim.step(1 / 60)
+        on = np.sort(sim.layout.active)
+        return np.array(swing)[:, on], (sim.vertex_positions() - rest)[on]
+
+    (sw_m, st_m), (sw_s, st_s) = sag(True, 0.5), sag(False, 0.5)
+    scale = np.abs(sw_s).max()
+    assert scale > 1e-3
+    assert np.abs(sw_m - sw_s).max() < 0.03 * scale
+    offset = np.abs(st_m - st_s).max()
+    assert offset < 1e-3 * np.abs(st_s).max()
+    (_, st_m2), (_, st_s2) = sag(True, 0.25), sag(False, 0.25)
+    assert np.abs(st_m2 - st_s2).max() < 0.6 * offset
+
+
+def test_multirate_undamped_energy_bounded_on_a_mixed_front(tree_l1):
+    sim = _pinned(tree_l1, _mixed_front(tree_l1), gravity=[0, 0, 0], damping={"kelvin_voigt": 0.0})
+    _kick(sim, seed=3)
+    e0 = sim.energy()["total"]
+    steps, series = 0, []
+    while steps < 10_000:
+        st = sim.step(1 / 100)
+        steps += st.substeps
+        series.append(sim.energy()["total"] / e0 - 1.0)
+    series = np.array(series)
+    assert len(sim.layout.rate_offsets) == 3
+    assert np.abs(series).max() < 0.15, np.abs(series).max()
+    assert abs(series[-20:].mean() - series[:20].mean()) < 0.02, (series[:20].mean(), series[-20:].mean())

@@ -8,6 +8,7 @@ Schema (all keys optional; SI units)::
     gravity: [0, 0, -9.81]    # m/s^2
     damping: {kelvin_voigt: 1.0e-4, mass: 0.0}   # s (strain-rate stress) and 1/s (settling only)
     cfl: 0.5                  # fraction of the CFL bound h / c
+    multirate: {enabled: true, max_ratio: 8}   # each tet steps at its own CFL step (power of 2)
     fixed: [{shape: box, min: [...], max: [...]}]          # or sphere/capsule, or {vertices: [...]}
     ground: {enabled: false, z: auto, friction: 0.5}       # z: auto = the body's lowest rest point
     handles: [{name: hand, shape: sphere, center: [...], radius: 0.02, force: [0, 0, 0], torque: [0, 0, 0]}]
@@ -60,6 +61,8 @@ class SimConfig:
     kelvin_voigt: float = 1e-4
     mass_damping: float = 0.0
     cfl: float = 0.5
+    multirate: bool = True
+    max_rate_ratio: int = 8
     fixed: list = field(default_factory=list)
     ground_enabled: bool = False
     ground_z: float | None = None
@@ -71,6 +74,7 @@ class SimConfig:
     coarsen_indicator: float = 0.5
     update_every: int = 1
     min_dwell: int = 10
+    size_exponent: float = 0.0
     strain_limit: float = 1.0
     max_retries: int = 4
 
@@ -117,7 +121,7 @@ def _region(spec, what, index):
 def sim_config_from_dict(d: dict | None) -> SimConfig:
     """Validate a ``simulation:`` mapping into a :class:`SimConfig`; raises InputError."""
     d = dict(d or {})
-    known = {"mode", "level", "frame_rate", "gravity", "damping", "cfl", "fixed", "ground", "handles",
+    known = {"mode", "level", "frame_rate", "gravity", "damping", "cfl", "multirate", "fixed", "ground", "handles",
              "switching", "guard", "duration"}
     unknown = set(d) - known
     if unknown:
@@ -136,6 +140,17 @@ def sim_config_from_dict(d: dict | None) -> SimConfig:
     cfg.kelvin_voigt = _num(damp, "kelvin_voigt", 1e-4, "damping.", lo=0.0)
     cfg.mass_damping = _num(damp, "mass", 0.0, "damping.", lo=0.0)
     cfg.cfl = _num(d, "cfl", 0.5, "", lo=1e-3, hi=1.0)
+    mr = d.get("multirate")
+    if mr is None:
+        mr = {}
+    if isinstance(mr, bool):
+        mr = {"enabled": mr}
+    if not isinstance(mr, dict) or set(mr) - {"enabled", "max_ratio"}:
+        raise InputError(f"simulation.multirate must be true, false or {{enabled: bool, max_ratio: 1|2|4|..}}, got {mr!r}")
+    cfg.multirate = bool(mr.get("enabled", True))
+    cfg.max_rate_ratio = _num(mr, "max_ratio", 8, "multirate.", lo=1, hi=1024, integer=True)
+    if cfg.max_rate_ratio & (cfg.max_rate_ratio - 1):
+        raise InputError(f"simulation.multirate.max_ratio must be a power of 2, got {cfg.max_rate_ratio}")
     cfg.fixed = [_region(s, "fixed", i) for i, s in enumerate(d.get("fixed", []) or [])]
     ground = d.get("ground", {}) or {}
     cfg.ground_enabled = bool(ground.get("enabled", bool(ground)))
@@ -153,6 +168,7 @@ def sim_config_from_dict(d: dict | None) -> SimConfig:
     cfg.coarsen_indicator = _num(sw, "coarsen_indicator", 0.5, "switching.", lo=0.0, hi=1.0)
     cfg.update_every = _num(sw, "update_every", 1, "switching.", lo=1, integer=True)
     cfg.min_dwell = _num(sw, "min_dwell", 10, "switching.", lo=0, integer=True)
+    cfg.size_exponent = _num(sw, "size_exponent", 0.0, "switching.", lo=0.0, hi=4.0)
     guard = d.get("guard", {}) or {}
     cfg.strain_limit = _num(guard, "strain_limit", 1.0, "guard.", lo=1e-6)
     cfg.max_retries = _num(guard, "max_retries", 4, "guard.", lo=0, hi=12, integer=True)

@@ -1,6 +1,7 @@
 """The tetrahedra front: its layout (active and hanging vertices, masses) and switching rules.
 
-A front is a sorted int32 array of global tet ids forming a cut through the tree. Everything
+A front is an int32 array of global tet ids forming a cut through the tree (switching returns
+it sorted; the layout orders it by rate class). Everything
 here is vectorised numpy over the front (METHOD.md 3.2-3.3); nothing loops per tet in Python.
 """
 
@@ -21,8 +22,11 @@ class FrontLayout:
     n active vertices; nF front tets; h hanging vertices.
     """
 
-    front_tets: np.ndarray     # (nF,) int32 global tet ids, sorted
-    active: np.ndarray         # (n,) int32 global vertex ids of the compact arrays, by first use in front_tets
+    front_tets: np.ndarray     # (nF,) int32 global tet ids, by rate class, then sorted by id
+    rate_offsets: np.ndarray   # (R+2,) int64: front positions of rate class r are rate_offsets[r]..[r+1]-1
+    vert_offsets: np.ndarray   # (R+2,) int64: compact vertices of rate class r are vert_offsets[r]..[r+1]-1
+    vert_rate: np.ndarray      # (n,) int8 rate class of each compact vertex (steps 2^r fine substeps)
+    active: np.ndarray         # (n,) int32 global vertex ids of the compact arrays, by class, then first use
     local_of: np.ndarray       # (V,) int32 global -> compact id, -1 when inactive
     local_tets: np.ndarray     # (nF, 4) int32 compact vertex ids
     tet_mat: np.ndarray        # (nF,) int32 material rows (model.C_table) of the front tets
@@ -34,6 +38,9 @@ class FrontLayout:
     inv_mass: np.ndarray       # (n,) 1/kg, 0 on hanging and fixed vertices
     free: np.ndarray           # (n,) bool: integrated (not hanging, not fixed)
     fixed: np.ndarray          # (n,) bool
+
+
+_WINDOW = 2048  # tet ids per locality window of the layout order
 
 
 @njit(cache=True)
@@ -56,26 +63,62 @@ def _csr_gather(ptr, data, rows):
     return data[np.arange(total) + offs]
 
 
-def build_layout(model: SimModel, front_tets, fixed_mask) -> FrontLayout:
-    """Active vertices, hanging vertices (ordered coarsest first) and lumped masses of a front."""
+def build_layout(model: SimModel, front_tets, fixed_mask, rate=None) -> FrontLayout:
+    """Active vertices, hanging vertices (ordered coarsest first) and lumped masses of a front.
+
+    front_tets (nF,) global ids; fixed_mask (V,) bool; rate (nF,) optional rate class of each
+    tet (it steps 2^rate fine substeps at once; see kernels.advance): the layout orders the
+    front by class, then by id, and records the class boundaries in ``rate_offsets``.
+    """
     front_tets = np.asarray(front_tets, dtype=np.int32)
+    rate = np.zeros(len(front_tets), dtype=np.int64) if rate is None else np.asarray(rate, dtype=np.int64)
+    # by class, then by material within windows of _WINDOW consecutive tet ids: a kernel block
+    # of one material takes the fast path (C loaded once per block, not gathered per tet), and a
+    # window (children of neighbouring parents) stays a compact piece of the body
+    mat = model.material_index[front_tets]
+    order = np.lexsort((front_tets, mat, front_tets // _WINDOW, rate))
+    front_tets, rate = front_tets[order], rate[order]
+    n_rates = int(rate.max(initial=0)) + 1
+    rate_offsets = np.searchsorted(rate, np.arange(n_rates + 1)).astype(np.int64)
     tree = model.tree
     tets = model.tets[front_tets]
-    # compact ids in order of first use along the (sorted) front, not by global id: neighbouring
+    # compact ids in order of first use along the (ordered) front, not by global id: neighbouring
     # front tets then share nearby compact vertices (cache locality of the kernel's gathers and
     # scatters), and each fixed chunk of front tets touches a narrow vertex range, the only part
     # of its force buffer the kernel zeroes and reduces
     uniq, first = np.unique(tets.reshape(-1), return_index=True)
-    active = uniq[np.argsort(first, kind="stable")].astype(np.int32)
+    by_use = np.argsort(first, kind="stable")
+    active = uniq[by_use].astype(np.int32)
+    # a vertex steps with its fastest tet: the first that uses it, the front being by class
+    vrate_pool = np.zeros(len(model.rest_positions), dtype=np.int64)
+    vrate_pool[active] = rate[first[by_use] // 4]
+    on_front = np.zeros(len(model.rest_positions), dtype=bool)
+    on_front[active] = True
+    covered = np.unique(_csr_gather(model.boundary_ptr, model.boundary_vertices, front_tets))
+    hanging = covered[on_front[covered]]
+    hanging = hanging[np.argsort(tree.vertex_level[hanging], kind="stable")]
+    edge = tree.vertex_parent_edge[hanging]
+    if np.any(~on_front[edge]):  # cannot happen for a valid cut; a broken front must not go unnoticed
+        raise RuntimeError("hanging vertex whose edge ends are not on the front")
+    # a hanging vertex is placed from its edge ends whenever it steps: they must step then too
+    # (finest first, so that an end that itself hangs passes the class on to its own ends)
+    hl = tree.vertex_level[hanging]
+    for lev in np.unique(hl)[::-1]:
+        sel = hl == lev
+        for k in (0, 1):
+            np.minimum.at(vrate_pool, edge[sel, k], vrate_pool[hanging[sel]])
+    # compact ids by class, then in order of first use along the (ordered) front, not by
+    # global id: neighbouring front tets then share nearby compact vertices (cache locality of
+    # the kernel's gathers and scatters), each fixed chunk of front tets touches a narrow
+    # vertex range, the only part of its force buffer the kernel zeroes and reduces, and the
+    # vertices that step at a fine substep are a prefix
+    active = active[np.argsort(vrate_pool[active], kind="stable")]
+    vert_rate = vrate_pool[active]
+    vert_offsets = np.searchsorted(vert_rate, np.arange(n_rates + 1)).astype(np.int64)
     local_of = np.full(len(model.rest_positions), -1, dtype=np.int32)
     local_of[active] = np.arange(len(active), dtype=np.int32)
     local_tets = local_of[tets]
-    covered = np.unique(_csr_gather(model.boundary_ptr, model.boundary_vertices, front_tets))
-    hanging = covered[local_of[covered] >= 0]
-    hanging = hanging[np.argsort(tree.vertex_level[hanging], kind="stable")]
-    ends = local_of[tree.vertex_parent_edge[hanging]]
-    if np.any(ends < 0):  # cannot happen for a valid cut; a broken front must not go unnoticed
-        raise RuntimeError("hanging vertex whose edge ends are not on the front")
+    ends = local_of[edge]
     hang = local_of[hanging]
     n = len(active)
     mass = np.bincount(local_tets.reshape(-1), weights=np.repeat(model.lumped_mass[front_tets], 4),
@@ -86,7 +129,8 @@ def build_layout(model: SimModel, front_tets, fixed_mask) -> FrontLayout:
     is_hang[hang] = True
     free = ~is_hang & ~fixed
     inv_mass = np.where(free, 1.0 / np.where(mass > 0, mass, 1.0), 0.0)
-    return FrontLayout(front_tets=front_tets, active=active, local_of=local_of, local_tets=local_tets,
+    return FrontLayout(front_tets=front_tets, rate_offsets=rate_offsets, vert_offsets=vert_offsets,
+                       vert_rate=vert_rate.astype(np.int8), active=active, local_of=local_of, local_tets=local_tets,
                        tet_mat=model.material_index[front_tets],
                        rest=np.ascontiguousarray(model.rest_positions[active]), hang=hang.astype(np.int32), hang_a=ends[:, 0].astype(np.int32),
                        hang_b=ends[:, 1].astype(np.int32), mass=mass, inv_mass=inv_mass,
@@ -158,6 +202,10 @@ def update_front(model: SimModel, front_tets, front_strain, positions, cfg, forc
     indicator[front_tets] = jump.max(axis=1)
     # a jump between a fine tet and its coarser neighbour also flags the coarser one
     np.maximum.at(indicator, own[has], jump[has])
+    # size weight: a strain error over a tet of size h displaces the body by ~ h times it, so
+    # a tet half the size matters 2^-p as much (p = size_exponent; 0 = the plain jump)
+    size_weight = 2.0 ** (-cfg.size_exponent * np.arange(model.n_levels))
+    indicator *= size_weight[tree.tet_level]
     is_leaf = tree.tet_children[front_tets, 0] < 0
     refine = ~is_leaf & (out_of_range | (indicator[front_tets] > cfg.T3))
     if force_refine is not None:
@@ -175,7 +223,8 @@ def update_front(model: SimModel, front_tets, front_strain, positions, cfg, forc
         eps_parent = tet_strain(model, cand, positions)
         pr = tree.valid_range[cand] * cfg.coarsen_hysteresis
         in_range = np.all((eps_parent > pr[:, :, 0]) & (eps_parent < pr[:, :, 1]), axis=1)
-        kid_jump = np.sqrt(((eps_full[kids] - eps_parent[:, None, :]) ** 2).sum(axis=2)).max(axis=1) / scale
+        kid_jump = (np.sqrt(((eps_full[kids] - eps_parent[:, None, :]) ** 2).sum(axis=2)).max(axis=1) / scale
+                    * size_weight[tree.tet_level[kids[:, 0]]])
         limit = cfg.coarsen_indicator * cfg.T3
         ok = (in_range & (kid_jump < limit) & (indicator[kids].max(axis=1) < limit)
               & ~refine_full[kids].any(axis=1))

@@ -206,8 +206,9 @@ def _max(a, b):
 
 
 @njit(cache=True, fastmath=_FM, error_model="numpy")
-def _block_uniform(G, nb, C, t, beta, damp):
-    """Forces of the nb gathered tets of a block that all use material row t of C (M, 6, 6)."""
+def _block_uniform(G, nb, C, t, beta, damp, w):
+    """Forces (times the impulse weight w) of the nb gathered tets of a block that all use
+    material row t of C (M, 6, 6)."""
     c00 = C[t, 0, 0]; c01 = C[t, 0, 1]; c02 = C[t, 0, 2]; c03 = C[t, 0, 3]; c04 = C[t, 0, 4]; c05 = C[t, 0, 5]
     c10 = C[t, 1, 0]; c11 = C[t, 1, 1]; c12 = C[t, 1, 2]; c13 = C[t, 1, 3]; c14 = C[t, 1, 4]; c15 = C[t, 1, 5]
     c20 = C[t, 2, 0]; c21 = C[t, 2, 1]; c22 = C[t, 2, 2]; c23 = C[t, 2, 3]; c24 = C[t, 2, 4]; c25 = C[t, 2, 5]
@@ -225,44 +226,44 @@ def _block_uniform(G, nb, C, t, beta, damp):
     if ortho and damp:
         for j in range(nb):
             b, vol, f, e, s = _strain(G, j, True, beta)
-            _store(G, j, b, vol, f, e, c00 * s[0] + c01 * s[1] + c02 * s[2],
+            _store(G, j, b, vol * w, f, e, c00 * s[0] + c01 * s[1] + c02 * s[2],
                    c10 * s[0] + c11 * s[1] + c12 * s[2], c20 * s[0] + c21 * s[1] + c22 * s[2],
                    c33 * s[3], c44 * s[4], c55 * s[5])
     elif ortho:
         for j in range(nb):
             b, vol, f, e, s = _strain(G, j, False, beta)
-            _store(G, j, b, vol, f, e, c00 * s[0] + c01 * s[1] + c02 * s[2],
+            _store(G, j, b, vol * w, f, e, c00 * s[0] + c01 * s[1] + c02 * s[2],
                    c10 * s[0] + c11 * s[1] + c12 * s[2], c20 * s[0] + c21 * s[1] + c22 * s[2],
                    c33 * s[3], c44 * s[4], c55 * s[5])
     elif damp:
         for j in range(nb):
             b, vol, f, e, s = _strain(G, j, True, beta)
-            _store(G, j, b, vol, f, e,
+            _store(G, j, b, vol * w, f, e,
                    _dot6(c00, c01, c02, c03, c04, c05, s), _dot6(c10, c11, c12, c13, c14, c15, s),
                    _dot6(c20, c21, c22, c23, c24, c25, s), _dot6(c30, c31, c32, c33, c34, c35, s),
                    _dot6(c40, c41, c42, c43, c44, c45, s), _dot6(c50, c51, c52, c53, c54, c55, s))
     else:
         for j in range(nb):
             b, vol, f, e, s = _strain(G, j, False, beta)
-            _store(G, j, b, vol, f, e,
+            _store(G, j, b, vol * w, f, e,
                    _dot6(c00, c01, c02, c03, c04, c05, s), _dot6(c10, c11, c12, c13, c14, c15, s),
                    _dot6(c20, c21, c22, c23, c24, c25, s), _dot6(c30, c31, c32, c33, c34, c35, s),
                    _dot6(c40, c41, c42, c43, c44, c45, s), _dot6(c50, c51, c52, c53, c54, c55, s))
 
 
 @njit(cache=True, fastmath=_FM, error_model="numpy")
-def _block_mixed(G, nb, beta, damp):
-    """Forces of the nb gathered tets of a block whose C rows were gathered into the _C rows."""
+def _block_mixed(G, nb, beta, damp, w):
+    """Forces (times w) of the nb gathered tets of a block whose C rows were gathered into the _C rows."""
     if damp:
         for j in range(nb):
             b, vol, f, e, s = _strain(G, j, True, beta)
-            _store(G, j, b, vol, f, e, _dot6_gathered(G, j, 0, s), _dot6_gathered(G, j, 1, s),
+            _store(G, j, b, vol * w, f, e, _dot6_gathered(G, j, 0, s), _dot6_gathered(G, j, 1, s),
                    _dot6_gathered(G, j, 2, s), _dot6_gathered(G, j, 3, s),
                    _dot6_gathered(G, j, 4, s), _dot6_gathered(G, j, 5, s))
     else:
         for j in range(nb):
             b, vol, f, e, s = _strain(G, j, False, beta)
-            _store(G, j, b, vol, f, e, _dot6_gathered(G, j, 0, s), _dot6_gathered(G, j, 1, s),
+            _store(G, j, b, vol * w, f, e, _dot6_gathered(G, j, 0, s), _dot6_gathered(G, j, 1, s),
                    _dot6_gathered(G, j, 2, s), _dot6_gathered(G, j, 3, s),
                    _dot6_gathered(G, j, 4, s), _dot6_gathered(G, j, 5, s))
 
@@ -292,62 +293,70 @@ def _gather(G, start, nb, local_tets, tet_mat, t0, state, nq):
 
 
 @njit(cache=True)
-def _chunk_forces(lo, hi, local_tets, tet_mat, state, C, Cp, beta, G, buf, strain_out, write_strain):
+def _chunk_forces(lo, hi, rate_offsets, local_tets, tet_mat, state, C, Cp, beta, G, buf, strain_out,
+                  wlo, whi):
     """Forces of front tets lo..hi-1 added into buf (n, 3), which the caller keeps zeroed.
 
+    Tets of rate class r (positions rate_offsets[r]..rate_offsets[r+1]-1) step 2^r fine
+    substeps at once: their forces are weighted by 2^r (the impulse of that longer step).
     state (n, 9) holds per vertex its rest position, position and velocity (one or two cache
-    lines per vertex gathered instead of three). Blocks of BLOCK tets: a gather of vertex
-    differences (and of the C rows when materials differ: from Cp (M, 21), the packed upper
-    triangles, when it has rows, else from C) into the scratch G (_ROWS * BLOCK,),
-    a branch-free vectorised compute loop, then a scatter in tet order (so every vertex sums
-    its contributions in the same order as a plain tet loop). Returns the largest strain
-    component magnitude (NaN as inf); strains go to strain_out only when write_strain.
+    lines per vertex gathered instead of three). Blocks of BLOCK tets, never straddling a class
+    boundary: a gather of vertex differences (and of the C rows when materials differ: from
+    Cp (M, 21), the packed upper triangles, when it has rows, else from C) into the scratch G
+    (_ROWS * BLOCK,), a branch-free vectorised compute loop, then a scatter in tet order (so
+    every vertex sums its contributions in the same order as a plain tet loop). Returns the
+    largest strain component magnitude (NaN as inf); strains of the blocks inside wlo..whi-1
+    go to strain_out.
     """
     B = BLOCK
     damp = beta > 0.0
     m = 0.0
-    for start in range(lo, hi, B):
-        nb = min(B, hi - start)
-        t0 = tet_mat[start]
-        if damp:  # velocities only feed the damping
-            uniform = _gather(G, start, nb, local_tets, tet_mat, t0, state, 9)
-        else:
-            uniform = _gather(G, start, nb, local_tets, tet_mat, t0, state, 6)
-        if uniform:
-            _block_uniform(G, nb, C, t0, beta, damp)
-        elif Cp.shape[0] > 0:
+    for r in range(rate_offsets.shape[0] - 1):
+        seg_lo = max(lo, rate_offsets[r])
+        seg_hi = min(hi, rate_offsets[r + 1])
+        w = float(1 << r)
+        for start in range(seg_lo, seg_hi, B):
+            nb = min(B, seg_hi - start)
+            t0 = tet_mat[start]
+            if damp:  # velocities only feed the damping
+                uniform = _gather(G, start, nb, local_tets, tet_mat, t0, state, 9)
+            else:
+                uniform = _gather(G, start, nb, local_tets, tet_mat, t0, state, 6)
+            if uniform:
+                _block_uniform(G, nb, C, t0, beta, damp, w)
+            elif Cp.shape[0] > 0:
+                for j in range(nb):
+                    t = tet_mat[start + j]
+                    k = 0
+                    for a in range(6):
+                        for b in range(a, 6):
+                            c = Cp[t, k]
+                            G[(_C + 6 * a + b) * B + j] = c
+                            G[(_C + 6 * b + a) * B + j] = c
+                            k += 1
+                _block_mixed(G, nb, beta, damp, w)
+            else:
+                for j in range(nb):
+                    t = tet_mat[start + j]
+                    for a in range(6):
+                        for b in range(6):
+                            G[(_C + 6 * a + b) * B + j] = C[t, a, b]
+                _block_mixed(G, nb, beta, damp, w)
             for j in range(nb):
-                t = tet_mat[start + j]
-                k = 0
-                for a in range(6):
-                    for b in range(a, 6):
-                        c = Cp[t, k]
-                        G[(_C + 6 * a + b) * B + j] = c
-                        G[(_C + 6 * b + a) * B + j] = c
-                        k += 1
-            _block_mixed(G, nb, beta, damp)
-        else:
-            for j in range(nb):
-                t = tet_mat[start + j]
-                for a in range(6):
-                    for b in range(6):
-                        G[(_C + 6 * a + b) * B + j] = C[t, a, b]
-            _block_mixed(G, nb, beta, damp)
-        for j in range(nb):
-            i = start + j
-            i0 = np.uint32(local_tets[i, 0]); i1 = np.uint32(local_tets[i, 1])
-            i2 = np.uint32(local_tets[i, 2]); i3 = np.uint32(local_tets[i, 3])
-            for d in range(3):
-                buf[i0, d] += G[(_F + d) * B + j]
-                buf[i1, d] += G[(_F + 3 + d) * B + j]
-                buf[i2, d] += G[(_F + 6 + d) * B + j]
-                buf[i3, d] += G[(_F + 9 + d) * B + j]
-            a = G[_M * B + j]
-            m = a if a > m else m
-        if write_strain:
-            for j in range(nb):
-                for q in range(6):
-                    strain_out[start + j, q] = G[(_E + q) * B + j]
+                i = start + j
+                i0 = np.uint32(local_tets[i, 0]); i1 = np.uint32(local_tets[i, 1])
+                i2 = np.uint32(local_tets[i, 2]); i3 = np.uint32(local_tets[i, 3])
+                for d in range(3):
+                    buf[i0, d] += G[(_F + d) * B + j]
+                    buf[i1, d] += G[(_F + 3 + d) * B + j]
+                    buf[i2, d] += G[(_F + 6 + d) * B + j]
+                    buf[i3, d] += G[(_F + 9 + d) * B + j]
+                a = G[_M * B + j]
+                m = a if a > m else m
+            if start >= wlo and start + nb <= whi:
+                for j in range(nb):
+                    for q in range(6):
+                        strain_out[start + j, q] = G[(_E + q) * B + j]
     return m
 
 
@@ -373,10 +382,10 @@ def _pack_symmetric(C):
 
 
 @njit(cache=True, inline="always")
-def _gather_force(i, fbuf, f_ext, vlo, vhi, f):
-    """f[i] = f_ext[i] + the chunk buffers in chunk order; the entries read are zeroed for the
-    next substep (while in cache, instead of a separate sweep)."""
-    a0 = f_ext[i, 0]; a1 = f_ext[i, 1]; a2 = f_ext[i, 2]
+def _gather_force(i, fbuf, f_ext, vlo, vhi, f, w):
+    """f[i] = w f_ext[i] + the chunk buffers in chunk order (forces weighted to impulse / dt);
+    the entries read are zeroed for the next substep (while in cache, not in a separate sweep)."""
+    a0 = w * f_ext[i, 0]; a1 = w * f_ext[i, 1]; a2 = w * f_ext[i, 2]
     for c in range(fbuf.shape[0]):
         if vlo[c] <= i and i <= vhi[c]:  # chunks not touching i hold no force on it
             b = fbuf[c]
@@ -386,19 +395,21 @@ def _gather_force(i, fbuf, f_ext, vlo, vhi, f):
 
 
 @njit(cache=True, inline="always")
-def _integrate(i, dt, f, state, inv_mass, free, gravity, mass_damping, ground_z, friction,
+def _integrate(i, dt, w, f, state, inv_mass, free, gravity, mass_damping, ground_z, friction,
                use_ground):
-    """Symplectic Euler step of vertex i (free vertices only) with ground contact, on the
-    position (state columns 3..5) and velocity (6..8) of the state array."""
+    """Symplectic Euler step of w dt seconds of vertex i (free vertices only) with ground
+    contact, on the position (state columns 3..5) and velocity (6..8) of the state array.
+    f (n, 3) holds impulse / dt, so the kick is dt f / m."""
     if not free[i]:
         return
     im = inv_mass[i]
+    h = w * dt
     for d in range(3):
-        state[i, 6 + d] += dt * (f[i, d] * im + gravity[d] - mass_damping * state[i, 6 + d])
+        state[i, 6 + d] += dt * (f[i, d] * im) + h * (gravity[d] - mass_damping * state[i, 6 + d])
     if use_ground:
-        if state[i, 5] + dt * state[i, 8] < ground_z:
+        if state[i, 5] + h * state[i, 8] < ground_z:
             # normal impulse that lands the vertex on the plane; Coulomb friction from it
-            dvn = (ground_z - state[i, 5]) / dt - state[i, 8]
+            dvn = (ground_z - state[i, 5]) / h - state[i, 8]
             state[i, 8] += dvn
             vt = np.sqrt(state[i, 6] ** 2 + state[i, 7] ** 2)
             if vt > 0.0:
@@ -406,7 +417,7 @@ def _integrate(i, dt, f, state, inv_mass, free, gravity, mass_damping, ground_z,
                 state[i, 6] *= scale
                 state[i, 7] *= scale
     for d in range(3):
-        state[i, 3 + d] += dt * state[i, 6 + d]
+        state[i, 3 + d] += h * state[i, 6 + d]
 
 
 @njit(parallel=True, cache=True, inline="always")
@@ -418,33 +429,65 @@ def _unpack(state, x, v):
             v[i, d] = state[i, 6 + d]
 
 
-@njit(parallel=True, cache=True)
-def advance(n_sub, dt, local_tets, tet_mat, x, v, X, C, beta, fbuf, f, f_ext,
-            inv_mass, free, hang, hang_a, hang_b, gravity, mass_damping, ground_z, friction,
-            use_ground, strain_out, strain_limit):
-    """Advance the compact state ``n_sub`` substeps of ``dt`` seconds (symplectic Euler).
+@njit(cache=True, inline="always")
+def _due_depth(s, R):
+    """Highest rate class that starts a step at fine substep s: classes 0..depth fire."""
+    if s == 0:
+        return R
+    d = 0
+    while d < R and (s >> (d + 1)) << (d + 1) == s:
+        d += 1
+    return d
 
-    Per substep: elastic + Kelvin-Voigt forces of the front (per-chunk buffers, fixed-order
-    reduction), external forces ``f_ext`` (n, 3) [N], hanging-node elimination (force half to
-    each edge end, finest first), integration of the free vertices with gravity (3,) [m/s^2],
-    mass damping [1/s] and ground contact, then hanging vertices placed at their edge midpoints.
+
+@njit(cache=True, inline="always")
+def _chunk_bounds(count, c, n_chunks):
+    return (count * c) // n_chunks, (count * (c + 1)) // n_chunks
+
+
+@njit(parallel=True, cache=True)
+def advance(n_sub, dt, rate_offsets, vert_offsets, vert_rate, local_tets, tet_mat, x, v, X, C, beta,
+            fbuf, f, f_ext, inv_mass, free, hang, hang_a, hang_b, gravity, mass_damping, ground_z,
+            friction, use_ground, strain_out, strain_limit):
+    """Advance the compact state ``n_sub`` fine substeps of ``dt`` seconds (multi-rate symplectic Euler).
+
+    Front tets are ordered by rate class: class r (positions ``rate_offsets[r]`` to
+    ``rate_offsets[r+1] - 1``, R + 1 classes) steps ``2^r dt``: it fires at fine substeps that
+    are multiples of ``2^r`` and gives its vertices the impulse of that whole step (forces
+    weighted by ``2^r``), an asynchronous variational integrator on a power-of-two schedule
+    (Lew et al. 2003). Vertices kick and drift every fine substep, so gravity, contact and
+    external forces see the fine step. Internal impulses cancel per tet: momentum is kept
+    exactly. Vertices step at a rate too: a vertex of class r (``vert_rate``; compact ids
+    ``vert_offsets[r]`` to ``vert_offsets[r+1] - 1``, no higher than any of its tets' classes
+    nor than a hanging vertex on an edge it ends) kicks and drifts ``2^r dt`` at the multiples
+    of ``2^r``, so a fine substep touches only the fine part of the front. Gravity, contact
+    and external forces act on each vertex over its own step. With one class it is plain
+    symplectic Euler. ``n_sub`` must be a multiple of ``2^R`` so that every class ends the
+    call on a step boundary.
+
+    Per fine substep: elastic + Kelvin-Voigt forces of the firing tets (per-chunk buffers,
+    fixed-order reduction), external forces ``f_ext`` (n, 3) [N], hanging-node elimination
+    (force half to each edge end, finest first), integration of the free vertices with gravity
+    (3,) [m/s^2], mass damping [1/s] and ground contact, then hanging vertices placed at their
+    edge midpoints.
 
     local_tets (nF, 4) compact ids; tet_mat (nF,) int32 material ids into the table C (M, 6, 6)
-    [Pa]; X (n, 3) compact rest positions [m]; x, v, f (n, 3); fbuf (N_CHUNKS, n, 3) scratch; inv_mass (n,)
-    [1/kg]; free (n,) bool; hang, hang_a, hang_b (h,) compact ids coarsest first;
-    strain_out (nF, 6) receives the Voigt strains of the last substep.
+    [Pa]; X (n, 3) compact rest positions [m]; x, v, f (n, 3); fbuf (N_CHUNKS, n, 3) scratch;
+    inv_mass (n,) [1/kg]; free (n,) bool; hang, hang_a, hang_b (h,) compact ids coarsest first;
+    strain_out (nF, 6) receives each tet's Voigt strain at its last firing.
     Returns ``(substeps_done, max_strain)``: fewer than ``n_sub`` when a strain component
     exceeded ``strain_limit`` or was NaN (the divergence guard); the state then holds the
-    last good substep (finite) and strain_out the strains of the substep that tripped it.
+    last good substep (finite) and strain_out the strains of the firing that tripped it.
     """
-    n_front = local_tets.shape[0]
     n_chunks = fbuf.shape[0]
     n = x.shape[0]
+    R = rate_offsets.shape[0] - 2
     chunk_max = np.zeros(n_chunks)
-    # vertex range each chunk touches: only that part of its buffer is zeroed and reduced
-    # (narrow when the compact vertices are numbered by first use along the front)
-    vlo = np.zeros(n_chunks, dtype=np.int64)
-    vhi = np.full(n_chunks, -1, dtype=np.int64)
+    # vertex range each chunk touches when classes 0..d fire (the tets 0..rate_offsets[d+1]-1):
+    # only that part of its buffer is written, reduced and zeroed (narrow when the compact
+    # vertices are numbered by first use along the front)
+    vlo = np.zeros((R + 1, n_chunks), dtype=np.int64)
+    vhi = np.full((R + 1, n_chunks), -1, dtype=np.int64)
     scratch = np.empty((n_chunks, _ROWS * BLOCK))
     # rest position, position, velocity per vertex: the kernel's working copy of X, x, v
     # (one or two cache lines per gathered vertex instead of three), written back on return
@@ -455,68 +498,84 @@ def advance(n_sub, dt, local_tets, tet_mat, x, v, X, C, beta, fbuf, f, f_ext,
             state[i, 3 + d] = x[i, d]
             state[i, 6 + d] = v[i, d]
     for c in prange(n_chunks):
-        lo = (n_front * c) // n_chunks
-        hi = (n_front * (c + 1)) // n_chunks
-        a = n
-        b = -1
-        for i in range(lo, hi):
-            for k in range(4):
-                q = local_tets[i, k]
-                a = min(a, q)
-                b = max(b, q)
-        vlo[c] = a
-        vhi[c] = b
-        buf = fbuf[c]
-        for i in range(a, b + 1):  # later substeps find it zeroed by the reduction
-            buf[i, 0] = 0.0
-            buf[i, 1] = 0.0
-            buf[i, 2] = 0.0
+        for dd in range(R + 1):
+            lo, hi = _chunk_bounds(rate_offsets[dd + 1], c, n_chunks)
+            a = n
+            b = -1
+            for i in range(lo, hi):
+                for k in range(4):
+                    q = local_tets[i, k]
+                    a = min(a, q)
+                    b = max(b, q)
+            vlo[dd, c] = a
+            vhi[dd, c] = b
+            buf = fbuf[c]
+            for i in range(a, b + 1):  # later substeps find it zeroed by the reduction
+                buf[i, 0] = 0.0
+                buf[i, 1] = 0.0
+                buf[i, 2] = 0.0
     Cp = _pack_symmetric(C)
     n_hang = hang.shape[0]
     max_strain = 0.0
     for s in range(n_sub):
-        last = s == n_sub - 1
+        depth = _due_depth(s, R)
+        count = rate_offsets[depth + 1]
+        # the class whose last firing of this call is now keeps its strains (at most one)
+        wlo = 0
+        whi = 0
+        for r in range(depth + 1):
+            if n_sub - (1 << r) == s:
+                wlo = rate_offsets[r]
+                whi = rate_offsets[r + 1]
+        lo_d = vlo[depth]
+        hi_d = vhi[depth]
         for c in prange(n_chunks):
-            lo = (n_front * c) // n_chunks
-            hi = (n_front * (c + 1)) // n_chunks
-            chunk_max[c] = _chunk_forces(lo, hi, local_tets, tet_mat, state, C, Cp, beta, scratch[c],
-                                         fbuf[c], strain_out, last)
-        max_strain = chunk_max.max()
-        if not (max_strain <= strain_limit):
-            if not last:  # the same pass again, now keeping this substep's strains for the guard
-                for c in prange(n_chunks):
-                    lo = (n_front * c) // n_chunks
-                    hi = (n_front * (c + 1)) // n_chunks
-                    _chunk_forces(lo, hi, local_tets, tet_mat, state, C, Cp, beta, scratch[c],
-                                  fbuf[c], strain_out, True)
+            lo, hi = _chunk_bounds(count, c, n_chunks)
+            chunk_max[c] = _chunk_forces(lo, hi, rate_offsets, local_tets, tet_mat, state, C, Cp, beta,
+                                         scratch[c], fbuf[c], strain_out, wlo, whi)
+        max_strain = max(max_strain, chunk_max.max())
+        if not (chunk_max.max() <= strain_limit):
+            # the same pass again, now keeping all the firing tets' strains for the guard
+            for c in prange(n_chunks):
+                lo, hi = _chunk_bounds(count, c, n_chunks)
+                _chunk_forces(lo, hi, rate_offsets, local_tets, tet_mat, state, C, Cp, beta,
+                              scratch[c], fbuf[c], strain_out, 0, count)
             # the buffers hold this pass's forces: clear them for the next call
             for c in prange(n_chunks):
-                for i in range(vlo[c], vhi[c] + 1):
+                for i in range(lo_d[c], hi_d[c] + 1):
                     fbuf[c, i, 0] = 0.0
                     fbuf[c, i, 1] = 0.0
                     fbuf[c, i, 2] = 0.0
             _unpack(state, x, v)
-            return s, max_strain
+            return s, chunk_max.max()
+        n_step = vert_offsets[depth + 1]  # the vertices that step now
         if n_hang == 0:  # nothing couples vertices: reduce and integrate in one sweep
-            for i in prange(n):
-                _gather_force(i, fbuf, f_ext, vlo, vhi, f)
-                _integrate(i, dt, f, state, inv_mass, free, gravity, mass_damping, ground_z,
+            for i in prange(n_step):
+                w = float(1 << vert_rate[i])
+                _gather_force(i, fbuf, f_ext, lo_d, hi_d, f, w)
+                _integrate(i, dt, w, f, state, inv_mass, free, gravity, mass_damping, ground_z,
                            friction, use_ground)
             continue
-        for i in prange(n):
-            _gather_force(i, fbuf, f_ext, vlo, vhi, f)
+        for i in prange(n_step):
+            _gather_force(i, fbuf, f_ext, lo_d, hi_d, f, float(1 << vert_rate[i]))
         for k in range(n_hang - 1, -1, -1):
-            h = hang[k]; a = hang_a[k]; b = hang_b[k]
+            h = hang[k]
+            if vert_rate[h] > depth:
+                continue
+            a = hang_a[k]; b = hang_b[k]
             for d in range(3):
                 half = 0.5 * f[h, d]
                 f[a, d] += half
                 f[b, d] += half
                 f[h, d] = 0.0
-        for i in prange(n):
-            _integrate(i, dt, f, state, inv_mass, free, gravity, mass_damping, ground_z,
-                       friction, use_ground)
+        for i in prange(n_step):
+            _integrate(i, dt, float(1 << vert_rate[i]), f, state, inv_mass, free, gravity,
+                       mass_damping, ground_z, friction, use_ground)
         for k in range(n_hang):
-            h = hang[k]; a = hang_a[k]; b = hang_b[k]
+            h = hang[k]
+            if vert_rate[h] > depth:
+                continue
+            a = hang_a[k]; b = hang_b[k]
             for q in range(3, 9):
                 state[h, q] = 0.5 * (state[a, q] + state[b, q])
     _unpack(state, x, v)

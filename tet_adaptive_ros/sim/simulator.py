@@ -1,7 +1,8 @@
 """Simulator: steps a tree on an adaptively chosen tetrahedra front (METHOD.md 3).
 
 ``Simulator.step(frame_dt)`` advances exactly ``frame_dt`` seconds in substeps chosen from the
-CFL bound of the current front, applies the commands queued since the last frame at the frame
+CFL bound of the current front (multi-rate: each front tet steps at the largest power-of-two
+multiple of the fine substep its own CFL bound allows, see ``kernels.advance``), applies the commands queued since the last frame at the frame
 boundary, then updates the front. Same inputs give bitwise the same results; ``snapshot()`` and
 ``restore()`` capture and reinstate the whole dynamic state.
 """
@@ -34,8 +35,10 @@ class FrameStats:
     refinements: int
     coarsenings: int
     hanging: int
-    substeps: int
-    dt: float                        # s, substep length
+    substeps: int                    # fine substeps
+    dt: float                        # s, fine substep length
+    tets_per_rate: list              # front tets stepping 1, 2, 4, ... fine substeps at once
+    tet_updates: int                 # tet force evaluations this frame (the cost that counts)
     wall_time: float                 # s, wall time of the frame (stepping + front update)
     step_time: float                 # s, wall time of the substeps alone
     max_strain: float
@@ -99,7 +102,17 @@ class Simulator:
 
     def _set_front(self, front_tets):
         """Install a front: rebuild the compact layout and gather the compact state."""
-        self.layout = lay = build_layout(self.model, front_tets, self.fixed)
+        front_tets = np.asarray(front_tets, dtype=np.int32)
+        dt = self._stable_dt(front_tets)
+        self._dt_max = float(dt.min())  # the fine substep bound
+        if self.config.multirate:
+            # largest r with 2^r dt_fine <= the tet's own bound (1e-9 absorbs the rounding of
+            # exact ratios such as a level-0 tet's 4x the leaves' step)
+            rate = np.floor(np.log2(dt / self._dt_max * (1.0 + 1e-9))).astype(np.int64)
+            rate = np.clip(rate, 0, int(round(math.log2(self.config.max_rate_ratio))))
+        else:
+            rate = np.zeros(len(front_tets), dtype=np.int64)
+        self.layout = lay = build_layout(self.model, front_tets, self.fixed, rate)
         self._x = np.ascontiguousarray(self.positions[lay.active])
         self._v = np.ascontiguousarray(self.velocities[lay.active])
         n = len(lay.active)
@@ -113,10 +126,9 @@ class Simulator:
             ids = np.flatnonzero(mask)
             self._handle_local[name] = handle_node_weights(self.model, owner, ids, self.model.vertex_leaf_mass[ids],
                                                            lay.local_of)
-        self._dt_max = self._stable_dt(lay.front_tets)
 
     def _stable_dt(self, front_tets):
-        """Largest stable substep [s] of a front: CFL ``h / c`` with Kelvin-Voigt damping.
+        """Largest stable step [s] (nF,) of each tet: ``cfl`` times CFL ``h / c`` with Kelvin-Voigt damping.
 
         ``omega = 2 c / h`` per tet; for strain-rate damping ``zeta = beta omega / 2`` the
         central-difference bound is ``(2 / omega) (sqrt(1 + zeta^2) - zeta)``.
@@ -125,7 +137,7 @@ class Simulator:
         omega = 2.0 * m.wave_speed[front_tets] / m.min_altitude[front_tets]
         zeta = 0.5 * self.config.kelvin_voigt * omega
         dt = (2.0 / omega) * (np.sqrt(1.0 + zeta ** 2) - zeta)
-        return self.config.cfl * float(dt.min())
+        return self.config.cfl * dt
 
     def _sync_pool(self):
         """Write the compact state back into the pool arrays."""
@@ -160,16 +172,18 @@ class Simulator:
         self._pending = _Pending()
         guard_events = guard_resets = 0
         x0, v0 = self._x.copy(), self._v.copy()
-        substeps = 0
+        substeps = tet_updates = 0
         step_time = 0.0
         attempt = 0
         while True:
-            n_sub = max(1, math.ceil(frame_dt / self._dt_max - 1e-9)) * (2 ** attempt)
+            # whole steps of the slowest class per frame, so that every class ends on the frame
+            n_sub = self._fine_substeps(frame_dt) * (2 ** attempt)
             dt = frame_dt / n_sub
             f_ext = self._external_forces()
             t0 = time.perf_counter()
             done, max_strain = kernels.advance(
-                n_sub, dt, self.layout.local_tets, self.layout.tet_mat, self._x, self._v,
+                n_sub, dt, self.layout.rate_offsets, self.layout.vert_offsets, self.layout.vert_rate,
+                self.layout.local_tets, self.layout.tet_mat, self._x, self._v,
                 self.layout.rest, self.model.C_table, cfg.kelvin_voigt,
                 self._fbuf, self._f, f_ext, self.layout.inv_mass, self.layout.free,
                 self.layout.hang, self.layout.hang_a, self.layout.hang_b, cfg.gravity,
@@ -177,6 +191,7 @@ class Simulator:
                 self._strain, cfg.strain_limit)
             step_time += time.perf_counter() - t0
             substeps += done
+            tet_updates += self._tet_updates(done)
             ok = done == n_sub and np.isfinite(self._x).all() and np.isfinite(self._v).all()
             if ok:
                 break
@@ -187,7 +202,6 @@ class Simulator:
                 # could not step it: keep the last good state and stop its motion
                 self._v[:] = 0.0
                 guard_resets += 1
-                max_strain = float("nan")
                 break
             attempt += 1
             if cfg.mode == "adaptive" and bad.any():
@@ -200,6 +214,9 @@ class Simulator:
                     self._initialise_new_vertices(res.front_tets)
                     self._set_front(res.front_tets)
                     x0, v0 = self._x.copy(), self._v.copy()
+        # each tet's strain at its last firing (the kernel's own maximum includes earlier ones)
+        max_strain = float(np.abs(self._strain).max(initial=0.0)) if guard_resets == 0 else float("nan")
+        per_rate = np.diff(self.layout.rate_offsets).tolist()
         self.time += frame_dt
         self.frame += 1
         refined = coarsened = 0
@@ -222,9 +239,22 @@ class Simulator:
             frame=self.frame, time=self.time, tets_per_level=levels.tolist(),
             front_tets=int(len(self.layout.front_tets)), refinements=refined, coarsenings=coarsened,
             hanging=int(len(self.layout.hang)), substeps=int(substeps), dt=frame_dt / max(n_sub, 1),
+            tets_per_rate=per_rate, tet_updates=int(tet_updates),
             wall_time=time.perf_counter() - t_frame, step_time=step_time,
             max_strain=float(max_strain), guard_events=guard_events, guard_resets=guard_resets)
         return self.last_stats
+
+    def _fine_substeps(self, frame_dt):
+        """Fine substeps of a frame: a multiple of 2^R (R the slowest class) under the bound."""
+        period = 1 << (len(self.layout.rate_offsets) - 2)
+        return period * max(1, math.ceil(frame_dt / (period * self._dt_max) - 1e-9))
+
+    def _tet_updates(self, n_fine):
+        """Tet force evaluations in ``n_fine`` fine substeps from a frame start: class r fires
+        at the multiples of 2^r."""
+        counts = np.diff(self.layout.rate_offsets)
+        fires = (n_fine + (1 << np.arange(len(counts))) - 1) >> np.arange(len(counts))
+        return int((counts * fires).sum())
 
     def _mark_refined(self, new_front):
         """Record this frame as the refinement time of the parents of tets new on the front."""
