@@ -23,6 +23,7 @@ import numpy as np
 
 from _common import ROOT, build_model, cached_tree, compare, finest_vertices, plots, public, run
 from tet_adaptive_ros.sim import Simulator, sim_config_from_dict
+from tet_adaptive_ros.sim.config import SimConfig
 from tet_adaptive_ros.mesh.voxel import winding_numbers
 from tet_adaptive_ros.scene import load_scene
 
@@ -39,8 +40,8 @@ def main(argv=None):
     ap.add_argument("--force", type=float, default=3.0, help="N, downwards")
     ap.add_argument("--cells", type=int, default=8, help="voxel cells along the longest extent")
     ap.add_argument("--levels", type=int, default=2)
-    ap.add_argument("--T3", type=float, default=0.12)
-    ap.add_argument("--coarsen-indicator", type=float, default=0.5,
+    ap.add_argument("--T3", type=float, default=SimConfig().T3)
+    ap.add_argument("--coarsen-indicator", type=float, default=SimConfig().coarsen_indicator,
                     help="children coarsen when their jumps stay below this fraction of T3")
     ap.add_argument("--settle", type=float, default=1.0,
                     help="seconds of full-resolution settling under gravity before the timed runs (not timed)")
@@ -62,6 +63,7 @@ def main(argv=None):
     start = None
     if args.settle > 0:  # the bunny rests on the ground: both runs start from the same settled state
         settler = Simulator(model, sim_config_from_dict(dict(base, mode="finest")))
+        settler.warm_up()
         for _ in range(int(round(args.settle * RATE))):
             settler.step(1.0 / RATE)
         start = settler.snapshot()

@@ -167,6 +167,8 @@ def test_handle_force_moves_handle_in_force_direction(tree_l1):
 def test_deterministic_and_snapshot_restore(tree_l1):
     cfg = {"mode": "adaptive", "fixed": WALL}
     a, b = Simulator(tree_l1, cfg), Simulator(tree_l1, cfg)
+    b.warm_up()  # a start-up step that is taken back leaves no trace
+    assert b.frame == 0 and b.time == 0.0 and b.totals["substeps"] == 0
     for _ in range(10):
         a.step(1 / 60)
         b.step(1 / 60)
@@ -213,7 +215,9 @@ def test_minimum_dwell_holds_refined_tets_for_that_many_frames(tree_l1):
     """In a vibrating, undamped cantilever no parent coarsens within min_dwell frames of its refinement."""
     dwell = 5
     sim = Simulator(tree_l1, {"mode": "adaptive", "fixed": WALL, "damping": {"kelvin_voigt": 0.0},
-                              "switching": {"min_dwell": dwell}})
+                              # thresholds that switch a lot on this small beam
+                              "switching": {"min_dwell": dwell, "T3": 0.12, "strain_floor": 2e-3,
+                                            "size_exponent": 0, "coarsen_indicator": 0.5}})
     T = len(tree_l1.tets)
     on = [np.isin(np.arange(T), sim.front_tets)]
     for _ in range(60):

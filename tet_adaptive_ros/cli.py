@@ -241,9 +241,7 @@ def cmd_run(args):
     tree, simulation = load_simulation_source(args.source, variables=variables, sim_overrides=overrides,
                                               progress=not args.no_progress)
     sim = make_simulator(tree, simulation)
-    initial = sim.snapshot()
-    sim.step(1e-6)  # loads (or compiles) the kernels now, so start-up is measured apart
-    sim.restore(initial)
+    sim.warm_up()  # loads (or compiles) the kernels now, so start-up is measured apart
     startup = time.perf_counter() - t0
     print(f"{PROG}: {sim.config.mode} front, {len(sim.front_tets)} tets, start-up {startup:.2f} s", file=sys.stderr)
     summary = run_headless(sim, args.duration, frame_rate=args.frame_rate,

@@ -12,8 +12,12 @@ Schema (all keys optional; SI units)::
     fixed: [{shape: box, min: [...], max: [...]}]          # or sphere/capsule, or {vertices: [...]}
     ground: {enabled: false, z: auto, friction: 0.5}       # z: auto = the body's lowest rest point
     handles: [{name: hand, shape: sphere, center: [...], radius: 0.02, force: [0, 0, 0], torque: [0, 0, 0]}]
-    switching: {T3: 0.12, strain_floor: 2.0e-3, coarsen_hysteresis: 0.8, coarsen_indicator: 0.5,
-                update_every: 1, min_dwell: 10}   # frames a refined tet stays refined
+    switching: {T3: 0.07, strain_floor: 0.05, size_exponent: 2, coarsen_hysteresis: 0.8,
+                coarsen_indicator: 0.3, update_every: 1, min_dwell: 10}
+        # indicator of a front tet: the largest strain jump to a face neighbour, over
+        # max(largest strain on the front, strain_floor), times 2^(-size_exponent * level);
+        # refine above T3; children coarsen below coarsen_indicator * T3; min_dwell: frames a
+        # refined tet stays refined
     guard: {strain_limit: 1.0, max_retries: 4}
 """
 
@@ -68,13 +72,13 @@ class SimConfig:
     ground_z: float | None = None
     friction: float = 0.5
     handles: list = field(default_factory=list)
-    T3: float = 0.12
-    strain_floor: float = 2e-3
+    T3: float = 0.07
+    strain_floor: float = 0.05
     coarsen_hysteresis: float = 0.8
-    coarsen_indicator: float = 0.5
+    coarsen_indicator: float = 0.3
     update_every: int = 1
     min_dwell: int = 10
-    size_exponent: float = 0.0
+    size_exponent: float = 2.0
     strain_limit: float = 1.0
     max_retries: int = 4
 
@@ -162,13 +166,13 @@ def sim_config_from_dict(d: dict | None) -> SimConfig:
     if len(set(names)) != len(names):
         raise InputError(f"simulation.handles names must be unique, got {names}")
     sw = d.get("switching", {}) or {}
-    cfg.T3 = _num(sw, "T3", 0.12, "switching.", lo=0.0)
-    cfg.strain_floor = _num(sw, "strain_floor", 2e-3, "switching.", lo=0.0)
+    cfg.T3 = _num(sw, "T3", 0.07, "switching.", lo=0.0)
+    cfg.strain_floor = _num(sw, "strain_floor", 0.05, "switching.", lo=0.0)
     cfg.coarsen_hysteresis = _num(sw, "coarsen_hysteresis", 0.8, "switching.", lo=0.0, hi=1.0)
-    cfg.coarsen_indicator = _num(sw, "coarsen_indicator", 0.5, "switching.", lo=0.0, hi=1.0)
+    cfg.coarsen_indicator = _num(sw, "coarsen_indicator", 0.3, "switching.", lo=0.0, hi=1.0)
     cfg.update_every = _num(sw, "update_every", 1, "switching.", lo=1, integer=True)
     cfg.min_dwell = _num(sw, "min_dwell", 10, "switching.", lo=0, integer=True)
-    cfg.size_exponent = _num(sw, "size_exponent", 0.0, "switching.", lo=0.0, hi=4.0)
+    cfg.size_exponent = _num(sw, "size_exponent", 2.0, "switching.", lo=0.0, hi=4.0)
     guard = d.get("guard", {}) or {}
     cfg.strain_limit = _num(guard, "strain_limit", 1.0, "guard.", lo=1e-6)
     cfg.max_retries = _num(guard, "max_retries", 4, "guard.", lo=0, hi=12, integer=True)

@@ -223,10 +223,15 @@ def update_front(model: SimModel, front_tets, front_strain, positions, cfg, forc
         eps_parent = tet_strain(model, cand, positions)
         pr = tree.valid_range[cand] * cfg.coarsen_hysteresis
         in_range = np.all((eps_parent > pr[:, :, 0]) & (eps_parent < pr[:, :, 1]), axis=1)
+        # judged at the parent's size: coarsening puts the parent's discretisation on the front,
+        # and the children's jumps stand for the jumps it would show
+        w_parent = size_weight[tree.tet_level[cand]]
+        w_kids = size_weight[tree.tet_level[kids[:, 0]]]
         kid_jump = (np.sqrt(((eps_full[kids] - eps_parent[:, None, :]) ** 2).sum(axis=2)).max(axis=1) / scale
-                    * size_weight[tree.tet_level[kids[:, 0]]])
+                    * w_parent)
+        kid_indicator = indicator[kids].max(axis=1) / w_kids * w_parent
         limit = cfg.coarsen_indicator * cfg.T3
-        ok = (in_range & (kid_jump < limit) & (indicator[kids].max(axis=1) < limit)
+        ok = (in_range & (kid_jump < limit) & (kid_indicator < limit)
               & ~refine_full[kids].any(axis=1))
         if may_coarsen is not None:
             ok &= may_coarsen[cand]

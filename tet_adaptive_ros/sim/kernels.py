@@ -26,6 +26,11 @@ from numba import njit, prange
 
 N_CHUNKS = 8  # fixed so results do not depend on the number of threads
 BLOCK = 64    # tets per gather / compute / scatter block (its scratch rows stay in L1)
+# below these sizes a substep's pass runs on the calling thread (same chunks, same order, so the
+# same bits): a fork/join costs more than a few hundred tets, and multi-rate fronts have many
+# substeps on which only a small fine part fires
+PARALLEL_MIN_TETS = 512
+PARALLEL_MIN_VERTICES = 1024
 
 # Rows of the per-chunk scratch, each BLOCK doubles with one column per tet of the block. One
 # flat array with compile-time row offsets: LLVM then sees constant distances between all rows
@@ -420,6 +425,15 @@ def _integrate(i, dt, w, f, state, inv_mass, free, gravity, mass_damping, ground
         state[i, 3 + d] += h * state[i, 6 + d]
 
 
+@njit(cache=True, inline="always")
+def _gather_integrate(i, dt, fbuf, f_ext, vlo, vhi, f, vert_rate, state, inv_mass, free, gravity,
+                      mass_damping, ground_z, friction, use_ground):
+    """Reduce the force of vertex i and step it (when no hanging vertex couples vertices)."""
+    w = float(1 << vert_rate[i])
+    _gather_force(i, fbuf, f_ext, vlo, vhi, f, w)
+    _integrate(i, dt, w, f, state, inv_mass, free, gravity, mass_damping, ground_z, friction, use_ground)
+
+
 @njit(parallel=True, cache=True, inline="always")
 def _unpack(state, x, v):
     """Positions and velocities of the state array back into x and v."""
@@ -529,10 +543,16 @@ def advance(n_sub, dt, rate_offsets, vert_offsets, vert_rate, local_tets, tet_ma
                 whi = rate_offsets[r + 1]
         lo_d = vlo[depth]
         hi_d = vhi[depth]
-        for c in prange(n_chunks):
-            lo, hi = _chunk_bounds(count, c, n_chunks)
-            chunk_max[c] = _chunk_forces(lo, hi, rate_offsets, local_tets, tet_mat, state, C, Cp, beta,
-                                         scratch[c], fbuf[c], strain_out, wlo, whi)
+        if count >= PARALLEL_MIN_TETS:
+            for c in prange(n_chunks):
+                lo, hi = _chunk_bounds(count, c, n_chunks)
+                chunk_max[c] = _chunk_forces(lo, hi, rate_offsets, local_tets, tet_mat, state, C, Cp, beta,
+                                             scratch[c], fbuf[c], strain_out, wlo, whi)
+        else:  # the same chunks in the same order on this thread: no fork/join for a few tets
+            for c in range(n_chunks):
+                lo, hi = _chunk_bounds(count, c, n_chunks)
+                chunk_max[c] = _chunk_forces(lo, hi, rate_offsets, local_tets, tet_mat, state, C, Cp, beta,
+                                             scratch[c], fbuf[c], strain_out, wlo, whi)
         max_strain = max(max_strain, chunk_max.max())
         if not (chunk_max.max() <= strain_limit):
             # the same pass again, now keeping all the firing tets' strains for the guard
@@ -549,15 +569,23 @@ def advance(n_sub, dt, rate_offsets, vert_offsets, vert_rate, local_tets, tet_ma
             _unpack(state, x, v)
             return s, chunk_max.max()
         n_step = vert_offsets[depth + 1]  # the vertices that step now
+        par = n_step >= PARALLEL_MIN_VERTICES
         if n_hang == 0:  # nothing couples vertices: reduce and integrate in one sweep
-            for i in prange(n_step):
-                w = float(1 << vert_rate[i])
-                _gather_force(i, fbuf, f_ext, lo_d, hi_d, f, w)
-                _integrate(i, dt, w, f, state, inv_mass, free, gravity, mass_damping, ground_z,
-                           friction, use_ground)
+            if par:
+                for i in prange(n_step):
+                    _gather_integrate(i, dt, fbuf, f_ext, lo_d, hi_d, f, vert_rate, state, inv_mass, free,
+                                      gravity, mass_damping, ground_z, friction, use_ground)
+            else:
+                for i in range(n_step):
+                    _gather_integrate(i, dt, fbuf, f_ext, lo_d, hi_d, f, vert_rate, state, inv_mass, free,
+                                      gravity, mass_damping, ground_z, friction, use_ground)
             continue
-        for i in prange(n_step):
-            _gather_force(i, fbuf, f_ext, lo_d, hi_d, f, float(1 << vert_rate[i]))
+        if par:
+            for i in prange(n_step):
+                _gather_force(i, fbuf, f_ext, lo_d, hi_d, f, float(1 << vert_rate[i]))
+        else:
+            for i in range(n_step):
+                _gather_force(i, fbuf, f_ext, lo_d, hi_d, f, float(1 << vert_rate[i]))
         for k in range(n_hang - 1, -1, -1):
             h = hang[k]
             if vert_rate[h] > depth:
@@ -568,9 +596,14 @@ def advance(n_sub, dt, rate_offsets, vert_offsets, vert_rate, local_tets, tet_ma
                 f[a, d] += half
                 f[b, d] += half
                 f[h, d] = 0.0
-        for i in prange(n_step):
-            _integrate(i, dt, float(1 << vert_rate[i]), f, state, inv_mass, free, gravity,
-                       mass_damping, ground_z, friction, use_ground)
+        if par:
+            for i in prange(n_step):
+                _integrate(i, dt, float(1 << vert_rate[i]), f, state, inv_mass, free, gravity,
+                           mass_damping, ground_z, friction, use_ground)
+        else:
+            for i in range(n_step):
+                _integrate(i, dt, float(1 << vert_rate[i]), f, state, inv_mass, free, gravity,
+                           mass_damping, ground_z, friction, use_ground)
         for k in range(n_hang):
             h = hang[k]
             if vert_rate[h] > depth:

@@ -340,6 +340,15 @@ class Simulator:
         """Linear momentum (3,) [kg m/s] of the front."""
         return (self.layout.mass[:, None] * self._v).sum(axis=0)
 
+    def warm_up(self):
+        """Step one frame and take it back: loads (or compiles) every kernel of the stepping and
+        switching path before the first real frame. The state is unchanged afterwards."""
+        snap = self.snapshot()
+        last = self.last_stats
+        self.step(1.0 / self.config.frame_rate)
+        self.restore(snap)
+        self.last_stats = last
+
     # ------------------------------------------------------------------ snapshot / restore
     def snapshot(self):
         """A deep copy of the whole dynamic state (dict of arrays and scalars)."""
