@@ -2,6 +2,7 @@
 """A local push on the inhomogeneous bunny: where adaptivity should shine.
 
     python bench/local_push.py --json OUT.json --png DIR [--mesh PATH] [--duration 2]
+                               [--sweep 1e-4 2e-4 3e-4] [--switching JSON] [--reuse-full]
 
 The bunny (``../shared/data/models/bunny_6.6k.obj``, 15 cm, stiff bottom 2e5 Pa to soft top
 1e4 Pa, log gradient) rests on the ground under gravity; a handle on its back (a 2 cm sphere)
@@ -10,18 +11,21 @@ from the same state, settled for ``--settle`` s at full resolution (the adaptive
 starts at the leaves and coarsens where it may). Adaptive vs full resolution on the same
 2-level tree; the figures and keys are those of paper_box.py, errors
 over the bunny's longest bounding-box edge. Damping as in paper_box.py (Kelvin-Voigt 1e-4 s,
-mass 8 /s to settle the drop onto the ground).
+mass 8 /s to settle the drop onto the ground). ``sweep`` repeats the adaptive run for values
+of ``switching.coarsen_midpoint_tol``, the setting that trades speed for accuracy here (how far
+coarsening may move the settled, sagging body at once).
 """
 
 import argparse
 import json
+import pickle
 import sys
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
-from _common import ROOT, build_model, cached_tree, compare, finest_vertices, plots, public, run
+from _common import CACHE, ROOT, build_model, cached_tree, compare, finest_vertices, full_run, plots, public, run
 from tet_adaptive_ros.sim import Simulator, sim_config_from_dict
 from tet_adaptive_ros.sim.config import SimConfig
 from tet_adaptive_ros.mesh.voxel import winding_numbers
@@ -43,6 +47,12 @@ def main(argv=None):
     ap.add_argument("--T3", type=float, default=SimConfig().T3)
     ap.add_argument("--coarsen-indicator", type=float, default=SimConfig().coarsen_indicator,
                     help="children coarsen when their jumps stay below this fraction of T3")
+    ap.add_argument("--switching", default="{}", metavar="JSON",
+                    help='more switching settings, e.g. \'{"coarsen_midpoint_tol": 3e-4}\'')
+    ap.add_argument("--sweep", type=float, nargs="*", default=[1e-4, 2e-4, 3e-4],
+                    help="also run these switching.coarsen_midpoint_tol values")
+    ap.add_argument("--reuse-full", action="store_true",
+                    help="reuse the cached settled state and full-resolution run (for iterating)")
     ap.add_argument("--settle", type=float, default=1.0,
                     help="seconds of full-resolution settling under gravity before the timed runs (not timed)")
     args = ap.parse_args(argv)
@@ -62,31 +72,46 @@ def main(argv=None):
     length = float(np.ptp(tree.rest_positions, axis=0).max())
     start = None
     if args.settle > 0:  # the bunny rests on the ground: both runs start from the same settled state
-        settler = Simulator(model, sim_config_from_dict(dict(base, mode="finest")))
-        settler.warm_up()
-        for _ in range(int(round(args.settle * RATE))):
-            settler.step(1.0 / RATE)
-        start = settler.snapshot()
-        print(f"  settled {args.settle:g} s, max speed {np.abs(settler.velocities).max():.2e} m/s", file=sys.stderr)
-    full = run(model, dict(base, mode="finest"), args.duration, RATE, embed, "full", schedule=schedule, start=start)
-    res = run(model, dict(base, mode="adaptive", switching={"T3": args.T3, "coarsen_indicator": args.coarsen_indicator}), args.duration, RATE, embed,
-              "adaptive", schedule=schedule, start=start)
-    cmp = compare(full, res, length)
-    out = public(cmp)
-    # METHOD.md 4 measures every finest vertex, including the voxel cover's corners outside the
-    # bunny; the same figures over the vertices inside its surface say how the body itself fares
+        settled = CACHE / f"bunny-settled-{tree.content_hash[:12]}-{args.settle:g}.pkl"
+        if args.reuse_full and settled.exists():
+            start = pickle.loads(settled.read_bytes())
+        else:
+            settler = Simulator(model, sim_config_from_dict(dict(base, mode="finest")))
+            settler.warm_up()
+            for _ in range(int(round(args.settle * RATE))):
+                settler.step(1.0 / RATE)
+            start = settler.snapshot()
+            CACHE.mkdir(parents=True, exist_ok=True)
+            settled.write_bytes(pickle.dumps(start))
+            print(f"  settled {args.settle:g} s, max speed {np.abs(settler.velocities).max():.2e} m/s", file=sys.stderr)
+    full = full_run(model, base, args.duration, RATE, embed, schedule=schedule, start=start,
+                    schedule_key=f"push {args.force} N for {args.push} s, settled {args.settle} s", reuse=args.reuse_full)
     inside = winding_numbers(tree.rest_positions[embed[0]], tree.render_positions, tree.render_faces) > 0.5
-    err = np.linalg.norm(res["positions"][:, inside].astype(np.float64) - full["positions"][:, inside], axis=2) / length
-    out["err_avg_inside_surface"] = float(err.mean())
-    out["err_max_inside_surface"] = float(err.max())
-    worst = embed[0][cmp["err_max_vertex"]]
-    out["err_max_where"] = {"time_s": (cmp["err_max_frame"] + 1) / RATE,
-                            "rest_position_m": tree.rest_positions[worst].round(4).tolist(),
-                            "inside_surface_bbox": bool(np.all((tree.rest_positions[worst] >= tree.render_positions.min(0))
-                                                               & (tree.rest_positions[worst] <= tree.render_positions.max(0))))}
-    out.update({"T3": args.T3, "coarsen_indicator": args.coarsen_indicator, "full_seconds": float(full["wall"].sum()),
-                "adaptive_seconds": float(res["wall"].sum()), "length_m": length,
+
+    def adaptive(extra):
+        switching = dict(json.loads(args.switching), T3=args.T3, coarsen_indicator=args.coarsen_indicator, **extra)
+        res = run(model, dict(base, mode="adaptive", switching=switching), args.duration, RATE, embed,
+                  f"adaptive {extra}", schedule=schedule, start=start)
+        cmp = compare(full, res, length)
+        out = public(cmp)
+        # METHOD.md 4 measures every finest vertex, including the voxel cover's corners outside
+        # the bunny; the same figures over the vertices inside its surface say how the body fares
+        err = np.linalg.norm(res["positions"][:, inside].astype(np.float64) - full["positions"][:, inside], axis=2) / length
+        out["err_avg_inside_surface"] = float(err.mean())
+        out["err_max_inside_surface"] = float(err.max())
+        worst = embed[0][cmp["err_max_vertex"]]
+        out["err_max_where"] = {"time_s": (cmp["err_max_frame"] + 1) / RATE,
+                                "rest_position_m": tree.rest_positions[worst].round(4).tolist(),
+                                "inside_surface_bbox": bool(np.all((tree.rest_positions[worst] >= tree.render_positions.min(0))
+                                                                   & (tree.rest_positions[worst] <= tree.render_positions.max(0))))}
+        out.update({"switching": switching, "adaptive_seconds": float(res["wall"].sum())})
+        return res, cmp, out
+
+    res, cmp, out = adaptive({})
+    out.update({"full_seconds": float(full["wall"].sum()), "length_m": length,
                 "leaves": int(tree.level_offsets[-1] - tree.level_offsets[-2])})
+    if args.sweep:  # the accuracy / speed trade-off of coarsening
+        out["sweep"] = [adaptive({"coarsen_midpoint_tol": tol})[2] for tol in args.sweep]
     print(json.dumps(out, indent=2))
     if args.json:
         with open(args.json, "w") as fh:

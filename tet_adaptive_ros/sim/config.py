@@ -13,11 +13,13 @@ Schema (all keys optional; SI units)::
     ground: {enabled: false, z: auto, friction: 0.5}       # z: auto = the body's lowest rest point
     handles: [{name: hand, shape: sphere, center: [...], radius: 0.02, force: [0, 0, 0], torque: [0, 0, 0]}]
     switching: {T3: 0.07, strain_floor: 0.05, size_exponent: 2, coarsen_hysteresis: 0.8,
-                coarsen_indicator: 0.3, update_every: 1, min_dwell: 10}
+                coarsen_indicator: 0.3, coarsen_midpoint_tol: 1.5e-4, update_every: 1, min_dwell: 10}
         # indicator of a front tet: the largest strain jump to a face neighbour, over
         # max(largest strain on the front, strain_floor), times 2^(-size_exponent * level);
         # refine above T3; children coarsen below coarsen_indicator * T3; min_dwell: frames a
-        # refined tet stays refined
+        # refined tet stays refined; coarsen_midpoint_tol: how far (a fraction of the body's
+        # longest bounding-box edge) the 8 children's edge midpoints may lie off the parent's
+        # straight edges, i.e. how much coarsening may move the body at once
     guard: {strain_limit: 1.0, max_retries: 4}
 """
 
@@ -79,6 +81,7 @@ class SimConfig:
     update_every: int = 1
     min_dwell: int = 10
     size_exponent: float = 2.0
+    coarsen_midpoint_tol: float = 1.5e-4
     strain_limit: float = 1.0
     max_retries: int = 4
 
@@ -173,6 +176,7 @@ def sim_config_from_dict(d: dict | None) -> SimConfig:
     cfg.update_every = _num(sw, "update_every", 1, "switching.", lo=1, integer=True)
     cfg.min_dwell = _num(sw, "min_dwell", 10, "switching.", lo=0, integer=True)
     cfg.size_exponent = _num(sw, "size_exponent", 2.0, "switching.", lo=0.0, hi=4.0)
+    cfg.coarsen_midpoint_tol = _num(sw, "coarsen_midpoint_tol", 1.5e-4, "switching.", lo=0.0)
     guard = d.get("guard", {}) or {}
     cfg.strain_limit = _num(guard, "strain_limit", 1.0, "guard.", lo=1e-6)
     cfg.max_retries = _num(guard, "max_retries", 4, "guard.", lo=0, hi=12, integer=True)

@@ -41,6 +41,8 @@ class FrontLayout:
 
 
 _WINDOW = 2048  # tet ids per locality window of the layout order
+_EDGE_A = np.array([0, 0, 0, 1, 1, 2])  # the local edges of the midpoints m4..m9 (tree.py)
+_EDGE_B = np.array([1, 2, 3, 2, 3, 3])
 
 
 @njit(cache=True)
@@ -180,7 +182,9 @@ def update_front(model: SimModel, front_tets, front_strain, positions, cfg, forc
     on the front, over the largest strain on the front (floored), above ``T3``. Coarsening needs
     all three paper conditions plus hysteresis: the parent's strain inside its range shrunk by
     ``coarsen_hysteresis``, all 8 children on the front, and every child's strain jump to the
-    parent and its own indicator below ``coarsen_indicator * T3``; ``may_coarsen`` (T,) bool,
+    parent and its own indicator below ``coarsen_indicator * T3`` (judged at the parent's size),
+    and the 6 edge midpoints within ``coarsen_midpoint_tol`` (a fraction of the body's longest
+    bounding-box edge) of the parent's straight edges; ``may_coarsen`` (T,) bool,
     if given, vetoes parents refined too recently (the simulator's minimum dwell).
     """
     tree = model.tree
@@ -231,7 +235,14 @@ def update_front(model: SimModel, front_tets, front_strain, positions, cfg, forc
                     * w_parent)
         kid_indicator = indicator[kids].max(axis=1) / w_kids * w_parent
         limit = cfg.coarsen_indicator * cfg.T3
+        # what coarsening moves at once: the 6 edge midpoints snap onto the parent's straight
+        # edges; allowed only while they lie within coarsen_midpoint_tol of the body's size
+        fine = tree.tet_fine_vertices[cand]
+        corners = positions[fine[:, :4]]
+        straight = 0.5 * (corners[:, _EDGE_A] + corners[:, _EDGE_B])
+        bend = np.sqrt(((positions[fine[:, 4:]] - straight) ** 2).sum(axis=2)).max(axis=1)
         ok = (in_range & (kid_jump < limit) & (kid_indicator < limit)
+              & (bend <= cfg.coarsen_midpoint_tol * model.body_size)
               & ~refine_full[kids].any(axis=1))
         if may_coarsen is not None:
             ok &= may_coarsen[cand]

@@ -45,6 +45,11 @@ class SimModel:
         """Number of levels."""
         return self.tree.n_levels
 
+    @property
+    def body_size(self):
+        """Longest edge [m] of the rest bounding box (the length errors are measured against)."""
+        return float(np.ptp(self.rest_positions, axis=0).max())
+
 
 def _face_neighbors(tets, level_offsets):
     """Same-level face adjacency (T, 4) in global ids: neighbour across the face opposite node k, or -1."""
