@@ -312,3 +312,20 @@ def test_multirate_undamped_energy_bounded_on_a_mixed_front(tree_l1):
     assert len(sim.layout.rate_offsets) == 3
     assert np.abs(series).max() < 0.15, np.abs(series).max()
     assert abs(series[-20:].mean() - series[:20].mean()) < 0.02, (series[:20].mean(), series[-20:].mean())
+
+
+def test_coarsening_waits_while_it_would_move_the_body(tree_l1):
+    """A bent body: the children coarsen only where their edge midpoints lie within
+    coarsen_midpoint_tol of the parents' straight edges."""
+    from tet_adaptive_ros.sim.config import sim_config_from_dict
+    from tet_adaptive_ros.sim.front import tet_strain
+    model = Simulator(tree_l1, {}).model
+    rest = model.rest_positions
+    bent = rest + np.stack([np.zeros(len(rest)), np.zeros(len(rest)), 0.02 * (rest[:, 0] / 0.4) ** 2], axis=1)
+    children = np.arange(*tree_l1.level_offsets[1:3]).astype(np.int32)
+    strain = tet_strain(model, children, bent)
+    # a bend of 2 cm over 0.4 m: midpoints leave the parents' edges by up to ~1e-4 of the length
+    for tol, expect in ((1e-6, 0), (1e-2, len(tree_l1.level_tets(0)))):
+        cfg = sim_config_from_dict({"switching": {"coarsen_midpoint_tol": tol, "coarsen_indicator": 1.0, "T3": 10.0}})
+        res = update_front(model, children, strain, bent, cfg)
+        assert res.refined == 0 and res.coarsened == expect, (tol, res.coarsened)
