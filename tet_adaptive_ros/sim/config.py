@@ -12,7 +12,7 @@ Schema (all keys optional; SI units)::
     fixed: [{shape: box, min: [...], max: [...]}]          # or sphere/capsule, or {vertices: [...]}
     ground: {enabled: false, z: auto, friction: 0.5}       # z: auto = the body's lowest rest point
     handles: [{name: hand, shape: sphere, center: [...], radius: 0.02, force: [0, 0, 0], torque: [0, 0, 0]}]
-    switching: {T3: 0.07, strain_floor: 0.05, size_exponent: 2, coarsen_hysteresis: 0.8,
+    switching: {T3: 0.1, strain_floor: 0.05, size_exponent: 2, coarsen_hysteresis: 0.8,
                 coarsen_indicator: 0.3, coarsen_midpoint_tol: 1.5e-4, update_every: 1, min_dwell: 10}
         # indicator of a front tet: the largest strain jump to a face neighbour, over
         # max(largest strain on the front, strain_floor), times 2^(-size_exponent * level);
@@ -74,7 +74,7 @@ class SimConfig:
     ground_z: float | None = None
     friction: float = 0.5
     handles: list = field(default_factory=list)
-    T3: float = 0.07
+    T3: float = 0.1
     strain_floor: float = 0.05
     coarsen_hysteresis: float = 0.8
     coarsen_indicator: float = 0.3
@@ -169,7 +169,7 @@ def sim_config_from_dict(d: dict | None) -> SimConfig:
     if len(set(names)) != len(names):
         raise InputError(f"simulation.handles names must be unique, got {names}")
     sw = d.get("switching", {}) or {}
-    cfg.T3 = _num(sw, "T3", 0.07, "switching.", lo=0.0)
+    cfg.T3 = _num(sw, "T3", 0.1, "switching.", lo=0.0)
     cfg.strain_floor = _num(sw, "strain_floor", 0.05, "switching.", lo=0.0)
     cfg.coarsen_hysteresis = _num(sw, "coarsen_hysteresis", 0.8, "switching.", lo=0.0, hi=1.0)
     cfg.coarsen_indicator = _num(sw, "coarsen_indicator", 0.3, "switching.", lo=0.0, hi=1.0)

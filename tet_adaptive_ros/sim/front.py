@@ -173,7 +173,7 @@ class SwitchResult:
 
 
 def update_front(model: SimModel, front_tets, front_strain, positions, cfg, force_refine=None,
-                 may_coarsen=None) -> SwitchResult:
+                 may_coarsen=None, owner=None) -> SwitchResult:
     """Apply METHOD.md 3.2 to a front: refine out-of-range or high-indicator tets, coarsen safe parents.
 
     front_tets (nF,) global ids; front_strain (nF, 6) their Voigt strains; positions (V, 3) pool
@@ -185,22 +185,24 @@ def update_front(model: SimModel, front_tets, front_strain, positions, cfg, forc
     parent and its own indicator below ``coarsen_indicator * T3`` (judged at the parent's size),
     and the 6 edge midpoints within ``coarsen_midpoint_tol`` (a fraction of the body's longest
     bounding-box edge) of the parent's straight edges; ``may_coarsen`` (T,) bool,
-    if given, vetoes parents refined too recently (the simulator's minimum dwell).
+    if given, vetoes parents refined too recently (the simulator's minimum dwell); ``owner``
+    (T,) is :func:`front_owner` of this front when the caller has it.
     """
     tree = model.tree
     T = len(model.tets)
     front_tets = np.asarray(front_tets, dtype=np.int32)
     eps = np.asarray(front_strain)
-    eps_full = np.zeros((T, 6))
-    eps_full[front_tets] = eps
+    pos_of = np.full(T, -1, dtype=np.int32)  # front position of each front tet (strain row)
+    pos_of[front_tets] = np.arange(len(front_tets), dtype=np.int32)
     vr = tree.valid_range[front_tets]
     out_of_range = np.any((eps <= vr[:, :, 0]) | (eps >= vr[:, :, 1]), axis=1)
     scale = max(float(np.sqrt((eps ** 2).sum(axis=1)).max(initial=0.0)), cfg.strain_floor)
-    owner = front_owner(model, front_tets)
+    if owner is None:
+        owner = front_owner(model, front_tets)
     nbr = model.face_neighbors[front_tets]
     own = np.where(nbr >= 0, owner[np.maximum(nbr, 0)], -1)
     has = own >= 0
-    jump = np.where(has, np.sqrt(((eps[:, None, :] - eps_full[np.maximum(own, 0)]) ** 2).sum(axis=2)), 0.0)
+    jump = np.where(has, np.sqrt(((eps[:, None, :] - eps[pos_of[np.maximum(own, 0)]]) ** 2).sum(axis=2)), 0.0)
     jump /= scale
     indicator = np.zeros(T)
     indicator[front_tets] = jump.max(axis=1)
@@ -209,7 +211,7 @@ def update_front(model: SimModel, front_tets, front_strain, positions, cfg, forc
     # size weight: a strain error over a tet of size h displaces the body by ~ h times it, so
     # a tet half the size matters 2^-p as much (p = size_exponent; 0 = the plain jump)
     size_weight = 2.0 ** (-cfg.size_exponent * np.arange(model.n_levels))
-    indicator *= size_weight[tree.tet_level]
+    indicator[front_tets] *= size_weight[tree.tet_level[front_tets]]
     is_leaf = tree.tet_children[front_tets, 0] < 0
     refine = ~is_leaf & (out_of_range | (indicator[front_tets] > cfg.T3))
     if force_refine is not None:
@@ -231,7 +233,7 @@ def update_front(model: SimModel, front_tets, front_strain, positions, cfg, forc
         # and the children's jumps stand for the jumps it would show
         w_parent = size_weight[tree.tet_level[cand]]
         w_kids = size_weight[tree.tet_level[kids[:, 0]]]
-        kid_jump = (np.sqrt(((eps_full[kids] - eps_parent[:, None, :]) ** 2).sum(axis=2)).max(axis=1) / scale
+        kid_jump = (np.sqrt(((eps[pos_of[kids]] - eps_parent[:, None, :]) ** 2).sum(axis=2)).max(axis=1) / scale
                     * w_parent)
         kid_indicator = indicator[kids].max(axis=1) / w_kids * w_parent
         limit = cfg.coarsen_indicator * cfg.T3

@@ -223,7 +223,7 @@ class Simulator:
         if cfg.mode == "adaptive" and self.frame % cfg.update_every == 0:
             self._sync_pool()
             res = update_front(self.model, self.layout.front_tets, self._strain, self.positions, cfg,
-                               may_coarsen=self.frame - self._refined_at >= cfg.min_dwell)
+                               may_coarsen=self.frame - self._refined_at >= cfg.min_dwell, owner=self._owner)
             refined, coarsened = res.refined, res.coarsened
             self._mark_refined(res.front_tets)
             if refined or coarsened:
