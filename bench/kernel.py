@@ -7,9 +7,11 @@ pins the front to the finest level and times ``kernels.advance`` (strain, S = C 
 the per-tet 6x6 C, Kelvin-Voigt damping, per-chunk scatter, reduction, hanging elimination,
 integration) after a warm-up, at the current numba thread count; best of ``--repeats``.
 
-Two figures: ``ns_per_tet_substep`` for the homogeneous box (its material table has one row)
-and ``ns_per_tet_substep_distinct_C`` with every front tet given its own, slightly perturbed
-C row (what an inhomogeneous body streams). The tree is cached under ``bench/.cache/``
+Three figures: ``ns_per_tet_substep`` for the homogeneous box (its leaves share one material
+row); ``ns_per_tet_substep_distinct_C`` with every front tet given its own isotropic C row
+(scaled, what an inhomogeneous body's leaves stream: the kernel reads Lame's two numbers per
+tet); ``ns_per_tet_substep_distinct_anisotropic_C`` with every tet its own anisotropic row
+(what estimated coarse tets of an inhomogeneous body stream: 21 numbers per tet). The tree is cached under ``bench/.cache/``
 (estimating 100k leaves takes ~30 s); delete the file to rebuild it.
 """
 
@@ -37,10 +39,12 @@ def time_advance(sim, C_table, tet_mat, substeps, repeats):
     """Best wall time [s] of ``repeats`` calls of ``advance`` for ``substeps`` substeps."""
     lay, cfg = sim.layout, sim.config
     f_ext = np.zeros_like(sim._x)
+    packed = kernels.pack_materials(C_table)
 
     def run(n):
         # same arguments as Simulator.step (ground off, a strain limit that never trips)
         return kernels.advance(n, 1e-5, lay.rate_offsets, lay.vert_offsets, lay.vert_rate, lay.local_tets, tet_mat, sim._x, sim._v, lay.rest, C_table,
+                               *packed,
                                cfg.kelvin_voigt, sim._fbuf, sim._f, f_ext, lay.inv_mass, lay.free,
                                lay.hang, lay.hang_a, lay.hang_b, cfg.gravity, cfg.mass_damping,
                                0.0, 0.0, False, sim._strain, 10.0)
@@ -74,15 +78,23 @@ def main():
 
     t_homog = time_advance(sim, m.C_table, lay.tet_mat, args.substeps, args.repeats)
     sim._x[:], sim._v[:] = x0, v0
-    # every front tet its own row: C scaled by a distinct factor close to 1 (stays SPD)
+    # every front tet its own row: C scaled by a distinct factor close to 1 (stays isotropic
+    # and SPD), as an inhomogeneous body's leaves have
     scale = 1.0 + 1e-3 * rng.random(n_front)
     C_distinct = np.ascontiguousarray(m.C_table[lay.tet_mat] * scale[:, None, None])
     mat_distinct = np.arange(n_front, dtype=np.int32)
     t_dist = time_advance(sim, C_distinct, mat_distinct, args.substeps, args.repeats)
+    sim._x[:], sim._v[:] = x0, v0
+    # every tet its own anisotropic row (a small symmetric perturbation), as estimated coarse
+    # tets of an inhomogeneous body have: the general 21-entry path
+    P = 1e-3 * rng.standard_normal((n_front, 6, 6))
+    C_aniso = np.ascontiguousarray(C_distinct + C_distinct[:, :1, :1] * (P + np.swapaxes(P, 1, 2)) * 0.5)
+    t_aniso = time_advance(sim, C_aniso, mat_distinct, args.substeps, args.repeats)
 
     per = args.substeps * n_front
     out = {"ns_per_tet_substep": t_homog / per * 1e9,
            "ns_per_tet_substep_distinct_C": t_dist / per * 1e9,
+           "ns_per_tet_substep_distinct_anisotropic_C": t_aniso / per * 1e9,
            "front_tets": n_front, "vertices": int(len(lay.active)), "materials": int(len(m.C_table)),
            "threads": numba.get_num_threads(), "substeps": args.substeps, "repeats": args.repeats}
     print(json.dumps(out, indent=2))

@@ -329,3 +329,29 @@ def test_coarsening_waits_while_it_would_move_the_body(tree_l1):
         cfg = sim_config_from_dict({"switching": {"coarsen_midpoint_tol": tol, "coarsen_indicator": 1.0, "T3": 10.0}})
         res = update_front(model, children, strain, bent, cfg)
         assert res.refined == 0 and res.coarsened == expect, (tol, res.coarsened)
+
+
+def test_isotropic_material_path_matches_the_general_one():
+    """Leaves of a graded body each have their own isotropic C: the kernel streams (lambda, mu)
+    for them; forcing the general 21-entry path gives the same motion to round-off."""
+    from tet_adaptive_ros.material import isotropic_C
+    from tet_adaptive_ros.sim import kernels
+    E, nu = 3e5, 0.3
+    Cp, lame, iso = kernels.pack_materials(np.stack([isotropic_C(E, nu), isotropic_C(E, nu) + np.diag([0, 0, 0, 1e3, 0, 0])]))
+    assert iso.tolist() == [True, False]
+    assert lame[0] == pytest.approx([E * nu / ((1 + nu) * (1 - 2 * nu)), E / (2 * (1 + nu))], rel=1e-12)
+    tree = box_tree(stiffness={"kind": "gradient", "axis": "x", "start": 0.0, "end": 0.4,
+                               "youngs_start": 1e6, "youngs_end": 1e5, "poisson": 0.3})
+    runs = []
+    for force_general in (False, True):
+        sim = Simulator(tree, {"mode": "finest", "fixed": WALL})
+        if force_general:
+            sim.model.C_isotropic = np.zeros_like(sim.model.C_isotropic)
+        else:
+            assert sim.model.C_isotropic[sim.layout.tet_mat].all() and len(sim.model.C_table) > 100
+        for _ in range(6):
+            sim.step(1 / 60)
+        runs.append(sim.vertex_positions().copy())
+    disp = np.abs(runs[1] - tree.rest_positions).max()
+    assert disp > 1e-4
+    assert np.abs(runs[0] - runs[1]).max() < 1e-9 * disp

@@ -273,6 +273,31 @@ def _block_mixed(G, nb, beta, damp, w):
                    _dot6_gathered(G, j, 4, s), _dot6_gathered(G, j, 5, s))
 
 
+@njit(cache=True, fastmath=_FM, error_model="numpy")
+def _block_iso(G, nb, beta, damp, w):
+    """Forces (times w) of the nb gathered tets of a block of isotropic materials, (lambda, mu)
+    gathered into the first two _C rows: S = lambda tr(s) I + 2 mu s (engineering shear: mu gamma)."""
+    B = BLOCK
+    if damp:
+        for j in range(nb):
+            b, vol, f, e, s = _strain(G, j, True, beta)
+            lam = G[_C * B + j]
+            mu = G[(_C + 1) * B + j]
+            tr = lam * (s[0] + s[1] + s[2])
+            m2 = 2.0 * mu
+            _store(G, j, b, vol * w, f, e, tr + m2 * s[0], tr + m2 * s[1], tr + m2 * s[2],
+                   mu * s[3], mu * s[4], mu * s[5])
+    else:
+        for j in range(nb):
+            b, vol, f, e, s = _strain(G, j, False, beta)
+            lam = G[_C * B + j]
+            mu = G[(_C + 1) * B + j]
+            tr = lam * (s[0] + s[1] + s[2])
+            m2 = 2.0 * mu
+            _store(G, j, b, vol * w, f, e, tr + m2 * s[0], tr + m2 * s[1], tr + m2 * s[2],
+                   mu * s[3], mu * s[4], mu * s[5])
+
+
 @njit(cache=True, inline="always")
 def _gather(G, start, nb, local_tets, tet_mat, t0, state, nq):
     """Vertex differences of tets start..start+nb-1 into the _R, _D (and _W) rows of G.
@@ -298,15 +323,16 @@ def _gather(G, start, nb, local_tets, tet_mat, t0, state, nq):
 
 
 @njit(cache=True)
-def _chunk_forces(lo, hi, rate_offsets, local_tets, tet_mat, state, C, Cp, beta, G, buf, strain_out,
-                  wlo, whi):
+def _chunk_forces(lo, hi, rate_offsets, local_tets, tet_mat, state, C, Cp, Ciso, iso, beta, G, buf,
+                  strain_out, wlo, whi):
     """Forces of front tets lo..hi-1 added into buf (n, 3), which the caller keeps zeroed.
 
     Tets of rate class r (positions rate_offsets[r]..rate_offsets[r+1]-1) step 2^r fine
     substeps at once: their forces are weighted by 2^r (the impulse of that longer step).
     state (n, 9) holds per vertex its rest position, position and velocity (one or two cache
     lines per vertex gathered instead of three). Blocks of BLOCK tets, never straddling a class
-    boundary: a gather of vertex differences (and of the C rows when materials differ: from
+    boundary: a gather of vertex differences (and of the materials when they differ: Lame's
+    (lambda, mu) from Ciso (M, 2) when all are isotropic (iso (M,) bool), else the C rows from
     Cp (M, 21), the packed upper triangles, when it has rows, else from C) into the scratch G
     (_ROWS * BLOCK,), a branch-free vectorised compute loop, then a scatter in tet order (so
     every vertex sums its contributions in the same order as a plain tet loop). Returns the
@@ -327,8 +353,20 @@ def _chunk_forces(lo, hi, rate_offsets, local_tets, tet_mat, state, C, Cp, beta,
                 uniform = _gather(G, start, nb, local_tets, tet_mat, t0, state, 9)
             else:
                 uniform = _gather(G, start, nb, local_tets, tet_mat, t0, state, 6)
+            all_iso = False
+            if not uniform:
+                all_iso = True
+                for j in range(nb):
+                    if not iso[tet_mat[start + j]]:
+                        all_iso = False
             if uniform:
                 _block_uniform(G, nb, C, t0, beta, damp, w)
+            elif all_iso:
+                for j in range(nb):
+                    t = tet_mat[start + j]
+                    G[_C * B + j] = Ciso[t, 0]
+                    G[(_C + 1) * B + j] = Ciso[t, 1]
+                _block_iso(G, nb, beta, damp, w)
             elif Cp.shape[0] > 0:
                 for j in range(nb):
                     t = tet_mat[start + j]
@@ -366,12 +404,19 @@ def _chunk_forces(lo, hi, rate_offsets, local_tets, tet_mat, state, C, Cp, beta,
 
 
 @njit(parallel=True, cache=True)
-def _pack_symmetric(C):
-    """(M, 21) upper triangles of C (M, 6, 6) row by row, or (0, 21) when some C is not
-    exactly symmetric. Blocks of mixed materials stream their rows per tet (an inhomogeneous
-    body has a row per tet): 21 doubles instead of 36 of memory traffic, same values."""
+def pack_materials(C):
+    """The kernel's views of a material table C (M, 6, 6) [Pa], computed once per model.
+
+    Returns ``(Cp, Ciso, iso)``: Cp (M, 21) the upper triangles row by row, or (0, 21) when
+    some C is not exactly symmetric (blocks of mixed materials then stream the full rows);
+    Ciso (M, 2) Lame's (lambda, mu) and iso (M,) bool, true where C is isotropic to a relative
+    1e-12 (what every stiffness function gives a leaf). Blocks of mixed isotropic materials
+    stream 2 doubles per tet instead of 21 (an inhomogeneous body has a row per leaf).
+    """
     M = C.shape[0]
     P = np.empty((M, 21))
+    Ciso = np.zeros((M, 2))
+    iso = np.zeros(M, dtype=np.bool_)
     ok = np.ones(M, dtype=np.bool_)
     for t in prange(M):
         k = 0
@@ -381,9 +426,26 @@ def _pack_symmetric(C):
                 if C[t, b, a] != C[t, a, b]:
                     ok[t] = False
                 k += 1
+        lam = (C[t, 0, 1] + C[t, 0, 2] + C[t, 1, 2]) / 3.0
+        mu = (C[t, 3, 3] + C[t, 4, 4] + C[t, 5, 5]) / 3.0
+        tol = 1e-12 * abs(C[t, 0, 0])
+        good = mu > 0.0
+        for a in range(6):
+            for b in range(6):
+                if a < 3 and b < 3:
+                    want = lam + 2.0 * mu if a == b else lam
+                elif a == b:
+                    want = mu
+                else:
+                    want = 0.0
+                if abs(C[t, a, b] - want) > tol:
+                    good = False
+        iso[t] = good
+        Ciso[t, 0] = lam
+        Ciso[t, 1] = mu
     if not ok.all():
-        return np.empty((0, 21))
-    return P
+        return np.empty((0, 21)), Ciso, iso
+    return P, Ciso, iso
 
 
 @njit(cache=True, inline="always")
@@ -460,9 +522,9 @@ def _chunk_bounds(count, c, n_chunks):
 
 
 @njit(parallel=True, cache=True)
-def advance(n_sub, dt, rate_offsets, vert_offsets, vert_rate, local_tets, tet_mat, x, v, X, C, beta,
-            fbuf, f, f_ext, inv_mass, free, hang, hang_a, hang_b, gravity, mass_damping, ground_z,
-            friction, use_ground, strain_out, strain_limit):
+def advance(n_sub, dt, rate_offsets, vert_offsets, vert_rate, local_tets, tet_mat, x, v, X, C, Cp, Ciso,
+            iso, beta, fbuf, f, f_ext, inv_mass, free, hang, hang_a, hang_b, gravity, mass_damping,
+            ground_z, friction, use_ground, strain_out, strain_limit):
     """Advance the compact state ``n_sub`` fine substeps of ``dt`` seconds (multi-rate symplectic Euler).
 
     Front tets are ordered by rate class: class r (positions ``rate_offsets[r]`` to
@@ -486,7 +548,7 @@ def advance(n_sub, dt, rate_offsets, vert_offsets, vert_rate, local_tets, tet_ma
     edge midpoints.
 
     local_tets (nF, 4) compact ids; tet_mat (nF,) int32 material ids into the table C (M, 6, 6)
-    [Pa]; X (n, 3) compact rest positions [m]; x, v, f (n, 3); fbuf (N_CHUNKS, n, 3) scratch;
+    [Pa], with Cp, Ciso, iso its :func:`pack_materials` views; X (n, 3) compact rest positions [m]; x, v, f (n, 3); fbuf (N_CHUNKS, n, 3) scratch;
     inv_mass (n,) [1/kg]; free (n,) bool; hang, hang_a, hang_b (h,) compact ids coarsest first;
     strain_out (nF, 6) receives each tet's Voigt strain at its last firing.
     Returns ``(substeps_done, max_strain)``: fewer than ``n_sub`` when a strain component
@@ -528,7 +590,6 @@ def advance(n_sub, dt, rate_offsets, vert_offsets, vert_rate, local_tets, tet_ma
                 buf[i, 0] = 0.0
                 buf[i, 1] = 0.0
                 buf[i, 2] = 0.0
-    Cp = _pack_symmetric(C)
     n_hang = hang.shape[0]
     max_strain = 0.0
     for s in range(n_sub):
@@ -546,19 +607,19 @@ def advance(n_sub, dt, rate_offsets, vert_offsets, vert_rate, local_tets, tet_ma
         if count >= PARALLEL_MIN_TETS:
             for c in prange(n_chunks):
                 lo, hi = _chunk_bounds(count, c, n_chunks)
-                chunk_max[c] = _chunk_forces(lo, hi, rate_offsets, local_tets, tet_mat, state, C, Cp, beta,
+                chunk_max[c] = _chunk_forces(lo, hi, rate_offsets, local_tets, tet_mat, state, C, Cp, Ciso, iso, beta,
                                              scratch[c], fbuf[c], strain_out, wlo, whi)
         else:  # the same chunks in the same order on this thread: no fork/join for a few tets
             for c in range(n_chunks):
                 lo, hi = _chunk_bounds(count, c, n_chunks)
-                chunk_max[c] = _chunk_forces(lo, hi, rate_offsets, local_tets, tet_mat, state, C, Cp, beta,
+                chunk_max[c] = _chunk_forces(lo, hi, rate_offsets, local_tets, tet_mat, state, C, Cp, Ciso, iso, beta,
                                              scratch[c], fbuf[c], strain_out, wlo, whi)
         max_strain = max(max_strain, chunk_max.max())
         if not (chunk_max.max() <= strain_limit):
             # the same pass again, now keeping all the firing tets' strains for the guard
             for c in prange(n_chunks):
                 lo, hi = _chunk_bounds(count, c, n_chunks)
-                _chunk_forces(lo, hi, rate_offsets, local_tets, tet_mat, state, C, Cp, beta,
+                _chunk_forces(lo, hi, rate_offsets, local_tets, tet_mat, state, C, Cp, Ciso, iso, beta,
                               scratch[c], fbuf[c], strain_out, 0, count)
             # the buffers hold this pass's forces: clear them for the next call
             for c in prange(n_chunks):

@@ -13,6 +13,7 @@ import numpy as np
 from ..mesh.topology import TET_FACES as _FACES
 from ..mesh.topology import tet_face_neighbors
 from ..tree import TetTree
+from .kernels import pack_materials
 
 
 
@@ -31,6 +32,9 @@ class SimModel:
     C: np.ndarray                # (T, 6, 6) Pa
     material_index: np.ndarray   # (T,) int32 row of each tet in C_table
     C_table: np.ndarray          # (M, 6, 6) Pa, the distinct elasticity matrices
+    C_packed: np.ndarray         # (M, 21) Pa, their upper triangles ((0, 21) if one is not symmetric)
+    C_lame: np.ndarray           # (M, 2) Pa, (lambda, mu) of the isotropic ones
+    C_isotropic: np.ndarray      # (M,) bool, isotropic to a relative 1e-12
     lumped_mass: np.ndarray      # (T,) kg, a quarter of the tet's mass (per node)
     wave_speed: np.ndarray       # (T,) m/s, sqrt(lambda_max(C) / rho)
     min_altitude: np.ndarray     # (T,) m
@@ -129,11 +133,13 @@ def build_model(tree: TetTree) -> SimModel:
     vertex_leaf_tet[tets[leaf_lo:].reshape(-1)] = np.repeat(leaf_ids, 4)
     vertex_leaf_mass = np.bincount(tets[leaf_lo:].reshape(-1), minlength=len(pos),
                                    weights=np.repeat(tree.density[leaf_lo:] * vol[leaf_lo:] / 4.0, 4))
+    C_table = np.ascontiguousarray(table.reshape(-1, 6, 6))
+    C_packed, C_lame, C_isotropic = pack_materials(C_table)
     return SimModel(
         tree=tree, rest_positions=np.ascontiguousarray(pos), tets=np.ascontiguousarray(tets),
         Dm_inv=Dm_inv, rest_volume=vol, C=np.ascontiguousarray(tree.C),
         material_index=material_index.reshape(-1).astype(np.int32),
-        C_table=np.ascontiguousarray(table.reshape(-1, 6, 6)),
+        C_table=C_table, C_packed=C_packed, C_lame=C_lame, C_isotropic=C_isotropic,
         lumped_mass=tree.density * vol / 4.0, wave_speed=wave, min_altitude=min_alt,
         face_neighbors=_face_neighbors(tets, tree.level_offsets),
         boundary_ptr=ptr, boundary_vertices=bverts,

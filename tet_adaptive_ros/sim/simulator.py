@@ -184,7 +184,8 @@ class Simulator:
             done, max_strain = kernels.advance(
                 n_sub, dt, self.layout.rate_offsets, self.layout.vert_offsets, self.layout.vert_rate,
                 self.layout.local_tets, self.layout.tet_mat, self._x, self._v,
-                self.layout.rest, self.model.C_table, cfg.kelvin_voigt,
+                self.layout.rest, self.model.C_table, self.model.C_packed, self.model.C_lame,
+                self.model.C_isotropic, cfg.kelvin_voigt,
                 self._fbuf, self._f, f_ext, self.layout.inv_mass, self.layout.free,
                 self.layout.hang, self.layout.hang_a, self.layout.hang_b, cfg.gravity,
                 cfg.mass_damping, self.ground_z, cfg.friction, cfg.ground_enabled,
