@@ -3,7 +3,11 @@
 All kernels work on *compact* arrays over the active vertices of the current front
 (``n`` = number of active vertices). Elasticity matrices come from a material table
 ``C (M, 6, 6)`` indexed per front tet (tets with bitwise equal ``C`` share a row, so a
-homogeneous body streams one matrix; an inhomogeneous one has a row per tet). Nodal forces
+homogeneous body streams one matrix; an inhomogeneous one has a row per tet). A block whose
+tets all use one row loads it once; a block of distinct isotropic rows (an inhomogeneous
+body's leaves) streams Lame's two constants per tet; any other block streams the 21 entries of
+each tet's symmetric C (:func:`pack_materials` makes these views once per model).
+``advance`` steps at several rates: see its docstring. Nodal forces
 are scattered into ``n_chunks`` private buffers, one per fixed contiguous chunk of front tets,
 and reduced in chunk order: the sum order never depends on thread scheduling, so runs are
 bitwise repeatable for the same inputs and the same chunk count (which is fixed, not the
