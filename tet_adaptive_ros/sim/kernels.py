@@ -281,25 +281,25 @@ def _block_mixed(G, nb, beta, damp, w):
 def _block_iso(G, nb, beta, damp, w):
     """Forces (times w) of the nb gathered tets of a block of isotropic materials, (lambda, mu)
     gathered into the first two _C rows: S = lambda tr(s) I + 2 mu s (engineering shear: mu gamma)."""
-    B = BLOCK
     if damp:
         for j in range(nb):
             b, vol, f, e, s = _strain(G, j, True, beta)
-            lam = G[_C * B + j]
-            mu = G[(_C + 1) * B + j]
-            tr = lam * (s[0] + s[1] + s[2])
-            m2 = 2.0 * mu
-            _store(G, j, b, vol * w, f, e, tr + m2 * s[0], tr + m2 * s[1], tr + m2 * s[2],
-                   mu * s[3], mu * s[4], mu * s[5])
+            _store_iso(G, j, b, vol * w, f, e, s)
     else:
         for j in range(nb):
             b, vol, f, e, s = _strain(G, j, False, beta)
-            lam = G[_C * B + j]
-            mu = G[(_C + 1) * B + j]
-            tr = lam * (s[0] + s[1] + s[2])
-            m2 = 2.0 * mu
-            _store(G, j, b, vol * w, f, e, tr + m2 * s[0], tr + m2 * s[1], tr + m2 * s[2],
-                   mu * s[3], mu * s[4], mu * s[5])
+            _store_iso(G, j, b, vol * w, f, e, s)
+
+
+@njit(cache=True, fastmath=_FM, error_model="numpy", inline="always")
+def _store_iso(G, j, b, vol, f, e, s):
+    """_store with the isotropic stress of column j's gathered (lambda, mu)."""
+    B = BLOCK
+    lam = G[_C * B + j]
+    mu = G[(_C + 1) * B + j]
+    tr = lam * (s[0] + s[1] + s[2])
+    m2 = 2.0 * mu
+    _store(G, j, b, vol, f, e, tr + m2 * s[0], tr + m2 * s[1], tr + m2 * s[2], mu * s[3], mu * s[4], mu * s[5])
 
 
 @njit(cache=True, inline="always")
