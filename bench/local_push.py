@@ -69,7 +69,7 @@ def main(argv=None):
     def schedule(sim, t):
         sim.set_handle_force("back", force=[0.0, 0.0, -args.force if t < args.push else 0.0])
 
-    length = float(np.ptp(tree.rest_positions, axis=0).max())
+    length = model.body_size
     start = None
     if args.settle > 0:  # the bunny rests on the ground: both runs start from the same settled state
         settled = CACHE / f"bunny-settled-{tree.content_hash[:12]}-{args.settle:g}.pkl"

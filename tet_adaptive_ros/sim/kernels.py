@@ -357,19 +357,18 @@ def _chunk_forces(lo, hi, rate_offsets, local_tets, tet_mat, state, C, Cp, Ciso,
                 uniform = _gather(G, start, nb, local_tets, tet_mat, t0, state, 9)
             else:
                 uniform = _gather(G, start, nb, local_tets, tet_mat, t0, state, 6)
-            all_iso = False
-            if not uniform:
-                all_iso = True
+            all_iso = not uniform
+            if all_iso:  # gather Lame's constants; stop at the first anisotropic tet
                 for j in range(nb):
-                    if not iso[tet_mat[start + j]]:
+                    t = tet_mat[start + j]
+                    if not iso[t]:
                         all_iso = False
+                        break
+                    G[_C * B + j] = Ciso[t, 0]
+                    G[(_C + 1) * B + j] = Ciso[t, 1]
             if uniform:
                 _block_uniform(G, nb, C, t0, beta, damp, w)
             elif all_iso:
-                for j in range(nb):
-                    t = tet_mat[start + j]
-                    G[_C * B + j] = Ciso[t, 0]
-                    G[(_C + 1) * B + j] = Ciso[t, 1]
                 _block_iso(G, nb, beta, damp, w)
             elif Cp.shape[0] > 0:
                 for j in range(nb):

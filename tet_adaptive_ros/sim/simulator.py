@@ -2,8 +2,8 @@
 
 ``Simulator.step(frame_dt)`` advances exactly ``frame_dt`` seconds in substeps chosen from the
 CFL bound of the current front (multi-rate: each front tet steps at the largest power-of-two
-multiple of the fine substep its own CFL bound allows, see ``kernels.advance``), applies the commands queued since the last frame at the frame
-boundary, then updates the front. Same inputs give bitwise the same results; ``snapshot()`` and
+multiple of the fine substep its own CFL bound allows, see ``kernels.advance``), applies the
+commands queued since the last frame at the frame boundary, then updates the front. Same inputs give bitwise the same results; ``snapshot()`` and
 ``restore()`` capture and reinstate the whole dynamic state.
 """
 
@@ -30,14 +30,15 @@ class FrameStats:
 
     frame: int
     time: float                      # s, simulated time at the end of the frame
-    tets_per_level: list
-    front_tets: int
+    tets_per_level: list             # front tets per level after this frame's front update
+    front_tets: int                  # the same, in all
     refinements: int
     coarsenings: int
     hanging: int
     substeps: int                    # fine substeps
     dt: float                        # s, fine substep length
-    tets_per_rate: list              # front tets stepping 1, 2, 4, ... fine substeps at once
+    tets_per_rate: list              # tets of the front this frame stepped, stepping 1, 2, 4, ...
+                                     # fine substeps at once
     tet_updates: int                 # tet force evaluations this frame (the cost that counts)
     wall_time: float                 # s, wall time of the frame (stepping + front update)
     step_time: float                 # s, wall time of the substeps alone
@@ -181,7 +182,8 @@ class Simulator:
             dt = frame_dt / n_sub
             f_ext = self._external_forces()
             t0 = time.perf_counter()
-            done, max_strain = kernels.advance(
+            # the kernel's peak strain includes earlier firings; the frame reports each tet's last
+            done, _ = kernels.advance(
                 n_sub, dt, self.layout.rate_offsets, self.layout.vert_offsets, self.layout.vert_rate,
                 self.layout.local_tets, self.layout.tet_mat, self._x, self._v,
                 self.layout.rest, self.model.C_table, self.model.C_packed, self.model.C_lame,
@@ -215,7 +217,6 @@ class Simulator:
                     self._initialise_new_vertices(res.front_tets)
                     self._set_front(res.front_tets)
                     x0, v0 = self._x.copy(), self._v.copy()
-        # each tet's strain at its last firing (the kernel's own maximum includes earlier ones)
         max_strain = float(np.abs(self._strain).max(initial=0.0)) if guard_resets == 0 else float("nan")
         per_rate = np.diff(self.layout.rate_offsets).tolist()
         self.time += frame_dt
