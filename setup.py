@@ -16,8 +16,13 @@ setup(
         ("share/" + package_name + "/config", glob("config/*.yaml") + glob("config/*.xml")),
         ("share/" + package_name + "/config/scenes", glob("config/scenes/*.yaml")),
         ("share/" + package_name + "/launch", glob("launch/*.launch.py")),
-        ("share/" + package_name + "/msg_defs", glob("msg_defs/*.msg")),
-    ],
+    ] + [
+        # the shipped .msg texts (tet_adaptive_ros/msgs reads them as package data); our own
+        # FrontStats.msg also where rosbag2 looks for a package's definitions (share/PKG/msg/)
+        ("share/" + package_name + "/msg_defs/" + d.split("/")[-2] + "/msg", glob(d + "/*.msg"))
+        for d in sorted(glob(package_name + "/msg_defs/*/msg"))
+    ] + [("share/" + package_name + "/msg", glob(package_name + "/msg_defs/" + package_name + "/msg/*.msg"))],
+    package_data={package_name: ["msg_defs/*/msg/*.msg"]},
     python_requires=">=3.10",
     # Base requirements only: the ROS wheels live in the 'ros' extra so that a Jazzy machine
     # keeps its system rclpy (and its numpy 1.26: no upper bounds, low lower bounds).
@@ -36,7 +41,7 @@ setup(
         # only for machines without ROS 2 Jazzy (PyPI wheels of rclpy and the messages)
         "ros": ["ros-jazzy-rclpy[fastrtps]", "ros-jazzy-common-interfaces"],
         # colcon detects pytest through this extra (tests_require is gone in setuptools >= 72)
-        "test": ["pytest", "scikit-fem", "rosbags"],
+        "test": ["pytest", "scikit-fem", "rosbags", "mcap-ros2-support"],
     },
     tests_require=["pytest"],
     zip_safe=True,
