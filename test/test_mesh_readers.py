@@ -9,7 +9,6 @@ import trimesh
 from tet_adaptive_ros.errors import InputError
 from tet_adaptive_ros.mesh import box_tets, read_surface_mesh, read_tet_mesh, tet_volumes
 
-LIVER = "/work/shared/data/models/liver_sofa_tet596.msh"
 
 
 @pytest.fixture(scope="module")
@@ -189,8 +188,8 @@ def write_tetgen(stem, v, t, base=1):
 
 # ------------------------------------------------------------------ reading
 
-def test_liver_msh_v1():
-    v, t = read_tet_mesh(LIVER)
+def test_liver_msh_v1(models_dir):
+    v, t = read_tet_mesh(models_dir / "liver_sofa_tet596.msh")
     assert t.shape == (596, 4) and len(v) <= 181
     assert v.dtype == np.float64 and t.dtype == np.int32
     vol = tet_volumes(v, t)

@@ -80,26 +80,23 @@ def _mixed_front(tree):
 
 def _kick(sim, seed=0):
     rng = np.random.default_rng(seed)
-    lay = sim.layout
-    sim._v[:] = rng.normal(scale=0.05, size=sim._v.shape)
-    sim._x[:] += rng.normal(scale=1e-3, size=sim._x.shape)
-    # constrained vertices follow their edges, as after any substep
-    sim._x[lay.hang] = 0.5 * (sim._x[lay.hang_a] + sim._x[lay.hang_b])
-    sim._v[lay.hang] = 0.5 * (sim._v[lay.hang_a] + sim._v[lay.hang_b])
+    x = sim.vertex_positions()
+    sim.set_state(positions=x + rng.normal(scale=1e-3, size=x.shape),
+                  velocities=rng.normal(scale=0.05, size=x.shape))
 
 
 @pytest.mark.parametrize("front", ["finest", "mixed"])
 def test_momentum_conserved_without_external_force(tree_l1, front):
     sim = Simulator(tree_l1, {"mode": "level", "level": 0, "gravity": [0, 0, 0]})
     if front == "mixed":
-        sim._set_front(_mixed_front(tree_l1))
+        sim.set_front(_mixed_front(tree_l1))
         assert len(sim.layout.hang) > 0
         assert len(sim.layout.rate_offsets) == 3  # two rate classes: the multi-rate impulses too
     else:
-        sim._set_front(np.arange(*tree_l1.level_offsets[1:3]).astype(np.int32))
+        sim.set_front(np.arange(*tree_l1.level_offsets[1:3]).astype(np.int32))
     _kick(sim)
     p0 = sim.momentum()
-    scale = np.sum(sim.layout.mass * np.linalg.norm(sim._v, axis=1))
+    scale = np.sum(sim.layout.mass * np.linalg.norm(sim.vertex_velocities()[sim.layout.active], axis=1))
     for _ in range(10):
         sim.step(1 / 60)
     assert np.abs(sim.momentum() - p0).max() < 1e-12 * scale * 1e3
@@ -135,10 +132,9 @@ def test_refine_then_coarsen_at_rest_does_not_move(tree_l1):
     sim = Simulator(tree_l1, {"mode": "adaptive", "gravity": [0, 0, 0]})
     rest = sim.model.rest_positions.copy()
     force = np.ones(len(sim.front_tets), dtype=bool)
-    res = update_front(sim.model, sim.front_tets, np.zeros((len(sim.front_tets), 6)), sim.positions,
+    res = update_front(sim.model, sim.front_tets, np.zeros((len(sim.front_tets), 6)), sim.vertex_positions(),
                        sim.config, force_refine=force)
-    sim._initialise_new_vertices(res.front_tets)
-    sim._set_front(res.front_tets)
+    sim.set_front(res.front_tets)
     assert np.all(sim.model.tree.tet_level[sim.front_tets] == 1)
     stats = sim.step(1 / 60)  # at rest every child agrees with its parent: all coarsen back
     assert stats.coarsenings == len(tree_l1.level_tets(0))
@@ -158,7 +154,7 @@ def test_handle_force_moves_handle_in_force_direction(tree_l1):
     for _ in range(30):
         sim.step(1 / 60)
     x = sim.vertex_positions()
-    ids = sim.layout.active[sim._handle_local["tip"][0]]
+    ids = sim.handle_vertices("tip")
     disp = (x[ids] - sim.model.rest_positions[ids]).mean(axis=0)
     assert disp[1] > 1e-4
     assert abs(disp[0]) < 0.2 * disp[1] and abs(disp[2]) < 0.2 * disp[1]
@@ -246,7 +242,7 @@ def test_minimum_dwell_holds_refined_tets_for_that_many_frames(tree_l1):
 def _pinned(tree, front, **cfg):
     """A simulator pinned (mode=level, no switching) to a given front."""
     sim = Simulator(tree, dict({"mode": "level", "level": 0}, **cfg))
-    sim._set_front(front)
+    sim.set_front(front)
     return sim
 
 
@@ -258,7 +254,7 @@ def test_multirate_classes_respect_every_tets_own_cfl_bound(tree_l1):
     level = tree_l1.tet_level[lay.front_tets]
     # the coarse tets step twice the leaves' step, and no tet steps beyond its own bound
     assert np.all(rate[level == 0] == 1) and np.all(rate[level == 1] == 0)
-    own = sim._stable_dt(lay.front_tets)
+    own = sim.stable_dt()
     assert np.all((2.0 ** rate) * st.dt <= own * (1 + 1e-9))
     # a vertex steps at least as often as each of its tets and as each hanging vertex it carries
     vr = lay.vert_rate.astype(int)

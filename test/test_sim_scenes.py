@@ -65,8 +65,8 @@ def test_equal_forces_stretch_the_softer_armadillo_arm_more():
     sim = _settle(tree, simulation, 1.0)
     x = sim.vertex_positions()
     stretch = {}
-    for name, (local, _weights) in sim._handle_local.items():
-        ids = sim.layout.active[local]
+    for name in sim.handle_names:
+        ids = sim.handle_vertices(name)
         stretch[name] = np.linalg.norm((x[ids] - sim.model.rest_positions[ids]).mean(axis=0))
     soft, hard = ("left_hand", "right_hand")
     assert tree.youngs[tree.render_tet[:, -1]].min() < tree.youngs[tree.render_tet[:, -1]].max()

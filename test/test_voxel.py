@@ -8,7 +8,6 @@ from tet_adaptive_ros.mesh import (read_surface_mesh, tet_volumes, to_ros_frame,
                                    voxelize_surface, winding_numbers)
 from tet_adaptive_ros.mesh.topology import face_counts
 
-BUNNY = "/work/shared/data/models/bunny_6.6k.obj"
 
 
 def test_winding_numbers_box():
@@ -18,8 +17,8 @@ def test_winding_numbers_box():
     np.testing.assert_allclose(w, [1, 1, 0, 0], atol=1e-9)
 
 
-def test_bunny_covered():
-    sv, sf = read_surface_mesh(BUNNY)
+def test_bunny_covered(models_dir):
+    sv, sf = read_surface_mesh(models_dir / "bunny_6.6k.obj")
     sv = to_ros_frame(sv, up="y")
     tv, tt = voxelize_surface(sv, sf, cells_along_longest=8)
     assert tv.dtype == np.float64 and tt.dtype == np.int32
@@ -49,10 +48,10 @@ def test_bad_input():
         voxelize_surface(m.vertices, m.faces, tets_per_cell=7)
 
 
-def test_region_inside_test_matches_per_cell():
+def test_region_inside_test_matches_per_cell(models_dir):
     from tet_adaptive_ros.mesh import voxel
 
-    sv, sf = read_surface_mesh(BUNNY)
+    sv, sf = read_surface_mesh(models_dir / "bunny_6.6k.obj")
     sv = to_ros_frame(sv)
     h = float(np.max(sv.max(0) - sv.min(0))) / 10
     dims = np.ceil((sv.max(0) - sv.min(0)) / h + 0.5).astype(np.int64)

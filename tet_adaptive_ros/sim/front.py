@@ -45,7 +45,7 @@ _EDGE_A = np.array([0, 0, 0, 1, 1, 2])  # the local edges of the midpoints m4..m
 _EDGE_B = np.array([1, 2, 3, 2, 3, 3])
 
 
-@njit(cache=True)
+@njit(nogil=True, cache=True)
 def _eliminate_mass(m, hang, hang_a, hang_b):
     for k in range(hang.shape[0] - 1, -1, -1):
         h = hang[k]

@@ -55,7 +55,7 @@ _ROWS = 82
 _FM = {"contract"}
 
 
-@njit(cache=True, fastmath=_FM, error_model="numpy", inline="always")
+@njit(nogil=True, cache=True, fastmath=_FM, error_model="numpy", inline="always")
 def _dm_inv(G, j):
     """Dm^-1 (row-major 9) and rest volume of column j from its gathered rest edges.
 
@@ -75,7 +75,7 @@ def _dm_inv(G, j):
             c20 * inv, c21 * inv, c22 * inv, det / 6.0)
 
 
-@njit(cache=True, fastmath=_FM, error_model="numpy", inline="always")
+@njit(nogil=True, cache=True, fastmath=_FM, error_model="numpy", inline="always")
 def _times_dm_inv(G, j, row, b00, b01, b02, b10, b11, b12, b20, b21, b22):
     """(gathered 3x3 at rows row..row+8 of column j) @ Dm^-1, row-major 9."""
     B = BLOCK
@@ -93,7 +93,7 @@ def _times_dm_inv(G, j, row, b00, b01, b02, b10, b11, b12, b20, b21, b22):
             d20 * b02 + d21 * b12 + d22 * b22)
 
 
-@njit(cache=True, fastmath=_FM, error_model="numpy", inline="always")
+@njit(nogil=True, cache=True, fastmath=_FM, error_model="numpy", inline="always")
 def _green(f00, f01, f02, f10, f11, f12, f20, f21, f22):
     """Green strain 0.5 (F^T F - I), Voigt with engineering shear."""
     return (0.5 * (f00 * f00 + f10 * f10 + f20 * f20 - 1.0),
@@ -104,7 +104,7 @@ def _green(f00, f01, f02, f10, f11, f12, f20, f21, f22):
             f00 * f01 + f10 * f11 + f20 * f21)
 
 
-@njit(cache=True, fastmath=_FM, error_model="numpy", inline="always")
+@njit(nogil=True, cache=True, fastmath=_FM, error_model="numpy", inline="always")
 def _rate(f00, f01, f02, f10, f11, f12, f20, f21, f22, g00, g01, g02, g10, g11, g12, g20, g21, g22):
     """Green strain rate 0.5 (Fdot^T F + F^T Fdot), Voigt (Fdot = g)."""
     return (g00 * f00 + g10 * f10 + g20 * f20,
@@ -115,7 +115,7 @@ def _rate(f00, f01, f02, f10, f11, f12, f20, f21, f22, g00, g01, g02, g10, g11, 
             g00 * f01 + g10 * f11 + g20 * f21 + f00 * g01 + f10 * g11 + f20 * g21)
 
 
-@njit(cache=True, fastmath=_FM, error_model="numpy", inline="always")
+@njit(nogil=True, cache=True, fastmath=_FM, error_model="numpy", inline="always")
 def _strain(G, j, damp, beta):
     """F (9), Voigt strain e (6) and the strain that is stressed, s = e + beta d(eps)/dt (6).
 
@@ -134,13 +134,13 @@ def _strain(G, j, damp, beta):
             (f00, f01, f02, f10, f11, f12, f20, f21, f22), (e0, e1, e2, e3, e4, e5), (s0, s1, s2, s3, s4, s5))
 
 
-@njit(cache=True, fastmath=_FM, error_model="numpy", inline="always")
+@njit(nogil=True, cache=True, fastmath=_FM, error_model="numpy", inline="always")
 def _dot6(c0, c1, c2, c3, c4, c5, s):
     """One Voigt row of S = C s."""
     return c0 * s[0] + c1 * s[1] + c2 * s[2] + c3 * s[3] + c4 * s[4] + c5 * s[5]
 
 
-@njit(cache=True, fastmath=_FM, error_model="numpy", inline="always")
+@njit(nogil=True, cache=True, fastmath=_FM, error_model="numpy", inline="always")
 def _dot6_gathered(G, j, a, s):
     """Row a of S = C s with the tet's C gathered into the _C rows."""
     B = BLOCK
@@ -149,7 +149,7 @@ def _dot6_gathered(G, j, a, s):
             + G[o + 4 * B] * s[4] + G[o + 5 * B] * s[5])
 
 
-@njit(cache=True, fastmath=_FM, error_model="numpy", inline="always")
+@njit(nogil=True, cache=True, fastmath=_FM, error_model="numpy", inline="always")
 def _store(G, j, b, vol, f, e, S00, S11, S22, S12, S02, S01):
     """Nodal forces f = -V P Dm^-T (P = F S) and strain e of column j into the _F, _E, _M rows."""
     B = BLOCK
@@ -204,17 +204,17 @@ def _store(G, j, b, vol, f, e, S00, S11, S22, S12, S02, S01):
     G[_M * B + j] = m
 
 
-@njit(cache=True, inline="always")
+@njit(nogil=True, cache=True, inline="always")
 def _nan_inf(a):
     return a if a == a else np.inf
 
 
-@njit(cache=True, inline="always")
+@njit(nogil=True, cache=True, inline="always")
 def _max(a, b):
     return b if b > a else a
 
 
-@njit(cache=True, fastmath=_FM, error_model="numpy")
+@njit(nogil=True, cache=True, fastmath=_FM, error_model="numpy")
 def _block_uniform(G, nb, C, t, beta, damp, w):
     """Forces (times the impulse weight w) of the nb gathered tets of a block that all use
     material row t of C (M, 6, 6)."""
@@ -260,7 +260,7 @@ def _block_uniform(G, nb, C, t, beta, damp, w):
                    _dot6(c40, c41, c42, c43, c44, c45, s), _dot6(c50, c51, c52, c53, c54, c55, s))
 
 
-@njit(cache=True, fastmath=_FM, error_model="numpy")
+@njit(nogil=True, cache=True, fastmath=_FM, error_model="numpy")
 def _block_mixed(G, nb, beta, damp, w):
     """Forces (times w) of the nb gathered tets of a block whose C rows were gathered into the _C rows."""
     if damp:
@@ -277,7 +277,7 @@ def _block_mixed(G, nb, beta, damp, w):
                    _dot6_gathered(G, j, 4, s), _dot6_gathered(G, j, 5, s))
 
 
-@njit(cache=True, fastmath=_FM, error_model="numpy")
+@njit(nogil=True, cache=True, fastmath=_FM, error_model="numpy")
 def _block_iso(G, nb, beta, damp, w):
     """Forces (times w) of the nb gathered tets of a block of isotropic materials, (lambda, mu)
     gathered into the first two _C rows: S = lambda tr(s) I + 2 mu s (engineering shear: mu gamma)."""
@@ -291,7 +291,7 @@ def _block_iso(G, nb, beta, damp, w):
             _store_iso(G, j, b, vol * w, f, e, s)
 
 
-@njit(cache=True, fastmath=_FM, error_model="numpy", inline="always")
+@njit(nogil=True, cache=True, fastmath=_FM, error_model="numpy", inline="always")
 def _store_iso(G, j, b, vol, f, e, s):
     """_store with the isotropic stress of column j's gathered (lambda, mu)."""
     B = BLOCK
@@ -302,7 +302,7 @@ def _store_iso(G, j, b, vol, f, e, s):
     _store(G, j, b, vol, f, e, tr + m2 * s[0], tr + m2 * s[1], tr + m2 * s[2], mu * s[3], mu * s[4], mu * s[5])
 
 
-@njit(cache=True, inline="always")
+@njit(nogil=True, cache=True, inline="always")
 def _gather(G, start, nb, local_tets, tet_mat, t0, state, nq):
     """Vertex differences of tets start..start+nb-1 into the _R, _D (and _W) rows of G.
 
@@ -326,7 +326,7 @@ def _gather(G, start, nb, local_tets, tet_mat, t0, state, nq):
     return uniform
 
 
-@njit(cache=True)
+@njit(nogil=True, cache=True)
 def _chunk_forces(lo, hi, rate_offsets, local_tets, tet_mat, state, C, Cp, Ciso, iso, beta, G, buf,
                   strain_out, wlo, whi):
     """Forces of front tets lo..hi-1 added into buf (n, 3), which the caller keeps zeroed.
@@ -406,7 +406,7 @@ def _chunk_forces(lo, hi, rate_offsets, local_tets, tet_mat, state, C, Cp, Ciso,
     return m
 
 
-@njit(parallel=True, cache=True)
+@njit(nogil=True, parallel=True, cache=True)
 def pack_materials(C):
     """The kernel's views of a material table C (M, 6, 6) [Pa], computed once per model.
 
@@ -451,7 +451,7 @@ def pack_materials(C):
     return P, Ciso, iso
 
 
-@njit(cache=True, inline="always")
+@njit(nogil=True, cache=True, inline="always")
 def _gather_force(i, fbuf, f_ext, vlo, vhi, f, w):
     """f[i] = w f_ext[i] + the chunk buffers in chunk order (forces weighted to impulse / dt);
     the entries read are zeroed for the next substep (while in cache, not in a separate sweep)."""
@@ -464,7 +464,7 @@ def _gather_force(i, fbuf, f_ext, vlo, vhi, f, w):
     f[i, 0] = a0; f[i, 1] = a1; f[i, 2] = a2
 
 
-@njit(cache=True, inline="always")
+@njit(nogil=True, cache=True, inline="always")
 def _integrate(i, dt, w, f, state, inv_mass, free, gravity, mass_damping, ground_z, friction,
                use_ground):
     """Symplectic Euler step of w dt seconds of vertex i (free vertices only) with ground
@@ -490,7 +490,7 @@ def _integrate(i, dt, w, f, state, inv_mass, free, gravity, mass_damping, ground
         state[i, 3 + d] += h * state[i, 6 + d]
 
 
-@njit(cache=True, inline="always")
+@njit(nogil=True, cache=True, inline="always")
 def _gather_integrate(i, dt, fbuf, f_ext, vlo, vhi, f, vert_rate, state, inv_mass, free, gravity,
                       mass_damping, ground_z, friction, use_ground):
     """Reduce the force of vertex i and step it (when no hanging vertex couples vertices)."""
@@ -499,7 +499,7 @@ def _gather_integrate(i, dt, fbuf, f_ext, vlo, vhi, f, vert_rate, state, inv_mas
     _integrate(i, dt, w, f, state, inv_mass, free, gravity, mass_damping, ground_z, friction, use_ground)
 
 
-@njit(parallel=True, cache=True, inline="always")
+@njit(nogil=True, parallel=True, cache=True, inline="always")
 def _unpack(state, x, v):
     """Positions and velocities of the state array back into x and v."""
     for i in prange(x.shape[0]):
@@ -508,7 +508,7 @@ def _unpack(state, x, v):
             v[i, d] = state[i, 6 + d]
 
 
-@njit(cache=True, inline="always")
+@njit(nogil=True, cache=True, inline="always")
 def _due_depth(s, R):
     """Highest rate class that starts a step at fine substep s: classes 0..depth fire."""
     if s == 0:
@@ -519,12 +519,12 @@ def _due_depth(s, R):
     return d
 
 
-@njit(cache=True, inline="always")
+@njit(nogil=True, cache=True, inline="always")
 def _chunk_bounds(count, c, n_chunks):
     return (count * c) // n_chunks, (count * (c + 1)) // n_chunks
 
 
-@njit(parallel=True, cache=True)
+@njit(nogil=True, parallel=True, cache=True)
 def advance(n_sub, dt, rate_offsets, vert_offsets, vert_rate, local_tets, tet_mat, x, v, X, C, Cp, Ciso,
             iso, beta, fbuf, f, f_ext, inv_mass, free, hang, hang_a, hang_b, gravity, mass_damping,
             ground_z, friction, use_ground, strain_out, strain_limit):
@@ -679,7 +679,7 @@ def advance(n_sub, dt, rate_offsets, vert_offsets, vert_rate, local_tets, tet_ma
     return n_sub, max_strain
 
 
-@njit(parallel=True, cache=True)
+@njit(nogil=True, parallel=True, cache=True)
 def elastic_energy(local_tets, tet_ids, tet_mat, x, Dm_inv, rest_volume, C):
     """Total St. Venant-Kirchhoff energy [J] of the front: sum of V/2 eps^T C eps."""
     n_front = local_tets.shape[0]

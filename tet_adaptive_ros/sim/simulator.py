@@ -19,7 +19,8 @@ from ..errors import InputError
 from ..tree import TetTree
 from . import kernels
 from .config import SimConfig, sim_config_from_dict
-from .front import build_layout, front_owner, update_front
+from .config import RegionSpec
+from .front import build_layout, front_owner, tet_strain, update_front
 from .loads import fixed_mask, handle_forces, handle_node_weights
 from .model import SimModel, build_model
 
@@ -92,8 +93,10 @@ class Simulator:
         # frame at which each tet was last refined: a parent may coarsen only min_dwell frames
         # later, which stops a vibrating body from flickering between levels every frame
         self._refined_at = np.full(len(m.tets), -(1 << 30), dtype=np.int64)
+        self._scene_handles = frozenset(self.handle_masks)
         self._set_front(self._initial_front())
         self.last_stats = None
+        self._initial_state = self.snapshot()
 
     # ------------------------------------------------------------------ front bookkeeping
     def _initial_front(self):
@@ -119,14 +122,22 @@ class Simulator:
         n = len(lay.active)
         self._f = np.zeros((n, 3))
         self._fbuf = np.zeros((kernels.N_CHUNKS, n, 3))
-        self._strain = np.zeros((len(lay.front_tets), 6))
+        # the strains of the new front at the current deformation, so that the outputs (and the
+        # guard) read the state the body is in, not zeros, until the next substep overwrites them
+        self._strain = np.ascontiguousarray(tet_strain(self.model, lay.front_tets, self.positions))
         # (T,) front tet holding each tet; the handles and every output below read it
-        self._owner = owner = front_owner(self.model, lay.front_tets)
-        self._handle_local = {}
-        for name, mask in self.handle_masks.items():
-            ids = np.flatnonzero(mask)
-            self._handle_local[name] = handle_node_weights(self.model, owner, ids, self.model.vertex_leaf_mass[ids],
-                                                           lay.local_of)
+        self._owner = front_owner(self.model, lay.front_tets)
+        self._handle_local = {name: self._handle_nodes(mask) for name, mask in self.handle_masks.items()}
+
+    def _handle_nodes(self, mask):
+        """(compact nodes, weights [kg]) carrying the load of the pool vertices in ``mask`` on this front."""
+        ids = np.flatnonzero(mask)
+        return handle_node_weights(self.model, self._owner, ids, self.model.vertex_leaf_mass[ids],
+                                   self.layout.local_of)
+
+    def stable_dt(self, tet_ids=None):
+        """Largest stable step [s] (k,) of global tets ``tet_ids`` (default: the front) on their own."""
+        return self._stable_dt(self.layout.front_tets if tet_ids is None else np.asarray(tet_ids))
 
     def _stable_dt(self, front_tets):
         """Largest stable step [s] (nF,) of each tet: ``cfl`` times CFL ``h / c`` with Kelvin-Voigt damping.
@@ -157,9 +168,102 @@ class Simulator:
         self._pending.handle_forces[name] = (f.copy(), t.copy())
 
     @property
+    def handle_names(self):
+        """Names of the handles (the scene's and those added at run time), sorted."""
+        return sorted(self.handle_masks)
+
+    def handle_vertices(self, name):
+        """(k,) int64 pool ids of the rest-space vertices a handle holds."""
+        if name not in self.handle_masks:
+            raise InputError(f"no handle named {name!r}; handles: {sorted(self.handle_masks)}")
+        return np.flatnonzero(self.handle_masks[name])
+
+    def add_handle(self, name, vertices=None, region=None, force=(0.0, 0.0, 0.0), torque=(0.0, 0.0, 0.0)):
+        """Create a handle at run time on pool ``vertices`` (k,) or a geometric ``region``
+        (:class:`~tet_adaptive_ros.material.Region`), with an initial force (3,) [N] and torque
+        (3,) [N m] that act from the next frame on. Takes effect at once for the outputs; the
+        handle is part of :meth:`snapshot`. Raises InputError for a taken name or an empty set.
+        """
+        name = str(name)
+        if not name:
+            raise InputError("a handle needs a name")
+        if name in self.handle_masks:
+            raise InputError(f"a handle named {name!r} exists already")
+        if (vertices is None) == (region is None):
+            raise InputError(f"handle {name!r}: give vertices or a region, not both or neither")
+        if vertices is not None:
+            vertices = np.asarray(vertices, dtype=np.int64).reshape(-1)
+        mask = RegionSpec(name=name, region=region, vertices=vertices).select(self.model.rest_positions)
+        if not mask.any():
+            raise InputError(f"handle {name!r} holds no vertex of the body")
+        self.handle_masks[name] = mask
+        self._handle_local[name] = self._handle_nodes(mask)
+        self.handle_commands[name] = (np.zeros(3), np.zeros(3))
+        self.set_handle_force(name, force, torque)
+
+    def remove_handle(self, name):
+        """Remove a handle added with :meth:`add_handle` (its load stops from the next frame on).
+
+        The scene's own handles stay (set their force to zero instead): InputError for those.
+        """
+        if name not in self.handle_masks:
+            raise InputError(f"no handle named {name!r}; handles: {sorted(self.handle_masks)}")
+        if name in self._scene_handles:
+            raise InputError(f"handle {name!r} belongs to the scene and cannot be removed; set its force to zero")
+        del self.handle_masks[name], self._handle_local[name], self.handle_commands[name]
+        self._pending.handle_forces.pop(name, None)
+
+    @property
     def front_tets(self):
         """(nF,) int32 global ids of the current front."""
         return self.layout.front_tets
+
+    def set_front(self, front_tets):
+        """Install a front (nF,) of global tet ids that covers the body once (no tet and its
+        ancestor together), e.g. to pin one in ``mode: level``. Vertices that join the front take
+        the position and velocity of their edge midpoint; in ``mode: adaptive`` switching goes
+        on from it at the next frame.
+        """
+        front_tets = np.unique(np.asarray(front_tets, dtype=np.int32))
+        tree = self.model.tree
+        if len(front_tets) == 0 or front_tets.min() < 0 or front_tets.max() >= len(self.model.tets):
+            raise InputError(f"front tet ids must lie in [0, {len(self.model.tets)})")
+        # every leaf must have exactly one front tet among itself and its ancestors
+        cover = np.zeros(len(self.model.tets), dtype=np.int32)
+        cover[front_tets] = 1
+        for lev in range(1, tree.n_levels):
+            lo, hi = tree.level_offsets[lev], tree.level_offsets[lev + 1]
+            cover[lo:hi] += cover[tree.tet_parent[lo:hi]]
+        leaves = cover[tree.level_offsets[-2]:tree.level_offsets[-1]]
+        if not np.all(leaves == 1):
+            raise InputError("the front must cover every leaf exactly once (a tet and its ancestor, or a gap)")
+        self._sync_pool()
+        self._initialise_new_vertices(front_tets)
+        self._set_front(front_tets)
+
+    def set_state(self, positions=None, velocities=None):
+        """Overwrite the pool positions and/or velocities (V, 3) [m, m/s] of the front's vertices
+        (e.g. an initial condition). Fixed vertices keep their rest state; hanging vertices are
+        put back on their edges, so the state stays one the front can hold.
+        """
+        lay = self.layout
+        for name, new, buf in (("positions", positions, self._x), ("velocities", velocities, self._v)):
+            if new is None:
+                continue
+            new = np.asarray(new, dtype=np.float64)
+            if new.shape != self.positions.shape or not np.all(np.isfinite(new)):
+                raise InputError(f"{name} must be a finite array of shape {self.positions.shape}")
+            buf[lay.free] = new[lay.active[lay.free]]
+            for k in range(len(lay.hang)):  # coarsest first: an end may itself hang (few, not a hot path)
+                buf[lay.hang[k]] = 0.5 * (buf[lay.hang_a[k]] + buf[lay.hang_b[k]])
+        self._sync_pool()
+        self._strain = np.ascontiguousarray(tet_strain(self.model, lay.front_tets, self.positions))
+
+    def reset(self):
+        """Back to the state the simulator was created in (rest, initial front, the scene's
+        handles with their initial commands); handles added at run time are removed."""
+        self.restore(self._initial_state)
+        self.last_stats = None
 
     # ------------------------------------------------------------------ stepping
     def step(self, frame_dt):
@@ -298,9 +402,27 @@ class Simulator:
 
     # ------------------------------------------------------------------ outputs
     def vertex_positions(self):
-        """Pool positions (V, 3) [m] of the active vertices (inactive ones hold stale values)."""
+        """Deformed positions (V, 3) [m] of the whole vertex pool, a copy: the front's vertices as
+        stepped, every other vertex placed by the front tet that holds it (barycentric at rest)."""
         self._sync_pool()
-        return self.positions
+        m = self.model
+        out = self.positions.copy()
+        inactive = np.flatnonzero(self.layout.local_of < 0)
+        if len(inactive):
+            owner = self._owner[m.vertex_leaf_tet[inactive]]
+            corners = m.tets[owner]
+            X = m.rest_positions
+            lam = np.einsum("kij,kj->ki", m.Dm_inv[owner], X[inactive] - X[corners[:, 0]])
+            bary = np.concatenate([1.0 - lam.sum(axis=1, keepdims=True), lam], axis=1)
+            out[inactive] = np.einsum("kc,kcd->kd", bary, self.positions[corners])
+        return out
+
+    def vertex_velocities(self):
+        """Velocities (V, 3) [m/s] of the vertex pool, a copy (zero off the front)."""
+        self._sync_pool()
+        out = np.zeros_like(self.velocities)
+        out[self.layout.active] = self.velocities[self.layout.active]
+        return out
 
     def interpolated_positions(self, tet_per_level, bary_per_level):
         """Positions (R, 3) of embedded points, each placed by the front tet that holds it.
@@ -359,7 +481,9 @@ class Simulator:
                 "front_tets": self.layout.front_tets.copy(), "time": self.time, "frame": self.frame,
                 "handle_commands": {k: (f.copy(), t.copy()) for k, (f, t) in self.handle_commands.items()},
                 "pending": {k: (f.copy(), t.copy()) for k, (f, t) in self._pending.handle_forces.items()},
-                "totals": dict(self.totals), "refined_at": self._refined_at.copy()}
+                "totals": dict(self.totals), "refined_at": self._refined_at.copy(),
+                "runtime_handles": {k: np.flatnonzero(m) for k, m in self.handle_masks.items()
+                                    if k not in self._scene_handles}}
 
     def restore(self, snap):
         """Reinstate a state taken by :meth:`snapshot`; stepping on gives the same results."""
@@ -371,4 +495,9 @@ class Simulator:
         self._pending = _Pending({k: (f.copy(), t.copy()) for k, (f, t) in snap["pending"].items()})
         self.totals = dict(snap["totals"])
         self._refined_at = snap["refined_at"].copy()
+        self.handle_masks = {k: m for k, m in self.handle_masks.items() if k in self._scene_handles}
+        for name, ids in snap.get("runtime_handles", {}).items():
+            mask = np.zeros(len(self.positions), dtype=bool)
+            mask[ids] = True
+            self.handle_masks[name] = mask
         self._set_front(np.asarray(snap["front_tets"], dtype=np.int32))

@@ -1,0 +1,181 @@
+"""The Simulator's run-time API the node leans on: handles made at run time, fronts, reset, outputs."""
+
+import numpy as np
+import pytest
+
+from tet_adaptive_ros.errors import InputError
+from tet_adaptive_ros.sim import Simulator
+
+from test_sim import WALL, _mixed_front, box_tree
+
+TIP = {"name": "tip", "shape": "sphere", "center": [0.4, 0.05, 0.05], "radius": 0.03}
+
+
+@pytest.fixture(scope="module")
+def tree_l1():
+    return box_tree()
+
+
+def _sim(tree, **cfg):
+    return Simulator(tree, dict({"mode": "adaptive", "fixed": WALL, "gravity": [0, 0, 0],
+                                 "damping": {"mass": 20.0}, "handles": [TIP]}, **cfg))
+
+
+def _tip_vertices(sim):
+    return np.flatnonzero(sim.model.rest_positions[:, 0] > 0.4 - 1e-9)
+
+
+def test_runtime_handle_acts_like_a_scene_handle(tree_l1):
+    scene = _sim(tree_l1)
+    runtime = _sim(tree_l1, handles=[])
+    runtime.add_handle("poke", vertices=scene.handle_vertices("tip"))
+    assert np.array_equal(runtime.handle_vertices("poke"), scene.handle_vertices("tip"))
+    scene.set_handle_force("tip", force=[0, 0, -1.0])
+    runtime.set_handle_force("poke", force=[0, 0, -1.0])
+    for _ in range(10):
+        a, b = scene.step(1 / 60), runtime.step(1 / 60)
+        assert a.substeps == b.substeps
+    # same vertices, same load: bitwise the same motion
+    assert np.array_equal(scene.vertex_positions(), runtime.vertex_positions())
+    ids = runtime.handle_vertices("poke")
+    assert (runtime.vertex_positions()[ids, 2] - tree_l1.rest_positions[ids, 2]).mean() < -1e-5
+
+
+def test_add_handle_with_region_and_initial_force(tree_l1):
+    from tet_adaptive_ros.material import stiffness_from_dict
+
+    region = stiffness_from_dict({"kind": "regions", "regions": [dict(TIP, youngs=1.0)]})._regions[0]
+    sim = _sim(tree_l1, handles=[])
+    sim.add_handle("grab", region=region, force=[0, 1.0, 0])
+    ref = _sim(tree_l1)
+    assert np.array_equal(sim.handle_vertices("grab"), ref.handle_vertices("tip"))
+    for _ in range(10):
+        sim.step(1 / 60)
+    ids = sim.handle_vertices("grab")
+    assert (sim.vertex_positions()[ids, 1] - tree_l1.rest_positions[ids, 1]).mean() > 1e-5
+
+
+def test_remove_handle_stops_its_load_and_scene_handles_stay(tree_l1):
+    sim = _sim(tree_l1)
+    sim.add_handle("poke", vertices=_tip_vertices(sim), force=[0, 0, -2.0])
+    sim.step(1 / 60)
+    sim.remove_handle("poke")
+    assert "poke" not in sim.handle_names and sim.handle_names == ["tip"]
+    free = _sim(tree_l1)
+    # with no load the stepped body only rings: after the removal it carries no external force
+    snap = sim.snapshot()
+    free.restore(snap)
+    sim.step(1 / 60)
+    free.step(1 / 60)
+    assert np.array_equal(sim.vertex_positions(), free.vertex_positions())
+    with pytest.raises(InputError, match="belongs to the scene"):
+        sim.remove_handle("tip")
+    with pytest.raises(InputError, match="no handle named"):
+        sim.remove_handle("poke")
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"vertices": []}, "holds no vertex"),
+    ({"vertices": [10 ** 9]}, "vertex ids must lie"),
+    ({}, "give vertices or a region"),
+])
+def test_add_handle_rejects_bad_sets(tree_l1, kwargs, message):
+    sim = _sim(tree_l1)
+    with pytest.raises(InputError, match=message):
+        sim.add_handle("bad", **kwargs)
+    with pytest.raises(InputError, match="exists already"):
+        sim.add_handle("tip", vertices=[0])
+    assert sim.handle_names == ["tip"]
+
+
+def test_snapshot_restore_carries_runtime_handles(tree_l1):
+    a = _sim(tree_l1)
+    a.add_handle("poke", vertices=_tip_vertices(a), force=[0, 0, -1.0])
+    a.step(1 / 60)
+    snap = a.snapshot()
+    b = _sim(tree_l1)
+    b.restore(snap)
+    assert b.handle_names == ["poke", "tip"]
+    for _ in range(5):
+        a.step(1 / 60)
+        b.step(1 / 60)
+    assert np.array_equal(a.vertex_positions(), b.vertex_positions())
+
+
+def test_reset_returns_to_the_initial_state_bitwise(tree_l1):
+    sim = _sim(tree_l1, gravity=[0, 0, -9.81])
+    fresh = _sim(tree_l1, gravity=[0, 0, -9.81])
+    first = [fresh.step(1 / 60).as_dict() for _ in range(5)]
+    sim.add_handle("poke", vertices=_tip_vertices(sim), force=[0, 0, -1.0])
+    sim.set_handle_force("tip", force=[0, 3.0, 0])
+    for _ in range(20):
+        sim.step(1 / 60)
+    sim.reset()
+    assert sim.time == 0.0 and sim.frame == 0 and sim.handle_names == ["tip"]
+    np.testing.assert_allclose(sim.vertex_positions(), tree_l1.rest_positions, rtol=0, atol=1e-15)
+    again = [sim.step(1 / 60).as_dict() for _ in range(5)]
+    for a, b in zip(first, again):
+        for key in ("tets_per_level", "substeps", "max_strain", "refinements", "coarsenings"):
+            assert a[key] == b[key]
+    assert np.array_equal(sim.vertex_positions(), fresh.vertex_positions())
+
+
+def test_set_front_pins_and_validates(tree_l1):
+    sim = Simulator(tree_l1, {"mode": "level", "level": 0, "fixed": WALL})
+    sim.set_front(_mixed_front(tree_l1))
+    assert len(sim.layout.hang) > 0
+    sim.step(1 / 60)
+    assert np.array_equal(np.sort(sim.front_tets), _mixed_front(tree_l1))  # pinned: no switching
+    base = np.arange(*tree_l1.level_offsets[0:2])
+    with pytest.raises(InputError, match="exactly once"):
+        sim.set_front(np.concatenate([base, tree_l1.tet_children[base[0]]]))  # a tet and its children
+    with pytest.raises(InputError, match="exactly once"):
+        sim.set_front(base[1:])  # a gap
+    with pytest.raises(InputError, match="must lie"):
+        sim.set_front([-1])
+
+
+def test_strain_output_survives_a_front_change(tree_l1):
+    sim = _sim(tree_l1, gravity=[0, 0, -9.81])
+    for _ in range(10):
+        sim.step(1 / 60)
+    before = sim.render_fields()["strain"]
+    assert before.max() > 0
+    # refine everything: the strain field must describe the same deformation, not read zeros
+    sim.set_front(np.arange(*tree_l1.level_offsets[1:3]).astype(np.int32))
+    after = sim.render_fields()["strain"]
+    assert after.max() > 0.5 * before.max()
+    assert np.corrcoef(before, after)[0, 1] > 0.8
+
+
+def test_vertex_positions_is_a_copy_and_places_every_vertex(tree_l1):
+    sim = _sim(tree_l1, gravity=[0, 0, -9.81])
+    for _ in range(10):
+        sim.step(1 / 60)
+    x = sim.vertex_positions()
+    x[:] = 0.0
+    assert not np.array_equal(sim.vertex_positions(), x)  # the caller's copy is the caller's
+    # a level-0 front: the finer vertices are placed on their tets, as the render mesh is
+    coarse = Simulator(tree_l1, {"mode": "level", "level": 0, "fixed": WALL})
+    for _ in range(10):
+        coarse.step(1 / 60)
+    x = coarse.vertex_positions()
+    tree = coarse.model.tree
+    mids = np.flatnonzero(tree.vertex_level == 1)
+    a, b = tree.vertex_parent_edge[mids].T
+    np.testing.assert_allclose(x[mids], 0.5 * (x[a] + x[b]), atol=1e-12)
+    assert np.all(x[:, 2] <= tree.rest_positions[:, 2] + 1e-12)
+
+
+def test_set_state_keeps_hanging_vertices_on_their_edges(tree_l1):
+    sim = Simulator(tree_l1, {"mode": "level", "level": 0, "gravity": [0, 0, 0]})
+    sim.set_front(_mixed_front(tree_l1))
+    rng = np.random.default_rng(3)
+    x = sim.vertex_positions()
+    sim.set_state(positions=x + rng.normal(scale=1e-3, size=x.shape),
+                  velocities=rng.normal(size=x.shape))
+    lay = sim.layout
+    got = sim.vertex_positions()[lay.active]
+    np.testing.assert_allclose(got[lay.hang], 0.5 * (got[lay.hang_a] + got[lay.hang_b]), atol=1e-15)
+    with pytest.raises(InputError, match="finite array"):
+        sim.set_state(velocities=np.full(x.shape, np.nan))
