@@ -47,7 +47,7 @@ def time_advance(sim, C_table, tet_mat, substeps, repeats):
                                *packed,
                                cfg.kelvin_voigt, sim._fbuf, sim._f, f_ext, lay.inv_mass, lay.free,
                                lay.hang, lay.hang_a, lay.hang_b, cfg.gravity, cfg.mass_damping,
-                               0.0, 0.0, False, sim._strain, 10.0)
+                               0.0, 0.0, False, sim._strain, 10.0, numba.get_num_threads())
 
     run(5)
     best = np.inf

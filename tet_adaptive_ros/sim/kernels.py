@@ -527,7 +527,7 @@ def _chunk_bounds(count, c, n_chunks):
 @njit(nogil=True, parallel=True, cache=True)
 def advance(n_sub, dt, rate_offsets, vert_offsets, vert_rate, local_tets, tet_mat, x, v, X, C, Cp, Ciso,
             iso, beta, fbuf, f, f_ext, inv_mass, free, hang, hang_a, hang_b, gravity, mass_damping,
-            ground_z, friction, use_ground, strain_out, strain_limit):
+            ground_z, friction, use_ground, strain_out, strain_limit, threads):
     """Advance the compact state ``n_sub`` fine substeps of ``dt`` seconds (multi-rate symplectic Euler).
 
     Front tets are ordered by rate class: class r (positions ``rate_offsets[r]`` to
@@ -554,6 +554,8 @@ def advance(n_sub, dt, rate_offsets, vert_offsets, vert_rate, local_tets, tet_ma
     [Pa], with Cp, Ciso, iso its :func:`pack_materials` views; X (n, 3) compact rest positions [m]; x, v, f (n, 3); fbuf (N_CHUNKS, n, 3) scratch;
     inv_mass (n,) [1/kg]; free (n,) bool; hang, hang_a, hang_b (h,) compact ids coarsest first;
     strain_out (nF, 6) receives each tet's Voigt strain at its last firing.
+    ``threads``: numba threads of the calling thread; with one, every pass runs on the calling
+    thread (a parallel region costs a fork/join even on one thread).
     Returns ``(substeps_done, max_strain)``: fewer than ``n_sub`` when a strain component
     exceeded ``strain_limit`` or was NaN (the divergence guard); the state then holds the
     last good substep (finite) and strain_out the strains of the firing that tripped it.
@@ -607,7 +609,7 @@ def advance(n_sub, dt, rate_offsets, vert_offsets, vert_rate, local_tets, tet_ma
                 whi = rate_offsets[r + 1]
         lo_d = vlo[depth]
         hi_d = vhi[depth]
-        if count >= PARALLEL_MIN_TETS:
+        if count >= PARALLEL_MIN_TETS and threads > 1:
             for c in prange(n_chunks):
                 lo, hi = _chunk_bounds(count, c, n_chunks)
                 chunk_max[c] = _chunk_forces(lo, hi, rate_offsets, local_tets, tet_mat, state, C, Cp, Ciso, iso, beta,
@@ -633,7 +635,7 @@ def advance(n_sub, dt, rate_offsets, vert_offsets, vert_rate, local_tets, tet_ma
             _unpack(state, x, v)
             return s, chunk_max.max()
         n_step = vert_offsets[depth + 1]  # the vertices that step now
-        par = n_step >= PARALLEL_MIN_VERTICES
+        par = n_step >= PARALLEL_MIN_VERTICES and threads > 1
         if n_hang == 0:  # nothing couples vertices: reduce and integrate in one sweep
             if par:
                 for i in prange(n_step):

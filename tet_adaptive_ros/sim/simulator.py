@@ -13,6 +13,7 @@ import math
 import time
 from dataclasses import asdict, dataclass, field
 
+import numba
 import numpy as np
 
 from ..errors import InputError
@@ -295,7 +296,7 @@ class Simulator:
                 self._fbuf, self._f, f_ext, self.layout.inv_mass, self.layout.free,
                 self.layout.hang, self.layout.hang_a, self.layout.hang_b, cfg.gravity,
                 cfg.mass_damping, self.ground_z, cfg.friction, cfg.ground_enabled,
-                self._strain, cfg.strain_limit)
+                self._strain, cfg.strain_limit, numba.get_num_threads())
             step_time += time.perf_counter() - t0
             substeps += done
             tet_updates += self._tet_updates(done)
