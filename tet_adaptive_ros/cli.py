@@ -209,6 +209,8 @@ def add_run_args(p):
     p.add_argument("--frame-rate", type=float, help="frames per second (default: the scene's, else 60)")
     p.add_argument("--json", metavar="OUT.json", help="write per-frame and per-second statistics here")
     p.add_argument("--no-progress", action="store_true", help="no progress bar while building a scene")
+    from .session_cli import add_session_run_args
+    add_session_run_args(p)
 
 
 def _format_second(s):
@@ -244,6 +246,9 @@ def cmd_run(args):
     sim.warm_up()  # loads (or compiles) the kernels now, so start-up is measured apart
     startup = time.perf_counter() - t0
     print(f"{PROG}: {sim.config.mode} front, {len(sim.front_tets)} tets, start-up {startup:.2f} s", file=sys.stderr)
+    from .session_cli import run_session_cli, wants_session
+    if wants_session(args):
+        return run_session_cli(args, tree, simulation, sim, startup)
     summary = run_headless(sim, args.duration, frame_rate=args.frame_rate,
                            on_second=lambda s: print(_format_second(s), flush=True))
     rtf = summary.frames[-1]["time"] / summary.wall_seconds if summary.wall_seconds > 0 else float("inf")
@@ -265,6 +270,13 @@ SUBCOMMANDS = {
     "info": (add_info_args, cmd_info, "summarise a tree file (and validate it)"),
     "run": (add_run_args, cmd_run, "simulate a scene or tree file headless, printing a per-second summary"),
 }
+from .session_cli import (add_recover_args, add_replay_args, add_report_args, cmd_recover, cmd_replay,  # noqa: E402
+                          cmd_report)
+SUBCOMMANDS.update({
+    "replay": (add_replay_args, cmd_replay, "re-run a recording: --check its outputs, --compare settings, --record"),
+    "report": (add_report_args, cmd_report, "plot a recording's statistics and print a summary (no simulation)"),
+    "recover": (add_recover_args, cmd_recover, "rewrite a cut-short MCAP recording whole"),
+})
 
 
 def make_parser():

@@ -26,3 +26,10 @@ class SimulationError(TetAdaptiveError):
     """The simulator cannot proceed (e.g. it could not recover from divergence)."""
 
     exit_code = 4
+
+
+class RecordingError(InputError):
+    """A recording that cannot be written or read: an unwritable path, a full disk, a file
+    that is not MCAP, is cut short, has another profile, or lacks what replay needs."""
+
+    exit_code = 2

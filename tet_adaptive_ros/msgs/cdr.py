@@ -376,3 +376,57 @@ def encode_front_stats(stamp_ns, frame_id, stats):
         else:
             w.prim(fmt, size, int(value) if fmt in "IQiq" else float(value))
     return w.bytes()
+
+
+# --- decoders used by replay and reports ------------------------------------------------------------
+
+def decode_diagnostic_array(data):
+    """``(stamp_ns, frame_id, statuses)`` from DiagnosticArray CDR bytes; each status a dict
+    with ``level`` (int), ``name``, ``message``, ``hardware_id`` and ``values`` [(key, value)]."""
+    r = _Reader(data)
+    stamp_ns, frame_id = r.header()
+    statuses = []
+    for _ in range(r.prim("I", 4)):
+        level = r.prim("B", 1)
+        name, message, hardware_id = r.string(), r.string(), r.string()
+        values = [(r.string(), r.string()) for _ in range(r.prim("I", 4))]
+        statuses.append({"level": level, "name": name, "message": message, "hardware_id": hardware_id,
+                         "values": values})
+    return stamp_ns, frame_id, statuses
+
+
+def decode_front_stats(data):
+    """``(stamp_ns, frame_id, stats dict)`` from FrontStats CDR bytes (lists for sequences)."""
+    global _FRONT_STATS_FIELDS
+    if _FRONT_STATS_FIELDS is None:
+        _FRONT_STATS_FIELDS = front_stats_fields()
+    r = _Reader(data)
+    stamp_ns, frame_id = r.header()
+    out = {}
+    for name, typ, is_seq in _FRONT_STATS_FIELDS:
+        fmt, size = _PRIM_CODES[typ]
+        if is_seq:
+            out[name] = [r.prim(fmt, size) for _ in range(r.prim("I", 4))]
+        else:
+            out[name] = r.prim(fmt, size)
+    return stamp_ns, frame_id, out
+
+
+def decode_marker_arrays(data):
+    """``(stamp_ns, frame_id, points (N, 3) float64, colors (M, 4) float32)`` of Marker CDR
+    bytes (the header, points and colours; the other fields are skipped, not checked)."""
+    r = _Reader(data)
+    stamp_ns, frame_id = r.header()
+    r.string()                                   # ns
+    r.prim("i", 4), r.prim("i", 4), r.prim("i", 4)
+    r.f64s(7 + 3)                                # pose, scale
+    r.pos += 16 + 8                              # color (4 f32, aligned 4), lifetime
+    r.prim("B", 1)                               # frame_locked
+    n = r.prim("I", 4)
+    points = r.f64s(3 * n).reshape(n, 3) if n else np.zeros((0, 3))
+    m = r.prim("I", 4)
+    end = r.pos + 16 * m
+    if end > len(r.data):
+        raise ValueError("CDR data ends early")
+    colors = np.frombuffer(r.data, dtype=r.bo + "f4", count=4 * m, offset=r.pos).reshape(m, 4).astype(np.float32)
+    return stamp_ns, frame_id, points, colors

@@ -1,0 +1,406 @@
+"""Recording, crash safety, recover, replay and report of sessions (issue 8), ROS-free.
+
+Recordings are read back by two independent readers, rosbags' AnyReader and the mcap reader
+with mcap_ros2's decoder, and compared with what was sent. The CLI is run as a user runs it.
+"""
+
+import json
+import os
+import resource
+import signal
+import subprocess
+import sys
+import time
+import tracemalloc
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from mcap.reader import make_reader
+from mcap.writer import Writer
+from mcap_ros2.decoder import DecoderFactory
+from rosbags.highlevel import AnyReader
+from rosbags.typesys import Stores, get_typestore
+
+from tet_adaptive_ros import topics
+from tet_adaptive_ros.analysis.replay import load_replay_source, parse_compare, replay
+from tet_adaptive_ros.build import build_tree
+from tet_adaptive_ros.commands import CommandSettings, event_from_status, parse_commands
+from tet_adaptive_ros.errors import InputError, RecordingError
+from tet_adaptive_ros.msgs import (
+    decode_diagnostic_array, decode_front_stats, encode_clock, encode_wrench_stamped, schema_text)
+from tet_adaptive_ros.record.reader import open_recording, recover
+from tet_adaptive_ros.record.writer import SessionRecorder
+from tet_adaptive_ros.scene import scene_from_dict
+from tet_adaptive_ros.session import run_session, session_metadata
+from tet_adaptive_ros.sim import Simulator, sim_config_from_dict
+from tet_adaptive_ros.tree import save_tree
+
+SIM = {"fixed": [{"shape": "box", "min": [-1, -1, -1], "max": [1e-6, 1, 1]}],
+       "handles": [{"name": "tip", "shape": "sphere", "center": [0.2, 0.025, 0.025], "radius": 0.02}]}
+ENV = dict(os.environ, NUMBA_NUM_THREADS="1")
+
+
+@pytest.fixture(scope="module")
+def tree_file(tmp_path_factory):
+    cfg = scene_from_dict({"body": {"kind": "box", "size": [0.2, 0.05, 0.05], "cells": [4, 1, 1]}, "levels": 2,
+                           "stiffness": {"kind": "constant", "youngs": 1e6, "poisson": 0.3}, "simulation": SIM})
+    tree = build_tree(cfg, progress=False)[0]
+    path = tmp_path_factory.mktemp("tree") / "box.npz"
+    save_tree(tree, path)
+    return path
+
+
+def top_point(tree_file):
+    """A point on the body's top face, where a poke lands."""
+    from tet_adaptive_ros.tree import load_tree
+    rest = load_tree(tree_file).render_positions
+    top = rest[rest[:, 2] > rest[:, 2].max() - 1e-9]
+    return top[np.argmin(np.abs(top[:, 0] - 0.06))].tolist()
+
+
+def script_for(tree_file):
+    return parse_commands({"commands": [
+        {"at": 0.05, "wrench": {"handle": "tip", "force": [0, 0, -3]}},
+        {"at": 0.1, "poke": {"point": top_point(tree_file)}},
+        {"at": 0.15, "wrench": {"handle": "nope", "force": [0, 0, -1]}},
+        {"at": 0.2, "poke": {"point": [5.0, 5.0, 5.0]}},
+        {"at": 0.3, "wrench": {"handle": "tip", "force": [0, 0, 0]}}]})
+
+
+class Tee:
+    """A recorder that also keeps what it was given (to compare with what readers decode)."""
+
+    def __init__(self, recorder):
+        self.recorder = recorder
+        self.sent = []
+
+    def write(self, key, stamp_ns, data):
+        self.sent.append((self.recorder.channel_name(key), stamp_ns, data))
+        return self.recorder.write(key, stamp_ns, data)
+
+
+def record_session(tree_file, path, duration=0.5, **kw):
+    from tet_adaptive_ros.tree import load_tree
+    tree = load_tree(tree_file)
+    sim = Simulator(tree, sim_config_from_dict(SIM))
+    settings = CommandSettings()
+    rec = SessionRecorder(path, tree=tree_file, settings=dict(SIM, frame_rate=60.0), tree_hash=tree.content_hash,
+                          frame_rate=60.0, block_when_full=True, metadata=session_metadata(settings), **kw)
+    tee = Tee(rec)
+    summary = run_session(sim, duration, script_for(tree_file), tee, settings)
+    stats = rec.close()
+    return tee.sent, summary, stats
+
+
+@pytest.fixture(scope="module")
+def session(tree_file, tmp_path_factory):
+    path = tmp_path_factory.mktemp("rec") / "session.mcap"
+    sent, summary, stats = record_session(tree_file, path)
+    return path, sent, summary, stats
+
+
+# --- what is in the file ------------------------------------------------------------------------
+
+def test_session_ran_the_script(session):
+    _, _, summary, stats = session
+    assert [(e.kind, e.accepted, e.reason) for e in summary.events if e.kind in ("wrench", "poke")] == [
+        ("wrench", True, ""), ("poke", True, ""), ("wrench", False, "unknown_handle"),
+        ("poke", False, "far_from_body"), ("wrench", True, "")]
+    assert any(e.kind == "poke_end" for e in summary.events)
+    assert stats.error is None and stats.dropped == 0
+    assert stats.messages[topics.FRONT_STATS_TYPED.resolved()] == 30
+    assert stats.messages[topics.MESH.resolved()] == 6  # t = 0, 0.1, ..., 0.5 at 10 Hz
+
+
+def test_layout_as_rosbag2_writes_it(session):
+    path = session[0]
+    with open(path, "rb") as f:
+        r = make_reader(f)
+        assert r.get_header().profile == "ros2"
+        s = r.get_summary()
+        assert s.statistics.message_count == sum(session[3].messages.values())
+        assert s.chunk_indexes and all(c.compression == "zstd" for c in s.chunk_indexes)
+        assert all(c.message_index_offsets for c in s.chunk_indexes)
+        names = {c.topic: s.schemas[c.schema_id].name for c in s.channels.values()}
+        assert names == {t.resolved(): t.type for t in topics.RECORDED}
+        for ch in s.channels.values():
+            schema = s.schemas[ch.schema_id]
+            assert ch.message_encoding == "cdr" and schema.encoding == "ros2msg"
+            assert schema.data.decode() == schema_text(schema.name)
+            qos = yaml.safe_load(ch.metadata["offered_qos_profiles"])
+            assert isinstance(qos, list) and {"history", "depth", "reliability", "durability"} <= set(qos[0])
+        assert yaml.safe_load(s.channels[next(k for k, c in s.channels.items() if c.topic.endswith("/mesh"))]
+                              .metadata["offered_qos_profiles"])[0]["durability"] == "transient_local"
+        meta = {m.name: m.metadata for m in r.iter_metadata()}
+        assert json.loads(meta["tet_adaptive_ros"]["settings"])["handles"][0]["name"] == "tip"
+        bag = yaml.safe_load(meta["rosbag2"]["serialized_metadata"])
+        assert bag["version"] == 9 and bag["message_count"] == s.statistics.message_count
+        attachments = list(r.iter_attachments())
+        assert [a.name for a in attachments] == ["tree.npz"]
+
+
+def test_every_message_reads_back_with_two_readers(session):
+    path, sent, summary, _ = session
+    # mcap + mcap_ros2: bytes as sent, in order per topic, decoded from the schema text
+    got = {}
+    factory = DecoderFactory()
+    with open(path, "rb") as f:
+        for schema, channel, msg in make_reader(f).iter_messages(log_time_order=False):
+            got.setdefault(channel.topic, []).append((msg.log_time, msg.data))
+            factory.decoder_for("cdr", schema)(msg.data)
+    want = {}
+    for topic, stamp, data in sent:
+        want.setdefault(topic, []).append((stamp, data))
+    assert got == want
+    # rosbags AnyReader: every message deserializes (FrontStats from the file's own schema)
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    frames = iter(summary.frames)
+    n = 0
+    with AnyReader([Path(path)], default_typestore=ts) as reader:
+        assert {c.topic: c.msgtype for c in reader.connections} == {t.resolved(): t.type for t in topics.RECORDED}
+        for conn, t, raw in reader.messages():
+            m = reader.deserialize(raw, conn.msgtype)
+            n += 1
+            if conn.msgtype == "tet_adaptive_ros/msg/FrontStats":
+                f = next(frames)
+                assert (m.frame, m.time, list(m.tets_per_level), m.tet_updates, m.wall_time) == (
+                    f["frame"], f["time"], f["tets_per_level"], f["tet_updates"], f["wall_time"])
+            elif conn.msgtype == "geometry_msgs/msg/WrenchStamped":
+                assert m.header.frame_id in ("tip", "nope")
+            elif conn.msgtype == "visualization_msgs/msg/Marker":
+                assert len(m.points) == len(m.colors) and len(m.points) % 3 == 0 and m.type == 11
+    assert n == len(sent)
+
+
+def test_command_log_says_what_happened(session):
+    path, _, summary, _ = session
+    rec = open_recording(path)
+    events = [event_from_status(st) for m in rec.messages([topics.COMMAND_LOG.resolved()])
+              for st in decode_diagnostic_array(m.data)[2]]
+    assert [(e.kind, e.accepted, e.frame, e.reason) for e in events] == [
+        (e.kind, e.accepted, e.frame, e.reason) for e in summary.events]
+    assert events[0].force == (0.0, 0.0, -3.0) and events[0].frame == 3
+
+
+# --- replay ---------------------------------------------------------------------------------------
+
+def test_replay_check_is_bitwise_and_rerecording_reproduces(session, tmp_path):
+    path = session[0]
+    source = load_replay_source(path)
+    assert source.deterministic and not source.stock and source.n_frames == 30
+    out = tmp_path / "again.mcap"
+    rec = SessionRecorder(out, tree=source.recording.tree_bytes, settings=source.settings,
+                          tree_hash=source.tree.content_hash, frame_rate=source.frame_rate, block_when_full=True,
+                          metadata=session_metadata(source.command_settings))
+    result = replay(source, check=True, recorder=rec)
+    rec.close()
+    assert result.check.ok, result.check.first_difference
+    assert result.check.compared == 36 and result.check.mode == "bitwise"
+    again = replay(load_replay_source(out), check=True)
+    assert again.check.ok, again.check.first_difference
+
+    def payloads(p, topic):
+        return [m.data for m in open_recording(p).messages([topic])]
+    for t in (topics.MESH, topics.COMMAND_LOG, topics.WRENCH, topics.CLICKED_POINT, topics.CLOCK):
+        assert payloads(out, t.resolved()) == payloads(path, t.resolved()), t.key
+
+
+def test_replay_check_says_where_it_first_differs(session):
+    source = load_replay_source(session[0])
+    source.events[3][0].force = (0.0, 0.0, -2.5)    # as if the command had been another
+    result = replay(source, check=True)
+    assert not result.check.ok
+    assert "t = 0.066667 s" in result.check.first_difference   # the first frame after frame 3
+
+
+def test_compare_full_writes_the_figures(session, tmp_path):
+    from tet_adaptive_ros.analysis.report import compare_figures
+    source = load_replay_source(session[0])
+    a = replay(source, keep_positions=True)
+    b = replay(source, overrides=parse_compare("full"), keep_positions=True)
+    assert all(f["tets_per_level"][:-1] == [0, 0] for f in b.frames)
+    summary, paths = compare_figures("adaptive", a, "full", b, 1 / 60, tmp_path)
+    assert all(p.exists() and p.stat().st_size > 0 for p in paths)
+    assert 0 < summary["error_mean_m"] <= summary["error_max_m"] < 0.01
+    with pytest.raises(InputError):
+        parse_compare("level:x")
+    assert parse_compare("T3:0.2") == {"switching": {"T3": 0.2}}
+
+
+def test_stock_ros2_bag_replays_with_tree(tree_file, tmp_path):
+    """A bag as ``ros2 bag record /tet_adaptive_sim/wrench`` writes it: wall log times, no tree."""
+    path = tmp_path / "stock.mcap"
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start(profile="ros2", library="libmcap 1.1.0")
+        sid = w.register_schema("geometry_msgs/msg/WrenchStamped", "ros2msg",
+                                schema_text("geometry_msgs/msg/WrenchStamped").encode())
+        cid = w.register_channel(topics.WRENCH.resolved(), "cdr", sid,
+                                 {"offered_qos_profiles": topics.offered_qos_profiles_yaml([topics.DEFAULT])})
+        t0 = 1_700_000_000_000_000_000
+        for k, fz in enumerate([-3.0, -3.0, 0.0]):
+            t = t0 + k * 100_000_000
+            w.add_message(cid, t, encode_wrench_stamped(t, "tip", [0, 0, fz], [0, 0, 0]), t)
+        w.finish()
+    with pytest.raises(RecordingError, match="--tree"):
+        load_replay_source(path)
+    source = load_replay_source(path, tree_path=tree_file)
+    assert source.stock and sorted(source.events) == [0, 6, 12]
+    result = replay(source)
+    assert len(result.frames) == source.n_frames == 13
+
+
+# --- crash safety, recover, bad files ---------------------------------------------------------------
+
+KILLED_RECORDER = r"""
+import sys, time
+import numpy as np
+from tet_adaptive_ros.record.writer import SessionRecorder
+from tet_adaptive_ros.msgs import MarkerEncoder, encode_clock
+rec = SessionRecorder(sys.argv[1], tree=b"not really a tree", settings={}, chunk_interval_s=0.2)
+enc = MarkerEncoder()
+pts = np.random.default_rng(0).random((600, 3))
+k = 0
+while True:
+    t = k * 16_666_667
+    rec.write("clock", t, encode_clock(t))
+    rec.write("mesh", t, enc.encode(t, pts))
+    k += 1
+    if k == 30:
+        print("running", flush=True)
+    time.sleep(0.01)
+"""
+
+
+def test_sigkill_keeps_complete_chunks_and_recover_makes_it_whole(tmp_path):
+    path = tmp_path / "killed.mcap"
+    proc = subprocess.Popen([sys.executable, "-c", KILLED_RECORDER, str(path)], stdout=subprocess.PIPE, env=ENV)
+    assert proc.stdout.readline().strip() == b"running"
+    time.sleep(1.0)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    with pytest.raises(RecordingError, match="cut short.*recover"):
+        open_recording(path)
+    partial = open_recording(path, allow_incomplete=True)
+    assert not partial.complete and partial.message_count >= 20 and partial.tree_bytes == b"not really a tree"
+    data = [m.data for m in partial.messages()]
+    assert len(data) == partial.message_count
+    fixed = tmp_path / "fixed.mcap"
+    kept, whole = recover(path, fixed)
+    assert kept == partial.message_count and not whole
+    with open(fixed, "rb") as f:
+        r = make_reader(f)
+        s = r.get_summary()
+        assert s.statistics.message_count == kept and s.chunk_indexes
+        assert [m.data for _, _, m in r.iter_messages(log_time_order=False)] == data
+        assert [a.name for a in r.iter_attachments()] == ["tree.npz"]
+    with AnyReader([fixed]) as reader:
+        assert sum(1 for _ in reader.messages()) == kept
+
+
+def test_bad_files_give_one_clear_error(tmp_path, tree_file):
+    with pytest.raises(RecordingError, match="no such recording"):
+        open_recording(tmp_path / "missing.mcap")
+    (tmp_path / "text.mcap").write_text("hello, I am not MCAP\n")
+    with pytest.raises(RecordingError, match="not an MCAP file"):
+        open_recording(tmp_path / "text.mcap")
+    other = tmp_path / "other.mcap"
+    with open(other, "wb") as f:
+        w = Writer(f)
+        w.start(profile="", library="x")
+        w.finish()
+    with pytest.raises(RecordingError, match="profile"):
+        open_recording(other)
+    head = tmp_path / "head.mcap"
+    head.write_bytes(b"\x89MCAP0\r\n\x01\x05")
+    with pytest.raises(RecordingError):
+        open_recording(head)
+    with pytest.raises(RecordingError, match="directory"):
+        SessionRecorder(tmp_path / "no" / "such" / "dir.mcap")
+
+
+DISK_FULL = r"""
+import resource, signal, sys
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+resource.setrlimit(resource.RLIMIT_FSIZE, (20_000, 20_000))
+from tet_adaptive_ros.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def test_disk_full_stops_recording_but_not_the_simulation(tree_file, tmp_path):
+    """A file-size limit makes writes fail as a full disk does (EFBIG instead of ENOSPC)."""
+    out = tmp_path / "full.mcap"
+    cmds = tmp_path / "cmds.yaml"
+    cmds.write_text("commands:\n  - at: 0.05\n    wrench: {handle: tip, force: [0, 0, -3]}\n")
+    p = subprocess.run([sys.executable, "-c", DISK_FULL, "run", str(tree_file), "--duration", "3", "--commands",
+                        str(cmds), "--record", str(out), "--no-record-tree"], capture_output=True, text=True,
+                       env=ENV, timeout=300)
+    assert "recording stopped" in p.stderr and "Traceback" not in p.stderr, p.stderr
+    assert "simulated 3.00 s" in p.stdout and p.returncode == 2
+
+
+def test_memory_stays_bounded_while_recording(tmp_path):
+    """Peak Python memory of recording 4x the messages is not 4x (chunks go to disk)."""
+    def peak(n):
+        tracemalloc.start()
+        rec = SessionRecorder(tmp_path / f"m{n}.mcap", chunk_interval_s=0.01, fsync=False, block_when_full=True,
+                              chunk_size=64 * 1024)
+        payload = encode_clock(0) + bytes(2000)
+        for k in range(n):
+            rec.write("clock", k, payload)
+        rec.close()
+        _, top = tracemalloc.get_traced_memory()
+        tracemalloc.stop()
+        return top
+    small, large = peak(2000), peak(8000)
+    assert large < 2 * small + 2_000_000
+
+
+def test_commands_file_errors(tmp_path):
+    with pytest.raises(InputError, match="exactly one"):
+        parse_commands({"commands": [{"at": 1}]})
+    with pytest.raises(InputError, match="three numbers"):
+        parse_commands({"commands": [{"at": 1, "wrench": {"handle": "tip", "force": [1, 2]}}]})
+    with pytest.raises(InputError, match=">= 0"):
+        parse_commands({"commands": [{"at": -1, "poke": {"point": [0, 0, 0]}}]})
+    script = parse_commands([{"at": 2, "poke": {"point": [0, 0, 0]}}, {"at": 1, "wrench": {"handle": "a"}}])
+    assert [c.kind for c in script.commands] == ["wrench", "poke"]
+
+
+# --- the CLI as a user runs it -----------------------------------------------------------------------
+
+def run_cli(tet_adaptive_exe, *args):
+    return subprocess.run([tet_adaptive_exe, *map(str, args)], capture_output=True, text=True, env=ENV, timeout=300)
+
+
+def test_cli_run_record_report_replay_recover(tet_adaptive_exe, tree_file, tmp_path):
+    cmds = tmp_path / "push.yaml"
+    cmds.write_text("commands:\n  - at: 0.05\n    wrench: {handle: tip, force: [0, 0, -3]}\n"
+                    "  - at: 0.2\n    wrench: {handle: tip, force: [0, 0, 0]}\n")
+    out = tmp_path / "push.mcap"
+    p = run_cli(tet_adaptive_exe, "run", tree_file, "--duration", "0.4", "--commands", cmds, "--record", out)
+    assert p.returncode == 0, p.stderr
+    assert "commands accepted 2, rejected 0" in p.stdout and str(out) in p.stdout
+    p = run_cli(tet_adaptive_exe, "replay", out, "--check")
+    assert p.returncode == 0 and "reproduced (bitwise)" in p.stdout, p.stdout + p.stderr
+    p = run_cli(tet_adaptive_exe, "report", out, "--out", tmp_path / "rep")
+    assert p.returncode == 0 and "commands (accepted / rejected)" in p.stdout, p.stderr
+    assert (tmp_path / "rep" / "report.png").stat().st_size > 0
+    assert json.loads((tmp_path / "rep" / "summary.json").read_text())["frames"] == 24
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(out.read_bytes()[:-200])
+    p = run_cli(tet_adaptive_exe, "replay", cut)
+    assert p.returncode == 2 and p.stderr.startswith("tet-adaptive: error:") and "recover" in p.stderr
+    assert "Traceback" not in p.stderr
+    p = run_cli(tet_adaptive_exe, "recover", cut, tmp_path / "whole.mcap")
+    assert p.returncode == 0 and "recovered" in p.stdout
+    notree = tmp_path / "notree.mcap"
+    p = run_cli(tet_adaptive_exe, "run", tree_file, "--duration", "0.1", "--record", notree, "--no-record-tree")
+    assert p.returncode == 0, p.stderr
+    p = run_cli(tet_adaptive_exe, "replay", notree)
+    assert p.returncode == 2 and "carries no tree" in p.stderr and "--tree" in p.stderr
+    p = run_cli(tet_adaptive_exe, "run", tree_file, "--record", tmp_path / "nodir" / "x.mcap")
+    assert p.returncode == 2 and "tet-adaptive: error: cannot write the recording" in p.stderr

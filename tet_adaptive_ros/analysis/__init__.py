@@ -1,0 +1,1 @@
+"""Replay, comparison and reports of session recordings (ROS-free; matplotlib Agg figures)."""

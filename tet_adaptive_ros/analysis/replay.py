@@ -1,0 +1,328 @@
+"""Replay (ROS-free): a recording back into a simulation, checked, recorded or compared.
+
+:func:`load_replay_source` rebuilds the Simulator's inputs from a recording: the tree (its
+attachment, or ``--tree``), the recorded ``simulation:`` settings and frame rate, and the
+command events per frame boundary:
+
+- a session recording (this package's, node or headless) carries ``~/command_log``: every
+  command with the frame it acted at and whether it was accepted; replay re-applies the
+  accepted ones, the timeouts and the poke ends at those frames;
+- a stock ``ros2 bag record`` of the node's command topics (``~/wrench``, ``/clicked_point``)
+  has only the messages and their receive (log) times: a command received ``t`` s after the
+  first recorded message acts at frame boundary ``ceil(t * frame_rate)``, judged again by a
+  :class:`~tet_adaptive_ros.commands.CommandProcessor` with the node's default settings.
+
+:func:`replay` steps the simulation, re-emitting the same outputs as a session
+(:class:`~tet_adaptive_ros.session.SessionOutputs`); with ``check`` it compares them with the
+recorded ones message by message: bitwise (Marker bytes; every FrontStats field but the wall
+times) for a deterministic (headless) recording, within ``tolerance`` m on mesh points for a node
+recording, and reports the first difference.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .. import topics
+from ..commands import POKE, POKE_END, TIMEOUT, WRENCH, CommandEvent, CommandProcessor, CommandSettings, event_from_status
+from ..errors import RecordingError
+from ..msgs import decode_diagnostic_array, decode_front_stats, decode_marker_arrays, decode_point_stamped
+from ..msgs import decode_wrench_stamped, time_to_ns
+from ..record.reader import open_recording
+from ..session import SessionOutputs, event_messages
+
+NONDETERMINISTIC_FIELDS = ("wall_time", "step_time")   # wall-clock measurements
+NODE_TOLERANCE_M = 1e-6
+
+
+@dataclass
+class ReplaySource:
+    """What replay needs from a recording."""
+
+    recording: object
+    tree: object
+    settings: dict
+    frame_rate: float
+    n_frames: int
+    events: dict                      # frame -> [CommandEvent] in recorded order
+    command_settings: CommandSettings
+    stock: bool                       # a stock ros2 bag recording (events judged again)
+    node_name: str = topics.NODE_NAME
+    color_by: str = "youngs"
+    mesh_rate_hz: float = 10.0
+    deterministic: bool = True
+
+
+def _load_tree(rec, tree_path):
+    from ..tree import load_tree
+
+    if tree_path is not None:
+        tree = load_tree(tree_path)
+        want = rec.metadata.get("tree_content_hash")
+        if want and tree.content_hash != want:
+            raise RecordingError(f"--tree {tree_path}: content hash {tree.content_hash[:12]} is not the "
+                                 f"recorded tree's ({want[:12]})")
+        return tree
+    data = rec.tree_bytes
+    if data is None:
+        why = ("it was recorded with record_tree: false" if rec.is_session else
+               "it is not a tet_adaptive_ros session recording")
+        raise RecordingError(f"{rec.path}: the recording carries no tree ({why}): give --tree FILE.npz")
+    fd, tmp = tempfile.mkstemp(suffix=".npz")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+        return load_tree(tmp)
+    finally:
+        os.unlink(tmp)
+
+
+def load_replay_source(path, tree_path=None, allow_incomplete=False):
+    """A :class:`ReplaySource` from a recording (see the module docstring)."""
+    rec = open_recording(path, allow_incomplete=allow_incomplete)
+    tree = _load_tree(rec, tree_path)
+    meta = rec.metadata
+    settings = rec.settings if rec.is_session else json.loads(tree.simulation or "{}")
+    frame_rate = rec.frame_rate or float(settings.get("frame_rate", 60.0))
+    node_name = meta.get("node_name", topics.NODE_NAME)
+    cmd_settings = CommandSettings.from_dict(json.loads(meta.get("command_settings", "{}") or "{}"))
+    events = {}
+    if rec.is_session:
+        log_topic = topics.COMMAND_LOG.resolved(node_name, meta.get("namespace", "/"))
+        typed = topics.FRONT_STATS_TYPED.resolved(node_name, meta.get("namespace", "/"))
+        n_frames = rec.channels.get(typed, {}).get("count", 0)
+        for m in rec.messages([log_topic]):
+            for st in decode_diagnostic_array(m.data)[2]:
+                ev = event_from_status(st)
+                events.setdefault(ev.frame, []).append(ev)
+        stock = False
+    else:
+        wrench = rec.topic("wrench")
+        clicked = rec.topic("clicked_point")
+        if wrench is None and clicked is None:
+            raise RecordingError(f"{rec.path}: no command topics (…/wrench, /clicked_point) to replay; "
+                                 f"topics: {sorted(rec.channels)}")
+        t0 = rec.start_ns
+        last = 0
+        for m in rec.messages([t for t in (wrench, clicked) if t]):
+            frame = int(math.ceil((m.log_time - t0) * 1e-9 * frame_rate - 1e-9))
+            if m.topic == wrench:
+                stamp_ns, frame_id, force, torque = decode_wrench_stamped(m.data)
+                ev = CommandEvent(WRENCH, True, frame, 0, target=frame_id, force=tuple(force), torque=tuple(torque),
+                                  stamp_ns=stamp_ns, receive_wall_ns=m.log_time)
+            else:
+                stamp_ns, frame_id, point = decode_point_stamped(m.data)
+                ev = CommandEvent(POKE, True, frame, 0, target=frame_id, point=tuple(point), stamp_ns=stamp_ns,
+                                  receive_wall_ns=m.log_time)
+            events.setdefault(frame, []).append(ev)
+            last = max(last, frame)
+        n_frames = max(last + 1, int(math.ceil((rec.end_ns - t0) * 1e-9 * frame_rate)) + 1)
+        stock = True
+    return ReplaySource(recording=rec, tree=tree, settings=settings, frame_rate=frame_rate, n_frames=n_frames,
+                        events=events, command_settings=cmd_settings, stock=stock, node_name=node_name,
+                        color_by=meta.get("color_by", "youngs"),
+                        mesh_rate_hz=float(meta.get("mesh_rate_hz", 10.0) or 10.0),
+                        deterministic=meta.get("deterministic", "false") == "true")
+
+
+class _Driver:
+    """Applies a source's events to a simulator frame by frame (one per simulated run)."""
+
+    def __init__(self, sim, source: ReplaySource):
+        self.sim = sim
+        self.source = source
+        s = source.command_settings
+        if source.stock:
+            self.proc = CommandProcessor(sim, CommandSettings(**{**s.as_dict(), "command_timeout_s": 0.5}))
+        else:  # timeouts and poke ends come from the log
+            self.proc = CommandProcessor(sim, CommandSettings(**{**s.as_dict(), "command_timeout_s": 0.0,
+                                                                 "poke_duration_s": float("inf")}))
+        self._poke_handles = {}    # recorded poke handle name -> the one this run made
+
+    def boundary(self, frame):
+        """Apply the events of this boundary; returns the events as this run produced them."""
+        out = self.proc.before_frame() if self.source.stock else []
+        for ev in self.source.events.get(frame, []):
+            if not (ev.accepted or self.source.stock):
+                out.append(ev)   # re-emit rejected commands as recorded (they did nothing)
+                continue
+            if ev.kind == WRENCH:
+                out.append(self.proc.wrench(ev.target, ev.force, ev.torque, ev.receive_wall_ns, ev.stamp_ns))
+            elif ev.kind == POKE:
+                new = self.proc.poke(ev.target, ev.point, ev.receive_wall_ns, ev.stamp_ns)
+                if new.accepted and ev.handle:
+                    self._poke_handles[ev.handle] = new.handle
+                out.append(new)
+            elif ev.kind == TIMEOUT:
+                if ev.target in self.sim.handle_names:
+                    self.sim.set_handle_force(ev.target, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+                out.append(CommandEvent(TIMEOUT, True, self.sim.frame, time_to_ns(self.sim.time), target=ev.target,
+                                        message=ev.message))
+            elif ev.kind == POKE_END:
+                name = self._poke_handles.pop(ev.handle or ev.target, ev.handle or ev.target)
+                if name in self.sim.handle_names:
+                    self.sim.remove_handle(name)
+                self.proc._pokes = [(t, n) for t, n in self.proc._pokes if n != name]
+                out.append(CommandEvent(POKE_END, True, self.sim.frame, time_to_ns(self.sim.time), target=name,
+                                        handle=name))
+        return out
+
+
+def make_simulator(source: ReplaySource, overrides=None):
+    """A fresh Simulator for ``source`` with ``overrides`` merged over its settings."""
+    from ..runner import make_simulator as _make
+
+    settings = json.loads(json.dumps(source.settings))
+    for key, value in (overrides or {}).items():
+        if isinstance(value, dict) and isinstance(settings.get(key), dict):
+            settings[key] = {**settings[key], **value}
+        else:
+            settings[key] = value
+    return _make(source.tree, settings), settings
+
+
+@dataclass
+class CheckResult:
+    """Outcome of ``replay --check``: messages compared, the first difference or None."""
+
+    compared: int = 0
+    first_difference: str | None = None
+    max_point_error_m: float = 0.0
+    mode: str = "bitwise"
+
+    @property
+    def ok(self):
+        return self.first_difference is None
+
+
+@dataclass
+class ReplayResult:
+    """What a replay did: per-frame stats, wall seconds, the check, the recorder's stats."""
+
+    frames: list = field(default_factory=list)
+    wall_seconds: float = 0.0
+    check: CheckResult | None = None
+    recorded: object = None
+    positions: list = field(default_factory=list)   # render positions per frame (compare runs only)
+
+
+class _Checker:
+    """Compares regenerated outputs with the recorded ones, topic by topic, in order."""
+
+    def __init__(self, source: ReplaySource, tolerance):
+        self.bitwise = source.deterministic
+        self.tolerance = tolerance
+        self.result = CheckResult(mode="bitwise" if self.bitwise else f"mesh points within {tolerance:g} m")
+        ns = source.recording.metadata.get("namespace", "/")
+        self.names = {k: topics.BY_KEY[k].resolved(source.node_name, ns) for k in ("mesh", "front_stats_typed")}
+        self.queues = {k: source.recording.messages([n]) for k, n in self.names.items()}
+
+    def check(self, key, stamp_ns, data):
+        if key not in self.queues or self.result.first_difference:
+            return
+        rec = next(self.queues[key], None)
+        where = f"{self.names[key]} at t = {stamp_ns * 1e-9:.6f} s"
+        if rec is None:
+            self.result.first_difference = f"{where}: the recording has no more messages on this topic"
+            return
+        self.result.compared += 1
+        if key == "mesh":
+            if self.bitwise and rec.data == data:
+                return
+            s0, _, p0, c0 = decode_marker_arrays(rec.data)
+            s1, _, p1, c1 = decode_marker_arrays(data)
+            if s0 != s1 or p0.shape != p1.shape:
+                self.result.first_difference = (f"{where}: stamp {s0} vs {s1} ns or {len(p0)} vs {len(p1)} points")
+                return
+            err = float(np.abs(p0 - p1).max()) if len(p0) else 0.0
+            self.result.max_point_error_m = max(self.result.max_point_error_m, err)
+            if self.bitwise or err > self.tolerance:
+                k = int(np.argmax(np.abs(p0 - p1).max(axis=1))) if len(p0) else 0
+                self.result.first_difference = (f"{where}: mesh point {k} differs by {err:.3g} m"
+                                                + ("" if self.bitwise else f" (tolerance {self.tolerance:g} m)")
+                                                if err else f"{where}: marker bytes differ (colours or fields)")
+        else:
+            _, _, a = decode_front_stats(rec.data)
+            _, _, b = decode_front_stats(data)
+            for name in a:
+                if name in NONDETERMINISTIC_FIELDS:
+                    continue
+                if a[name] != b[name] and (self.bitwise or not _close(a[name], b[name])):
+                    self.result.first_difference = f"{where}: FrontStats.{name} recorded {a[name]!r}, replayed {b[name]!r}"
+                    return
+
+
+def _close(a, b):
+    if isinstance(a, list):
+        return a == b
+    return math.isclose(float(a), float(b), rel_tol=1e-6, abs_tol=1e-12)
+
+
+def replay(source: ReplaySource, overrides=None, check=False, recorder=None, tolerance=NODE_TOLERANCE_M,
+           keep_positions=False, on_frame=None):
+    """Re-run ``source`` (with settings ``overrides``, e.g. ``{"mode": "finest"}``); see the
+    module docstring. ``recorder``: a SessionRecorder for the replayed session;
+    ``keep_positions``: keep the render positions of every frame (for compare)."""
+    import time
+
+    sim, _settings = make_simulator(source, overrides)
+    driver = _Driver(sim, source)
+    outputs = SessionOutputs(sim, frame_id=source.command_settings.frame_id, node_name=source.node_name,
+                             color_by=source.color_by, mesh_rate_hz=source.mesh_rate_hz)
+    checker = _Checker(source, tolerance) if check else None
+    result = ReplayResult()
+
+    def emit(messages):
+        for key, stamp_ns, data in messages:
+            if checker is not None:
+                checker.check(key, stamp_ns, data)
+            if recorder is not None:
+                recorder.write(key, stamp_ns, data)
+
+    emit(outputs.initial())
+    t0 = time.perf_counter()
+    dt = 1.0 / source.frame_rate
+    for frame in range(source.n_frames):
+        events = driver.boundary(frame)
+        if events and recorder is not None:
+            for key, stamp_ns, data in event_messages(events, time_to_ns(sim.time), source.command_settings.frame_id,
+                                                      source.node_name):
+                recorder.write(key, stamp_ns, data)
+        stats = sim.step(dt)
+        result.frames.append(stats.as_dict())
+        emit(outputs.after_frame(stats))
+        if keep_positions:
+            result.positions.append(sim.render_positions())
+        if on_frame is not None:
+            on_frame(stats)
+        if checker is not None and checker.result.first_difference and recorder is None and not keep_positions:
+            break
+    result.wall_seconds = time.perf_counter() - t0
+    result.check = checker.result if checker else None
+    return result
+
+
+def parse_compare(spec):
+    """Settings overrides of a ``--compare`` spec: ``full`` (mode finest), ``level:N`` (mode
+    level, level N), ``T3:X`` (the refinement threshold)."""
+    from ..errors import InputError
+
+    spec = str(spec).strip()
+    if spec == "full":
+        return {"mode": "finest"}
+    kind, _, value = spec.partition(":")
+    try:
+        if kind == "level":
+            return {"mode": "level", "level": int(value)}
+        if kind == "T3":
+            return {"switching": {"T3": float(value)}}
+    except ValueError:
+        pass
+    raise InputError(f"--compare {spec!r}: expected full, level:N or T3:X")

@@ -1,0 +1,261 @@
+"""Figures and tables of recordings and comparisons (matplotlib, Agg backend; ROS-free).
+
+:func:`recording_series` reads a recording's statistics without simulating (FrontStats of
+every frame, or the ``~/front_stats`` DiagnosticArray values when the typed channel is
+absent, and the command log); :func:`report` plots them and returns a summary;
+:func:`compare_figures` plots two replayed runs of the same commands against each other (the
+paper's figures: tets per level over time, time per frame, average and maximum error).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from .. import topics
+from ..commands import event_from_status
+from ..msgs import decode_diagnostic_array, decode_front_stats
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def recording_series(rec):
+    """Per-frame arrays of a recording: dict with ``time`` (s), ``tets_per_level`` (n, L),
+    ``front_tets``, ``substeps``, ``wall_time`` (s), ``dt`` (s), ``tet_updates``, ``guard_events``
+    (n,) and ``commands``: list of (time s, kind, accepted, reason)."""
+    meta = rec.metadata
+    node = meta.get("node_name", topics.NODE_NAME)
+    ns = meta.get("namespace", "/")
+    typed = rec.topic(topics.FRONT_STATS_TYPED.resolved(node, ns)) or rec.topic("front_stats_typed")
+    diag = rec.topic(topics.FRONT_STATS.resolved(node, ns)) or rec.topic("front_stats")
+    rows = []
+    if typed:
+        rows = [decode_front_stats(m.data)[2] for m in rec.messages([typed])]
+    elif diag:
+        for m in rec.messages([diag]):
+            vals = dict(decode_diagnostic_array(m.data)[2][0]["values"]) if m.data else {}
+            rows.append({k: ([int(x) for x in v.split()] if k in ("tets_per_level", "tets_per_rate") else
+                             _num(v)) for k, v in vals.items()})
+    commands = []
+    log = rec.topic(topics.COMMAND_LOG.resolved(node, ns)) or rec.topic("command_log")
+    if log:
+        for m in rec.messages([log]):
+            for st in decode_diagnostic_array(m.data)[2]:
+                ev = event_from_status(st)
+                commands.append((ev.time_ns * 1e-9, ev.kind, ev.accepted, ev.reason))
+    else:
+        for t in (rec.topic("wrench"), rec.topic("clicked_point")):
+            if t:
+                kind = "wrench" if t.endswith("wrench") else "poke"
+                commands += [((m.log_time - rec.start_ns) * 1e-9, kind, True, "") for m in rec.messages([t])]
+    n_levels = max((len(r.get("tets_per_level", [])) for r in rows), default=0)
+    tpl = np.zeros((len(rows), n_levels), dtype=np.int64)
+    for i, r in enumerate(rows):
+        lv = r.get("tets_per_level", [])
+        tpl[i, :len(lv)] = lv
+
+    def col(name, dtype=float):
+        return np.array([r.get(name, 0) for r in rows], dtype=dtype)
+
+    return {"time": col("time"), "tets_per_level": tpl, "front_tets": col("front_tets", np.int64),
+            "substeps": col("substeps", np.int64), "wall_time": col("wall_time"), "dt": col("dt"),
+            "tet_updates": col("tet_updates", np.int64), "guard_events": col("guard_events", np.int64),
+            "commands": sorted(commands)}
+
+
+def _num(text):
+    try:
+        return int(text)
+    except ValueError:
+        try:
+            return float(text)
+        except ValueError:
+            return text
+
+
+def _frame_period(series, rec):
+    rate = rec.frame_rate
+    if rate:
+        return 1.0 / rate
+    t = series["time"]
+    return float(np.median(np.diff(t))) if len(t) > 1 else 1.0 / 60.0
+
+
+def summarize(rec, series):
+    """The summary dict of a recording (what ``report`` prints and writes as JSON)."""
+    n = len(series["time"])
+    period = _frame_period(series, rec)
+    wall = series["wall_time"]
+    rtf = period / wall[wall > 0] if n else np.zeros(0)
+    cmds = series["commands"]
+    return {
+        "file": str(rec.path), "source": rec.metadata.get("source", "ros2 bag"),
+        "complete": rec.complete, "messages": rec.message_count,
+        "topics": {t: c["count"] for t, c in sorted(rec.channels.items())},
+        "frames": n, "simulated_s": float(series["time"][-1]) if n else 0.0,
+        "front_tets_mean": float(series["front_tets"].mean()) if n else 0.0,
+        "front_tets_max": int(series["front_tets"].max()) if n else 0,
+        "tets_per_level_last": series["tets_per_level"][-1].tolist() if n else [],
+        "substeps_mean": float(series["substeps"].mean()) if n else 0.0,
+        "frame_wall_ms_mean": 1e3 * float(wall.mean()) if n else 0.0,
+        "frame_wall_ms_max": 1e3 * float(wall.max()) if n else 0.0,
+        "real_time_factor_mean": float(period * n / wall.sum()) if n and wall.sum() > 0 else 0.0,
+        "real_time_factor_min": float(rtf.min()) if len(rtf) else 0.0,
+        "guard_events": int(series["guard_events"].sum()) if n else 0,
+        "commands_accepted": sum(1 for c in cmds if c[2] and c[1] in ("wrench", "poke")),
+        "commands_rejected": sum(1 for c in cmds if not c[2]),
+    }
+
+
+def format_summary(s):
+    """The summary table as text."""
+    lines = [f"{s['file']}: {s['source']} recording{'' if s['complete'] else ' (cut short)'}, "
+             f"{s['messages']} messages, {s['frames']} frames, {s['simulated_s']:.2f} s simulated"]
+    rows = [("front tets (mean / max)", f"{s['front_tets_mean']:.0f} / {s['front_tets_max']}"),
+            ("tets per level (last frame)", "/".join(map(str, s["tets_per_level_last"]))),
+            ("substeps per frame (mean)", f"{s['substeps_mean']:.1f}"),
+            ("frame wall time (mean / max)", f"{s['frame_wall_ms_mean']:.2f} / {s['frame_wall_ms_max']:.2f} ms"),
+            ("real-time factor (mean / worst frame)", f"{s['real_time_factor_mean']:.2f} / {s['real_time_factor_min']:.2f}"),
+            ("guard events", str(s["guard_events"])),
+            ("commands (accepted / rejected)", f"{s['commands_accepted']} / {s['commands_rejected']}")]
+    width = max(len(k) for k, _ in rows)
+    lines += [f"  {k:<{width}}  {v}" for k, v in rows]
+    lines.append("  topics: " + ", ".join(f"{t} {c}" for t, c in s["topics"].items()))
+    return "\n".join(lines)
+
+
+def _command_lines(ax, commands):
+    for t, kind, accepted, _ in commands:
+        if kind in ("wrench", "poke"):
+            ax.axvline(t, color="tab:red" if not accepted else ("tab:green" if kind == "poke" else "0.5"),
+                       lw=0.6, ls="--" if kind == "poke" else ":")
+
+
+def report(rec, out_dir):
+    """Plot a recording's statistics into ``out_dir`` (``report.png``, ``summary.json``).
+    Returns ``(summary dict, [paths written])``."""
+    plt = _plt()
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    s = recording_series(rec)
+    summary = summarize(rec, s)
+    period = _frame_period(s, rec)
+    t = s["time"]
+    fig, axes = plt.subplots(4, 1, figsize=(9, 10), sharex=True)
+    ax = axes[0]
+    if len(t):
+        for lev in range(s["tets_per_level"].shape[1]):
+            ax.plot(t, s["tets_per_level"][:, lev], label=f"level {lev}")
+        ax.plot(t, s["front_tets"], "k-", lw=1, label="front")
+    ax.set_ylabel("front tets")
+    ax.set_title(f"{Path(rec.path).name}: front size per level (dashed/dotted lines: commands)")
+    if len(t):
+        ax.legend(fontsize=8, ncol=4)
+    axes[1].plot(t, s["substeps"], color="tab:purple")
+    axes[1].set_ylabel("substeps per frame")
+    axes[2].plot(t, 1e3 * s["wall_time"], color="tab:orange", label="frame wall time")
+    axes[2].axhline(1e3 * period, color="k", lw=0.8, ls="--", label="frame period (real time)")
+    axes[2].set_ylabel("ms")
+    if len(t):
+        axes[2].legend(fontsize=8)
+    with np.errstate(divide="ignore"):
+        rtf = np.where(s["wall_time"] > 0, period / np.maximum(s["wall_time"], 1e-12), np.nan)
+    axes[3].semilogy(t, rtf, color="tab:blue")
+    axes[3].axhline(1.0, color="k", lw=0.8, ls="--")
+    axes[3].set_ylabel("real-time factor")
+    axes[3].set_xlabel("simulated time [s]")
+    for ax in axes:
+        _command_lines(ax, s["commands"])
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    png = out_dir / "report.png"
+    fig.savefig(png, dpi=100)
+    plt.close(fig)
+    js = out_dir / "summary.json"
+    js.write_text(json.dumps(summary, indent=2))
+    return summary, [png, js]
+
+
+def compare_figures(label_a, run_a, label_b, run_b, frame_dt, out_dir, commands=()):
+    """The paper's comparison figures of two runs of the same commands into ``out_dir``:
+    ``tets_per_level.png``, ``frame_time.png``, ``error.png`` (mean and max distance of the
+    render vertices of run A from run B, the reference) and ``compare.json``. ``run_a``/``run_b``
+    are ReplayResults with positions. Returns ``(summary dict, [paths])``."""
+    plt = _plt()
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    n = min(len(run_a.frames), len(run_b.frames))
+    t = np.array([f["time"] for f in run_a.frames[:n]])
+    paths = []
+
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    for label, run, style in ((label_a, run_a, "-"), (label_b, run_b, "--")):
+        tpl = [f["tets_per_level"] for f in run.frames[:n]]
+        L = max(len(x) for x in tpl)
+        arr = np.array([x + [0] * (L - len(x)) for x in tpl])
+        for lev in range(L):
+            if arr[:, lev].any():
+                ax.plot(t, arr[:, lev], style, label=f"{label}: level {lev}")
+    ax.set_xlabel("simulated time [s]")
+    ax.set_ylabel("front tets")
+    ax.set_title("tets per level over time")
+    ax.legend(fontsize=7, ncol=2)
+    _command_lines(ax, commands)
+    fig.tight_layout()
+    paths.append(out_dir / "tets_per_level.png")
+    fig.savefig(paths[-1], dpi=100)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    wall = {}
+    for label, run in ((label_a, run_a), (label_b, run_b)):
+        w = np.array([f["wall_time"] for f in run.frames[:n]])
+        wall[label] = w
+        ax.plot(t, 1e3 * w, label=f"{label} (mean {1e3 * w.mean():.2f} ms)")
+    ax.axhline(1e3 * frame_dt, color="k", lw=0.8, ls="--", label="frame period")
+    ax.set_xlabel("simulated time [s]")
+    ax.set_ylabel("wall time per frame [ms]")
+    ax.set_title("time per frame")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    paths.append(out_dir / "frame_time.png")
+    fig.savefig(paths[-1], dpi=100)
+    plt.close(fig)
+
+    d = [np.linalg.norm(a - b, axis=1) for a, b in zip(run_a.positions[:n], run_b.positions[:n])]
+    mean_err = np.array([x.mean() for x in d])
+    max_err = np.array([x.max() for x in d])
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    ax.plot(t, 1e3 * mean_err, label="average error")
+    ax.plot(t, 1e3 * max_err, label="maximum error")
+    ax.set_xlabel("simulated time [s]")
+    ax.set_ylabel(f"distance from {label_b} [mm]")
+    ax.set_title(f"render-surface error of {label_a} against {label_b}")
+    ax.legend(fontsize=8)
+    _command_lines(ax, commands)
+    fig.tight_layout()
+    paths.append(out_dir / "error.png")
+    fig.savefig(paths[-1], dpi=100)
+    plt.close(fig)
+
+    summary = {
+        "frames": n, "simulated_s": float(t[-1]) if n else 0.0, "a": label_a, "b": label_b,
+        "frame_wall_ms_mean": {k: 1e3 * float(v.mean()) for k, v in wall.items()},
+        "speedup_a_over_b": float(wall[label_b].sum() / wall[label_a].sum()) if wall[label_a].sum() > 0 else None,
+        "front_tets_mean": {label_a: float(np.mean([f["front_tets"] for f in run_a.frames[:n]])),
+                            label_b: float(np.mean([f["front_tets"] for f in run_b.frames[:n]]))},
+        "error_mean_m": float(mean_err.mean()) if n else 0.0,
+        "error_max_m": float(max_err.max()) if n else 0.0,
+    }
+    paths.append(out_dir / "compare.json")
+    paths[-1].write_text(json.dumps(summary, indent=2))
+    return summary, paths

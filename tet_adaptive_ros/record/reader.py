@@ -1,0 +1,259 @@
+"""Reading session recordings back (ROS-free), and rewriting cut-short ones whole.
+
+:func:`open_recording` checks what the file is and says what is wrong with it in one line
+(:class:`~tet_adaptive_ros.errors.RecordingError`): missing, not MCAP, another profile, cut
+short (with the number of messages :func:`recover` would keep). Stock ``ros2 bag record`` MCAPs
+(no ``tet_adaptive_ros`` metadata, no tree) open too; replay then needs ``--tree``.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
+from mcap.records import Attachment, Channel, Footer, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, IndexType, Writer
+
+from ..errors import RecordingError
+from .writer import META_NAME, TREE_ATTACHMENT, rosbag2_metadata_yaml
+
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+@dataclass
+class RecordedMessage:
+    """One message: resolved ``topic``, ROS ``type``, ``log_time``/``publish_time`` (ns), CDR ``data``."""
+
+    topic: str
+    type: str
+    log_time: int
+    publish_time: int
+    data: bytes
+
+
+@dataclass
+class Recording:
+    """A recording's summary: channels, metadata, attachments; messages via :meth:`messages`."""
+
+    path: Path
+    profile: str
+    channels: dict                      # topic -> {"type", "encoding", "qos", "count"}
+    metadata: dict                      # tet_adaptive_ros metadata record ({} for stock bags)
+    attachments: dict = field(default_factory=dict)   # name -> bytes
+    message_count: int = 0
+    start_ns: int = 0
+    end_ns: int = 0
+    complete: bool = True               # False: read up to the last complete chunk
+
+    @property
+    def is_session(self):
+        """True for recordings this package wrote (node or headless)."""
+        return bool(self.metadata)
+
+    @property
+    def settings(self):
+        """The effective ``simulation:`` dict recorded (``{}`` for stock bags)."""
+        return json.loads(self.metadata.get("settings", "{}") or "{}")
+
+    @property
+    def frame_rate(self):
+        """Frames per simulated second recorded, or None."""
+        v = self.metadata.get("frame_rate")
+        return float(v) if v else None
+
+    @property
+    def tree_bytes(self):
+        """The attached tree file's bytes, or None."""
+        return self.attachments.get(TREE_ATTACHMENT)
+
+    def topic(self, suffix):
+        """The recorded topic whose name is ``suffix`` or ends with ``/suffix``, or None."""
+        for name in self.channels:
+            if name == suffix or name.endswith("/" + suffix.lstrip("/")):
+                return name
+        return None
+
+    def messages(self, topics=None):
+        """Iterate :class:`RecordedMessage` in log-time order (file order for a cut-short one),
+        only ``topics`` (resolved names) when given."""
+        wanted = None if topics is None else set(topics)
+        if self.complete:
+            with open(self.path, "rb") as fh:
+                reader = make_reader(fh)
+                try:
+                    for schema, channel, msg in reader.iter_messages(topics=None if wanted is None else list(wanted),
+                                                                     log_time_order=True):
+                        yield RecordedMessage(channel.topic, schema.name if schema else "", msg.log_time,
+                                              msg.publish_time, msg.data)
+                except Exception as exc:  # noqa: BLE001 (struct, zstd and mcap errors of a damaged file)
+                    raise RecordingError(f"{self.path}: damaged recording ({exc}); try tet-adaptive recover") from None
+            return
+        for rec, schemas, channels in _scan(self.path):
+            if isinstance(rec, Message):
+                ch = channels.get(rec.channel_id)
+                if ch is None or (wanted is not None and ch.topic not in wanted):
+                    continue
+                sc = schemas.get(ch.schema_id)
+                yield RecordedMessage(ch.topic, sc.name if sc else "", rec.log_time, rec.publish_time, rec.data)
+
+
+def _scan(path):
+    """Yield ``(record, schemas, channels)`` in file order up to the first incomplete record."""
+    schemas, channels = {}, {}
+    with open(path, "rb") as fh:
+        reader = StreamReader(fh, skip_magic=False, emit_chunks=False)
+        try:
+            for rec in reader.records:
+                if isinstance(rec, Schema):
+                    schemas[rec.id] = rec
+                elif isinstance(rec, Channel):
+                    channels[rec.id] = rec
+                yield rec, schemas, channels
+        except (McapError, EOFError, ValueError, OSError):
+            return
+        except Exception:  # noqa: BLE001 (zstd/struct errors inside a damaged tail)
+            return
+
+
+def _check_magic(path):
+    path = Path(path)
+    if not path.is_file():
+        raise RecordingError(f"{path}: no such recording")
+    with open(path, "rb") as fh:
+        head = fh.read(len(MCAP_MAGIC))
+    if head != MCAP_MAGIC:
+        raise RecordingError(f"{path}: not an MCAP file (it does not start with the MCAP magic)")
+    return path
+
+
+def open_recording(path, allow_incomplete=False):
+    """Open and check a recording; returns a :class:`Recording`.
+
+    A file cut short raises RecordingError (saying how many messages ``recover`` keeps) unless
+    ``allow_incomplete``: then it reads up to its last complete chunk (``complete`` False).
+    """
+    path = _check_magic(path)
+    try:
+        with open(path, "rb") as fh:
+            reader = make_reader(fh)
+            header = reader.get_header()
+            summary = reader.get_summary()
+            if summary is None:
+                raise McapError("no summary section")
+            meta = {}
+            for m in reader.iter_metadata():
+                if m.name == META_NAME:
+                    meta = dict(m.metadata)
+            attachments = {a.name: bytes(a.data) for a in reader.iter_attachments()}
+    except Exception as exc:  # noqa: BLE001 (mcap raises struct, zstd and its own errors on damaged files)
+        return _open_incomplete(path, allow_incomplete, exc)
+    _check_profile(path, header.profile)
+    stats = summary.statistics
+    channels = {}
+    for cid, ch in summary.channels.items():
+        sc = summary.schemas.get(ch.schema_id)
+        channels[ch.topic] = {"type": sc.name if sc else "", "encoding": ch.message_encoding,
+                              "schema_encoding": sc.encoding if sc else "",
+                              "qos": ch.metadata.get("offered_qos_profiles", ""),
+                              "count": stats.channel_message_counts.get(cid, 0) if stats else 0}
+    return Recording(path=path, profile=header.profile, channels=channels, metadata=meta,
+                     attachments=attachments, message_count=stats.message_count if stats else 0,
+                     start_ns=stats.message_start_time if stats else 0,
+                     end_ns=stats.message_end_time if stats else 0)
+
+
+def _check_profile(path, profile):
+    if profile != "ros2":
+        raise RecordingError(f"{path}: an MCAP of profile {profile or '(none)'!r}, not a ROS 2 recording "
+                             f"(profile 'ros2')")
+
+
+def _open_incomplete(path, allow_incomplete, cause):
+    header = None
+    meta, attachments, channels = {}, {}, {}
+    n, start, end, footer = 0, None, 0, False
+    for rec, schemas, chans in _scan(path):
+        if header is None:
+            header = rec
+            _check_profile(path, getattr(rec, "profile", ""))
+        if isinstance(rec, Metadata) and rec.name == META_NAME:
+            meta = dict(rec.metadata)
+        elif isinstance(rec, Attachment):
+            attachments[rec.name] = bytes(rec.data)
+        elif isinstance(rec, Message):
+            n += 1
+            start = rec.log_time if start is None else min(start, rec.log_time)
+            end = max(end, rec.log_time)
+            ch = chans.get(rec.channel_id)
+            if ch is not None:
+                info = channels.setdefault(ch.topic, {
+                    "type": schemas[ch.schema_id].name if ch.schema_id in schemas else "",
+                    "encoding": ch.message_encoding,
+                    "schema_encoding": schemas[ch.schema_id].encoding if ch.schema_id in schemas else "",
+                    "qos": ch.metadata.get("offered_qos_profiles", ""), "count": 0})
+                info["count"] += 1
+        elif isinstance(rec, Footer):
+            footer = True
+    if header is None:
+        raise RecordingError(f"{path}: not a readable MCAP file ({cause})")
+    if footer:
+        raise RecordingError(f"{path}: damaged MCAP summary ({cause}); tet-adaptive recover rewrites it")
+    if not allow_incomplete:
+        raise RecordingError(f"{path}: the recording is cut short (no summary or footer; {n} messages in "
+                             f"complete chunks): run 'tet-adaptive recover {path} FIXED.mcap'")
+    return Recording(path=path, profile=header.profile, channels=channels, metadata=meta,
+                     attachments=attachments, message_count=n, start_ns=start or 0, end_ns=end, complete=False)
+
+
+def recover(in_path, out_path):
+    """Rewrite a recording (typically cut short) whole: every record up to its last complete
+    chunk, then chunk/message indexes, statistics, summary and footer. Returns
+    ``(messages kept, complete)`` where ``complete`` says the input already was whole."""
+    in_path = _check_magic(in_path)
+    out_path = Path(out_path)
+    if out_path.resolve() == in_path.resolve():
+        raise RecordingError("recover needs a new output file, not the input itself")
+    try:
+        fh = open(out_path, "wb")
+    except OSError as exc:
+        raise RecordingError(f"cannot write {out_path}: {exc.strerror or exc}") from None
+    kept, footer, header = 0, False, None
+    counts, ch_list, start, end = {}, [], None, 0
+    with fh:
+        w = Writer(fh, compression=CompressionType.ZSTD, index_types=IndexType.ALL)
+        schema_ids, channel_ids = {}, {}
+        for rec, schemas, channels in _scan(in_path):
+            if header is None:
+                header = rec
+                _check_profile(in_path, getattr(rec, "profile", ""))
+                w.start(profile=rec.profile, library=rec.library + " (recovered by tet_adaptive_ros)")
+            elif isinstance(rec, Schema) and rec.id not in schema_ids:
+                schema_ids[rec.id] = w.register_schema(rec.name, rec.encoding, rec.data)
+            elif isinstance(rec, Channel) and rec.id not in channel_ids:
+                channel_ids[rec.id] = w.register_channel(rec.topic, rec.message_encoding,
+                                                         schema_ids.get(rec.schema_id, 0), dict(rec.metadata))
+                sc = schemas.get(rec.schema_id)
+                ch_list.append((rec.topic, sc.name if sc else "", rec.metadata.get("offered_qos_profiles", "")))
+            elif isinstance(rec, Message) and rec.channel_id in channel_ids:
+                w.add_message(channel_ids[rec.channel_id], rec.log_time, rec.data, rec.publish_time, rec.sequence)
+                kept += 1
+                topic = channels[rec.channel_id].topic
+                counts[topic] = counts.get(topic, 0) + 1
+                start = rec.log_time if start is None else min(start, rec.log_time)
+                end = max(end, rec.log_time)
+            elif isinstance(rec, Attachment):
+                w.add_attachment(rec.create_time, rec.log_time, rec.name, rec.media_type, rec.data)
+            elif isinstance(rec, Metadata) and rec.name != "rosbag2":
+                w.add_metadata(rec.name, dict(rec.metadata))
+            elif isinstance(rec, Footer):
+                footer = True
+        if header is None:
+            raise RecordingError(f"{in_path}: not a readable MCAP file")
+        w.add_metadata("rosbag2", {"serialized_metadata": rosbag2_metadata_yaml(
+            out_path, ch_list, counts, start or 0, end, {})})
+        w.finish()
+    return kept, footer

@@ -1,0 +1,221 @@
+"""The session subcommands of ``tet-adaptive``: ``run --commands/--record``, ``replay``,
+``report``, ``recover`` (registered in :mod:`tet_adaptive_ros.cli`)."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+from .errors import InputError
+
+PROG = "tet-adaptive"
+
+
+# ------------------------------------------------------------------------------ run
+
+def add_session_run_args(p):
+    """The ``run`` options of a recorded, scripted session."""
+    g = p.add_argument_group("session (scripted commands, recording)")
+    g.add_argument("--commands", metavar="FILE.yaml", help="script of handle forces and pokes over time "
+                   "(format: tet_adaptive_ros/commands.py, README 'Sessions')")
+    g.add_argument("--record", metavar="OUT.mcap", help="record the session as MCAP (ros2 profile)")
+    g.add_argument("--no-record-tree", action="store_true", help="record only the tree's content hash")
+    g.add_argument("--color-by", choices=["youngs", "level", "strain"], default="youngs", help="mesh colours")
+    g.add_argument("--mesh-rate", type=float, default=10.0, metavar="HZ", help="recorded mesh rate (default 10)")
+
+
+def wants_session(args):
+    """True when ``run`` was asked for a scripted or recorded session."""
+    return bool(getattr(args, "commands", None) or getattr(args, "record", None))
+
+
+def _tree_bytes(source, tree):
+    """The tree file's bytes: the file itself, or the tree built from a scene saved to bytes."""
+    import os
+    import tempfile
+
+    from .tree import save_tree
+
+    path = Path(source)
+    if path.suffix.lower() == ".npz":
+        return path.read_bytes()
+    fd, tmp = tempfile.mkstemp(suffix=".npz")
+    os.close(fd)
+    try:
+        save_tree(tree, tmp)
+        return Path(tmp).read_bytes()
+    finally:
+        os.unlink(tmp)
+
+
+def run_session_cli(args, tree, simulation, sim, startup):
+    """``run`` with ``--commands``/``--record``: a headless session, recorded if asked."""
+    from .commands import CommandScript, CommandSettings, load_commands_file
+    from .record.writer import SessionRecorder
+    from .session import run_session, session_metadata
+
+    if not (args.mesh_rate >= 0):
+        raise InputError(f"--mesh-rate must be >= 0, got {args.mesh_rate}")
+    script = load_commands_file(args.commands) if args.commands else CommandScript()
+    settings = CommandSettings(frame_id=script.frame_id)
+    rate = float(args.frame_rate or sim.config.frame_rate)
+    recorded_settings = dict(simulation, frame_rate=rate)
+    recorder = None
+    if args.record:
+        tree_bytes = None if args.no_record_tree else _tree_bytes(args.source, tree)
+        recorder = SessionRecorder(args.record, tree=tree_bytes, settings=recorded_settings,
+                                   tree_hash=tree.content_hash or tree.compute_hash(),
+                                   record_tree=not args.no_record_tree, frame_rate=rate, source="headless",
+                                   deterministic=True, block_when_full=True,
+                                   metadata=session_metadata(settings, args.color_by, args.mesh_rate))
+    try:
+        summary = run_session(sim, args.duration, script, recorder, settings, frame_rate=rate,
+                              color_by=args.color_by, mesh_rate_hz=args.mesh_rate)
+    finally:
+        stats = recorder.close() if recorder is not None else None
+    frames = summary.frames
+    sim_s = frames[-1]["time"] if frames else 0.0
+    rtf = sim_s / summary.wall_seconds if summary.wall_seconds > 0 else float("inf")
+    c = summary.commands
+    rejected = sum(v for k, v in c.items() if k != "accepted")
+    print(f"simulated {sim_s:.2f} s in {summary.wall_seconds:.2f} s wall ({rtf:.2f}x real time); "
+          f"commands accepted {c.get('accepted', 0)}, rejected {rejected}")
+    for ev in summary.events:
+        if not ev.accepted:
+            print(f"  rejected {ev.kind} at t={ev.time_ns * 1e-9:.3f} s: {ev.message}", file=sys.stderr)
+    if stats is not None:
+        if stats.error:
+            print(f"{PROG}: warning: recording stopped: {stats.error}", file=sys.stderr)
+        print(f"recorded {stats.message_count} messages, {stats.bytes / 1e6:.2f} MB: {args.record}")
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump({"startup_seconds": startup, "wall_seconds": summary.wall_seconds, "frames": frames,
+                       "commands": c}, fh, indent=1)
+    return 0 if stats is None or not stats.error else 2
+
+
+# ---------------------------------------------------------------------------- replay
+
+def add_replay_args(p):
+    p.add_argument("recording", help="MCAP recorded by tet-adaptive run --record, the node, or ros2 bag record")
+    p.add_argument("--tree", metavar="FILE.npz", help="the tree, when the recording carries none")
+    p.add_argument("--check", action="store_true", help="compare the replayed outputs with the recorded ones")
+    p.add_argument("--tolerance", type=float, default=None, metavar="M",
+                   help="mesh point tolerance for a node recording's --check (default 1e-6 m)")
+    p.add_argument("--compare", metavar="CONFIG", help="also run the commands on full | level:N | T3:X and "
+                   "write the comparison figures")
+    p.add_argument("--out", metavar="DIR", help="where --compare writes figures (default: next to the recording)")
+    p.add_argument("--record", metavar="OUT.mcap", help="record the replayed session")
+
+
+def cmd_replay(args):
+    from .analysis.replay import NODE_TOLERANCE_M, load_replay_source, parse_compare, replay
+    from .record.writer import SessionRecorder
+    from .session import session_metadata
+
+    overrides_b = parse_compare(args.compare) if args.compare else None
+    source = load_replay_source(args.recording, tree_path=args.tree)
+    rec = source.recording
+    recorder = None
+    if args.record:
+        recorder = SessionRecorder(args.record, tree=source.recording.tree_bytes or _tree_bytes_of(source.tree),
+                                   settings=source.settings, tree_hash=source.tree.content_hash,
+                                   frame_rate=source.frame_rate, source="replay", deterministic=True,
+                                   node_name=source.node_name, block_when_full=True,
+                                   metadata={**session_metadata(source.command_settings, source.color_by,
+                                                                source.mesh_rate_hz),
+                                             "replayed_from": str(rec.path)})
+    tol = NODE_TOLERANCE_M if args.tolerance is None else args.tolerance
+    try:
+        result = replay(source, check=args.check, recorder=recorder, tolerance=tol,
+                        keep_positions=bool(args.compare))
+    finally:
+        rstats = recorder.close() if recorder is not None else None
+    n = len(result.frames)
+    sim_s = result.frames[-1]["time"] if n else 0.0
+    kind = "stock ros2 bag" if source.stock else rec.metadata.get("source", "session")
+    print(f"replayed {n} frames ({sim_s:.2f} s simulated) of a {kind} recording in {result.wall_seconds:.2f} s "
+          f"({sim_s / result.wall_seconds if result.wall_seconds > 0 else float('inf'):.2f}x real time)")
+    status = 0
+    if result.check is not None:
+        c = result.check
+        if c.ok:
+            print(f"check: {c.compared} outputs reproduced ({c.mode}"
+                  + (f", max mesh point error {c.max_point_error_m:.3g} m" if c.mode != "bitwise" else "") + ")")
+        else:
+            print(f"check: outputs differ after {c.compared} compared ({c.mode}): first at {c.first_difference}")
+            status = 1
+    if rstats is not None:
+        print(f"recorded {rstats.message_count} messages, {rstats.bytes / 1e6:.2f} MB: {args.record}")
+    if args.compare:
+        from .analysis.report import compare_figures
+
+        run_b = replay(source, overrides=overrides_b, keep_positions=True)
+        out = Path(args.out) if args.out else Path(args.recording).with_suffix("").parent / (
+            Path(args.recording).stem + f"_compare_{args.compare.replace(':', '_')}")
+        label_a = f"recorded ({source.settings.get('mode', 'adaptive')})"
+        commands = [(ev.time_ns * 1e-9, ev.kind, ev.accepted, ev.reason)
+                    for evs in source.events.values() for ev in evs]
+        summary, paths = compare_figures(label_a, result, args.compare, run_b, 1.0 / source.frame_rate, out,
+                                         commands)
+        print(f"compare {label_a} vs {args.compare}: error mean {summary['error_mean_m'] * 1e3:.3f} mm, "
+              f"max {summary['error_max_m'] * 1e3:.3f} mm; wall per frame "
+              + ", ".join(f"{k} {v:.2f} ms" for k, v in summary["frame_wall_ms_mean"].items()))
+        print("figures: " + ", ".join(str(p) for p in paths))
+    return status
+
+
+def _tree_bytes_of(tree):
+    import os
+    import tempfile
+
+    from .tree import save_tree
+
+    fd, tmp = tempfile.mkstemp(suffix=".npz")
+    os.close(fd)
+    try:
+        save_tree(tree, tmp)
+        return Path(tmp).read_bytes()
+    finally:
+        os.unlink(tmp)
+
+
+# ---------------------------------------------------------------------------- report
+
+def add_report_args(p):
+    p.add_argument("recording", help="MCAP recording")
+    p.add_argument("--out", metavar="DIR", help="figure directory (default: RECORDING_report/ beside it)")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("--allow-incomplete", action="store_true", help="read a cut-short file up to its last chunk")
+
+
+def cmd_report(args):
+    from .analysis.report import format_summary, report
+    from .record.reader import open_recording
+
+    rec = open_recording(args.recording, allow_incomplete=args.allow_incomplete)
+    out = Path(args.out) if args.out else Path(args.recording).parent / (Path(args.recording).stem + "_report")
+    summary, paths = report(rec, out)
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        print(format_summary(summary))
+        print("figures: " + ", ".join(str(p) for p in paths))
+    return 0
+
+
+# --------------------------------------------------------------------------- recover
+
+def add_recover_args(p):
+    p.add_argument("input", help="MCAP recording, typically cut short (SIGKILL, power loss)")
+    p.add_argument("output", help="the rewritten, whole MCAP")
+
+
+def cmd_recover(args):
+    from .record.reader import recover
+
+    kept, whole = recover(args.input, args.output)
+    print(f"recovered {kept} messages into {args.output}"
+          + (" (the input was already whole)" if whole else " (the input was cut short; kept every complete chunk)"))
+    return 0
