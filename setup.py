@@ -16,13 +16,14 @@ setup(
         ("share/" + package_name + "/config", glob("config/*.yaml") + glob("config/*.xml")),
         ("share/" + package_name + "/config/scenes", glob("config/scenes/*.yaml")),
         ("share/" + package_name + "/launch", glob("launch/*.launch.py")),
+        ("share/" + package_name + "/rviz", glob("rviz/*.rviz")),
     ] + [
         # the shipped .msg texts (tet_adaptive_ros/msgs reads them as package data); our own
         # FrontStats.msg also where rosbag2 looks for a package's definitions (share/PKG/msg/)
         ("share/" + package_name + "/msg_defs/" + d.split("/")[-2] + "/msg", glob(d + "/*.msg"))
         for d in sorted(glob(package_name + "/msg_defs/*/msg"))
     ] + [("share/" + package_name + "/msg", glob(package_name + "/msg_defs/" + package_name + "/msg/*.msg"))],
-    package_data={package_name: ["msg_defs/*/msg/*.msg"]},
+    package_data={package_name: ["msg_defs/*/msg/*.msg", "scenes/*.yaml"]},
     python_requires=">=3.10",
     # Base requirements only: the ROS wheels live in the 'ros' extra so that a Jazzy machine
     # keeps its system rclpy (and its numpy 1.26: no upper bounds, low lower bounds).
@@ -52,6 +53,8 @@ setup(
     entry_points={
         "console_scripts": [
             "tet-adaptive = tet_adaptive_ros.cli:main",
+            # `ros2 run tet_adaptive_ros sim_node` (setup.cfg puts it in lib/tet_adaptive_ros/)
+            "sim_node = tet_adaptive_ros.ros.node:main",
         ],
     },
 )

@@ -74,3 +74,31 @@ class MeshMarkerBuilder:
     def from_simulator(self, sim):
         """:meth:`arrays` of ``sim``'s current state (call it on the simulation thread)."""
         return self.arrays(sim.render_positions(), sim.render_fields())
+
+
+class FrontWireframeBuilder:
+    """Line-list arrays of the front: every edge of the front tets once, coloured by the level
+    of the (first) front tet that has it, through the same colour map as the mesh."""
+
+    _EDGES = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]])
+
+    def __init__(self, n_levels, cmap="viridis"):
+        self.n_levels = int(n_levels)
+        self.lut = colormap_lut(cmap)
+
+    def arrays(self, vertex_positions, tets, front_tets, tet_level):
+        """``(points (2E, 3) float64, colors (2E, 4) float32)`` from pool positions (V, 3) m,
+        all tets (T, 4), the front's global ids (nF,) and every tet's level (T,)."""
+        corners = np.asarray(tets)[front_tets]                              # (nF, 4)
+        edges = np.sort(corners[:, self._EDGES].reshape(-1, 2), axis=1).astype(np.int64)  # (6 nF, 2)
+        level = np.repeat(np.asarray(tet_level)[front_tets], 6)
+        n = len(vertex_positions)
+        # one int64 key per edge: a 1-D unique is several times faster than unique(axis=0)
+        _, first = np.unique(edges[:, 0] * n + edges[:, 1], return_index=True)
+        t = level[first] / max(self.n_levels - 1, 1)
+        colors = self.lut[np.round(t * (len(self.lut) - 1)).astype(np.intp)]
+        return np.asarray(vertex_positions)[edges[first].reshape(-1)], np.repeat(colors, 2, axis=0)
+
+    def from_simulator(self, sim):
+        """:meth:`arrays` of ``sim``'s current front (call it on the simulation thread)."""
+        return self.arrays(sim.vertex_positions(), sim.model.tets, sim.front_tets, sim.model.tree.tet_level)

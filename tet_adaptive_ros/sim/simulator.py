@@ -168,6 +168,13 @@ class Simulator:
             raise InputError(f"handle {name!r}: force and torque must be finite")
         self._pending.handle_forces[name] = (f.copy(), t.copy())
 
+    def set_T3(self, value):
+        """Change the refinement threshold ``switching.T3`` (>= 0) from the next front update on."""
+        value = float(value)
+        if not (math.isfinite(value) and value >= 0.0):
+            raise InputError(f"switching.T3 must be a finite number >= 0, got {value!r}")
+        self.config.T3 = value
+
     @property
     def handle_names(self):
         """Names of the handles (the scene's and those added at run time), sorted."""

@@ -1,0 +1,369 @@
+"""``sim_node``: one simulated soft body served to a ROS 2 graph (a thin rclpy adapter).
+
+Inputs: ``~/wrench`` (geometry_msgs/WrenchStamped, ``header.frame_id`` names a handle) and
+``/clicked_point`` (geometry_msgs/PointStamped, RViz's Publish Point: pokes the body).
+Outputs at ``publish_rate_hz``, stamped in simulated time: ``~/mesh`` (Marker TRIANGLE_LIST,
+reliable, transient local, depth 1), ``~/front_stats`` (DiagnosticArray); ``~/front``
+(Marker LINE_LIST) at ``front_wireframe_rate_hz``; ``/diagnostics`` at 1 Hz; ``/clock`` when
+``publish_clock``. Services: ``~/reset``, ``~/pause``, ``~/step`` and ``~/record``.
+
+The simulation runs in :class:`~tet_adaptive_ros.realtime.RealTimeRunner`'s thread; this
+module only converts messages, parameters and services to its calls, and its outputs to CDR
+bytes (``tet_adaptive_ros.msgs``) that are published as they are: a typed Marker of 30k
+points costs ~80 ms to build in Python, the bytes ~1 ms.
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+import time
+from datetime import datetime
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PointStamped, WrenchStamped
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType, SetParametersResult
+from rclpy.exceptions import ParameterException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions
+from rosgraph_msgs.msg import Clock
+from std_srvs.srv import SetBool, Trigger
+from visualization_msgs.msg import Marker
+
+from .. import __version__, topics
+from ..bodies import resolve_body
+from ..commands import REJECT_REASONS, CommandSettings
+from ..errors import TetAdaptiveError
+from ..msgs import MarkerEncoder, encode_clock, encode_diagnostic_array, time_to_ns
+from ..msgs.cdr import LINE_LIST, TRIANGLE_LIST, format_value
+from ..node_params import BY_NAME, PARAMETERS
+from ..realtime import RateMeter, RealTimeRunner
+from ..session import front_stats_statuses
+from ..sim import Simulator, sim_config_from_dict
+
+_TYPES = {"bool": ParameterType.PARAMETER_BOOL, "int": ParameterType.PARAMETER_INTEGER,
+          "double": ParameterType.PARAMETER_DOUBLE, "string": ParameterType.PARAMETER_STRING}
+_MSG_TYPES = {"visualization_msgs/msg/Marker": Marker, "diagnostic_msgs/msg/DiagnosticArray": DiagnosticArray,
+              "rosgraph_msgs/msg/Clock": Clock, "geometry_msgs/msg/WrenchStamped": WrenchStamped,
+              "geometry_msgs/msg/PointStamped": PointStamped}
+_SETTINGS_PARAMS = ("command_timeout_s", "max_force_n", "poke_radius", "poke_force_n", "poke_duration_s",
+                    "poke_max_distance")
+# node-side rejections counted next to the command processor's reasons
+_NODE_REASONS = ("queue_full", "parameter_rejected")
+
+
+def _descriptor(p):
+    d = ParameterDescriptor(name=p.name, type=_TYPES[p.kind], description=p.description
+                            + (f" [{p.unit}]" if p.unit else "") + ("" if p.runtime else " (read at start-up)"))
+    if p.kind == "double":
+        d.floating_point_range = [FloatingPointRange(from_value=float(p.lo), to_value=float(p.hi), step=0.0)]
+    elif p.kind == "int":
+        d.integer_range = [IntegerRange(from_value=int(p.lo), to_value=int(p.hi), step=0)]
+    if p.choices:
+        d.additional_constraints = "one of: " + ", ".join(p.choices)
+    return d
+
+
+class SimNode(Node):
+    """The simulation node (see the module docstring); ``build_log`` prints start-up lines."""
+
+    def __init__(self, node_name=topics.NODE_NAME, **kwargs):
+        super().__init__(node_name, **kwargs)
+        t_start = time.perf_counter()
+        for p in PARAMETERS:
+            self.declare_parameter(p.name, p.default, _descriptor(p))
+        self.params = {p.name: self.get_parameter(p.name).value for p in PARAMETERS}
+        for name, value in self.params.items():
+            reason = BY_NAME[name].check(value)
+            if reason:
+                raise TetAdaptiveError(f"parameter {reason}")
+        self.node_counts = {r: 0 for r in _NODE_REASONS}
+        log = self.get_logger()
+        body = resolve_body(self.params["tree_file"], self.params["scene_file"], self.params["mesh"],
+                            log=log.info)
+        self.body = body
+        self.sim = Simulator(body.tree, sim_config_from_dict(body.simulation))
+        self.body_T3 = self.sim.config.T3
+        if self.params["T3"] >= 0:
+            self.sim.set_T3(self.params["T3"])
+        t_warm = time.perf_counter()
+        self.sim.warm_up()  # the kernels load (or compile) now, not in the first frame
+        warm_s = time.perf_counter() - t_warm
+        settings = CommandSettings(frame_id=self.params["frame_id"],
+                                   **{k: float(self.params[k]) for k in _SETTINGS_PARAMS})
+        self.runner = RealTimeRunner(self.sim, settings, frame_rate=self.params["sim_rate_hz"],
+                                     color_by=self.params["color_by"], numba_threads=self.params["numba_threads"],
+                                     on_frame=self._on_frame, on_events=self._on_events)
+        frame_id = self.params["frame_id"]
+        self.mesh_encoder = MarkerEncoder(frame_id=frame_id, ns="mesh", id=0, type=TRIANGLE_LIST)
+        self.front_encoder = MarkerEncoder(frame_id=frame_id, ns="front", id=1, type=LINE_LIST,
+                                           scale=(0.0015 * self.sim.model.body_size / 0.2, 0.0, 0.0))
+        self.pubs = {t.key: self.create_publisher(_MSG_TYPES[t.type], t.resolved(self.get_name(), self.get_namespace())
+                                                  if t.name.startswith("~/") else t.name, t.qos.to_rclpy())
+                     for t in topics.OUTPUTS if t.published}
+        self.create_subscription(WrenchStamped, "~/wrench", self._on_wrench, topics.WRENCH.qos.to_rclpy())
+        self.create_subscription(PointStamped, "/clicked_point", self._on_point, topics.CLICKED_POINT.qos.to_rclpy())
+        self.create_service(Trigger, "~/reset", self._srv_reset)
+        self.create_service(SetBool, "~/pause", self._srv_pause)
+        self.create_service(Trigger, "~/step", self._srv_step)
+        self.create_service(SetBool, "~/record", self._srv_record)
+        self.add_pre_set_parameters_callback(self._count_rejected_parameters)
+        self.add_on_set_parameters_callback(self._check_parameters)
+        self.add_post_set_parameters_callback(self._apply_parameters)
+        self.publish_meter = RateMeter()
+        self._last_mesh_seq = -1
+        self._last_wire_seq = -1
+        self._rate_timers = {}
+        self._make_timers()
+        self.create_timer(1.0, self._publish_diagnostics)
+        self.recorder = None
+        self.runner.start()
+        if self.params["record"]:
+            self._start_recording()
+        self.startup_s = time.perf_counter() - t_start
+        log.info(f"tet_adaptive_ros {__version__}: {len(self.sim.front_tets)} front tets, handles "
+                 f"[{', '.join(self.sim.handle_names)}], {self.params['sim_rate_hz']:g} Hz frames, "
+                 f"{self.params['publish_rate_hz']:g} Hz markers in frame '{frame_id}'; start-up "
+                 f"{self.startup_s:.2f} s (kernels {warm_s:.2f} s)")
+
+    # ------------------------------------------------------------------ timers
+    def _make_timers(self):
+        for timer in self._rate_timers.values():
+            self.destroy_timer(timer)
+        self._rate_timers = {"publish": self.create_timer(1.0 / self.params["publish_rate_hz"], self._publish_frame)}
+        if self.params["front_wireframe_rate_hz"] > 0:
+            self._rate_timers["front"] = self.create_timer(1.0 / self.params["front_wireframe_rate_hz"],
+                                                      self._publish_front)
+
+    def _publish_frame(self):
+        out = self.runner.latest(want_mesh=True)
+        if out is None:
+            return
+        stamp_ns = time_to_ns(out.time)
+        if out.mesh is not None:
+            points, colors = out.mesh
+            self.pubs["mesh"].publish(self.mesh_encoder.encode(stamp_ns, points, colors))
+        self.publish_meter.tick()
+        extra = [("publish_rate_hz", self.publish_meter.rate()),
+                 ("sim_frame_rate_hz", self.runner.frame_rate_meter.rate()),
+                 ("real_time_factor", self.runner.real_time_factor()),
+                 ("paused", self.runner.paused),
+                 ("commands_accepted", out.counts.get("accepted", 0))]
+        extra += [(f"commands_rejected_{r}", out.counts.get(r, 0)) for r in REJECT_REASONS]
+        extra += [(f"commands_rejected_{r}", n) for r, n in self.node_counts.items()]
+        self.pubs["front_stats"].publish(encode_diagnostic_array(
+            stamp_ns, self.params["frame_id"], front_stats_statuses(out.stats, self.get_name(), extra)))
+
+    def _publish_front(self):
+        out = self.runner.latest(want_wireframe=True)
+        if out is None or out.wireframe is None or out.seq == self._last_wire_seq:
+            return
+        self._last_wire_seq = out.seq
+        points, colors = out.wireframe
+        self.pubs["front"].publish(self.front_encoder.encode(time_to_ns(out.time), points, colors))
+
+    def _publish_diagnostics(self):
+        want = self.params["publish_rate_hz"]
+        rate = self.publish_meter.rate()
+        rtf = self.runner.real_time_factor()
+        out = self.runner.latest()
+        level, problems = 0, []
+        if out is not None and out.guard_resets:
+            level = 2
+            problems.append(f"{out.guard_resets} guard resets (the body could not be stepped and was stopped; "
+                            "call ~/reset)")
+        if rate < 0.9 * want:
+            level = max(level, 1)
+            problems.append(f"publishing at {rate:.1f} Hz of {want:g} Hz")
+        if not self.runner.paused and rtf < 0.95:
+            level = max(level, 1)
+            problems.append(f"real-time factor {rtf:.2f}")
+        if not self.runner.alive:
+            level = 2
+            problems.append(f"simulation thread stopped: {self.runner.error!r}")
+        message = "; ".join(problems) or ("paused" if self.runner.paused else "running in real time")
+        values = [("publish_rate_hz", rate), ("real_time_factor", rtf), ("sim_time", out.time if out else 0.0),
+                  ("front_tets", out.stats.get("front_tets", 0) if out else 0), ("paused", self.runner.paused),
+                  ("recording", self.recorder is not None)]
+        stamp_ns = time_to_ns(out.time) if out else 0
+        self.pubs["diagnostics"].publish(encode_diagnostic_array(stamp_ns, "", [{
+            "level": level, "name": f"{self.get_name()}: simulation", "message": message,
+            "hardware_id": self.get_fully_qualified_name(), "values": [(k, format_value(v)) for k, v in values]}]))
+
+    # ------------------------------------------------------------------ simulation thread hooks
+    def _on_frame(self, sim, stats, events):
+        stamp_ns = time_to_ns(stats.time)
+        if self.params["publish_clock"]:
+            self.pubs["clock"].publish(encode_clock(stamp_ns))
+        rec = self.recorder
+        if rec is not None:
+            rec.after_frame(stats, events)
+
+    def _on_events(self, events):
+        log = self.get_logger()
+        for ev in events:
+            if not ev.accepted:
+                log.warning(f"rejected {ev.kind} ({ev.reason}): {ev.message}", throttle_duration_sec=1.0)
+
+    # ------------------------------------------------------------------ inputs
+    def _submit(self, kind, *args):
+        if not self.runner.submit(kind, *args):
+            self.node_counts["queue_full"] += 1
+            self.get_logger().warning("command queue full: command dropped", throttle_duration_sec=1.0)
+
+    def _on_wrench(self, msg):
+        f, t = msg.wrench.force, msg.wrench.torque
+        self._submit("wrench", msg.header.frame_id, (f.x, f.y, f.z), (t.x, t.y, t.z), time.time_ns(),
+                     msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec)
+
+    def _on_point(self, msg):
+        p = msg.point
+        self._submit("poke", msg.header.frame_id, (p.x, p.y, p.z), time.time_ns(),
+                     msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec)
+
+    # ------------------------------------------------------------------ services
+    @staticmethod
+    def _answer(response, result):
+        response.success, response.message = result
+        return response
+
+    def _srv_reset(self, request, response):
+        return self._answer(response, self.runner.request("reset").wait())
+
+    def _srv_pause(self, request, response):
+        return self._answer(response, self.runner.request("pause", bool(request.data)).wait())
+
+    def _srv_step(self, request, response):
+        return self._answer(response, self.runner.request("step").wait())
+
+    def _srv_record(self, request, response):
+        try:
+            if request.data:
+                path = self._start_recording()
+                return self._answer(response, (True, f"recording to {path}"))
+            path = self._stop_recording()
+            return self._answer(response, (True, f"recording stopped: {path}" if path else "was not recording"))
+        except TetAdaptiveError as exc:
+            return self._answer(response, (False, str(exc)))
+
+    # ------------------------------------------------------------------ recording
+    def _start_recording(self):
+        from ..record.node_session import NodeRecording
+
+        if self.recorder is not None:
+            return self.recorder.path
+        path = self.params["record_path"] or datetime.now().strftime("tet_adaptive_%Y%m%d_%H%M%S.mcap")
+        self.recorder = NodeRecording(path, self.body, self.sim, self.runner, self.params, self.get_name(),
+                                      self.get_namespace(), on_error=self._recording_failed)
+        self.get_logger().info(f"recording to {self.recorder.path}")
+        return self.recorder.path
+
+    def _stop_recording(self):
+        rec, self.recorder = self.recorder, None
+        if rec is None:
+            return None
+        rec.close()
+        self.get_logger().info(f"recording closed: {rec.path}")
+        return rec.path
+
+    def _recording_failed(self, message):
+        self.get_logger().error(f"recording stopped: {message}; the simulation goes on")
+        self.recorder = None
+
+    # ------------------------------------------------------------------ parameters
+    def _count_rejected_parameters(self, parameters):
+        for p in parameters:
+            spec = BY_NAME.get(p.name)
+            if spec is not None and spec.check(p.value) is not None:
+                self.node_counts["parameter_rejected"] += 1
+                self.get_logger().warning(f"rejected parameter: {spec.check(p.value)}", throttle_duration_sec=1.0)
+        return parameters
+
+    def _check_parameters(self, parameters):
+        for p in parameters:
+            spec = BY_NAME.get(p.name)
+            if spec is None:
+                continue
+            reason = spec.check(p.value)
+            if reason is None and not spec.runtime and p.value != self.params[p.name]:
+                reason = (f"{p.name} is read at start-up and cannot change while the node runs; "
+                          f"restart the node (e.g. with --ros-args -p {p.name}:=...)")
+            if reason is not None:
+                if spec.check(p.value) is None:  # the pre-set callback counted the others
+                    self.node_counts["parameter_rejected"] += 1
+                return SetParametersResult(successful=False, reason=reason)
+        return SetParametersResult(successful=True)
+
+    def _apply_parameters(self, parameters):
+        changed = {p.name: p.value for p in parameters if p.name in BY_NAME}
+        self.params.update(changed)
+        runner = self.runner
+        if "T3" in changed:
+            runner.request("T3", self.body_T3 if changed["T3"] < 0 else changed["T3"])
+        if "color_by" in changed:
+            runner.request("color_by", changed["color_by"])
+        if "sim_rate_hz" in changed:
+            runner.request("frame_rate", changed["sim_rate_hz"])
+        if "numba_threads" in changed:
+            runner.request("numba_threads", changed["numba_threads"])
+        settings = {k: float(v) for k, v in changed.items() if k in _SETTINGS_PARAMS}
+        if settings:
+            runner.request("settings", settings)
+        if "publish_rate_hz" in changed or "front_wireframe_rate_hz" in changed:
+            self._make_timers()
+        if "record" in changed:
+            (self._start_recording if changed["record"] else self._stop_recording)()
+
+    # ------------------------------------------------------------------ shutdown
+    def shutdown(self):
+        """Stop the simulation thread and close a recording (idempotent)."""
+        self.runner.stop()
+        self._stop_recording()
+
+
+def _raise_shutdown(signum, _frame):
+    raise ExternalShutdownException(f"signal {signum}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the node until SIGINT/SIGTERM (exit 0); bad parameters or body: one line, exit 2-4.
+
+    The signals are handled here rather than by rclpy's own handler: rclpy's shuts the context
+    down from its signal thread, which races an executor building its next wait set (an
+    RCLError traceback at exit). Ours raises ExternalShutdownException on the main thread,
+    between callbacks, and the node then stops its simulation thread and closes a recording
+    before the context goes down.
+    """
+    args = sys.argv if argv is None else argv
+    node = None
+    previous = {sig: signal.signal(sig, _raise_shutdown) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+        node = SimNode()
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except TetAdaptiveError as exc:
+        print(f"sim_node: error: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except ParameterException as exc:  # a value in a params file or on --ros-args of the wrong type or range
+        print(f"sim_node: error: bad parameter: {' '.join(str(exc).split())}", file=sys.stderr)
+        return 2
+    finally:
+        for sig in previous:  # a second Ctrl-C during the clean-up must not interrupt it
+            signal.signal(sig, signal.SIG_IGN)
+        if node is not None:
+            node.shutdown()
+            node.destroy_node()
+        rclpy.try_shutdown()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
