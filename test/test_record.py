@@ -404,3 +404,45 @@ def test_cli_run_record_report_replay_recover(tet_adaptive_exe, tree_file, tmp_p
     assert p.returncode == 2 and "carries no tree" in p.stderr and "--tree" in p.stderr
     p = run_cli(tet_adaptive_exe, "run", tree_file, "--record", tmp_path / "nodir" / "x.mcap")
     assert p.returncode == 2 and "tet-adaptive: error: cannot write the recording" in p.stderr
+
+
+# --- a node session (RealTimeRunner + NodeRecording, as the node wires them; no ROS needed) ---------
+
+def test_node_recording_replays_within_tolerance(tree_file, tmp_path):
+    from types import SimpleNamespace
+
+    from tet_adaptive_ros.realtime import RealTimeRunner
+    from tet_adaptive_ros.record.node_session import NodeRecording
+    from tet_adaptive_ros.tree import load_tree
+
+    tree = load_tree(tree_file)
+    body = SimpleNamespace(tree=tree, simulation=SIM, tree_path=tree_file)
+    sim = Simulator(tree, sim_config_from_dict(SIM))
+    holder = {}
+    runner = RealTimeRunner(sim, CommandSettings(), frame_rate=60.0,
+                            on_frame=lambda s, stats, events: holder["rec"].after_frame(stats, events)
+                            if "rec" in holder else None)
+    runner.start()
+    time.sleep(0.3)   # the recording starts mid-session, from whatever state the body is in
+    path = tmp_path / "node.mcap"
+    holder["rec"] = NodeRecording(path, body, sim, runner, {"record_mesh_rate_hz": 10.0, "frame_id": "world"},
+                                  on_error=lambda m: holder.setdefault("error", m))
+    time.sleep(0.2)
+    runner.submit("wrench", "tip", (0, 0, -3), (0, 0, 0), time.time_ns(), 0)
+    runner.submit("wrench", "bogus", (0, 0, -3), (0, 0, 0), time.time_ns(), 0)
+    time.sleep(0.2)
+    runner.submit("poke", "world", tuple(top_point(tree_file)), time.time_ns(), 0)
+    assert runner.request("T3", 0.2).wait()[0]
+    time.sleep(0.3)
+    assert runner.request("reset").wait()[0]
+    time.sleep(0.2)
+    runner.stop()
+    stats = holder["rec"].close()
+    assert "error" not in holder and stats.error is None
+    source = load_replay_source(path)
+    assert source.initial_state is not None and not source.deterministic
+    kinds = [e.kind for evs in source.events.values() for e in evs]
+    assert {"wrench", "poke", "set", "reset"} <= set(kinds), kinds
+    result = replay(source, check=True)
+    assert result.check.ok, result.check.first_difference
+    assert result.check.mode.startswith("mesh points within") and result.check.compared > 10

@@ -36,6 +36,7 @@ import numpy as np
 from .errors import InputError
 
 WRENCH, POKE, TIMEOUT, POKE_END = "wrench", "poke", "timeout", "poke_end"
+RESET, SET = "reset", "set"     # control events of node recordings (target: what was set)
 
 # reasons a command is rejected (keys the node counts in ~/front_stats)
 REJECT_REASONS = ("not_finite", "force_limit", "unknown_handle", "unknown_frame", "far_from_body")
@@ -69,7 +70,7 @@ class CommandEvent:
     """One command and what became of it. ``frame`` is ``Simulator.frame`` when it acted (it
     acts on the next frame stepped); ``time_ns`` the simulated time then."""
 
-    kind: str                           # wrench | poke | timeout | poke_end
+    kind: str                           # wrench | poke | timeout | poke_end | reset | set
     accepted: bool
     frame: int
     time_ns: int
@@ -82,6 +83,7 @@ class CommandEvent:
     receive_wall_ns: int = 0            # wall clock at receipt (node), 0 headless
     stamp_ns: int = 0                   # the command's own header stamp
     handle: str = ""                    # the run-time handle a poke made
+    step: int = -1                      # frames stepped in the recording before it (-1: = frame)
 
 
 def _vec(v):
@@ -92,6 +94,7 @@ def event_status(ev: CommandEvent, topic_name=""):
     """The DiagnosticStatus dict of an event (for ``encode_diagnostic_array``): level 0 accepted,
     1 rejected; name = the input topic (or the event kind); message = the reason text."""
     values = [("kind", ev.kind), ("accepted", "true" if ev.accepted else "false"), ("frame", str(ev.frame)),
+              ("step", str(ev.step if ev.step >= 0 else ev.frame)),
               ("time_ns", str(ev.time_ns)), ("target", ev.target), ("reason", ev.reason),
               ("receive_wall_ns", str(ev.receive_wall_ns)), ("stamp_ns", str(ev.stamp_ns))]
     if ev.kind == WRENCH:
@@ -100,6 +103,8 @@ def event_status(ev: CommandEvent, topic_name=""):
         values += [("point", _vec(ev.point)), ("force", _vec(ev.force)), ("handle", ev.handle)]
     elif ev.kind == POKE_END:
         values += [("handle", ev.handle)]
+    elif ev.kind == SET:
+        values += [("value", ev.message)]
     return {"level": 0 if ev.accepted else 1, "name": topic_name or ev.kind, "message": ev.message,
             "hardware_id": "", "values": values}
 
@@ -121,7 +126,8 @@ def event_from_status(status):
                         time_ns=int(vals["time_ns"]), target=vals.get("target", ""), force=vec("force"),
                         torque=vec("torque"), point=vec("point"), reason=vals.get("reason", ""),
                         message=message, receive_wall_ns=int(vals.get("receive_wall_ns", 0)),
-                        stamp_ns=int(vals.get("stamp_ns", 0)), handle=vals.get("handle", ""))
+                        stamp_ns=int(vals.get("stamp_ns", 0)), handle=vals.get("handle", ""),
+                        step=int(vals.get("step", vals["frame"])))
 
 
 class CommandProcessor:

@@ -83,10 +83,15 @@ class SessionOutputs:
         return out
 
 
-def event_messages(events, boundary_ns, frame_id="world", node_name=topics.NODE_NAME):
+def event_messages(events, boundary_ns, frame_id="world", node_name=topics.NODE_NAME, step=None):
     """The recorded messages of a frame boundary's command events: each accepted or rejected
     wrench/poke as its input message (WrenchStamped on ``~/wrench``, PointStamped on
-    ``/clicked_point``), and one ``~/command_log`` DiagnosticArray holding all the events."""
+    ``/clicked_point``), and one ``~/command_log`` DiagnosticArray holding all the events.
+    ``step``: frames stepped in the recording before this boundary (default: each event's frame)."""
+    from dataclasses import replace
+
+    if step is not None:
+        events = [replace(ev, step=int(step)) for ev in events]
     out = []
     for ev in events:
         if ev.kind == WRENCH:

@@ -126,6 +126,9 @@ def cmd_replay(args):
                                    metadata={**session_metadata(source.command_settings, source.color_by,
                                                                 source.mesh_rate_hz),
                                              "replayed_from": str(rec.path)})
+        if source.initial_state is not None:
+            from .record.state import STATE_ATTACHMENT, snapshot_to_bytes
+            recorder.attach(STATE_ATTACHMENT, snapshot_to_bytes(source.initial_state))
     tol = NODE_TOLERANCE_M if args.tolerance is None else args.tolerance
     try:
         result = replay(source, check=args.check, recorder=recorder, tolerance=tol,

@@ -31,7 +31,8 @@ from pathlib import Path
 import numpy as np
 
 from .. import topics
-from ..commands import POKE, POKE_END, TIMEOUT, WRENCH, CommandEvent, CommandProcessor, CommandSettings, event_from_status
+from ..commands import (
+    POKE, POKE_END, RESET, SET, TIMEOUT, WRENCH, CommandEvent, CommandProcessor, CommandSettings, event_from_status)
 from ..errors import RecordingError
 from ..msgs import decode_diagnostic_array, decode_front_stats, decode_marker_arrays, decode_point_stamped
 from ..msgs import decode_wrench_stamped, time_to_ns
@@ -51,13 +52,14 @@ class ReplaySource:
     settings: dict
     frame_rate: float
     n_frames: int
-    events: dict                      # frame -> [CommandEvent] in recorded order
+    events: dict                      # step (frames stepped before) -> [CommandEvent] in recorded order
     command_settings: CommandSettings
     stock: bool                       # a stock ros2 bag recording (events judged again)
     node_name: str = topics.NODE_NAME
     color_by: str = "youngs"
     mesh_rate_hz: float = 10.0
     deterministic: bool = True
+    initial_state: dict | None = None   # Simulator snapshot the recording starts from (node recordings)
 
 
 def _load_tree(rec, tree_path):
@@ -101,7 +103,7 @@ def load_replay_source(path, tree_path=None, allow_incomplete=False):
         for m in rec.messages([log_topic]):
             for st in decode_diagnostic_array(m.data)[2]:
                 ev = event_from_status(st)
-                events.setdefault(ev.frame, []).append(ev)
+                events.setdefault(ev.step, []).append(ev)
         stock = False
     else:
         wrench = rec.topic("wrench")
@@ -125,7 +127,11 @@ def load_replay_source(path, tree_path=None, allow_incomplete=False):
             last = max(last, frame)
         n_frames = max(last + 1, int(math.ceil((rec.end_ns - t0) * 1e-9 * frame_rate)) + 1)
         stock = True
+    from ..record.state import STATE_ATTACHMENT, snapshot_from_bytes
+
+    state = rec.attachments.get(STATE_ATTACHMENT)
     return ReplaySource(recording=rec, tree=tree, settings=settings, frame_rate=frame_rate, n_frames=n_frames,
+                        initial_state=snapshot_from_bytes(state) if state else None,
                         events=events, command_settings=cmd_settings, stock=stock, node_name=node_name,
                         color_by=meta.get("color_by", "youngs"),
                         mesh_rate_hz=float(meta.get("mesh_rate_hz", 10.0) or 10.0),
@@ -135,21 +141,47 @@ def load_replay_source(path, tree_path=None, allow_incomplete=False):
 class _Driver:
     """Applies a source's events to a simulator frame by frame (one per simulated run)."""
 
-    def __init__(self, sim, source: ReplaySource):
+    def __init__(self, sim, source: ReplaySource, outputs=None):
         self.sim = sim
         self.source = source
-        s = source.command_settings
-        if source.stock:
-            self.proc = CommandProcessor(sim, CommandSettings(**{**s.as_dict(), "command_timeout_s": 0.5}))
-        else:  # timeouts and poke ends come from the log
-            self.proc = CommandProcessor(sim, CommandSettings(**{**s.as_dict(), "command_timeout_s": 0.0,
-                                                                 "poke_duration_s": float("inf")}))
+        self.outputs = outputs
+        self.dt = 1.0 / source.frame_rate
+        self.proc = CommandProcessor(sim, self._settings(source.command_settings))
+        self.proc._n_pokes = max([int(h.split("/")[1]) for h in sim.handle_names
+                                  if h.startswith("poke/") and h.split("/")[1].isdigit()], default=0)
         self._poke_handles = {}    # recorded poke handle name -> the one this run made
+        self.log_offset_ns = 0     # as the recorder: log times go on across a reset
 
-    def boundary(self, frame):
+    def _settings(self, s):
+        if self.source.stock:
+            return CommandSettings(**{**s.as_dict(), "command_timeout_s": 0.5})
+        # timeouts and poke ends come from the log
+        return CommandSettings(**{**s.as_dict(), "command_timeout_s": 0.0, "poke_duration_s": float("inf")})
+
+    def _control(self, ev):
+        if ev.kind == RESET:
+            self.log_offset_ns += time_to_ns(self.sim.time)
+            self.sim.reset()
+            self.proc.reset()
+            self._poke_handles.clear()
+        elif ev.target == "T3":
+            self.sim.config.T3 = float(ev.message)
+        elif ev.target == "frame_rate":
+            self.dt = 1.0 / float(ev.message)
+        elif ev.target == "color_by" and self.outputs is not None:
+            self.outputs.builder.set_color_by(ev.message)
+        elif ev.target == "command_settings":
+            self.proc.settings = self._settings(CommandSettings.from_dict(json.loads(ev.message)))
+        return CommandEvent(ev.kind, True, self.sim.frame, time_to_ns(self.sim.time), target=ev.target,
+                            message=ev.message)
+
+    def boundary(self, step):
         """Apply the events of this boundary; returns the events as this run produced them."""
         out = self.proc.before_frame() if self.source.stock else []
-        for ev in self.source.events.get(frame, []):
+        for ev in self.source.events.get(step, []):
+            if ev.kind in (RESET, SET):
+                out.append(self._control(ev))
+                continue
             if not (ev.accepted or self.source.stock):
                 out.append(ev)   # re-emit rejected commands as recorded (they did nothing)
                 continue
@@ -273,9 +305,11 @@ def replay(source: ReplaySource, overrides=None, check=False, recorder=None, tol
     import time
 
     sim, _settings = make_simulator(source, overrides)
-    driver = _Driver(sim, source)
+    if source.initial_state is not None:
+        sim.restore(source.initial_state)
     outputs = SessionOutputs(sim, frame_id=source.command_settings.frame_id, node_name=source.node_name,
                              color_by=source.color_by, mesh_rate_hz=source.mesh_rate_hz)
+    driver = _Driver(sim, source, outputs)
     checker = _Checker(source, tolerance) if check else None
     result = ReplayResult()
 
@@ -284,18 +318,17 @@ def replay(source: ReplaySource, overrides=None, check=False, recorder=None, tol
             if checker is not None:
                 checker.check(key, stamp_ns, data)
             if recorder is not None:
-                recorder.write(key, stamp_ns, data)
+                recorder.write(key, stamp_ns + driver.log_offset_ns, data)
 
     emit(outputs.initial())
     t0 = time.perf_counter()
-    dt = 1.0 / source.frame_rate
-    for frame in range(source.n_frames):
-        events = driver.boundary(frame)
+    for step in range(source.n_frames):
+        events = driver.boundary(step)
         if events and recorder is not None:
             for key, stamp_ns, data in event_messages(events, time_to_ns(sim.time), source.command_settings.frame_id,
-                                                      source.node_name):
-                recorder.write(key, stamp_ns, data)
-        stats = sim.step(dt)
+                                                      source.node_name, step=step):
+                recorder.write(key, stamp_ns + driver.log_offset_ns, data)
+        stats = sim.step(driver.dt)
         result.frames.append(stats.as_dict())
         emit(outputs.after_frame(stats))
         if keep_positions:

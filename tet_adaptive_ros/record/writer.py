@@ -49,6 +49,7 @@ TREE_MEDIA_TYPE = "application/x-tet-adaptive-tree+npz"
 ROS_DISTRO = "jazzy"
 _STOP = object()
 _FLUSH = object()
+_ATTACH = "attach"
 
 
 @dataclass
@@ -245,6 +246,11 @@ class SessionRecorder:
                 self.stats.dropped += 1
             return False
 
+    def attach(self, name, data, media_type="application/octet-stream", log_time_ns=0):
+        """Queue an attachment (written between chunks, by the writer thread)."""
+        if not self._closed and not self._failed.is_set():
+            self._queue.put((_ATTACH, name, media_type, int(log_time_ns), bytes(data)))
+
     def flush(self):
         """Ask the writer to end the current chunk now (returns at once)."""
         if not self._closed and not self._failed.is_set():
@@ -316,6 +322,9 @@ class SessionRecorder:
                         self._end_chunk()
                         pending = 0
                     deadline = time.monotonic() + self._chunk_interval
+                elif item is not None and item[0] == _ATTACH:
+                    _, name, media_type, log_ns, data = item
+                    self._writer.add_attachment(0, log_ns, name, media_type, data)
                 elif item is not None:
                     cid, log_ns, pub_ns, data = item
                     self._writer.add_message(cid, log_ns, data, pub_ns)
@@ -337,6 +346,8 @@ class SessionRecorder:
                 self._writer.add_metadata("rosbag2", {"serialized_metadata": rosbag2_metadata_yaml(
                     self.path, self._channel_list, self.stats.messages, self._start_ns or 0, self._end_ns,
                     self._custom_data())})
+                if pending:
+                    self.stats.chunks += 1
                 self._writer.finish()
                 self._fh.flush()
                 if self._fsync:

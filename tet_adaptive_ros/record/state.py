@@ -1,0 +1,54 @@
+"""A Simulator snapshot as bytes (``np.savez``), so a recording started mid-session can carry
+the state it starts from (attachment ``initial_state.npz``) and replay can restore it."""
+
+from __future__ import annotations
+
+import io
+import json
+
+import numpy as np
+
+STATE_ATTACHMENT = "initial_state.npz"
+
+
+def snapshot_to_bytes(snap):
+    """Bytes of ``Simulator.snapshot()`` (arrays stored as npz members, the rest as JSON)."""
+    arrays = {}
+    meta = {}
+    for key in ("positions", "velocities", "front_tets", "refined_at"):
+        arrays[key] = np.asarray(snap[key])
+    for group in ("handle_commands", "pending"):
+        names = sorted(snap[group])
+        meta[group] = names
+        for i, name in enumerate(names):
+            force, torque = snap[group][name]
+            arrays[f"{group}_{i}"] = np.stack([np.asarray(force, float), np.asarray(torque, float)])
+    names = sorted(snap.get("runtime_handles", {}))
+    meta["runtime_handles"] = names
+    for i, name in enumerate(names):
+        arrays[f"runtime_handles_{i}"] = np.asarray(snap["runtime_handles"][name], dtype=np.int64)
+    meta["time"] = repr(float(snap["time"]))
+    meta["frame"] = int(snap["frame"])
+    meta["totals"] = {k: (v.item() if hasattr(v, "item") else v) for k, v in snap["totals"].items()}
+    arrays["meta"] = np.array(json.dumps(meta))
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    return buf.getvalue()
+
+
+def snapshot_from_bytes(data):
+    """Inverse of :func:`snapshot_to_bytes`: a dict for ``Simulator.restore``."""
+    with np.load(io.BytesIO(data), allow_pickle=False) as z:
+        meta = json.loads(str(z["meta"]))
+        snap = {k: z[k].copy() for k in ("positions", "velocities", "front_tets", "refined_at")}
+        for group in ("handle_commands", "pending"):
+            snap[group] = {}
+            for i, name in enumerate(meta[group]):
+                ft = z[f"{group}_{i}"]
+                snap[group][name] = (ft[0].copy(), ft[1].copy())
+        snap["runtime_handles"] = {name: z[f"runtime_handles_{i}"].copy()
+                                   for i, name in enumerate(meta["runtime_handles"])}
+    snap["time"] = float(meta["time"])
+    snap["frame"] = int(meta["frame"])
+    snap["totals"] = dict(meta["totals"])
+    return snap
