@@ -16,6 +16,10 @@
   <exec_depend>python3-trimesh-pip</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-tqdm</exec_depend>
+  <!-- Schemas: python3-pydantic (rosdep/python.yaml; apt on Ubuntu and Debian). Noble ships
+       pydantic 1.10.14, newer systems 2.x; the code uses the v1 API that both provide
+       (pydantic.v1 in 2.x), so the system package works as it is. See README, "Schemas". -->
+  <exec_depend>python3-pydantic</exec_depend>
 
   <!-- ROS 2 -->
   <exec_depend>rclpy</exec_depend>
@@ -28,6 +32,8 @@
   <exec_depend>rosgraph_msgs</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
+  <!-- fuzz tests (rosdep key python3-hypothesis, apt) -->
+  <test_depend>python3-hypothesis</test_depend>
 
   <export>
     <build_type>ament_python</build_type>

@@ -37,12 +37,14 @@ setup(
         "trimesh",
         "pyyaml",
         "mcap",
+        # the schemas use pydantic's v1 API: pydantic 1.10 (Ubuntu noble) and 2.x (as pydantic.v1) have it
+        "pydantic>=1.10.14",
     ],
     extras_require={
         # only for machines without ROS 2 Jazzy (PyPI wheels of rclpy and the messages)
         "ros": ["ros-jazzy-rclpy[fastrtps]", "ros-jazzy-common-interfaces"],
         # colcon detects pytest through this extra (tests_require is gone in setuptools >= 72)
-        "test": ["pytest", "scikit-fem", "rosbags", "mcap-ros2-support"],
+        "test": ["pytest", "scikit-fem", "rosbags", "mcap-ros2-support", "hypothesis"],
     },
     tests_require=["pytest"],
     zip_safe=True,

@@ -118,15 +118,15 @@ def test_liver_takes_a_surface_mesh(models_dir):
 # --------------------------------------------------------------------------- scene files
 
 def test_scene_unknown_keys_named():
-    with pytest.raises(InputError, match="'colour'"):
+    with pytest.raises(InputError, match=r"^colour: unknown key"):
         scene_from_dict({"body": {"kind": "box"}, "colour": "red"})
-    with pytest.raises(InputError, match="'sise'"):
+    with pytest.raises(InputError, match=r"^body\.sise: unknown key"):
         scene_from_dict({"body": {"kind": "box", "sise": [1, 1, 1]}})
-    with pytest.raises(InputError, match="'young'"):
+    with pytest.raises(InputError, match=r"^stiffness\.young: unknown key"):
         scene_from_dict({"stiffness": {"kind": "constant", "young": 1e5}})
-    with pytest.raises(InputError, match="'T3'"):
+    with pytest.raises(InputError, match=r"^estimation\.T3: unknown key"):
         scene_from_dict({"estimation": {"T3": 1}})
-    with pytest.raises(InputError, match=r"regions\[0\].*'centre'"):
+    with pytest.raises(InputError, match=r"^stiffness\.regions\[0\]\.centre: unknown key"):
         scene_from_dict({"stiffness": {"kind": "regions", "regions": [
             {"shape": "sphere", "centre": [0, 0, 0], "radius": 1, "youngs": 1}]}})
 

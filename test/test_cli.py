@@ -138,13 +138,14 @@ def test_region_with_negative_stiffness_in_scene(tet_adaptive_exe, tmp_path):
     scene = tmp_path / "neg.yaml"
     scene.write_text("body: {kind: box}\nlevels: 1\nstiffness:\n  kind: regions\n  youngs: 1e5\n  regions:\n"
                      "    - {name: bad, shape: sphere, center: [0.2, 0.05, 0.05], radius: 0.02, youngs: -1e4}\n")
-    assert_clean_error(run(tet_adaptive_exe, "build", scene, "--out", tmp_path / "x.npz"), 2, "regions[0] (bad).youngs")
+    assert_clean_error(run(tet_adaptive_exe, "build", scene, "--out", tmp_path / "x.npz"), 2,
+                       "stiffness.regions[0].youngs: must be a number in [1, 1e12] (Pa), got -10000.0")
 
 
 def test_unknown_scene_key(tet_adaptive_exe, tmp_path):
     scene = tmp_path / "typo.yaml"
     scene.write_text("body: {kind: box, cell: [2, 1, 1]}\n")
-    assert_clean_error(run(tet_adaptive_exe, "build", scene, "--out", tmp_path / "x.npz"), 2, "'cell'")
+    assert_clean_error(run(tet_adaptive_exe, "build", scene, "--out", tmp_path / "x.npz"), 2, "body.cell: unknown key")
 
 
 def test_corrupt_tree_file(tet_adaptive_exe, box_tree, tmp_path):
@@ -205,7 +206,7 @@ def test_run_scene_in_pinned_mode(tet_adaptive_exe, tmp_path):
 @pytest.mark.parametrize("args, code, fragment", [
     (["run", "/nonexistent/tree.npz"], 3, "no such tree file"),
     (["run", "{tree}", "--duration", "-1"], 2, "duration"),
-    (["run", "{tree}", "--mode", "level", "--level", "7"], 2, "level 7"),
+    (["run", "{tree}", "--mode", "level", "--level", "7"], 2, "simulation.level: must be an integer in [0, 4], got 7"),
 ])
 def test_run_bad_input(tet_adaptive_exe, box_tree, args, code, fragment):
     out, _ = box_tree

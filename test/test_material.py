@@ -119,7 +119,7 @@ def test_voxel_field(tmp_path):
         {"name": "v", "shape": "capsule", "a": [0, 0, 0], "b": [1, 0, 0], "radius": 0.1, "youngs": -5}]}, "youngs"),
     ({"kind": "regions", "youngs": 1e4, "regions": [
         {"name": "v", "shape": "cone", "youngs": 5}]}, "shape"),
-    ({"kind": "nonsense"}, "unknown stiffness kind"),
+    ({"kind": "nonsense"}, r"^stiffness\.kind: must be one of constant, gradient, regions, voxel"),
 ])
 def test_bad_stiffness_is_input_error(spec, fragment):
     with pytest.raises(InputError, match=fragment):
@@ -137,7 +137,7 @@ def test_voxel_with_bad_cells_is_input_error(tmp_path, value):
 
 
 def test_voxel_missing_file_is_input_error(tmp_path):
-    with pytest.raises(InputError, match="cannot read voxel stiffness file"):
+    with pytest.raises(InputError, match="no such voxel stiffness file"):
         stiffness_from_dict({"kind": "voxel", "file": str(tmp_path / "none.npy"), "bounds": [[0, 0, 0], [1, 1, 1]]})
 
 

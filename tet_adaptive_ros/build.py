@@ -219,6 +219,9 @@ def build_tree(config: SceneConfig, progress=True):
     sim_config_from_dict(config.simulation)  # a bad simulation block fails now, not after the build
     t_start = time.perf_counter()
     base_v, base_t, render_v, render_f = base_mesh(config.body)
+    from .schema.limits import check_build
+    check_build(len(base_t), config.levels, getattr(config, "max_leaves", None),
+                where=str(config.source or config.name))  # exact leaf count, before subdividing
     stiffness = resolve_stiffness(config.stiffness, base_v, base_dir=config.base_dir)
     t_base = time.perf_counter()
 

@@ -51,21 +51,16 @@ def add_build_args(p):
                    help="constant:E[,nu] | gradient:AXIS:E_START:E_END[:START:END] | a YAML/JSON file")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
+    from .schema.command import add_max_leaves_arg
+    add_max_leaves_arg(p)
 
 
 def _stiffness_from_flag(text):
     from .material import parse_stiffness_flag
     path = Path(text)
     if path.suffix.lower() in (".yaml", ".yml", ".json") or path.is_file():
-        if not path.is_file():
-            raise InputError(f"--stiffness {text}: no such file")
-        import yaml
-
-        from .scene import read_yaml
-        try:
-            spec = read_yaml(path.read_text(encoding="utf-8"))
-        except (yaml.YAMLError, OSError, UnicodeDecodeError) as exc:
-            raise InputError(f"--stiffness {text}: cannot read: {exc}") from None
+        from .schema.files import load_yaml_file
+        spec = load_yaml_file(path, "stiffness file")  # a regular file, bounded, safe YAML
         if isinstance(spec, dict) and "stiffness" in spec and isinstance(spec["stiffness"], dict):
             spec = spec["stiffness"]
         return spec, path.resolve().parent
@@ -179,6 +174,8 @@ def cmd_build(args):
 def add_info_args(p):
     p.add_argument("file", help="tree file (.npz) written by tet-adaptive build")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    from .schema.command import add_max_leaves_arg
+    add_max_leaves_arg(p)
 
 
 def cmd_info(args):
@@ -211,6 +208,8 @@ def add_run_args(p):
     p.add_argument("--no-progress", action="store_true", help="no progress bar while building a scene")
     from .session_cli import add_session_run_args
     add_session_run_args(p)
+    from .schema.command import add_max_leaves_arg
+    add_max_leaves_arg(p)
 
 
 def _format_second(s):
@@ -277,6 +276,8 @@ SUBCOMMANDS.update({
     "report": (add_report_args, cmd_report, "plot a recording's statistics and print a summary (no simulation)"),
     "recover": (add_recover_args, cmd_recover, "rewrite a cut-short MCAP recording whole"),
 })
+from .schema.command import HELP as _SCHEMA_HELP, add_schema_args, apply_max_leaves, cmd_schema  # noqa: E402
+SUBCOMMANDS["schema"] = (add_schema_args, cmd_schema, _SCHEMA_HELP)
 
 
 def make_parser():
@@ -296,6 +297,7 @@ def main(argv=None):
     parser = make_parser()
     try:
         args = parser.parse_args(argv)
+        apply_max_leaves(args)  # --max-leaves of build/run/info, before any scene or tree is read
         return int(args._run(args) or 0)
     except TetAdaptiveError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)

@@ -13,6 +13,7 @@ file can store the description as JSON and rebuild the function.
 
 from __future__ import annotations
 
+import hashlib
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -89,13 +90,6 @@ def stress_to_voigt(S):
 
 # --------------------------------------------------------------------------- stiffness functions
 
-def _vec3(value, what):
-    arr = np.asarray(value, dtype=np.float64)
-    if arr.shape != (3,) or not np.all(np.isfinite(arr)):
-        raise InputError(f"{what} must be three finite numbers, got {value!r}")
-    return arr
-
-
 def _positive(value, what):
     try:
         v = float(value)
@@ -103,16 +97,6 @@ def _positive(value, what):
         raise InputError(f"{what} must be a number, got {value!r}") from None
     if not np.isfinite(v) or v <= 0.0:
         raise InputError(f"{what} must be positive and finite, got {value!r}")
-    return v
-
-
-def _poisson(value, what="poisson"):
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise InputError(f"{what} must be a number, got {value!r}") from None
-    if not np.isfinite(v) or not (-1.0 < v < 0.5):
-        raise InputError(f"{what} must lie in (-1, 0.5), got {value!r}")
     return v
 
 
@@ -224,10 +208,40 @@ class StiffnessFunction:
         return grid[idx[:, 0], idx[:, 1], idx[:, 2]]
 
 
-def stiffness_from_dict(spec, base_dir=None):
+#: most cells of a voxel stiffness grid (256^3; the grid is held as float64)
+MAX_VOXEL_CELLS = 256 ** 3
+
+
+def _read_voxel_grid(path):
+    """The 3-D grid of a voxel stiffness file (.npy): regular file, header checked before the data."""
+    from .schema.files import open_regular
+    with open_regular(path, "voxel stiffness file") as fh:
+        try:
+            version = np.lib.format.read_magic(fh)
+            read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                           else np.lib.format.read_array_header_2_0)
+            shape, _, dtype = read_header(fh)
+        except ValueError as exc:
+            raise InputError(f"cannot read voxel stiffness file {path}: not a .npy array ({exc})") from None
+        if dtype.hasobject or dtype.kind not in "fiu":
+            raise InputError(f"voxel stiffness file {path} must hold numbers, got dtype {dtype}")
+        if len(shape) != 3:
+            raise InputError(f"voxel stiffness file {path} must hold a 3-D array, got shape {shape}")
+        n = int(np.prod(shape, dtype=object))
+        if n == 0 or n > MAX_VOXEL_CELLS:
+            raise InputError(f"voxel stiffness file {path} has {n} cells; 1..{MAX_VOXEL_CELLS} are read")
+        fh.seek(0)
+        try:
+            return np.lib.format.read_array(fh, allow_pickle=False)
+        except (OSError, ValueError) as exc:
+            raise InputError(f"cannot read voxel stiffness file {path}: {exc}") from None
+
+
+def stiffness_from_dict(spec, base_dir=None, where="stiffness"):
     """Build a :class:`StiffnessFunction` from a dict (a scene file's ``stiffness`` block).
 
-    Kinds and keys (SI units: Pa, m, kg/m^3):
+    Kinds and keys (SI units: Pa, m, kg/m^3; every key, range and default is declared in
+    :mod:`tet_adaptive_ros.schema.scene`, ``tet-adaptive schema scene`` lists them):
 
     - ``constant``: ``youngs``, ``poisson``
     - ``gradient``: ``axis`` (x|y|z), ``start``, ``end`` (positions along the axis),
@@ -239,83 +253,48 @@ def stiffness_from_dict(spec, base_dir=None):
       ``bounds`` ([[xmin, ymin, zmin], [xmax, ymax, zmax]]), ``poisson``
 
     Every kind takes an optional ``density`` (default 1000 kg/m^3).
-    Raises :class:`InputError` naming the offending key.
+    Raises :class:`InputError` naming the offending key (``stiffness.regions[0].radius``).
     """
-    if not isinstance(spec, dict):
-        raise InputError(f"stiffness must be a mapping, got {spec!r}")
-    spec = dict(spec)
-    kind = spec.pop("kind", "constant")
-    density = spec.pop("density", 1000.0)
+    from .schema.geometry import geometry_params
+    from .schema.scene import Stiffness
+    from .schema.types import parse
+
+    m = parse(Stiffness, spec, where)
+    kind = m.kind
     clean = {}
     if kind == "constant":
-        clean["youngs"] = _positive(spec.get("youngs", 1e6), "stiffness.youngs")
-        clean["poisson"] = _poisson(spec.get("poisson", 0.3), "stiffness.poisson")
+        clean.update(youngs=m.youngs, poisson=m.poisson)
     elif kind == "gradient":
-        axis = spec.get("axis", "z")
-        if axis not in _AXES:
-            raise InputError(f"stiffness.axis must be x, y or z, got {axis!r}")
-        clean["axis"] = axis
         for key in ("start", "end"):
-            if key not in spec:
-                raise InputError(f"gradient stiffness needs '{key}' (position along the axis, m)")
-            clean[key] = float(spec[key])
-        if clean["start"] == clean["end"]:
-            raise InputError("gradient stiffness: 'start' and 'end' must differ")
-        clean["youngs_start"] = _positive(spec.get("youngs_start"), "stiffness.youngs_start")
-        clean["youngs_end"] = _positive(spec.get("youngs_end"), "stiffness.youngs_end")
-        clean["poisson"] = _poisson(spec.get("poisson", 0.3), "stiffness.poisson")
-        interp = spec.get("interpolation", "linear")
-        if interp not in ("linear", "log"):
-            raise InputError(f"stiffness.interpolation must be linear or log, got {interp!r}")
-        clean["interpolation"] = interp
+            if getattr(m, key) is None:
+                raise InputError(f"{where}.{key}: gradient stiffness needs '{key}' (position along the axis, m; "
+                                 f"a scene fills it from the body's bounds)")
+        if m.start == m.end:
+            raise InputError(f"{where}.end: gradient stiffness: 'start' and 'end' must differ")
+        clean.update(axis=m.axis, start=m.start, end=m.end, youngs_start=m.youngs_start,
+                     youngs_end=m.youngs_end, poisson=m.poisson, interpolation=m.interpolation)
     elif kind == "regions":
-        clean["youngs"] = _positive(spec.get("youngs", 1e6), "stiffness.youngs")
-        clean["poisson"] = _poisson(spec.get("poisson", 0.3), "stiffness.poisson")
+        clean.update(youngs=m.youngs, poisson=m.poisson)
         regions = []
-        for i, r in enumerate(spec.get("regions", [])):
-            name = str(r.get("name", f"region{i}"))
-            shape = r.get("shape")
-            shape = "capsule" if shape == "tube" else shape
-            what = f"stiffness.regions[{i}] ({name})"
-            if shape == "box":
-                params = {"min": _vec3(r.get("min"), what + ".min").tolist(),
-                          "max": _vec3(r.get("max"), what + ".max").tolist()}
-            elif shape == "sphere":
-                params = {"center": _vec3(r.get("center"), what + ".center").tolist(),
-                          "radius": _positive(r.get("radius"), what + ".radius")}
-            elif shape == "capsule":
-                params = {"a": _vec3(r.get("a"), what + ".a").tolist(),
-                          "b": _vec3(r.get("b"), what + ".b").tolist(),
-                          "radius": _positive(r.get("radius"), what + ".radius")}
-            else:
-                raise InputError(f"{what}: shape must be box, sphere, capsule or tube, got {shape!r}")
-            regions.append({"name": name, "shape": shape,
-                            "youngs": _positive(r.get("youngs"), what + ".youngs"),
-                            "poisson": _poisson(r.get("poisson", clean["poisson"]), what + ".poisson"),
-                            **params})
+        for i, r in enumerate(m.regions):
+            shape, params = geometry_params(r)
+            regions.append({"name": r.name or f"region{i}", "shape": shape, "youngs": r.youngs,
+                            "poisson": clean["poisson"] if r.poisson is None else r.poisson, **params})
         clean["regions"] = regions
-    elif kind == "voxel":
-        if "file" not in spec:
-            raise InputError("voxel stiffness needs 'file' (a .npy of Young's moduli)")
-        path = Path(spec["file"])
+    else:  # voxel
+        path = Path(m.file)
         if base_dir is not None and not path.is_absolute():
             path = Path(base_dir) / path
-        try:
-            grid = np.load(path, allow_pickle=False)
-        except (OSError, ValueError) as exc:
-            raise InputError(f"cannot read voxel stiffness file {path}: {exc}") from None
-        if grid.ndim != 3:
-            raise InputError(f"voxel stiffness file {path} must hold a 3-D array, got shape {grid.shape}")
-        bounds = np.asarray(spec.get("bounds"), dtype=np.float64)
-        if bounds.shape != (2, 3) or not np.all(bounds[1] > bounds[0]):
-            raise InputError("voxel stiffness 'bounds' must be [[xmin,ymin,zmin],[xmax,ymax,zmax]] with max > min")
+        grid = _read_voxel_grid(path)
+        bounds = np.asarray(m.bounds, dtype=np.float64)
         clean["file"] = str(path.resolve())
         clean["bounds"] = bounds.tolist()
-        clean["poisson"] = _poisson(spec.get("poisson", 0.3), "stiffness.poisson")
-        clean["grid_sha256"] = __import__("hashlib").sha256(np.ascontiguousarray(grid).tobytes()).hexdigest()
-    else:
-        raise InputError(f"unknown stiffness kind {kind!r} (constant, gradient, regions, voxel)")
-    fn = StiffnessFunction(kind, clean, density)
+        clean["poisson"] = m.poisson
+        clean["grid_sha256"] = hashlib.sha256(np.ascontiguousarray(grid).tobytes()).hexdigest()
+        if m.grid_sha256 is not None and m.grid_sha256 != clean["grid_sha256"]:
+            raise InputError(f"{where}.grid_sha256: voxel stiffness file {path} changed since the description "
+                             f"was written (sha256 {clean['grid_sha256'][:12]}, expected {m.grid_sha256[:12]})")
+    fn = StiffnessFunction(kind, clean, m.density)
     if kind == "regions":
         fn._regions = [Region(r["name"], r["shape"], r["youngs"], r["poisson"],
                               {k: v for k, v in r.items() if k not in ("name", "shape", "youngs", "poisson")})

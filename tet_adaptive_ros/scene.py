@@ -1,9 +1,14 @@
 """Scene files (YAML) -> typed, validated configuration objects.
 
 A scene file describes what to build (the body, the depth of the tree, the stiffness, the
-estimation settings) and, in a ``simulation:`` block, how to simulate it. This module checks
-the build part completely (unknown keys, types, ranges -> :class:`InputError` naming the key);
-the ``simulation:`` block is kept as a plain dict for the simulator, which validates it.
+estimation settings) and, in a ``simulation:`` block, how to simulate it. Every key is declared
+once, with its type, range, unit and default, in :mod:`tet_adaptive_ros.schema.scene` and
+:mod:`tet_adaptive_ros.schema.simulation`; ``tet-adaptive schema`` prints them (the README's
+table is generated from the same source). A document is rejected with a one-line
+:class:`InputError` naming the key's path (``simulation.handles[0].radius: ...``): unknown keys
+at any depth, wrong types, values out of range, duplicate keys. The file is read safely
+(regular files only, bounded size, YAML aliases and nesting bounded), and a scene whose build
+would exceed the leaf limit is refused before any work (:mod:`tet_adaptive_ros.schema.limits`).
 
 Layout (SI units: m, Pa, kg/m^3)::
 
@@ -23,7 +28,7 @@ Layout (SI units: m, Pa, kg/m^3)::
     levels: 2                      # subdivisions (the tree has levels + 1 levels)
     stiffness: {kind: constant, youngs: 1.0e6, poisson: 0.3, density: 1000}
     estimation: {T1: 1.0e-2, T2: 1.0e-4}   # optional: alphas: [..]
-    simulation: {...}              # passed through to the simulator
+    simulation: {...}              # the simulator's settings (validated here, kept as given)
 
 Placeholders ``${name}`` in string values are replaced from ``variables`` (the CLI's
 ``--mesh PATH`` sets ``mesh``); ``${name:-default}`` gives a default. A gradient stiffness
@@ -34,60 +39,36 @@ by ``build.py`` once the body is transformed).
 from __future__ import annotations
 
 import copy
-import math
 import re
-from dataclasses import dataclass, field, replace
+import stat
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
-import yaml
-
 from .errors import InputError
-from .material import stiffness_from_dict
+from .schema import files as _files
+from .schema.limits import check_build, check_voxel_grid
+from .schema.scene import Body, BoxBodySchema, Estimation, Scene, Stiffness
+from .schema.simulation import MAX_LEVELS  # noqa: F401 - re-exported
+from .schema.types import count, parse
 
 SURFACE_EXTENSIONS = (".obj", ".stl", ".ply", ".off")
 TET_EXTENSIONS = (".msh", ".vtk", ".vtu", ".node", ".ele")
 
-_TOP_KEYS = {"name", "body", "levels", "stiffness", "estimation", "simulation", "description"}
-_BOX_KEYS = {"kind", "size", "cells", "origin"}
-_MESH_KEYS = {"kind", "path", "up", "scale", "fit_size", "on_ground", "cells_along_longest"}
-_EST_KEYS = {"T1", "T2", "alphas"}
-_STIFFNESS_KEYS = {
-    "constant": {"youngs", "poisson"},
-    "gradient": {"axis", "start", "end", "youngs_start", "youngs_end", "poisson", "interpolation"},
-    "regions": {"youngs", "poisson", "regions"},
-    "voxel": {"file", "bounds", "poisson"},
-}
-_REGION_KEYS = {"name", "shape", "min", "max", "center", "radius", "a", "b", "youngs", "poisson"}
-
-MAX_LEVELS = 4
+_Levels = count(ge=0, le=MAX_LEVELS)
 
 
-class _Loader(yaml.SafeLoader):
-    """SafeLoader that also reads ``1e6`` / ``1.0e6`` as floats (YAML 1.2; PyYAML wants ``1.0e+6``)."""
-
-
-_Loader.add_implicit_resolver(
-    "tag:yaml.org,2002:float",
-    re.compile(r"""^(?:[-+]?(?:[0-9][0-9_]*)\.[0-9_]*(?:[eE][-+]?[0-9]+)?
-                   |[-+]?(?:[0-9][0-9_]*)(?:[eE][-+]?[0-9]+)
-                   |\.[0-9_]+(?:[eE][-+]?[0-9]+)?
-                   |[-+]?\.(?:inf|Inf|INF)
-                   |\.(?:nan|NaN|NAN))$""", re.X),
-    list("-+0123456789."))
-
-
-def read_yaml(text):
-    """Parse YAML text with :class:`_Loader` (safe; numbers like ``1e6`` are floats)."""
-    return yaml.load(text, Loader=_Loader)  # noqa: S506 - a SafeLoader subclass
+def read_yaml(text, where="YAML"):
+    """Parse YAML text safely (``1e6`` is a float; duplicate keys, alias bombs, deep nesting refused)."""
+    return _files.read_yaml(text, where=where)
 
 
 @dataclass(frozen=True)
 class BoxBody:
     """The built-in box: ``cells`` cubes of 6 tets each over ``size`` metres from ``origin``."""
 
-    size: tuple = (0.4, 0.1, 0.1)
-    cells: tuple = (16, 4, 4)
-    origin: tuple = (0.0, 0.0, 0.0)
+    size: tuple = BoxBodySchema.__fields__["size"].default
+    cells: tuple = BoxBodySchema.__fields__["cells"].default
+    origin: tuple = BoxBodySchema.__fields__["origin"].default
     kind: str = "box"
 
 
@@ -108,14 +89,17 @@ class MeshBody:
 class EstimationConfig:
     """Bottom-up estimation settings (METHOD.md §2). ``alphas=None``: the estimator's default."""
 
-    T1: float = 1e-2
-    T2: float = 1e-4
+    T1: float = Estimation.__fields__["T1"].default
+    T2: float = Estimation.__fields__["T2"].default
     alphas: tuple | None = None
 
 
 @dataclass(frozen=True)
 class SceneConfig:
-    """A validated scene: what ``build.build_tree`` needs, plus the simulator's raw block."""
+    """A validated scene: what ``build.build_tree`` needs, plus the simulator's block as given.
+
+    ``max_leaves``: the leaf limit of the build (None: the default, see ``schema.limits``).
+    """
 
     name: str
     body: BoxBody | MeshBody
@@ -126,67 +110,39 @@ class SceneConfig:
     simulation: dict = field(default_factory=dict)
     base_dir: Path = field(default_factory=Path.cwd)
     source: Path | None = None
+    max_leaves: int | None = None
 
     def with_overrides(self, **changes):
-        """A copy with fields replaced (re-validated)."""
+        """A copy with fields replaced, re-validated (body, levels, estimation, leaf limit)."""
         new = replace(self, **changes)
-        _check_levels(new.levels)
+        parse(_Levels, new.levels, "levels")
+        if "body" in changes:
+            body = new.body
+            if not isinstance(body, (BoxBody, MeshBody)):
+                raise InputError(f"body must be a BoxBody or MeshBody, got {type(body).__name__}")
+            d = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(body).items()}
+            parse_body(d, new.base_dir, where="body")
+        if "estimation" in changes and isinstance(new.estimation, EstimationConfig):
+            parse_estimation(asdict(new.estimation))
+        check_scene_limits(new)
         return new
 
 
+def check_scene_limits(scene, where="scene"):
+    """Refuse a scene whose build would exceed the leaf limit, before any work.
+
+    Exact for a box; for a surface mesh the voxel grid is bounded here and the exact count is
+    checked once the base tets exist (``build.build_tree``).
+    """
+    body = scene.body
+    if isinstance(body, BoxBody):
+        cells = body.cells
+        check_build(6 * cells[0] * cells[1] * cells[2], scene.levels, scene.max_leaves, where=where)
+    elif body.kind == "mesh":
+        check_voxel_grid(body.cells_along_longest, scene.max_leaves, where=f"{where}: body.cells_along_longest")
+
+
 # ----------------------------------------------------------------------------- helpers
-
-def _unknown(d, allowed, where):
-    extra = sorted(str(k) for k in d if k not in allowed)
-    if extra:
-        raise InputError(f"{where}: unknown key{'s' if len(extra) > 1 else ''} "
-                         f"{', '.join(repr(k) for k in extra)} (allowed: {', '.join(sorted(allowed))})")
-
-
-def _mapping(value, where):
-    if value is None:
-        return {}
-    if not isinstance(value, dict):
-        raise InputError(f"{where} must be a mapping, got {type(value).__name__}: {value!r}")
-    return value
-
-
-def _float(value, where, positive=False, allow_none=False):
-    if value is None and allow_none:
-        return None
-    if isinstance(value, bool):
-        raise InputError(f"{where} must be a number, got {value!r}")
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise InputError(f"{where} must be a number, got {value!r}") from None
-    if not math.isfinite(v) or (positive and v <= 0):
-        raise InputError(f"{where} must be {'positive and ' if positive else ''}finite, got {value!r}")
-    return v
-
-
-def _int(value, where, minimum=None):
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or int(value) != value:
-        raise InputError(f"{where} must be an integer, got {value!r}")
-    v = int(value)
-    if minimum is not None and v < minimum:
-        raise InputError(f"{where} must be at least {minimum}, got {v}")
-    return v
-
-
-def _triple(value, where, kind=float, positive=False):
-    if not isinstance(value, (list, tuple)) or len(value) != 3:
-        raise InputError(f"{where} must be a list of three numbers, got {value!r}")
-    if kind is int:
-        return tuple(_int(v, f"{where}[{i}]", minimum=1) for i, v in enumerate(value))
-    return tuple(_float(v, f"{where}[{i}]", positive=positive) for i, v in enumerate(value))
-
-
-def _check_levels(levels):
-    if not isinstance(levels, int) or isinstance(levels, bool) or not 0 <= levels <= MAX_LEVELS:
-        raise InputError(f"levels must be an integer in [0, {MAX_LEVELS}] (tets grow as 8^levels), "
-                         f"got {levels!r}")
-
 
 _PLACEHOLDER = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?::-([^}]*))?\}")
 
@@ -221,122 +177,97 @@ def body_kind_for_path(path):
                      f"{', '.join(SURFACE_EXTENSIONS)}; tet meshes: {', '.join(TET_EXTENSIONS)}")
 
 
+def _not_regular(path):
+    """A description of what ``path`` is when it exists and is not a regular file, else None."""
+    try:
+        mode = path.stat().st_mode
+    except OSError:
+        return None
+    if stat.S_ISREG(mode):
+        return None
+    return next((name for test, name in _files._KINDS if test(mode)), "not a regular file")
+
+
 # ------------------------------------------------------------------------------ parsing
 
+def _body_from_model(m, base_dir, where):
+    if isinstance(m, BoxBodySchema):
+        return BoxBody(size=tuple(m.size), cells=tuple(m.cells), origin=tuple(m.origin))
+    path = Path(m.path).expanduser()
+    if not path.is_absolute():
+        path = Path(base_dir) / path
+    what = _not_regular(path)
+    if what is not None:
+        raise InputError(f"{where}.path: {path} is {what}, not a regular mesh file")
+    return MeshBody(kind=m.kind, path=path, up=m.up, scale=m.scale, fit_size=m.fit_size,
+                    on_ground=m.on_ground, cells_along_longest=m.cells_along_longest)
+
+
 def parse_body(d, base_dir, where="body"):
-    """A ``body:`` mapping -> :class:`BoxBody` or :class:`MeshBody`."""
-    d = _mapping(d, where)
-    kind = d.get("kind", "box")
-    if kind == "box":
-        _unknown(d, _BOX_KEYS, where)
-        defaults = BoxBody()
-        return BoxBody(size=_triple(d.get("size", defaults.size), f"{where}.size", positive=True),
-                       cells=_triple(d.get("cells", defaults.cells), f"{where}.cells", kind=int),
-                       origin=_triple(d.get("origin", defaults.origin), f"{where}.origin"))
-    if kind in ("mesh", "tetmesh"):
-        _unknown(d, _MESH_KEYS, where)
-        if not d.get("path"):
-            raise InputError(f"{where}: a '{kind}' body needs 'path' (the mesh file)")
-        path = Path(str(d["path"])).expanduser()
-        if not path.is_absolute():
-            path = Path(base_dir) / path
-        up = d.get("up", "z")
-        if up not in ("y", "z"):
-            raise InputError(f"{where}.up must be 'y' or 'z', got {up!r}")
-        on_ground = d.get("on_ground", False)
-        if not isinstance(on_ground, bool):
-            raise InputError(f"{where}.on_ground must be true or false, got {on_ground!r}")
-        return MeshBody(kind=kind, path=path, up=up,
-                        scale=_float(d.get("scale", 1.0), f"{where}.scale", positive=True),
-                        fit_size=_float(d.get("fit_size"), f"{where}.fit_size", positive=True,
-                                        allow_none=True),
-                        on_ground=on_ground,
-                        cells_along_longest=_int(d.get("cells_along_longest", 8),
-                                                 f"{where}.cells_along_longest", minimum=1))
-    raise InputError(f"{where}.kind must be box, mesh or tetmesh, got {kind!r}")
+    """A ``body:`` mapping -> :class:`BoxBody` or :class:`MeshBody` (InputError naming the key)."""
+    return _body_from_model(parse(Body, d, where), base_dir, where)
 
 
 def check_stiffness(spec, base_dir, where="stiffness"):
-    """Validate a stiffness dict (unknown keys, values); returns a cleaned copy.
+    """Validate a stiffness dict with the schema; returns a cleaned copy (``kind`` filled in).
 
     A gradient's ``start``/``end`` may be missing or None (filled from the body's bounds later).
+    A voxel stiffness reads its grid now, so a bad file fails before the build.
     """
-    spec = copy.deepcopy(_mapping(spec, where))
-    kind = spec.get("kind", "constant")
-    if kind not in _STIFFNESS_KEYS:
-        raise InputError(f"{where}.kind must be one of {', '.join(_STIFFNESS_KEYS)}, got {kind!r}")
-    _unknown(spec, _STIFFNESS_KEYS[kind] | {"kind", "density"}, where)
-    if kind == "regions":
-        regions = spec.get("regions", [])
-        if not isinstance(regions, list):
-            raise InputError(f"{where}.regions must be a list, got {regions!r}")
-        for i, r in enumerate(regions):
-            _unknown(_mapping(r, f"{where}.regions[{i}]"), _REGION_KEYS, f"{where}.regions[{i}]")
-    probe = dict(spec)
-    if kind == "gradient":  # validate everything else with stand-in bounds
-        if probe.get("start") is None:
-            probe["start"] = 0.0 if probe.get("end") != 0.0 else -1.0
-        if probe.get("end") is None:
-            probe["end"] = probe["start"] + 1.0
-        for key in ("start", "end"):
-            _float(probe[key], f"{where}.{key}")
-    stiffness_from_dict(probe, base_dir=base_dir)
-    spec["kind"] = kind
+    model = parse(Stiffness, spec, where)
+    spec = copy.deepcopy(dict(spec or {}))
+    spec["kind"] = model.kind
+    if model.kind == "voxel":
+        from .material import stiffness_from_dict
+        stiffness_from_dict(spec, base_dir=base_dir, where=where)
     return spec
 
 
+def _estimation_from_model(m):
+    return EstimationConfig(T1=m.T1, T2=m.T2, alphas=tuple(m.alphas) if m.alphas is not None else None)
+
+
 def parse_estimation(d, where="estimation"):
-    d = _mapping(d, where)
-    _unknown(d, _EST_KEYS, where)
-    alphas = d.get("alphas")
-    if alphas is not None:
-        if not isinstance(alphas, (list, tuple)) or len(alphas) < 2:
-            raise InputError(f"{where}.alphas must be a list of at least two numbers, got {alphas!r}")
-        alphas = tuple(_float(a, f"{where}.alphas[{i}]") for i, a in enumerate(alphas))
-        if any(a == 0.0 for a in alphas):
-            raise InputError(f"{where}.alphas must not contain 0")
-    return EstimationConfig(T1=_float(d.get("T1", 1e-2), f"{where}.T1", positive=True),
-                            T2=_float(d.get("T2", 1e-4), f"{where}.T2", positive=True),
-                            alphas=alphas)
+    """An ``estimation:`` mapping -> :class:`EstimationConfig`."""
+    return _estimation_from_model(parse(Estimation, d, where))
 
 
-def scene_from_dict(raw, base_dir=None, name=None, source=None, variables=None):
-    """A loaded scene mapping -> :class:`SceneConfig` (raises InputError naming bad keys)."""
+def scene_from_dict(raw, base_dir=None, name=None, source=None, variables=None, max_leaves=None):
+    """A loaded scene mapping -> :class:`SceneConfig` (raises InputError naming bad keys).
+
+    The whole document, the ``simulation:`` block included, is validated by
+    :class:`~tet_adaptive_ros.schema.scene.Scene`; the leaf limit (``max_leaves``, default
+    from ``schema.limits``) is checked before anything is built.
+    """
     base_dir = Path(base_dir) if base_dir is not None else Path.cwd()
-    where = str(source) if source else "scene"
-    raw = _mapping(raw, where)
-    _unknown(raw, _TOP_KEYS, where)
-    raw = _substitute(raw, dict(variables or {}), where)
-    levels = raw.get("levels", 2)
-    _check_levels(levels)
-    simulation = _mapping(raw.get("simulation"), "simulation")
-    return SceneConfig(
-        name=str(raw.get("name") or name or "scene"),
-        body=parse_body(raw.get("body", {"kind": "box"}), base_dir),
-        levels=levels,
-        stiffness=check_stiffness(raw.get("stiffness", {"kind": "constant"}), base_dir),
-        estimation=parse_estimation(raw.get("estimation")),
-        simulation=copy.deepcopy(simulation),
+    if not isinstance(raw, dict):
+        raise InputError(f"{source or 'scene'}: a scene must be a mapping of keys, got {type(raw).__name__}")
+    raw = _substitute(raw, dict(variables or {}), str(source) if source else "scene")
+    model = parse(Scene, raw, source=source)
+    stiffness = check_stiffness(raw.get("stiffness"), base_dir)
+    cfg = SceneConfig(
+        name=str(model.name or name or "scene"),
+        body=_body_from_model(model.body, base_dir, "body"),
+        levels=model.levels,
+        stiffness=stiffness,
+        estimation=_estimation_from_model(model.estimation),
+        simulation=copy.deepcopy(raw.get("simulation") or {}),
         base_dir=base_dir,
         source=Path(source) if source else None,
+        max_leaves=max_leaves,
     )
+    check_scene_limits(cfg, where=str(source) if source else "scene")
+    return cfg
 
 
-def load_scene(path, variables=None):
+def load_scene(path, variables=None, max_leaves=None):
     """Read and validate a scene YAML file. ``variables`` fill ``${name}`` placeholders."""
     path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path}: no such scene file")
-    try:
-        raw = read_yaml(path.read_text(encoding="utf-8"))
-    except yaml.YAMLError as exc:
-        raise InputError(f"{path}: not valid YAML: {exc}") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"{path}: cannot read scene file: {exc}") from None
+    raw = _files.load_yaml_file(path, "scene file")
     if raw is None:
         raise InputError(f"{path}: the scene file is empty")
     return scene_from_dict(raw, base_dir=path.resolve().parent, name=path.stem.split(".")[0],
-                           source=path, variables=variables)
+                           source=path, variables=variables, max_leaves=max_leaves)
 
 
 def default_box_scene():

@@ -227,39 +227,68 @@ def quality_report(tree_like):
 
 
 # ---------------------------------------------------------------------------- tree file
+#
+# A tree file is an uncompressed-or-deflated zip (``np.savez_compressed``) of one ``.npy`` member
+# per field below plus three JSON strings (``meta``, ``stiffness``, ``simulation``). Reading it
+# never trusts the file: the zip directory and each member's .npy header are checked (names,
+# dtypes, shapes, sizes, consistency between members) before any array data is decompressed,
+# and the decompressed size of each member is the one its header implies.
 
-_FIELD_SPECS = {
-    # name: (dtype kind, ndim, trailing shape)
-    "rest_positions": ("f", 2, (3,)),
-    "vertex_level": ("i", 1, ()),
-    "vertex_parent_edge": ("i", 2, (2,)),
-    "tets": ("i", 2, (4,)),
-    "level_offsets": ("i", 1, ()),
-    "tet_level": ("i", 1, ()),
-    "tet_parent": ("i", 1, ()),
-    "tet_children": ("i", 2, (8,)),
-    "tet_fine_vertices": ("i", 2, (10,)),
-    "child_diagonal": ("i", 1, ()),
-    "C": ("f", 3, (6, 6)),
-    "valid_range": ("f", 3, (6, 2)),
-    "density": ("f", 1, ()),
-    "youngs": ("f", 1, ()),
-    "render_positions": ("f", 2, (3,)),
-    "render_faces": ("i", 2, (3,)),
-    "render_tet": ("i", 2, None),
-    "render_bary": ("f", 3, None),
+#: the members of a tree file: name -> (dtype, shape in the symbols V T L R F, unit, description)
+MEMBERS = {
+    "rest_positions": ("float64", ("V", 3), "m", "rest positions of the vertex pool (all levels)"),
+    "vertex_level": ("int8", ("V",), "", "level at which each vertex appears (non-decreasing)"),
+    "vertex_parent_edge": ("int32", ("V", 2), "", "the edge whose midpoint a vertex is (-1, -1 on level 0)"),
+    "tets": ("int32", ("T", 4), "", "vertex ids of every tet of every level, positively oriented"),
+    "level_offsets": ("int64", ("L+1",), "", "first tet of each level; level l+1 has 8x the tets of l"),
+    "tet_level": ("int8", ("T",), "", "level of each tet"),
+    "tet_parent": ("int32", ("T",), "", "parent tet (-1 on level 0)"),
+    "tet_children": ("int32", ("T", 8), "", "the 8 children (-1 on the leaves)"),
+    "tet_fine_vertices": ("int32", ("T", 10), "", "the 4 corners and 6 edge midpoints (-1 on the leaves)"),
+    "child_diagonal": ("int8", ("T",), "", "octahedron diagonal of the split, 0..2 (-1 on the leaves)"),
+    "C": ("float64", ("T", 21), "Pa", "upper triangle of each tet's 6x6 elasticity matrix (Voigt), SPD"),
+    "valid_range": ("float64", ("T", 6, 2), "", "[lo, hi] strain amplitude per Voigt basis, lo <= 0 <= hi"),
+    "density": ("float64", ("T",), "kg/m^3", "mass density"),
+    "youngs": ("float64", ("T",), "Pa", "Young's modulus (for colouring)"),
+    "render_positions": ("float64", ("R", 3), "m", "render mesh vertices"),
+    "render_faces": ("int32", ("F", 3), "", "render mesh triangles"),
+    "render_tet": ("int32", ("R", "L"), "", "tet holding each render vertex, per level"),
+    "render_bary": ("float64", ("R", "L", 4), "", "barycentric coordinates in that tet"),
+    "meta": ("str", (), "", 'JSON {"format", "version", "content_hash"}'),
+    "stiffness": ("str", (), "", "JSON stiffness description (the scene schema's stiffness)"),
+    "simulation": ("str", (), "", "JSON simulation block (the scene schema's simulation; optional)"),
 }
+#: members a file may lack (older files): name -> default
+OPTIONAL_MEMBERS = {"simulation": "{}"}
+#: the array fields of :class:`TetTree`, in file order
+_ARRAYS = [name for name, spec in MEMBERS.items() if spec[0] != "str"]
+#: longest JSON string member, characters
+MAX_JSON_CHARS = 1 << 20
+#: tolerances of the structural checks, relative to the body's bounding-box diagonal
+MIDPOINT_TOL = 1e-9
+EMBED_RECONSTRUCT_TOL = 1e-6
+EMBED_OUTSIDE_TOL = 1e-5   # 10x embedding.OUTSIDE_TOL
+BARY_SUM_TOL = 1e-9
+#: a finite valid-range bound is a strain amplitude; estimation samples lie in (-0.5, 1)
+VALID_RANGE_MAX = 1.0
 
 # On disk the per-tet C is stored as its 21 upper-triangle entries (float32 would lose the
 # 1e-6 recovery guarantee, so we keep float64 but halve the size by symmetry).
 _TRIU = np.triu_indices(6)
 
 
+def member_rows():
+    """Documentation rows (``schema.docs.Row``) of the tree file's members."""
+    from .schema.docs import Row
+    return [Row(name, dtype, "(" + ", ".join(map(str, shape)) + ")" if shape else "scalar", unit, "", desc)
+            for name, (dtype, shape, unit, desc) in MEMBERS.items()]
+
+
 def save_tree(tree: TetTree, path) -> str:
     """Write ``tree`` to ``path`` (.npz, compressed). Returns the content hash written."""
     tree.content_hash = tree.compute_hash()
     arrays = {}
-    for name in _FIELD_SPECS:
+    for name in _ARRAYS:
         arrays[name] = np.ascontiguousarray(getattr(tree, name))
     arrays["C"] = arrays["C"][:, _TRIU[0], _TRIU[1]]
     meta = {"format": FORMAT_NAME, "version": FORMAT_VERSION, "content_hash": tree.content_hash}
@@ -274,112 +303,490 @@ def save_tree(tree: TetTree, path) -> str:
     return tree.content_hash
 
 
-def load_tree(path, validate=True) -> TetTree:
-    """Read a tree file; raises :class:`TreeFileError` saying exactly what is wrong with it."""
-    path = Path(path)
-    if not path.exists():
-        raise TreeFileError(f"{path}: no such tree file")
+def _fail(where, member, index, msg):
+    idx = "" if index is None else "[" + ", ".join(str(int(i)) for i in np.atleast_1d(index)) + "]"
+    raise TreeFileError(f"{where}: '{member}'{idx}: {msg}")
+
+
+class _Member:
+    """A member's directory entry and .npy header (shape, dtype), read without its data."""
+
+    def __init__(self, info, version, shape, fortran, dtype, header_len):
+        self.info, self.version, self.shape, self.fortran = info, version, shape, fortran
+        self.dtype, self.header_len = dtype, header_len
+
+
+def _read_header(zf, info, where, name):
     try:
-        with np.load(path, allow_pickle=False) as npz:
-            data = {k: npz[k] for k in npz.files}
-    except (zipfile.BadZipFile, EOFError, OSError, ValueError) as exc:
-        raise TreeFileError(f"{path}: not a readable tree file (corrupt or truncated: {exc})") from None
-    except Exception as exc:  # zlib errors and friends inside a damaged member
-        raise TreeFileError(f"{path}: not a readable tree file (corrupt or truncated: {exc})") from None
+        with zf.open(info) as fh:
+            version = np.lib.format.read_magic(fh)
+            if version == (1, 0):
+                shape, fortran, dtype = np.lib.format.read_array_header_1_0(fh)
+            elif version == (2, 0):
+                shape, fortran, dtype = np.lib.format.read_array_header_2_0(fh)
+            else:
+                raise ValueError(f"unsupported .npy version {version}")
+            return _Member(info, version, shape, fortran, dtype, fh.tell())
+    except TreeFileError:
+        raise
+    except Exception as exc:  # zlib, CRC, header syntax: all "this member is damaged"
+        _fail(where, name, None, f"not a readable .npy array (corrupt or truncated: {' '.join(str(exc).split())[:120]})")
+
+
+def _expected_dtype(name):
+    spec = MEMBERS[name][0]
+    return None if spec == "str" else np.dtype(spec)
+
+
+def _check_headers(members, where, max_leaves):
+    """Shapes, dtypes and sizes of every member from the headers alone; returns the dimensions."""
+    from .schema.limits import default_max_leaves
+    for name, m in members.items():
+        expected = _expected_dtype(name)
+        if m.dtype.hasobject:
+            _fail(where, name, None, "holds Python objects (refused: a tree file holds plain arrays)")
+        if expected is None:
+            if m.dtype.kind != "U" or m.shape != ():
+                _fail(where, name, None, f"must be a text scalar, got dtype {m.dtype} shape {m.shape}")
+            if m.dtype.itemsize // 4 > MAX_JSON_CHARS:
+                _fail(where, name, None, f"is {m.dtype.itemsize // 4} characters long (limit {MAX_JSON_CHARS})")
+        elif m.dtype.newbyteorder("=") != expected.newbyteorder("=") or m.dtype.kind != expected.kind:
+            _fail(where, name, None, f"has dtype {m.dtype}, expected {expected} (no other dtype is read)")
+        data_bytes = int(np.prod(m.shape, dtype=object)) * m.dtype.itemsize
+        if m.info.file_size != m.header_len + data_bytes:
+            _fail(where, name, None, f"the zip directory says {m.info.file_size} bytes, its header (shape "
+                                     f"{m.shape}, {m.dtype}) means {m.header_len + data_bytes}")
+    dims = {}
+    for name in _ARRAYS:
+        shape = members[name].shape
+        spec = MEMBERS[name][1]
+        if len(shape) != len(spec):
+            _fail(where, name, None, f"has shape {shape}, expected ({', '.join(map(str, spec))})")
+        for size, sym in zip(shape, spec):
+            if isinstance(sym, int):
+                ok = size == sym
+            elif sym == "L+1":
+                ok = dims.setdefault("L", size - 1) == size - 1
+            else:
+                ok = dims.setdefault(sym, size) == size
+            if not ok:
+                want = ", ".join(str(dims.get(s, s)) if not isinstance(s, int) and s != "L+1"
+                                 else str(dims["L"] + 1) if s == "L+1" else str(s) for s in spec)
+                _fail(where, name, None, f"has shape {shape}, expected ({want}) to match the other members")
+    limit = default_max_leaves() if max_leaves is None else int(max_leaves)
+    V, T, L, R, F = (dims[k] for k in "VTLRF")
+    from .scene import MAX_LEVELS
+    if not 1 <= L <= MAX_LEVELS + 1:
+        _fail(where, "level_offsets", None, f"says {L} levels; a tree has 1..{MAX_LEVELS + 1}")
+    if T < 1 or T > 2 * limit:
+        _fail(where, "tets", None, f"holds {T} tets; a tree file may hold 1..{2 * limit} "
+                                   f"(twice the leaf limit; --max-leaves raises it)")
+    if V < 4 or V > 4 * T + 4:
+        _fail(where, "rest_positions", None, f"holds {V} vertices for {T} tets")
+    if R < 3 or F < 1:
+        _fail(where, "render_positions" if R < 3 else "render_faces", None,
+              f"the render mesh is empty ({R} vertices, {F} faces); a tree file needs one")
+    if R > 50_000_000 or F > 100_000_000:
+        _fail(where, "render_faces", None, f"the render mesh is too large ({R} vertices, {F} faces)")
+    return dims
+
+
+def _read_member(zf, m, where, name):
     try:
-        meta = json.loads(str(data["meta"]))
-    except (KeyError, ValueError):
-        raise TreeFileError(f"{path}: missing or unreadable 'meta' record; not a tree file") from None
+        with zf.open(m.info) as fh:
+            arr = np.lib.format.read_array(fh, allow_pickle=False)
+    except Exception as exc:  # CRC and zlib errors inside a damaged member
+        _fail(where, name, None, f"is corrupt or truncated ({' '.join(str(exc).split())[:120]})")
+    if arr.shape != m.shape or arr.dtype != m.dtype:  # pragma: no cover - read_array keeps both
+        _fail(where, name, None, "changed while it was read")
+    if arr.dtype.kind == "U":
+        return str(arr.item())
+    if not arr.dtype.isnative:
+        arr = arr.astype(arr.dtype.newbyteorder("="))  # the one cast read: byte order
+    return np.ascontiguousarray(arr)
+
+
+def _json_member(text, where, name):
+    try:
+        value = json.loads(text)
+    except (ValueError, RecursionError) as exc:
+        _fail(where, name, None, f"is not valid JSON ({' '.join(str(exc).split())[:80]})")
+    if not isinstance(value, dict):
+        _fail(where, name, None, f"must be a JSON object, got {type(value).__name__}")
+    return value
+
+
+def _check_meta(meta, where):
+    from .schema.tree import TreeMeta
+    from .schema.types import one_line, pd
     if meta.get("format") != FORMAT_NAME:
-        raise TreeFileError(f"{path}: format is {meta.get('format')!r}, expected {FORMAT_NAME!r}")
-    if meta.get("version") != FORMAT_VERSION:
-        raise TreeFileError(f"{path}: tree file version {meta.get('version')} is not supported "
-                            f"(this build reads version {FORMAT_VERSION}); rebuild it with tet-adaptive build")
-    missing = [k for k in list(_FIELD_SPECS) + ["stiffness"] if k not in data]
+        raise TreeFileError(f"{where}: format is {meta.get('format')!r}, expected {FORMAT_NAME!r}; "
+                            f"not a tree file")
+    if meta.get("version") != FORMAT_VERSION or isinstance(meta.get("version"), bool):
+        raise TreeFileError(f"{where}: tree file version {meta.get('version')!r} is not supported (this build reads "
+                            f"version {FORMAT_VERSION}); rebuild it with tet-adaptive build")
+    try:
+        return TreeMeta.validate(meta)
+    except pd.ValidationError as exc:
+        raise TreeFileError(f"{where}: 'meta': {one_line(exc, 'meta', meta)}") from None
+
+
+def load_tree(path, validate=True, max_leaves=None) -> TetTree:
+    """Read a tree file; raises :class:`TreeFileError` (one line, naming member and index).
+
+    Only a regular file is opened; the zip directory and the members' headers are checked before
+    any data is decompressed (unknown members refused, each member's decompressed size fixed by
+    its shape and dtype, the members' shapes consistent, at most twice ``max_leaves`` tets); then
+    every array is validated (:func:`validate_tree`) and the content hash compared.
+    """
+    from .schema.files import open_regular
+    where = str(path)
+    fh = open_regular(path, "tree file", TreeFileError)
+    try:
+        try:
+            zf = zipfile.ZipFile(fh)
+            infos = zf.infolist()
+        except (zipfile.BadZipFile, zipfile.LargeZipFile, EOFError, OSError, ValueError, NotImplementedError) as exc:
+            raise TreeFileError(f"{where}: not a readable tree file (corrupt or truncated: "
+                                f"{' '.join(str(exc).split())[:120]})") from None
+        with zf:
+            return _load_zip(zf, infos, where, validate, max_leaves)
+    finally:
+        fh.close()
+
+
+def _load_zip(zf, infos, where, validate, max_leaves):
+    entries = {}
+    for info in infos:
+        name = info.filename
+        member = name[:-4] if name.endswith(".npy") else None
+        if member not in MEMBERS:
+            raise TreeFileError(f"{where}: unknown member {name!r} (a tree file holds only "
+                                f"{', '.join(MEMBERS)}); not read")
+        if member in entries:
+            raise TreeFileError(f"{where}: member {name!r} appears twice in the zip directory")
+        if info.flag_bits & 0x1:
+            raise TreeFileError(f"{where}: member {name!r} is encrypted")
+        if info.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED):
+            raise TreeFileError(f"{where}: member {name!r} uses compression method {info.compress_type} "
+                                f"(only stored or deflated)")
+        entries[member] = info
+    if "meta" not in entries:
+        raise TreeFileError(f"{where}: missing or unreadable 'meta' record; not a tree file")
+    # meta first: a file of another format or version says so, whatever else it holds
+    members = {"meta": _read_header(zf, entries["meta"], where, "meta")}
+    m = members["meta"]
+    if m.dtype.kind != "U" or m.shape != () or m.dtype.itemsize // 4 > MAX_JSON_CHARS \
+            or m.info.file_size != m.header_len + m.dtype.itemsize:
+        raise TreeFileError(f"{where}: missing or unreadable 'meta' record; not a tree file")
+    meta = _check_meta(_json_member(_read_member(zf, m, where, "meta"), where, "meta"), where)
+    missing = [k for k in MEMBERS if k not in entries and k not in OPTIONAL_MEMBERS]
     if missing:
-        raise TreeFileError(f"{path}: missing arrays {missing}")
+        raise TreeFileError(f"{where}: missing arrays {missing}")
+    for name, info in entries.items():
+        if name != "meta":
+            members[name] = _read_header(zf, info, where, name)
+    _check_headers(members, where, max_leaves)
+    data = {name: _read_member(zf, m, where, name) for name, m in members.items() if name != "meta"}
     packed = data["C"]
-    if packed.ndim != 2 or packed.shape[1] != 21:
-        raise TreeFileError(f"{path}: 'C' has shape {packed.shape}, expected (T, 21)")
     C = np.empty((packed.shape[0], 6, 6))
     C[:, _TRIU[0], _TRIU[1]] = packed
     C[:, _TRIU[1], _TRIU[0]] = packed
     data["C"] = C
-    kwargs = {name: data[name] for name in _FIELD_SPECS}
-    tree = TetTree(**kwargs, stiffness=str(data["stiffness"]), simulation=str(data.get("simulation", "{}")),
-                   content_hash=meta.get("content_hash", ""))
+    texts = {name: data.get(name, OPTIONAL_MEMBERS.get(name)) for name in ("stiffness", "simulation")}
+    tree = TetTree(**{name: data[name] for name in _ARRAYS}, stiffness=texts["stiffness"],
+                   simulation=texts["simulation"], content_hash=meta.content_hash)
     if validate:
-        validate_tree(tree, where=str(path))
+        validate_tree(tree, where=where)
         actual = tree.compute_hash()
         if actual != tree.content_hash:
-            raise TreeFileError(f"{path}: content hash mismatch (file says {tree.content_hash[:12]}, "
+            raise TreeFileError(f"{where}: content hash mismatch (file says {tree.content_hash[:12]}, "
                                 f"contents give {actual[:12]}): the file was modified or damaged")
     return tree
 
 
+# ---------------------------------------------------------------------------- validation
+
 def validate_tree(tree: TetTree, where="tree") -> None:
-    """Check shapes, dtypes, index ranges, finiteness, orientation and SPD of ``C``.
+    """Check every array of a tree completely; raises :class:`TreeFileError` naming member and index.
 
-    Raises :class:`TreeFileError` with the first problem found, naming the field.
+    - dtypes and shapes exactly as :data:`MEMBERS` says, the members' sizes consistent;
+    - structure: levels 8x apart and consistent with ``level_offsets``; vertices ordered by
+      level, each new vertex the midpoint of an edge of lower-level vertices; parents and
+      children inverse of each other; each parent's 10 local vertices its corners and edge
+      midpoints, its children exactly the split its diagonal names; tets positively oriented;
+    - physics: positions finite and within 1e4 m; ``C`` finite, at most 1e16 Pa, symmetric
+      and positive definite; density and Young's modulus within the schema's bounds;
+      ``valid_range`` with lo <= 0 <= hi, finite bounds within [-1, 1];
+    - the render embedding: faces in range, each render vertex's tet a child of its tet one
+      level up, barycentrics summing to 1 that reproduce the vertex, inside its tet (within
+      1e-5 of the body's size);
+    - the stiffness description and simulation block valid under the scene schema.
     """
-    def fail(msg):
-        raise TreeFileError(f"{where}: {msg}")
+    from .schema.geometry import C_MAX_PA, COORD_MAX_M, DENSITY_MAX, DENSITY_MIN, YOUNGS_MAX_PA, YOUNGS_MIN_PA
 
-    for name, (kind, ndim, trailing) in _FIELD_SPECS.items():
+    def fail(member, index, msg):
+        _fail(where, member, index, msg)
+
+    def first(mask):
+        hit = np.argwhere(mask)
+        return tuple(hit[0]) if len(hit) else None
+
+    # ---- dtypes and shapes
+    dims = {}
+    for name in _ARRAYS:
         a = getattr(tree, name)
-        if not isinstance(a, np.ndarray) or a.ndim != ndim:
-            fail(f"'{name}' must be a {ndim}-D array, got shape {getattr(a, 'shape', None)}")
-        if a.dtype.kind not in (kind, "u" if kind == "i" else kind):
-            fail(f"'{name}' has dtype {a.dtype}, expected {'float' if kind == 'f' else 'integer'}")
-        if trailing is not None and a.shape[1:] != trailing:
-            fail(f"'{name}' has shape {a.shape}, expected (*, {', '.join(map(str, trailing))})")
-        if kind == "f" and not np.all(np.isfinite(a) | (name == "valid_range")):
-            bad = np.argwhere(~np.isfinite(a))[0].tolist()
-            fail(f"'{name}' holds a non-finite value at index {bad}")
-    V, T = len(tree.rest_positions), len(tree.tets)
+        spec_dtype, spec_shape = np.dtype(MEMBERS[name][0]), MEMBERS[name][1]
+        if not isinstance(a, np.ndarray):
+            fail(name, None, f"must be an array, got {type(a).__name__}")
+        if name == "C":
+            spec_shape = ("T", 6, 6)
+        if a.dtype != spec_dtype:
+            fail(name, None, f"has dtype {a.dtype}, expected {spec_dtype}")
+        if a.ndim != len(spec_shape):
+            fail(name, None, f"has shape {a.shape}, expected ({', '.join(map(str, spec_shape))})")
+        for size, sym in zip(a.shape, spec_shape):
+            key = "L" if sym == "L+1" else sym
+            size = size - 1 if sym == "L+1" else size
+            if isinstance(sym, int) and size != sym or not isinstance(sym, int) and dims.setdefault(key, size) != size:
+                fail(name, None, f"has shape {a.shape}, which does not match the other members "
+                                 f"({', '.join(f'{k}={v}' for k, v in dims.items())})")
+    V, T, L, R = dims["V"], dims["T"], dims["L"], dims["R"]
+    if L < 1 or T < 1 or V < 4 or R < 3 or len(tree.render_faces) < 1:
+        fail("level_offsets" if L < 1 else "tets" if T < 1 else "rest_positions" if V < 4 else "render_positions",
+             None, f"too small: {L} levels, {T} tets, {V} vertices, {R} render vertices, "
+                   f"{len(tree.render_faces)} render faces")
+
+    # ---- levels
     offs = tree.level_offsets
-    L = len(offs) - 1
-    if L < 1 or offs[0] != 0 or offs[-1] != T or np.any(np.diff(offs) <= 0):
-        fail(f"'level_offsets' {offs.tolist()} must rise from 0 to the number of tets {T}")
-    for name, n in (("vertex_level", V), ("vertex_parent_edge", V), ("tet_level", T), ("tet_parent", T),
-                    ("tet_children", T), ("tet_fine_vertices", T), ("child_diagonal", T), ("C", T),
-                    ("valid_range", T), ("density", T), ("youngs", T)):
-        if len(getattr(tree, name)) != n:
-            fail(f"'{name}' has {len(getattr(tree, name))} rows, expected {n}")
-    if tree.tets.min() < 0 or tree.tets.max() >= V:
-        fail(f"'tets' holds vertex ids outside [0, {V})")
-    for name, arr in (("tet_parent", tree.tet_parent), ("tet_children", tree.tet_children)):
-        if arr.min() < -1 or arr.max() >= T:
-            fail(f"'{name}' holds tet ids outside [-1, {T})")
-    if tree.vertex_parent_edge.min() < -1 or tree.vertex_parent_edge.max() >= V:
-        fail(f"'vertex_parent_edge' holds vertex ids outside [-1, {V})")
-    if np.any(np.isnan(tree.valid_range)):
-        fail("'valid_range' holds NaN")
-    vols = tree.rest_volumes()
-    if np.any(vols <= 0):
-        i = int(np.flatnonzero(vols <= 0)[0])
-        fail(f"tet {i} is inverted or degenerate (volume {vols[i]:.3g} m^3)")
-    if np.any(tree.density <= 0):
-        fail("'density' must be positive")
-    sym_err = np.abs(tree.C - np.swapaxes(tree.C, 1, 2)).max()
-    if sym_err > 1e-9 * np.abs(tree.C).max():
-        fail(f"'C' is not symmetric (max asymmetry {sym_err:.3g} Pa)")
-    eig_min = np.linalg.eigvalsh(tree.C)[:, 0]
-    if np.any(eig_min <= 0):
-        i = int(np.argmin(eig_min))
-        fail(f"'C' of tet {i} is not positive definite (smallest eigenvalue {eig_min[i]:.3g} Pa)")
-    R = len(tree.render_positions)
-    if tree.render_tet.shape != (R, L) or tree.render_bary.shape != (R, L, 4):
-        fail(f"render embedding has shapes {tree.render_tet.shape}, {tree.render_bary.shape}; "
-             f"expected ({R}, {L}) and ({R}, {L}, 4)")
-    if R and (tree.render_faces.min() < 0 or tree.render_faces.max() >= R):
-        fail(f"'render_faces' holds vertex ids outside [0, {R})")
+    if offs[0] != 0 or offs[-1] != T:
+        fail("level_offsets", None, f"{offs.tolist()} must start at 0 and end at the number of tets {T}")
+    counts = np.diff(offs)
     for lev in range(L):
-        ids = tree.render_tet[:, lev]
-        if R and (ids.min() < offs[lev] or ids.max() >= offs[lev + 1]):
-            fail(f"'render_tet' level {lev} points at tets outside that level")
-    for name in ("stiffness", "simulation"):
+        want = counts[0] * 8 ** lev
+        if counts[lev] != want or counts[lev] <= 0:
+            fail("level_offsets", lev + 1, f"level {lev} has {counts[lev]} tets; 8-subdivision gives "
+                                           f"{want} (level 0 has {counts[0]})")
+    level_of_tet = np.repeat(np.arange(L, dtype=np.int64), counts)
+    bad = first(tree.tet_level != level_of_tet)
+    if bad is not None:
+        fail("tet_level", bad, f"is {tree.tet_level[bad]}, but level_offsets put tet {bad[0]} in level "
+                               f"{level_of_tet[bad]}")
+    is_leaf = level_of_tet == L - 1
+
+    # ---- vertices
+    pos = tree.rest_positions
+    bad = first(~np.isfinite(pos) | (np.abs(pos) > COORD_MAX_M))
+    if bad is not None:
+        fail("rest_positions", bad, f"{_v(pos[bad])} is non-finite or outside +-{COORD_MAX_M:g} m")
+    vl = tree.vertex_level.astype(np.int64)
+    bad = first((vl < 0) | (vl >= L))
+    if bad is not None:
+        fail("vertex_level", bad, f"{vl[bad]} is not a level (0..{L - 1})")
+    bad = first(np.diff(vl) < 0)
+    if bad is not None:
+        fail("vertex_level", bad[0] + 1, "vertices must be ordered by level")
+    scale = float(np.linalg.norm(pos.max(axis=0) - pos.min(axis=0)))
+    if not scale > 0:
+        fail("rest_positions", None, "all vertices coincide")
+    pe = tree.vertex_parent_edge.astype(np.int64)
+    base = vl == 0
+    bad = first(base[:, None] & (pe != -1))
+    if bad is not None:
+        fail("vertex_parent_edge", bad, f"is {pe[bad]}, a level-0 vertex has no parent edge (-1)")
+    new = np.flatnonzero(~base)
+    if len(new):
+        a, b = pe[new, 0], pe[new, 1]
+        bad = first((a < 0) | (a >= V) | (b < 0) | (b >= V) | (a == b))
+        if bad is not None:
+            fail("vertex_parent_edge", (new[bad[0]],), f"{pe[new[bad[0]]].tolist()} is not an edge of two "
+                                                       f"distinct vertices in [0, {V})")
+        bad = first((vl[a] >= vl[new]) | (vl[b] >= vl[new]))
+        if bad is not None:
+            fail("vertex_parent_edge", (new[bad[0]],), f"{pe[new[bad[0]]].tolist()}: the edge's ends must be "
+                                                       f"of a lower level than the vertex ({vl[new[bad[0]]]})")
+        err = np.abs(pos[new] - 0.5 * (pos[a] + pos[b])).max(axis=1)
+        bad = first(err > MIDPOINT_TOL * scale)
+        if bad is not None:
+            fail("rest_positions", (new[bad[0]],), f"vertex {new[bad[0]]} is not the midpoint of its parent edge "
+                                                   f"{pe[new[bad[0]]].tolist()} (off by {err[bad]:.3g} m)")
+        key = np.sort(pe[new], axis=1)
+        _, first_idx, cnt = np.unique(key, axis=0, return_index=True, return_counts=True)
+        if np.any(cnt > 1):
+            dup = key[first_idx[np.argmax(cnt > 1)]]
+            ids = new[np.flatnonzero(np.all(key == dup, axis=1))]
+            fail("vertex_parent_edge", (ids[1],), f"vertices {ids.tolist()} share the parent edge {dup.tolist()}")
+
+    # ---- tets
+    tets = tree.tets.astype(np.int64)
+    bad = first((tets < 0) | (tets >= V))
+    if bad is not None:
+        fail("tets", bad, f"vertex id {tets[bad]} is outside [0, {V})")
+    bad = first(vl[tets] > level_of_tet[:, None])
+    if bad is not None:
+        fail("tets", bad, f"a level-{level_of_tet[bad[0]]} tet uses vertex {tets[bad]} of level {vl[tets[bad]]}")
+    vols = tet_volumes(pos, tets)
+    bad = first(~(vols > 0))
+    if bad is not None:
+        fail("tets", bad, f"tet {bad[0]} is inverted or degenerate (volume {vols[bad]:.3g} m^3)")
+
+    # ---- parents, children, local vertices, splits
+    parent = tree.tet_parent.astype(np.int64)
+    lo_parent = np.where(level_of_tet > 0, offs[np.maximum(level_of_tet - 1, 0)], -1)
+    hi_parent = np.where(level_of_tet > 0, offs[level_of_tet], 0)
+    bad = first(np.where(level_of_tet == 0, parent != -1, (parent < lo_parent) | (parent >= hi_parent)))
+    if bad is not None:
+        lev = level_of_tet[bad]
+        fail("tet_parent", bad, f"is {parent[bad]}; a level-{lev} tet's parent is "
+                                + ("-1" if lev == 0 else f"a level-{lev - 1} tet in [{offs[lev - 1]}, {offs[lev]})"))
+    kids = tree.tet_children.astype(np.int64)
+    bad = first(is_leaf[:, None] & (kids != -1))
+    if bad is not None:
+        fail("tet_children", bad, f"is {kids[bad]}; a leaf has no children (-1)")
+    inner = np.flatnonzero(~is_leaf)
+    fine = tree.tet_fine_vertices.astype(np.int64)
+    bad = first(is_leaf[:, None] & (fine != -1))
+    if bad is not None:
+        fail("tet_fine_vertices", bad, f"is {fine[bad]}; a leaf has none (-1)")
+    diag = tree.child_diagonal.astype(np.int64)
+    bad = first(np.where(is_leaf, diag != -1, (diag < 0) | (diag > 2)))
+    if bad is not None:
+        fail("child_diagonal", bad, f"is {diag[bad]}; " + ("-1 on a leaf" if is_leaf[bad] else "0, 1 or 2 on a parent"))
+    if len(inner):
+        k = kids[inner]
+        lev = level_of_tet[inner]
+        bad = first((k < offs[lev + 1][:, None]) | (k >= offs[lev + 2][:, None]))
+        if bad is not None:
+            t = inner[bad[0]]
+            fail("tet_children", (t, bad[1]), f"{k[bad]} is outside level {lev[bad[0]] + 1}: the children of a level-"
+                                              f"{lev[bad[0]]} tet are level-{lev[bad[0]] + 1} tets in [{offs[lev[bad[0]] + 1]}, {offs[lev[bad[0]] + 2]})")
+        bad = first(parent[k] != inner[:, None])
+        if bad is not None:
+            t = inner[bad[0]]
+            fail("tet_children", (t, bad[1]), f"child {k[bad]} names {parent[k[bad]]} as its parent, not {t}")
+        seen = np.bincount(k.ravel(), minlength=T)[offs[1]:]
+        bad = first(seen != 1)
+        if bad is not None:
+            fail("tet_parent", (offs[1] + bad[0],), f"tet {offs[1] + bad[0]} is the child of {seen[bad]} tets, not 1")
+        f = fine[inner]
+        bad = first(f[:, :4] != tets[inner])
+        if bad is not None:
+            fail("tet_fine_vertices", (inner[bad[0]], bad[1]), f"is {f[bad]}; the first 4 are the tet's corners "
+                                                               f"{tets[inner[bad[0]]].tolist()}")
+        mids = f[:, 4:]
+        bad = first((mids < 0) | (mids >= V))
+        if bad is not None:
+            fail("tet_fine_vertices", (inner[bad[0]], 4 + bad[1]), f"vertex id {mids[bad]} is outside [0, {V})")
+        edge = np.sort(tets[inner][:, LOCAL_EDGES], axis=2)                 # (n, 6, 2)
+        bad = first(np.any(np.sort(pe[mids], axis=2) != edge, axis=2) | (vl[mids] != lev[:, None] + 1))
+        if bad is not None:
+            fail("tet_fine_vertices", (inner[bad[0]], 4 + bad[1]), f"vertex {mids[bad]} is not the level-"
+                                                                   f"{lev[bad[0]] + 1} midpoint of edge "
+                                                                   f"{edge[bad].tolist()}")
+        expect = np.take_along_axis(f[:, None, :], CHILD_LOCAL[diag[inner]].reshape(len(inner), -1)[:, None, :],
+                                    axis=2).reshape(len(inner), 8, 4)
+        bad = first(np.any(tets[k] != expect, axis=2))
+        if bad is not None:
+            t = inner[bad[0]]
+            fail("tet_children", (t, bad[1]), f"child {k[bad]} is {tets[k[bad]].tolist()}, not the split "
+                                              f"{expect[bad].tolist()} of diagonal {diag[t]}")
+
+    # ---- material
+    C = tree.C
+    bad = first(~np.isfinite(C) | (np.abs(C) > C_MAX_PA))
+    if bad is not None:
+        fail("C", bad, f"{_v(C[bad])} is non-finite or outside +-{C_MAX_PA:g} Pa")
+    asym = np.abs(C - np.swapaxes(C, 1, 2)).max(axis=(1, 2))
+    bad = first(asym > 1e-9 * np.abs(C).max(axis=(1, 2)))
+    if bad is not None:
+        fail("C", bad, f"is not symmetric (asymmetry {asym[bad]:.3g} Pa)")
+    eig_min = np.linalg.eigvalsh(C)[:, 0]
+    bad = first(~(eig_min > 0))
+    if bad is not None:
+        fail("C", bad, f"tet {bad[0]} is not positive definite (smallest eigenvalue {eig_min[bad]:.3g} Pa)")
+    vr = tree.valid_range
+    bad = first(np.isnan(vr))
+    if bad is not None:
+        fail("valid_range", bad, "is NaN")
+    bad = first((vr[..., 0] > 0) | (vr[..., 1] < 0))
+    if bad is not None:
+        fail("valid_range", bad, f"{vr[bad].tolist()} must satisfy lo <= 0 <= hi")
+    bad = first(np.isfinite(vr) & (np.abs(vr) > VALID_RANGE_MAX))
+    if bad is not None:
+        fail("valid_range", bad, f"{_v(vr[bad])} is outside [-1, 1] (a finite bound is a strain amplitude)")
+    for name, lo, hi, unit in (("density", DENSITY_MIN, DENSITY_MAX, "kg/m^3"),
+                               ("youngs", YOUNGS_MIN_PA, YOUNGS_MAX_PA, "Pa")):
+        a = getattr(tree, name)
+        bad = first(~((a >= lo) & (a <= hi)))
+        if bad is not None:
+            fail(name, bad, f"{_v(a[bad])} is outside [{lo:g}, {hi:g}] {unit}")
+
+    # ---- render mesh and its embedding
+    rp = tree.render_positions
+    bad = first(~np.isfinite(rp) | (np.abs(rp) > COORD_MAX_M))
+    if bad is not None:
+        fail("render_positions", bad, f"{_v(rp[bad])} is non-finite or outside +-{COORD_MAX_M:g} m")
+    faces = tree.render_faces
+    bad = first((faces < 0) | (faces >= R))
+    if bad is not None:
+        fail("render_faces", bad, f"vertex id {faces[bad]} is outside [0, {R})")
+    rt = tree.render_tet.astype(np.int64)
+    for lev in range(L):
+        bad = first((rt[:, lev] < offs[lev]) | (rt[:, lev] >= offs[lev + 1]))
+        if bad is not None:
+            fail("render_tet", (bad[0], lev), f"is {rt[bad[0], lev]}, not a level-{lev} tet "
+                                              f"[{offs[lev]}, {offs[lev + 1]})")
+        if lev:
+            bad = first(parent[rt[:, lev]] != rt[:, lev - 1])
+            if bad is not None:
+                fail("render_tet", (bad[0], lev), f"tet {rt[bad[0], lev]} is not a child of the level-{lev - 1} "
+                                                  f"tet {rt[bad[0], lev - 1]} that holds the vertex")
+    rb = tree.render_bary
+    bad = first(~np.isfinite(rb))
+    if bad is not None:
+        fail("render_bary", bad, "is not finite")
+    bad = first(np.abs(rb.sum(axis=2) - 1.0) > BARY_SUM_TOL)
+    if bad is not None:
+        fail("render_bary", bad, f"sums to {rb[bad].sum():.12g}, not 1")
+    x = pos[tets[rt]]                                                      # (R, L, 4, 3)
+    err = np.linalg.norm(np.einsum("rlk,rlkd->rld", rb, x) - rp[:, None, :], axis=2)
+    bad = first(err > EMBED_RECONSTRUCT_TOL * scale)
+    if bad is not None:
+        fail("render_bary", bad, f"does not reproduce render vertex {bad[0]} (off by {err[bad]:.3g} m)")
+    # signed distance to each face plane = barycentric * the height over that face
+    heights = 3.0 * vols[rt][..., None] / _face_areas(x)
+    outside = -(rb * heights).min(axis=2)
+    bad = first(outside > EMBED_OUTSIDE_TOL * scale)
+    if bad is not None:
+        fail("render_tet", bad, f"render vertex {bad[0]} lies {outside[bad]:.3g} m outside the level-{bad[1]} tet "
+                                f"{rt[bad]} that claims it")
+
+    # ---- the embedded descriptions, by the scene schema
+    from .schema.scene import Stiffness
+    from .schema.simulation import Simulation
+    from .schema.types import one_line, pd
+    for name, model in (("stiffness", Stiffness), ("simulation", Simulation)):
+        text = getattr(tree, name)
+        if not isinstance(text, str) or len(text) > MAX_JSON_CHARS:
+            fail(name, None, f"must be a JSON text of at most {MAX_JSON_CHARS} characters")
+        value = _json_member(text, where, name)
         try:
-            json.loads(getattr(tree, name))
-        except ValueError:
-            fail(f"'{name}' is not valid JSON")
+            model.validate(value)
+        except pd.ValidationError as exc:
+            fail(name, None, one_line(exc, name, value))
+        except (TypeError, ValueError) as exc:
+            fail(name, None, f"{name}: {exc}")
+
+
+def _v(x):
+    """A number of an array for a message: ``nan``, ``1e+290``, ``-3.5``."""
+    return repr(float(x))
+
+
+def _face_areas(x):
+    """Areas (..., 4) of the faces opposite each vertex of tets x (..., 4, 3)."""
+    out = []
+    for i in range(4):
+        a, b, c = (x[..., j, :] for j in range(4) if j != i)
+        out.append(0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=-1))
+    return np.stack(out, axis=-1)

@@ -1,38 +1,61 @@
-"""SimConfig: the simulator's settings, validated from a scene's ``simulation:`` block.
+"""SimConfig: the simulator's settings, a flat view of a validated ``simulation:`` block.
 
-Schema (all keys optional; SI units)::
-
-    mode: adaptive            # adaptive | finest | level  (finest = the paper's "existing method")
-    level: 0                  # pinned level for mode=level; the initial front for adaptive
-    frame_rate: 60            # Hz, used by the CLI and the node
-    gravity: [0, 0, -9.81]    # m/s^2
-    damping: {kelvin_voigt: 1.0e-4, mass: 0.0}   # s (strain-rate stress) and 1/s (settling only)
-    cfl: 0.5                  # fraction of the CFL bound h / c
-    multirate: {enabled: true, max_ratio: 8}   # each tet steps at its own CFL step (power of 2)
-    fixed: [{shape: box, min: [...], max: [...]}]          # or sphere/capsule, or {vertices: [...]}
-    ground: {enabled: false, z: auto, friction: 0.5}       # z: auto = the body's lowest rest point
-    handles: [{name: hand, shape: sphere, center: [...], radius: 0.02, force: [0, 0, 0], torque: [0, 0, 0]}]
-    switching: {T3: 0.1, strain_floor: 0.05, size_exponent: 2, coarsen_hysteresis: 0.8,
-                coarsen_indicator: 0.3, coarsen_midpoint_tol: 1.5e-4, update_every: 1, min_dwell: 10}
-        # indicator of a front tet: the largest strain jump to a face neighbour, over
-        # max(largest strain on the front, strain_floor), times 2^(-size_exponent * level);
-        # refine above T3; children coarsen below coarsen_indicator * T3; min_dwell: frames a
-        # refined tet stays refined; coarsen_midpoint_tol: how far (a fraction of the body's
-        # longest bounding-box edge) the 8 children's edge midpoints may lie off the parent's
-        # straight edges, i.e. how much coarsening may move the body at once
-    guard: {strain_limit: 1.0, max_retries: 4}
+Every key (type, range, unit, default) is declared once in
+:class:`tet_adaptive_ros.schema.simulation.Simulation`; ``tet-adaptive schema simulation``
+lists them. :func:`sim_config_from_dict` validates a block (unknown keys at any depth, types,
+ranges: one-line :class:`InputError` naming ``simulation.<path>``) and flattens it into a
+:class:`SimConfig`, whose defaults are read from the schema. Assigning an attribute of a
+SimConfig validates the new value the same way, so a SimConfig is never invalid;
+:func:`validate_sim_update` checks a run-time change (``{"switching": {"T3": 0.2}}``) and
+returns a new SimConfig. :func:`check_wrench` validates a handle command.
 """
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from ..errors import InputError
 from ..material import Region
+from ..schema import simulation as S
+from ..schema.geometry import geometry_params
+from ..schema.types import Flag, Strict, check_field, parse, show
 
-MODES = ("adaptive", "finest", "level")
+MODES = S.Simulation.__fields__["mode"].type_.values
+
+#: each flat SimConfig attribute -> (schema model, key, path in the simulation block)
+FLAT_FIELDS = {
+    "mode": (S.Simulation, "mode", ("mode",)),
+    "level": (S.Simulation, "level", ("level",)),
+    "frame_rate": (S.Simulation, "frame_rate", ("frame_rate",)),
+    "duration": (S.Simulation, "duration", ("duration",)),
+    "gravity": (S.Simulation, "gravity", ("gravity",)),
+    "kelvin_voigt": (S.Damping, "kelvin_voigt", ("damping", "kelvin_voigt")),
+    "mass_damping": (S.Damping, "mass", ("damping", "mass")),
+    "cfl": (S.Simulation, "cfl", ("cfl",)),
+    "multirate": (S.Multirate, "enabled", ("multirate", "enabled")),
+    "max_rate_ratio": (S.Multirate, "max_ratio", ("multirate", "max_ratio")),
+    "ground_enabled": (S.Ground, "enabled", ("ground", "enabled")),
+    "ground_z": (S.Ground, "z", ("ground", "z")),
+    "friction": (S.Ground, "friction", ("ground", "friction")),
+    "T3": (S.Switching, "T3", ("switching", "T3")),
+    "strain_floor": (S.Switching, "strain_floor", ("switching", "strain_floor")),
+    "coarsen_hysteresis": (S.Switching, "coarsen_hysteresis", ("switching", "coarsen_hysteresis")),
+    "coarsen_indicator": (S.Switching, "coarsen_indicator", ("switching", "coarsen_indicator")),
+    "update_every": (S.Switching, "update_every", ("switching", "update_every")),
+    "min_dwell": (S.Switching, "min_dwell", ("switching", "min_dwell")),
+    "size_exponent": (S.Switching, "size_exponent", ("switching", "size_exponent")),
+    "coarsen_midpoint_tol": (S.Switching, "coarsen_midpoint_tol", ("switching", "coarsen_midpoint_tol")),
+    "strain_limit": (S.Guard, "strain_limit", ("guard", "strain_limit")),
+    "max_retries": (S.Guard, "max_retries", ("guard", "max_retries")),
+}
+
+
+def _default(attr):
+    model, key, _ = FLAT_FIELDS[attr]
+    return model.__fields__[key].default
 
 
 @dataclass
@@ -55,129 +78,177 @@ class RegionSpec:
             return mask
         return self.region.contains(rest_positions)
 
+    def to_dict(self, handle=False):
+        """The region as a ``simulation:`` list entry (flat form)."""
+        if self.vertices is not None:
+            out = {"name": self.name, "vertices": [int(v) for v in self.vertices]}
+        else:
+            out = {"name": self.name, "shape": self.region.shape, **copy.deepcopy(self.region.params)}
+        if handle:
+            out["force"] = [float(v) for v in self.force]
+            out["torque"] = [float(v) for v in self.torque]
+        return out
+
 
 @dataclass
 class SimConfig:
-    """Validated simulator settings (see the module docstring for the schema)."""
+    """Validated simulator settings (see the schema: ``tet-adaptive schema simulation``).
 
-    mode: str = "adaptive"
-    level: int = 0
-    frame_rate: float = 60.0
-    gravity: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, -9.81]))
-    kelvin_voigt: float = 1e-4
-    mass_damping: float = 0.0
-    cfl: float = 0.5
-    multirate: bool = True
-    max_rate_ratio: int = 8
+    Attributes are the schema's keys, flattened (``T3`` is ``switching.T3``, ``mass_damping``
+    is ``damping.mass``); their defaults come from the schema. Assigning one validates it.
+    """
+
+    mode: str = _default("mode")
+    level: int = _default("level")
+    frame_rate: float = _default("frame_rate")
+    gravity: np.ndarray = field(default_factory=lambda: np.array(_default("gravity"), dtype=np.float64))
+    kelvin_voigt: float = _default("kelvin_voigt")
+    mass_damping: float = _default("mass_damping")
+    cfl: float = _default("cfl")
+    multirate: bool = _default("multirate")
+    max_rate_ratio: int = _default("max_rate_ratio")
     fixed: list = field(default_factory=list)
     ground_enabled: bool = False
-    ground_z: float | None = None
-    friction: float = 0.5
+    ground_z: float | None = _default("ground_z")
+    friction: float = _default("friction")
     handles: list = field(default_factory=list)
-    T3: float = 0.1
-    strain_floor: float = 0.05
-    coarsen_hysteresis: float = 0.8
-    coarsen_indicator: float = 0.3
-    update_every: int = 1
-    min_dwell: int = 10
-    size_exponent: float = 2.0
-    coarsen_midpoint_tol: float = 1.5e-4
-    strain_limit: float = 1.0
-    max_retries: int = 4
+    T3: float = _default("T3")
+    strain_floor: float = _default("strain_floor")
+    coarsen_hysteresis: float = _default("coarsen_hysteresis")
+    coarsen_indicator: float = _default("coarsen_indicator")
+    update_every: int = _default("update_every")
+    min_dwell: int = _default("min_dwell")
+    size_exponent: float = _default("size_exponent")
+    coarsen_midpoint_tol: float = _default("coarsen_midpoint_tol")
+    strain_limit: float = _default("strain_limit")
+    max_retries: int = _default("max_retries")
+    duration: float | None = None
+
+    def __setattr__(self, name, value):
+        object.__setattr__(self, name, _check_attr(name, value))
+
+    def to_dict(self):
+        """The settings as a ``simulation:`` block (validates back into an equal SimConfig)."""
+        out = {}
+        for attr, (_, _, path) in FLAT_FIELDS.items():
+            value = getattr(self, attr)
+            if attr == "duration" and value is None:
+                continue
+            if attr == "ground_z":
+                value = "auto" if value is None else value
+            if isinstance(value, np.ndarray):
+                value = [float(v) for v in value]
+            node = out
+            for key in path[:-1]:
+                node = node.setdefault(key, {})
+            node[path[-1]] = value
+        out["fixed"] = [r.to_dict() for r in self.fixed]
+        out["handles"] = [h.to_dict(handle=True) for h in self.handles]
+        return out
 
 
-def _num(d, key, default, what, lo=None, hi=None, integer=False):
-    value = d.get(key, default)
-    try:
-        value = int(value) if integer else float(value)
-    except (TypeError, ValueError):
-        raise InputError(f"simulation.{what}{key} must be a number, got {d.get(key)!r}") from None
-    if not np.isfinite(value) or (lo is not None and value < lo) or (hi is not None and value > hi):
-        raise InputError(f"simulation.{what}{key} = {value} is outside [{lo}, {hi}]")
-    return value
+def _check_attr(name, value):
+    """The validated value of one SimConfig attribute (InputError naming its ``simulation.`` path)."""
+    if name in ("fixed", "handles"):
+        items = list(value)
+        for i, item in enumerate(items):
+            if not isinstance(item, RegionSpec):
+                raise InputError(f"simulation.{name}[{i}]: must be a RegionSpec, got {show(item)}")
+        if name == "handles":
+            names = [h.name for h in items]
+            for i, n in enumerate(names):
+                if n in names[:i]:
+                    raise InputError(f"simulation.handles[{i}].name: duplicate handle name {n!r}")
+        return items
+    if name == "ground_enabled":
+        return check_field(_FlagHolder, "value", value, where="simulation.ground.enabled")
+    spec = FLAT_FIELDS.get(name)
+    if spec is None:
+        raise AttributeError(f"SimConfig has no setting {name!r}")
+    model, key, path = spec
+    where = "simulation" + "".join(f".{p}" for p in path[:-1])
+    clean = check_field(model, key, value, where=where)
+    if name == "gravity":
+        return np.array(clean, dtype=np.float64)
+    return clean
 
 
-def _region(spec, what, index):
-    if not isinstance(spec, dict):
-        raise InputError(f"simulation.{what}[{index}] must be a mapping, got {spec!r}")
-    name = str(spec.get("name", f"{what}{index}"))
-    spec = dict(spec)
-    for shape in ("box", "sphere", "capsule", "tube"):  # {box: {min, max}} form
-        if isinstance(spec.get(shape), dict):
-            spec.update(spec.pop(shape), shape=shape)
+class _FlagHolder(Strict):
+    value: Flag
+
+
+def _region_spec(model, role, index):
+    name = model.name or S.default_region_name(role, index)
     load = {}
-    for key in ("force", "torque"):
-        if key in spec:
-            value = np.asarray(spec.pop(key), dtype=np.float64)
-            if what != "handles" or value.shape != (3,) or not np.all(np.isfinite(value)):
-                raise InputError(f"simulation.{what}[{index}] ({name}).{key} must be three finite numbers"
-                                 + ("" if what == "handles" else " on a handle"))
-            load[key] = value
-    if "vertices" in spec:
-        ids = np.asarray(spec["vertices"], dtype=np.int64).reshape(-1)
-        return RegionSpec(name=name, vertices=ids, **load)
-    from ..material import stiffness_from_dict  # reuse the region validation of materials
-    geometry = {k: v for k, v in spec.items() if k in ("shape", "min", "max", "center", "radius", "a", "b")}
-    unknown = set(spec) - set(geometry) - {"name"}
-    if unknown:
-        raise InputError(f"simulation.{what}[{index}] ({name}): unknown keys {sorted(unknown)}")
-    probe = stiffness_from_dict({"kind": "regions", "regions": [dict(geometry, youngs=1.0, name=name)]})
-    return RegionSpec(name=name, region=probe._regions[0], **load)
+    if role == "handles":
+        load = {"force": np.array(model.force, dtype=np.float64), "torque": np.array(model.torque, dtype=np.float64)}
+    if hasattr(model, "vertices"):
+        return RegionSpec(name=name, vertices=np.asarray(model.vertices, dtype=np.int64), **load)
+    geometry = model
+    for shape in S.SHAPES:  # the nested {box: {...}} form
+        if getattr(model, shape, None) is not None and not isinstance(getattr(model, shape), str):
+            geometry = getattr(model, shape)
+    shape, params = geometry_params(geometry)
+    return RegionSpec(name=name, region=Region(name=name, shape=shape, youngs=1.0, poisson=0.3, params=params),
+                      **load)
 
 
 def sim_config_from_dict(d: dict | None) -> SimConfig:
-    """Validate a ``simulation:`` mapping into a :class:`SimConfig`; raises InputError."""
-    d = dict(d or {})
-    known = {"mode", "level", "frame_rate", "gravity", "damping", "cfl", "multirate", "fixed", "ground", "handles",
-             "switching", "guard", "duration"}
-    unknown = set(d) - known
-    if unknown:
-        raise InputError(f"unknown simulation keys {sorted(unknown)}; known: {sorted(known)}")
+    """Validate a ``simulation:`` mapping into a :class:`SimConfig`; raises InputError (one line)."""
+    m = parse(S.Simulation, {} if d is None else d, "simulation")
     cfg = SimConfig()
-    cfg.mode = d.get("mode", "adaptive")
-    if cfg.mode not in MODES:
-        raise InputError(f"simulation.mode must be one of {MODES}, got {cfg.mode!r}")
-    cfg.level = _num(d, "level", 0, "", lo=0, integer=True)
-    cfg.frame_rate = _num(d, "frame_rate", 60.0, "", lo=1e-3)
-    g = np.asarray(d.get("gravity", [0.0, 0.0, -9.81]), dtype=np.float64)
-    if g.shape != (3,) or not np.all(np.isfinite(g)):
-        raise InputError(f"simulation.gravity must be three numbers, got {d.get('gravity')!r}")
-    cfg.gravity = g
-    damp = d.get("damping", {}) or {}
-    cfg.kelvin_voigt = _num(damp, "kelvin_voigt", 1e-4, "damping.", lo=0.0)
-    cfg.mass_damping = _num(damp, "mass", 0.0, "damping.", lo=0.0)
-    cfg.cfl = _num(d, "cfl", 0.5, "", lo=1e-3, hi=1.0)
-    mr = d.get("multirate")
-    if mr is None:
-        mr = {}
-    if isinstance(mr, bool):
-        mr = {"enabled": mr}
-    if not isinstance(mr, dict) or set(mr) - {"enabled", "max_ratio"}:
-        raise InputError(f"simulation.multirate must be true, false or {{enabled: bool, max_ratio: 1|2|4|..}}, got {mr!r}")
-    cfg.multirate = bool(mr.get("enabled", True))
-    cfg.max_rate_ratio = _num(mr, "max_ratio", 8, "multirate.", lo=1, hi=1024, integer=True)
-    if cfg.max_rate_ratio & (cfg.max_rate_ratio - 1):
-        raise InputError(f"simulation.multirate.max_ratio must be a power of 2, got {cfg.max_rate_ratio}")
-    cfg.fixed = [_region(s, "fixed", i) for i, s in enumerate(d.get("fixed", []) or [])]
-    ground = d.get("ground", {}) or {}
-    cfg.ground_enabled = bool(ground.get("enabled", bool(ground)))
-    z = ground.get("z", "auto")
-    cfg.ground_z = None if z in (None, "auto") else _num(ground, "z", 0.0, "ground.")
-    cfg.friction = _num(ground, "friction", 0.5, "ground.", lo=0.0)
-    cfg.handles = [_region(s, "handles", i) for i, s in enumerate(d.get("handles", []) or [])]
-    names = [h.name for h in cfg.handles]
-    if len(set(names)) != len(names):
-        raise InputError(f"simulation.handles names must be unique, got {names}")
-    sw = d.get("switching", {}) or {}
-    cfg.T3 = _num(sw, "T3", 0.1, "switching.", lo=0.0)
-    cfg.strain_floor = _num(sw, "strain_floor", 0.05, "switching.", lo=0.0)
-    cfg.coarsen_hysteresis = _num(sw, "coarsen_hysteresis", 0.8, "switching.", lo=0.0, hi=1.0)
-    cfg.coarsen_indicator = _num(sw, "coarsen_indicator", 0.3, "switching.", lo=0.0, hi=1.0)
-    cfg.update_every = _num(sw, "update_every", 1, "switching.", lo=1, integer=True)
-    cfg.min_dwell = _num(sw, "min_dwell", 10, "switching.", lo=0, integer=True)
-    cfg.size_exponent = _num(sw, "size_exponent", 2.0, "switching.", lo=0.0, hi=4.0)
-    cfg.coarsen_midpoint_tol = _num(sw, "coarsen_midpoint_tol", 1.5e-4, "switching.", lo=0.0)
-    guard = d.get("guard", {}) or {}
-    cfg.strain_limit = _num(guard, "strain_limit", 1.0, "guard.", lo=1e-6)
-    cfg.max_retries = _num(guard, "max_retries", 4, "guard.", lo=0, hi=12, integer=True)
+    for attr, (_, _, path) in FLAT_FIELDS.items():
+        value = m
+        for key in path:
+            value = getattr(value, key)
+        if attr == "ground_enabled":
+            # a ground block that sets any key turns the plane on unless it says enabled: false
+            value = bool(m.ground.__fields_set__) if value is None else value
+        object.__setattr__(cfg, attr, np.array(value, dtype=np.float64) if attr == "gravity" else value)
+    object.__setattr__(cfg, "fixed", [_region_spec(r, "fixed", i) for i, r in enumerate(m.fixed)])
+    object.__setattr__(cfg, "handles", [_region_spec(r, "handles", i) for i, r in enumerate(m.handles)])
     return cfg
+
+
+def _merge(base, changes):
+    out = dict(base)
+    for key, value in changes.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = _merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def validate_sim_update(current, changes):
+    """A new :class:`SimConfig`: ``current`` (a SimConfig or a block) with ``changes`` merged in.
+
+    ``changes`` is a partial ``simulation:`` block, e.g. ``{"switching": {"T3": 0.2}}``;
+    mappings merge key by key, lists replace. Raises InputError (one line naming the path)
+    and leaves ``current`` untouched; the node calls this for run-time parameter changes.
+    """
+    if not isinstance(changes, dict):
+        raise InputError(f"simulation: a change must be a mapping, got {show(changes)}")
+    base = current.to_dict() if isinstance(current, SimConfig) else dict(current or {})
+    return sim_config_from_dict(_merge(base, changes))
+
+
+def check_wrench(force, torque=(0.0, 0.0, 0.0), max_force=None, where="handle"):
+    """``(force (3,), torque (3,))`` float64 from a command; InputError for anything else.
+
+    Both must be three finite numbers within the schema's load bound (or ``max_force`` N and
+    N m when given).
+    """
+    out = []
+    for name, value in (("force", force), ("torque", torque)):
+        try:
+            arr = np.asarray(value, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise InputError(f"{where}.{name}: must be three numbers, got {show(value)}") from None
+        if arr.shape != (3,) or not np.all(np.isfinite(arr)):
+            raise InputError(f"{where}.{name}: must be three finite numbers, got {show(value)}")
+        limit = S.MAX_LOAD if max_force is None else float(max_force)
+        if np.abs(arr).max() > limit or (max_force is not None and np.linalg.norm(arr) > limit):
+            raise InputError(f"{where}.{name}: magnitude {np.linalg.norm(arr):.4g} is above the limit {limit:g}")
+        out.append(arr.copy())
+    return out[0], out[1]

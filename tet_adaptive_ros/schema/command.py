@@ -1,0 +1,98 @@
+"""``tet-adaptive schema``: print the schemas (generated documentation) or check a file against them.
+
+    tet-adaptive schema                      # every key of scene files, the simulation block, the
+                                             # node's parameters and the tree file's members
+    tet-adaptive schema simulation --format markdown
+    tet-adaptive schema --check scene.yaml [--mesh PATH]   # validate without building
+    tet-adaptive schema --check box.tree.npz               # validate a tree file completely
+"""
+
+import sys
+from pathlib import Path
+
+from .docs import json_rows, markdown_table, sections, text_table
+from .limits import MAX_LEAVES_ENV, set_max_leaves
+
+SECTION_TITLES = {"scene": "Scene file", "simulation": "The simulation block (scene files and tree files)",
+                  "node": "Node parameters", "tree": "Tree file members (.npz)"}
+#: the sections of the README's generated table
+README_SECTIONS = ("scene", "simulation", "tree")
+
+
+def add_max_leaves_arg(p):
+    """The ``--max-leaves N`` flag of the commands that build or load trees."""
+    p.add_argument("--max-leaves", type=int, metavar="N",
+                   help=f"refuse builds and tree files above N leaves (default 2000000, or ${MAX_LEAVES_ENV})")
+
+
+def apply_max_leaves(args):
+    """Apply a parsed ``--max-leaves`` (if the command has it) for the rest of the process."""
+    if getattr(args, "max_leaves", None) is not None:
+        set_max_leaves(args.max_leaves)
+
+
+def add_schema_args(p):
+    p.add_argument("sections", nargs="*", metavar="SECTION",
+                   help=f"which schemas to print: {', '.join(SECTION_TITLES)} (default: all)")
+    p.add_argument("--format", choices=("text", "markdown", "json"), default="text", help="output format")
+    p.add_argument("--check", metavar="FILE", help="validate a scene YAML or a tree file (.npz) and exit")
+    p.add_argument("--mesh", metavar="PATH", help="fills ${mesh} in a scene given to --check")
+    add_max_leaves_arg(p)
+
+
+def readme_section():
+    """The README's schema tables (markdown), generated from the declarations."""
+    parts = []
+    all_rows = sections()
+    for name in README_SECTIONS:
+        parts.append(f"#### {SECTION_TITLES[name]}\n\n{markdown_table(all_rows[name])}\n")
+    return "\n".join(parts)
+
+
+def check_file(path, mesh=None):
+    """Validate a scene or tree file; returns a one-line summary (raises the package's errors)."""
+    path = Path(path)
+    if path.suffix.lower() in (".yaml", ".yml"):
+        from ..scene import BoxBody, load_scene
+        from ..schema.limits import estimate_build
+        from ..sim.config import sim_config_from_dict
+        variables = {"mesh": str(Path(mesh).expanduser().resolve())} if mesh else None
+        scene = load_scene(path, variables=variables)
+        sim_config_from_dict(scene.simulation)
+        if isinstance(scene.body, BoxBody):
+            c = scene.body.cells
+            size = estimate_build(6 * c[0] * c[1] * c[2], scene.levels).text()
+        else:
+            size = f"{scene.body.kind} body {scene.body.path.name}, {scene.levels} levels"
+        return f"{path}: valid scene '{scene.name}' ({size})"
+    from ..tree import load_tree
+    tree = load_tree(path)
+    return (f"{path}: valid tree file ({tree.n_levels} levels, {len(tree.tets)} tets, "
+            f"{len(tree.rest_positions)} vertices, render mesh {len(tree.render_positions)} vertices)")
+
+
+def cmd_schema(args):
+    apply_max_leaves(args)
+    if args.check:
+        print(check_file(args.check, args.mesh))
+        return 0
+    wanted = args.sections or list(SECTION_TITLES)
+    unknown = [s for s in wanted if s not in SECTION_TITLES]
+    if unknown:
+        from ..errors import InputError
+        raise InputError(f"schema: unknown section {unknown[0]!r} (sections: {', '.join(SECTION_TITLES)})")
+    all_rows = sections()
+    out = []
+    if args.format == "json":
+        import json
+        out.append(json.dumps({name: json.loads(json_rows(all_rows[name])) for name in wanted}, indent=1))
+    else:
+        for name in wanted:
+            table = markdown_table(all_rows[name]) if args.format == "markdown" else text_table(all_rows[name])
+            head = f"## {SECTION_TITLES[name]}" if args.format == "markdown" else f"# {SECTION_TITLES[name]}"
+            out.append(f"{head}\n\n{table}\n")
+    sys.stdout.write("\n".join(out) + ("" if out[-1].endswith("\n") else "\n"))
+    return 0
+
+
+HELP = "print the schemas of scene files, the simulation block, node parameters and tree files; or --check a file"

@@ -1,0 +1,203 @@
+"""Reading user files safely: regular files only, bounded sizes, and YAML with bounds.
+
+- :func:`open_regular` opens a path only if it is a regular file (never blocks on a FIFO, never
+  reads a device or a directory);
+- :func:`read_yaml` parses YAML with PyYAML's safe loader plus: ``1e6`` read as a float (YAML
+  1.2), duplicate keys refused, nesting depth and alias expansion bounded (an alias bomb or a
+  recursive alias is an error, not a hang), and every problem reported on one line.
+"""
+
+import os
+import re
+import stat
+
+import yaml
+
+from ..errors import InputError
+
+#: largest scene / stiffness YAML file read, bytes
+MAX_YAML_BYTES = 4 << 20
+#: deepest nesting of YAML collections (after alias expansion)
+MAX_YAML_DEPTH = 32
+#: most YAML nodes after alias expansion (a scene has a few hundred)
+MAX_YAML_NODES = 200_000
+
+_KINDS = ((stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO (named pipe)"), (stat.S_ISCHR, "a character device"),
+          (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket"))
+
+
+def open_regular(path, what="file", error=InputError):
+    """Open ``path`` for binary reading if it is a regular file; raises ``error`` (one line) if not.
+
+    The open itself is non-blocking, so a FIFO is refused instead of waiting for a writer.
+    """
+    path = os.fspath(path)
+    try:
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0))
+    except FileNotFoundError:
+        raise error(f"{path}: no such {what}") from None
+    except IsADirectoryError:
+        raise error(f"{path}: is a directory, not a {what}") from None
+    except OSError as exc:
+        raise error(f"{path}: cannot open the {what}: {exc.strerror or exc}") from None
+    try:
+        mode = os.fstat(fd).st_mode
+        if not stat.S_ISREG(mode):
+            kind = next((name for test, name in _KINDS if test(mode)), "not a regular file")
+            raise error(f"{path}: is {kind}, not a regular {what}")
+        if hasattr(os, "set_blocking"):
+            os.set_blocking(fd, True)
+        return os.fdopen(fd, "rb")
+    except BaseException:
+        os.close(fd)
+        raise
+
+
+def read_limited(path, max_bytes, what="file", error=InputError):
+    """The bytes of a regular file of at most ``max_bytes``; ``error`` (one line) otherwise."""
+    with open_regular(path, what, error) as fh:
+        size = os.fstat(fh.fileno()).st_size
+        if size > max_bytes:
+            raise error(f"{path}: the {what} is {size} bytes; the limit is {max_bytes}")
+        try:
+            data = fh.read(max_bytes + 1)
+        except OSError as exc:
+            raise error(f"{path}: cannot read the {what}: {exc.strerror or exc}") from None
+    if len(data) > max_bytes:
+        raise error(f"{path}: the {what} is over {max_bytes} bytes")
+    return data
+
+
+class _Refused(Exception):
+    """A YAML document outside the bounds (depth, expansion, duplicate keys)."""
+
+
+def _line(node_or_mark):
+    mark = getattr(node_or_mark, "start_mark", node_or_mark)
+    return f"line {mark.line + 1}" if mark is not None else "?"
+
+
+class BoundedLoader(yaml.SafeLoader):
+    """PyYAML's SafeLoader with YAML-1.2 floats, duplicate keys refused and bounded expansion."""
+
+    max_depth = MAX_YAML_DEPTH
+    max_nodes = MAX_YAML_NODES
+
+    def compose_node(self, parent, index):
+        depth = getattr(self, "_depth", 0)
+        if depth >= self.max_depth:
+            raise _Refused(f"{_line(self.peek_event())}: nested deeper than {self.max_depth} levels")
+        self._depth = depth + 1
+        try:
+            return super().compose_node(parent, index)
+        finally:
+            self._depth = depth
+
+    def compose_mapping_node(self, anchor):
+        node = super().compose_mapping_node(anchor)
+        seen = {}
+        for key_node, _ in node.value:
+            if key_node.tag == "tag:yaml.org,2002:merge":
+                continue
+            if not isinstance(key_node, yaml.ScalarNode):
+                raise _Refused(f"{_line(key_node)}: a mapping key must be a plain word or number")
+            key = self.construct_object(key_node)
+            try:
+                first = seen.get(key)
+            except TypeError:  # an unhashable key
+                raise _Refused(f"{_line(key_node)}: a mapping key must be a plain word or number") from None
+            if first is not None:
+                raise _Refused(f"{_line(key_node)}: duplicate key {key!r} (first on {first})")
+            seen[key] = _line(key_node)
+        return node
+
+    def get_single_data(self):
+        node = self.get_single_node()
+        if node is None:
+            return None
+        _check_expansion(node, self.max_nodes, self.max_depth)
+        return self.construct_document(node)
+
+
+BoundedLoader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"""^(?:[-+]?(?:[0-9][0-9_]*)\.[0-9_]*(?:[eE][-+]?[0-9]+)?
+                   |[-+]?(?:[0-9][0-9_]*)(?:[eE][-+]?[0-9]+)
+                   |\.[0-9_]+(?:[eE][-+]?[0-9]+)?
+                   |[-+]?\.(?:inf|Inf|INF)
+                   |\.(?:nan|NaN|NAN))$""", re.X),
+    list("-+0123456789."))
+
+
+def _children(node):
+    if isinstance(node, yaml.SequenceNode):
+        return node.value
+    if isinstance(node, yaml.MappingNode):
+        return [n for pair in node.value for n in pair]
+    return ()
+
+
+def _check_expansion(root, max_nodes, max_depth):
+    """Refuse a node graph whose expansion (aliases followed) is too big, too deep or cyclic.
+
+    Sizes and depths are memoised per node, so shared (aliased) nodes cost once: linear time
+    in the document, whatever it expands to.
+    """
+    size, depth = {}, {}
+    on_stack = set()
+    stack = [(root, False)]
+    while stack:
+        node, done = stack.pop()
+        key = id(node)
+        if done:
+            kids = _children(node)
+            size[key] = 1 + sum(size[id(k)] for k in kids)
+            depth[key] = 1 + max((depth[id(k)] for k in kids), default=0)
+            on_stack.discard(key)
+            if size[key] > max_nodes:
+                raise _Refused(f"{_line(node)}: the document expands (aliases followed) to more than "
+                               f"{max_nodes} nodes")
+            if depth[key] > max_depth + 1:
+                raise _Refused(f"{_line(node)}: nested deeper than {max_depth} levels (aliases followed)")
+            continue
+        if key in size:
+            continue
+        if key in on_stack:
+            raise _Refused(f"{_line(node)}: a recursive alias (a node that contains itself)")
+        on_stack.add(key)
+        stack.append((node, True))
+        for kid in _children(node):
+            if id(kid) in on_stack:
+                raise _Refused(f"{_line(kid)}: a recursive alias (a node that contains itself)")
+            if id(kid) not in size:
+                stack.append((kid, False))
+
+
+def read_yaml(text, where="YAML"):
+    """Parse YAML text safely (see the module docstring); InputError naming ``where`` and the line."""
+    loader = BoundedLoader(text)
+    try:
+        return loader.get_single_data()
+    except _Refused as exc:
+        raise InputError(f"{where}: refused: {exc}") from None
+    except yaml.MarkedYAMLError as exc:
+        mark = exc.problem_mark or exc.context_mark
+        at = f"line {mark.line + 1}, column {mark.column + 1}: " if mark is not None else ""
+        problem = " ".join(str(exc.problem or exc.context or "syntax error").split())
+        raise InputError(f"{where}: not valid YAML: {at}{problem}") from None
+    except yaml.YAMLError as exc:
+        raise InputError(f"{where}: not valid YAML: {' '.join(str(exc).split())}") from None
+    except RecursionError:
+        raise InputError(f"{where}: refused: nested too deeply") from None
+    finally:
+        loader.dispose()
+
+
+def load_yaml_file(path, what="YAML file", max_bytes=MAX_YAML_BYTES):
+    """Read and parse a YAML file (regular file, at most ``max_bytes``); InputError on any problem."""
+    raw = read_limited(path, max_bytes, what)
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise InputError(f"{path}: the {what} is not UTF-8 text (byte {exc.start})") from None
+    return read_yaml(text, where=str(path))

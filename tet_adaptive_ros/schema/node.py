@@ -1,0 +1,103 @@
+"""The ROS node's parameters (``sim_node`` / ``tet-adaptive node``) and their run-time changes.
+
+:class:`NodeParams` declares every parameter once: type, range, unit, default, description and
+whether it may change while the node runs (``runtime``). The node declares its ROS parameters
+from :func:`parameter_table` and checks a ``set_parameters`` request with :func:`update_params`,
+whose InputError message is the reason to put in the ``SetParametersResult``.
+"""
+
+from typing import Optional
+
+from ..errors import InputError
+from ._compat import pd
+from .types import Flag, Strict, choice, count, one_line, real, text
+
+Field = pd.Field
+
+def _rate(lo, hi):
+    return real(ge=lo, le=hi, unit="Hz")
+
+
+Path = text(max_len=4096)
+
+
+class NodeParams(Strict):
+    """Parameters of the simulation node (ROS 2 parameters, also ``config/params.yaml``).
+
+    ``runtime=True``: may change while the node runs; any other change is rejected with the reason.
+    Mirrors ``tet_adaptive_ros.node_params.PARAMETERS`` (a test keeps the two in step).
+    """
+
+    tree_file: Path = Field("", description="tree file (.npz from `tet-adaptive build`) to simulate; wins over "
+                                            "scene_file")
+    scene_file: Path = Field("", description="scene YAML to build (cached) and simulate; empty and no tree_file: "
+                                             "the built-in default body")
+    mesh: Path = Field("", description="mesh file that fills ${mesh} in scene_file")
+    frame_id: text(min_len=1, max_len=256) = Field("world", description="frame of every published header; "
+                                                                        "commands must name it or a handle")
+    sim_rate_hz: _rate(1.0, 1000.0) = Field(60.0, description="simulator frames per second of simulated time",
+                                            runtime=True)
+    publish_rate_hz: _rate(0.5, 240.0) = Field(30.0, description="rate of ~/mesh and ~/front_stats", runtime=True)
+    front_wireframe_rate_hz: _rate(0.0, 60.0) = Field(2.0, description="rate of ~/front; 0 = off", runtime=True)
+    publish_clock: Flag = Field(False, description="publish /clock in simulated time", runtime=True)
+    T3: real(ge=-1.0, le=100.0) = Field(-1.0, description="refinement threshold; -1 = the body's own "
+                                                          "(simulation.switching.T3)", runtime=True)
+    color_by: choice("youngs", "level", "strain") = Field("youngs", description="mesh colour", runtime=True)
+    command_timeout_s: real(ge=0.0, le=3600.0, unit="s") = Field(
+        0.5, description="a wrench is zeroed after this long without a newer one; 0 = never", runtime=True)
+    max_force_n: real(ge=0.0, le=1.0e6, unit="N") = Field(
+        100.0, description="largest accepted force (N) and torque (N m) magnitude", runtime=True)
+    poke_radius: real(ge=1.0e-5, le=10.0, unit="m") = Field(
+        0.01, description="rest-space radius of the patch a /clicked_point pushes", runtime=True)
+    poke_force_n: real(ge=0.0, le=1.0e6, unit="N") = Field(2.0, description="total force of a poke", runtime=True)
+    poke_duration_s: real(ge=0.0, le=60.0, unit="s") = Field(0.3, description="how long a poke pushes",
+                                                             runtime=True)
+    poke_max_distance: real(ge=0.0, le=10.0, unit="m") = Field(
+        0.02, description="a clicked point farther than this from the surface is rejected", runtime=True)
+    numba_threads: count(ge=0, le=256) = Field(1, description="threads of the kernels; 0 = one per core",
+                                               runtime=True)
+    record: Flag = Field(False, description="record the session to record_path (MCAP)", runtime=True)
+    record_path: Path = Field("", description="recording file; empty: a name with the date and time")
+    record_mesh_rate_hz: _rate(0.0, 240.0) = Field(10.0, description="rate of ~/mesh in a recording")
+
+
+def parameter_table(model=NodeParams):
+    """One dict per parameter: ``name, type ('double'|'integer'|'bool'|'string'), default, min, max,
+    choices, unit, description, runtime``, in declaration order (for ROS parameter descriptors)."""
+    from .types import Choice, Count, Flag as _Flag, Real, Text
+    rows = []
+    for name, f in model.__fields__.items():
+        t = f.type_
+        kind = ("bool" if issubclass(t, _Flag) else "integer" if issubclass(t, Count) else
+                "double" if issubclass(t, Real) else "string" if issubclass(t, (Text, Choice)) else "string")
+        lo = getattr(t, "ge", None) if getattr(t, "gt", None) is None else t.gt
+        hi = getattr(t, "le", None) if getattr(t, "lt", None) is None else t.lt
+        rows.append({"name": name, "type": kind, "default": f.default, "min": lo, "max": hi,
+                     "choices": list(getattr(t, "values", ())) or None, "unit": getattr(t, "unit", ""),
+                     "description": f.field_info.description or "",
+                     "runtime": bool(f.field_info.extra.get("runtime", False))})
+    return rows
+
+
+def node_params(values=None):
+    """Validate a mapping of parameters into :class:`NodeParams`; InputError naming the parameter."""
+    try:
+        return NodeParams.validate(dict(values or {}))
+    except pd.ValidationError as exc:
+        raise InputError(one_line(exc, "", dict(values or {}))) from None
+
+
+def update_params(current, changes):
+    """A new :class:`NodeParams` with ``changes`` applied, or InputError with the reason.
+
+    A parameter that is not ``runtime`` (e.g. ``tree_file``) cannot change while the node runs;
+    setting it to its current value is fine.
+    """
+    changes = dict(changes)
+    for name, value in changes.items():
+        field = NodeParams.__fields__.get(name)
+        if field is None:
+            raise InputError(f"{name}: unknown parameter")
+        if not field.field_info.extra.get("runtime", False) and value != getattr(current, name):
+            raise InputError(f"{name}: cannot change while the node runs (restart the node)")
+    return node_params({**current.dict(), **changes})
