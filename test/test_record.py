@@ -6,6 +6,7 @@ with mcap_ros2's decoder, and compared with what was sent. The CLI is run as a u
 
 import json
 import os
+import re
 import resource
 import signal
 import subprocess
@@ -446,3 +447,12 @@ def test_node_recording_replays_within_tolerance(tree_file, tmp_path):
     result = replay(source, check=True)
     assert result.check.ok, result.check.first_difference
     assert result.check.mode.startswith("mesh points within") and result.check.compared > 10
+
+
+def test_cli_demo_runs_a_whole_session(tet_adaptive_exe, tmp_path):
+    p = run_cli(tet_adaptive_exe, "demo", "--out", tmp_path / "demo", "--duration", "3.5")
+    assert p.returncode == 0, p.stderr
+    assert re.search(r"commands \(accepted / rejected\)\s+3 / 0", p.stdout), p.stdout  # at 0.5, 2, 3 s
+    assert (tmp_path / "demo" / "session.mcap").is_file() and (tmp_path / "demo" / "report" / "report.png").is_file()
+    assert "Foxglove" in p.stdout and "ros2 bag play" in p.stdout
+    assert replay(load_replay_source(tmp_path / "demo" / "session.mcap"), check=True).check.ok

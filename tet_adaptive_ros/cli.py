@@ -269,9 +269,10 @@ SUBCOMMANDS = {
     "info": (add_info_args, cmd_info, "summarise a tree file (and validate it)"),
     "run": (add_run_args, cmd_run, "simulate a scene or tree file headless, printing a per-second summary"),
 }
-from .session_cli import (add_recover_args, add_replay_args, add_report_args, cmd_recover, cmd_replay,  # noqa: E402
-                          cmd_report)
+from .session_cli import (add_demo_args, add_recover_args, add_replay_args, add_report_args, cmd_demo,  # noqa: E402
+                          cmd_recover, cmd_replay, cmd_report)
 SUBCOMMANDS.update({
+    "demo": (add_demo_args, cmd_demo, "a whole session on the default body: a scripted push, recorded, reported"),
     "replay": (add_replay_args, cmd_replay, "re-run a recording: --check its outputs, --compare settings, --record"),
     "report": (add_report_args, cmd_report, "plot a recording's statistics and print a summary (no simulation)"),
     "recover": (add_recover_args, cmd_recover, "rewrite a cut-short MCAP recording whole"),

@@ -27,6 +27,12 @@ from .render import MeshMarkerBuilder
 MESH_RATE_HZ = 10.0
 
 
+def stats_dict(stats):
+    """A FrameStats as a plain dict (its lists copied): ``FrameStats.as_dict`` without the
+    deep copy of ``dataclasses.asdict``, which costs ~10x more per frame."""
+    return {k: (list(v) if isinstance(v, list) else v) for k, v in vars(stats).items()}
+
+
 def front_stats_statuses(stats, node_name=topics.NODE_NAME, extra=()):
     """The ``~/front_stats`` DiagnosticArray statuses of a frame: one status named
     ``<node>: front`` holding every FrameStats field (``stats``, a dict) as key/value, then
@@ -56,31 +62,49 @@ class SessionOutputs:
         self.encoder = MarkerEncoder(frame_id=frame_id, ns="mesh", id=0, type=TRIANGLE_LIST)
         self._next_mesh = 0.0
 
+    def _mesh_bytes(self, stamp_ns, positions, fields):
+        points, colors = self.builder.arrays(positions, fields)
+        return self.encoder.encode(stamp_ns, points, colors)
+
+    def _mesh_job(self):
+        # copies of the state now; the arrays and bytes can be made on another thread
+        stamp_ns = time_to_ns(self.sim.time)
+        return ("mesh", stamp_ns, self._mesh_bytes, (stamp_ns, self.sim.render_positions(), self.sim.render_fields()))
+
     def mesh(self):
         """``(stamp_ns, bytes)`` of the current render surface."""
-        points, colors = self.builder.from_simulator(self.sim)
-        stamp_ns = time_to_ns(self.sim.time)
-        return stamp_ns, self.encoder.encode(stamp_ns, points, colors)
+        _, stamp_ns, fn, args = self._mesh_job()
+        return stamp_ns, fn(*args)
 
     def initial(self):
         """The outputs of the state before the first frame: the mesh and the clock."""
+        return [(key, stamp_ns, fn(*args)) for key, stamp_ns, fn, args in self.initial_jobs()]
+
+    def initial_jobs(self):
+        """:meth:`initial` as ``[(key, stamp_ns, encode, args)]``: ``encode(*args)`` gives the bytes."""
         self._next_mesh = self.sim.time + self.mesh_period
-        stamp_ns, mesh = self.mesh()
-        return [("clock", stamp_ns, encode_clock(stamp_ns)), ("mesh", stamp_ns, mesh)]
+        stamp_ns = time_to_ns(self.sim.time)
+        return [("clock", stamp_ns, encode_clock, (stamp_ns,)), self._mesh_job()]
 
     def after_frame(self, stats, extra=()):
         """The outputs of the frame just stepped (``stats`` its FrameStats)."""
-        d = stats.as_dict()
-        stamp_ns = time_to_ns(stats.time)
-        out = [("clock", stamp_ns, encode_clock(stamp_ns)),
-               ("front_stats", stamp_ns, encode_diagnostic_array(
-                   stamp_ns, self.frame_id, front_stats_statuses(d, self.node_name, extra))),
-               ("front_stats_typed", stamp_ns, encode_front_stats(stamp_ns, self.frame_id, d))]
+        return [(key, stamp_ns, fn(*args)) for key, stamp_ns, fn, args in self.frame_jobs(stats_dict(stats), extra)]
+
+    def frame_jobs(self, stats, extra=()):
+        """:meth:`after_frame` of a FrameStats dict as ``[(key, stamp_ns, encode, args)]``:
+        what depends on the simulator is copied now, the encoding can run on another thread."""
+        stamp_ns = time_to_ns(stats["time"])
+        out = [("clock", stamp_ns, encode_clock, (stamp_ns,)),
+               ("front_stats", stamp_ns, self._diag_bytes, (stamp_ns, stats, tuple(extra))),
+               ("front_stats_typed", stamp_ns, encode_front_stats, (stamp_ns, self.frame_id, stats))]
         if self.sim.time >= self._next_mesh - 1e-9:
             while self._next_mesh <= self.sim.time + 1e-9:
                 self._next_mesh += self.mesh_period
-            out.append(("mesh",) + self.mesh())
+            out.append(self._mesh_job())
         return out
+
+    def _diag_bytes(self, stamp_ns, stats, extra):
+        return encode_diagnostic_array(stamp_ns, self.frame_id, front_stats_statuses(stats, self.node_name, extra))
 
 
 def event_messages(events, boundary_ns, frame_id="world", node_name=topics.NODE_NAME, step=None):

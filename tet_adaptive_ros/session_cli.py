@@ -222,3 +222,83 @@ def cmd_recover(args):
     print(f"recovered {kept} messages into {args.output}"
           + (" (the input was already whole)" if whole else " (the input was cut short; kept every complete chunk)"))
     return 0
+
+
+# ------------------------------------------------------------------------------ demo
+
+#: the demo's script: push the tip down, let go, poke the top, push sideways (s, N, m)
+DEMO_COMMANDS = """\
+# tet-adaptive commands file (format: tet_adaptive_ros/commands.py, README "Sessions")
+frame_id: world
+commands:
+  - at: 0.5
+    wrench: {handle: tip, force: [0, 0, -3]}
+  - at: 2.0
+    wrench: {handle: tip, force: [0, 0, 0]}
+  - at: 3.0
+    poke: {point: [0.1, 0.04, 0.08]}
+  - at: 4.0
+    wrench: {handle: tip, force: [0, 2, 0]}
+  - at: 5.0
+    wrench: {handle: tip, force: [0, 0, 0]}
+"""
+
+
+def add_demo_args(p):
+    p.add_argument("--out", default="tet_adaptive_demo", metavar="DIR", help="where the session goes "
+                   "(default ./tet_adaptive_demo)")
+    p.add_argument("--duration", type=float, default=6.0, help="simulated seconds (default 6)")
+
+
+def cmd_demo(args):
+    """A whole session on the node's default body: a scripted push, recorded, then reported."""
+    import math
+    import time
+
+    from .analysis.report import format_summary, report
+    from .bodies import resolve_body
+    from .commands import CommandSettings, parse_commands
+    from .record.reader import open_recording
+    from .record.writer import SessionRecorder
+    from .session import run_session, session_metadata
+    from .sim import Simulator, sim_config_from_dict
+
+    import yaml
+
+    if not (args.duration > 0 and math.isfinite(args.duration)):
+        raise InputError(f"--duration must be positive, got {args.duration}")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    script_path = out / "push.yaml"
+    script_path.write_text(DEMO_COMMANDS)
+    script = parse_commands(yaml.safe_load(DEMO_COMMANDS), where=str(script_path))
+    t0 = time.perf_counter()
+    body = resolve_body(log=lambda m: print(m, file=sys.stderr))
+    sim = Simulator(body.tree, sim_config_from_dict(body.simulation))
+    sim.warm_up()
+    print(f"{PROG}: default body ({len(sim.front_tets)} front tets, handles {', '.join(sim.handle_names)}), "
+          f"start-up {time.perf_counter() - t0:.2f} s", file=sys.stderr)
+    settings = CommandSettings(frame_id=script.frame_id)
+    rate = float(sim.config.frame_rate)
+    mcap = out / "session.mcap"
+    recorder = SessionRecorder(mcap, tree=body.tree_path, settings=dict(body.simulation, frame_rate=rate),
+                               tree_hash=body.tree.content_hash or body.tree.compute_hash(), frame_rate=rate,
+                               source="headless", deterministic=True, block_when_full=True,
+                               metadata=session_metadata(settings))
+    try:
+        summary = run_session(sim, args.duration, script, recorder, settings, frame_rate=rate)
+    finally:
+        stats = recorder.close()
+    sim_s = summary.frames[-1]["time"]
+    print(f"simulated {sim_s:.2f} s in {summary.wall_seconds:.2f} s wall "
+          f"({sim_s / summary.wall_seconds:.2f}x real time) with the script {script_path}")
+    rep, paths = report(open_recording(mcap), out / "report")
+    print(format_summary(rep))
+    print(f"\nrecording: {mcap.resolve()} ({stats.bytes / 1e6:.2f} MB, {stats.message_count} messages)")
+    print("figures:   " + ", ".join(str(p.resolve()) for p in paths))
+    print("open it:   Foxglove (app.foxglove.dev or the desktop app): Open local file -> session.mcap; add a "
+          "3D panel (topic /tet_adaptive_sim/mesh) and a Plot panel (/tet_adaptive_sim/front_stats_typed.front_tets)")
+    print(f"           on a ROS 2 Jazzy machine: ros2 bag play {mcap} --topics /tet_adaptive_sim/mesh /clock "
+          "(and RViz with a Marker display on /tet_adaptive_sim/mesh)")
+    print(f"again:     {PROG} replay {mcap} --check    |    {PROG} replay {mcap} --compare full")
+    return 0

@@ -15,9 +15,10 @@ topics, types, command log), so ``replay``, ``report`` and ``recover`` treat bot
 Log times are the simulated time stepped since the session began: header stamps restart at 0
 after a reset, log times go on, so the file stays in order for ``ros2 bag play``.
 
-Encoding and file writing: the messages of a frame are encoded on the simulation thread
-(front statistics every frame, the mesh at ``record_mesh_rate_hz``), written by the
-recorder's own thread; a full queue drops messages (counted) rather than stall the frame.
+Cost on the simulation thread: a frame's statistics dict and, at ``record_mesh_rate_hz``,
+copies of the render positions and fields; encoding and writing run on the recorder's thread
+(:meth:`SessionRecorder.write_deferred`); a full queue drops messages (counted) rather than
+stall the frame.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ from dataclasses import replace
 from .. import topics
 from ..commands import CommandEvent
 from ..msgs import time_to_ns
-from ..session import SessionOutputs, event_messages, session_metadata
+from ..session import SessionOutputs, event_messages, session_metadata, stats_dict
 from .state import STATE_ATTACHMENT, snapshot_to_bytes
 from .writer import SessionRecorder
 
@@ -81,6 +82,10 @@ class NodeRecording:
         for key, stamp_ns, data in messages:
             self.recorder.write(key, stamp_ns + self._log_offset_ns, data)
 
+    def _emit_jobs(self, jobs):
+        for key, stamp_ns, encode, args in jobs:
+            self.recorder.write_deferred(key, stamp_ns + self._log_offset_ns, encode, args)
+
     def _control_events(self, frame):
         """Events for changes made at the boundary before ``frame`` was stepped."""
         out = []
@@ -127,13 +132,13 @@ class NodeRecording:
                                       self.node_name, step=self._step))
         self._step += 1
         self._last_time_ns = time_to_ns(stats.time)
-        self._emit(self.outputs.after_frame(stats))
+        self._emit_jobs(self.outputs.frame_jobs(stats_dict(stats)))
 
     def _start(self):
         self.recorder.attach(STATE_ATTACHMENT, snapshot_to_bytes(self.sim.snapshot()))
         self.outputs = SessionOutputs(self.sim, frame_id=self.frame_id, node_name=self.node_name,
                                       color_by=self._color_by, mesh_rate_hz=self.mesh_rate_hz)
-        self._emit(self.outputs.initial())
+        self._emit_jobs(self.outputs.initial_jobs())
 
     def close(self):
         """Finish the file (idempotent); returns the recorder's stats."""

@@ -246,6 +246,11 @@ class SessionRecorder:
                 self.stats.dropped += 1
             return False
 
+    def write_deferred(self, topic, log_time_ns, encode, args=()):
+        """Like :meth:`write`, the bytes made on the writer thread by ``encode(*args)`` (keeps
+        the encoding off the caller's thread; ``args`` must not change afterwards)."""
+        return self.write(topic, log_time_ns, _Deferred(encode, args))
+
     def attach(self, name, data, media_type="application/octet-stream", log_time_ns=0):
         """Queue an attachment (written between chunks, by the writer thread)."""
         if not self._closed and not self._failed.is_set():
@@ -327,6 +332,8 @@ class SessionRecorder:
                     self._writer.add_attachment(0, log_ns, name, media_type, data)
                 elif item is not None:
                     cid, log_ns, pub_ns, data = item
+                    if isinstance(data, _Deferred):
+                        data = data.encode(*data.args)
                     self._writer.add_message(cid, log_ns, data, pub_ns)
                     counts[cid] = counts.get(cid, 0) + 1
                     self._start_ns = log_ns if self._start_ns is None else min(self._start_ns, log_ns)
@@ -339,7 +346,12 @@ class SessionRecorder:
                     deadline = time.monotonic() + self._chunk_interval
             except (OSError, ValueError) as exc:
                 self._fail(exc)
+            except Exception as exc:  # noqa: BLE001 (a failing deferred encoder stops the recording, not the caller)
+                self._fail(exc)
             self.stats.write_seconds += time.perf_counter() - t0
+            # hand the GIL back after every item: a simulation thread coming out of a nogil
+            # kernel must not wait a whole switch interval (5 ms) for the writer's Python work
+            time.sleep(0)
         self.stats.messages = {names[c]: n for c, n in counts.items()}
         try:
             if not self._failed.is_set():
@@ -363,6 +375,13 @@ class SessionRecorder:
                 self.stats.bytes = self.path.stat().st_size
             except OSError:
                 pass
+
+
+class _Deferred:
+    __slots__ = ("encode", "args")
+
+    def __init__(self, encode, args):
+        self.encode, self.args = encode, tuple(args)
 
 
 def _json_default(obj):
