@@ -396,3 +396,18 @@ def test_small_messages_against_rclpy():
         assert decode_wrench_stamped(serialize_message(w))[1] == fid
         assert decode_point_stamped(serialize_message(p))[2].tolist() == [0.1, 0.0, -0.3]
 
+
+
+def test_type_hashes_are_jazzys_and_front_stats_current():
+    from tet_adaptive_ros.msgs.schema import TYPE_HASHES
+
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    ts.register(get_types_from_msg(msg_text(FRONT_STATS), FRONT_STATS))
+    assert set(TYPE_HASHES) == set(ROOT_TYPES)
+    for type_name, value in TYPE_HASHES.items():
+        assert ts.hash_rihs01(type_name) == value, f"{type_name}: update TYPE_HASHES (msgs/schema.py)"
+        pkg, _, typ = type_name.split("/")
+        installed = Path(sys.prefix) / "share" / pkg / "msg" / f"{typ}.json"
+        if installed.is_file():
+            import json
+            assert json.loads(installed.read_text())["type_hashes"][0]["hash_string"] == value

@@ -129,6 +129,7 @@ def test_layout_as_rosbag2_writes_it(session):
         for ch in s.channels.values():
             schema = s.schemas[ch.schema_id]
             assert ch.message_encoding == "cdr" and schema.encoding == "ros2msg"
+            assert ch.metadata["topic_type_hash"].startswith("RIHS01_")
             assert schema.data.decode() == schema_text(schema.name)
             qos = yaml.safe_load(ch.metadata["offered_qos_profiles"])
             assert isinstance(qos, list) and {"history", "depth", "reliability", "durability"} <= set(qos[0])

@@ -27,6 +27,19 @@ ROOT_TYPES = (
     "tet_adaptive_ros/msg/FrontStats",
 )
 
+# RIHS01 type description hashes (REP 2011), what rosbag2 writes as a channel's
+# ``topic_type_hash``: Jazzy's (its share/PKG/msg/Type.json) and FrontStats.msg's.
+# test/test_msgs.py recomputes them (rosbags' hash_rihs01) and compares with Jazzy's files.
+TYPE_HASHES = {
+    "visualization_msgs/msg/Marker": "RIHS01_45b13ccf791f225962bf74e746f9644518855d783a6f42ba0cc14fde2b4f3ce0",
+    "diagnostic_msgs/msg/DiagnosticArray": "RIHS01_5a8a36efb05fb25070fa0fb3810290c0e6cd4862b54a8fb975a1ee8dc55a333e",
+    "rosgraph_msgs/msg/Clock": "RIHS01_692f7a66e93a3c83e71765d033b60349ba68023a8c689a79e48078bcb5c58564",
+    "geometry_msgs/msg/WrenchStamped": "RIHS01_8dc3deaf06b2ab281f9f9a742a8961c328ca7cec16e3fd6586d3a5c83fa78f77",
+    "geometry_msgs/msg/PointStamped": "RIHS01_4c0296af86e01e562e9e0405d138a01537247580076c58ea38d7923ac1045897",
+    "std_msgs/msg/Header": "RIHS01_f49fb3ae2cf070f793645ff749683ac6b06203e41c891e17701b1cb597ce6a01",
+    "tet_adaptive_ros/msg/FrontStats": "RIHS01_3a7bc0f9541b84e2eb8e155a0ff041ffa32a664eb2c0b577f500f1e7e9f870b6",
+}
+
 # rosbag2_cpp's regexes (local_message_definition_source.cpp), unchanged.
 _PACKAGE_TYPENAME = re.compile(r"^([a-zA-Z0-9_]+)/(?:msg/|srv/)?([a-zA-Z0-9_]+)$")
 _MSG_FIELD_TYPE = re.compile(r"(?:^|\n)\s*([a-zA-Z0-9_/]+)(?:\[[^\]]*\])?\s+")
@@ -90,3 +103,8 @@ def schema_text(type_name):
 def schema_data(type_name):
     """:func:`schema_text` as the UTF-8 bytes of an MCAP Schema record's data."""
     return schema_text(type_name).encode("utf-8")
+
+
+def type_hash(type_name):
+    """The RIHS01 hash of ``type_name`` (``pkg/msg/Type``), or "" when unknown."""
+    return TYPE_HASHES.get(type_name, "")

@@ -40,6 +40,7 @@ from mcap.writer import CompressionType, IndexType, Writer
 from .. import __version__
 from ..errors import RecordingError
 from ..msgs import schema_data
+from ..msgs.schema import type_hash
 from ..topics import NODE_NAME, RECORDED, TopicSpec, offered_qos_profiles_yaml
 
 FORMAT_VERSION = "1"
@@ -89,7 +90,7 @@ def rosbag2_metadata_yaml(path, channels, counts, start_ns, end_ns, custom_data)
         "message_count": int(total),
         "topics_with_message_count": [
             {"topic_metadata": {"name": topic, "type": type_, "serialization_format": "cdr",
-                                "offered_qos_profiles": qos_list(qos), "type_description_hash": ""},
+                                "offered_qos_profiles": qos_list(qos), "type_description_hash": type_hash(type_)},
              "message_count": int(counts.get(topic, 0))}
             for topic, type_, qos in channels],
         "compression_format": "", "compression_mode": "",
@@ -191,7 +192,8 @@ class SessionRecorder:
                     schemas[spec.type] = self._writer.register_schema(spec.type, "ros2msg", schema_data(spec.type))
                 qos = offered_qos_profiles_yaml([spec.offered_qos])
                 self._channels[name] = self._writer.register_channel(
-                    name, "cdr", schemas[spec.type], {"offered_qos_profiles": qos})
+                    name, "cdr", schemas[spec.type], {"offered_qos_profiles": qos,
+                                                      "topic_type_hash": type_hash(spec.type)})
                 self._by_key[spec.key] = name
                 self._channel_list.append((name, spec.type, qos))
             self._writer.add_metadata(META_NAME, self._meta)
