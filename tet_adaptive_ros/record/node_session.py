@@ -114,9 +114,17 @@ class NodeRecording:
 
     def after_frame(self, stats, events=()):
         """Record the frame just stepped and the command events of its boundary (call on the
-        simulation thread). The first call records the state reached as the starting point."""
+        simulation thread). The first call records the state reached as the starting point.
+        Never raises: a failure stops the recording (``on_error``), not the simulation."""
         if self._failed or not self.recorder.ok:
             return
+        try:
+            self._after_frame(stats, events)
+        except Exception as exc:  # noqa: BLE001 (the simulation thread must go on)
+            self._failed_cb(f"recording stopped: {type(exc).__name__}: {exc}")
+            self.recorder.close()
+
+    def _after_frame(self, stats, events):
         if self.outputs is None:
             # start here: the state now is what replay restores; this frame's events are in it
             self._start()
