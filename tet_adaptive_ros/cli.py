@@ -261,6 +261,41 @@ def cmd_run(args):
     return 0
 
 
+# -------------------------------------------------------------------------------- node
+
+def add_node_args(p):
+    p.add_argument("--tree", metavar="FILE", help="tree file to simulate (parameter tree_file)")
+    p.add_argument("--scene", metavar="FILE", help="scene YAML to build and simulate (parameter scene_file)")
+    p.add_argument("--mesh", metavar="PATH", help="fills ${mesh} in the scene (parameter mesh)")
+    p.add_argument("--record", metavar="OUT.mcap", help="record the session (parameters record, record_path)")
+    # everything from --ros-args on is split off in main() (argparse cannot take it as a remainder)
+    p.set_defaults(ros_args=[])
+    p.epilog = "ROS arguments go last and are passed on as they are: --ros-args -p publish_rate_hz:=20.0"
+
+
+def cmd_node(args):
+    """The ROS 2 node (same as ``ros2 run tet_adaptive_ros sim_node``); needs rclpy."""
+    import importlib.util
+
+    if importlib.util.find_spec("rclpy") is None:
+        raise InputError("the node needs rclpy: source /opt/ros/jazzy/setup.bash, or pip install "
+                         "'tet_adaptive_ros[ros]' on a machine without ROS 2")
+    from .ros.node import main as node_main
+
+    params = []
+    for flag, name in ((args.tree, "tree_file"), (args.scene, "scene_file"), (args.mesh, "mesh")):
+        if flag:
+            params += ["-p", f"{name}:={Path(flag).expanduser().resolve()}"]
+    if args.record:
+        params += ["-p", "record:=true", "-p", f"record_path:={Path(args.record).expanduser().resolve()}"]
+    ros_args = list(args.ros_args)
+    if params:
+        if "--ros-args" not in ros_args:
+            ros_args += ["--ros-args"]
+        ros_args += params
+    return node_main([f"{PROG} node"] + ros_args)
+
+
 # ------------------------------------------------------------------------- registration
 
 #: name -> (add_arguments(parser), run(args) -> exit status, one-line help)
@@ -268,6 +303,7 @@ SUBCOMMANDS = {
     "build": (add_build_args, cmd_build, "build a tetrahedra tree file from a scene, a box or a mesh"),
     "info": (add_info_args, cmd_info, "summarise a tree file (and validate it)"),
     "run": (add_run_args, cmd_run, "simulate a scene or tree file headless, printing a per-second summary"),
+    "node": (add_node_args, cmd_node, "run the ROS 2 node (ros2 run tet_adaptive_ros sim_node)"),
 }
 from .session_cli import (add_demo_args, add_recover_args, add_replay_args, add_report_args, cmd_demo,  # noqa: E402
                           cmd_recover, cmd_replay, cmd_report)
@@ -296,8 +332,15 @@ def make_parser():
 
 def main(argv=None):
     parser = make_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    ros_args = []
+    if argv[:1] == ["node"] and "--ros-args" in argv:
+        i = argv.index("--ros-args")
+        argv, ros_args = argv[:i], argv[i:]
     try:
         args = parser.parse_args(argv)
+        if ros_args:
+            args.ros_args = ros_args
         apply_max_leaves(args)  # --max-leaves of build/run/info, before any scene or tree is read
         return int(args._run(args) or 0)
     except TetAdaptiveError as exc:

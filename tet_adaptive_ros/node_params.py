@@ -37,7 +37,7 @@ class Param:
         """The reason ``value`` is not acceptable, or None."""
         types = {"bool": (bool,), "int": (int,), "double": (float, int), "string": (str,)}[self.kind]
         if isinstance(value, bool) and self.kind != "bool" or not isinstance(value, types):
-            return f"{self.name} must be a {self.kind}, got {value!r}"
+            return f"{self.name} must be of type {self.kind}, got {value!r}"
         if self.kind in ("int", "double"):
             if not math.isfinite(value):
                 return f"{self.name} must be finite, got {value!r}"

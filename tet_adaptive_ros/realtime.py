@@ -261,15 +261,14 @@ class RealTimeRunner:
         return queue
 
     def _boundary(self):
+        """Execute the control requests waiting (a ``step`` takes the commands queued so far)."""
         with self._lock:
-            queue, self._queue = self._queue, []
             requests, self._requests = self._requests, []
         for req in requests:
             try:
                 req.finish(*self._execute(req))
             except Exception as exc:  # a bad request is answered, the thread goes on  # noqa: BLE001
                 req.finish(False, str(exc))
-        return queue
 
     def _frame(self, queue=()):
         proc = self.commands
@@ -298,18 +297,16 @@ class RealTimeRunner:
             self._set_threads(self.numba_threads)
             deadline = time.monotonic()
             while not self._stop.is_set():
-                queue = self._boundary()
+                self._boundary()
                 if self.paused:
                     # commands wait for the body to run again (or for ~/step)
-                    if queue:
-                        with self._lock:
-                            self._queue[:0] = queue
                     self._wake.wait(0.05)
                     self._wake.clear()
                     deadline = time.monotonic()
                     with self._lock:  # a paused body's clock stands still
                         self._sim_time_at.clear()
                     continue
+                queue = self._take_queue()
                 self._frame(queue)
                 deadline += self.frame_dt
                 now = time.monotonic()

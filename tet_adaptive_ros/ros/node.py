@@ -35,7 +35,7 @@ from visualization_msgs.msg import Marker
 from .. import __version__, topics
 from ..bodies import resolve_body
 from ..commands import REJECT_REASONS, CommandSettings
-from ..errors import TetAdaptiveError
+from ..errors import InputError, TetAdaptiveError
 from ..msgs import MarkerEncoder, encode_clock, encode_diagnostic_array, time_to_ns
 from ..msgs.cdr import LINE_LIST, TRIANGLE_LIST, format_value
 from ..node_params import BY_NAME, PARAMETERS
@@ -48,6 +48,7 @@ _TYPES = {"bool": ParameterType.PARAMETER_BOOL, "int": ParameterType.PARAMETER_I
 _MSG_TYPES = {"visualization_msgs/msg/Marker": Marker, "diagnostic_msgs/msg/DiagnosticArray": DiagnosticArray,
               "rosgraph_msgs/msg/Clock": Clock, "geometry_msgs/msg/WrenchStamped": WrenchStamped,
               "geometry_msgs/msg/PointStamped": PointStamped}
+SWITCH_INTERVAL_S = 2e-4  # s, see main()
 _SETTINGS_PARAMS = ("command_timeout_s", "max_force_n", "poke_radius", "poke_force_n", "poke_duration_s",
                     "poke_max_distance")
 # node-side rejections counted next to the command processor's reasons
@@ -78,7 +79,7 @@ class SimNode(Node):
         for name, value in self.params.items():
             reason = BY_NAME[name].check(value)
             if reason:
-                raise TetAdaptiveError(f"parameter {reason}")
+                raise InputError(f"parameter {reason}")
         self.node_counts = {r: 0 for r in _NODE_REASONS}
         log = self.get_logger()
         body = resolve_body(self.params["tree_file"], self.params["scene_file"], self.params["mesh"],
@@ -337,6 +338,10 @@ def main(argv: list[str] | None = None) -> int:
     before the context goes down.
     """
     args = sys.argv if argv is None else argv
+    # The simulation thread needs the GIL for short Python stretches between kernel calls; while
+    # the executor thread is busy (a flood of commands) each stretch would wait up to the
+    # default 5 ms switch interval, and a frame makes ~100 of them.
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
     node = None
     previous = {sig: signal.signal(sig, _raise_shutdown) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:

@@ -1,0 +1,52 @@
+"""The node's body: the default scene built on first use, cached by content, rebuilt on change."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tet_adaptive_ros.bodies import DEFAULT_SCENE, resolve_body
+from tet_adaptive_ros.errors import InputError
+from tet_adaptive_ros.sim import Simulator, sim_config_from_dict
+
+
+def test_default_body_is_built_once_then_loaded(tmp_path):
+    lines = []
+    first = resolve_body(cache=tmp_path, log=lines.append)
+    assert first.built and first.source == DEFAULT_SCENE and first.tree_path.parent == tmp_path
+    assert "building" in lines[0] and "built" in lines[-1] and " s " in lines[-1] + " "
+    second = resolve_body(cache=tmp_path, log=lines.append)
+    assert not second.built and "loaded cached tree" in lines[-1]
+    assert second.tree.content_hash == first.tree.content_hash
+    assert second.simulation == first.simulation
+    sim = Simulator(second.tree, sim_config_from_dict(second.simulation))
+    assert sim.handle_names == ["tip"]
+    tip = sim.handle_vertices("tip")
+    assert np.all(sim.model.rest_positions[tip, 0] >= 0.175 - 1e-12)  # the free end
+
+
+def test_changed_scene_rebuilds_and_broken_cache_rebuilds(tmp_path):
+    scene = tmp_path / "s.yaml"
+    text = DEFAULT_SCENE.read_text()
+    scene.write_text(text)
+    a = resolve_body(scene_file=str(scene), cache=tmp_path / "c")
+    scene.write_text(text.replace("youngs: 2.0e5", "youngs: 3.0e5"))
+    b = resolve_body(scene_file=str(scene), cache=tmp_path / "c")
+    assert b.built and b.tree_path != a.tree_path
+    assert b.tree.youngs.max() == pytest.approx(3.0e5)
+    b.tree_path.write_bytes(b"not a tree")
+    lines = []
+    c = resolve_body(scene_file=str(scene), cache=tmp_path / "c", log=lines.append)
+    assert c.built and any("unreadable" in line for line in lines)
+
+
+def test_tree_file_and_errors(tmp_path):
+    body = resolve_body(cache=tmp_path)
+    loaded = resolve_body(tree_file=str(body.tree_path))
+    assert loaded.tree.content_hash == body.tree.content_hash and not loaded.built
+    with pytest.raises(InputError, match="no such file"):
+        resolve_body(tree_file=str(tmp_path / "missing.npz"))
+    with pytest.raises(InputError, match="not a regular file"):
+        resolve_body(scene_file=str(tmp_path))
+    with pytest.raises(InputError, match="not both"):
+        resolve_body(tree_file="a", scene_file="b")

@@ -1,0 +1,431 @@
+"""The node for real: sim_node in its own process, watched and pushed over real topics (Fast DDS).
+
+Each test run uses its own ROS_DOMAIN_ID and ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST; the
+node runs with the shipped Fast DDS profile and a private cache directory (the default body is
+built once per run). One node process serves the tests of this module in order; the signal
+tests start their own.
+"""
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.ros
+
+ROOT = Path(__file__).resolve().parents[1]
+NODE = "/tet_adaptive_sim"
+DOMAIN = str(1 + os.getpid() % 200)
+RATE = 30.0
+
+
+@pytest.fixture(scope="module")
+def ros_env(tmp_path_factory):
+    env = {"ROS_DOMAIN_ID": DOMAIN, "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
+           "FASTRTPS_DEFAULT_PROFILES_FILE": str(ROOT / "config" / "fastdds.xml"),
+           "XDG_CACHE_HOME": str(tmp_path_factory.mktemp("cache")), "PYTHONUNBUFFERED": "1"}
+    os.environ.update(env)  # this process's client joins the same domain
+    return dict(os.environ, **env)
+
+
+@pytest.fixture(scope="module")
+def sim_node_exe():
+    exe = Path(sys.executable).parent / "sim_node"
+    if not exe.exists():
+        pytest.skip(f"sim_node is not installed next to {sys.executable} (pip install -e .)")
+    return str(exe)
+
+
+def start_node(exe, env, log, *params):
+    """sim_node with ``params`` (``name:=value``), its output going to the file ``log``."""
+    args = [exe, "--ros-args"]
+    for p in params:
+        args += ["-p", p]
+    proc = subprocess.Popen(args, env=env, stdout=open(log, "w"), stderr=subprocess.STDOUT)
+    proc.log = Path(log)
+    return proc
+
+
+def stop_node(proc, sig=signal.SIGINT, timeout=10.0):
+    """Send ``sig``; returns (exit code or None, seconds to exit, output)."""
+    t0 = time.monotonic()
+    proc.send_signal(sig)
+    try:
+        proc.wait(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+        return None, timeout, proc.log.read_text()
+    return proc.returncode, time.monotonic() - t0, proc.log.read_text()
+
+
+class Client:
+    """An rclpy node in this process: records ~/mesh, ~/front_stats, ~/front and /diagnostics."""
+
+    def __init__(self):
+        import rclpy
+        from diagnostic_msgs.msg import DiagnosticArray
+        from geometry_msgs.msg import PointStamped, WrenchStamped
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+        from std_srvs.srv import SetBool, Trigger
+        from visualization_msgs.msg import Marker
+
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context)
+        self.node = rclpy.create_node("test_client", context=self.context)
+        latched = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,
+                             reliability=ReliabilityPolicy.RELIABLE)
+        self.lock = threading.Lock()
+        self.msgs = {"mesh": [], "front_stats": [], "front": [], "diagnostics": []}
+        for key, typ, topic, qos in (("mesh", Marker, NODE + "/mesh", latched),
+                                     ("front", Marker, NODE + "/front", latched),
+                                     ("front_stats", DiagnosticArray, NODE + "/front_stats", 10),
+                                     ("diagnostics", DiagnosticArray, "/diagnostics", 10)):
+            self.node.create_subscription(typ, topic, lambda m, k=key: self._got(k, m), qos)
+        self.wrench_pub = self.node.create_publisher(WrenchStamped, NODE + "/wrench", 10)
+        self.point_pub = self.node.create_publisher(PointStamped, "/clicked_point", 10)
+        self.srv = {name: self.node.create_client(typ, NODE + "/" + name)
+                    for name, typ in (("reset", Trigger), ("pause", SetBool), ("step", Trigger))}
+        self.Trigger, self.SetBool = Trigger, SetBool
+        self.WrenchStamped, self.PointStamped = WrenchStamped, PointStamped
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self.thread = threading.Thread(target=self.executor.spin, daemon=True)
+        self.thread.start()
+
+    def _got(self, key, msg):
+        with self.lock:
+            self.msgs[key].append((time.monotonic(), msg))
+
+    def since(self, key, t):
+        with self.lock:
+            return [(s, m) for s, m in self.msgs[key] if s >= t]
+
+    def last(self, key):
+        with self.lock:
+            return self.msgs[key][-1][1] if self.msgs[key] else None
+
+    def wait_for(self, key, n=1, after=0.0, timeout=20.0):
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < timeout:
+            got = self.since(key, after)
+            if len(got) >= n:
+                return got
+            time.sleep(0.01)
+        raise AssertionError(f"{n} messages on {key} did not arrive within {timeout} s")
+
+    def stats(self):
+        """The latest ~/front_stats as {key: float or str}."""
+        msg = self.last("front_stats")
+        out = {}
+        for kv in msg.status[0].values:
+            try:
+                out[kv.key] = float(kv.value)
+            except ValueError:
+                out[kv.key] = kv.value
+        return out
+
+    def wrench(self, frame_id, force=(0.0, 0.0, 0.0), torque=(0.0, 0.0, 0.0)):
+        msg = self.WrenchStamped()
+        msg.header.frame_id = frame_id
+        msg.wrench.force.x, msg.wrench.force.y, msg.wrench.force.z = map(float, force)
+        msg.wrench.torque.x, msg.wrench.torque.y, msg.wrench.torque.z = map(float, torque)
+        self.wrench_pub.publish(msg)
+
+    def click(self, point, frame_id="world"):
+        msg = self.PointStamped()
+        msg.header.frame_id = frame_id
+        msg.point.x, msg.point.y, msg.point.z = map(float, point)
+        self.point_pub.publish(msg)
+
+    def call(self, name, data=None, timeout=10.0):
+        cli = self.srv[name]
+        assert cli.wait_for_service(timeout_sec=timeout), f"service {name} not available"
+        req = self.SetBool.Request(data=data) if data is not None else self.Trigger.Request()
+        fut = cli.call_async(req)
+        t0 = time.monotonic()
+        while not fut.done() and time.monotonic() - t0 < timeout:
+            time.sleep(0.01)
+        assert fut.done(), f"service {name} did not answer"
+        return fut.result()
+
+    def set_parameter(self, name, value, timeout=10.0):
+        from rcl_interfaces.msg import Parameter, ParameterValue
+        from rcl_interfaces.srv import SetParameters
+        from rclpy.parameter import Parameter as P
+
+        cli = self.node.create_client(SetParameters, NODE + "/set_parameters")
+        assert cli.wait_for_service(timeout_sec=timeout)
+        req = SetParameters.Request(parameters=[Parameter(name=name, value=P(name, value=value)
+                                                          .get_parameter_value())])
+        fut = cli.call_async(req)
+        t0 = time.monotonic()
+        while not fut.done() and time.monotonic() - t0 < timeout:
+            time.sleep(0.01)
+        return fut.result().results[0]
+
+    def close(self):
+        self.executor.shutdown()
+        self.node.destroy_node()
+        self.context.try_shutdown()
+
+
+def points(marker):
+    return np.array([[p.x, p.y, p.z] for p in marker.points])
+
+
+@pytest.fixture(scope="module")
+def node(ros_env, sim_node_exe, tmp_path_factory):
+    proc = start_node(sim_node_exe, ros_env, tmp_path_factory.mktemp("node") / "node.log")
+    client = Client()
+    try:
+        client.wait_for("mesh", timeout=120.0)  # first run: builds and caches the default body
+        yield proc, client
+    finally:
+        code, _, out = stop_node(proc)
+        client.close()
+        print(out)
+
+
+def test_publishes_mesh_and_stats_at_the_set_rate(node):
+    proc, client = node
+    t0 = time.monotonic() + 1.0
+    time.sleep(4.0)
+    meshes = client.since("mesh", t0)
+    stats = client.since("front_stats", t0)
+    for got in (meshes, stats):
+        rate = (len(got) - 1) / (got[-1][0] - got[0][0])
+        assert abs(rate - RATE) <= 0.1 * RATE, rate
+    marker = meshes[-1][1]
+    assert marker.type == marker.TRIANGLE_LIST and marker.header.frame_id == "world"
+    assert len(marker.points) % 3 == 0 and len(marker.points) > 0
+    assert len(marker.colors) == len(marker.points)
+    assert not marker.frame_locked
+    # stamps are simulated time and advance
+    s0, s1 = (m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec for m in (meshes[0][1], marker))
+    assert s1 > s0
+    st = client.stats()
+    for key in ("frame", "time", "front_tets", "substeps", "dt", "tet_updates", "max_strain", "guard_events",
+                "guard_resets", "publish_rate_hz", "real_time_factor", "commands_accepted",
+                "commands_rejected_unknown_handle"):
+        assert key in st, key
+    assert st["real_time_factor"] > 0.5
+    front = client.wait_for("front", timeout=5.0)[-1][1]
+    assert front.type == front.LINE_LIST and len(front.points) % 2 == 0 and len(front.colors) == len(front.points)
+
+
+def _tip(client, ids):
+    return points(client.last("mesh"))[ids].mean(axis=0)
+
+
+def _tip_ids(client):
+    rest = points(client.wait_for("mesh")[0][1])
+    return np.flatnonzero(rest[:, 0] > 0.19)
+
+
+def test_wrench_moves_the_handle_within_two_frames_then_times_out(node):
+    proc, client = node
+    ids = _tip_ids(client)
+    assert client.call("reset").success
+    time.sleep(2.0)  # let the sag settle (mass damping)
+    before = _tip(client, ids)
+    t_send = time.monotonic()
+    for _ in range(3):
+        client.wrench("tip", force=(0.0, 8.0, 0.0))
+        time.sleep(0.01)
+    frames = client.wait_for("mesh", n=2, after=t_send)
+    second = points(frames[1][1])[ids].mean(axis=0)
+    assert second[1] - before[1] > 1e-4, second - before  # +y, within two published frames
+    time.sleep(0.4)
+    pushed = _tip(client, ids)
+    assert pushed[1] - before[1] > 2e-3
+    assert abs(pushed[0] - before[0]) < 0.5 * (pushed[1] - before[1])
+    time.sleep(2.5)  # command_timeout_s 0.5: the force drops to zero, the tip swings back
+    assert abs(_tip(client, ids)[1] - before[1]) < 0.3 * (pushed[1] - before[1])
+    assert client.stats()["commands_accepted"] >= 3
+
+
+def test_reset_pause_and_step(node):
+    proc, client = node
+    ids = _tip_ids(client)
+    rest = points(client.wait_for("mesh")[0][1])
+    client.wrench("tip", force=(0.0, 0.0, -10.0))
+    time.sleep(0.5)
+    assert np.abs(points(client.last("mesh")) - rest).max() > 1e-3
+    res = client.call("reset")
+    assert res.success, res.message
+    after = client.wait_for("mesh", n=1, after=time.monotonic())[0][1]
+    stamp = after.header.stamp.sec + 1e-9 * after.header.stamp.nanosec
+    assert stamp < 0.2
+    assert np.abs(points(after) - rest).max() < 2e-3  # back at rest (a few frames of sag at most)
+
+    res = client.call("pause", True)
+    assert res.success
+    time.sleep(0.3)
+    a = client.last("mesh")
+    time.sleep(0.5)
+    b = client.last("mesh")
+    assert a.header.stamp == b.header.stamp and np.array_equal(points(a), points(b))
+    sa = a.header.stamp.sec + 1e-9 * a.header.stamp.nanosec
+    res = client.call("step")
+    assert res.success, res.message
+    time.sleep(0.3)
+    c = client.last("mesh")
+    sc = c.header.stamp.sec + 1e-9 * c.header.stamp.nanosec
+    assert sc == pytest.approx(sa + 1 / 60, abs=1e-6)
+    assert client.call("pause", False).success
+    assert not client.call("step").success  # only while paused
+    time.sleep(0.3)
+    d = client.last("mesh")
+    assert d.header.stamp.sec + 1e-9 * d.header.stamp.nanosec > sc + 0.1
+    del ids
+
+
+def test_clicked_point_dents_the_body_there(node):
+    proc, client = node
+    assert client.call("reset").success
+    time.sleep(2.0)
+    mesh = points(client.last("mesh"))
+    target = mesh[np.argmin(np.linalg.norm(mesh - [0.1, 0.04, 0.1], axis=1))]  # top, middle
+    near = np.linalg.norm(mesh - target, axis=1) < 0.01
+    before = mesh[near].mean(axis=0)
+    res = client.set_parameter("poke_force_n", 20.0)
+    assert res.successful, res.reason
+    client.click(target)
+    time.sleep(0.25)
+    dented = points(client.last("mesh"))[near].mean(axis=0)
+    assert before[2] - dented[2] > 1e-3, before - dented  # pushed down, along the inward normal
+    assert client.stats()["commands_accepted"] >= 1
+
+
+def _rejected(client, reason):
+    return client.stats().get(f"commands_rejected_{reason}", 0)
+
+
+@pytest.mark.parametrize("send, reason", [
+    (lambda c: c.wrench("tip", force=(float("nan"), 0, 0)), "not_finite"),
+    (lambda c: c.wrench("tip", torque=(0, float("inf"), 0)), "not_finite"),
+    (lambda c: c.wrench("tip", force=(0, 0, 1e6)), "force_limit"),
+    (lambda c: c.wrench("no_such_handle", force=(0, 0, 1)), "unknown_handle"),
+    (lambda c: c.click((0.1, 0.04, 0.08), frame_id="map"), "unknown_frame"),
+    (lambda c: c.click((5.0, 5.0, 5.0)), "far_from_body"),
+])
+def test_bad_commands_are_rejected_and_counted(node, send, reason):
+    proc, client = node
+    before = _rejected(client, reason)
+    send(client)
+    t0 = time.monotonic()
+    while _rejected(client, reason) <= before and time.monotonic() - t0 < 5.0:
+        time.sleep(0.05)
+    assert _rejected(client, reason) == before + 1
+    assert proc.poll() is None  # the node goes on
+    client.wait_for("mesh", after=time.monotonic())
+
+
+def test_parameters_out_of_range_or_fixed_are_rejected_and_runtime_ones_apply(node):
+    proc, client = node
+    res = client.set_parameter("publish_rate_hz", 1e6)
+    assert not res.successful
+    res = client.set_parameter("tree_file", "/tmp/other.npz")
+    assert not res.successful and "start-up" in res.reason
+    res = client.set_parameter("color_by", "rainbow")
+    assert not res.successful and "one of" in res.reason
+    time.sleep(0.2)
+    assert client.stats()["commands_rejected_parameter_rejected"] >= 3
+    before = points(client.last("mesh"))
+    colors0 = np.array([[c.r, c.g, c.b] for c in client.last("mesh").colors])
+    assert client.set_parameter("color_by", "level").successful
+    assert client.set_parameter("T3", 0.05).successful
+    time.sleep(0.3)
+    colors1 = np.array([[c.r, c.g, c.b] for c in client.last("mesh").colors])
+    assert not np.array_equal(colors0, colors1)  # youngs (constant) -> level (two levels on the front)
+    assert len(before) == len(points(client.last("mesh")))
+    assert proc.poll() is None
+
+
+def test_a_flood_of_commands_does_not_slow_publishing(node):
+    proc, client = node
+    stop = threading.Event()
+    sent = [0]
+
+    def flood():
+        period = 1.0 / 1000
+        next_t = time.monotonic()
+        while not stop.is_set():
+            client.wrench("tip", force=(0.0, 0.5, 0.0))
+            sent[0] += 1
+            next_t += period
+            delay = next_t - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+
+    thread = threading.Thread(target=flood, daemon=True)
+    t0 = time.monotonic() + 0.5
+    thread.start()
+    time.sleep(3.5)
+    stop.set()
+    thread.join()
+    got = client.since("mesh", t0)
+    rate = (len(got) - 1) / (got[-1][0] - got[0][0])
+    assert sent[0] > 2000
+    assert rate >= 0.9 * RATE, rate
+    assert proc.poll() is None
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_signals_shut_down_cleanly(ros_env, sim_node_exe, node, sig, tmp_path):
+    proc = start_node(sim_node_exe, dict(ros_env, ROS_DOMAIN_ID=str(int(DOMAIN) + 1)), tmp_path / "node.log")
+    t0 = time.monotonic()
+    while "start-up" not in proc.log.read_text() and proc.poll() is None and time.monotonic() - t0 < 60:
+        time.sleep(0.05)  # wait until it runs (its start-up line), then signal it
+    assert "start-up" in proc.log.read_text(), proc.log.read_text()
+    time.sleep(0.5)
+    code, seconds, out = stop_node(proc, sig)
+    assert code == 0, out
+    assert seconds < 2.0
+    assert "Traceback" not in out
+
+
+@pytest.mark.parametrize("args, text", [
+    (["--tree", "/nonexistent/body.npz"], "no such file"),
+    (["--ros-args", "-p", "publish_rate_hz:=1000000.0"], "publish_rate_hz"),
+    (["--ros-args", "-p", "color_by:=rainbow"], "color_by must be one of"),
+    (["--ros-args", "-p", "sim_rate_hz:=fast"], "sim_rate_hz"),
+])
+def test_bad_start_up_is_one_line_and_exit_2(ros_env, tet_adaptive_exe, args, text):
+    r = subprocess.run([tet_adaptive_exe, "node", *args], env=ros_env, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert "Traceback" not in r.stdout + r.stderr
+    errors = [line for line in r.stderr.splitlines() if "error:" in line]
+    assert len(errors) == 1 and text in errors[0], r.stderr
+
+
+def test_cli_node_with_a_tree_file_and_parameters(ros_env, tet_adaptive_exe, node, tmp_path):
+    from tet_adaptive_ros.bodies import resolve_body
+
+    tree = resolve_body(cache=tmp_path).tree_path  # the default body's tree, as a file
+    env = dict(ros_env, ROS_DOMAIN_ID=str(int(DOMAIN) + 2))
+    proc = subprocess.Popen([tet_adaptive_exe, "node", "--tree", str(tree), "--ros-args", "-p", "frame_id:=map",
+                             "-p", "publish_rate_hz:=10.0"], env=env, stdout=open(tmp_path / "log", "w"),
+                            stderr=subprocess.STDOUT)
+    proc.log = tmp_path / "log"
+    os.environ["ROS_DOMAIN_ID"] = env["ROS_DOMAIN_ID"]
+    client = Client()
+    try:
+        got = client.wait_for("mesh", n=12, timeout=120.0)
+        assert got[-1][1].header.frame_id == "map"
+        client.wait_for("front_stats", n=30, timeout=30.0)
+        assert client.stats()["publish_rate_hz"] == pytest.approx(10.0, rel=0.3)  # the node's own meter
+        assert "loaded tree file" in proc.log.read_text()
+    finally:
+        os.environ["ROS_DOMAIN_ID"] = DOMAIN
+        code, _, out = stop_node(proc)
+        client.close()
+    assert code == 0, out

@@ -1,0 +1,148 @@
+"""RealTimeRunner (ROS-free): pacing without backlog, commands at frame boundaries, GIL release."""
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from tet_adaptive_ros.bodies import resolve_body
+from tet_adaptive_ros.commands import CommandScript, CommandSettings, ScriptedCommand
+from tet_adaptive_ros.realtime import RealTimeRunner, _rest_stats
+from tet_adaptive_ros.session import run_session
+from tet_adaptive_ros.sim import FrameStats, Simulator, sim_config_from_dict, kernels
+
+
+@pytest.fixture(scope="module")
+def body(tmp_path_factory):
+    return resolve_body(cache=tmp_path_factory.mktemp("cache"))
+
+
+def _sim(body):
+    sim = Simulator(body.tree, sim_config_from_dict(body.simulation))
+    sim.warm_up()
+    return sim
+
+
+def test_rest_stats_has_every_frame_stats_field(body):
+    assert set(_rest_stats(_sim(body))) == set(FrameStats.__dataclass_fields__)
+
+
+def test_paced_to_real_time(body):
+    runner = RealTimeRunner(_sim(body), frame_rate=60.0)
+    runner.start()
+    try:
+        time.sleep(1.5)
+        out = runner.latest()
+    finally:
+        assert runner.stop()
+    # frames are paced: never (much) ahead of the wall clock
+    assert out.time <= 1.5 + 2 / 60
+    assert out.stats["frame"] == round(out.time * 60)
+
+
+def test_slow_frames_fall_behind_without_backlog(body):
+    sim = _sim(body)
+    step = sim.step
+    slow = {"on": True}
+
+    def slow_step(dt):
+        if slow["on"]:
+            time.sleep(0.03)  # 30 ms per 16.7 ms frame
+        return step(dt)
+
+    sim.step = slow_step
+    runner = RealTimeRunner(sim, frame_rate=60.0)
+    runner.start()
+    try:
+        time.sleep(1.0)
+        behind = runner.latest().time
+        slow["on"] = False
+        t0 = time.monotonic()
+        s0 = runner.latest().time
+        time.sleep(1.0)
+        caught = runner.latest().time - s0
+        elapsed = time.monotonic() - t0
+    finally:
+        runner.stop()
+    assert behind < 0.7  # 30 ms frames: at most ~33 frames in a second
+    # once fast again it runs at real time, not faster to make up the lost time
+    assert caught <= elapsed + 2 / 60
+
+
+def test_commands_act_at_frame_boundaries_like_a_headless_session(body):
+    """The same command sequence per frame gives bitwise the same body as run_session."""
+    frames = 30
+    script = CommandScript([ScriptedCommand(time=5 / 60, kind="wrench", handle="tip", force=(0, 1.0, -2.0))])
+    ref = _sim(body)
+    run_session(ref, frames / 60, script=script, settings=CommandSettings())
+    sim = _sim(body)
+    runner = RealTimeRunner(sim, CommandSettings(), frame_rate=60.0)
+    runner.request("pause", True)
+    runner.start()
+    try:
+        for k in range(frames):
+            if k == 5:
+                runner.submit("wrench", "tip", (0, 1.0, -2.0), (0, 0, 0), 0, 0)
+            ok, msg = runner.request("step").wait()
+            assert ok, msg
+        out = runner.latest()
+    finally:
+        runner.stop()
+    assert out.stats["frame"] == frames
+    assert np.array_equal(sim.vertex_positions(), ref.vertex_positions())
+
+
+def test_requests_answer_with_reasons(body):
+    runner = RealTimeRunner(_sim(body), frame_rate=60.0)
+    runner.start()
+    try:
+        ok, msg = runner.request("step").wait()
+        assert not ok and "not paused" in msg
+        assert runner.request("pause", True).wait()[0]
+        t = runner.latest().time
+        time.sleep(0.2)
+        assert runner.latest().time == t  # paused: the body stands still
+        ok, msg = runner.request("T3", -5.0).wait()
+        assert not ok and "T3" in msg
+        ok, _ = runner.request("reset").wait()
+        assert ok and runner.latest().time == 0.0 and runner.latest().mesh is not None
+    finally:
+        runner.stop()
+
+
+def test_kernels_release_the_gil(body):
+    """While a long advance() runs in a thread, this thread keeps executing Python."""
+    sim = _sim(body)
+    lay, m, c = sim.layout, sim.model, sim.config
+    x = sim.vertex_positions()[lay.active].copy()
+    v = np.zeros_like(x)
+    strain = np.zeros((len(lay.front_tets), 6))
+    fbuf = np.zeros((kernels.N_CHUNKS, len(x), 3))
+    args = (lay.rate_offsets, lay.vert_offsets, lay.vert_rate, lay.local_tets, lay.tet_mat, x, v, lay.rest,
+            m.C_table, m.C_packed, m.C_lame, m.C_isotropic, c.kelvin_voigt, fbuf, np.zeros_like(x),
+            np.zeros_like(x), lay.inv_mass, lay.free, lay.hang, lay.hang_a, lay.hang_b, c.gravity, 0.0, 0.0,
+            0.5, False, strain, 10.0, 1)
+    period = 1 << (len(lay.rate_offsets) - 2)
+    n_sub = period * 20000
+    done = threading.Event()
+    elapsed = {}
+
+    def work():
+        t0 = time.perf_counter()
+        kernels.advance(n_sub, 1e-7, *args)
+        elapsed["s"] = time.perf_counter() - t0
+        done.set()
+
+    worker = threading.Thread(target=work)
+    spins = 0
+    worker.start()
+    t0 = time.perf_counter()
+    while not done.is_set():
+        spins += 1
+        time.sleep(0)
+    held = time.perf_counter() - t0
+    worker.join()
+    assert elapsed["s"] > 0.05, "the kernel call was too short to tell"
+    # a GIL-holding kernel would let this loop run only a handful of times (switch interval 5 ms)
+    assert spins > 200 * held / 0.05, (spins, held)
