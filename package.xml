@@ -23,6 +23,10 @@
 
   <!-- ROS 2 -->
   <exec_depend>rclpy</exec_depend>
+  <exec_depend>rcl_interfaces</exec_depend>
+  <!-- launch/sim.launch.py; rviz2 only for rviz:=true (not a dependency: robots run headless) -->
+  <exec_depend>launch</exec_depend>
+  <exec_depend>launch_ros</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>geometry_msgs</exec_depend>
   <exec_depend>visualization_msgs</exec_depend>
@@ -31,6 +35,8 @@
   <exec_depend>std_srvs</exec_depend>
   <exec_depend>rosgraph_msgs</exec_depend>
 
+  <test_depend>ament_flake8</test_depend>
+  <test_depend>ament_pep257</test_depend>
   <test_depend>python3-pytest</test_depend>
   <!-- fuzz tests (rosdep key python3-hypothesis, apt) -->
   <test_depend>python3-hypothesis</test_depend>
