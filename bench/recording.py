@@ -10,7 +10,10 @@ writer thread writing zstd chunks every second). Prints and writes:
 
 - ``overhead_pct``: extra wall time per frame with recording (hook + the writer thread's
   competition for the cores and the GIL), % of the frame cost without it (best of repeats);
-- ``hook_ms_per_frame``: the encoding done on the simulation thread per frame;
+- ``overhead_pct_median_frame``: the same with the median frame (less sensitive to a busy machine);
+- ``hook_ms_per_frame`` (mean), ``hook_ms_median``, ``hook_pct_of_frame``: the recording's cost
+  on the simulation thread (copies of the frame's statistics and, at 10 Hz, of the render arrays;
+  the encoding runs on the writer thread);
 - ``mb_per_minute``: file size per minute of simulated time (``mb_per_hour`` too);
 - ``replay_realtime_factor``: simulated s per wall s of ``replay`` on the recording (no check),
   and ``check_realtime_factor`` for ``replay --check``.
@@ -20,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import statistics
 import sys
 import tempfile
 import time
@@ -85,14 +89,17 @@ def main(argv=None):
     args = p.parse_args(argv)
     body = resolve_body()
     tmp = Path(tempfile.mkdtemp(prefix="tet_rec_bench_"))
-    plain, recorded, hook = [], [], []
+    plain, recorded, hook, plain_med, rec_med, hook_med = [], [], [], [], [], []
     path = tmp / "bench.mcap"
     for _ in range(args.repeats):
         c, _ = run(body, args.duration)
         plain.append(sum(c) / len(c))
+        plain_med.append(statistics.median(c))
         c, h = run(body, args.duration, path)
         recorded.append(sum(c) / len(c))
+        rec_med.append(statistics.median(c))
         hook.append(sum(h) / len(h))
+        hook_med.append(statistics.median(h))
     base, with_rec = min(plain), min(recorded)
     size = path.stat().st_size
     source = load_replay_source(path)
@@ -106,7 +113,9 @@ def main(argv=None):
     out = {
         "overhead_pct": 100.0 * (with_rec - base) / base,
         "frame_ms_without": 1e3 * base, "frame_ms_with": 1e3 * with_rec,
-        "hook_ms_per_frame": 1e3 * min(hook),
+        "overhead_pct_median_frame": 100.0 * (min(rec_med) - min(plain_med)) / min(plain_med),
+        "hook_ms_per_frame": 1e3 * min(hook), "hook_ms_median": 1e3 * min(hook_med),
+        "hook_pct_of_frame": 100.0 * min(hook) / base,
         "mb_per_minute": size / 1e6 / (args.duration / 60.0),
         "mb_per_hour": size / 1e6 / (args.duration / 3600.0),
         "replay_realtime_factor": sim_s / replay_s,
