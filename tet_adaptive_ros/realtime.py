@@ -40,7 +40,8 @@ class FrameOutput:
     render surface as ``(points (3F, 3) m, colors (3F, 4) float32)`` or None when nobody
     asked for it since the last one; ``wireframe`` the front's edges the same way, or None;
     ``counts`` commands accepted and rejected by reason so far; ``guard_resets`` since the
-    last reset; ``seq`` a counter that grows with every frame.
+    last reset; ``seq`` a counter that grows with every frame; ``mesh_ms`` the wall time [ms]
+    the mesh arrays took on the simulation thread (0 when none were made).
     """
 
     seq: int
@@ -50,6 +51,7 @@ class FrameOutput:
     wireframe: tuple | None
     counts: dict
     guard_resets: int
+    mesh_ms: float = 0.0
 
 
 class _Request:
@@ -195,13 +197,15 @@ class RealTimeRunner:
         with self._lock:
             want_mesh, want_wire = self._want_mesh, self._want_wireframe
             self._want_mesh = self._want_wireframe = False
+        t0 = time.perf_counter()
         if want_mesh:
             mesh = self.mesh_builder.from_simulator(self.sim)
+        mesh_ms = 1e3 * (time.perf_counter() - t0) if want_mesh else 0.0
         if want_wire:
             wire = self.wireframe_builder.from_simulator(self.sim)
         self._seq += 1
         return FrameOutput(seq=self._seq, time=float(self.sim.time), stats=stats, mesh=mesh, wireframe=wire,
-                           counts=dict(self.commands.counts), guard_resets=self._guard_resets)
+                           counts=dict(self.commands.counts), guard_resets=self._guard_resets, mesh_ms=mesh_ms)
 
     def _keep_unasked(self, out):
         """Keep the last mesh/wireframe in the output when this frame made none (so the latest
@@ -209,8 +213,9 @@ class RealTimeRunner:
         prev = self._latest
         if prev is None:
             return out
-        return replace(out, mesh=out.mesh if out.mesh is not None else prev.mesh,
-                       wireframe=out.wireframe if out.wireframe is not None else prev.wireframe)
+        if out.mesh is None:
+            out = replace(out, mesh=prev.mesh, mesh_ms=prev.mesh_ms)
+        return replace(out, wireframe=out.wireframe if out.wireframe is not None else prev.wireframe)
 
     def _execute(self, req):
         sim, kind, value = self.sim, req.kind, req.value

@@ -114,6 +114,7 @@ class SimNode(Node):
         self.add_on_set_parameters_callback(self._check_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
         self.publish_meter = RateMeter()
+        self.mesh_publish_ms = 0.0  # encode + publish of the last ~/mesh
         self._last_mesh_seq = -1
         self._last_wire_seq = -1
         self._rate_timers = {}
@@ -144,10 +145,13 @@ class SimNode(Node):
             return
         stamp_ns = time_to_ns(out.time)
         if out.mesh is not None:
+            t0 = time.perf_counter()
             points, colors = out.mesh
             self.pubs["mesh"].publish(self.mesh_encoder.encode(stamp_ns, points, colors))
+            self.mesh_publish_ms = 1e3 * (time.perf_counter() - t0)
         self.publish_meter.tick()
         extra = [("publish_rate_hz", self.publish_meter.rate()),
+                 ("mesh_build_ms", out.mesh_ms), ("mesh_publish_ms", self.mesh_publish_ms),
                  ("sim_frame_rate_hz", self.runner.frame_rate_meter.rate()),
                  ("real_time_factor", self.runner.real_time_factor()),
                  ("paused", self.runner.paused),
