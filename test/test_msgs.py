@@ -306,7 +306,6 @@ def test_decoders_round_trip():
 
 
 def test_front_stats_of_a_real_frame(typestore):
-    from tet_adaptive_ros.sim.simulator import Simulator  # noqa: F401 (the real FrameStats below)
     stats = FrameStats(frame=3, time=0.05, tets_per_level=[1, 0], front_tets=1, refinements=0,
                        coarsenings=0, hanging=0, substeps=4, dt=0.0125 / 3, tets_per_rate=[1],
                        tet_updates=4, wall_time=0.001, step_time=0.0009, max_strain=0.0,

@@ -7,7 +7,6 @@ with mcap_ros2's decoder, and compared with what was sent. The CLI is run as a u
 import json
 import os
 import re
-import resource
 import signal
 import subprocess
 import sys
@@ -30,7 +29,7 @@ from tet_adaptive_ros.build import build_tree
 from tet_adaptive_ros.commands import CommandSettings, event_from_status, parse_commands
 from tet_adaptive_ros.errors import InputError, RecordingError
 from tet_adaptive_ros.msgs import (
-    decode_diagnostic_array, decode_front_stats, encode_clock, encode_wrench_stamped, schema_text)
+    decode_diagnostic_array, encode_clock, encode_wrench_stamped, schema_text)
 from tet_adaptive_ros.record.reader import open_recording, recover
 from tet_adaptive_ros.record.writer import SessionRecorder
 from tet_adaptive_ros.scene import scene_from_dict

@@ -26,7 +26,6 @@ import math
 import os
 import tempfile
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
@@ -287,7 +286,8 @@ class _Checker:
                 if name in NONDETERMINISTIC_FIELDS:
                     continue
                 if a[name] != b[name] and (self.bitwise or not _close(a[name], b[name])):
-                    self.result.first_difference = f"{where}: FrontStats.{name} recorded {a[name]!r}, replayed {b[name]!r}"
+                    self.result.first_difference = (f"{where}: FrontStats.{name} recorded {a[name]!r}, "
+                                                f"replayed {b[name]!r}")
                     return
 
 

@@ -124,7 +124,8 @@ def format_summary(s):
             ("tets per level (last frame)", "/".join(map(str, s["tets_per_level_last"]))),
             ("substeps per frame (mean)", f"{s['substeps_mean']:.1f}"),
             ("frame wall time (mean / max)", f"{s['frame_wall_ms_mean']:.2f} / {s['frame_wall_ms_max']:.2f} ms"),
-            ("real-time factor (mean / worst frame)", f"{s['real_time_factor_mean']:.2f} / {s['real_time_factor_min']:.2f}"),
+            ("real-time factor (mean / worst frame)",
+             f"{s['real_time_factor_mean']:.2f} / {s['real_time_factor_min']:.2f}"),
             ("guard events", str(s["guard_events"])),
             ("commands (accepted / rejected)", f"{s['commands_accepted']} / {s['commands_rejected']}")]
     width = max(len(k) for k, _ in rows)
