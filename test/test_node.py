@@ -47,7 +47,7 @@ def start_node(exe, env, log, *params):
     args = [exe, "--ros-args"]
     for p in params:
         args += ["-p", p]
-    proc = subprocess.Popen(args, env=env, stdout=open(log, "w"), stderr=subprocess.STDOUT)
+    proc = subprocess.Popen(args, env=env, stdout=open(log, "w"), stderr=subprocess.STDOUT, cwd=Path(log).parent)
     proc.log = Path(log)
     return proc
 
@@ -92,7 +92,8 @@ class Client:
         self.wrench_pub = self.node.create_publisher(WrenchStamped, NODE + "/wrench", 10)
         self.point_pub = self.node.create_publisher(PointStamped, "/clicked_point", 10)
         self.srv = {name: self.node.create_client(typ, NODE + "/" + name)
-                    for name, typ in (("reset", Trigger), ("pause", SetBool), ("step", Trigger))}
+                    for name, typ in (("reset", Trigger), ("pause", SetBool), ("step", Trigger),
+                                      ("record", SetBool))}
         self.Trigger, self.SetBool = Trigger, SetBool
         self.WrenchStamped, self.PointStamped = WrenchStamped, PointStamped
         self.executor = SingleThreadedExecutor(context=self.context)
@@ -429,3 +430,58 @@ def test_cli_node_with_a_tree_file_and_parameters(ros_env, tet_adaptive_exe, nod
         code, _, out = stop_node(proc)
         client.close()
     assert code == 0, out
+
+
+def _read_with_rosbags(path):
+    from rosbags.highlevel import AnyReader
+
+    with AnyReader([Path(path)]) as reader:
+        counts = {c.topic: c.msgcount for c in reader.connections}
+        msg = None
+        for conn, _t, raw in reader.messages([c for c in reader.connections if c.topic == NODE + "/mesh"]):
+            msg = reader.deserialize(raw, conn.msgtype)
+    return counts, msg
+
+
+def test_record_service_writes_a_recording_rosbags_reads(node):
+    proc, client = node
+    res = client.call("record", True)
+    assert res.success, res.message
+    path = Path(res.message.split("recording to ", 1)[1])
+    assert not path.is_absolute() or path.parent.exists()
+    client.wrench("tip", force=(0.0, 2.0, 0.0))
+    time.sleep(1.5)
+    res = client.call("record", False)
+    assert res.success and "stopped" in res.message
+    if not path.is_absolute():
+        path = proc.log.parent / path
+    counts, mesh = _read_with_rosbags(path)
+    assert counts[NODE + "/mesh"] >= 5 and counts[NODE + "/front_stats"] >= 30 and counts["/clock"] >= 30
+    assert len(mesh.points) == len(client.last("mesh").points)
+    assert not client.call("record", False).message.startswith("recording stopped")  # idempotent
+
+
+def test_node_recording_replays_within_tolerance(ros_env, sim_node_exe, tet_adaptive_exe, node, tmp_path):
+    out = tmp_path / "session.mcap"
+    env = dict(ros_env, ROS_DOMAIN_ID=str(int(DOMAIN) + 3))
+    proc = start_node(sim_node_exe, env, tmp_path / "node.log", "record:=true", f"record_path:={out}")
+    os.environ["ROS_DOMAIN_ID"] = env["ROS_DOMAIN_ID"]
+    client = Client()
+    try:
+        client.wait_for("mesh", timeout=120.0)
+        for _ in range(20):
+            client.wrench("tip", force=(0.0, 3.0, 0.0))
+            time.sleep(0.05)
+        client.wrench("no_such_handle", force=(0.0, 0.0, 1.0))
+        client.click((0.1, 0.04, 0.08))
+        time.sleep(1.0)
+    finally:
+        os.environ["ROS_DOMAIN_ID"] = DOMAIN
+        code, _, log = stop_node(proc)
+        client.close()
+    assert code == 0, log
+    counts, _ = _read_with_rosbags(out)
+    assert counts[NODE + "/wrench"] >= 10 and counts[NODE + "/command_log"] >= 10
+    r = subprocess.run([tet_adaptive_exe, "replay", str(out), "--check"], capture_output=True, text=True,
+                       timeout=600)
+    assert r.returncode == 0, r.stdout + r.stderr

@@ -134,10 +134,24 @@ class SimNode(Node):
     def _make_timers(self):
         for timer in self._rate_timers.values():
             self.destroy_timer(timer)
-        self._rate_timers = {"publish": self.create_timer(1.0 / self.params["publish_rate_hz"], self._publish_frame)}
+        # a timer at twice the rate that publishes when the next period is due: a callback that
+        # the executor runs late (a busy machine) is caught up at the next tick instead of being
+        # dropped, as an rcl timer drops the periods it missed
+        self._publish_period = 1.0 / self.params["publish_rate_hz"]
+        self._publish_due = time.monotonic()
+        self._rate_timers = {"publish": self.create_timer(0.5 * self._publish_period, self._publish_tick)}
         if self.params["front_wireframe_rate_hz"] > 0:
             self._rate_timers["front"] = self.create_timer(1.0 / self.params["front_wireframe_rate_hz"],
                                                       self._publish_front)
+
+    def _publish_tick(self):
+        now = time.monotonic()
+        if now < self._publish_due - 0.25 * self._publish_period:  # ticks fall on the due times, give or take
+            return
+        self._publish_due += self._publish_period
+        if self._publish_due < now - self._publish_period:
+            self._publish_due = now  # more than a period behind: no burst to make it up
+        self._publish_frame()
 
     def _publish_frame(self):
         out = self.runner.latest(want_mesh=True)
