@@ -35,6 +35,7 @@ def add_schema_args(p):
     p.add_argument("sections", nargs="*", metavar="SECTION",
                    help=f"which schemas to print: {', '.join(SECTION_TITLES)} (default: all)")
     p.add_argument("--format", choices=("text", "markdown", "json"), default="text", help="output format")
+    p.add_argument("--readme", action="store_true", help="print the README's generated schema tables")
     p.add_argument("--check", metavar="FILE", help="validate a scene YAML or a tree file (.npz) and exit")
     p.add_argument("--mesh", metavar="PATH", help="fills ${mesh} in a scene given to --check")
     add_max_leaves_arg(p)
@@ -75,6 +76,9 @@ def cmd_schema(args):
     apply_max_leaves(args)
     if args.check:
         print(check_file(args.check, args.mesh))
+        return 0
+    if args.readme:
+        sys.stdout.write(readme_section())
         return 0
     wanted = args.sections or list(SECTION_TITLES)
     unknown = [s for s in wanted if s not in SECTION_TITLES]

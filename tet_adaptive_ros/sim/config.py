@@ -161,7 +161,7 @@ def _check_attr(name, value):
                     raise InputError(f"simulation.handles[{i}].name: duplicate handle name {n!r}")
         return items
     if name == "ground_enabled":
-        return check_field(_FlagHolder, "value", value, where="simulation.ground.enabled")
+        return check_field(_GroundSwitch, "enabled", value, where="simulation.ground")
     spec = FLAT_FIELDS.get(name)
     if spec is None:
         raise AttributeError(f"SimConfig has no setting {name!r}")
@@ -173,8 +173,10 @@ def _check_attr(name, value):
     return clean
 
 
-class _FlagHolder(Strict):
-    value: Flag
+class _GroundSwitch(Strict):
+    """SimConfig.ground_enabled is a plain flag (the block's "unset" is resolved when parsing)."""
+
+    enabled: Flag
 
 
 def _region_spec(model, role, index):
