@@ -335,7 +335,7 @@ def test_parameters_out_of_range_or_fixed_are_rejected_and_runtime_ones_apply(no
     res = client.set_parameter("publish_rate_hz", 1e6)
     assert not res.successful
     res = client.set_parameter("tree_file", "/tmp/other.npz")
-    assert not res.successful and "start-up" in res.reason
+    assert not res.successful and "restart the node" in res.reason
     res = client.set_parameter("color_by", "rainbow")
     assert not res.successful and "one of" in res.reason
     time.sleep(0.2)
@@ -397,7 +397,7 @@ def test_signals_shut_down_cleanly(ros_env, sim_node_exe, node, sig, tmp_path):
 @pytest.mark.parametrize("args, text", [
     (["--tree", "/nonexistent/body.npz"], "no such file"),
     (["--ros-args", "-p", "publish_rate_hz:=1000000.0"], "publish_rate_hz"),
-    (["--ros-args", "-p", "color_by:=rainbow"], "color_by must be one of"),
+    (["--ros-args", "-p", "color_by:=rainbow"], "color_by: must be one of"),
     (["--ros-args", "-p", "sim_rate_hz:=fast"], "sim_rate_hz"),
 ])
 def test_bad_start_up_is_one_line_and_exit_2(ros_env, tet_adaptive_exe, args, text):

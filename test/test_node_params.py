@@ -4,7 +4,7 @@ from pathlib import Path
 
 import yaml
 
-from tet_adaptive_ros.node_params import BY_NAME, PARAMETERS, markdown_table, params_yaml
+from tet_adaptive_ros.node_params import BY_NAME, PARAMETERS, check_change, markdown_table, params_yaml
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -34,9 +34,22 @@ def test_the_issue_s_parameters_exist_with_their_defaults():
 
 
 def test_check_rejects_with_reasons():
-    assert BY_NAME["publish_rate_hz"].check(1e6).startswith("publish_rate_hz = ")
-    assert "finite" in BY_NAME["T3"].check(float("nan"))
+    assert BY_NAME["publish_rate_hz"].check(1e6).startswith("publish_rate_hz: must be a number in [0.5, 240]")
+    assert "got nan" in BY_NAME["T3"].check(float("nan"))
     assert "one of" in BY_NAME["color_by"].check("rainbow")
-    assert "must be of type bool" in BY_NAME["publish_clock"].check(1)
+    assert "true or false" in BY_NAME["publish_clock"].check(1)
     assert BY_NAME["sim_rate_hz"].check(120) is None  # an int is a fine double
-    assert "must be of type int" in BY_NAME["numba_threads"].check(True)
+    assert "integer" in BY_NAME["numba_threads"].check(True)
+    defaults = {p.name: p.default for p in PARAMETERS}
+    assert check_change(defaults, {"T3": 0.2}) is None
+    assert "restart the node" in check_change(defaults, {"tree_file": "other.npz"})
+    assert check_change(defaults, {"tree_file": ""}) is None  # unchanged is fine
+
+
+def test_descriptors_come_from_the_schema():
+    from tet_adaptive_ros.schema.node import NodeParams
+
+    assert [p.name for p in PARAMETERS] == list(NodeParams.__fields__)
+    rate = BY_NAME["publish_rate_hz"]
+    assert (rate.kind, rate.lo, rate.hi, rate.unit, rate.runtime) == ("double", 0.5, 240.0, "Hz", True)
+    assert BY_NAME["color_by"].choices == ("youngs", "level", "strain")

@@ -1,20 +1,22 @@
-"""The node's parameters, written once (ROS-free): name, type, default, range, unit, whether it
-changes at run time, and what it does.
+"""The node's parameters as the node and its documents need them (ROS-free).
 
-The rclpy node declares its parameters (with ``ParameterDescriptor``: type, range, description)
-from :data:`PARAMETERS`; ``config/params.yaml`` and the README's table are generated from it
-(:func:`params_yaml`, :func:`markdown_table`), and a test keeps both in step.
+They are declared once, in :class:`tet_adaptive_ros.schema.node.NodeParams` (type, range, unit,
+default, description, whether it changes at run time); :data:`PARAMETERS` is that declaration
+as a table. The rclpy node declares its parameters from it (``ParameterDescriptor``: type,
+range, description) and validates values and changes with :func:`check` and
+:func:`check_change` (the schema's own validation); ``config/params.yaml`` and the README's
+table are generated from it (:func:`params_yaml`, :func:`markdown_table`), and a test keeps both
+in step.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
-from .commands import CommandSettings
-from .render import COLOR_BY
+from .errors import InputError
+from .schema.node import node_params, parameter_table, update_params
 
-_CMD = CommandSettings()
+_KINDS = {"double": "double", "integer": "int", "bool": "bool", "string": "string"}
 
 
 @dataclass(frozen=True)
@@ -34,60 +36,34 @@ class Param:
     runtime: bool = False
 
     def check(self, value):
-        """The reason ``value`` is not acceptable, or None."""
-        types = {"bool": (bool,), "int": (int,), "double": (float, int), "string": (str,)}[self.kind]
-        if isinstance(value, bool) and self.kind != "bool" or not isinstance(value, types):
-            return f"{self.name} must be of type {self.kind}, got {value!r}"
-        if self.kind in ("int", "double"):
-            if not math.isfinite(value):
-                return f"{self.name} must be finite, got {value!r}"
-            if (self.lo is not None and value < self.lo) or (self.hi is not None and value > self.hi):
-                return f"{self.name} = {value!r} is outside [{self.lo:g}, {self.hi:g}]"
-        if self.choices and value not in self.choices:
-            return f"{self.name} must be one of {', '.join(self.choices)}, got {value!r}"
+        """The reason ``value`` is not acceptable for this parameter, or None."""
+        try:
+            node_params({self.name: value})
+        except InputError as exc:
+            return str(exc)
         return None
 
 
-PARAMETERS = (
-    Param("tree_file", "string", "", "tree file (.npz from `tet-adaptive build`) to simulate; wins over scene_file"),
-    Param("scene_file", "string", "", "scene YAML to build (cached) and simulate; empty and no tree_file: "
-          "the built-in default body"),
-    Param("mesh", "string", "", "mesh file that fills ${mesh} in scene_file"),
-    Param("frame_id", "string", "world", "frame of every published header; commands must name it or a handle"),
-    Param("sim_rate_hz", "double", 60.0, "simulator frames per second of simulated time, paced to real time",
-          "Hz", 1.0, 1000.0, runtime=True),
-    Param("publish_rate_hz", "double", 30.0, "rate of ~/mesh and ~/front_stats (from the latest finished frame)",
-          "Hz", 0.5, 240.0, runtime=True),
-    Param("front_wireframe_rate_hz", "double", 2.0, "rate of ~/front (the front tets' edges); 0 = off",
-          "Hz", 0.0, 60.0, runtime=True),
-    Param("publish_clock", "bool", False, "publish /clock in simulated time", runtime=True),
-    Param("T3", "double", -1.0, "refinement threshold of the front's indicator; -1 = the body's own "
-          "(simulation.switching.T3)", "", -1.0, 100.0, runtime=True),
-    Param("color_by", "string", "youngs", "mesh colour: youngs (log Young's modulus), level (front level) "
-          "or strain (Green strain norm)", choices=COLOR_BY, runtime=True),
-    Param("command_timeout_s", "double", 0.5, "a wrench is zeroed after this long without a newer one "
-          "(simulated time); 0 = never", "s", 0.0, 3600.0, runtime=True),
-    Param("max_force_n", "double", _CMD.max_force_n, "largest accepted force (N) and torque (N m) magnitude",
-          "N", 0.0, 1.0e6, runtime=True),
-    Param("poke_radius", "double", _CMD.poke_radius, "rest-space radius of the patch a /clicked_point pushes",
-          "m", 1.0e-5, 10.0, runtime=True),
-    Param("poke_force_n", "double", _CMD.poke_force_n, "total force of a poke, along the inward surface normal",
-          "N", 0.0, 1.0e6, runtime=True),
-    Param("poke_duration_s", "double", _CMD.poke_duration_s, "how long a poke pushes (simulated time)",
-          "s", 0.0, 60.0, runtime=True),
-    Param("poke_max_distance", "double", _CMD.poke_max_distance, "a clicked point farther than this from the "
-          "surface is rejected", "m", 0.0, 10.0, runtime=True),
-    Param("numba_threads", "int", 1, "threads of the simulation kernels; 0 = one per core. 1 is the safe "
-          "default on a machine whose other cores are busy (a parallel step waits for its slowest thread)",
-          "", 0, 256, runtime=True),
-    Param("record", "bool", False, "record the session to record_path (MCAP); ~/record toggles it", runtime=True),
-    Param("record_path", "string", "", "recording file; empty: tet_adaptive_<date>_<time>.mcap in the "
-          "working directory"),
-    Param("record_mesh_rate_hz", "double", 10.0, "rate of ~/mesh in a recording (simulated time)", "Hz",
-          0.0, 240.0),
-)
-
+PARAMETERS = tuple(
+    Param(name=r["name"], kind=_KINDS[r["type"]], default=r["default"], description=r["description"],
+          unit=r["unit"] or "", lo=r["min"], hi=r["max"], choices=tuple(r["choices"] or ()), runtime=r["runtime"])
+    for r in parameter_table())
 BY_NAME = {p.name: p for p in PARAMETERS}
+
+
+def check(values):
+    """Validate a full mapping of parameter values (start-up); InputError naming the parameter."""
+    return node_params(values)
+
+
+def check_change(current, changes):
+    """The reason a run-time change ``{name: value}`` of the parameters ``current`` (a mapping)
+    is refused (out of range, wrong type, or a parameter read at start-up), or None."""
+    try:
+        update_params(node_params(current), changes)
+    except InputError as exc:
+        return str(exc)
+    return None
 
 
 def _yaml_value(value):

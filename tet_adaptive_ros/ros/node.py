@@ -38,7 +38,8 @@ from ..commands import REJECT_REASONS, CommandSettings
 from ..errors import InputError, TetAdaptiveError
 from ..msgs import MarkerEncoder, encode_clock, encode_diagnostic_array, time_to_ns
 from ..msgs.cdr import LINE_LIST, TRIANGLE_LIST, format_value
-from ..node_params import BY_NAME, PARAMETERS
+from ..node_params import BY_NAME, PARAMETERS, check_change
+from ..node_params import check as check_parameters
 from ..realtime import RateMeter, RealTimeRunner
 from ..session import front_stats_statuses
 from ..sim import Simulator, sim_config_from_dict
@@ -76,10 +77,10 @@ class SimNode(Node):
         for p in PARAMETERS:
             self.declare_parameter(p.name, p.default, _descriptor(p))
         self.params = {p.name: self.get_parameter(p.name).value for p in PARAMETERS}
-        for name, value in self.params.items():
-            reason = BY_NAME[name].check(value)
-            if reason:
-                raise InputError(f"parameter {reason}")
+        try:
+            check_parameters(self.params)
+        except InputError as exc:
+            raise InputError(f"parameter {exc}") from None
         self.node_counts = {r: 0 for r in _NODE_REASONS}
         log = self.get_logger()
         body = resolve_body(self.params["tree_file"], self.params["scene_file"], self.params["mesh"],
@@ -292,28 +293,22 @@ class SimNode(Node):
         self.recorder = None
 
     # ------------------------------------------------------------------ parameters
+    def _refusal(self, parameters):
+        """The reason a set_parameters request is refused, or None (the schema's validation)."""
+        changes = {p.name: p.value for p in parameters if p.name in BY_NAME}
+        return check_change(self.params, changes) if changes else None
+
     def _count_rejected_parameters(self, parameters):
-        for p in parameters:
-            spec = BY_NAME.get(p.name)
-            if spec is not None and spec.check(p.value) is not None:
-                self.node_counts["parameter_rejected"] += 1
-                self.get_logger().warning(f"rejected parameter: {spec.check(p.value)}", throttle_duration_sec=1.0)
+        # runs before rclpy's own range check, so every refusal is counted here, once
+        reason = self._refusal(parameters)
+        if reason is not None:
+            self.node_counts["parameter_rejected"] += 1
+            self.get_logger().warning(f"rejected parameter change: {reason}", throttle_duration_sec=1.0)
         return parameters
 
     def _check_parameters(self, parameters):
-        for p in parameters:
-            spec = BY_NAME.get(p.name)
-            if spec is None:
-                continue
-            reason = spec.check(p.value)
-            if reason is None and not spec.runtime and p.value != self.params[p.name]:
-                reason = (f"{p.name} is read at start-up and cannot change while the node runs; "
-                          f"restart the node (e.g. with --ros-args -p {p.name}:=...)")
-            if reason is not None:
-                if spec.check(p.value) is None:  # the pre-set callback counted the others
-                    self.node_counts["parameter_rejected"] += 1
-                return SetParametersResult(successful=False, reason=reason)
-        return SetParametersResult(successful=True)
+        reason = self._refusal(parameters)
+        return SetParametersResult(successful=reason is None, reason=reason or "")
 
     def _apply_parameters(self, parameters):
         changed = {p.name: p.value for p in parameters if p.name in BY_NAME}

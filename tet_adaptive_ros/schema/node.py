@@ -25,7 +25,8 @@ class NodeParams(Strict):
     """Parameters of the simulation node (ROS 2 parameters, also ``config/params.yaml``).
 
     ``runtime=True``: may change while the node runs; any other change is rejected with the reason.
-    Mirrors ``tet_adaptive_ros.node_params.PARAMETERS`` (a test keeps the two in step).
+    ``tet_adaptive_ros.node_params`` derives the node's descriptors, config/params.yaml and the
+    README's table from it.
     """
 
     tree_file: Path = Field("", description="tree file (.npz from `tet-adaptive build`) to simulate; wins over "
@@ -35,30 +36,40 @@ class NodeParams(Strict):
     mesh: Path = Field("", description="mesh file that fills ${mesh} in scene_file")
     frame_id: text(min_len=1, max_len=256) = Field("world", description="frame of every published header; "
                                                                         "commands must name it or a handle")
-    sim_rate_hz: _rate(1.0, 1000.0) = Field(60.0, description="simulator frames per second of simulated time",
-                                            runtime=True)
-    publish_rate_hz: _rate(0.5, 240.0) = Field(30.0, description="rate of ~/mesh and ~/front_stats", runtime=True)
-    front_wireframe_rate_hz: _rate(0.0, 60.0) = Field(2.0, description="rate of ~/front; 0 = off", runtime=True)
+    sim_rate_hz: _rate(1.0, 1000.0) = Field(60.0, description="simulator frames per second of simulated time, "
+                                                              "paced to real time", runtime=True)
+    publish_rate_hz: _rate(0.5, 240.0) = Field(30.0, description="rate of ~/mesh and ~/front_stats (from the "
+                                                                 "latest finished frame)", runtime=True)
+    front_wireframe_rate_hz: _rate(0.0, 60.0) = Field(2.0, description="rate of ~/front (the front tets' edges); "
+                                                                        "0 = off", runtime=True)
     publish_clock: Flag = Field(False, description="publish /clock in simulated time", runtime=True)
-    T3: real(ge=-1.0, le=100.0) = Field(-1.0, description="refinement threshold; -1 = the body's own "
-                                                          "(simulation.switching.T3)", runtime=True)
-    color_by: choice("youngs", "level", "strain") = Field("youngs", description="mesh colour", runtime=True)
+    T3: real(ge=-1.0, le=100.0) = Field(-1.0, description="refinement threshold of the front's indicator; -1 = "
+                                                          "the body's own (simulation.switching.T3)", runtime=True)
+    color_by: choice("youngs", "level", "strain") = Field(
+        "youngs", description="mesh colour: youngs (log Young's modulus), level (front level) or strain (Green "
+                              "strain norm)", runtime=True)
     command_timeout_s: real(ge=0.0, le=3600.0, unit="s") = Field(
-        0.5, description="a wrench is zeroed after this long without a newer one; 0 = never", runtime=True)
+        0.5, description="a wrench is zeroed after this long without a newer one (simulated time); 0 = never",
+        runtime=True)
     max_force_n: real(ge=0.0, le=1.0e6, unit="N") = Field(
         100.0, description="largest accepted force (N) and torque (N m) magnitude", runtime=True)
     poke_radius: real(ge=1.0e-5, le=10.0, unit="m") = Field(
         0.01, description="rest-space radius of the patch a /clicked_point pushes", runtime=True)
-    poke_force_n: real(ge=0.0, le=1.0e6, unit="N") = Field(2.0, description="total force of a poke", runtime=True)
-    poke_duration_s: real(ge=0.0, le=60.0, unit="s") = Field(0.3, description="how long a poke pushes",
-                                                             runtime=True)
+    poke_force_n: real(ge=0.0, le=1.0e6, unit="N") = Field(
+        2.0, description="total force of a poke, along the inward surface normal", runtime=True)
+    poke_duration_s: real(ge=0.0, le=60.0, unit="s") = Field(0.3, description="how long a poke pushes (simulated "
+                                                                              "time)", runtime=True)
     poke_max_distance: real(ge=0.0, le=10.0, unit="m") = Field(
         0.02, description="a clicked point farther than this from the surface is rejected", runtime=True)
-    numba_threads: count(ge=0, le=256) = Field(1, description="threads of the kernels; 0 = one per core",
-                                               runtime=True)
-    record: Flag = Field(False, description="record the session to record_path (MCAP)", runtime=True)
-    record_path: Path = Field("", description="recording file; empty: a name with the date and time")
-    record_mesh_rate_hz: _rate(0.0, 240.0) = Field(10.0, description="rate of ~/mesh in a recording")
+    numba_threads: count(ge=0, le=256) = Field(
+        1, description="threads of the simulation kernels; 0 = one per core. 1 is the safe default on a machine "
+                       "whose other cores are busy (a parallel step waits for its slowest thread)", runtime=True)
+    record: Flag = Field(False, description="record the session to record_path (MCAP); ~/record toggles it",
+                         runtime=True)
+    record_path: Path = Field("", description="recording file; empty: tet_adaptive_<date>_<time>.mcap in the "
+                                              "working directory")
+    record_mesh_rate_hz: _rate(0.0, 240.0) = Field(10.0, description="rate of ~/mesh in a recording (simulated "
+                                                                     "time)")
 
 
 def parameter_table(model=NodeParams):
