@@ -66,11 +66,11 @@ def run(model, simulation, duration, rate, embed, label, schedule=None, start=No
         if schedule:
             schedule(sim, k / rate)
         best = np.inf
+        if k < 3:
+            before = sim.snapshot()
         for attempt in range(REPEAT_FIRST if k < 3 else 1):
             if attempt:  # the same frame again from the same state (bitwise the same result)
                 sim.restore(before)
-            elif k < 3:
-                before = sim.snapshot()
             t0 = time.perf_counter()
             st = sim.step(1.0 / rate)
             best = min(best, time.perf_counter() - t0)
@@ -85,8 +85,10 @@ def run(model, simulation, duration, rate, embed, label, schedule=None, start=No
 
 
 def full_run(model, simulation, duration, rate, embed, schedule=None, start=None, schedule_key="", reuse=False):
-    """The full-resolution reference run; with ``reuse``, loaded from bench/.cache when an
-    identical one (tree, settings, duration, schedule) was run before.
+    """Run the full-resolution reference.
+
+    With ``reuse``, it is loaded from bench/.cache when an identical one (tree, settings,
+    duration, schedule) was run before.
 
     Reuse is for iterating on the adaptive side only: its wall times are those of the earlier
     run on this machine, and a change of the simulator's code is not part of the key.
@@ -105,7 +107,7 @@ def full_run(model, simulation, duration, rate, embed, schedule=None, start=None
 
 
 def compare(full, adaptive, length):
-    """The figures of issue 3 from a full-resolution and an adaptive run of the same length."""
+    """Return the figures of issue 3 from a full-resolution and an adaptive run of the same length."""
     wf, wa = full["wall"], adaptive["wall"]
     n = len(wf)
     tenth = max(1, n // 10)
@@ -176,7 +178,7 @@ def plots(outdir, prefix, full, adaptive, cmp, rate, sweep=None):
 
 
 def public(cmp):
-    """The JSON-able part of compare()'s result."""
+    """Return the JSON-able part of compare()'s result."""
     return {k: v for k, v in cmp.items() if not k.endswith("_per_frame")}
 
 

@@ -83,27 +83,32 @@ def main(argv=None):
             start = settler.snapshot()
             CACHE.mkdir(parents=True, exist_ok=True)
             settled.write_bytes(pickle.dumps(start))
-            print(f"  settled {args.settle:g} s, max speed {np.abs(settler.velocities).max():.2e} m/s", file=sys.stderr)
+            print(f"  settled {args.settle:g} s, max speed {np.abs(settler.velocities).max():.2e} m/s",
+                  file=sys.stderr)
     full = full_run(model, base, args.duration, RATE, embed, schedule=schedule, start=start,
-                    schedule_key=f"push {args.force} N for {args.push} s, settled {args.settle} s", reuse=args.reuse_full)
+                    schedule_key=f"push {args.force} N for {args.push} s, settled {args.settle} s",
+                    reuse=args.reuse_full)
     inside = winding_numbers(tree.rest_positions[embed[0]], tree.render_positions, tree.render_faces) > 0.5
 
     def adaptive(extra):
-        switching = dict(json.loads(args.switching), T3=args.T3, coarsen_indicator=args.coarsen_indicator, **extra)
+        switching = dict(json.loads(args.switching), T3=args.T3, coarsen_indicator=args.coarsen_indicator,
+                         **extra)
         res = run(model, dict(base, mode="adaptive", switching=switching), args.duration, RATE, embed,
                   f"adaptive {extra}", schedule=schedule, start=start)
         cmp = compare(full, res, length)
         out = public(cmp)
         # METHOD.md 4 measures every finest vertex, including the voxel cover's corners outside
         # the bunny; the same figures over the vertices inside its surface say how the body fares
-        err = np.linalg.norm(res["positions"][:, inside].astype(np.float64) - full["positions"][:, inside], axis=2) / length
+        err = np.linalg.norm(res["positions"][:, inside].astype(np.float64) - full["positions"][:, inside],
+                             axis=2) / length
         out["err_avg_inside_surface"] = float(err.mean())
         out["err_max_inside_surface"] = float(err.max())
         worst = embed[0][cmp["err_max_vertex"]]
+        worst_rest = tree.rest_positions[worst]
         out["err_max_where"] = {"time_s": (cmp["err_max_frame"] + 1) / RATE,
-                                "rest_position_m": tree.rest_positions[worst].round(4).tolist(),
-                                "inside_surface_bbox": bool(np.all((tree.rest_positions[worst] >= tree.render_positions.min(0))
-                                                                   & (tree.rest_positions[worst] <= tree.render_positions.max(0))))}
+                                "rest_position_m": worst_rest.round(4).tolist(),
+                                "inside_surface_bbox": bool(np.all((worst_rest >= tree.render_positions.min(0))
+                                                                   & (worst_rest <= tree.render_positions.max(0))))}
         out.update({"switching": switching, "adaptive_seconds": float(res["wall"].sum())})
         return res, cmp, out
 

@@ -44,7 +44,7 @@ NODE = "/tet_adaptive_sim"
 
 
 def bunny_scene(folder):
-    """The bunny scene with a handle on its back (YAML path)."""
+    """Return the bunny scene with a handle on its back (YAML path)."""
     import yaml
 
     scene = yaml.safe_load((ROOT / "config" / "scenes" / "bunny.yaml").read_text())

@@ -1,7 +1,8 @@
 #!/usr/bin/env python3
 """The paper's box experiment (Figs. 6-8): adaptive vs full resolution, sagging from rest.
 
-    python bench/paper_box.py --json OUT.json --png DIR [--duration 2] [--sweep 0.04 0.1 0.15 0.25] [--pinned 0 1] [--reuse-full]
+    python bench/paper_box.py --json OUT.json --png DIR [--duration 2]
+        [--sweep 0.04 0.1 0.15 0.25] [--pinned 0 1] [--reuse-full]
 
 A 0.4 x 0.1 x 0.1 m box (E 1e6 Pa, nu 0.3, rho 1000), fixed to a wall at x = 0, sags under
 gravity from rest; 16 x 4 x 4 cubes x 6 tets = 1536 base tets, 2 levels = 98304 leaves.
@@ -15,8 +16,6 @@ box's longest edge.
 import argparse
 import json
 import sys
-
-import numpy as np
 
 from _common import build_model, cached_tree, compare, finest_vertices, full_run, plots, public, run
 from tet_adaptive_ros.scene import BoxBody, default_box_scene
@@ -32,7 +31,8 @@ def main(argv=None):
     ap.add_argument("--duration", type=float, default=2.0)
     ap.add_argument("--cells", type=int, nargs=3, default=[16, 4, 4])
     ap.add_argument("--levels", type=int, default=2)
-    ap.add_argument("--T3", type=float, default=SimConfig().T3, help="the threshold reported at top level (default: the simulator's)")
+    ap.add_argument("--T3", type=float, default=SimConfig().T3,
+                    help="the threshold reported at top level (default: the simulator's)")
     ap.add_argument("--sweep", type=float, nargs="*", default=[0.04, 0.1, 0.15, 0.25])
     ap.add_argument("--pinned", type=int, nargs="*", default=[],
                     help="also run these levels pinned (mode=level) as reference points")
@@ -67,8 +67,9 @@ def main(argv=None):
     out = public(main_cmp)
     out["full_seconds"] = float(full["wall"].sum())
     out["adaptive_seconds"] = float(main_res["wall"].sum())
+    at_tip = tree.rest_positions[embed[0], 0] > 0.4 - 1e-9
     out["final_tip_deflection_m"] = float(
-        (full["positions"][-1, :, 2] - tree.rest_positions[embed[0], 2])[tree.rest_positions[embed[0], 0] > 0.4 - 1e-9].mean())
+        (full["positions"][-1, :, 2] - tree.rest_positions[embed[0], 2])[at_tip].mean())
     out["sweep"] = [public(c) for c in sweep]
     if pinned:
         out["pinned_levels"] = pinned

@@ -43,7 +43,7 @@ FRAME_RATE = 60.0
 
 
 def push(t):
-    """The scripted command at simulated time t: push the tip down 1 s of every 4."""
+    """Return the scripted command at simulated time t: push the tip down 1 s of every 4."""
     return (0.0, 0.0, -2.0) if (t % 4.0) < 1.0 else (0.0, 0.0, 0.0)
 
 
