@@ -28,16 +28,26 @@ def pytest_collection_modifyitems(config, items):
 
 @pytest.fixture(scope="session")
 def models_dir():
-    """The shared test models (Y-up, unitless); tests that need them skip when absent."""
+    """Return the shared test models' folder (Y-up, unitless); tests that need them skip when absent."""
     if not MODELS.is_dir():
         pytest.skip(f"test models not found at {MODELS}")
     return MODELS
 
 
+def _console_script(name):
+    exe = Path(sys.executable).parent / name
+    if not exe.exists():
+        pytest.skip(f"{name} is not installed next to {sys.executable} (pip install -e .)")
+    return str(exe)
+
+
 @pytest.fixture(scope="session")
 def tet_adaptive_exe():
-    """The installed ``tet-adaptive`` console script next to this interpreter."""
-    exe = Path(sys.executable).parent / "tet-adaptive"
-    if not exe.exists():
-        pytest.skip(f"tet-adaptive is not installed next to {sys.executable} (pip install -e .)")
-    return str(exe)
+    """Return the installed ``tet-adaptive`` console script next to this interpreter."""
+    return _console_script("tet-adaptive")
+
+
+@pytest.fixture(scope="session")
+def sim_node_exe():
+    """Return the installed ``sim_node`` console script (the ROS 2 node) next to this interpreter."""
+    return _console_script("sim_node")

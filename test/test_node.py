@@ -34,14 +34,6 @@ def ros_env(tmp_path_factory):
     return dict(os.environ, **env)
 
 
-@pytest.fixture(scope="module")
-def sim_node_exe():
-    exe = Path(sys.executable).parent / "sim_node"
-    if not exe.exists():
-        pytest.skip(f"sim_node is not installed next to {sys.executable} (pip install -e .)")
-    return str(exe)
-
-
 def start_node(exe, env, log, *params):
     """sim_node with ``params`` (``name:=value``), its output going to the file ``log``."""
     args = [exe, "--ros-args"]
@@ -123,7 +115,7 @@ class Client:
         raise AssertionError(f"{n} messages on {key} did not arrive within {timeout} s")
 
     def stats(self):
-        """The latest ~/front_stats as {key: float or str}."""
+        """Return the latest ~/front_stats as {key: float or str}."""
         msg = self.last("front_stats")
         out = {}
         for kv in msg.status[0].values:
@@ -158,7 +150,7 @@ class Client:
         return fut.result()
 
     def set_parameter(self, name, value, timeout=10.0):
-        from rcl_interfaces.msg import Parameter, ParameterValue
+        from rcl_interfaces.msg import Parameter
         from rcl_interfaces.srv import SetParameters
         from rclpy.parameter import Parameter as P
 
