@@ -334,6 +334,19 @@ def test_parameters_out_of_range_or_fixed_are_rejected_and_runtime_ones_apply(no
     assert client.stats()["commands_rejected_parameter_rejected"] >= 3
     before = points(client.last("mesh"))
     colors0 = np.array([[c.r, c.g, c.b] for c in client.last("mesh").colors])
+    from rosgraph_msgs.msg import Clock
+
+    clocks = []
+    client.node.create_subscription(Clock, "/clock", clocks.append, 10)
+    time.sleep(0.5)
+    assert not clocks  # publish_clock defaults to false
+    assert client.set_parameter("publish_clock", True).successful
+    t0 = time.monotonic()
+    while len(clocks) < 10 and time.monotonic() - t0 < 10.0:
+        time.sleep(0.05)
+    assert len(clocks) >= 10 and clocks[-1].clock.sec * 1e9 + clocks[-1].clock.nanosec > 0
+    diag = client.last("diagnostics")
+    assert diag is not None and diag.status[0].name.endswith(": simulation")
     assert client.set_parameter("color_by", "level").successful
     assert client.set_parameter("T3", 0.05).successful
     time.sleep(0.3)

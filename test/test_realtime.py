@@ -8,7 +8,7 @@ import pytest
 
 from tet_adaptive_ros.bodies import resolve_body
 from tet_adaptive_ros.commands import CommandScript, CommandSettings, ScriptedCommand
-from tet_adaptive_ros.realtime import RealTimeRunner, _rest_stats
+from tet_adaptive_ros.realtime import RealTimeRunner, _rest_stats, node_status
 from tet_adaptive_ros.session import run_session
 from tet_adaptive_ros.sim import FrameStats, Simulator, sim_config_from_dict, kernels
 
@@ -146,3 +146,38 @@ def test_kernels_release_the_gil(body):
     assert elapsed["s"] > 0.05, "the kernel call was too short to tell"
     # a GIL-holding kernel would let this loop run only a handful of times (switch interval 5 ms)
     assert spins > 200 * held / 0.05, (spins, held)
+
+
+@pytest.mark.parametrize("args, level, words", [
+    ((30.0, 30, 1.0, 0, False), 0, "running in real time"),
+    ((30.0, 30, 0.0, 0, True), 0, "paused"),
+    ((25.0, 30, 1.0, 0, False), 1, "publishing at 25.0 Hz of 30 Hz"),
+    ((30.0, 30, 0.5, 0, False), 1, "real-time factor 0.50"),
+    ((30.0, 30, 1.0, 2, False), 2, "2 guard resets"),
+    ((10.0, 30, 0.2, 1, False), 2, "publishing at 10.0 Hz"),
+])
+def test_node_status_levels(args, level, words):
+    got_level, message = node_status(*args)
+    assert got_level == level and words in message
+
+
+def test_guard_resets_reach_the_frame_output(body):
+    sim = _sim(body)
+    step = sim.step
+
+    def resetting_step(dt):
+        stats = step(dt)
+        stats.guard_resets = 1  # as a frame whose motion the guard had to stop reports it
+        return stats
+
+    sim.step = resetting_step
+    runner = RealTimeRunner(sim, frame_rate=60.0)
+    runner.request("pause", True)
+    runner.start()
+    try:
+        runner.request("step").wait()
+        assert runner.latest().guard_resets == 1
+        runner.request("reset").wait()
+        assert runner.latest().guard_resets == 0  # ~/reset clears the ERROR
+    finally:
+        runner.stop()

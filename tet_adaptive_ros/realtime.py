@@ -324,6 +324,26 @@ class RealTimeRunner:
             raise
 
 
+def node_status(publish_rate, wanted_rate, real_time_factor, guard_resets, paused, alive=True, error=None):
+    """``(level, message)`` of the node's /diagnostics status: 0 OK; 1 WARN below 90 % of the
+    publish rate or, while running, below 0.95x real time; 2 ERROR after a guard reset (the
+    body could not be stepped and was stopped) or when the simulation thread has stopped."""
+    level, problems = 0, []
+    if guard_resets:
+        level = 2
+        problems.append(f"{guard_resets} guard resets (the body could not be stepped and was stopped; call ~/reset)")
+    if not alive:
+        level = 2
+        problems.append(f"simulation thread stopped: {error!r}")
+    if publish_rate < 0.9 * wanted_rate:
+        level = max(level, 1)
+        problems.append(f"publishing at {publish_rate:.1f} Hz of {wanted_rate:g} Hz")
+    if not paused and real_time_factor < 0.95:
+        level = max(level, 1)
+        problems.append(f"real-time factor {real_time_factor:.2f}")
+    return level, "; ".join(problems) or ("paused" if paused else "running in real time")
+
+
 def _rest_stats(sim):
     """FrameStats-shaped dict of the state before any frame (zeros, the initial front)."""
     levels = np.bincount(sim.model.tree.tet_level[sim.front_tets], minlength=sim.model.n_levels)

@@ -40,7 +40,7 @@ from ..msgs import MarkerEncoder, encode_clock, encode_diagnostic_array, time_to
 from ..msgs.cdr import LINE_LIST, TRIANGLE_LIST, format_value
 from ..node_params import BY_NAME, PARAMETERS, check_change
 from ..node_params import check as check_parameters
-from ..realtime import RateMeter, RealTimeRunner
+from ..realtime import RateMeter, RealTimeRunner, node_status
 from ..session import front_stats_statuses
 from ..sim import Simulator, sim_config_from_dict
 
@@ -185,25 +185,11 @@ class SimNode(Node):
         self.pubs["front"].publish(self.front_encoder.encode(time_to_ns(out.time), points, colors))
 
     def _publish_diagnostics(self):
-        want = self.params["publish_rate_hz"]
         rate = self.publish_meter.rate()
         rtf = self.runner.real_time_factor()
         out = self.runner.latest()
-        level, problems = 0, []
-        if out is not None and out.guard_resets:
-            level = 2
-            problems.append(f"{out.guard_resets} guard resets (the body could not be stepped and was stopped; "
-                            "call ~/reset)")
-        if rate < 0.9 * want:
-            level = max(level, 1)
-            problems.append(f"publishing at {rate:.1f} Hz of {want:g} Hz")
-        if not self.runner.paused and rtf < 0.95:
-            level = max(level, 1)
-            problems.append(f"real-time factor {rtf:.2f}")
-        if not self.runner.alive:
-            level = 2
-            problems.append(f"simulation thread stopped: {self.runner.error!r}")
-        message = "; ".join(problems) or ("paused" if self.runner.paused else "running in real time")
+        level, message = node_status(rate, self.params["publish_rate_hz"], rtf, out.guard_resets if out else 0,
+                                     self.runner.paused, self.runner.alive, self.runner.error)
         values = [("publish_rate_hz", rate), ("real_time_factor", rtf), ("sim_time", out.time if out else 0.0),
                   ("front_tets", out.stats.get("front_tets", 0) if out else 0), ("paused", self.runner.paused),
                   ("recording", self.recorder is not None)]
