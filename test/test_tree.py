@@ -212,8 +212,8 @@ def test_bad_child_link(tree_file, tmp_path):
 
 
 def test_modified_contents_fail_hash(tree_file, tmp_path):
-    def change(d):
-        d["density"] = d["density"] * 1.01
+    def change(d):  # another valid triangle order: only the content hash can tell
+        d["render_faces"] = d["render_faces"][::-1].copy()
     _expect(_rewrite(tree_file, tmp_path / "hash.npz", change), "content hash mismatch")
 
 

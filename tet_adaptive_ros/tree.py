@@ -521,7 +521,10 @@ def validate_tree(tree: TetTree, where="tree") -> None:
     - the render embedding: faces in range, each render vertex's tet a child of its tet one
       level up, barycentrics summing to 1 that reproduce the vertex, inside its tet (within
       1e-5 of the body's size);
-    - the stiffness description and simulation block valid under the scene schema.
+    - the stiffness description and simulation block valid under the scene schema, and the
+      material consistent with them: the leaves' C, Young's modulus and density what the
+      description gives, the parents' density and Young's modulus the volume averages of their
+      children's, the leaves' valid ranges unbounded.
     """
     from .schema.geometry import C_MAX_PA, COORD_MAX_M, DENSITY_MAX, DENSITY_MIN, YOUNGS_MAX_PA, YOUNGS_MIN_PA
 
@@ -601,6 +604,9 @@ def validate_tree(tree: TetTree, where="tree") -> None:
         if bad is not None:
             fail("vertex_parent_edge", (new[bad[0]],), f"{pe[new[bad[0]]].tolist()} is not an edge of two "
                                                        f"distinct vertices in [0, {V})")
+        bad = first(a >= b)
+        if bad is not None:
+            fail("vertex_parent_edge", (new[bad[0]],), f"{pe[new[bad[0]]].tolist()} must be written lowest id first")
         bad = first((vl[a] >= vl[new]) | (vl[b] >= vl[new]))
         if bad is not None:
             fail("vertex_parent_edge", (new[bad[0]],), f"{pe[new[bad[0]]].tolist()}: the edge's ends must be "
@@ -765,17 +771,72 @@ def validate_tree(tree: TetTree, where="tree") -> None:
     from .schema.scene import Stiffness
     from .schema.simulation import Simulation
     from .schema.types import one_line, pd
+    described = {}
     for name, model in (("stiffness", Stiffness), ("simulation", Simulation)):
         text = getattr(tree, name)
         if not isinstance(text, str) or len(text) > MAX_JSON_CHARS:
             fail(name, None, f"must be a JSON text of at most {MAX_JSON_CHARS} characters")
         value = _json_member(text, where, name)
         try:
-            model.validate(value)
+            described[name] = model.validate(value)
         except pd.ValidationError as exc:
             fail(name, None, one_line(exc, name, value))
         except (TypeError, ValueError) as exc:
             fail(name, None, f"{name}: {exc}")
+    _check_material(tree, json.loads(tree.stiffness), described["stiffness"], vols, is_leaf, fail, first)
+
+
+#: leaves are recomputed from the stiffness description in chunks of this many (bounds memory)
+_LEAF_CHUNK = 16384
+#: relative tolerance of recomputed material values (the same arithmetic; rounding order aside)
+MATERIAL_RTOL = 1e-12
+
+
+def _check_material(tree, description, model, vols, is_leaf, fail, first):
+    """The material arrays agree with the stiffness description and with each other.
+
+    Leaves: density is the description's, ``C`` and Young's modulus are what the description gives
+    at the 5 sample points (``build.leaf_material``; not for a voxel grid, whose file need not be
+    on this machine), and the valid range is unbounded. Parents: density and Young's modulus are
+    the volume averages of their children's.
+    """
+    offs = tree.level_offsets
+    leaf_lo = int(offs[-2])
+    bad = first(tree.density[leaf_lo:] != model.density)
+    if bad is not None:
+        fail("density", (leaf_lo + bad[0],), f"{_v(tree.density[leaf_lo + bad[0]])} kg/m^3, but the stiffness "
+                                               f"description says {model.density:g}")
+    vr = tree.valid_range[leaf_lo:]
+    bad = first((vr[..., 0] != -np.inf) | (vr[..., 1] != np.inf))
+    if bad is not None:
+        fail("valid_range", (leaf_lo + bad[0], bad[1]), f"{vr[bad].tolist()}: a leaf's range is unbounded [-inf, inf]")
+    if model.kind != "voxel":
+        from .build import leaf_material
+        from .material import stiffness_from_dict
+        fn = stiffness_from_dict(description)
+        for lo in range(leaf_lo, len(tree.tets), _LEAF_CHUNK):
+            hi = min(lo + _LEAF_CHUNK, len(tree.tets))
+            C, E, _ = leaf_material(fn, tree.rest_positions, tree.tets[lo:hi])
+            scale = np.abs(C).max(axis=(1, 2))[:, None, None]
+            bad = first(np.abs(tree.C[lo:hi] - C) > MATERIAL_RTOL * scale)
+            if bad is not None:
+                fail("C", (lo + bad[0], bad[1], bad[2]), f"{_v(tree.C[lo + bad[0], bad[1], bad[2]])} Pa, but the "
+                                                          f"stiffness description gives {_v(C[bad])} for this leaf")
+            bad = first(np.abs(tree.youngs[lo:hi] - E) > MATERIAL_RTOL * np.abs(E))
+            if bad is not None:
+                fail("youngs", (lo + bad[0],), f"{_v(tree.youngs[lo + bad[0]])} Pa, but the stiffness description "
+                                               f"gives {_v(E[bad])} for this leaf")
+    inner = np.flatnonzero(~is_leaf)
+    if len(inner):
+        kids = tree.tet_children[inner].astype(np.int64)
+        w = vols[kids]
+        for name in ("density", "youngs"):
+            a = getattr(tree, name)
+            mean = np.sum(w * a[kids], axis=1) / np.sum(w, axis=1)
+            bad = first(np.abs(a[inner] - mean) > MATERIAL_RTOL * np.abs(mean))
+            if bad is not None:
+                t = inner[bad[0]]
+                fail(name, (t,), f"{_v(a[t])}, but the volume average of its children is {_v(mean[bad])}")
 
 
 def _v(x):

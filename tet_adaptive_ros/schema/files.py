@@ -175,9 +175,14 @@ def _check_expansion(root, max_nodes, max_depth):
 
 def read_yaml(text, where="YAML"):
     """Parse YAML text safely (see the module docstring); InputError naming ``where`` and the line."""
-    loader = BoundedLoader(text)
+    loader = None
     try:
+        loader = BoundedLoader(text)  # the reader checks the characters here already
         return loader.get_single_data()
+    except yaml.reader.ReaderError as exc:
+        raise InputError(f"{where}: not valid YAML: character {exc.position + 1}: unacceptable character "
+                         f"#x{exc.character:04x} ({exc.reason})" if isinstance(exc.character, int) else
+                         f"{where}: not valid YAML: {exc.reason}") from None
     except _Refused as exc:
         raise InputError(f"{where}: refused: {exc}") from None
     except yaml.MarkedYAMLError as exc:
@@ -190,7 +195,8 @@ def read_yaml(text, where="YAML"):
     except RecursionError:
         raise InputError(f"{where}: refused: nested too deeply") from None
     finally:
-        loader.dispose()
+        if loader is not None:
+            loader.dispose()
 
 
 def load_yaml_file(path, what="YAML file", max_bytes=MAX_YAML_BYTES):
