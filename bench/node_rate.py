@@ -43,6 +43,29 @@ MODELS = ROOT.parent / "shared" / "data" / "models"
 NODE = "/tet_adaptive_sim"
 
 
+def marker_points(data):
+    """``(stamp s, points (N, 3))`` of a CDR-encoded visualization_msgs/Marker, read with numpy
+    (a typed Marker of 20k points takes this client ~100 ms to deserialize: it would measure
+    itself, not the node)."""
+    def string_end(off):
+        n = int(np.frombuffer(data, "<u4", 1, off)[0])
+        return off + 4 + n
+
+    def align(off, a):
+        return off + (-(off - 4)) % a  # alignment counts from the end of the 4-byte encapsulation
+
+    sec, nanosec = np.frombuffer(data, "<i4", 2, 4)
+    off = string_end(12)                       # header.frame_id
+    off = string_end(align(off, 4))            # ns
+    off = align(off, 4) + 12                   # id, type, action
+    off = align(off, 8) + 8 * 7 + 8 * 3        # pose, scale
+    off = align(off, 4) + 16 + 8 + 1           # color, lifetime, frame_locked
+    off = align(off, 4)
+    n = int(np.frombuffer(data, "<u4", 1, off)[0])
+    off = align(off + 4, 8) if n else off + 4
+    return sec + 1e-9 * nanosec, np.frombuffer(data, "<f8", 3 * n, off).reshape(n, 3)
+
+
 def bunny_scene(folder):
     """Return the bunny scene with a handle on its back (YAML path)."""
     import yaml
@@ -102,17 +125,17 @@ def main(argv=None):
     lock = threading.Lock()
     meshes, stats = [], []
 
-    def on_mesh(m):
-        pts = np.array([[p.x, p.y, p.z] for p in m.points])
+    def on_mesh(data):
+        stamp, pts = marker_points(data)
         with lock:
-            meshes.append((time.monotonic(), m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec, pts))
+            meshes.append((time.monotonic(), stamp, pts))
 
     def on_stats(m):
         with lock:
             stats.append((time.monotonic(), {kv.key: kv.value for kv in m.status[0].values}))
 
     latched = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL, reliability=ReliabilityPolicy.RELIABLE)
-    node.create_subscription(Marker, NODE + "/mesh", on_mesh, latched)
+    node.create_subscription(Marker, NODE + "/mesh", on_mesh, latched, raw=True)
     node.create_subscription(DiagnosticArray, NODE + "/front_stats", on_stats, 10)
     wrench_pub = node.create_publisher(WrenchStamped, NODE + "/wrench", 10)
     point_pub = node.create_publisher(PointStamped, "/clicked_point", 10)
