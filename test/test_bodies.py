@@ -1,7 +1,5 @@
 """The node's body: the default scene built on first use, cached by content, rebuilt on change."""
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 

@@ -168,7 +168,8 @@ def test_truncated_tree_file(tet_adaptive_exe, box_tree, tmp_path):
 def test_usage_errors(tet_adaptive_exe, tmp_path):
     proc = run(tet_adaptive_exe, "build")  # --out is required
     assert proc.returncode == 2 and "Traceback" not in proc.stderr and "--out" in proc.stderr
-    assert_clean_error(run(tet_adaptive_exe, "build", "--box", "--levels", 12, "--out", tmp_path / "x.npz"), 2, "levels")
+    assert_clean_error(run(tet_adaptive_exe, "build", "--box", "--levels", 12, "--out", tmp_path / "x.npz"),
+                       2, "levels")
     assert_clean_error(run(tet_adaptive_exe, "build", "--box", "--out", tmp_path / "no" / "dir" / "x.npz",
                            "--box-cells", 1, 1, 1, "--levels", 0), 2, "does not exist")
 
@@ -197,7 +198,8 @@ def test_run_tree_prints_per_second_summary_and_json(tet_adaptive_exe, box_tree,
 def test_run_scene_in_pinned_mode(tet_adaptive_exe, tmp_path):
     scene = tmp_path / "small.yaml"
     scene.write_text("body: {kind: box, size: [0.2, 0.05, 0.05], cells: [4, 1, 1]}\nlevels: 1\n"
-                     "simulation:\n  gravity: [0, 0, -9.81]\n  fixed: [{box: {min: [-1, -1, -1], max: [1.0e-6, 1, 1]}}]\n")
+                     "simulation:\n  gravity: [0, 0, -9.81]\n"
+                     "  fixed: [{box: {min: [-1, -1, -1], max: [1.0e-6, 1, 1]}}]\n")
     proc = run(tet_adaptive_exe, "run", scene, "--duration", 0.5, "--mode", "finest", "--no-progress")
     assert proc.returncode == 0, proc.stderr
     assert "finest front" in proc.stderr

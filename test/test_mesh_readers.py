@@ -10,7 +10,6 @@ from tet_adaptive_ros.errors import InputError
 from tet_adaptive_ros.mesh import box_tets, read_surface_mesh, read_tet_mesh, tet_volumes
 
 
-
 @pytest.fixture(scope="module")
 def box():
     v, t = box_tets((0.3, 0.2, 0.1), (3, 2, 2))
@@ -178,7 +177,7 @@ def write_vtu(path, v, t, mode="ascii"):
 
 def write_tetgen(stem, v, t, base=1):
     ids = np.arange(len(v)) + base
-    node = [f"# written by the test", f"{len(v)} 3 1 1"]
+    node = ["# written by the test", f"{len(v)} 3 1 1"]
     node += [f"{i} {_fmt(x)} 0.5 {i % 2}  # comment" for i, x in zip(ids, v)]
     stem.with_suffix(".node").write_text("\n".join(node) + "\n")
     ele = [f"{len(t)} 4 1"] + [f"{k + base} " + " ".join(map(str, ids[e])) + " 7"

@@ -39,7 +39,7 @@ STRINGS = ["", "a", "ab", "abc", "abcd", "world", "frame_7", "tet_adaptive_sim"]
 
 @pytest.fixture(scope="module")
 def typestore():
-    """rosbags' Jazzy types plus our FrontStats from its shipped text."""
+    """Return rosbags' Jazzy types plus our FrontStats from its shipped text."""
     ts = get_typestore(Stores.ROS2_JAZZY)
     ts.register(get_types_from_msg(msg_text(FRONT_STATS), FRONT_STATS))
     return ts
@@ -320,8 +320,11 @@ def test_front_stats_of_a_real_frame(typestore):
 # --- rclpy: real message classes ------------------------------------------------------------------------
 
 def assert_same_but_padding(ours, theirs):
-    """Equal length; every byte where rclpy's differs is a zero of ours (padding Fast CDR leaves
-    uninitialized). The exact bytes are pinned by the rosbags tests above."""
+    """Assert equal length, and that every byte where rclpy's differs is a zero of ours.
+
+    Those are padding, which Fast CDR leaves uninitialized. The exact bytes are pinned by the
+    rosbags tests above.
+    """
     assert len(ours) == len(theirs)
     a, b = np.frombuffer(ours, np.uint8), np.frombuffer(theirs, np.uint8)
     assert not np.any(a[a != b]), "bytes differ outside padding"
@@ -394,7 +397,6 @@ def test_small_messages_against_rclpy():
         # and our decoders read what rclpy serializes
         assert decode_wrench_stamped(serialize_message(w))[1] == fid
         assert decode_point_stamped(serialize_message(p))[2].tolist() == [0.1, 0.0, -0.3]
-
 
 
 def test_type_hashes_are_jazzys_and_front_stats_current():

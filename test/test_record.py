@@ -53,7 +53,7 @@ def tree_file(tmp_path_factory):
 
 
 def top_point(tree_file):
-    """A point on the body's top face, where a poke lands."""
+    """Return a point on the body's top face, where a poke lands."""
     from tet_adaptive_ros.tree import load_tree
     rest = load_tree(tree_file).render_positions
     top = rest[rest[:, 2] > rest[:, 2].max() - 1e-9]

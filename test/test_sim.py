@@ -29,9 +29,8 @@ def stiff_tree():
 
 
 def _skfem_tip_deflection(tree, youngs, nu, rho, g):
-    """Static linear-elastic P1 solve of the leaf mesh (scikit-fem, independent of our code)."""
+    """Solve the leaf mesh statically, linear-elastic P1 (scikit-fem, independent of our code)."""
     skfem = pytest.importorskip("skfem")
-    from skfem.helpers import dot
     from skfem.models.elasticity import lame_parameters, linear_elasticity
 
     leaf = tree.level_tets(tree.n_levels - 1)
@@ -240,7 +239,7 @@ def test_minimum_dwell_holds_refined_tets_for_that_many_frames(tree_l1):
 
 
 def _pinned(tree, front, **cfg):
-    """A simulator pinned (mode=level, no switching) to a given front."""
+    """Return a simulator pinned (mode=level, no switching) to a given front."""
     sim = Simulator(tree, dict({"mode": "level", "level": 0}, **cfg))
     sim.set_front(front)
     return sim
@@ -270,8 +269,10 @@ def test_multirate_classes_respect_every_tets_own_cfl_bound(tree_l1):
 
 
 def test_multirate_agrees_with_single_rate_in_motion_and_at_rest(tree_l1):
-    """Same mixed front, with and without multi-rate: close while it swings; at rest the
-    asynchronous impulses leave an offset that shrinks with the step (consistent)."""
+    """Same mixed front, with and without multi-rate: close while it swings.
+
+    At rest the asynchronous impulses leave an offset that shrinks with the step (consistent).
+    """
     def sag(multirate, cfl):
         sim = _pinned(tree_l1, _mixed_front(tree_l1), fixed=WALL, multirate=multirate, cfl=cfl)
         rest = sim.model.rest_positions
@@ -311,8 +312,10 @@ def test_multirate_undamped_energy_bounded_on_a_mixed_front(tree_l1):
 
 
 def test_coarsening_waits_while_it_would_move_the_body(tree_l1):
-    """A bent body: the children coarsen only where their edge midpoints lie within
-    coarsen_midpoint_tol of the parents' straight edges."""
+    """A bent body: the children coarsen only where they lie close to the parents' straight edges.
+
+    Close: their edge midpoints lie within coarsen_midpoint_tol of those edges.
+    """
     from tet_adaptive_ros.sim.config import sim_config_from_dict
     from tet_adaptive_ros.sim.front import tet_strain
     model = Simulator(tree_l1, {}).model
@@ -328,12 +331,16 @@ def test_coarsening_waits_while_it_would_move_the_body(tree_l1):
 
 
 def test_isotropic_material_path_matches_the_general_one():
-    """Leaves of a graded body each have their own isotropic C: the kernel streams (lambda, mu)
-    for them; forcing the general 21-entry path gives the same motion to round-off."""
+    """Leaves of a graded body each have their own isotropic C.
+
+    The kernel streams (lambda, mu) for them; forcing the general 21-entry path gives the same
+    motion to round-off.
+    """
     from tet_adaptive_ros.material import isotropic_C
     from tet_adaptive_ros.sim import kernels
     E, nu = 3e5, 0.3
-    Cp, lame, iso = kernels.pack_materials(np.stack([isotropic_C(E, nu), isotropic_C(E, nu) + np.diag([0, 0, 0, 1e3, 0, 0])]))
+    Cp, lame, iso = kernels.pack_materials(np.stack([isotropic_C(E, nu),
+                                                     isotropic_C(E, nu) + np.diag([0, 0, 0, 1e3, 0, 0])]))
     assert iso.tolist() == [True, False]
     assert lame[0] == pytest.approx([E * nu / ((1 + nu) * (1 - 2 * nu)), E / (2 * (1 + nu))], rel=1e-12)
     tree = box_tree(stiffness={"kind": "gradient", "axis": "x", "start": 0.0, "end": 0.4,

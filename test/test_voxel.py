@@ -9,7 +9,6 @@ from tet_adaptive_ros.mesh import (read_surface_mesh, tet_volumes, to_ros_frame,
 from tet_adaptive_ros.mesh.topology import face_counts
 
 
-
 def test_winding_numbers_box():
     m = trimesh.creation.box(extents=(1, 1, 1))
     w = winding_numbers([[0, 0, 0], [0.4, -0.3, 0.2], [2, 0, 0], [0, 0, -0.8]],
