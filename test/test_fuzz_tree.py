@@ -38,10 +38,10 @@ LONG = os.environ.get("TET_ADAPTIVE_FUZZ_LONG") == "1" or any("fuzz_long" in a f
 #: examples per property in the default run and in the long run
 EXAMPLES, LONG_EXAMPLES = 40, 1000
 
-#: members whose every change a valid file cannot absorb (index arrays and level bookkeeping);
-#: render_faces is not among them: another triangle list over the same vertices is a valid mesh
+#: members whose every change a valid file cannot absorb (index arrays and level bookkeeping; the
+#: render mesh must stay closed and consistently wound)
 STRUCTURAL = ["tets", "vertex_level", "vertex_parent_edge", "level_offsets", "tet_level", "tet_parent",
-              "tet_children", "tet_fine_vertices", "child_diagonal", "render_tet"]
+              "tet_children", "tet_fine_vertices", "child_diagonal", "render_tet", "render_faces"]
 FLOAT_MEMBERS = [k for k, spec in MEMBERS.items() if spec[0] == "float64"]
 ARRAY_MEMBERS = [k for k, spec in MEMBERS.items() if spec[0] != "str"]
 
@@ -153,7 +153,7 @@ def _edit_value(data, members, name):
 
 
 def prop_structural_edit(data, d):
-    """A hand edit of a structural member, the hash recomputed: caught, or nothing changed."""
+    """Edit a structural member by hand (hash recomputed): caught, or nothing changed."""
     members = dict(_Original.get()[2])
     for name in data.draw(st.lists(st.sampled_from(STRUCTURAL), min_size=1, max_size=3, unique=True)):
         members[name] = _edit_value(data, members, name)
@@ -240,7 +240,7 @@ def prop_json_members(data, d):
 
 
 def prop_unknown_key_in_blocks(data, d):
-    """An unknown key at any depth of the stiffness or simulation block, hash recomputed: an error."""
+    """Add an unknown key at any depth of the stiffness or simulation block (hash recomputed): an error."""
     members = dict(_Original.get()[2])
     name = data.draw(st.sampled_from(["stiffness", "simulation"]))
     doc = json.loads(str(members[name]))
@@ -263,7 +263,8 @@ def prop_unknown_key_in_blocks(data, d):
 
 PROPS = {"bytes": prop_bytes, "truncate": prop_truncate, "structural_edit": prop_structural_edit,
          "nonphysical_value": prop_nonphysical_value, "dtype_or_shape": prop_dtype_or_shape,
-         "members": prop_members, "json_members": prop_json_members, "unknown_key_in_blocks": prop_unknown_key_in_blocks}
+         "members": prop_members, "json_members": prop_json_members,
+         "unknown_key_in_blocks": prop_unknown_key_in_blocks}
 
 for _name, _prop in PROPS.items():
     globals()[f"test_fuzz_tree_{_name}"] = _fuzz(_prop, EXAMPLES)

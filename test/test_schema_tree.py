@@ -1,6 +1,7 @@
-"""The tree-file validator: every corruption listed in issue 9 is a one-line TreeFileError naming
-the member and the index (exit 3), also when the file's hash was recomputed (a hand-edited file),
-and nothing is decompressed before the zip directory and the headers are checked.
+"""The tree-file validator: each corruption of issue 9 is a one-line TreeFileError (exit 3).
+
+The message names the member and the index, also when the file's hash was recomputed (a
+hand-edited file), and nothing is decompressed before the zip directory and the headers are checked.
 
 Helpers here (``small_tree``, ``read_members``, ``write_members``) are reused by the fuzz tests.
 """
@@ -37,7 +38,7 @@ SMALL_SCENE = {
 
 
 def make_small_tree():
-    """The small tree (a fresh TetTree)."""
+    """Build the small tree (a fresh TetTree)."""
     tree, _ = build_tree(scene_from_dict(SMALL_SCENE), progress=False)
     return tree
 
@@ -71,7 +72,7 @@ def read_members(path):
 
 
 def rehash(data):
-    """The content hash the loader would compute for these members (None if they do not make a tree)."""
+    """Compute the content hash the loader would for these members (None if they make no tree)."""
     try:
         if data["C"].dtype.kind != "f":
             return None
@@ -181,8 +182,8 @@ def test_meta_of_the_wrong_type(tree_file, tmp_path, meta, fragments):
     ("stiffness", np.arange(3), ["'stiffness': must be a text scalar, got dtype int64 shape (3,)"]),
     ("stiffness", np.array(json.dumps({"kind": "constant", "youngs": "soft"})),
      ["'stiffness': stiffness.youngs: must be a number in [1, 1e12] (Pa), got 'soft'"]),
-    ("stiffness", np.array(json.dumps({"kind": "regions", "regions": [{"shape": "sphere", "center": [0, 0, 0],
-                                                                        "radius": -1, "youngs": 1e5}]})),
+    ("stiffness", np.array(json.dumps({"kind": "regions", "regions": [
+        {"shape": "sphere", "center": [0, 0, 0], "radius": -1, "youngs": 1e5}]})),
      ["'stiffness': stiffness.regions[0].radius: must be a number in (0, 10000] (m), got -1"]),
     ("stiffness", np.array("[" * 100000 + "]" * 100000), ["'stiffness': is not valid JSON"]),
     ("simulation", np.array(json.dumps({"switching": {"T4": 0.1}})),
@@ -316,7 +317,8 @@ def test_negative_indices_do_not_wrap_around(tree_file, tmp_path, member, index,
 
 
 def test_valid_range_order_and_magnitudes(tree_file, tmp_path):
-    expect_tree_error(edited(tree_file, tmp_path, _set("valid_range", (1, 2), [0.5, -0.5])), "'valid_range'[1, 2]: [0.5, -0.5]",
+    expect_tree_error(edited(tree_file, tmp_path, _set("valid_range", (1, 2), [0.5, -0.5])),
+                      "'valid_range'[1, 2]: [0.5, -0.5]",
                       "must satisfy lo <= 0 <= hi")
     expect_tree_error(edited(tree_file, tmp_path, _set("valid_range", (1, 2, 1), 1e290)), "'valid_range'[1, 2, 1]",
                       "1e+290 is outside [-1, 1]")
@@ -369,6 +371,18 @@ def _bary_in(x, p):
     T = np.column_stack([x[1] - x[0], x[2] - x[0], x[3] - x[0]])
     l123 = np.linalg.solve(T, p - x[0])
     return np.concatenate([[1 - l123.sum()], l123])
+
+
+def test_render_mesh_must_stay_closed(tree_file, tmp_path):
+    def drop(d):
+        d["render_faces"] = d["render_faces"][:-1]
+    expect_tree_error(edited(tree_file, tmp_path, drop), "'render_faces'[", "the render mesh is not closed")
+
+    def flip(d):
+        f = d["render_faces"].copy()
+        f[3] = f[3][[0, 2, 1]]
+        d["render_faces"] = f
+    expect_tree_error(edited(tree_file, tmp_path, flip), "'render_faces'[", "the render mesh is not closed")
 
 
 def test_levels_must_be_eight_fold(tree_file, tmp_path):

@@ -150,7 +150,7 @@ class StiffnessFunction:
         return out
 
     def to_json(self):
-        """The description as a JSON string."""
+        """Return the description as a JSON string."""
         return json.dumps(self.describe(), sort_keys=True)
 
     def __call__(self, points):
@@ -213,7 +213,7 @@ MAX_VOXEL_CELLS = 256 ** 3
 
 
 def _read_voxel_grid(path):
-    """The 3-D grid of a voxel stiffness file (.npy): regular file, header checked before the data."""
+    """Read the 3-D grid of a voxel stiffness file (.npy): regular file, header checked before the data."""
     from .schema.files import open_regular
     with open_regular(path, "voxel stiffness file") as fh:
         try:

@@ -113,7 +113,7 @@ class SceneConfig:
     max_leaves: int | None = None
 
     def with_overrides(self, **changes):
-        """A copy with fields replaced, re-validated (body, levels, estimation, leaf limit)."""
+        """Return a copy with fields replaced, re-validated (body, levels, estimation, leaf limit)."""
         new = replace(self, **changes)
         parse(_Levels, new.levels, "levels")
         if "body" in changes:
@@ -178,7 +178,7 @@ def body_kind_for_path(path):
 
 
 def _not_regular(path):
-    """A description of what ``path`` is when it exists and is not a regular file, else None."""
+    """Say what ``path`` is when it exists and is not a regular file (else None)."""
     try:
         mode = path.stat().st_mode
     except OSError:
@@ -204,7 +204,7 @@ def _body_from_model(m, base_dir, where):
 
 
 def parse_body(d, base_dir, where="body"):
-    """A ``body:`` mapping -> :class:`BoxBody` or :class:`MeshBody` (InputError naming the key)."""
+    """Validate a ``body:`` mapping into a :class:`BoxBody` or :class:`MeshBody` (InputError naming the key)."""
     return _body_from_model(parse(Body, d, where), base_dir, where)
 
 
@@ -228,12 +228,12 @@ def _estimation_from_model(m):
 
 
 def parse_estimation(d, where="estimation"):
-    """An ``estimation:`` mapping -> :class:`EstimationConfig`."""
+    """Validate an ``estimation:`` mapping into an :class:`EstimationConfig`."""
     return _estimation_from_model(parse(Estimation, d, where))
 
 
 def scene_from_dict(raw, base_dir=None, name=None, source=None, variables=None, max_leaves=None):
-    """A loaded scene mapping -> :class:`SceneConfig` (raises InputError naming bad keys).
+    """Validate a loaded scene mapping into a :class:`SceneConfig` (InputError naming bad keys).
 
     The whole document, the ``simulation:`` block included, is validated by
     :class:`~tet_adaptive_ros.schema.scene.Scene`; the leaf limit (``max_leaves``, default
@@ -271,7 +271,7 @@ def load_scene(path, variables=None, max_leaves=None):
 
 
 def default_box_scene():
-    """The paper's cantilever (0.4 x 0.1 x 0.1 m, 16 x 4 x 4 cells, 2 levels, E = 1 MPa)."""
+    """Return the paper's cantilever (0.4 x 0.1 x 0.1 m, 16 x 4 x 4 cells, 2 levels, E = 1 MPa)."""
     return scene_from_dict({
         "name": "box",
         "body": {"kind": "box"},
@@ -285,7 +285,7 @@ def default_box_scene():
 
 def mesh_body(path, kind=None, up="z", scale=1.0, fit_size=None, on_ground=False,
               cells_along_longest=8, base_dir=None):
-    """A :class:`MeshBody` for a file, its kind from the extension unless given."""
+    """Return a :class:`MeshBody` for a file, its kind from the extension unless given."""
     path = Path(path).expanduser()
     if base_dir is not None and not path.is_absolute():
         path = Path(base_dir) / path

@@ -84,7 +84,7 @@ class TetTree:
     # ------------------------------------------------------------------ derived views
     @property
     def n_levels(self) -> int:
-        """Number of levels L (level 0 = base, L-1 = leaves)."""
+        """Count the levels L (level 0 = base, L-1 = leaves)."""
         return len(self.level_offsets) - 1
 
     def level_range(self, level: int) -> range:
@@ -100,7 +100,7 @@ class TetTree:
         return tet_volumes(self.rest_positions, self.tets)
 
     def stiffness_description(self) -> dict:
-        """The stiffness description as a dict."""
+        """Return the stiffness description as a dict."""
         return json.loads(self.stiffness)
 
     def compute_hash(self) -> str:
@@ -187,8 +187,6 @@ def subdivide(base_positions, base_tets, levels):
 
 
 # ---------------------------------------------------------------------------- quality
-
-
 
 def tet_quality(positions, tets):
     """Per-tet quality: ``(min_dihedral (T,) degrees, aspect_ratio (T,))``.
@@ -330,7 +328,8 @@ def _read_header(zf, info, where, name):
     except TreeFileError:
         raise
     except Exception as exc:  # zlib, CRC, header syntax: all "this member is damaged"
-        _fail(where, name, None, f"not a readable .npy array (corrupt or truncated: {' '.join(str(exc).split())[:120]})")
+        why = " ".join(str(exc).split())[:120]
+        _fail(where, name, None, f"not a readable .npy array (corrupt or truncated: {why})")
 
 
 def _expected_dtype(name):
@@ -664,8 +663,9 @@ def validate_tree(tree: TetTree, where="tree") -> None:
         bad = first((k < offs[lev + 1][:, None]) | (k >= offs[lev + 2][:, None]))
         if bad is not None:
             t = inner[bad[0]]
-            fail("tet_children", (t, bad[1]), f"{k[bad]} is outside level {lev[bad[0]] + 1}: the children of a level-"
-                                              f"{lev[bad[0]]} tet are level-{lev[bad[0]] + 1} tets in [{offs[lev[bad[0]] + 1]}, {offs[lev[bad[0]] + 2]})")
+            lv = lev[bad[0]]
+            fail("tet_children", (t, bad[1]), f"{k[bad]} is outside level {lv + 1}: the children of a level-{lv} "
+                                              f"tet are level-{lv + 1} tets in [{offs[lv + 1]}, {offs[lv + 2]})")
         bad = first(parent[k] != inner[:, None])
         if bad is not None:
             t = inner[bad[0]]
@@ -736,6 +736,19 @@ def validate_tree(tree: TetTree, where="tree") -> None:
     bad = first((faces < 0) | (faces >= R))
     if bad is not None:
         fail("render_faces", bad, f"vertex id {faces[bad]} is outside [0, {R})")
+    # a closed, consistently wound surface (what build writes: a watertight input surface or the
+    # boundary of a tet mesh) uses every edge as often in one direction as in the other
+    e = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2).astype(np.int64)
+    keys, counts = np.unique(np.concatenate([e[:, 0] * R + e[:, 1], e[:, 1] * R + e[:, 0]]), return_counts=True)
+    fwd = np.searchsorted(keys, e[:, 0] * R + e[:, 1])
+    n_fwd = np.zeros(len(keys), dtype=np.int64)
+    np.add.at(n_fwd, fwd, 1)
+    n_rev = counts - n_fwd
+    bad = first(n_fwd[fwd] != n_rev[fwd])
+    if bad is not None:
+        a_, b_ = e[bad[0]]
+        fail("render_faces", (bad[0] // 3,), f"the render mesh is not closed: edge {a_}-{b_} is used "
+                                             f"{n_fwd[fwd[bad[0]]]} times one way, {n_rev[fwd[bad[0]]]} the other")
     rt = tree.render_tet.astype(np.int64)
     for lev in range(L):
         bad = first((rt[:, lev] < offs[lev]) | (rt[:, lev] >= offs[lev + 1]))
@@ -793,7 +806,7 @@ MATERIAL_RTOL = 1e-12
 
 
 def _check_material(tree, description, model, vols, is_leaf, fail, first):
-    """The material arrays agree with the stiffness description and with each other.
+    """Check that the material arrays agree with the stiffness description and with each other.
 
     Leaves: density is the description's, ``C`` and Young's modulus are what the description gives
     at the 5 sample points (``build.leaf_material``; not for a voxel grid, whose file need not be
@@ -804,8 +817,8 @@ def _check_material(tree, description, model, vols, is_leaf, fail, first):
     leaf_lo = int(offs[-2])
     bad = first(tree.density[leaf_lo:] != model.density)
     if bad is not None:
-        fail("density", (leaf_lo + bad[0],), f"{_v(tree.density[leaf_lo + bad[0]])} kg/m^3, but the stiffness "
-                                               f"description says {model.density:g}")
+        i = leaf_lo + bad[0]
+        fail("density", (i,), f"{_v(tree.density[i])} kg/m^3, but the stiffness description says {model.density:g}")
     vr = tree.valid_range[leaf_lo:]
     bad = first((vr[..., 0] != -np.inf) | (vr[..., 1] != np.inf))
     if bad is not None:
@@ -820,8 +833,8 @@ def _check_material(tree, description, model, vols, is_leaf, fail, first):
             scale = np.abs(C).max(axis=(1, 2))[:, None, None]
             bad = first(np.abs(tree.C[lo:hi] - C) > MATERIAL_RTOL * scale)
             if bad is not None:
-                fail("C", (lo + bad[0], bad[1], bad[2]), f"{_v(tree.C[lo + bad[0], bad[1], bad[2]])} Pa, but the "
-                                                          f"stiffness description gives {_v(C[bad])} for this leaf")
+                i = (lo + bad[0], bad[1], bad[2])
+                fail("C", i, f"{_v(tree.C[i])} Pa, but the stiffness description gives {_v(C[bad])} for this leaf")
             bad = first(np.abs(tree.youngs[lo:hi] - E) > MATERIAL_RTOL * np.abs(E))
             if bad is not None:
                 fail("youngs", (lo + bad[0],), f"{_v(tree.youngs[lo + bad[0]])} Pa, but the stiffness description "
@@ -840,7 +853,7 @@ def _check_material(tree, description, model, vols, is_leaf, fail, first):
 
 
 def _v(x):
-    """A number of an array for a message: ``nan``, ``1e+290``, ``-3.5``."""
+    """Format a number of an array for a message: ``nan``, ``1e+290``, ``-3.5``."""
     return repr(float(x))
 
 

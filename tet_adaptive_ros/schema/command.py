@@ -1,5 +1,7 @@
 """``tet-adaptive schema``: print the schemas (generated documentation) or check a file against them.
 
+Usage::
+
     tet-adaptive schema                      # every key of scene files, the simulation block, the
                                              # node's parameters and the tree file's members
     tet-adaptive schema simulation --format markdown
@@ -20,7 +22,7 @@ README_SECTIONS = ("scene", "simulation", "tree")
 
 
 def add_max_leaves_arg(p):
-    """The ``--max-leaves N`` flag of the commands that build or load trees."""
+    """Add the ``--max-leaves N`` flag of the commands that build or load trees."""
     p.add_argument("--max-leaves", type=int, metavar="N",
                    help=f"refuse builds and tree files above N leaves (default 2000000, or ${MAX_LEAVES_ENV})")
 
@@ -42,7 +44,7 @@ def add_schema_args(p):
 
 
 def readme_section():
-    """The README's schema tables (markdown), generated from the declarations."""
+    """Generate the README's schema tables (markdown) from the declarations."""
     parts = []
     all_rows = sections()
     for name in README_SECTIONS:

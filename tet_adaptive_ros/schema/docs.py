@@ -134,7 +134,7 @@ def _cell(text):
 
 
 def markdown_table(rows):
-    """A GitHub markdown table of rows."""
+    """Format rows as a GitHub markdown table."""
     out = ["| key | type | range | unit | default | description |", "|---|---|---|---|---|---|"]
     for r in rows:
         out.append("| " + " | ".join(_cell(x) if i else f"`{_cell(x)}`" for i, x in
@@ -143,7 +143,7 @@ def markdown_table(rows):
 
 
 def text_table(rows):
-    """A plain-text listing, one key per line (for a terminal)."""
+    """Format rows as plain text, one key per line (for a terminal)."""
     out = []
     for r in rows:
         bits = [r.type]
@@ -158,7 +158,7 @@ def text_table(rows):
 
 
 def json_rows(rows):
-    """The rows as a JSON array of objects."""
+    """Format rows as a JSON array of objects."""
     return json.dumps([asdict(r) for r in rows], indent=1)
 
 

@@ -54,7 +54,7 @@ def open_regular(path, what="file", error=InputError):
 
 
 def read_limited(path, max_bytes, what="file", error=InputError):
-    """The bytes of a regular file of at most ``max_bytes``; ``error`` (one line) otherwise."""
+    """Read a regular file of at most ``max_bytes`` (bytes); ``error`` (one line) otherwise."""
     with open_regular(path, what, error) as fh:
         size = os.fstat(fh.fileno()).st_size
         if size > max_bytes:

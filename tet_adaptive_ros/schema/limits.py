@@ -50,7 +50,7 @@ def _duration(s):
 
 
 def estimate_build(base_tets, levels):
-    """The :class:`BuildEstimate` of ``base_tets`` subdivided ``levels`` times (exact integers)."""
+    """Estimate ``base_tets`` subdivided ``levels`` times: a :class:`BuildEstimate` (exact counts)."""
     base_tets, levels = int(base_tets), int(levels)
     leaves = base_tets * 8 ** levels
     tets = base_tets * (8 ** (levels + 1) - 1) // 7
@@ -59,7 +59,7 @@ def estimate_build(base_tets, levels):
 
 
 def default_max_leaves():
-    """The leaf limit: ``$TET_ADAPTIVE_MAX_LEAVES`` if set (a positive integer), else the default."""
+    """Return the leaf limit: ``$TET_ADAPTIVE_MAX_LEAVES`` if set (a positive integer), else the default."""
     raw = os.environ.get(MAX_LEAVES_ENV)
     if not raw:
         return DEFAULT_MAX_LEAVES

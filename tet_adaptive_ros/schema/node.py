@@ -6,19 +6,19 @@ from :func:`parameter_table` and checks a ``set_parameters`` request with :func:
 whose InputError message is the reason to put in the ``SetParametersResult``.
 """
 
-from typing import Optional
-
 from ..errors import InputError
 from ._compat import pd
-from .types import Flag, Strict, choice, count, one_line, real, text
+from .types import Flag, Strict, U, choice, count, one_line, real, text
 
 Field = pd.Field
 
+
 def _rate(lo, hi):
-    return real(ge=lo, le=hi, unit="Hz")
+    return real(ge=lo, le=hi, unit=U.Hz)
 
 
 Path = text(max_len=4096)
+ColorBy = choice("youngs", "level", "strain")
 
 
 class NodeParams(Strict):
@@ -40,26 +40,26 @@ class NodeParams(Strict):
                                                               "paced to real time", runtime=True)
     publish_rate_hz: _rate(0.5, 240.0) = Field(30.0, description="rate of ~/mesh and ~/front_stats (from the "
                                                                  "latest finished frame)", runtime=True)
-    front_wireframe_rate_hz: _rate(0.0, 60.0) = Field(2.0, description="rate of ~/front (the front tets' edges); "
-                                                                        "0 = off", runtime=True)
+    front_wireframe_rate_hz: _rate(0.0, 60.0) = Field(
+        2.0, description="rate of ~/front (the front tets' edges); 0 = off", runtime=True)
     publish_clock: Flag = Field(False, description="publish /clock in simulated time", runtime=True)
     T3: real(ge=-1.0, le=100.0) = Field(-1.0, description="refinement threshold of the front's indicator; -1 = "
                                                           "the body's own (simulation.switching.T3)", runtime=True)
-    color_by: choice("youngs", "level", "strain") = Field(
+    color_by: ColorBy = Field(
         "youngs", description="mesh colour: youngs (log Young's modulus), level (front level) or strain (Green "
                               "strain norm)", runtime=True)
-    command_timeout_s: real(ge=0.0, le=3600.0, unit="s") = Field(
+    command_timeout_s: real(ge=0.0, le=3600.0, unit=U.s) = Field(
         0.5, description="a wrench is zeroed after this long without a newer one (simulated time); 0 = never",
         runtime=True)
-    max_force_n: real(ge=0.0, le=1.0e6, unit="N") = Field(
+    max_force_n: real(ge=0.0, le=1.0e6, unit=U.N) = Field(
         100.0, description="largest accepted force (N) and torque (N m) magnitude", runtime=True)
-    poke_radius: real(ge=1.0e-5, le=10.0, unit="m") = Field(
+    poke_radius: real(ge=1.0e-5, le=10.0, unit=U.m) = Field(
         0.01, description="rest-space radius of the patch a /clicked_point pushes", runtime=True)
-    poke_force_n: real(ge=0.0, le=1.0e6, unit="N") = Field(
+    poke_force_n: real(ge=0.0, le=1.0e6, unit=U.N) = Field(
         2.0, description="total force of a poke, along the inward surface normal", runtime=True)
-    poke_duration_s: real(ge=0.0, le=60.0, unit="s") = Field(0.3, description="how long a poke pushes (simulated "
+    poke_duration_s: real(ge=0.0, le=60.0, unit=U.s) = Field(0.3, description="how long a poke pushes (simulated "
                                                                               "time)", runtime=True)
-    poke_max_distance: real(ge=0.0, le=10.0, unit="m") = Field(
+    poke_max_distance: real(ge=0.0, le=10.0, unit=U.m) = Field(
         0.02, description="a clicked point farther than this from the surface is rejected", runtime=True)
     numba_threads: count(ge=0, le=256) = Field(
         1, description="threads of the simulation kernels; 0 = one per core. 1 is the safe default on a machine "
@@ -73,8 +73,11 @@ class NodeParams(Strict):
 
 
 def parameter_table(model=NodeParams):
-    """One dict per parameter: ``name, type ('double'|'integer'|'bool'|'string'), default, min, max,
-    choices, unit, description, runtime``, in declaration order (for ROS parameter descriptors)."""
+    """List the parameters for ROS parameter descriptors, in declaration order.
+
+    One dict per parameter: ``name, type ('double'|'integer'|'bool'|'string'), default, min, max,
+    choices, unit, description, runtime``.
+    """
     from .types import Choice, Count, Flag as _Flag, Real, Text
     rows = []
     for name, f in model.__fields__.items():
@@ -99,7 +102,7 @@ def node_params(values=None):
 
 
 def update_params(current, changes):
-    """A new :class:`NodeParams` with ``changes`` applied, or InputError with the reason.
+    """Return a new :class:`NodeParams` with ``changes`` applied, or raise InputError with the reason.
 
     A parameter that is not ``runtime`` (e.g. ``tree_file``) cannot change while the node runs;
     setting it to its current value is fine.

@@ -12,7 +12,7 @@ from ._compat import pd
 from .geometry import (COORD_MAX_M, Coord, Density, Length, Name, Point, Poisson, Youngs,
                        flat_shape_models)
 from .simulation import MAX_LEVELS, MAX_REGIONS, Simulation
-from .types import Flag, Strict, choice, count, fail_at, real, seq, tagged, text, vec3
+from .types import Flag, Strict, U, choice, count, fail_at, real, seq, tagged, text, vec3
 
 Field = pd.Field
 
@@ -21,12 +21,17 @@ MAX_CELLS_ALONG = 1024
 #: longest file path in a scene
 MAX_PATH = 4096
 
+BoxKind, MeshKind, UpAxis = choice("box"), choice("mesh", "tetmesh"), choice("y", "z")
+ConstantKind, GradientKind, RegionsKind, VoxelKind = (choice("constant"), choice("gradient"), choice("regions"),
+                                                      choice("voxel"))
+Axis, Interpolation = choice("x", "y", "z"), choice("linear", "log")
+
 
 class BoxBodySchema(Strict):
     """The built-in box: ``cells`` cubes of 6 tets each over ``size`` from ``origin``."""
 
-    kind: choice("box") = Field("box", description="box")
-    size: vec3(gt=0.0, le=COORD_MAX_M, unit="m") = Field((0.4, 0.1, 0.1), description="edge lengths [x, y, z]")
+    kind: BoxKind = Field("box", description="box")
+    size: vec3(gt=0.0, le=COORD_MAX_M, unit=U.m) = Field((0.4, 0.1, 0.1), description="edge lengths [x, y, z]")
     cells: seq(count(ge=1, le=100_000), length=3) = Field((16, 4, 4), description="cubes along x, y, z")
     origin: Point = Field((0.0, 0.0, 0.0), description="the minimum corner")
 
@@ -34,10 +39,9 @@ class BoxBodySchema(Strict):
 class MeshBodySchema(Strict):
     """A body read from a file: a surface mesh (``mesh``) voxelised, or a tet mesh (``tetmesh``)."""
 
-    kind: choice("mesh", "tetmesh") = Field(..., description="mesh: OBJ/STL/PLY/OFF surface; tetmesh: "
-                                                             "msh/vtk/vtu/node/ele")
+    kind: MeshKind = Field(..., description="mesh: OBJ/STL/PLY/OFF surface; tetmesh: msh/vtk/vtu/node/ele")
     path: text(min_len=1, max_len=MAX_PATH) = Field(..., description="the mesh file (relative: to the scene's folder)")
-    up: choice("y", "z") = Field("z", description="the file's up axis (the tree is z-up, REP-103)")
+    up: UpAxis = Field("z", description="the file's up axis (the tree is z-up, REP-103)")
     scale: real(gt=0.0, le=1.0e6) = Field(1.0, description="file units -> m, applied first")
     fit_size: Optional[Length] = Field(None, description="scale so that the longest extent is this")
     on_ground: Flag = Field(False, description="translate so that min z = 0, centred in x and y")
@@ -65,7 +69,7 @@ class _StiffnessBase(Strict):
 class ConstantStiffness(_StiffnessBase):
     """One material everywhere."""
 
-    kind: choice("constant") = Field("constant", description="constant")
+    kind: ConstantKind = Field("constant", description="constant")
     youngs: Youngs = Field(1.0e6, description="Young's modulus")
     poisson: Poisson = Field(0.3, description="Poisson ratio")
 
@@ -73,14 +77,14 @@ class ConstantStiffness(_StiffnessBase):
 class GradientStiffness(_StiffnessBase):
     """Young's modulus varying along an axis between two positions."""
 
-    kind: choice("gradient") = Field(..., description="gradient")
-    axis: choice("x", "y", "z") = Field("z", description="the axis")
+    kind: GradientKind = Field(..., description="gradient")
+    axis: Axis = Field("z", description="the axis")
     start: Optional[Coord] = Field(None, description="position of youngs_start (default: the body's lowest)")
     end: Optional[Coord] = Field(None, description="position of youngs_end (default: the body's highest)")
     youngs_start: Youngs = Field(..., description="Young's modulus at start (and before)")
     youngs_end: Youngs = Field(..., description="Young's modulus at end (and after)")
     poisson: Poisson = Field(0.3, description="Poisson ratio")
-    interpolation: choice("linear", "log") = Field("linear", description="linear in E, or in log E")
+    interpolation: Interpolation = Field("linear", description="linear in E, or in log E")
 
     @pd.root_validator(skip_on_failure=True)
     def _distinct_ends(cls, values):
@@ -92,7 +96,7 @@ class GradientStiffness(_StiffnessBase):
 class RegionsStiffness(_StiffnessBase):
     """A background material with regions (boxes, spheres, capsules) of other materials."""
 
-    kind: choice("regions") = Field(..., description="regions")
+    kind: RegionsKind = Field(..., description="regions")
     youngs: Youngs = Field(1.0e6, description="background Young's modulus")
     poisson: Poisson = Field(0.3, description="background Poisson ratio")
     regions: seq(MaterialRegion, max_len=MAX_REGIONS) = Field((), description="later regions win where they overlap")
@@ -105,7 +109,7 @@ class RegionsStiffness(_StiffnessBase):
 class VoxelStiffness(_StiffnessBase):
     """Young's modulus per cell of a 3-D grid (a .npy file) over a box."""
 
-    kind: choice("voxel") = Field(..., description="voxel")
+    kind: VoxelKind = Field(..., description="voxel")
     file: text(min_len=1, max_len=MAX_PATH) = Field(..., description=".npy of shape (nx, ny, nz), Pa per cell")
     bounds: seq(Point, length=2) = Field(..., description="[[xmin, ymin, zmin], [xmax, ymax, zmax]]")
     poisson: Poisson = Field(0.3, description="Poisson ratio")

@@ -10,7 +10,7 @@ from typing import Optional
 from ._compat import pd
 from .geometry import (GEOMETRIES, SHAPES, BoxShape, CapsuleShape, Name, SphereShape, _Named,
                        flat_shape_models)
-from .types import (Flag, Leaf, Strict, choice, count, fail_at, power_of_two, real, seq, show,
+from .types import (Flag, Leaf, Strict, U, choice, count, fail_at, power_of_two, real, seq, show,
                     vec3)
 
 Field = pd.Field
@@ -23,14 +23,15 @@ MAX_REGIONS = 1000
 MAX_LOAD = 1.0e6
 
 Load = vec3(ge=-MAX_LOAD, le=MAX_LOAD)
+Mode = choice("adaptive", "finest", "level")
 
 
 class Damping(Strict):
     """Damping of the explicit integration."""
 
-    kelvin_voigt: real(ge=0.0, le=1.0, unit="s") = Field(
+    kelvin_voigt: real(ge=0.0, le=1.0, unit=U.s) = Field(
         1.0e-4, description="Kelvin-Voigt time: a stress C * kelvin_voigt * strain rate (leaves rigid motion alone)")
-    mass: real(ge=0.0, le=1.0e6, unit="1/s") = Field(
+    mass: real(ge=0.0, le=1.0e6, unit=U.per_s) = Field(
         0.0, description="mass-proportional damping rate (damps rigid motion too; for settling)")
 
 
@@ -89,8 +90,8 @@ class Switching(Strict):
     coarsen_midpoint_tol: real(ge=0.0, le=1.0) = Field(
         1.5e-4, description="how far (fraction of the body's longest bounding-box edge) the children's edge "
                             "midpoints may lie off the parent's straight edges when it coarsens")
-    update_every: count(ge=1, le=1_000_000, unit="frames") = Field(1, description="frames between front updates")
-    min_dwell: count(ge=0, le=1_000_000, unit="frames") = Field(10, description="frames a refined tet stays refined")
+    update_every: count(ge=1, le=1_000_000, unit=U.frames) = Field(1, description="frames between front updates")
+    min_dwell: count(ge=0, le=1_000_000, unit=U.frames) = Field(10, description="frames a refined tet stays refined")
 
 
 class Guard(Strict):
@@ -188,14 +189,14 @@ def _bool_is_enabled(value):
 class Simulation(Strict):
     """The simulator's settings: a scene's ``simulation:`` block (all keys optional)."""
 
-    mode: choice("adaptive", "finest", "level") = Field(
+    mode: Mode = Field(
         "adaptive", description="adaptive front; finest = all leaves (the paper's existing method); "
                                 "level = pinned to `level`")
     level: count(ge=0, le=MAX_LEVELS) = Field(0, description="the pinned level (mode level) or the initial front")
-    frame_rate: real(ge=1.0e-3, le=1.0e4, unit="Hz") = Field(60.0, description="frames per second (CLI, node)")
-    duration: Optional[real(gt=0.0, le=1.0e7, unit="s")] = Field(
+    frame_rate: real(ge=1.0e-3, le=1.0e4, unit=U.Hz) = Field(60.0, description="frames per second (CLI, node)")
+    duration: Optional[real(gt=0.0, le=1.0e7, unit=U.s)] = Field(
         None, description="a run length kept with the scene (not used by the simulator)")
-    gravity: vec3(ge=-1.0e4, le=1.0e4, unit="m/s^2") = Field((0.0, 0.0, -9.81), description="[x, y, z]")
+    gravity: vec3(ge=-1.0e4, le=1.0e4, unit=U.m_per_s2) = Field((0.0, 0.0, -9.81), description="[x, y, z]")
     damping: Damping = Field(Damping(), description="damping")
     cfl: real(ge=1.0e-3, le=1.0) = Field(0.5, description="fraction of each tet's CFL bound h / c used as its step")
     multirate: Multirate = Field(Multirate(), description="multi-rate stepping")
@@ -223,7 +224,7 @@ class Simulation(Strict):
 
 
 def default_region_name(role, index):
-    """The name of an unnamed region: ``fixed0``, ``handles2``."""
+    """Name an unnamed region by its place: ``fixed0``, ``handles2``."""
     return f"{role}{index}"
 
 

@@ -4,6 +4,7 @@ from ._compat import pd
 from .types import Strict, choice, count, text
 
 Field = pd.Field
+FormatName = choice("tet_adaptive_tree")
 
 
 class HexDigest(text(min_len=64, max_len=64)):
@@ -20,6 +21,6 @@ class HexDigest(text(min_len=64, max_len=64)):
 class TreeMeta(Strict):
     """``meta`` of a tree file."""
 
-    format: choice("tet_adaptive_tree") = Field(..., description="the format's name")
+    format: FormatName = Field(..., description="the format's name")
     version: count(ge=1, le=1) = Field(..., description="format version (this build reads 1)")
     content_hash: HexDigest = Field(..., description="sha256 over every array and description")

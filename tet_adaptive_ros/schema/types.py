@@ -26,7 +26,7 @@ SHOW_CHARS = 60
 
 
 def show(value):
-    """A one-line, shortened ``repr`` of a value for an error message."""
+    """Return a one-line, shortened ``repr`` of a value for an error message."""
     if isinstance(value, np.generic):
         value = value.item()
     try:
@@ -53,6 +53,20 @@ def fail_at(loc, message, exc_type=ValueError):
     raise pd.ValidationError([ErrorWrapper(exc_type(message), loc=tuple(loc))], _Anchor)
 
 
+class U:
+    """Unit names (SI) for the leaf types' ``unit`` (names, so declarations hold no string literals)."""
+
+    m = "m"
+    s = "s"
+    N = "N"
+    Hz = "Hz"
+    Pa = "Pa"
+    per_s = "1/s"
+    m_per_s2 = "m/s^2"
+    kg_per_m3 = "kg/m^3"
+    frames = "frames"
+
+
 # ----------------------------------------------------------------------------- leaf types
 
 class Leaf:
@@ -70,12 +84,12 @@ class Leaf:
 
     @classmethod
     def type_text(cls):
-        """What the value is, for the docs ("number", "integer", "one of a, b")."""
+        """Say what the value is, for the docs ("number", "integer", "a | b")."""
         return "value"
 
     @classmethod
     def range_text(cls):
-        """The allowed range for the docs ("", "> 0", "in [0, 1]")."""
+        """Give the allowed range for the docs ("", "> 0", "in [0, 1]")."""
         return ""
 
     @classmethod
@@ -132,7 +146,7 @@ class Real(Leaf):
 
 
 def real(*, gt=None, ge=None, lt=None, le=None, unit=""):
-    """A :class:`Real` type with these bounds and unit (SI)."""
+    """Make a :class:`Real` type with these bounds and unit (SI)."""
     return type("Real", (Real,), dict(gt=gt, ge=ge, lt=lt, le=le, unit=unit))
 
 
@@ -171,7 +185,7 @@ class Count(Leaf):
 
 
 def count(*, ge=None, le=None, unit=""):
-    """A :class:`Count` type with these bounds."""
+    """Make a :class:`Count` type with these bounds."""
     return type("Count", (Count,), dict(ge=ge, le=le, unit=unit))
 
 
@@ -195,7 +209,7 @@ class PowerOfTwo(Count):
 
 
 def power_of_two(*, ge=1, le=None):
-    """A :class:`PowerOfTwo` type with these bounds."""
+    """Make a :class:`PowerOfTwo` type with these bounds."""
     return type("PowerOfTwo", (PowerOfTwo,), dict(ge=ge, le=le))
 
 
@@ -216,7 +230,7 @@ class Choice(Leaf):
 
 
 def choice(*values):
-    """A :class:`Choice` of these words."""
+    """Make a :class:`Choice` of these words."""
     return type("Choice", (Choice,), dict(values=tuple(values)))
 
 
@@ -258,7 +272,7 @@ class Text(Leaf):
 
 
 def text(*, min_len=0, max_len=256):
-    """A :class:`Text` type with these length bounds."""
+    """Make a :class:`Text` type with these length bounds."""
     return type("Text", (Text,), dict(min_len=min_len, max_len=max_len))
 
 
@@ -312,7 +326,7 @@ class Seq(Leaf):
 
 
 def seq(item, *, length=None, min_len=0, max_len=10_000, unit=None):
-    """A :class:`Seq` of ``item`` (a leaf type or a model)."""
+    """Make a :class:`Seq` of ``item`` (a leaf type or a model)."""
     return type("Seq", (Seq,), dict(item=item, length=length, min_len=min_len, max_len=max_len,
                                     unit=item.unit if unit is None and hasattr(item, "unit") else unit or ""))
 
@@ -349,7 +363,7 @@ class Tagged(Leaf):
 
 
 def tagged(key, choices, default=None):
-    """A :class:`Tagged` dispatch on ``key`` over ``choices`` ({tag: model})."""
+    """Make a :class:`Tagged` dispatch on ``key`` over ``choices`` ({tag: model})."""
     return type("Tagged", (Tagged,), dict(key=key, choices=dict(choices), default=default,
                                           accepts_null=default is not None))
 
@@ -366,7 +380,7 @@ class Strict(pd.BaseModel):
 
     @classmethod
     def validate(cls, value):
-        """A model from a mapping (``None``: all defaults); TypeError for anything else."""
+        """Build a model from a mapping (``None``: all defaults); TypeError for anything else."""
         if isinstance(value, cls):
             return value
         if value is None:
@@ -416,7 +430,7 @@ _ADD_VALUE = ("must be a mapping", "must be a list")
 
 
 def _lookup(data, loc):
-    """The value at ``loc`` inside ``data``, or a sentinel when the path does not exist."""
+    """Find the value at ``loc`` inside ``data`` (a sentinel when the path does not exist)."""
     cur = data
     for part in loc:
         if part == "__root__":
@@ -434,7 +448,7 @@ _MISSING = object()
 
 
 def format_path(loc, where=""):
-    """``('handles', 0, 'radius')`` -> ``where.handles[0].radius``."""
+    """Write a location as a path: ``('handles', 0, 'radius')`` -> ``where.handles[0].radius``."""
     out = where or ""
     for part in loc:
         if part == "__root__":
@@ -447,7 +461,7 @@ def format_path(loc, where=""):
 
 
 def one_line(exc, where="", data=_MISSING):
-    """A single-line message for a pydantic ValidationError: the first problem and its path."""
+    """Say in one line what a pydantic ValidationError found: the first problem and its path."""
     errors = exc.errors()
     first = errors[0]
     loc = tuple(first["loc"])

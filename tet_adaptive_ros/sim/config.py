@@ -79,7 +79,7 @@ class RegionSpec:
         return self.region.contains(rest_positions)
 
     def to_dict(self, handle=False):
-        """The region as a ``simulation:`` list entry (flat form)."""
+        """Return the region as a ``simulation:`` list entry (flat form)."""
         if self.vertices is not None:
             out = {"name": self.name, "vertices": [int(v) for v in self.vertices]}
         else:
@@ -128,7 +128,7 @@ class SimConfig:
         object.__setattr__(self, name, _check_attr(name, value))
 
     def to_dict(self):
-        """The settings as a ``simulation:`` block (validates back into an equal SimConfig)."""
+        """Return the settings as a ``simulation:`` block (it validates back into an equal SimConfig)."""
         out = {}
         for attr, (_, _, path) in FLAT_FIELDS.items():
             value = getattr(self, attr)
@@ -148,7 +148,7 @@ class SimConfig:
 
 
 def _check_attr(name, value):
-    """The validated value of one SimConfig attribute (InputError naming its ``simulation.`` path)."""
+    """Validate one SimConfig attribute (InputError naming its ``simulation.`` path)."""
     if name in ("fixed", "handles"):
         items = list(value)
         for i, item in enumerate(items):
@@ -223,7 +223,7 @@ def _merge(base, changes):
 
 
 def validate_sim_update(current, changes):
-    """A new :class:`SimConfig`: ``current`` (a SimConfig or a block) with ``changes`` merged in.
+    """Return a new :class:`SimConfig`: ``current`` (a SimConfig or a block) with ``changes`` merged in.
 
     ``changes`` is a partial ``simulation:`` block, e.g. ``{"switching": {"T3": 0.2}}``;
     mappings merge key by key, lists replace. Raises InputError (one line naming the path)
