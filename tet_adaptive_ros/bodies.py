@@ -28,9 +28,12 @@ DEFAULT_SCENE = Path(__file__).resolve().parent / "scenes" / "node_default.yaml"
 
 @dataclass
 class Body:
-    """A resolved body: ``tree`` (TetTree), ``simulation`` (dict, the scene's block), ``source``
-    (the file it came from), ``tree_path`` (the tree file loaded), ``built`` (True when it was
-    built now rather than loaded) and ``seconds`` (time to build or load)."""
+    """A resolved body and where it came from.
+
+    ``tree`` (TetTree), ``simulation`` (dict, the scene's block), ``source`` (the file it came
+    from), ``tree_path`` (the tree file loaded), ``built`` (True when it was built now rather
+    than loaded) and ``seconds`` (time to build or load).
+    """
 
     tree: object
     simulation: dict
@@ -41,7 +44,7 @@ class Body:
 
 
 def cache_dir():
-    """The folder cached trees go to (created on demand)."""
+    """Return the folder cached trees go to (created on demand)."""
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
     return Path(base) / "tet_adaptive_ros" / "trees"
 

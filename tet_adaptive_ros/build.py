@@ -44,7 +44,7 @@ LEAF_SAMPLE_BARY = np.array([[0.25, 0.25, 0.25, 0.25],
 # ----------------------------------------------------------------------------- base tets
 
 def base_mesh(body):
-    """Base tets and render surface of a body, in the ROS frame (z up, metres).
+    """Build the base tets and render surface of a body, in the ROS frame (z up, metres).
 
     Returns ``(vertices (N, 3) f64, tets (M, 4) i32, render_vertices (R, 3), render_faces (F, 3))``.
     """
@@ -270,7 +270,7 @@ def build_tree(config: SceneConfig, progress=True):
 
 
 def tree_summary(tree: TetTree, path=None):
-    """Counts, quality, bounds and (when ``path`` is given) the file size of a tree."""
+    """Return the counts, quality, bounds and (when ``path`` is given) the file size of a tree."""
     levels = tree.n_levels
     counts = [int(tree.level_offsets[i + 1] - tree.level_offsets[i]) for i in range(levels)]
     stiff = tree.stiffness_description()

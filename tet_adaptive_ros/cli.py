@@ -68,7 +68,7 @@ def _stiffness_from_flag(text):
 
 
 def scene_from_args(args):
-    """The scene file (or a default) with the command line's overrides applied."""
+    """Return the scene file (or a default) with the command line's overrides applied."""
     from dataclasses import replace
 
     from . import scene as sc
@@ -135,7 +135,7 @@ def _fmt_bytes(n):
 
 
 def format_summary(s):
-    """The human-readable summary table of a build or a tree file."""
+    """Return the human-readable summary table of a build or a tree file."""
     lines = []
     head = s.get("scene") or s.get("file") or "tree"
     lines.append(f"{head}: {s['levels']} levels, {s['tets']} tets, {s['vertices']} vertices, "
@@ -145,7 +145,7 @@ def format_summary(s):
         lines.append(f"  {q['level']:>5} {q['tets']:>10} {q['min_dihedral_deg']:>12.2f}\u00b0 "
                      f"{q['max_aspect']:>11.3f} {q['mean_aspect']:>12.3f}")
     lo, hi = s["bounds"]
-    ext = [h - l for l, h in zip(lo, hi)]
+    ext = [high - low for low, high in zip(lo, hi)]
     lines.append(f"  extent {ext[0]:.4g} x {ext[1]:.4g} x {ext[2]:.4g} m, volume {s['volume_m3']:.4g} m^3, "
                  f"E {s['youngs_range_pa'][0]:.4g}..{s['youngs_range_pa'][1]:.4g} Pa ({s['stiffness_kind']})")
     if "estimation_seconds" in s:
@@ -274,7 +274,7 @@ def add_node_args(p):
 
 
 def cmd_node(args):
-    """The ROS 2 node (same as ``ros2 run tet_adaptive_ros sim_node``); needs rclpy."""
+    """Run the ROS 2 node (same as ``ros2 run tet_adaptive_ros sim_node``); needs rclpy."""
     import importlib.util
 
     if importlib.util.find_spec("rclpy") is None:

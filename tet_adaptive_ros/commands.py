@@ -60,15 +60,18 @@ class CommandSettings:
 
     @classmethod
     def from_dict(cls, d):
-        """Settings from :meth:`as_dict` output (unknown keys ignored)."""
+        """Build settings from :meth:`as_dict` output (unknown keys ignored)."""
         known = {k: v for k, v in (d or {}).items() if k in cls.__dataclass_fields__}
         return replace(cls(), **known)
 
 
 @dataclass
 class CommandEvent:
-    """One command and what became of it. ``frame`` is ``Simulator.frame`` when it acted (it
-    acts on the next frame stepped); ``time_ns`` the simulated time then."""
+    """One command and what became of it.
+
+    ``frame`` is ``Simulator.frame`` when it acted (it acts on the next frame stepped);
+    ``time_ns`` the simulated time then.
+    """
 
     kind: str                           # wrench | poke | timeout | poke_end | reset | set
     accepted: bool
@@ -91,8 +94,11 @@ def _vec(v):
 
 
 def event_status(ev: CommandEvent, topic_name=""):
-    """The DiagnosticStatus dict of an event (for ``encode_diagnostic_array``): level 0 accepted,
-    1 rejected; name = the input topic (or the event kind); message = the reason text."""
+    """Return the DiagnosticStatus dict of an event (for ``encode_diagnostic_array``).
+
+    Level 0 accepted, 1 rejected; name = the input topic (or the event kind); message = the
+    reason text.
+    """
     values = [("kind", ev.kind), ("accepted", "true" if ev.accepted else "false"), ("frame", str(ev.frame)),
               ("step", str(ev.step if ev.step >= 0 else ev.frame)),
               ("time_ns", str(ev.time_ns)), ("target", ev.target), ("reason", ev.reason),
@@ -110,8 +116,11 @@ def event_status(ev: CommandEvent, topic_name=""):
 
 
 def event_from_status(status):
-    """Inverse of :func:`event_status` from a decoded status (an object with ``values`` of
-    ``key``/``value`` or a dict as given to it)."""
+    """Invert :func:`event_status`: the event of a decoded status.
+
+    The status is an object with ``values`` of ``key``/``value``, or a dict as given to
+    :func:`event_status`.
+    """
     if isinstance(status, dict):
         vals = dict(status["values"])
         message = status.get("message", "")
@@ -131,9 +140,11 @@ def event_from_status(status):
 
 
 class CommandProcessor:
-    """Judges and applies commands to ``sim`` at frame boundaries (call from the thread that
-    steps it). Every call returns the :class:`CommandEvent` it produced; :attr:`counts` holds
-    accepted and rejected totals by reason."""
+    """Judges and applies commands to ``sim`` at frame boundaries (call from the thread that steps it).
+
+    Every call returns the :class:`CommandEvent` it produced; :attr:`counts` holds accepted and
+    rejected totals by reason.
+    """
 
     def __init__(self, sim, settings: CommandSettings | None = None):
         self.sim = sim
@@ -163,7 +174,7 @@ class CommandProcessor:
 
     # ---------------------------------------------------------------- commands
     def wrench(self, handle, force, torque=(0.0, 0.0, 0.0), receive_wall_ns=0, stamp_ns=0):
-        """A force (3,) N and torque (3,) N m on ``handle`` (the header's frame_id)."""
+        """Judge and apply a force (3,) N and torque (3,) N m on ``handle`` (the header's frame_id)."""
         f = tuple(float(x) for x in np.asarray(force, dtype=np.float64).reshape(3))
         t = tuple(float(x) for x in np.asarray(torque, dtype=np.float64).reshape(3))
         kw = dict(target=str(handle), force=f, torque=t, receive_wall_ns=receive_wall_ns, stamp_ns=stamp_ns)
@@ -227,7 +238,9 @@ class CommandProcessor:
 
     def before_frame(self):
         """Frame-boundary work: end pokes whose time is up, zero wrenches that timed out.
-        Returns their events (``poke_end``, ``timeout``)."""
+
+        Returns their events (``poke_end``, ``timeout``).
+        """
         events = []
         now = self.sim.time
         keep = []
@@ -287,8 +300,10 @@ def _three(value, where):
 
 
 def parse_commands(data, where="commands file"):
-    """A :class:`CommandScript` from the parsed YAML of a commands file (a mapping with
-    ``commands:``, or the list itself)."""
+    """Build a :class:`CommandScript` from the parsed YAML of a commands file.
+
+    The YAML is a mapping with ``commands:``, or the list itself.
+    """
     if isinstance(data, list):
         data = {"commands": data}
     if not isinstance(data, dict) or not isinstance(data.get("commands", []), list):

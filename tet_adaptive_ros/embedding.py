@@ -21,8 +21,11 @@ _PAIRS_PER_CHUNK = 250_000
 
 
 def _bary_and_dist(points, x):
-    """Barycentrics (..., 4) of points (..., 3) in tets x (..., 4, 3), and the signed
-    distances (..., 4) in m of the points to the 4 face planes (positive inside)."""
+    """Return the barycentrics of points in tets and the points' distances to the face planes.
+
+    Barycentrics (..., 4) of points (..., 3) in tets x (..., 4, 3), and the signed
+    distances (..., 4) in m of the points to the 4 face planes (positive inside).
+    """
     e1, e2, e3 = (x[..., i, :] - x[..., 0, :] for i in (1, 2, 3))
     c23, c31, c12 = np.cross(e2, e3), np.cross(e3, e1), np.cross(e1, e2)
     det = np.einsum("...i,...i->...", e1, c23)

@@ -29,7 +29,10 @@ class SimulationError(TetAdaptiveError):
 
 
 class RecordingError(InputError):
-    """A recording that cannot be written or read: an unwritable path, a full disk, a file
-    that is not MCAP, is cut short, has another profile, or lacks what replay needs."""
+    """A recording that cannot be written or read.
+
+    An unwritable path, a full disk, a file that is not MCAP, is cut short, has another
+    profile, or lacks what replay needs.
+    """
 
     exit_code = 2

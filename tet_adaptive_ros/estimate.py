@@ -17,8 +17,9 @@ Per parent, per Voigt basis ``m`` and per sample ``alpha`` (``DEFAULT_ALPHAS``):
    interpolation of the corners) and are relaxed to static equilibrium of the children's
    energy ``W = sum_c V_c 0.5 eps_c^T C_c eps_c`` by a damped Newton solve (analytic gradient
    and exact Hessian, Levenberg shift when the Hessian is not positive definite, backtracking
-   line search on ``W``), to ``|grad|_inf < NEWTON_RTOL * |alpha| * c_max * V_P^(2/3)`` (``c_max`` the children's largest
-   ``|C_jj|``; a stalled solve still counts below ``NEWTON_ACCEPT`` instead of ``NEWTON_RTOL``).
+   line search on ``W``), to ``|grad|_inf < NEWTON_RTOL * |alpha| * c_max * V_P^(2/3)``
+   (``c_max`` the children's largest ``|C_jj|``; a stalled solve still counts below
+   ``NEWTON_ACCEPT`` instead of ``NEWTON_RTOL``).
    A sample whose solve does not converge, or whose solution inverts a child, is a failure:
    it is left out of the fit, ends the valid range, and is counted in ``n_newton_fail``.
 3. The stress sample is ``sigma = sum_c V_c S_c / V_P`` (``S_c = C_c eps_c``), the default
@@ -227,8 +228,8 @@ def _child_state(Hp, q, h, c, R, H, eps):
     for a in range(3):
         for b in range(a, 3):
             v = H[a, b] + H[b, a]
-            for l in range(3):
-                v += H[l, a] * H[l, b]
+            for m in range(3):
+                v += H[m, a] * H[m, b]
             v *= 0.5
             if a == b:
                 eps[a] = v
@@ -298,8 +299,8 @@ def _grad_hess(Hp, q, h, V, Cc, R, g, K, want_hess, sig, H, eps, Sv, St, P, Bm, 
         for i in range(3):
             for k in range(3):
                 v = St[i, k]
-                for l in range(3):
-                    v += H[i, l] * St[l, k]
+                for m in range(3):
+                    v += H[i, m] * St[m, k]
                 P[i, k] = v
                 sig[6 + 3 * i + k] += Vc * v
         for r in range(R):
@@ -338,8 +339,8 @@ def _grad_hess(Hp, q, h, V, Cc, R, g, K, want_hess, sig, H, eps, Sv, St, P, Bm, 
                 for s_ in range(r, R):
                     geo = 0.0
                     for k in range(3):
-                        for l in range(3):
-                            geo += h[c, r, k] * St[k, l] * h[c, s_, l]
+                        for m in range(3):
+                            geo += h[c, r, k] * St[k, m] * h[c, s_, m]
                     for i in range(3):
                         ra = 3 * r + i
                         for j in range(3):
@@ -740,7 +741,10 @@ def _alpha_tables(alphas):
         if j is not None:
             pp.append(k)
             pn.append(j)
-    as_i = lambda x: np.asarray(x, dtype=np.int64)
+
+    def as_i(x):
+        return np.asarray(x, dtype=np.int64)
+
     return a, as_i(pos), as_i(neg), as_i(pp), as_i(pn)
 
 
@@ -772,6 +776,7 @@ def estimate_level(fine_rest, child_local, child_C, alphas=DEFAULT_ALPHAS, T1=1e
     Returns
     -------
     EstimateResult
+
     """
     X = np.ascontiguousarray(fine_rest, dtype=np.float64)
     cl = np.ascontiguousarray(child_local, dtype=np.int64)

@@ -21,9 +21,12 @@ _KINDS = {"double": "double", "integer": "int", "bool": "bool", "string": "strin
 
 @dataclass(frozen=True)
 class Param:
-    """One node parameter. ``kind``: bool | int | double | string; ``lo``/``hi`` the inclusive
-    range of a number; ``choices`` the values of a string; ``runtime``: may change while the
-    node runs (else a change is rejected with the reason)."""
+    """One node parameter.
+
+    ``kind``: bool | int | double | string; ``lo``/``hi`` the inclusive range of a number;
+    ``choices`` the values of a string; ``runtime``: may change while the node runs (else a
+    change is rejected with the reason).
+    """
 
     name: str
     kind: str
@@ -36,7 +39,7 @@ class Param:
     runtime: bool = False
 
     def check(self, value):
-        """The reason ``value`` is not acceptable for this parameter, or None."""
+        """Return the reason ``value`` is not acceptable for this parameter, or None."""
         try:
             node_params({self.name: value})
         except InputError as exc:
@@ -57,8 +60,11 @@ def check(values):
 
 
 def check_change(current, changes):
-    """The reason a run-time change ``{name: value}`` of the parameters ``current`` (a mapping)
-    is refused (out of range, wrong type, or a parameter read at start-up), or None."""
+    """Return the reason a run-time change ``{name: value}`` is refused, or None.
+
+    ``current``: the parameters (a mapping) the change applies to. A change is refused when a
+    value is out of range, of the wrong type, or of a parameter read at start-up.
+    """
     try:
         update_params(node_params(current), changes)
     except InputError as exc:
@@ -75,7 +81,7 @@ def _yaml_value(value):
 
 
 def params_yaml(node_name="tet_adaptive_sim"):
-    """The text of ``config/params.yaml``: every parameter with its default and a comment."""
+    """Return the text of ``config/params.yaml``: every parameter with its default and a comment."""
     lines = ["# Parameters of the tet_adaptive_ros node (generated from tet_adaptive_ros/node_params.py;",
              "# `python -m tet_adaptive_ros.node_params > config/params.yaml` rewrites it).",
              "# (r) marks those that may change while the node runs (ros2 param set).",
@@ -90,7 +96,7 @@ def params_yaml(node_name="tet_adaptive_sim"):
 
 
 def markdown_table():
-    """The README's parameter table (Markdown)."""
+    """Return the README's parameter table (Markdown)."""
     rows = ["| parameter | type | default | range | run time | description |", "|---|---|---|---|---|---|"]
     for p in PARAMETERS:
         rng = f"[{p.lo:g}, {p.hi:g}] {p.unit}".strip() if p.lo is not None else " \\| ".join(p.choices)

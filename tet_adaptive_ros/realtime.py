@@ -150,13 +150,16 @@ class RealTimeRunner:
 
     @property
     def alive(self):
-        """True while the simulation thread runs."""
+        """Return True while the simulation thread runs."""
         return self._thread is not None and self._thread.is_alive()
 
     def submit(self, kind, *args):
-        """Queue a command (``"wrench", handle, force, torque, receive_wall_ns, stamp_ns`` or
-        ``"poke", frame_id, point, receive_wall_ns, stamp_ns``) for the next frame boundary.
-        False (the command is dropped) when :data:`MAX_QUEUED_COMMANDS` wait already."""
+        """Queue a command for the next frame boundary.
+
+        The command: ``"wrench", handle, force, torque, receive_wall_ns, stamp_ns`` or
+        ``"poke", frame_id, point, receive_wall_ns, stamp_ns``. Returns False (the command is
+        dropped) when :data:`MAX_QUEUED_COMMANDS` wait already.
+        """
         with self._lock:
             if len(self._queue) >= MAX_QUEUED_COMMANDS:
                 return False
@@ -164,9 +167,12 @@ class RealTimeRunner:
         return True
 
     def request(self, kind, value=None):
-        """Queue a control request: ``reset``, ``pause`` (bool), ``step``, ``T3`` (float),
+        """Queue a control request.
+
+        ``kind`` (and its ``value``): ``reset``, ``pause`` (bool), ``step``, ``T3`` (float),
         ``color_by`` (str), ``frame_rate`` (Hz), ``settings`` (dict of CommandSettings fields),
-        ``numba_threads`` (int). Returns the request; ``.wait()`` gives ``(ok, message)``."""
+        ``numba_threads`` (int). Returns the request; ``.wait()`` gives ``(ok, message)``.
+        """
         req = _Request(kind, value)
         with self._lock:
             self._requests.append(req)
@@ -174,15 +180,18 @@ class RealTimeRunner:
         return req
 
     def latest(self, want_mesh=False, want_wireframe=False):
-        """The latest :class:`FrameOutput`; ``want_*`` ask the next frame to include copies of
-        the mesh / wireframe arrays (publishers ask after taking one)."""
+        """Return the latest :class:`FrameOutput`.
+
+        ``want_*`` ask the next frame to include copies of the mesh / wireframe arrays
+        (publishers ask after taking one).
+        """
         with self._lock:
             self._want_mesh |= want_mesh
             self._want_wireframe |= want_wireframe
             return self._latest
 
     def real_time_factor(self, window=2.0):
-        """Simulated seconds per wall second over the last ``window`` s (0 when paused)."""
+        """Return the simulated seconds per wall second over the last ``window`` s (0 when paused)."""
         with self._lock:
             pts = list(self._sim_time_at)
         now = time.monotonic()
@@ -208,8 +217,10 @@ class RealTimeRunner:
                            counts=dict(self.commands.counts), guard_resets=self._guard_resets, mesh_ms=mesh_ms)
 
     def _keep_unasked(self, out):
-        """Keep the last mesh/wireframe in the output when this frame made none (so the latest
-        output always has the newest one that exists)."""
+        """Keep the last mesh/wireframe in the output when this frame made none.
+
+        So the latest output always has the newest one that exists.
+        """
         prev = self._latest
         if prev is None:
             return out
@@ -325,9 +336,12 @@ class RealTimeRunner:
 
 
 def node_status(publish_rate, wanted_rate, real_time_factor, guard_resets, paused, alive=True, error=None):
-    """``(level, message)`` of the node's /diagnostics status: 0 OK; 1 WARN below 90 % of the
-    publish rate or, while running, below 0.95x real time; 2 ERROR after a guard reset (the
-    body could not be stepped and was stopped) or when the simulation thread has stopped."""
+    """Return ``(level, message)`` of the node's /diagnostics status.
+
+    0 OK; 1 WARN below 90 % of the publish rate or, while running, below 0.95x real time;
+    2 ERROR after a guard reset (the body could not be stepped and was stopped) or when the
+    simulation thread has stopped.
+    """
     level, problems = 0, []
     if guard_resets:
         level = 2

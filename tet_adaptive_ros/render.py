@@ -40,11 +40,12 @@ class MeshMarkerBuilder:
         self._ranges = {"youngs": (np.log10(lo), np.log10(hi)), "level": (0.0, max(n_levels - 1, 1)),
                         "strain": (0.0, float(strain_range))}
         self.color_by = None
+        self._colors_cache = None  # (key, field values, expanded colours) of the last call
         self.set_color_by(color_by)
 
     @classmethod
     def for_simulator(cls, sim, **kw):
-        """A builder for ``sim``'s render mesh (uses only its public outputs)."""
+        """Return a builder for ``sim``'s render mesh (uses only its public outputs)."""
         tree = sim.model.tree
         fields = sim.render_fields()
         return cls(tree.render_faces, fields["youngs"], tree.n_levels, **kw)
@@ -67,9 +68,17 @@ class MeshMarkerBuilder:
         return self.lut[idx]
 
     def arrays(self, positions, fields):
-        """``(points (3F, 3) float64, colors (3F, 4) float32)`` of the triangle list from the
-        render vertices' ``positions`` (R, 3) m and ``fields`` (``render_fields()``)."""
-        return np.asarray(positions, dtype=np.float64)[self.faces], self.colors(fields)[self.faces]
+        """Return ``(points (3F, 3) float64, colors (3F, 4) float32)`` of the triangle list.
+
+        From the render vertices' ``positions`` (R, 3) m and ``fields`` (``render_fields()``).
+        """
+        value = np.asarray(fields[self.color_by])
+        key = (self.color_by, value.shape)
+        cached = self._colors_cache
+        # Young's modulus never changes and the level only with the front: colour them once
+        if cached is None or cached[0] != key or not np.array_equal(cached[1], value):
+            cached = self._colors_cache = (key, value.copy(), np.take(self.colors(fields), self.faces, axis=0))
+        return np.take(np.asarray(positions, dtype=np.float64), self.faces, axis=0), cached[2]
 
     def from_simulator(self, sim):
         """:meth:`arrays` of ``sim``'s current state (call it on the simulation thread)."""
@@ -77,8 +86,11 @@ class MeshMarkerBuilder:
 
 
 class FrontWireframeBuilder:
-    """Line-list arrays of the front: every edge of the front tets once, coloured by the level
-    of the (first) front tet that has it, through the same colour map as the mesh."""
+    """Line-list arrays of the front: every edge of the front tets once.
+
+    Each is coloured by the level of the (first) front tet that has it, through the same colour
+    map as the mesh.
+    """
 
     _EDGES = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]])
 
@@ -87,8 +99,11 @@ class FrontWireframeBuilder:
         self.lut = colormap_lut(cmap)
 
     def arrays(self, vertex_positions, tets, front_tets, tet_level):
-        """``(points (2E, 3) float64, colors (2E, 4) float32)`` from pool positions (V, 3) m,
-        all tets (T, 4), the front's global ids (nF,) and every tet's level (T,)."""
+        """Return ``(points (2E, 3) float64, colors (2E, 4) float32)`` of the front's edges.
+
+        From pool positions (V, 3) m, all tets (T, 4), the front's global ids (nF,) and every
+        tet's level (T,).
+        """
         corners = np.asarray(tets)[front_tets]                              # (nF, 4)
         edges = np.sort(corners[:, self._EDGES].reshape(-1, 2), axis=1).astype(np.int64)  # (6 nF, 2)
         level = np.repeat(np.asarray(tet_level)[front_tets], 6)

@@ -102,5 +102,5 @@ def run_headless(sim: Simulator, duration, frame_rate=None, on_second=None, on_f
 
 
 def make_simulator(tree, simulation):
-    """A Simulator for ``tree`` with a ``simulation:`` dict (validated)."""
+    """Return a Simulator for ``tree`` with a ``simulation:`` dict (validated)."""
     return Simulator(tree, sim_config_from_dict(simulation))

@@ -28,16 +28,21 @@ MESH_RATE_HZ = 10.0
 
 
 def stats_dict(stats):
-    """A FrameStats as a plain dict (its lists copied): ``FrameStats.as_dict`` without the
-    deep copy of ``dataclasses.asdict``, which costs ~10x more per frame."""
+    """Return a FrameStats as a plain dict (its lists copied).
+
+    ``FrameStats.as_dict`` without the deep copy of ``dataclasses.asdict``, which costs ~10x
+    more per frame.
+    """
     return {k: (list(v) if isinstance(v, list) else v) for k, v in vars(stats).items()}
 
 
 def front_stats_statuses(stats, node_name=topics.NODE_NAME, extra=()):
-    """The ``~/front_stats`` DiagnosticArray statuses of a frame: one status named
-    ``<node>: front`` holding every FrameStats field (``stats``, a dict) as key/value, then
-    ``extra`` (key, value) pairs (rates, real-time factor, command counts). Level WARN after a
-    guard event, ERROR after a guard reset."""
+    """Return the ``~/front_stats`` DiagnosticArray statuses of a frame.
+
+    One status named ``<node>: front`` holding every FrameStats field (``stats``, a dict) as
+    key/value, then ``extra`` (key, value) pairs (rates, real-time factor, command counts).
+    Level WARN after a guard event, ERROR after a guard reset.
+    """
     values = [(k, format_value(v)) for k, v in stats.items()] + [(k, format_value(v)) for k, v in extra]
     level = 2 if stats.get("guard_resets") else (1 if stats.get("guard_events") else 0)
     message = ("guard reset" if level == 2 else "guard retry" if level == 1 else
@@ -47,10 +52,12 @@ def front_stats_statuses(stats, node_name=topics.NODE_NAME, extra=()):
 
 
 class SessionOutputs:
-    """Encodes a session's outputs. ``frame_id`` of every header; ``color_by`` of the mesh;
-    ``mesh_rate_hz`` how often (in simulated time) a mesh goes out. Use :meth:`initial` once
-    before the first frame and :meth:`after_frame` after each; both return
-    ``[(topic key, stamp_ns, bytes)]``."""
+    """Encodes a session's outputs.
+
+    ``frame_id`` of every header; ``color_by`` of the mesh; ``mesh_rate_hz`` how often (in
+    simulated time) a mesh goes out. Use :meth:`initial` once before the first frame and
+    :meth:`after_frame` after each; both return ``[(topic key, stamp_ns, bytes)]``.
+    """
 
     def __init__(self, sim, frame_id="world", node_name=topics.NODE_NAME, color_by="youngs",
                  mesh_rate_hz=MESH_RATE_HZ):
@@ -77,7 +84,7 @@ class SessionOutputs:
         return stamp_ns, fn(*args)
 
     def initial(self):
-        """The outputs of the state before the first frame: the mesh and the clock."""
+        """Return the outputs of the state before the first frame: the mesh and the clock."""
         return [(key, stamp_ns, fn(*args)) for key, stamp_ns, fn, args in self.initial_jobs()]
 
     def initial_jobs(self):
@@ -87,12 +94,14 @@ class SessionOutputs:
         return [("clock", stamp_ns, encode_clock, (stamp_ns,)), self._mesh_job()]
 
     def after_frame(self, stats, extra=()):
-        """The outputs of the frame just stepped (``stats`` its FrameStats)."""
+        """Return the outputs of the frame just stepped (``stats`` its FrameStats)."""
         return [(key, stamp_ns, fn(*args)) for key, stamp_ns, fn, args in self.frame_jobs(stats_dict(stats), extra)]
 
     def frame_jobs(self, stats, extra=()):
-        """:meth:`after_frame` of a FrameStats dict as ``[(key, stamp_ns, encode, args)]``:
-        what depends on the simulator is copied now, the encoding can run on another thread."""
+        """Return :meth:`after_frame` of a FrameStats dict as ``[(key, stamp_ns, encode, args)]``.
+
+        What depends on the simulator is copied now, the encoding can run on another thread.
+        """
         stamp_ns = time_to_ns(stats["time"])
         out = [("clock", stamp_ns, encode_clock, (stamp_ns,)),
                ("front_stats", stamp_ns, self._diag_bytes, (stamp_ns, stats, tuple(extra))),
@@ -108,10 +117,13 @@ class SessionOutputs:
 
 
 def event_messages(events, boundary_ns, frame_id="world", node_name=topics.NODE_NAME, step=None):
-    """The recorded messages of a frame boundary's command events: each accepted or rejected
-    wrench/poke as its input message (WrenchStamped on ``~/wrench``, PointStamped on
-    ``/clicked_point``), and one ``~/command_log`` DiagnosticArray holding all the events.
-    ``step``: frames stepped in the recording before this boundary (default: each event's frame)."""
+    """Return the recorded messages of a frame boundary's command events.
+
+    Each accepted or rejected wrench/poke as its input message (WrenchStamped on ``~/wrench``,
+    PointStamped on ``/clicked_point``), and one ``~/command_log`` DiagnosticArray holding all
+    the events. ``step``: frames stepped in the recording before this boundary (default: each
+    event's frame).
+    """
     from dataclasses import replace
 
     if step is not None:
@@ -142,9 +154,10 @@ class SessionSummary:
 def run_session(sim, duration, script=None, recorder=None, settings: CommandSettings | None = None,
                 frame_rate=None, color_by="youngs", mesh_rate_hz=MESH_RATE_HZ, on_frame=None,
                 node_name=topics.NODE_NAME):
-    """Step ``sim`` headless for ``duration`` s, applying ``script`` (a
-    :class:`~tet_adaptive_ros.commands.CommandScript`) at frame boundaries and writing inputs,
-    command events and outputs to ``recorder`` (or nothing when None).
+    """Step ``sim`` headless for ``duration`` s, applying ``script`` at frame boundaries.
+
+    ``script`` is a :class:`~tet_adaptive_ros.commands.CommandScript`; inputs, command events
+    and outputs are written to ``recorder`` (or nothing when None).
 
     A scripted command with time ``at`` acts from the first frame boundary at or after ``at``;
     its header stamp is ``at``. Returns a :class:`SessionSummary`.

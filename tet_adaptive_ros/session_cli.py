@@ -1,5 +1,8 @@
-"""The session subcommands of ``tet-adaptive``: ``run --commands/--record``, ``replay``,
-``report``, ``recover`` (registered in :mod:`tet_adaptive_ros.cli`)."""
+"""The session subcommands of ``tet-adaptive``.
+
+``run --commands/--record``, ``replay``, ``report``, ``recover`` (registered in
+:mod:`tet_adaptive_ros.cli`).
+"""
 
 from __future__ import annotations
 
@@ -15,7 +18,7 @@ PROG = "tet-adaptive"
 # ------------------------------------------------------------------------------ run
 
 def add_session_run_args(p):
-    """The ``run`` options of a recorded, scripted session."""
+    """Add the ``run`` options of a recorded, scripted session."""
     g = p.add_argument_group("session (scripted commands, recording)")
     g.add_argument("--commands", metavar="FILE.yaml", help="script of handle forces and pokes over time "
                    "(format: tet_adaptive_ros/commands.py, README 'Sessions')")
@@ -26,12 +29,12 @@ def add_session_run_args(p):
 
 
 def wants_session(args):
-    """True when ``run`` was asked for a scripted or recorded session."""
+    """Return True when ``run`` was asked for a scripted or recorded session."""
     return bool(getattr(args, "commands", None) or getattr(args, "record", None))
 
 
 def _tree_bytes(source, tree):
-    """The tree file's bytes: the file itself, or the tree built from a scene saved to bytes."""
+    """Return the tree file's bytes: the file itself, or the tree built from a scene saved to bytes."""
     import os
     import tempfile
 
@@ -251,7 +254,7 @@ def add_demo_args(p):
 
 
 def cmd_demo(args):
-    """A whole session on the node's default body: a scripted push, recorded, then reported."""
+    """Run a whole session on the node's default body: a scripted push, recorded, then reported."""
     import math
     import time
 

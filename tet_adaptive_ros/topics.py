@@ -24,8 +24,11 @@ _INFINITE = (9223372036, 854775807)
 
 @dataclass(frozen=True)
 class QosSpec:
-    """A QoS profile in rmw's words (``reliable``/``best_effort``, ``volatile``/``transient_local``,
-    ``keep_last``/``keep_all``), deadline, lifespan and lease left at their defaults (infinite)."""
+    """A QoS profile in rmw's words.
+
+    ``reliable``/``best_effort``, ``volatile``/``transient_local``, ``keep_last``/``keep_all``;
+    deadline, lifespan and lease left at their defaults (infinite).
+    """
 
     reliability: str = "reliable"
     durability: str = "volatile"
@@ -33,7 +36,7 @@ class QosSpec:
     depth: int = 10
 
     def to_rclpy(self):
-        """The matching ``rclpy.qos.QoSProfile`` (imports rclpy)."""
+        """Return the matching ``rclpy.qos.QoSProfile`` (imports rclpy)."""
         from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
         return QoSProfile(
@@ -45,7 +48,7 @@ class QosSpec:
                         "transient_local": DurabilityPolicy.TRANSIENT_LOCAL}[self.durability])
 
     def rosbag2_yaml(self):
-        """This profile as one item of rosbag2's ``offered_qos_profiles`` YAML (metadata v9)."""
+        """Return this profile as one item of rosbag2's ``offered_qos_profiles`` YAML (metadata v9)."""
         inf = f"\n    sec: {_INFINITE[0]}\n    nsec: {_INFINITE[1]}"
         return (f"- history: {self.history}\n  depth: {self.depth}\n  reliability: {self.reliability}\n"
                 f"  durability: {self.durability}\n  deadline:{inf}\n  lifespan:{inf}\n"
@@ -60,11 +63,14 @@ def offered_qos_profiles_yaml(profiles):
 
 @dataclass(frozen=True)
 class TopicSpec:
-    """One topic of the node: ``name`` (``~/x`` private or ``/x`` absolute), ROS ``type``,
-    ``direction`` (``out`` published, ``in`` subscribed), the node endpoint's ``qos``, what a
-    publisher offers (``offered``, for recordings; default ``qos``), whether the node itself
-    publishes it over DDS (``published``; the typed statistics have no type support in an
-    ament_python package, so they exist in recordings only) and a one-line ``description``."""
+    """One topic of the node.
+
+    ``name`` (``~/x`` private or ``/x`` absolute), ROS ``type``, ``direction`` (``out``
+    published, ``in`` subscribed), the node endpoint's ``qos``, what a publisher offers
+    (``offered``, for recordings; default ``qos``), whether the node itself publishes it over
+    DDS (``published``; the typed statistics have no type support in an ament_python package,
+    so they exist in recordings only) and a one-line ``description``.
+    """
 
     key: str
     name: str
@@ -81,7 +87,7 @@ class TopicSpec:
         return self.offered or self.qos
 
     def resolved(self, node_name=NODE_NAME, namespace="/"):
-        """The absolute topic name for a node ``node_name`` in ``namespace``."""
+        """Return the absolute topic name for a node ``node_name`` in ``namespace``."""
         return resolve(self.name, node_name, namespace)
 
 

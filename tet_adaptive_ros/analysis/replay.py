@@ -86,7 +86,7 @@ def _load_tree(rec, tree_path):
 
 
 def load_replay_source(path, tree_path=None, allow_incomplete=False):
-    """A :class:`ReplaySource` from a recording (see the module docstring)."""
+    """Build a :class:`ReplaySource` from a recording (see the module docstring)."""
     rec = open_recording(path, allow_incomplete=allow_incomplete)
     tree = _load_tree(rec, tree_path)
     meta = rec.metadata
@@ -207,7 +207,7 @@ class _Driver:
 
 
 def make_simulator(source: ReplaySource, overrides=None):
-    """A fresh Simulator for ``source`` with ``overrides`` merged over its settings."""
+    """Return a fresh Simulator for ``source`` with ``overrides`` merged over its settings."""
     from ..runner import make_simulator as _make
 
     settings = json.loads(json.dumps(source.settings))
@@ -287,7 +287,7 @@ class _Checker:
                     continue
                 if a[name] != b[name] and (self.bitwise or not _close(a[name], b[name])):
                     self.result.first_difference = (f"{where}: FrontStats.{name} recorded {a[name]!r}, "
-                                                f"replayed {b[name]!r}")
+                                                    f"replayed {b[name]!r}")
                     return
 
 
@@ -299,9 +299,11 @@ def _close(a, b):
 
 def replay(source: ReplaySource, overrides=None, check=False, recorder=None, tolerance=NODE_TOLERANCE_M,
            keep_positions=False, on_frame=None):
-    """Re-run ``source`` (with settings ``overrides``, e.g. ``{"mode": "finest"}``); see the
-    module docstring. ``recorder``: a SessionRecorder for the replayed session;
-    ``keep_positions``: keep the render positions of every frame (for compare)."""
+    """Re-run ``source`` with settings ``overrides`` (e.g. ``{"mode": "finest"}``); see the module docstring.
+
+    ``recorder``: a SessionRecorder for the replayed session; ``keep_positions``: keep the
+    render positions of every frame (for compare).
+    """
     import time
 
     sim, _settings = make_simulator(source, overrides)
@@ -343,8 +345,10 @@ def replay(source: ReplaySource, overrides=None, check=False, recorder=None, tol
 
 
 def parse_compare(spec):
-    """Settings overrides of a ``--compare`` spec: ``full`` (mode finest), ``level:N`` (mode
-    level, level N), ``T3:X`` (the refinement threshold)."""
+    """Return the settings overrides of a ``--compare`` spec.
+
+    ``full`` (mode finest), ``level:N`` (mode level, level N), ``T3:X`` (the refinement threshold).
+    """
     from ..errors import InputError
 
     spec = str(spec).strip()

@@ -29,9 +29,12 @@ def _plt():
 
 
 def recording_series(rec):
-    """Per-frame arrays of a recording: dict with ``time`` (s), ``tets_per_level`` (n, L),
-    ``front_tets``, ``substeps``, ``wall_time`` (s), ``dt`` (s), ``tet_updates``, ``guard_events``
-    (n,) and ``commands``: list of (time s, kind, accepted, reason)."""
+    """Return the per-frame arrays of a recording.
+
+    A dict with ``time`` (s), ``tets_per_level`` (n, L), ``front_tets``, ``substeps``,
+    ``wall_time`` (s), ``dt`` (s), ``tet_updates``, ``guard_events`` (n,) and ``commands``:
+    list of (time s, kind, accepted, reason).
+    """
     meta = rec.metadata
     node = meta.get("node_name", topics.NODE_NAME)
     ns = meta.get("namespace", "/")
@@ -91,7 +94,7 @@ def _frame_period(series, rec):
 
 
 def summarize(rec, series):
-    """The summary dict of a recording (what ``report`` prints and writes as JSON)."""
+    """Return the summary dict of a recording (what ``report`` prints and writes as JSON)."""
     n = len(series["time"])
     period = _frame_period(series, rec)
     wall = series["wall_time"]
@@ -117,7 +120,7 @@ def summarize(rec, series):
 
 
 def format_summary(s):
-    """The summary table as text."""
+    """Return the summary table as text."""
     lines = [f"{s['file']}: {s['source']} recording{'' if s['complete'] else ' (cut short)'}, "
              f"{s['messages']} messages, {s['frames']} frames, {s['simulated_s']:.2f} s simulated"]
     rows = [("front tets (mean / max)", f"{s['front_tets_mean']:.0f} / {s['front_tets_max']}"),
@@ -143,7 +146,9 @@ def _command_lines(ax, commands):
 
 def report(rec, out_dir):
     """Plot a recording's statistics into ``out_dir`` (``report.png``, ``summary.json``).
-    Returns ``(summary dict, [paths written])``."""
+
+    Returns ``(summary dict, [paths written])``.
+    """
     plt = _plt()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -187,10 +192,12 @@ def report(rec, out_dir):
 
 
 def compare_figures(label_a, run_a, label_b, run_b, frame_dt, out_dir, commands=()):
-    """The paper's comparison figures of two runs of the same commands into ``out_dir``:
+    """Write the paper's comparison figures of two runs of the same commands into ``out_dir``.
+
     ``tets_per_level.png``, ``frame_time.png``, ``error.png`` (mean and max distance of the
     render vertices of run A from run B, the reference) and ``compare.json``. ``run_a``/``run_b``
-    are ReplayResults with positions. Returns ``(summary dict, [paths])``."""
+    are ReplayResults with positions. Returns ``(summary dict, [paths])``.
+    """
     plt = _plt()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -569,7 +569,7 @@ def _read_vtk(path, data):
 
 
 def _legacy_npts(path, flat, types):
-    """Number of points of each cell of a classic CELLS list ('n p0 .. pn-1' records)."""
+    """Return the number of points of each cell of a classic CELLS list ('n p0 .. pn-1' records)."""
     lut = np.full(max(_VTK_NODES) + 1, -1, dtype=np.int64)
     lut[list(_VTK_NODES)] = list(_VTK_NODES.values())
     in_range = (types >= 0) & (types < len(lut))

@@ -39,8 +39,11 @@ def boundary_faces(tets):
 
 
 def tet_face_neighbors(tets):
-    """Neighbour across each face: (M, 4) int32, entry ``j`` is the tet sharing the face
-    opposite vertex ``j``, ``-1`` on the boundary (and on non-manifold faces)."""
+    """Return the neighbour across each face: (M, 4) int32.
+
+    Entry ``j`` is the tet sharing the face opposite vertex ``j``, ``-1`` on the boundary (and
+    on non-manifold faces).
+    """
     faces, inverse, counts = _face_keys(tets)
     m = len(inverse) // 4
     order = np.argsort(inverse, kind="stable")

@@ -90,7 +90,7 @@ def _inside_cells(hit, dims, origin, h, v, f, reps=8):
 
 
 def voxelize_surface(vertices, faces, cells_along_longest=8, tets_per_cell=6):
-    """Base tets covering a watertight surface.
+    """Build base tets covering a watertight surface.
 
     ``vertices`` (N, 3) m and ``faces`` (F, 3) of a closed, outward-wound surface. A grid of
     cubic cells (edge = longest bbox edge / ``cells_along_longest``, centred on the bbox and

@@ -32,7 +32,7 @@ ADD = 0
 # --- time ---------------------------------------------------------------------------------------
 
 def time_to_ns(sim_time_s):
-    """Simulated time in s -> integer ns (rounded), the package's internal stamp."""
+    """Convert simulated time in s -> integer ns (rounded), the package's internal stamp."""
     return int(round(float(sim_time_s) * 1e9))
 
 
@@ -43,7 +43,7 @@ def ns_to_stamp(stamp_ns):
 
 
 def stamp(sim_time_s):
-    """Simulated time in s -> ``(sec, nanosec)``: the stamp convention of every message."""
+    """Convert simulated time in s -> ``(sec, nanosec)``: the stamp convention of every message."""
     return ns_to_stamp(time_to_ns(sim_time_s))
 
 
@@ -223,8 +223,11 @@ class MarkerEncoder:
                 + len(self._tail))
 
     def encode(self, stamp_ns, points, colors=None):
-        """Bytes of the Marker at ``stamp_ns`` (int ns) with ``points`` (N, 3) m and per-point
-        ``colors`` (N, 4) RGBA in [0, 1] (float32), or None for no per-point colours."""
+        """Return the bytes of the Marker at ``stamp_ns`` (int ns) with ``points`` and ``colors``.
+
+        ``points`` (N, 3) m; per-point ``colors`` (N, 4) RGBA in [0, 1] (float32), or None for
+        no per-point colours.
+        """
         points = np.asarray(points)
         if points.ndim != 2 or points.shape[1] != 3:
             raise ValueError(f"points must be (N, 3), got {points.shape}")
@@ -326,8 +329,10 @@ def encode_diagnostic_array(stamp_ns, frame_id, statuses):
 
 
 def format_value(value):
-    """A number as a DiagnosticStatus value string: floats with ``repr`` (round-trips), lists as
-    space-separated items, the rest with ``str``."""
+    """Format a number as a DiagnosticStatus value string.
+
+    Floats with ``repr`` (round-trips), lists as space-separated items, the rest with ``str``.
+    """
     if isinstance(value, (bool, np.bool_)):
         return "true" if value else "false"
     if isinstance(value, (float, np.floating)):
@@ -358,8 +363,11 @@ _FRONT_STATS_FIELDS = None
 
 
 def encode_front_stats(stamp_ns, frame_id, stats):
-    """CDR bytes of ``tet_adaptive_ros/msg/FrontStats`` from ``stats`` (``FrameStats.as_dict()``
-    or any mapping with every field of FrontStats.msg; KeyError names a missing one)."""
+    """Return the CDR bytes of ``tet_adaptive_ros/msg/FrontStats`` from ``stats``.
+
+    ``stats``: ``FrameStats.as_dict()`` or any mapping with every field of FrontStats.msg
+    (KeyError names a missing one).
+    """
     global _FRONT_STATS_FIELDS
     if _FRONT_STATS_FIELDS is None:
         _FRONT_STATS_FIELDS = front_stats_fields()
@@ -381,8 +389,11 @@ def encode_front_stats(stamp_ns, frame_id, stats):
 # --- decoders used by replay and reports ------------------------------------------------------------
 
 def decode_diagnostic_array(data):
-    """``(stamp_ns, frame_id, statuses)`` from DiagnosticArray CDR bytes; each status a dict
-    with ``level`` (int), ``name``, ``message``, ``hardware_id`` and ``values`` [(key, value)]."""
+    """Decode DiagnosticArray CDR bytes into ``(stamp_ns, frame_id, statuses)``.
+
+    Each status is a dict with ``level`` (int), ``name``, ``message``, ``hardware_id`` and
+    ``values`` [(key, value)].
+    """
     r = _Reader(data)
     stamp_ns, frame_id = r.header()
     statuses = []
@@ -413,8 +424,10 @@ def decode_front_stats(data):
 
 
 def decode_marker_arrays(data):
-    """``(stamp_ns, frame_id, points (N, 3) float64, colors (M, 4) float32)`` of Marker CDR
-    bytes (the header, points and colours; the other fields are skipped, not checked)."""
+    """Decode Marker CDR bytes into ``(stamp_ns, frame_id, points (N, 3) float64, colors (M, 4) float32)``.
+
+    Only the header, points and colours; the other fields are skipped, not checked.
+    """
     r = _Reader(data)
     stamp_ns, frame_id = r.header()
     r.string()                                   # ns

@@ -1,4 +1,4 @@
-"""Message definition texts shipped with the package, and MCAP schemas built from them.
+r"""Message definition texts shipped with the package, and MCAP schemas built from them.
 
 The .msg files under ``tet_adaptive_ros/msg_defs/<pkg>/msg/`` are byte-exact copies of ROS 2
 Jazzy's definitions (``scripts/update_msg_defs.py`` refreshes them) plus the package's own
@@ -7,7 +7,7 @@ Jazzy's definitions (``scripts/update_msg_defs.py`` refreshes them) plus the pac
 :func:`schema_text` concatenates them the way rosbag2 does
 (``rosbag2_cpp::LocalMessageDefinitionSource::get_full_text``, the ``ros2msg`` encoding of
 rosbag2's docs/message_definition_encoding.md): the top-level text, then for each dependency not
-seen yet, depth first in sorted order, ``"\\n" + "=" * 80 + "\\nMSG: pkg/Type\\n"`` and its text.
+seen yet, depth first in sorted order, ``"\n" + "=" * 80 + "\nMSG: pkg/Type\n"`` and its text.
 Dependency names are written as the .msg files spell them (``std_msgs/Header``, not
 ``std_msgs/msg/Header``); a type named without a package belongs to the referring package.
 """
@@ -58,7 +58,7 @@ def split_type_name(type_name):
 
 @functools.lru_cache(maxsize=None)
 def msg_text(type_name):
-    """The shipped .msg text of ``type_name`` (``pkg/msg/Type`` or ``pkg/Type``).
+    """Return the shipped .msg text of ``type_name`` (``pkg/msg/Type`` or ``pkg/Type``).
 
     KeyError when the package does not ship that definition.
     """
@@ -106,5 +106,5 @@ def schema_data(type_name):
 
 
 def type_hash(type_name):
-    """The RIHS01 hash of ``type_name`` (``pkg/msg/Type``), or "" when unknown."""
+    """Return the RIHS01 hash of ``type_name`` (``pkg/msg/Type``), or "" when unknown."""
     return TYPE_HASHES.get(type_name, "")

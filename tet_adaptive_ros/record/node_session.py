@@ -113,9 +113,11 @@ class NodeRecording:
         return out
 
     def after_frame(self, stats, events=()):
-        """Record the frame just stepped and the command events of its boundary (call on the
-        simulation thread). The first call records the state reached as the starting point.
-        Never raises: a failure stops the recording (``on_error``), not the simulation."""
+        """Record the frame just stepped and the command events of its boundary.
+
+        Call on the simulation thread. The first call records the state reached as the starting
+        point. Never raises: a failure stops the recording (``on_error``), not the simulation.
+        """
         if self._failed or not self.recorder.ok:
             return
         try:

@@ -51,12 +51,12 @@ class Recording:
 
     @property
     def is_session(self):
-        """True for recordings this package wrote (node or headless)."""
+        """Return True for recordings this package wrote (node or headless)."""
         return bool(self.metadata)
 
     @property
     def settings(self):
-        """The effective ``simulation:`` dict recorded (``{}`` for stock bags)."""
+        """Return the effective ``simulation:`` dict recorded (``{}`` for stock bags)."""
         return json.loads(self.metadata.get("settings", "{}") or "{}")
 
     @property
@@ -67,19 +67,21 @@ class Recording:
 
     @property
     def tree_bytes(self):
-        """The attached tree file's bytes, or None."""
+        """Return the attached tree file's bytes, or None."""
         return self.attachments.get(TREE_ATTACHMENT)
 
     def topic(self, suffix):
-        """The recorded topic whose name is ``suffix`` or ends with ``/suffix``, or None."""
+        """Return the recorded topic whose name is ``suffix`` or ends with ``/suffix``, or None."""
         for name in self.channels:
             if name == suffix or name.endswith("/" + suffix.lstrip("/")):
                 return name
         return None
 
     def messages(self, topics=None):
-        """Iterate :class:`RecordedMessage` in log-time order (file order for a cut-short one),
-        only ``topics`` (resolved names) when given."""
+        """Iterate :class:`RecordedMessage` in log-time order (file order for a cut-short one).
+
+        Only those of ``topics`` (resolved names) when given.
+        """
         wanted = None if topics is None else set(topics)
         if self.complete:
             with open(self.path, "rb") as fh:
@@ -210,9 +212,12 @@ def _open_incomplete(path, allow_incomplete, cause):
 
 
 def recover(in_path, out_path):
-    """Rewrite a recording (typically cut short) whole: every record up to its last complete
-    chunk, then chunk/message indexes, statistics, summary and footer. Returns
-    ``(messages kept, complete)`` where ``complete`` says the input already was whole."""
+    """Rewrite a recording (typically cut short) whole.
+
+    Every record up to its last complete chunk, then chunk/message indexes, statistics, summary
+    and footer. Returns ``(messages kept, complete)`` where ``complete`` says the input already
+    was whole.
+    """
     in_path = _check_magic(in_path)
     out_path = Path(out_path)
     if out_path.resolve() == in_path.resolve():

@@ -1,5 +1,8 @@
-"""A Simulator snapshot as bytes (``np.savez``), so a recording started mid-session can carry
-the state it starts from (attachment ``initial_state.npz``) and replay can restore it."""
+"""A Simulator snapshot as bytes (``np.savez``).
+
+This way a recording started mid-session can carry the state it starts from (attachment
+``initial_state.npz``) and replay can restore it.
+"""
 
 from __future__ import annotations
 

@@ -106,7 +106,7 @@ def rosbag2_metadata_yaml(path, channels, counts, start_ns, end_ns, custom_data)
 class SessionRecorder:
     """Records one session (node or headless) into an MCAP file, off the caller's thread.
 
-    Parameters:
+    Constructor arguments:
 
     - ``path``: the .mcap file to write (replaced if it exists). An unwritable path raises
       :class:`~tet_adaptive_ros.errors.RecordingError` here, before anything runs.
@@ -213,11 +213,11 @@ class SessionRecorder:
     # ---------------------------------------------------------------- caller side
     @property
     def ok(self):
-        """False once writing has failed (see :attr:`RecorderStats.error`)."""
+        """Return False once writing has failed (see :attr:`RecorderStats.error`)."""
         return not self._failed.is_set()
 
     def channel_name(self, topic):
-        """Resolved channel name of a TopicSpec, a key (``"mesh"``) or a name."""
+        """Return the resolved channel name of a TopicSpec, a key (``"mesh"``) or a name."""
         if isinstance(topic, TopicSpec):
             topic = topic.key
         name = self._by_key.get(topic, topic)
@@ -226,8 +226,11 @@ class SessionRecorder:
         return name
 
     def write(self, topic, log_time_ns, data, publish_time_ns=None):
-        """Queue one message (CDR bytes) for ``topic`` at ``log_time_ns``. Returns True when
-        queued, False when dropped (queue full and not blocking) or when recording stopped."""
+        """Queue one message (CDR bytes) for ``topic`` at ``log_time_ns``.
+
+        Returns True when queued, False when dropped (queue full and not blocking) or when
+        recording stopped.
+        """
         if self._closed or self._failed.is_set():
             return False
         item = (self._channels[self.channel_name(topic)], int(log_time_ns),
@@ -249,8 +252,10 @@ class SessionRecorder:
             return False
 
     def write_deferred(self, topic, log_time_ns, encode, args=()):
-        """Like :meth:`write`, the bytes made on the writer thread by ``encode(*args)`` (keeps
-        the encoding off the caller's thread; ``args`` must not change afterwards)."""
+        """Queue like :meth:`write`, with the bytes made on the writer thread by ``encode(*args)``.
+
+        Keeps the encoding off the caller's thread; ``args`` must not change afterwards.
+        """
         return self.write(topic, log_time_ns, _Deferred(encode, args))
 
     def attach(self, name, data, media_type="application/octet-stream", log_time_ns=0):

@@ -143,7 +143,7 @@ class SimNode(Node):
         self._rate_timers = {"publish": self.create_timer(0.5 * self._publish_period, self._publish_tick)}
         if self.params["front_wireframe_rate_hz"] > 0:
             self._rate_timers["front"] = self.create_timer(1.0 / self.params["front_wireframe_rate_hz"],
-                                                      self._publish_front)
+                                                           self._publish_front)
 
     def _publish_tick(self):
         now = time.monotonic()
@@ -280,7 +280,7 @@ class SimNode(Node):
 
     # ------------------------------------------------------------------ parameters
     def _refusal(self, parameters):
-        """The reason a set_parameters request is refused, or None (the schema's validation)."""
+        """Return the reason a set_parameters request is refused, or None (the schema's validation)."""
         changes = {p.name: p.value for p in parameters if p.name in BY_NAME}
         return check_change(self.params, changes) if changes else None
 

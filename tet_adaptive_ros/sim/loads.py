@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 
 
-
 def fixed_mask(rest_positions, fixed_specs):
     """(V,) bool of the pool vertices held at their rest position by any fixed region."""
     mask = np.zeros(len(rest_positions), dtype=bool)
