@@ -44,9 +44,11 @@ NODE = "/tet_adaptive_sim"
 
 
 def marker_points(data):
-    """``(stamp s, points (N, 3))`` of a CDR-encoded visualization_msgs/Marker, read with numpy
-    (a typed Marker of 20k points takes this client ~100 ms to deserialize: it would measure
-    itself, not the node)."""
+    """Return ``(stamp s, points (N, 3))`` of a CDR-encoded visualization_msgs/Marker, read with numpy.
+
+    A typed Marker of 20k points takes this client ~100 ms to deserialize: it would measure
+    itself, not the node.
+    """
     def string_end(off):
         n = int(np.frombuffer(data, "<u4", 1, off)[0])
         return off + 4 + n
