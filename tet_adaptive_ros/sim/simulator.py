@@ -3,8 +3,9 @@
 ``Simulator.step(frame_dt)`` advances exactly ``frame_dt`` seconds in substeps chosen from the
 CFL bound of the current front (multi-rate: each front tet steps at the largest power-of-two
 multiple of the fine substep its own CFL bound allows, see ``kernels.advance``), applies the
-commands queued since the last frame at the frame boundary, then updates the front. Same inputs give bitwise the same results; ``snapshot()`` and
-``restore()`` capture and reinstate the whole dynamic state.
+commands queued since the last frame at the frame boundary, then updates the front. Same inputs
+give bitwise the same results; ``snapshot()`` and ``restore()`` capture and reinstate the whole
+dynamic state.
 """
 
 from __future__ import annotations
@@ -17,9 +18,8 @@ import numba
 import numpy as np
 
 from ..errors import InputError
-from ..tree import TetTree
 from . import kernels
-from .config import SimConfig, sim_config_from_dict
+from .config import SimConfig, check_wrench, sim_config_from_dict
 from .config import RegionSpec
 from .front import build_layout, front_owner, tet_strain, update_front
 from .loads import fixed_mask, handle_forces, handle_node_weights
@@ -39,8 +39,7 @@ class FrameStats:
     hanging: int
     substeps: int                    # fine substeps
     dt: float                        # s, fine substep length
-    tets_per_rate: list              # tets of the front this frame stepped, stepping 1, 2, 4, ...
-                                     # fine substeps at once
+    tets_per_rate: list              # front tets this frame stepped, stepping 1, 2, 4, ... fine substeps at once
     tet_updates: int                 # tet force evaluations this frame (the cost that counts)
     wall_time: float                 # s, wall time of the frame (stepping + front update)
     step_time: float                 # s, wall time of the substeps alone
@@ -128,6 +127,7 @@ class Simulator:
         self._strain = np.ascontiguousarray(tet_strain(self.model, lay.front_tets, self.positions))
         # (T,) front tet holding each tet; the handles and every output below read it
         self._owner = front_owner(self.model, lay.front_tets)
+        self._render_embedding = None  # (corner pool ids (R, 4), barycentric (R, 4)) on this front
         self._handle_local = {name: self._handle_nodes(mask) for name, mask in self.handle_masks.items()}
 
     def _handle_nodes(self, mask):
@@ -162,11 +162,8 @@ class Simulator:
         """Queue a force (3,) [N] and torque (3,) [N m] on a handle, applied from the next frame on."""
         if name not in self.handle_masks:
             raise InputError(f"no handle named {name!r}; handles: {sorted(self.handle_masks)}")
-        f = np.asarray(force, dtype=np.float64).reshape(3)
-        t = np.asarray(torque, dtype=np.float64).reshape(3)
-        if not (np.all(np.isfinite(f)) and np.all(np.isfinite(t))):
-            raise InputError(f"handle {name!r}: force and torque must be finite")
-        self._pending.handle_forces[name] = (f.copy(), t.copy())
+        f, t = check_wrench(force, torque, where=f"handle {name!r}")  # three finite numbers each (copies)
+        self._pending.handle_forces[name] = (f, t)
 
     def set_T3(self, value):
         """Change the refinement threshold ``switching.T3`` (>= 0) from the next front update on."""
@@ -187,9 +184,10 @@ class Simulator:
         return np.flatnonzero(self.handle_masks[name])
 
     def add_handle(self, name, vertices=None, region=None, force=(0.0, 0.0, 0.0), torque=(0.0, 0.0, 0.0)):
-        """Create a handle at run time on pool ``vertices`` (k,) or a geometric ``region``
-        (:class:`~tet_adaptive_ros.material.Region`), with an initial force (3,) [N] and torque
-        (3,) [N m] that act from the next frame on. Takes effect at once for the outputs; the
+        """Create a handle at run time on pool ``vertices`` (k,) or a geometric ``region``.
+
+        ``region``: a :class:`~tet_adaptive_ros.material.Region`. The initial force (3,) [N] and
+        torque (3,) [N m] act from the next frame on. Takes effect at once for the outputs; the
         handle is part of :meth:`snapshot`. Raises InputError for a taken name or an empty set.
         """
         name = str(name)
@@ -227,10 +225,11 @@ class Simulator:
         return self.layout.front_tets
 
     def set_front(self, front_tets):
-        """Install a front (nF,) of global tet ids that covers the body once (no tet and its
-        ancestor together), e.g. to pin one in ``mode: level``. Vertices that join the front take
-        the position and velocity of their edge midpoint; in ``mode: adaptive`` switching goes
-        on from it at the next frame.
+        """Install a front (nF,) of global tet ids that covers the body once, e.g. to pin one in ``mode: level``.
+
+        Covers once: no tet and its ancestor together. Vertices that join the front take the
+        position and velocity of their edge midpoint; in ``mode: adaptive`` switching goes on
+        from it at the next frame.
         """
         front_tets = np.unique(np.asarray(front_tets, dtype=np.int32))
         tree = self.model.tree
@@ -250,8 +249,9 @@ class Simulator:
         self._set_front(front_tets)
 
     def set_state(self, positions=None, velocities=None):
-        """Overwrite the pool positions and/or velocities (V, 3) [m, m/s] of the front's vertices
-        (e.g. an initial condition). Fixed vertices keep their rest state; hanging vertices are
+        """Overwrite the pool positions and/or velocities (V, 3) [m, m/s] of the front's vertices.
+
+        E.g. an initial condition. Fixed vertices keep their rest state; hanging vertices are
         put back on their edges, so the state stays one the front can hold.
         """
         lay = self.layout
@@ -268,8 +268,10 @@ class Simulator:
         self._strain = np.ascontiguousarray(tet_strain(self.model, lay.front_tets, self.positions))
 
     def reset(self):
-        """Back to the state the simulator was created in (rest, initial front, the scene's
-        handles with their initial commands); handles added at run time are removed."""
+        """Go back to the state the simulator was created in; handles added at run time are removed.
+
+        That state: rest, the initial front, the scene's handles with their initial commands.
+        """
         self.restore(self._initial_state)
         self.last_stats = None
 
@@ -364,8 +366,10 @@ class Simulator:
         return period * max(1, math.ceil(frame_dt / (period * self._dt_max) - 1e-9))
 
     def _tet_updates(self, n_fine):
-        """Tet force evaluations in ``n_fine`` fine substeps from a frame start: class r fires
-        at the multiples of 2^r."""
+        """Count the tet force evaluations in ``n_fine`` fine substeps from a frame start.
+
+        Class r fires at the multiples of 2^r.
+        """
         counts = np.diff(self.layout.rate_offsets)
         fires = (n_fine + (1 << np.arange(len(counts))) - 1) >> np.arange(len(counts))
         return int((counts * fires).sum())
@@ -410,8 +414,11 @@ class Simulator:
 
     # ------------------------------------------------------------------ outputs
     def vertex_positions(self):
-        """Deformed positions (V, 3) [m] of the whole vertex pool, a copy: the front's vertices as
-        stepped, every other vertex placed by the front tet that holds it (barycentric at rest)."""
+        """Return the deformed positions (V, 3) [m] of the whole vertex pool, a copy.
+
+        The front's vertices as stepped, every other vertex placed by the front tet that holds it
+        (barycentric at rest).
+        """
         self._sync_pool()
         m = self.model
         out = self.positions.copy()
@@ -446,8 +453,14 @@ class Simulator:
 
     def render_positions(self):
         """Deformed render-mesh vertices (R, 3) [m]."""
-        t = self.model.tree
-        return self.interpolated_positions(t.render_tet, t.render_bary)
+        if self._render_embedding is None:  # once per front: the node asks for it every published frame
+            t = self.model.tree
+            owner = self._owner[t.render_tet[:, -1]]
+            bary = t.render_bary[np.arange(len(owner)), t.tet_level[owner]]
+            self._render_embedding = (self.model.tets[owner], np.ascontiguousarray(bary))
+        self._sync_pool()
+        corners, bary = self._render_embedding
+        return np.einsum("rk,rkd->rd", bary, self.positions[corners])
 
     def render_fields(self):
         """Per render vertex scalars for colouring: dict of (R,) arrays: youngs [Pa], level, strain."""
@@ -459,7 +472,7 @@ class Simulator:
                 "strain": strain_full[owner]}
 
     def energy(self):
-        """Dict of kinetic, elastic and gravitational potential energy [J] of the front."""
+        """Return the kinetic, elastic and gravitational potential energy [J] of the front (a dict)."""
         lay = self.layout
         kinetic = 0.5 * float(np.sum(lay.mass * np.sum(self._v ** 2, axis=1)))
         elastic = float(kernels.elastic_energy(lay.local_tets, lay.front_tets, lay.tet_mat, self._x,
@@ -469,12 +482,15 @@ class Simulator:
                 "total": kinetic + elastic + potential}
 
     def momentum(self):
-        """Linear momentum (3,) [kg m/s] of the front."""
+        """Return the linear momentum of the front, (3,) [kg m/s]."""
         return (self.layout.mass[:, None] * self._v).sum(axis=0)
 
     def warm_up(self):
-        """Step one frame and take it back: loads (or compiles) every kernel of the stepping and
-        switching path before the first real frame. The state is unchanged afterwards."""
+        """Step one frame and take it back.
+
+        This loads (or compiles) every kernel of the stepping and switching path before the
+        first real frame. The state is unchanged afterwards.
+        """
         snap = self.snapshot()
         last = self.last_stats
         self.step(1.0 / self.config.frame_rate)
@@ -483,7 +499,7 @@ class Simulator:
 
     # ------------------------------------------------------------------ snapshot / restore
     def snapshot(self):
-        """A deep copy of the whole dynamic state (dict of arrays and scalars)."""
+        """Return a deep copy of the whole dynamic state (dict of arrays and scalars)."""
         self._sync_pool()
         return {"positions": self.positions.copy(), "velocities": self.velocities.copy(),
                 "front_tets": self.layout.front_tets.copy(), "time": self.time, "frame": self.frame,
