@@ -480,9 +480,11 @@ def test_check_wrench():
     f, t = check_wrench([1, 2, 3])
     assert f.dtype == np.float64 and f.tolist() == [1, 2, 3] and t.tolist() == [0, 0, 0]
     for force, message in [("down", "handle.force: must be three"), ([1, 2], "must be three finite numbers"),
-                           ([1, NAN, 0], "must be three finite numbers"), ([1e7, 0, 0], "above the limit 1e\\+06")]:
+                           ([1, NAN, 0], "must be three finite numbers"), ([[1, 2, 3]], "must be three finite")]:
         with pytest.raises(InputError, match=message):
             check_wrench(force)
+    with pytest.raises(InputError, match=r"handle\.force: magnitude 1e\+07 is above the limit 1e\+06"):
+        check_wrench([1e7, 0, 0], max_force=1e6)
     with pytest.raises(InputError, match=r"tip\.torque: magnitude 5 is above the limit 4"):
         check_wrench([0, 0, 1], [3, 4, 0], max_force=4, where="tip")
 
@@ -493,9 +495,20 @@ def test_the_simulator_takes_only_validated_settings():
     tree, _ = build_tree(scene_from_dict({"body": {"kind": "box", "cells": [2, 1, 1]}, "levels": 0}), progress=False)
     with pytest.raises(InputError, match=r"^simulation\.switching\.T4: unknown key"):
         Simulator(tree, {"switching": {"T4": 1.0}})
-    sim = Simulator(tree, {"fixed": [{"box": {"min": [-1, -1, -1], "max": [1e-6, 1, 1]}}]})
+    sim = Simulator(tree, {"fixed": [{"box": {"min": [-1, -1, -1], "max": [1e-6, 1, 1]}}],
+                           "handles": [{"name": "tip", "shape": "sphere", "center": [0.4, 0.05, 0.05], "radius": 0.1}]})
     with pytest.raises(InputError, match="simulation.switching.T3"):
         sim.config.T3 = NAN
+    # handle commands: the same check as the node's (three finite numbers), one line, no traceback
+    for force, message in [("down", "handle 'tip'.force: must be three numbers, got 'down'"),
+                           ([0, 1], "handle 'tip'.force: must be three finite numbers, got [0, 1]"),
+                           ([0, NAN, 1], "handle 'tip'.force: must be three finite numbers")]:
+        with pytest.raises(InputError) as info:
+            sim.set_handle_force("tip", force)
+        assert str(info.value).startswith(message), str(info.value)
+    with pytest.raises(InputError, match=r"^handle 'tip'\.torque: must be three finite numbers"):
+        sim.set_handle_force("tip", [0, 0, 1], torque=[INF, 0, 0])
+    sim.set_handle_force("tip", [0, 0, -1.0])
 
 
 # ------------------------------------------------------------------------------ node params

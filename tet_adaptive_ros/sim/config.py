@@ -236,10 +236,10 @@ def validate_sim_update(current, changes):
 
 
 def check_wrench(force, torque=(0.0, 0.0, 0.0), max_force=None, where="handle"):
-    """``(force (3,), torque (3,))`` float64 from a command; InputError for anything else.
+    """Validate a handle command: ``(force (3,) [N], torque (3,) [N m])`` float64, or InputError.
 
-    Both must be three finite numbers within the schema's load bound (or ``max_force`` N and
-    N m when given).
+    Both must be three finite numbers; with ``max_force`` (the node's ``max_force_n``) their
+    magnitudes must not exceed it (N and N m).
     """
     out = []
     for name, value in (("force", force), ("torque", torque)):
@@ -249,8 +249,8 @@ def check_wrench(force, torque=(0.0, 0.0, 0.0), max_force=None, where="handle"):
             raise InputError(f"{where}.{name}: must be three numbers, got {show(value)}") from None
         if arr.shape != (3,) or not np.all(np.isfinite(arr)):
             raise InputError(f"{where}.{name}: must be three finite numbers, got {show(value)}")
-        limit = S.MAX_LOAD if max_force is None else float(max_force)
-        if np.abs(arr).max() > limit or (max_force is not None and np.linalg.norm(arr) > limit):
-            raise InputError(f"{where}.{name}: magnitude {np.linalg.norm(arr):.4g} is above the limit {limit:g}")
+        if max_force is not None and np.linalg.norm(arr) > float(max_force):
+            raise InputError(f"{where}.{name}: magnitude {np.linalg.norm(arr):.4g} is above the limit "
+                             f"{float(max_force):g}")
         out.append(arr.copy())
     return out[0], out[1]
