@@ -464,3 +464,10 @@ def test_corrupted_files_simulate_nothing(tree_file, tmp_path):
     bad = edited(tree_file, tmp_path, _set("tet_parent", 17, 99999))
     code, out, err = cli("run", bad, "--duration", 0.1)
     assert code == 3 and out == "" and "'tet_parent'[17]" in err
+
+
+def test_files_without_a_simulation_member_still_load(small_tree, tree_file, tmp_path):
+    def change(d):  # tree files written before the simulation block was stored
+        del d["simulation"]
+    back = load_tree(edited(tree_file, tmp_path, change))
+    assert back.simulation == "{}" and np.array_equal(back.C, small_tree.C)
