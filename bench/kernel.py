@@ -11,8 +11,8 @@ Three figures: ``ns_per_tet_substep`` for the homogeneous box (its leaves share 
 row); ``ns_per_tet_substep_distinct_C`` with every front tet given its own isotropic C row
 (scaled, what an inhomogeneous body's leaves stream: the kernel reads Lame's two numbers per
 tet); ``ns_per_tet_substep_distinct_anisotropic_C`` with every tet its own anisotropic row
-(what estimated coarse tets of an inhomogeneous body stream: 21 numbers per tet). The tree is cached under ``bench/.cache/``
-(estimating 100k leaves takes ~30 s); delete the file to rebuild it.
+(what estimated coarse tets of an inhomogeneous body stream: 21 numbers per tet). The tree is
+cached under ``bench/.cache/`` (estimating 100k leaves takes ~30 s); delete the file to rebuild it.
 """
 
 import argparse
@@ -30,7 +30,7 @@ WALL = [{"shape": "box", "min": [-1, -1, -1], "max": [1e-6, 1, 1]}]
 
 
 def box_tree(cells, levels):
-    """The paper's box tree (cached under bench/.cache/ by _common.cached_tree)."""
+    """Return the paper's box tree (cached under bench/.cache/ by _common.cached_tree)."""
     scene = default_box_scene().with_overrides(body=BoxBody(cells=tuple(cells)), levels=levels)
     return cached_tree(scene, "paper_box")
 
@@ -43,7 +43,8 @@ def time_advance(sim, C_table, tet_mat, substeps, repeats):
 
     def run(n):
         # same arguments as Simulator.step (ground off, a strain limit that never trips)
-        return kernels.advance(n, 1e-5, lay.rate_offsets, lay.vert_offsets, lay.vert_rate, lay.local_tets, tet_mat, sim._x, sim._v, lay.rest, C_table,
+        return kernels.advance(n, 1e-5, lay.rate_offsets, lay.vert_offsets, lay.vert_rate, lay.local_tets, tet_mat,
+                               sim._x, sim._v, lay.rest, C_table,
                                *packed,
                                cfg.kelvin_voigt, sim._fbuf, sim._f, f_ext, lay.inv_mass, lay.free,
                                lay.hang, lay.hang_a, lay.hang_b, cfg.gravity, cfg.mass_damping,

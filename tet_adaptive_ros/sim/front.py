@@ -134,8 +134,9 @@ def build_layout(model: SimModel, front_tets, fixed_mask, rate=None) -> FrontLay
     return FrontLayout(front_tets=front_tets, rate_offsets=rate_offsets, vert_offsets=vert_offsets,
                        vert_rate=vert_rate.astype(np.int8), active=active, local_of=local_of, local_tets=local_tets,
                        tet_mat=model.material_index[front_tets],
-                       rest=np.ascontiguousarray(model.rest_positions[active]), hang=hang.astype(np.int32), hang_a=ends[:, 0].astype(np.int32),
-                       hang_b=ends[:, 1].astype(np.int32), mass=mass, inv_mass=inv_mass,
+                       rest=np.ascontiguousarray(model.rest_positions[active]), hang=hang.astype(np.int32),
+                       hang_a=ends[:, 0].astype(np.int32), hang_b=ends[:, 1].astype(np.int32),
+                       mass=mass, inv_mass=inv_mass,
                        free=free, fixed=fixed)
 
 

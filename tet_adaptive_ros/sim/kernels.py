@@ -126,8 +126,10 @@ def _strain(G, j, damp, beta):
     e0, e1, e2, e3, e4, e5 = _green(f00, f01, f02, f10, f11, f12, f20, f21, f22)
     s0 = e0; s1 = e1; s2 = e2; s3 = e3; s4 = e4; s5 = e5
     if damp:
-        g00, g01, g02, g10, g11, g12, g20, g21, g22 = _times_dm_inv(G, j, _W, b00, b01, b02, b10, b11, b12, b20, b21, b22)
-        r0, r1, r2, r3, r4, r5 = _rate(f00, f01, f02, f10, f11, f12, f20, f21, f22, g00, g01, g02, g10, g11, g12, g20, g21, g22)
+        g00, g01, g02, g10, g11, g12, g20, g21, g22 = _times_dm_inv(G, j, _W, b00, b01, b02, b10, b11, b12,
+                                                                    b20, b21, b22)
+        r0, r1, r2, r3, r4, r5 = _rate(f00, f01, f02, f10, f11, f12, f20, f21, f22,
+                                       g00, g01, g02, g10, g11, g12, g20, g21, g22)
         s0 += beta * r0; s1 += beta * r1; s2 += beta * r2
         s3 += beta * r3; s4 += beta * r4; s5 += beta * r5
     return ((b00, b01, b02, b10, b11, b12, b20, b21, b22), vol,
@@ -216,8 +218,10 @@ def _max(a, b):
 
 @njit(nogil=True, cache=True, fastmath=_FM, error_model="numpy")
 def _block_uniform(G, nb, C, t, beta, damp, w):
-    """Forces (times the impulse weight w) of the nb gathered tets of a block that all use
-    material row t of C (M, 6, 6)."""
+    """Compute the forces (times the impulse weight w) of the nb gathered tets of a block.
+
+    They all use material row t of C (M, 6, 6).
+    """
     c00 = C[t, 0, 0]; c01 = C[t, 0, 1]; c02 = C[t, 0, 2]; c03 = C[t, 0, 3]; c04 = C[t, 0, 4]; c05 = C[t, 0, 5]
     c10 = C[t, 1, 0]; c11 = C[t, 1, 1]; c12 = C[t, 1, 2]; c13 = C[t, 1, 3]; c14 = C[t, 1, 4]; c15 = C[t, 1, 5]
     c20 = C[t, 2, 0]; c21 = C[t, 2, 1]; c22 = C[t, 2, 2]; c23 = C[t, 2, 3]; c24 = C[t, 2, 4]; c25 = C[t, 2, 5]
@@ -262,7 +266,7 @@ def _block_uniform(G, nb, C, t, beta, damp, w):
 
 @njit(nogil=True, cache=True, fastmath=_FM, error_model="numpy")
 def _block_mixed(G, nb, beta, damp, w):
-    """Forces (times w) of the nb gathered tets of a block whose C rows were gathered into the _C rows."""
+    """Compute the forces (times w) of the nb gathered tets of a block whose C rows were gathered into the _C rows."""
     if damp:
         for j in range(nb):
             b, vol, f, e, s = _strain(G, j, True, beta)
@@ -279,8 +283,11 @@ def _block_mixed(G, nb, beta, damp, w):
 
 @njit(nogil=True, cache=True, fastmath=_FM, error_model="numpy")
 def _block_iso(G, nb, beta, damp, w):
-    """Forces (times w) of the nb gathered tets of a block of isotropic materials, (lambda, mu)
-    gathered into the first two _C rows: S = lambda tr(s) I + 2 mu s (engineering shear: mu gamma)."""
+    """Compute the forces (times w) of the nb gathered tets of a block of isotropic materials.
+
+    (lambda, mu) are gathered into the first two _C rows: S = lambda tr(s) I + 2 mu s
+    (engineering shear: mu gamma).
+    """
     if damp:
         for j in range(nb):
             b, vol, f, e, s = _strain(G, j, True, beta)
@@ -329,7 +336,7 @@ def _gather(G, start, nb, local_tets, tet_mat, t0, state, nq):
 @njit(nogil=True, cache=True)
 def _chunk_forces(lo, hi, rate_offsets, local_tets, tet_mat, state, C, Cp, Ciso, iso, beta, G, buf,
                   strain_out, wlo, whi):
-    """Forces of front tets lo..hi-1 added into buf (n, 3), which the caller keeps zeroed.
+    """Add the forces of front tets lo..hi-1 into buf (n, 3), which the caller keeps zeroed.
 
     Tets of rate class r (positions rate_offsets[r]..rate_offsets[r+1]-1) step 2^r fine
     substeps at once: their forces are weighted by 2^r (the impulse of that longer step).
@@ -408,7 +415,7 @@ def _chunk_forces(lo, hi, rate_offsets, local_tets, tet_mat, state, C, Cp, Ciso,
 
 @njit(nogil=True, parallel=True, cache=True)
 def pack_materials(C):
-    """The kernel's views of a material table C (M, 6, 6) [Pa], computed once per model.
+    """Compute the kernel's views of a material table C (M, 6, 6) [Pa], once per model.
 
     Returns ``(Cp, Ciso, iso)``: Cp (M, 21) the upper triangles row by row, or (0, 21) when
     some C is not exactly symmetric (blocks of mixed materials then stream the full rows);
@@ -453,8 +460,10 @@ def pack_materials(C):
 
 @njit(nogil=True, cache=True, inline="always")
 def _gather_force(i, fbuf, f_ext, vlo, vhi, f, w):
-    """f[i] = w f_ext[i] + the chunk buffers in chunk order (forces weighted to impulse / dt);
-    the entries read are zeroed for the next substep (while in cache, not in a separate sweep)."""
+    """Set f[i] = w f_ext[i] + the chunk buffers in chunk order (forces weighted to impulse / dt).
+
+    The entries read are zeroed for the next substep (while in cache, not in a separate sweep).
+    """
     a0 = w * f_ext[i, 0]; a1 = w * f_ext[i, 1]; a2 = w * f_ext[i, 2]
     for c in range(fbuf.shape[0]):
         if vlo[c] <= i and i <= vhi[c]:  # chunks not touching i hold no force on it
@@ -467,9 +476,11 @@ def _gather_force(i, fbuf, f_ext, vlo, vhi, f, w):
 @njit(nogil=True, cache=True, inline="always")
 def _integrate(i, dt, w, f, state, inv_mass, free, gravity, mass_damping, ground_z, friction,
                use_ground):
-    """Symplectic Euler step of w dt seconds of vertex i (free vertices only) with ground
-    contact, on the position (state columns 3..5) and velocity (6..8) of the state array.
-    f (n, 3) holds impulse / dt, so the kick is dt f / m."""
+    """Symplectic Euler step of w dt seconds of vertex i (free vertices only) with ground contact.
+
+    It acts on the position (state columns 3..5) and velocity (6..8) of the state array.
+    f (n, 3) holds impulse / dt, so the kick is dt f / m.
+    """
     if not free[i]:
         return
     im = inv_mass[i]
@@ -551,8 +562,9 @@ def advance(n_sub, dt, rate_offsets, vert_offsets, vert_rate, local_tets, tet_ma
     edge midpoints.
 
     local_tets (nF, 4) compact ids; tet_mat (nF,) int32 material ids into the table C (M, 6, 6)
-    [Pa], with Cp, Ciso, iso its :func:`pack_materials` views; X (n, 3) compact rest positions [m]; x, v, f (n, 3); fbuf (N_CHUNKS, n, 3) scratch;
-    inv_mass (n,) [1/kg]; free (n,) bool; hang, hang_a, hang_b (h,) compact ids coarsest first;
+    [Pa], with Cp, Ciso, iso its :func:`pack_materials` views; X (n, 3) compact rest positions
+    [m]; x, v, f (n, 3); fbuf (N_CHUNKS, n, 3) scratch; inv_mass (n,) [1/kg]; free (n,) bool;
+    hang, hang_a, hang_b (h,) compact ids coarsest first;
     strain_out (nF, 6) receives each tet's Voigt strain at its last firing.
     ``threads``: numba threads of the calling thread; with one, every pass runs on the calling
     thread (a parallel region costs a fork/join even on one thread).

@@ -16,7 +16,6 @@ from ..tree import TetTree
 from .kernels import pack_materials
 
 
-
 @dataclass
 class SimModel:
     """Static per-tet and per-vertex data over the whole tree (global ids).
@@ -46,7 +45,7 @@ class SimModel:
 
     @property
     def n_levels(self):
-        """Number of levels."""
+        """Return the number of levels."""
         return self.tree.n_levels
 
     @property
