@@ -9,7 +9,6 @@ tests start their own.
 import os
 import signal
 import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
