@@ -124,6 +124,7 @@ class RealTimeRunner:
         self._queue = []          # (kind, args) commands waiting for the next boundary
         self._requests = []
         self._want_mesh = True
+        self._mesh_live = False   # a publisher takes the mesh: make it every frame
         self._want_wireframe = False
         self._seq = 0
         self._guard_resets = 0
@@ -183,10 +184,13 @@ class RealTimeRunner:
         """Return the latest :class:`FrameOutput`.
 
         ``want_*`` ask the next frame to include copies of the mesh / wireframe arrays
-        (publishers ask after taking one).
+        (publishers ask after taking one). Once the mesh has been asked for, every frame makes
+        it: a marker then shows the newest frame, not the one after the previous publish (up
+        to a publish period fresher, for ~1 ms per frame on a 20k-point surface).
         """
         with self._lock:
             self._want_mesh |= want_mesh
+            self._mesh_live |= want_mesh
             self._want_wireframe |= want_wireframe
             return self._latest
 
@@ -204,7 +208,7 @@ class RealTimeRunner:
     def _output(self, stats):
         mesh = wire = None
         with self._lock:
-            want_mesh, want_wire = self._want_mesh, self._want_wireframe
+            want_mesh, want_wire = self._want_mesh or self._mesh_live, self._want_wireframe
             self._want_mesh = self._want_wireframe = False
         t0 = time.perf_counter()
         if want_mesh:
