@@ -98,7 +98,8 @@ def main(argv=None):
                                            "FASTRTPS_DEFAULT_PROFILES_FILE")})
     params = ["-p", f"numba_threads:={args.threads}"]
     if args.scene == "bunny":
-        params += ["-p", f"scene_file:={bunny_scene(tmp)}"]
+        # a poke of the default 2 N on a 1 cm patch of the soft (1e4 Pa) top would tear it: 0.3 N
+        params += ["-p", f"scene_file:={bunny_scene(tmp)}", "-p", "poke_force_n:=0.3"]
         handle, force = "back", args.force or 1.0
         push_dir = np.array([0.0, 0.0, -1.0])
     else:
@@ -169,6 +170,8 @@ def main(argv=None):
     t_rest = time.monotonic()
     time.sleep(args.rest)
     rtf_rest = stats_window(t_rest + 1.0, time.monotonic(), "real_time_factor")
+    substeps_rest = stats_window(t_rest, time.monotonic(), "substeps")
+    front_rest = stats_window(t_rest, time.monotonic(), "front_tets")
 
     def wrench(f):
         msg = WrenchStamped()
@@ -235,6 +238,8 @@ def main(argv=None):
         "real_time_factor_min": round(float(np.min(rtf_push)), 3) if rtf_push else None,
         "real_time_factor_at_rest": round(float(np.mean(rtf_rest)), 3) if rtf_rest else None,
         "front_tets_mean": round(float(np.mean(front)), 1) if front else None,
+        "front_tets_at_rest": round(float(np.mean(front_rest)), 1) if front_rest else None,
+        "substeps_per_frame_at_rest": round(float(np.mean(substeps_rest)), 1) if substeps_rest else None,
         "substeps_per_frame_mean": round(float(np.mean(substeps)), 1) if substeps else None,
         "startup_s": round(startup_s, 2), "startup_node_s": startup_node_s,
     }
