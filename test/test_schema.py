@@ -280,6 +280,11 @@ def test_alias_bomb_under_an_accepted_key_is_refused(tmp_path):
     ("body:\n  kind: box\n size: [1, 1, 1]\n", "not valid YAML: line 3"),
     ("simulation: !!python/object:os.system {}\n", "not valid YAML"),
     ("? [a, b]\n: 1\n", "a mapping key must be a plain word or number"),
+    ("levels: !!float body\n", "not valid YAML: could not convert string to float"),
+    ("levels: !!int two\n", "not valid YAML"),
+    ("? !!float key\n: 1\n", "not valid YAML"),
+    ("body: !!binary '@@@'\n", "body: must be a mapping"),
+    ("when: !!timestamp 2024-13-45\n", "not valid YAML"),
 ])
 def test_bad_yaml_is_refused_on_one_line(tmp_path, text, fragment):
     scene = tmp_path / "s.yaml"
@@ -413,7 +418,8 @@ def test_shipped_simulation_blocks():
     assert arm.handles[0].region.params == {"center": [-0.074, -0.030, 0.164], "radius": 0.015}
     assert arm.handles[0].force.tolist() == [-0.5, 0.0, 0.0] and arm.handles[1].torque.tolist() == [0.0, 0.0, 0.0]
     liver = sim_config_from_dict(load_scene(SCENES / "liver.yaml", variables={"mesh": "l.msh"}).simulation)
-    assert liver.fixed[0].region.shape == "sphere" and liver.fixed[0].region.params["radius"] == 0.025
+    assert liver.fixed[0].region.shape == "box" and liver.fixed[0].region.params["min"] == [-1.0, -1.0, 0.13]
+    assert liver.ground_enabled and [h.name for h in liver.handles] == ["probe"]
     # unnamed regions are named by their place, as before
     cfg = sim_config_from_dict({"fixed": [{"vertices": [0]}], "handles": [SPHERE]})
     assert cfg.fixed[0].name == "fixed0" and cfg.handles[0].name == "handles0"

@@ -192,6 +192,8 @@ def read_yaml(text, where="YAML"):
         raise InputError(f"{where}: not valid YAML: {at}{problem}") from None
     except yaml.YAMLError as exc:
         raise InputError(f"{where}: not valid YAML: {' '.join(str(exc).split())}") from None
+    except (ValueError, TypeError, OverflowError) as exc:  # a tag's constructor: !!float body, !!binary @@
+        raise InputError(f"{where}: not valid YAML: {' '.join(str(exc).split())[:200]}") from None
     except RecursionError:
         raise InputError(f"{where}: refused: nested too deeply") from None
     finally:
