@@ -81,7 +81,7 @@ def test_gradient_defaults_to_bounds_and_averages(tmp_path):
 
 
 MESHES = {"box": None, "bunny": "bunny_6.6k.obj", "armadillo": "armadillo_7k.obj",
-          "liver": "liver_sofa_tet596.msh"}
+          "liver": "liver_sofa_5k_remeshed.obj"}
 
 
 @pytest.mark.parametrize("name", list(MESHES))
@@ -108,8 +108,8 @@ def test_scene_builds_small(name, models_dir):
 
 def test_liver_takes_a_surface_mesh(models_dir):
     cfg = load_scene(SCENES / "liver.yaml", variables={"mesh": str(models_dir / "liver_sofa_5k_remeshed.obj")})
-    assert cfg.body.kind == "tetmesh"  # the CLI switches the kind by extension; here do it by hand
-    cfg = cfg.with_overrides(body=replace(cfg.body, kind="mesh", cells_along_longest=4), levels=1)
+    assert cfg.body.kind == "mesh"  # voxelised (a tet mesh file switches the kind, test_realtime_speed.py)
+    cfg = cfg.with_overrides(body=replace(cfg.body, cells_along_longest=4), levels=1)
     tree, _ = build_tree(cfg, progress=False)
     _check_embedding(tree)
     assert len(tree.render_positions) == 2562

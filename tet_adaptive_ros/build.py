@@ -41,6 +41,11 @@ LEAF_SAMPLE_BARY = np.array([[0.25, 0.25, 0.25, 0.25],
                              [_KEAST_B, _KEAST_B, _KEAST_B, _KEAST_A]])
 
 
+#: base tets with a smaller dihedral angle [degrees] are refused (or repaired): see check_base_quality.
+#: A voxelised surface or the built-in box has 45 degrees; TetGen's quality meshes keep >= 10.
+MIN_DIHEDRAL_DEG = 10.0
+
+
 # ----------------------------------------------------------------------------- base tets
 
 def base_mesh(body):
@@ -206,11 +211,51 @@ def estimate_all(tree_fields, C, volumes, density, youngs, estimation, progress=
 
 # ------------------------------------------------------------------------------ pipeline
 
-def build_tree(config: SceneConfig, progress=True):
+def check_base_quality(body, verts, tets, render_v, render_f, min_dihedral=MIN_DIHEDRAL_DEG, repair=False):
+    """Refuse or repair base tets whose smallest dihedral angle is below ``min_dihedral`` degrees.
+
+    Slivers cost twice: the explicit step scales with a tet's smallest altitude, so one sliver
+    sets the fine substep of the whole front, and a flat tet turns a small motion into a large
+    strain. Subdivision keeps the angles, so the base mesh decides. A tet mesh below the bound
+    is rebuilt with ``repair`` from its boundary surface, voxelised as a surface mesh is (its
+    ``cells_along_longest``; the boundary stays the render mesh); without it InputError. Returns
+    ``(verts, tets, report)``, report ``{"base_min_dihedral_deg", "min_dihedral_bound_deg",
+    "slivers", "slivers_repaired"}`` (the figures of the mesh as given).
+    """
+    from .mesh.voxel import voxelize_surface
+    from .tree import tet_quality
+
+    dihedral, _ = tet_quality(verts, tets)
+    slivers = int(np.sum(dihedral < min_dihedral))
+    report = {"base_min_dihedral_deg": float(dihedral.min()), "min_dihedral_bound_deg": float(min_dihedral),
+              "slivers": slivers, "slivers_repaired": False}
+    if slivers == 0:
+        return verts, tets, report
+    where = getattr(body, "path", None) or body.kind
+    if not repair or isinstance(body, BoxBody) or body.kind != "tetmesh":
+        hint = ("pass --repair-slivers (repair=True) to voxelise its boundary surface instead, as surface meshes "
+                "are, or --min-dihedral 0 to accept them" if body.kind == "tetmesh"
+                else "use more voxel cells or --min-dihedral 0")
+        raise InputError(f"{where}: {slivers} of {len(tets)} base tets have a dihedral angle below "
+                         f"{min_dihedral:g} degrees (smallest {dihedral.min():.2f}): slivers force tiny time "
+                         f"steps and large strains; {hint}")
+    try:
+        verts, tets = voxelize_surface(render_v, render_f, cells_along_longest=body.cells_along_longest)
+    except InputError as exc:
+        raise InputError(f"{where}: cannot voxelise the boundary to repair its slivers: {exc}") from None
+    from .mesh import transform
+    verts, tets = transform.orient_tets(verts, tets)
+    report["slivers_repaired"] = True
+    return verts, tets, report
+
+
+def build_tree(config: SceneConfig, progress=True, min_dihedral=None, repair_slivers=False):
     """Run the offline pipeline on a validated scene. Returns ``(TetTree, summary dict)``.
 
     The summary holds tets per level, quality per level, estimation and total seconds, vertex
-    counts; ``save`` (or :func:`build_and_save`) adds the file size.
+    counts; ``save`` (or :func:`build_and_save`) adds the file size. Base tets with a dihedral
+    angle below ``min_dihedral`` degrees (default :data:`MIN_DIHEDRAL_DEG`) are refused, or with
+    ``repair_slivers`` rebuilt from the boundary (:func:`check_base_quality`).
     """
     from .embedding import embed_hierarchy
 
@@ -222,6 +267,12 @@ def build_tree(config: SceneConfig, progress=True):
     from .schema.limits import check_build
     check_build(len(base_t), config.levels, getattr(config, "max_leaves", None),
                 where=str(config.source or config.name))  # exact leaf count, before subdividing
+    base_v, base_t, quality = check_base_quality(
+        config.body, base_v, base_t, render_v, render_f,
+        MIN_DIHEDRAL_DEG if min_dihedral is None else float(min_dihedral), repair_slivers)
+    if quality["slivers_repaired"]:  # the voxelised mesh has its own count
+        check_build(len(base_t), config.levels, getattr(config, "max_leaves", None),
+                    where=str(config.source or config.name))
     stiffness = resolve_stiffness(config.stiffness, base_v, base_dir=config.base_dir)
     t_base = time.perf_counter()
 
@@ -256,6 +307,7 @@ def build_tree(config: SceneConfig, progress=True):
     summary.update({
         "scene": config.name,
         "body": config.body.kind,
+        **quality,
         "base_seconds": t_base - t_start,
         "subdivide_seconds": t_sub - t_base,
         "leaf_material_seconds": t_leaf - t_sub,
@@ -298,12 +350,15 @@ def tree_summary(tree: TetTree, path=None):
     return out
 
 
-def build_and_save(config: SceneConfig, out, progress=True):
-    """Build, save to ``out`` and return ``(tree, summary)`` with the file size filled in."""
+def build_and_save(config: SceneConfig, out, progress=True, min_dihedral=None, repair_slivers=False):
+    """Build, save to ``out`` and return ``(tree, summary)`` with the file size filled in.
+
+    ``min_dihedral`` and ``repair_slivers`` as in :func:`build_tree`.
+    """
     out = Path(out)
     if not out.parent.is_dir():  # say so before spending the build's time
         raise InputError(f"{out}: the output folder {out.parent} does not exist")
-    tree, summary = build_tree(config, progress=progress)
+    tree, summary = build_tree(config, progress=progress, min_dihedral=min_dihedral, repair_slivers=repair_slivers)
     t0 = time.perf_counter()
     try:
         save_tree(tree, out)

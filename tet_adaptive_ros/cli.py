@@ -49,6 +49,10 @@ def add_build_args(p):
     p.add_argument("--levels", type=int, help="subdivision levels (tets grow as 8^N)")
     p.add_argument("--stiffness", metavar="SPEC",
                    help="constant:E[,nu] | gradient:AXIS:E_START:E_END[:START:END] | a YAML/JSON file")
+    p.add_argument("--min-dihedral", type=float, metavar="DEG",
+                   help="refuse base tets with a smaller dihedral angle (slivers; default 10 degrees, 0 accepts all)")
+    p.add_argument("--repair-slivers", action="store_true",
+                   help="a tet mesh with slivers: voxelise its boundary surface instead of refusing it")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
     from .schema.command import add_max_leaves_arg
@@ -148,6 +152,11 @@ def format_summary(s):
     ext = [high - low for low, high in zip(lo, hi)]
     lines.append(f"  extent {ext[0]:.4g} x {ext[1]:.4g} x {ext[2]:.4g} m, volume {s['volume_m3']:.4g} m^3, "
                  f"E {s['youngs_range_pa'][0]:.4g}..{s['youngs_range_pa'][1]:.4g} Pa ({s['stiffness_kind']})")
+    if "base_min_dihedral_deg" in s:
+        fixed = (f"; repaired: the tet mesh's {s['slivers']} slivers (smallest {s['base_min_dihedral_deg']:.2f}\u00b0) "
+                 f"replaced by its voxelised boundary" if s.get("slivers_repaired") else "")
+        lines.append(f"  base tets: smallest dihedral {s['quality'][0]['min_dihedral_deg']:.2f}\u00b0 "
+                     f"(bound {s['min_dihedral_bound_deg']:g}\u00b0){fixed}")
     if "estimation_seconds" in s:
         lines.append(f"  estimation {s['estimation_seconds']:.2f} s "
                      f"(Newton failures {s['newton_failures']}), total {s['total_seconds']:.2f} s")
@@ -161,7 +170,10 @@ def cmd_build(args):
     from .build import build_and_save
 
     cfg = scene_from_args(args)
-    _tree, summary = build_and_save(cfg, args.out, progress=not args.no_progress)
+    if args.min_dihedral is not None and not (0.0 <= args.min_dihedral < 90.0):
+        raise InputError(f"--min-dihedral must lie in [0, 90) degrees, got {args.min_dihedral}")
+    _tree, summary = build_and_save(cfg, args.out, progress=not args.no_progress, min_dihedral=args.min_dihedral,
+                                    repair_slivers=args.repair_slivers)
     if args.json:
         print(json.dumps(summary, indent=2, default=str))
     else:
