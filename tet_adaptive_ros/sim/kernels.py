@@ -36,6 +36,12 @@ BLOCK = 64    # tets per gather / compute / scatter block (its scratch rows stay
 PARALLEL_MIN_TETS = 512
 PARALLEL_MIN_VERTICES = 1024
 
+
+def can_use_threads(n_front_tets, n_vertices):
+    """Tell whether any pass of :func:`advance` on a front of this size runs in parallel."""
+    return n_front_tets >= PARALLEL_MIN_TETS or n_vertices >= PARALLEL_MIN_VERTICES
+
+
 # Rows of the per-chunk scratch, each BLOCK doubles with one column per tet of the block. One
 # flat array with compile-time row offsets: LLVM then sees constant distances between all rows
 # and vectorizes the compute loop without runtime alias checks.
@@ -467,9 +473,9 @@ def _gather_force(i, fbuf, f_ext, vlo, vhi, f, w):
     a0 = w * f_ext[i, 0]; a1 = w * f_ext[i, 1]; a2 = w * f_ext[i, 2]
     for c in range(fbuf.shape[0]):
         if vlo[c] <= i and i <= vhi[c]:  # chunks not touching i hold no force on it
-            b = fbuf[c]
-            a0 += b[i, 0]; a1 += b[i, 1]; a2 += b[i, 2]
-            b[i, 0] = 0.0; b[i, 1] = 0.0; b[i, 2] = 0.0
+            # indexed in place: a view fbuf[c] per vertex and chunk would cost a reference count each
+            a0 += fbuf[c, i, 0]; a1 += fbuf[c, i, 1]; a2 += fbuf[c, i, 2]
+            fbuf[c, i, 0] = 0.0; fbuf[c, i, 1] = 0.0; fbuf[c, i, 2] = 0.0
     f[i, 0] = a0; f[i, 1] = a1; f[i, 2] = a2
 
 
@@ -510,13 +516,67 @@ def _gather_integrate(i, dt, fbuf, f_ext, vlo, vhi, f, vert_rate, state, inv_mas
     _integrate(i, dt, w, f, state, inv_mass, free, gravity, mass_damping, ground_z, friction, use_ground)
 
 
+@njit(nogil=True, cache=True, inline="always")
+def _pack_vertex(i, X, x, v, state):
+    for d in range(3):
+        state[i, d] = X[i, d]
+        state[i, 3 + d] = x[i, d]
+        state[i, 6 + d] = v[i, d]
+
+
+@njit(nogil=True, cache=True, inline="always")
+def _chunk_ranges(c, rate_offsets, local_tets, n, fbuf, vlo, vhi):
+    """Find the vertex range [vlo, vhi] of chunk c for each depth (classes 0..d firing).
+
+    Zeroes that part of its force buffer (later substeps find it zeroed by the reduction).
+    """
+    n_chunks = fbuf.shape[0]
+    for dd in range(rate_offsets.shape[0] - 1):
+        lo, hi = _chunk_bounds(rate_offsets[dd + 1], c, n_chunks)
+        a = n
+        b = -1
+        for i in range(lo, hi):
+            for k in range(4):
+                q = local_tets[i, k]
+                a = min(a, q)
+                b = max(b, q)
+        vlo[dd, c] = a
+        vhi[dd, c] = b
+        for i in range(a, b + 1):
+            fbuf[c, i, 0] = 0.0
+            fbuf[c, i, 1] = 0.0
+            fbuf[c, i, 2] = 0.0
+
+
 @njit(nogil=True, parallel=True, cache=True, inline="always")
-def _unpack(state, x, v):
-    """Positions and velocities of the state array back into x and v."""
-    for i in prange(x.shape[0]):
-        for d in range(3):
-            x[i, d] = state[i, 3 + d]
-            v[i, d] = state[i, 6 + d]
+def _unpack(state, x, v, threads):
+    """Copy the positions and velocities of the state array back into x and v."""
+    if threads > 1:
+        for i in prange(x.shape[0]):
+            for d in range(3):
+                x[i, d] = state[i, 3 + d]
+                v[i, d] = state[i, 6 + d]
+    else:
+        for i in range(x.shape[0]):
+            for d in range(3):
+                x[i, d] = state[i, 3 + d]
+                v[i, d] = state[i, 6 + d]
+
+
+@njit(nogil=True, cache=True)
+def _largest(a):
+    """Return the largest entry of a small 1-d array, NaN counted as the largest (inf).
+
+    A plain loop: in a parallel=True function ``a.max()`` becomes a parallel reduction, a
+    fork/join per call (two per substep, which is what stalled small fronts on two threads).
+    """
+    m = -np.inf
+    for k in range(a.shape[0]):
+        v = a[k]
+        if v != v:
+            return np.inf
+        m = v if v > m else m
+    return m
 
 
 @njit(nogil=True, cache=True, inline="always")
@@ -575,38 +635,28 @@ def advance(n_sub, dt, rate_offsets, vert_offsets, vert_rate, local_tets, tet_ma
     n_chunks = fbuf.shape[0]
     n = x.shape[0]
     R = rate_offsets.shape[0] - 2
-    chunk_max = np.zeros(n_chunks)
+    # no numpy fills here: in a parallel=True function np.zeros / np.full are parallel loops,
+    # a fork/join each; with one thread every loop of this call runs on the calling thread
+    chunk_max = np.empty(n_chunks)
     # vertex range each chunk touches when classes 0..d fire (the tets 0..rate_offsets[d+1]-1):
     # only that part of its buffer is written, reduced and zeroed (narrow when the compact
     # vertices are numbered by first use along the front)
-    vlo = np.zeros((R + 1, n_chunks), dtype=np.int64)
-    vhi = np.full((R + 1, n_chunks), -1, dtype=np.int64)
+    vlo = np.empty((R + 1, n_chunks), dtype=np.int64)
+    vhi = np.empty((R + 1, n_chunks), dtype=np.int64)
     scratch = np.empty((n_chunks, _ROWS * BLOCK))
     # rest position, position, velocity per vertex: the kernel's working copy of X, x, v
     # (one or two cache lines per gathered vertex instead of three), written back on return
     state = np.empty((n, 9))
-    for i in prange(n):
-        for d in range(3):
-            state[i, d] = X[i, d]
-            state[i, 3 + d] = x[i, d]
-            state[i, 6 + d] = v[i, d]
-    for c in prange(n_chunks):
-        for dd in range(R + 1):
-            lo, hi = _chunk_bounds(rate_offsets[dd + 1], c, n_chunks)
-            a = n
-            b = -1
-            for i in range(lo, hi):
-                for k in range(4):
-                    q = local_tets[i, k]
-                    a = min(a, q)
-                    b = max(b, q)
-            vlo[dd, c] = a
-            vhi[dd, c] = b
-            buf = fbuf[c]
-            for i in range(a, b + 1):  # later substeps find it zeroed by the reduction
-                buf[i, 0] = 0.0
-                buf[i, 1] = 0.0
-                buf[i, 2] = 0.0
+    if threads > 1:
+        for i in prange(n):
+            _pack_vertex(i, X, x, v, state)
+        for c in prange(n_chunks):
+            _chunk_ranges(c, rate_offsets, local_tets, n, fbuf, vlo, vhi)
+    else:
+        for i in range(n):
+            _pack_vertex(i, X, x, v, state)
+        for c in range(n_chunks):
+            _chunk_ranges(c, rate_offsets, local_tets, n, fbuf, vlo, vhi)
     n_hang = hang.shape[0]
     max_strain = 0.0
     for s in range(n_sub):
@@ -631,8 +681,9 @@ def advance(n_sub, dt, rate_offsets, vert_offsets, vert_rate, local_tets, tet_ma
                 lo, hi = _chunk_bounds(count, c, n_chunks)
                 chunk_max[c] = _chunk_forces(lo, hi, rate_offsets, local_tets, tet_mat, state, C, Cp, Ciso, iso, beta,
                                              scratch[c], fbuf[c], strain_out, wlo, whi)
-        max_strain = max(max_strain, chunk_max.max())
-        if not (chunk_max.max() <= strain_limit):
+        peak = _largest(chunk_max)
+        max_strain = max(max_strain, peak)
+        if not (peak <= strain_limit):
             # the same pass again, now keeping all the firing tets' strains for the guard
             for c in prange(n_chunks):
                 lo, hi = _chunk_bounds(count, c, n_chunks)
@@ -644,8 +695,8 @@ def advance(n_sub, dt, rate_offsets, vert_offsets, vert_rate, local_tets, tet_ma
                     fbuf[c, i, 0] = 0.0
                     fbuf[c, i, 1] = 0.0
                     fbuf[c, i, 2] = 0.0
-            _unpack(state, x, v)
-            return s, chunk_max.max()
+            _unpack(state, x, v, threads)
+            return s, peak
         n_step = vert_offsets[depth + 1]  # the vertices that step now
         par = n_step >= PARALLEL_MIN_VERTICES and threads > 1
         if n_hang == 0:  # nothing couples vertices: reduce and integrate in one sweep
@@ -689,7 +740,7 @@ def advance(n_sub, dt, rate_offsets, vert_offsets, vert_rate, local_tets, tet_ma
             a = hang_a[k]; b = hang_b[k]
             for q in range(3, 9):
                 state[h, q] = 0.5 * (state[a, q] + state[b, q])
-    _unpack(state, x, v)
+    _unpack(state, x, v, threads)
     return n_sub, max_strain
 
 

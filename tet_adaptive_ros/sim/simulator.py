@@ -24,6 +24,7 @@ from .config import RegionSpec
 from .front import build_layout, front_owner, tet_strain, update_front
 from .loads import fixed_mask, handle_forces, handle_node_weights
 from .model import SimModel, build_model
+from .threads import ThreadPolicy
 
 
 @dataclass
@@ -88,6 +89,7 @@ class Simulator:
         self.frame = 0
         self.handle_commands = {h.name: (h.force.copy(), h.torque.copy()) for h in cfg.handles}
         self._pending = _Pending()
+        self.thread_policy = ThreadPolicy(frame_rate=cfg.frame_rate)  # see set_threads
         self.totals = {"refinements": 0, "coarsenings": 0, "guard_events": 0, "guard_resets": 0,
                        "substeps": 0}
         # frame at which each tet was last refined: a parent may coarsen only min_dwell frames
@@ -295,20 +297,10 @@ class Simulator:
             n_sub = self._fine_substeps(frame_dt) * (2 ** attempt)
             dt = frame_dt / n_sub
             f_ext = self._external_forces()
-            t0 = time.perf_counter()
-            # the kernel's peak strain includes earlier firings; the frame reports each tet's last
-            done, _ = kernels.advance(
-                n_sub, dt, self.layout.rate_offsets, self.layout.vert_offsets, self.layout.vert_rate,
-                self.layout.local_tets, self.layout.tet_mat, self._x, self._v,
-                self.layout.rest, self.model.C_table, self.model.C_packed, self.model.C_lame,
-                self.model.C_isotropic, cfg.kelvin_voigt,
-                self._fbuf, self._f, f_ext, self.layout.inv_mass, self.layout.free,
-                self.layout.hang, self.layout.hang_a, self.layout.hang_b, cfg.gravity,
-                cfg.mass_damping, self.ground_z, cfg.friction, cfg.ground_enabled,
-                self._strain, cfg.strain_limit, numba.get_num_threads())
-            step_time += time.perf_counter() - t0
+            done, updates, seconds = self._advance(n_sub, dt, f_ext)
+            step_time += seconds
             substeps += done
-            tet_updates += self._tet_updates(done)
+            tet_updates += updates
             ok = done == n_sub and np.isfinite(self._x).all() and np.isfinite(self._v).all()
             if ok:
                 break
@@ -359,6 +351,59 @@ class Simulator:
             wall_time=time.perf_counter() - t_frame, step_time=step_time,
             max_strain=float(max_strain), guard_events=guard_events, guard_resets=guard_resets)
         return self.last_stats
+
+    def _advance(self, n_sub, dt, f_ext):
+        """Step ``n_sub`` fine substeps in the slices (and thread counts) the thread policy picks.
+
+        Returns ``(substeps done, tet updates, seconds)``. Slices start on steps of the slowest
+        class, so the result is bitwise that of one call whatever the slicing.
+        """
+        lay, cfg, m = self.layout, self.config, self.model
+        cap = numba.get_num_threads()
+        policy = self.thread_policy
+        period = 1 << (len(lay.rate_offsets) - 2)
+        policy.begin_frame(n_sub, period, cap, kernels.can_use_threads(len(lay.front_tets), len(lay.active)))
+        done = updates = 0
+        seconds = 0.0
+        try:
+            while True:
+                part = policy.next_slice()
+                if part is None:
+                    break
+                n, threads = part
+                numba.set_num_threads(threads)
+                t0 = time.perf_counter()
+                # the kernel's peak strain includes earlier firings; the frame reports each tet's last
+                k, _ = kernels.advance(
+                    n, dt, lay.rate_offsets, lay.vert_offsets, lay.vert_rate, lay.local_tets, lay.tet_mat,
+                    self._x, self._v, lay.rest, m.C_table, m.C_packed, m.C_lame, m.C_isotropic,
+                    cfg.kelvin_voigt, self._fbuf, self._f, f_ext, lay.inv_mass, lay.free,
+                    lay.hang, lay.hang_a, lay.hang_b, cfg.gravity, cfg.mass_damping, self.ground_z,
+                    cfg.friction, cfg.ground_enabled, self._strain, cfg.strain_limit, threads)
+                elapsed = time.perf_counter() - t0
+                u = self._tet_updates(k)
+                policy.record(threads, elapsed, u)
+                done += k
+                updates += u
+                seconds += elapsed
+                if k < n:  # the guard stopped it
+                    break
+        finally:
+            numba.set_num_threads(cap)
+        policy.end_frame()
+        return done, updates, seconds
+
+    def set_threads(self, threads=0):
+        """Set the numba thread count of the substep loop (see :mod:`~tet_adaptive_ros.sim.threads`).
+
+        0 (the default) chooses, and keeps re-checking, by measuring, between one and the
+        calling thread's numba thread count; ``k >= 1`` uses at most k. Results are bitwise the
+        same whatever the choice.
+        """
+        threads = int(threads)
+        if threads < 0:
+            raise InputError(f"threads must be 0 (measured) or a positive count, got {threads}")
+        self.thread_policy = ThreadPolicy(threads=threads, frame_rate=self.config.frame_rate)
 
     def _fine_substeps(self, frame_dt):
         """Fine substeps of a frame: a multiple of 2^R (R the slowest class) under the bound."""

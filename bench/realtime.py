@@ -1,0 +1,199 @@
+#!/usr/bin/env python3
+"""Real-time factor of every shipped scene, as a new user runs it (issue 10).
+
+    python bench/realtime.py --json OUT.json [--busy] [--scenes box bunny ...] [--duration 5]
+                             [--repeats 1] [--liver-mesh PATH]
+
+Each scene (its mesh from ``../shared/data/models/``) is built once (cached under
+``bench/.cache/``) and run unpaced for ``--duration`` s at 60 Hz at its defaults, with a scripted
+push: a probe handle (the scene's own where it has one, else a sphere made at run time) is
+pushed with the force of the table below, ramped in over 0.25 s from t = 1 s, held until
+t = 3 s, then released. The simulator starts with ``warm_up()`` as a node does.
+
+Per scene: ``real_time_factor`` (simulated s / wall s of the frames, front updates included),
+``front_tets_mean``, ``substeps_per_s`` (fine substeps per simulated second),
+``ns_per_tet_update`` (step time / tet force evaluations), ``max_strain`` (largest Green strain
+component of any frame), ``guard_events``; with ``--busy`` also ``real_time_factor_busy`` (the
+same run at the default threads with a busy-loop process pinned to one core beside it) and
+``real_time_factor_busy_1thread`` (the same with one numba thread). Scenes: ``box`` is the
+shipped box scene, the paper's box (98304 leaves, 1 MPa); ``box_1level`` the same box at one
+level (12288 leaves); ``node_default`` the ROS node's default body.
+
+Timings on a shared machine are noisy: ``--repeats N`` runs each case N times and reports
+the best (``*_runs`` hold all). Not a timed test: it only prints figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import subprocess
+import sys
+import time
+from dataclasses import replace
+
+import numba
+import numpy as np
+
+from _common import ROOT, cached_tree
+from tet_adaptive_ros.material import Region
+from tet_adaptive_ros.scene import load_scene
+from tet_adaptive_ros.sim import Simulator, sim_config_from_dict
+
+MODELS = ROOT.parent / "shared" / "data" / "models"
+RATE = 60.0
+PUSH_START, PUSH_RAMP, PUSH_END = 1.0, 0.25, 3.0  # s
+
+#: name -> scene file, mesh, level override, probe: the scene's handle or a sphere made at run
+#: time (centre, radius m), and the push force (3,) N
+SCENES = {
+    "box": dict(scene="config/scenes/box.yaml", mesh=None, levels=None,
+                probe=dict(center=[0.39, 0.0, 0.1], radius=0.02), force=[0.0, 0.0, -5.0]),
+    "box_1level": dict(scene="config/scenes/box.yaml", mesh=None, levels=1,
+                       probe=dict(center=[0.39, 0.0, 0.1], radius=0.02), force=[0.0, 0.0, -5.0]),
+    "bunny": dict(scene="config/scenes/bunny.yaml", mesh="bunny_6.6k.obj", levels=None,
+                  probe=dict(center=[0.03, -0.01, 0.093], radius=0.02), force=[0.0, 0.0, -3.0]),
+    "armadillo": dict(scene="config/scenes/armadillo.yaml", mesh="armadillo_7k.obj", levels=None,
+                      probe=dict(center=[0.0, -0.04, 0.12], radius=0.02), force=[0.0, 0.5, 0.0]),
+    "liver": dict(scene="config/scenes/liver.yaml", mesh="liver_sofa_5k_remeshed.obj", levels=None,
+                  probe="probe", force=[0.0, 1.0, 0.0]),
+    "node_default": dict(scene="tet_adaptive_ros/scenes/node_default.yaml", mesh=None, levels=None,
+                         probe="tip", force=[0.0, 0.0, -1.0]),
+}
+
+
+@contextlib.contextmanager
+def busy_core():
+    """Run a busy-loop process pinned to one core for the duration of the block."""
+    core = min(os.sched_getaffinity(0))
+    code = f"import os\nos.sched_setaffinity(0, {{{core}}})\nwhile True:\n    pass\n"
+    proc = subprocess.Popen([sys.executable, "-c", code])
+    time.sleep(0.3)  # let it start spinning
+    try:
+        yield core
+    finally:
+        proc.terminate()
+        proc.wait()
+
+
+def load(name, liver_mesh=None):
+    """Return ``(tree, simulation dict, spec)`` of a bench scene."""
+    spec = SCENES[name]
+    mesh = spec["mesh"]
+    if name == "liver" and liver_mesh:
+        mesh = liver_mesh
+    variables = {"mesh": str((MODELS / mesh).resolve())} if mesh else None
+    scene = load_scene(ROOT / spec["scene"], variables=variables)
+    if mesh and scene.body.kind in ("mesh", "tetmesh"):  # the kind follows the file, as the CLI does
+        from tet_adaptive_ros.scene import body_kind_for_path
+        scene = scene.with_overrides(body=replace(scene.body, kind=body_kind_for_path(mesh)))
+    if spec["levels"] is not None:
+        scene = scene.with_overrides(levels=spec["levels"])
+    tree = cached_tree(scene, f"rt-{name}")
+    return tree, dict(scene.simulation or {}), spec
+
+
+def run_once(tree, simulation, spec, duration, threads=None):
+    """Run a scene once, unpaced, and return its figures; ``threads``: numba threads (None: as they are)."""
+    before = numba.get_num_threads()
+    if threads is not None:
+        numba.set_num_threads(threads)
+    try:
+        sim = Simulator(tree, sim_config_from_dict(simulation))
+        probe = spec["probe"]
+        if isinstance(probe, str) and probe in sim.handle_names:
+            handle = probe
+        else:  # a sphere made at run time (a scene without the named handle: on its topmost point)
+            if isinstance(probe, str):
+                rest = sim.model.rest_positions
+                probe = dict(center=rest[np.argmax(rest[:, 2])].tolist(), radius=0.1 * sim.model.body_size)
+            handle = "bench_probe"
+            sim.add_handle(handle, region=Region(name=handle, shape="sphere", youngs=1.0, poisson=0.3,
+                                                 params={"center": list(probe["center"]), "radius": probe["radius"]}))
+        force = np.asarray(spec["force"], dtype=np.float64)
+        sim.warm_up()
+        n = int(round(duration * RATE))
+        walls, stats = [], []
+        for k in range(n):
+            t = k / RATE
+            ramp = np.clip((t - PUSH_START) / PUSH_RAMP, 0.0, 1.0) if t < PUSH_END else 0.0
+            sim.set_handle_force(handle, force=ramp * force)
+            t0 = time.perf_counter()
+            st = sim.step(1.0 / RATE)
+            walls.append(time.perf_counter() - t0)
+            stats.append(st)
+        wall = float(np.sum(walls))
+        step = float(sum(s.step_time for s in stats))
+        updates = int(sum(s.tet_updates for s in stats))
+        policy = getattr(sim, "thread_policy", None)
+        return {
+            "real_time_factor": n / RATE / wall,
+            "front_tets_mean": float(np.mean([s.front_tets for s in stats])),
+            "front_tets_max": int(max(s.front_tets for s in stats)),
+            "substeps_per_s": float(sum(s.substeps for s in stats) / (n / RATE)),
+            "ns_per_tet_update": 1e9 * step / max(updates, 1),
+            "max_strain": float(np.nanmax([s.max_strain for s in stats])),
+            "guard_events": int(sum(s.guard_events for s in stats)),
+            "guard_resets": int(sum(s.guard_resets for s in stats)),
+            "wall_seconds": wall,
+            "worst_frame_ms": 1e3 * float(np.max(walls)),
+            "threads": numba.get_num_threads(),
+            "thread_choices": policy.summary() if policy is not None and hasattr(policy, "summary") else None,
+        }
+    finally:
+        numba.set_num_threads(before)
+
+
+def best_of(runs):
+    """Return the run with the highest real-time factor, plus every run's factor."""
+    best = max(runs, key=lambda r: r["real_time_factor"])
+    return dict(best, real_time_factor_runs=[r["real_time_factor"] for r in runs])
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--json", metavar="OUT.json")
+    ap.add_argument("--scenes", nargs="*", default=list(SCENES), choices=list(SCENES))
+    ap.add_argument("--duration", type=float, default=5.0)
+    ap.add_argument("--repeats", type=int, default=1)
+    ap.add_argument("--busy", action="store_true",
+                    help="also run each scene beside a busy-loop process pinned to one core (default and 1 thread)")
+    ap.add_argument("--liver-mesh", help="another liver mesh from ../shared/data/models (e.g. liver_sofa_tet596.msh)")
+    args = ap.parse_args(argv)
+
+    out = []
+    for name in args.scenes:
+        tree, simulation, spec = load(name, args.liver_mesh)
+        runs = [run_once(tree, simulation, spec, args.duration) for _ in range(args.repeats)]
+        row = {"scene": name, **best_of(runs), "leaves": int(tree.level_offsets[-1] - tree.level_offsets[-2]),
+               "min_dihedral_deg": float(_min_dihedral(tree))}
+        row["real_time_factor_busy"] = row["real_time_factor_busy_1thread"] = None
+        if args.busy:
+            with busy_core():
+                busy = [run_once(tree, simulation, spec, args.duration) for _ in range(args.repeats)]
+                one = [run_once(tree, simulation, spec, args.duration, threads=1) for _ in range(args.repeats)]
+            b, o = best_of(busy), best_of(one)
+            row.update(real_time_factor_busy=b["real_time_factor"],
+                       real_time_factor_busy_runs=b["real_time_factor_runs"],
+                       real_time_factor_busy_1thread=o["real_time_factor"],
+                       real_time_factor_busy_1thread_runs=o["real_time_factor_runs"],
+                       busy_thread_choices=b["thread_choices"], worst_frame_ms_busy=b["worst_frame_ms"])
+            row["busy_keeps"] = row["real_time_factor_busy"] / row["real_time_factor_busy_1thread"]
+        print(json.dumps(row), flush=True)
+        out.append(row)
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(out, fh, indent=2)
+    return 0
+
+
+def _min_dihedral(tree):
+    from tet_adaptive_ros.tree import tet_quality
+    lo, hi = int(tree.level_offsets[-2]), int(tree.level_offsets[-1])
+    return tet_quality(tree.rest_positions, tree.tets[lo:hi])[0].min()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,211 @@
+"""Real time on a busy machine (issue 10).
+
+The measured thread count, bitwise results whatever it is, the liver a surgical user expects,
+and slivers refused or repaired at build time.
+
+No test here depends on the machine's speed: the thread policy is driven by a scripted cost
+model, and the simulations check what the user sees (strains, guard events, positions, bits).
+"""
+
+import subprocess
+from pathlib import Path
+
+import numba
+import numpy as np
+import pytest
+
+from tet_adaptive_ros.build import MIN_DIHEDRAL_DEG, build_tree
+from tet_adaptive_ros.errors import InputError
+from tet_adaptive_ros.scene import load_scene, scene_from_dict
+from tet_adaptive_ros.sim import Simulator, kernels
+from tet_adaptive_ros.sim.threads import ThreadPolicy
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENES = ROOT / "config" / "scenes"
+WALL = [{"box": {"min": [-1, -1, -1], "max": [1e-6, 1, 1]}}]
+TIP = [{"name": "tip", "box": {"min": [0.39, -1, -1], "max": [1, 1, 1]}}]
+
+
+# ------------------------------------------------------------------ the thread policy, scripted
+
+def drive(policy, frames, cost, n_sub=64, period=8, cap=2, updates_per_substep=1000):
+    """Step ``frames`` frames through the policy and return the wall time per frame.
+
+    The machine's cost per tet update [s] is ``cost(frame, threads)``.
+    """
+    walls = []
+    for f in range(frames):
+        policy.begin_frame(n_sub, period, cap)
+        wall = 0.0
+        while (part := policy.next_slice()) is not None:
+            n, k = part
+            assert n % period == 0 and n > 0 and 1 <= k <= cap
+            seconds = cost(f, k) * n * updates_per_substep
+            policy.record(k, seconds, n * updates_per_substep)
+            wall += seconds
+        policy.end_frame()
+        walls.append(wall)
+    return np.array(walls)
+
+
+def test_policy_takes_two_threads_where_they_pay_and_one_where_a_core_is_busy():
+    quiet = drive(ThreadPolicy(), 300, lambda f, k: 10e-9 if k == 2 else 18e-9)
+    p = ThreadPolicy()
+    busy = drive(p, 300, lambda f, k: 300e-9 if k == 2 else 20e-9)
+    assert p.current == 1 and p.stalls == 0
+    # probes cost little: within 10 % of one thread all along (the issue's "never worse than one")
+    assert busy.sum() < 1.1 * 300 * 64 * 1000 * 20e-9
+    # on the quiet machine it runs two threads after the first probes
+    assert quiet[30:].mean() < 1.1 * 64 * 1000 * 10e-9
+
+
+def test_policy_falls_back_within_the_frame_a_core_is_taken_and_comes_back():
+    p = ThreadPolicy()
+
+    def cost(f, k):
+        if k == 1:
+            return 18e-9
+        return 300e-9 if 100 <= f < 200 else 10e-9
+
+    walls = drive(p, 600, cost)
+    assert p.stalls >= 1
+    # the frame the core is taken: one slice of four at the stalled cost, the rest on one thread
+    assert walls[100] < (0.25 * 300e-9 + 0.75 * 18e-9) * 64 * 1000 * 1.01
+    assert walls[101:200].mean() < 1.1 * 64 * 1000 * 18e-9   # one thread while the core is busy
+    # two again once it is free, at the latest one longest probe interval (4 s = 240 frames) later
+    assert walls[200 + 240 + 10:].mean() < 1.1 * 64 * 1000 * 10e-9
+    assert p.current == 2
+
+
+def test_policy_fixed_count_and_fronts_too_small_for_threads():
+    p = ThreadPolicy(threads=3)
+    p.begin_frame(64, 8, cap=2)
+    assert p.next_slice() == (64, 2)  # at most the caller's numba threads
+    p = ThreadPolicy()
+    p.begin_frame(64, 8, cap=2, parallel_possible=False)
+    assert p.next_slice() == (64, 1)
+    with pytest.raises(ValueError):
+        ThreadPolicy(threads=-1)
+
+
+# ------------------------------------------------------------------ the same bits whatever the threads
+
+def _graded_box():
+    cfg = scene_from_dict({"body": {"kind": "box", "size": [0.4, 0.1, 0.1], "cells": [8, 2, 2]}, "levels": 1,
+                           "stiffness": {"kind": "gradient", "axis": "x", "youngs_start": 1e6, "youngs_end": 5e4,
+                                         "poisson": 0.3}})
+    return build_tree(cfg, progress=False)[0]
+
+
+@pytest.mark.skipif(numba.config.NUMBA_NUM_THREADS < 2, reason="needs two numba threads")
+def test_same_bits_whatever_the_threads_and_the_slices_of_a_frame():
+    tree = _graded_box()
+    base = np.arange(tree.level_offsets[0], tree.level_offsets[1])
+    half = len(base) // 2   # the wall half refined: hanging vertices, several rate classes
+    front = np.sort(np.concatenate([base[half:], tree.tet_children[base[:half]].reshape(-1)])).astype(np.int32)
+
+    def run(cap, policy):
+        before = numba.get_num_threads()
+        numba.set_num_threads(cap)
+        try:
+            sim = Simulator(tree, {"mode": "level", "fixed": WALL, "handles": TIP})
+            sim.set_front(front)
+            sim.thread_policy = policy
+            for k in range(12):
+                sim.set_handle_force("tip", force=[0.0, 3.0 * (k > 2), -20.0])
+                stats = sim.step(1 / 60)
+            return sim.vertex_positions(), sim.vertex_velocities(), sim.render_fields()["strain"], stats, sim
+        finally:
+            numba.set_num_threads(before)
+
+    one = run(1, ThreadPolicy(threads=1))
+    assert kernels.can_use_threads(len(one[4].front_tets), len(one[4].layout.active))
+    assert len(one[4].layout.rate_offsets) > 2 and len(one[4].layout.hang) > 0
+    two = run(2, ThreadPolicy(threads=2))
+    # measured, with a probe (one thread) every frame and the two-thread frames cut in three slices
+    sliced = run(2, ThreadPolicy(current=2, probe_interval_s=0.0, max_interval_s=0.0, slices_when_parallel=3,
+                                 margin=-1e9, stall_factor=1e9, abort_factor=1e9))
+    assert sliced[4].thread_policy.probes >= 10 and sliced[4].thread_policy.current == 2
+    for other in (two, sliced):
+        for a, b in zip(one[:3], other[:3]):
+            assert np.array_equal(a, b)
+        assert one[3].substeps == other[3].substeps and one[3].tet_updates == other[3].tet_updates
+
+
+def test_set_threads_validates_and_a_fixed_count_runs():
+    cfg = scene_from_dict({"body": {"kind": "box", "size": [0.2, 0.05, 0.05], "cells": [2, 1, 1]}, "levels": 1,
+                           "stiffness": {"kind": "constant", "youngs": 1e5}})
+    sim = Simulator(build_tree(cfg, progress=False)[0], {"fixed": WALL})
+    with pytest.raises(InputError):
+        sim.set_threads(-1)
+    sim.set_threads(1)
+    assert sim.step(1 / 60).substeps > 0
+    assert sim.thread_policy.summary()["mode"] == "fixed"
+
+
+# ------------------------------------------------------------------ slivers at build time
+
+def _liver(models_dir, mesh, **body):
+    from dataclasses import replace
+
+    from tet_adaptive_ros.scene import body_kind_for_path
+    scene = load_scene(SCENES / "liver.yaml", variables={"mesh": str(models_dir / mesh)})
+    return scene.with_overrides(body=replace(scene.body, kind=body_kind_for_path(mesh), **body))
+
+
+def test_build_refuses_slivers_and_repairs_them_on_request(models_dir):
+    scene = _liver(models_dir, "liver_sofa_tet596.msh", cells_along_longest=4)
+    with pytest.raises(InputError, match=rf"dihedral angle below {MIN_DIHEDRAL_DEG:g} degrees.*--repair-slivers"):
+        build_tree(scene, progress=False)
+    tree, summary = build_tree(scene, progress=False, repair_slivers=True)
+    assert summary["slivers_repaired"] and summary["slivers"] > 0
+    assert summary["base_min_dihedral_deg"] < MIN_DIHEDRAL_DEG        # the mesh as given ...
+    assert summary["quality"][0]["min_dihedral_deg"] > 44.9           # ... and as built: voxel tets
+    assert len(tree.render_positions) == 140                          # the tet mesh's boundary renders
+    _, accepted = build_tree(scene.with_overrides(levels=0), progress=False, min_dihedral=0.0)
+    assert not accepted["slivers_repaired"] and accepted["quality"][0]["min_dihedral_deg"] < 10
+
+
+def test_cli_build_reports_refuses_and_repairs(tet_adaptive_exe, models_dir, tmp_path):
+    def build(*extra):
+        return subprocess.run([tet_adaptive_exe, "build", str(SCENES / "liver.yaml"), "--mesh",
+                               str(models_dir / "liver_sofa_tet596.msh"), "--cells", "4", "--levels", "0",
+                               "--out", str(tmp_path / "l.npz"), "--no-progress", *extra],
+                              capture_output=True, text=True, timeout=300)
+
+    refused = build()
+    assert refused.returncode == 2 and "Traceback" not in refused.stderr
+    assert refused.stderr.startswith("tet-adaptive: error:") and len(refused.stderr.strip().splitlines()) == 1
+    assert "dihedral" in refused.stderr and "--repair-slivers" in refused.stderr
+    repaired = build("--repair-slivers")
+    assert repaired.returncode == 0, repaired.stderr
+    assert "smallest dihedral 45.00" in repaired.stdout and "repaired" in repaired.stdout
+    assert build("--min-dihedral", "0").returncode == 0
+    assert build("--min-dihedral", "95").returncode == 2
+
+
+# ------------------------------------------------------------------ the liver, as a surgeon finds it
+
+def test_liver_hangs_from_its_top_and_takes_a_probe_push(models_dir):
+    scene = _liver(models_dir, "liver_sofa_5k_remeshed.obj")
+    tree, summary = build_tree(scene, progress=False)
+    assert summary["quality"][-1]["min_dihedral_deg"] > 44.9
+    sim = Simulator(tree, scene.simulation)
+    rest = sim.model.rest_positions
+    probe = sim.handle_vertices("probe")
+    strains, guard = [], 0
+    for k in range(90):   # 0.5 s sagging in under gravity, then 1 N on the probe (ramped over 0.25 s)
+        sim.set_handle_force("probe", force=[0.0, min(1.0, max(0.0, (k - 30) / 15)), 0.0])
+        stats = sim.step(1 / 60)
+        strains.append(stats.max_strain)
+        guard += stats.guard_events + stats.guard_resets
+    x = sim.vertex_positions()
+    assert guard == 0
+    assert max(strains) < 0.3, max(strains)
+    held = sim.layout.active[sim.layout.fixed]
+    assert len(held) > 50 and np.array_equal(x[held], rest[held])        # held over its top
+    sag = rest[:, 2] - x[:, 2]
+    assert 1e-3 < sag.max() < 0.02                                        # it sags, but stays whole
+    dent = (x[probe] - rest[probe]).mean(axis=0)
+    assert dent[1] > 2e-3                                                 # pushed in along +y
+    assert np.all(x[sim.layout.active, 2] > sim.ground_z - 1e-6)          # nothing through the plane
