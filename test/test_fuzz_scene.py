@@ -136,6 +136,7 @@ def prop_random_document(data, d):
 
 
 _YAML_BITS = [":", " ", "\n", "\t", "{", "}", "[", "]", ",", "&a ", "*a", "<<: ", "!!str ", "!!float ", "- ",
+              "!!int ", "!!binary ", "!!timestamp ", "!!set ", "!!omap ", "!!pairs ", "!!python/name:os.system ",
               "'", '"', "#", "%YAML 1.1\n", "---\n", "? ", "|", ">", "\x00", "\\", "${", "1e999", ".nan", "~"]
 
 

@@ -280,11 +280,12 @@ def test_alias_bomb_under_an_accepted_key_is_refused(tmp_path):
     ("body:\n  kind: box\n size: [1, 1, 1]\n", "not valid YAML: line 3"),
     ("simulation: !!python/object:os.system {}\n", "not valid YAML"),
     ("? [a, b]\n: 1\n", "a mapping key must be a plain word or number"),
-    ("levels: !!float body\n", "not valid YAML: could not convert string to float"),
+    ("levels: !!float body\n", "not valid YAML: a value cannot be read (could not convert string to float"),
     ("levels: !!int two\n", "not valid YAML"),
     ("? !!float key\n: 1\n", "not valid YAML"),
     ("body: !!binary '@@@'\n", "body: must be a mapping"),
     ("when: !!timestamp 2024-13-45\n", "not valid YAML"),
+    ("when: !!timestamp body\n", "not valid YAML: a value cannot be read"),
 ])
 def test_bad_yaml_is_refused_on_one_line(tmp_path, text, fragment):
     scene = tmp_path / "s.yaml"

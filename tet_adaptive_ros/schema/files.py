@@ -192,10 +192,12 @@ def read_yaml(text, where="YAML"):
         raise InputError(f"{where}: not valid YAML: {at}{problem}") from None
     except yaml.YAMLError as exc:
         raise InputError(f"{where}: not valid YAML: {' '.join(str(exc).split())}") from None
-    except (ValueError, TypeError, OverflowError) as exc:  # a tag's constructor: !!float body, !!binary @@
-        raise InputError(f"{where}: not valid YAML: {' '.join(str(exc).split())[:200]}") from None
     except RecursionError:
         raise InputError(f"{where}: refused: nested too deeply") from None
+    except Exception as exc:  # noqa: BLE001 - PyYAML's tag constructors fail in many ways (!!float body,
+        # !!timestamp body: ValueError, AttributeError ...); every one of them means "not valid YAML"
+        raise InputError(f"{where}: not valid YAML: a value cannot be read "
+                         f"({' '.join(str(exc).split())[:200] or type(exc).__name__})") from None
     finally:
         if loader is not None:
             loader.dispose()
