@@ -606,3 +606,28 @@ def test_schema_command_formats(tmp_path):
     code, out, _ = cli("schema", "--readme")
     assert code == 0 and out.strip() == readme_section().strip()
     assert math.isfinite(len(out))
+
+
+def test_damaged_voxel_stiffness_files_are_one_line_errors(tmp_path):
+    from tet_adaptive_ros.material import stiffness_from_dict
+    np.save(tmp_path / "v.npy", np.full((3, 3, 3), 1e5))
+    raw = (tmp_path / "v.npy").read_bytes()
+    rng = np.random.default_rng(1)
+    cases = [raw[:n] for n in (0, 5, 40, 100, len(raw) - 8)]
+    for _ in range(40):
+        b = bytearray(raw)
+        i = int(rng.integers(8, 128))
+        b[i:i + 4] = bytes(rng.integers(0, 256, 4).tolist())
+        cases.append(bytes(b))
+    cases.append(raw.replace(b"'descr': '<f8'", b"'descr': '|O' "))
+    for data in cases:
+        (tmp_path / "bad.npy").write_bytes(data)
+        try:
+            stiffness_from_dict({"kind": "voxel", "file": str(tmp_path / "bad.npy"), "bounds": [[0, 0, 0], [1, 1, 1]]})
+        except InputError as exc:
+            assert "\n" not in str(exc) and "voxel stiffness file" in str(exc), str(exc)
+    big = tmp_path / "big.npy"
+    with open(big, "wb") as fh:
+        np.lib.format.write_array_header_1_0(fh, {"descr": "<f8", "fortran_order": False, "shape": (512, 512, 512)})
+    with pytest.raises(InputError, match="has 134217728 cells; 1..16777216 are read"):
+        stiffness_from_dict({"kind": "voxel", "file": str(big), "bounds": [[0, 0, 0], [1, 1, 1]]})

@@ -221,8 +221,9 @@ def _read_voxel_grid(path):
             read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
                            else np.lib.format.read_array_header_2_0)
             shape, _, dtype = read_header(fh)
-        except ValueError as exc:
-            raise InputError(f"cannot read voxel stiffness file {path}: not a .npy array ({exc})") from None
+        except Exception as exc:  # noqa: BLE001 - numpy's header parser fails in many ways (TokenError ...)
+            raise InputError(f"cannot read voxel stiffness file {path}: not a .npy array "
+                             f"({' '.join(str(exc).split())[:120]})") from None
         if dtype.hasobject or dtype.kind not in "fiu":
             raise InputError(f"voxel stiffness file {path} must hold numbers, got dtype {dtype}")
         if len(shape) != 3:
@@ -233,8 +234,8 @@ def _read_voxel_grid(path):
         fh.seek(0)
         try:
             return np.lib.format.read_array(fh, allow_pickle=False)
-        except (OSError, ValueError) as exc:
-            raise InputError(f"cannot read voxel stiffness file {path}: {exc}") from None
+        except Exception as exc:  # noqa: BLE001 - a truncated or damaged file
+            raise InputError(f"cannot read voxel stiffness file {path}: {' '.join(str(exc).split())[:120]}") from None
 
 
 def stiffness_from_dict(spec, base_dir=None, where="stiffness"):
