@@ -292,7 +292,7 @@ def cmd_node(args):
     if importlib.util.find_spec("rclpy") is None:
         raise InputError("the node needs rclpy: source /opt/ros/jazzy/setup.bash, or pip install "
                          "'tet_adaptive_ros[ros]' on a machine without ROS 2")
-    from .ros.node import main as node_main
+    from .ros.node import run as node_main
 
     params = []
     for flag, name in ((args.tree, "tree_file"), (args.scene, "scene_file"), (args.mesh, "mesh")):

@@ -15,6 +15,7 @@ points costs ~80 ms to build in Python, the bytes ~1 ms.
 
 from __future__ import annotations
 
+import os
 import signal
 import sys
 import time
@@ -369,5 +370,19 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def run(argv: list[str] | None = None):
+    """Console-script entry point: :func:`main`, then exit the process at once.
+
+    By then the node has closed everything it owns (the recording, the simulation thread, the
+    node and the rclpy context). What is left is the interpreter's own finalization of numba's
+    LLVM and the DDS libraries, which takes 1-3 s on a busy 2-core machine; skipping it keeps
+    SIGINT/SIGTERM to exit well within 2 s.
+    """
+    code = main(argv)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+
+
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    run()
