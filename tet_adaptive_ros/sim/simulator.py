@@ -168,10 +168,10 @@ class Simulator:
         self._pending.handle_forces[name] = (f, t)
 
     def set_T3(self, value):
-        """Change the refinement threshold ``switching.T3`` (>= 0) from the next front update on."""
-        value = float(value)
-        if not (math.isfinite(value) and value >= 0.0):
-            raise InputError(f"switching.T3 must be a finite number >= 0, got {value!r}")
+        """Change the refinement threshold ``switching.T3`` from the next front update on.
+
+        The config's schema validates it (InputError naming ``simulation.switching.T3``).
+        """
         self.config.T3 = value
 
     @property
