@@ -334,7 +334,7 @@ def test_isotropic_material_path_matches_the_general_one():
     """Leaves of a graded body each have their own isotropic C.
 
     The kernel streams (lambda, mu) for them; forcing the general 21-entry path gives the same
-    motion to round-off.
+    motion to the rounding of its float32 C (each entry to a relative 6e-8).
     """
     from tet_adaptive_ros.material import isotropic_C
     from tet_adaptive_ros.sim import kernels
@@ -357,4 +357,4 @@ def test_isotropic_material_path_matches_the_general_one():
         runs.append(sim.vertex_positions().copy())
     disp = np.abs(runs[1] - tree.rest_positions).max()
     assert disp > 1e-4
-    assert np.abs(runs[0] - runs[1]).max() < 1e-9 * disp
+    assert np.abs(runs[0] - runs[1]).max() < 1e-7 * disp

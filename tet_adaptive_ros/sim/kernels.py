@@ -6,7 +6,7 @@ All kernels work on *compact* arrays over the active vertices of the current fro
 homogeneous body streams one matrix; an inhomogeneous one has a row per tet). A block whose
 tets all use one row loads it once; a block of distinct isotropic rows (an inhomogeneous
 body's leaves) streams Lame's two constants per tet; any other block streams the 21 entries of
-each tet's symmetric C (:func:`pack_materials` makes these views once per model).
+each tet's symmetric C in float32 (:func:`pack_materials` makes these views once per model).
 ``advance`` steps at several rates: see its docstring. Nodal forces
 are scattered into ``n_chunks`` private buffers, one per fixed contiguous chunk of front tets,
 and reduced in chunk order: the sum order never depends on thread scheduling, so runs are
@@ -157,6 +157,26 @@ def _dot6_gathered(G, j, a, s):
             + G[o + 4 * B] * s[4] + G[o + 5 * B] * s[5])
 
 
+@njit(nogil=True, cache=True, inline="always")
+def _pk(a, b):
+    """Index of C[a, b] in the packed upper triangle (row by row) of a symmetric 6x6."""
+    lo = a if a < b else b
+    hi = b if a < b else a
+    return 6 * lo - (lo * (lo - 1)) // 2 + hi - lo
+
+
+@njit(nogil=True, cache=True, fastmath=_FM, error_model="numpy", inline="always")
+def _dot6_packed(G, j, a, s):
+    """Row a of S = C s with the tet's packed upper triangle gathered into the first 21 _C rows.
+
+    ``a`` is a literal at every call site, so the indices fold to constants.
+    """
+    B = BLOCK
+    o = _C * B + j
+    return (G[o + _pk(a, 0) * B] * s[0] + G[o + _pk(a, 1) * B] * s[1] + G[o + _pk(a, 2) * B] * s[2]
+            + G[o + _pk(a, 3) * B] * s[3] + G[o + _pk(a, 4) * B] * s[4] + G[o + _pk(a, 5) * B] * s[5])
+
+
 @njit(nogil=True, cache=True, fastmath=_FM, error_model="numpy", inline="always")
 def _store(G, j, b, vol, f, e, S00, S11, S22, S12, S02, S01):
     """Nodal forces f = -V P Dm^-T (P = F S) and strain e of column j into the _F, _E, _M rows."""
@@ -288,6 +308,23 @@ def _block_mixed(G, nb, beta, damp, w):
 
 
 @njit(nogil=True, cache=True, fastmath=_FM, error_model="numpy")
+def _block_packed(G, nb, beta, damp, w):
+    """Compute the forces (times w) of the nb gathered tets of a block whose packed C were gathered."""
+    if damp:
+        for j in range(nb):
+            b, vol, f, e, s = _strain(G, j, True, beta)
+            _store(G, j, b, vol * w, f, e, _dot6_packed(G, j, 0, s), _dot6_packed(G, j, 1, s),
+                   _dot6_packed(G, j, 2, s), _dot6_packed(G, j, 3, s),
+                   _dot6_packed(G, j, 4, s), _dot6_packed(G, j, 5, s))
+    else:
+        for j in range(nb):
+            b, vol, f, e, s = _strain(G, j, False, beta)
+            _store(G, j, b, vol * w, f, e, _dot6_packed(G, j, 0, s), _dot6_packed(G, j, 1, s),
+                   _dot6_packed(G, j, 2, s), _dot6_packed(G, j, 3, s),
+                   _dot6_packed(G, j, 4, s), _dot6_packed(G, j, 5, s))
+
+
+@njit(nogil=True, cache=True, fastmath=_FM, error_model="numpy")
 def _block_iso(G, nb, beta, damp, w):
     """Compute the forces (times w) of the nb gathered tets of a block of isotropic materials.
 
@@ -384,16 +421,11 @@ def _chunk_forces(lo, hi, rate_offsets, local_tets, tet_mat, state, C, Cp, Ciso,
             elif all_iso:
                 _block_iso(G, nb, beta, damp, w)
             elif Cp.shape[0] > 0:
-                for j in range(nb):
+                for j in range(nb):  # 21 float32 per tet from memory: 84 B instead of 168
                     t = tet_mat[start + j]
-                    k = 0
-                    for a in range(6):
-                        for b in range(a, 6):
-                            c = Cp[t, k]
-                            G[(_C + 6 * a + b) * B + j] = c
-                            G[(_C + 6 * b + a) * B + j] = c
-                            k += 1
-                _block_mixed(G, nb, beta, damp, w)
+                    for k in range(21):
+                        G[(_C + k) * B + j] = Cp[t, k]
+                _block_packed(G, nb, beta, damp, w)
             else:
                 for j in range(nb):
                     t = tet_mat[start + j]
@@ -423,14 +455,17 @@ def _chunk_forces(lo, hi, rate_offsets, local_tets, tet_mat, state, C, Cp, Ciso,
 def pack_materials(C):
     """Compute the kernel's views of a material table C (M, 6, 6) [Pa], once per model.
 
-    Returns ``(Cp, Ciso, iso)``: Cp (M, 21) the upper triangles row by row, or (0, 21) when
-    some C is not exactly symmetric (blocks of mixed materials then stream the full rows);
+    Returns ``(Cp, Ciso, iso)``: Cp (M, 21) float32 the upper triangles row by row, or (0, 21)
+    when some C is not exactly symmetric (blocks of mixed materials then stream the full float64
+    rows). float32 halves what a block of distinct anisotropic rows (estimated coarse tets)
+    streams; it holds each entry to a relative 6e-8, far below the estimation's own error, and
+    the stress is still summed in float64;
     Ciso (M, 2) Lame's (lambda, mu) and iso (M,) bool, true where C is isotropic to a relative
     1e-12 (what every stiffness function gives a leaf). Blocks of mixed isotropic materials
     stream 2 doubles per tet instead of 21 (an inhomogeneous body has a row per leaf).
     """
     M = C.shape[0]
-    P = np.empty((M, 21))
+    P = np.empty((M, 21), dtype=np.float32)
     Ciso = np.zeros((M, 2))
     iso = np.zeros(M, dtype=np.bool_)
     ok = np.ones(M, dtype=np.bool_)
@@ -438,7 +473,7 @@ def pack_materials(C):
         k = 0
         for a in range(6):
             for b in range(a, 6):
-                P[t, k] = C[t, a, b]
+                P[t, k] = np.float32(C[t, a, b])
                 if C[t, b, a] != C[t, a, b]:
                     ok[t] = False
                 k += 1
@@ -460,7 +495,7 @@ def pack_materials(C):
         Ciso[t, 0] = lam
         Ciso[t, 1] = mu
     if not ok.all():
-        return np.empty((0, 21)), Ciso, iso
+        return np.empty((0, 21), dtype=np.float32), Ciso, iso
     return P, Ciso, iso
 
 
