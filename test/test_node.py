@@ -218,8 +218,10 @@ def _stamp(marker):
 
 
 def _reset_and_settle(client, sim_seconds=3.0, timeout=120.0):
-    """Reset the body and wait until ``sim_seconds`` of simulated time have passed (the sag
-    settles; on a busy machine simulated time runs slower than the wall clock)."""
+    """Reset the body and wait until ``sim_seconds`` of simulated time have passed.
+
+    The sag settles meanwhile; on a busy machine simulated time runs slower than the wall clock.
+    """
     assert client.call("reset").success
     t0 = time.monotonic()
     while time.monotonic() - t0 < timeout:
@@ -300,9 +302,8 @@ def test_reset_pause_and_step(node):
     assert sc == pytest.approx(sa + 1 / 60, abs=1e-6)
     assert client.call("pause", False).success
     assert not client.call("step").success  # only while paused
-    time.sleep(0.3)
-    d = client.last("mesh")
-    assert d.header.stamp.sec + 1e-9 * d.header.stamp.nanosec > sc + 0.1
+    _wait_sim(client, 0.1)  # running again: simulated time advances
+    assert _stamp(client.last("mesh")) > sc + 0.1
     del ids
 
 
@@ -479,13 +480,14 @@ def test_record_service_writes_a_recording_rosbags_reads(node):
     path = Path(res.message.split("recording to ", 1)[1])
     assert not path.is_absolute() or path.parent.exists()
     client.wrench("tip", force=(0.0, 2.0, 0.0))
-    time.sleep(1.5)
+    _wait_sim(client, 1.5)
     res = client.call("record", False)
     assert res.success and "stopped" in res.message
     if not path.is_absolute():
         path = proc.log.parent / path
     counts, mesh = _read_with_rosbags(path)
-    assert counts[NODE + "/mesh"] >= 5 and counts[NODE + "/front_stats"] >= 30 and counts["/clock"] >= 30
+    # 1.5 s of simulated time: 90 frames, a mesh at 10 Hz
+    assert counts[NODE + "/mesh"] >= 10 and counts[NODE + "/front_stats"] >= 60 and counts["/clock"] >= 60
     assert len(mesh.points) == len(client.last("mesh").points)
     assert not client.call("record", False).message.startswith("recording stopped")  # idempotent
 
