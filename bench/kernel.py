@@ -1,6 +1,7 @@
 """Kernel benchmark: ns per front tet per substep of the force + integration kernel.
 
-    python bench/kernel.py --json OUT.json [--cells 16 4 4] [--levels 2] [--substeps 200]
+    python bench/kernel.py --json OUT.json [--cells 16 4 4] [--levels 2] [--substeps 40] [--repeats 15]
+                           [--threads N] [--no-mid]
 
 Builds the paper's box (0.4 x 0.1 x 0.1 m, 16x4x4 cells x 6 tets, 2 levels = 98304 leaves),
 pins the front to the finest level and times ``kernels.advance`` (strain, S = C eps with
@@ -11,8 +12,11 @@ Three figures: ``ns_per_tet_substep`` for the homogeneous box (its leaves share 
 row); ``ns_per_tet_substep_distinct_C`` with every front tet given its own isotropic C row
 (scaled, what an inhomogeneous body's leaves stream: the kernel reads Lame's two numbers per
 tet); ``ns_per_tet_substep_distinct_anisotropic_C`` with every tet its own anisotropic row
-(what estimated coarse tets of an inhomogeneous body stream: 21 numbers per tet). The tree is
+(what estimated coarse tets of an inhomogeneous body stream: 21 float32 per tet). The tree is
 cached under ``bench/.cache/`` (estimating 100k leaves takes ~30 s); delete the file to rebuild it.
+``mid_fronts_ns_per_tet_substep``: the homogeneous figure of pinned one-level boxes of 1536 to
+12288 leaves (the same work per timed run), and ``mid_front_ratio_max`` the worst of them over
+the big front's (issue 10's goal: within 1.5x).
 """
 
 import argparse
@@ -60,14 +64,39 @@ def time_advance(sim, C_table, tet_mat, substeps, repeats):
     return best
 
 
+MID_CELLS = [(8, 2, 2), (8, 4, 2), (8, 4, 4), (16, 4, 4)]  # one level: 1536, 3072, 6144, 12288 leaves
+
+
+def mid_fronts(substeps, repeats):
+    """Return ns per tet-substep of pinned one-level boxes of 1.5k-12k leaves (homogeneous)."""
+    from tet_adaptive_ros.build import build_tree
+    out = {}
+    for cells in MID_CELLS:
+        scene = default_box_scene().with_overrides(body=BoxBody(cells=cells), levels=1)
+        sim = Simulator(build_tree(scene, progress=False)[0], {"mode": "finest", "fixed": WALL})
+        rng = np.random.default_rng(0)
+        sim._v[:] = np.where(sim.layout.free[:, None], 1e-3 * rng.standard_normal(sim._v.shape), 0.0)
+        n = len(sim.layout.front_tets)
+        # the same work per run as the big front, so that timer and call overheads weigh the same
+        k = max(substeps, substeps * 98304 // n)
+        t = time_advance(sim, sim.model.C_table, sim.layout.tet_mat, k, repeats)
+        out[str(n)] = t / (k * n) * 1e9
+    return out
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--json", help="write the figures to this file")
     ap.add_argument("--cells", type=int, nargs=3, default=(16, 4, 4))
     ap.add_argument("--levels", type=int, default=2)
-    ap.add_argument("--substeps", type=int, default=200)
-    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--substeps", type=int, default=40)
+    ap.add_argument("--repeats", type=int, default=15, help="best of this many (short runs: a shared machine's "
+                    "quiet moments are short)")
+    ap.add_argument("--threads", type=int, help="numba threads (default: numba's)")
+    ap.add_argument("--no-mid", action="store_true", help="skip the mid-sized fronts")
     args = ap.parse_args()
+    if args.threads:
+        numba.set_num_threads(args.threads)
     tree = box_tree(tuple(args.cells), args.levels)
     sim = Simulator(tree, {"mode": "finest", "fixed": WALL})
     lay, m = sim.layout, sim.model
@@ -93,11 +122,15 @@ def main():
     t_aniso = time_advance(sim, C_aniso, mat_distinct, args.substeps, args.repeats)
 
     per = args.substeps * n_front
+    mid = {} if args.no_mid else mid_fronts(args.substeps, args.repeats)
+    big = t_homog / per * 1e9
     out = {"ns_per_tet_substep": t_homog / per * 1e9,
            "ns_per_tet_substep_distinct_C": t_dist / per * 1e9,
            "ns_per_tet_substep_distinct_anisotropic_C": t_aniso / per * 1e9,
            "front_tets": n_front, "vertices": int(len(lay.active)), "materials": int(len(m.C_table)),
-           "threads": numba.get_num_threads(), "substeps": args.substeps, "repeats": args.repeats}
+           "threads": numba.get_num_threads(), "substeps": args.substeps, "repeats": args.repeats,
+           "mid_fronts_ns_per_tet_substep": mid,
+           "mid_front_ratio_max": max(mid.values()) / big if mid else None}
     print(json.dumps(out, indent=2))
     if args.json:
         with open(args.json, "w") as fh:

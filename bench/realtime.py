@@ -138,6 +138,7 @@ def run_once(tree, simulation, spec, duration, threads=None):
             "guard_events": int(sum(s.guard_events for s in stats)),
             "guard_resets": int(sum(s.guard_resets for s in stats)),
             "wall_seconds": wall,
+            "kernel_fraction": step / wall,   # the rest: front updates, loads, Python per frame
             "worst_frame_ms": 1e3 * float(np.max(walls)),
             "threads": numba.get_num_threads(),
             "thread_choices": policy.summary() if policy is not None and hasattr(policy, "summary") else None,

@@ -156,12 +156,31 @@ def front_owner(model: SimModel, front_tets) -> np.ndarray:
 
 def tet_strain(model: SimModel, tet_ids, positions):
     """Voigt Green strain (k, 6) of global tets ``tet_ids`` over pool positions (V, 3)."""
-    t = np.asarray(tet_ids)
-    p = positions[model.tets[t]]
-    Ds = np.stack([p[:, j] - p[:, 0] for j in (1, 2, 3)], axis=-1)
-    F = Ds @ model.Dm_inv[t]
-    E = 0.5 * (np.swapaxes(F, 1, 2) @ F - np.eye(3))
-    return np.stack([E[:, 0, 0], E[:, 1, 1], E[:, 2, 2], 2 * E[:, 1, 2], 2 * E[:, 0, 2], 2 * E[:, 0, 1]], axis=1)
+    t = np.ascontiguousarray(tet_ids, dtype=np.int64).reshape(-1)
+    out = np.empty((len(t), 6))
+    _tet_strain(model.tets, model.Dm_inv, np.ascontiguousarray(positions, dtype=np.float64), t, out)
+    return out
+
+
+@njit(nogil=True, cache=True)
+def _tet_strain(tets, Dm_inv, x, ids, out):
+    # one pass with scalars, no (k, 3, 3) temporaries: runs on every front change and update
+    for q in range(ids.shape[0]):
+        t = ids[q]
+        i0, i1, i2, i3 = tets[t, 0], tets[t, 1], tets[t, 2], tets[t, 3]
+        f = np.zeros(9)  # row-major F; small fixed size, stays in registers after unrolling
+        for r in range(3):
+            a1 = x[i1, r] - x[i0, r]
+            a2 = x[i2, r] - x[i0, r]
+            a3 = x[i3, r] - x[i0, r]
+            for c in range(3):
+                f[3 * r + c] = a1 * Dm_inv[t, 0, c] + a2 * Dm_inv[t, 1, c] + a3 * Dm_inv[t, 2, c]
+        out[q, 0] = 0.5 * (f[0] * f[0] + f[3] * f[3] + f[6] * f[6] - 1.0)
+        out[q, 1] = 0.5 * (f[1] * f[1] + f[4] * f[4] + f[7] * f[7] - 1.0)
+        out[q, 2] = 0.5 * (f[2] * f[2] + f[5] * f[5] + f[8] * f[8] - 1.0)
+        out[q, 3] = f[1] * f[2] + f[4] * f[5] + f[7] * f[8]
+        out[q, 4] = f[0] * f[2] + f[3] * f[5] + f[6] * f[8]
+        out[q, 5] = f[0] * f[1] + f[3] * f[4] + f[6] * f[7]
 
 
 @dataclass
