@@ -181,3 +181,22 @@ def test_guard_resets_reach_the_frame_output(body):
         assert runner.latest().guard_resets == 0  # ~/reset clears the ERROR
     finally:
         runner.stop()
+
+
+def test_mesh_time_is_the_time_of_the_state_the_mesh_shows(body):
+    """Before a publisher asks, frames make no mesh: the output keeps the last one, with its own time."""
+    sim = _sim(body)
+    runner = RealTimeRunner(sim, frame_rate=60.0)
+    runner.start()
+    try:
+        time.sleep(0.3)
+        out = runner.latest()  # nobody asked: the start-up mesh, at t = 0
+        assert out.time > 0.1 and out.mesh_time == 0.0
+        runner.latest(want_mesh=True)
+        time.sleep(0.2)
+    finally:
+        assert runner.stop()
+    out = runner.latest()  # the last frame stepped
+    # asked once: every frame makes it (the output's mesh is of its own frame)
+    assert out.mesh_time == out.time
+    np.testing.assert_array_equal(out.mesh[0], runner.mesh_builder.from_simulator(sim)[0])

@@ -41,7 +41,9 @@ class FrameOutput:
     asked for it since the last one; ``wireframe`` the front's edges the same way, or None;
     ``counts`` commands accepted and rejected by reason so far; ``guard_resets`` since the
     last reset; ``seq`` a counter that grows with every frame; ``mesh_ms`` the wall time [ms]
-    the mesh arrays took on the simulation thread (0 when none were made).
+    the mesh arrays took on the simulation thread (0 when none were made); ``mesh_time`` and
+    ``wireframe_time`` the simulated s of the state those arrays show (an output keeps the last
+    ones made, so they can be older than ``time``; stamp their messages with these).
     """
 
     seq: int
@@ -52,6 +54,8 @@ class FrameOutput:
     counts: dict
     guard_resets: int
     mesh_ms: float = 0.0
+    mesh_time: float | None = None
+    wireframe_time: float | None = None
 
 
 class _Request:
@@ -217,8 +221,11 @@ class RealTimeRunner:
         if want_wire:
             wire = self.wireframe_builder.from_simulator(self.sim)
         self._seq += 1
-        return FrameOutput(seq=self._seq, time=float(self.sim.time), stats=stats, mesh=mesh, wireframe=wire,
-                           counts=dict(self.commands.counts), guard_resets=self._guard_resets, mesh_ms=mesh_ms)
+        now = float(self.sim.time)
+        return FrameOutput(seq=self._seq, time=now, stats=stats, mesh=mesh, wireframe=wire,
+                           counts=dict(self.commands.counts), guard_resets=self._guard_resets, mesh_ms=mesh_ms,
+                           mesh_time=now if mesh is not None else None,
+                           wireframe_time=now if wire is not None else None)
 
     def _keep_unasked(self, out):
         """Keep the last mesh/wireframe in the output when this frame made none.
@@ -229,8 +236,10 @@ class RealTimeRunner:
         if prev is None:
             return out
         if out.mesh is None:
-            out = replace(out, mesh=prev.mesh, mesh_ms=prev.mesh_ms)
-        return replace(out, wireframe=out.wireframe if out.wireframe is not None else prev.wireframe)
+            out = replace(out, mesh=prev.mesh, mesh_ms=prev.mesh_ms, mesh_time=prev.mesh_time)
+        if out.wireframe is None:
+            out = replace(out, wireframe=prev.wireframe, wireframe_time=prev.wireframe_time)
+        return out
 
     def _execute(self, req):
         sim, kind, value = self.sim, req.kind, req.value

@@ -163,7 +163,7 @@ class SimNode(Node):
         if out.mesh is not None:
             t0 = time.perf_counter()
             points, colors = out.mesh
-            self.pubs["mesh"].publish(self.mesh_encoder.encode(stamp_ns, points, colors))
+            self.pubs["mesh"].publish(self.mesh_encoder.encode(time_to_ns(out.mesh_time), points, colors))
             self.mesh_publish_ms = 1e3 * (time.perf_counter() - t0)
         self.publish_meter.tick()
         extra = [("publish_rate_hz", self.publish_meter.rate()),
@@ -183,7 +183,7 @@ class SimNode(Node):
             return
         self._last_wire_seq = out.seq
         points, colors = out.wireframe
-        self.pubs["front"].publish(self.front_encoder.encode(time_to_ns(out.time), points, colors))
+        self.pubs["front"].publish(self.front_encoder.encode(time_to_ns(out.wireframe_time), points, colors))
 
     def _publish_diagnostics(self):
         rate = self.publish_meter.rate()
