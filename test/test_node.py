@@ -187,7 +187,7 @@ class Client:
 
 
 def assert_rate(got, expected):
-    """The receive rate of ``got`` [(monotonic s, msg)]: never above ``expected`` + 10 %, and not far below.
+    """Check the receive rate of ``got`` [(monotonic s, msg)]: never above ``expected`` + 10 %, and not far below.
 
     The lower bound leaves room for a busy machine (a CI runner's neighbours delay the node's timer and
     this client alike); a node that published at half its rate, or at the simulator's rate, still fails.
@@ -278,7 +278,7 @@ def _value(stats_msg, key):
 
 
 def _first(client, key, after, pred, timeout=60.0):
-    """The first message on ``key`` received after ``after`` (monotonic s) for which ``pred`` holds."""
+    """Return the first message on ``key`` received after ``after`` (monotonic s) for which ``pred`` holds."""
     t0 = time.monotonic()
     while time.monotonic() - t0 < timeout:
         for _, msg in client.since(key, after):
@@ -364,7 +364,7 @@ def test_reset_pause_and_step(node):
 
 
 def _settled(client, quiet=0.3, timeout=60.0):
-    """The latest mesh once ``quiet`` s of receptions brought no newer stamp (a paused body)."""
+    """Return the latest mesh once ``quiet`` s of receptions brought no newer stamp (a paused body)."""
     t0 = time.monotonic()
     while time.monotonic() - t0 < timeout:
         t = time.monotonic()
