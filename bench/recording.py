@@ -36,6 +36,7 @@ sys.path.insert(0, str(ROOT))
 from tet_adaptive_ros.analysis.replay import load_replay_source, replay  # noqa: E402
 from tet_adaptive_ros.bodies import resolve_body  # noqa: E402
 from tet_adaptive_ros.commands import CommandProcessor, CommandSettings  # noqa: E402
+from tet_adaptive_ros.realtime import SWITCH_INTERVAL_S  # noqa: E402
 from tet_adaptive_ros.record.node_session import NodeRecording  # noqa: E402
 from tet_adaptive_ros.sim import Simulator, sim_config_from_dict  # noqa: E402
 
@@ -87,6 +88,7 @@ def main(argv=None):
     p.add_argument("--duration", type=float, default=30.0, help="simulated seconds per run (default 30)")
     p.add_argument("--repeats", type=int, default=3, help="paired runs; the best of each is kept")
     args = p.parse_args(argv)
+    sys.setswitchinterval(SWITCH_INTERVAL_S)  # as the node sets it (the writer thread shares the GIL)
     body = resolve_body()
     tmp = Path(tempfile.mkdtemp(prefix="tet_rec_bench_"))
     plain, recorded, hook, plain_med, rec_med, hook_med = [], [], [], [], [], []

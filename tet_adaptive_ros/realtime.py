@@ -28,6 +28,12 @@ import numpy as np
 from .commands import CommandProcessor, CommandSettings
 from .render import FrontWireframeBuilder, MeshMarkerBuilder
 
+#: s, the GIL switch interval a process running a RealTimeRunner should set (``sys.setswitchinterval``):
+#: the simulation thread needs the GIL for short Python stretches between kernel calls, and while
+#: another thread (the executor, a recorder's writer) holds it each stretch would wait up to the
+#: default 5 ms; a frame makes ~100 of them
+SWITCH_INTERVAL_S = 2e-4
+
 #: commands waiting for a frame boundary beyond this are rejected (a flood cannot grow memory)
 MAX_QUEUED_COMMANDS = 10_000
 

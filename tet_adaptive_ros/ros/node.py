@@ -41,7 +41,7 @@ from ..msgs import MarkerEncoder, encode_clock, encode_diagnostic_array, time_to
 from ..msgs.cdr import LINE_LIST, TRIANGLE_LIST, format_value
 from ..node_params import BY_NAME, PARAMETERS, check_change
 from ..node_params import check as check_parameters
-from ..realtime import RateMeter, RealTimeRunner, node_status
+from ..realtime import SWITCH_INTERVAL_S, RateMeter, RealTimeRunner, node_status
 from ..session import front_stats_statuses
 from ..sim import Simulator, sim_config_from_dict
 
@@ -50,7 +50,6 @@ _TYPES = {"bool": ParameterType.PARAMETER_BOOL, "int": ParameterType.PARAMETER_I
 _MSG_TYPES = {"visualization_msgs/msg/Marker": Marker, "diagnostic_msgs/msg/DiagnosticArray": DiagnosticArray,
               "rosgraph_msgs/msg/Clock": Clock, "geometry_msgs/msg/WrenchStamped": WrenchStamped,
               "geometry_msgs/msg/PointStamped": PointStamped}
-SWITCH_INTERVAL_S = 2e-4  # s, see main()
 _SETTINGS_PARAMS = ("command_timeout_s", "max_force_n", "poke_radius", "poke_force_n", "poke_duration_s",
                     "poke_max_distance")
 # node-side rejections counted next to the command processor's reasons
@@ -338,10 +337,7 @@ def main(argv: list[str] | None = None) -> int:
     before the context goes down.
     """
     args = sys.argv if argv is None else argv
-    # The simulation thread needs the GIL for short Python stretches between kernel calls; while
-    # the executor thread is busy (a flood of commands) each stretch would wait up to the
-    # default 5 ms switch interval, and a frame makes ~100 of them.
-    sys.setswitchinterval(SWITCH_INTERVAL_S)
+    sys.setswitchinterval(SWITCH_INTERVAL_S)  # see its comment: the simulation thread's GIL waits
     node = None
     previous = {sig: signal.signal(sig, _raise_shutdown) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
