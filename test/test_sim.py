@@ -358,3 +358,20 @@ def test_isotropic_material_path_matches_the_general_one():
     disp = np.abs(runs[1] - tree.rest_positions).max()
     assert disp > 1e-4
     assert np.abs(runs[0] - runs[1]).max() < 1e-7 * disp
+
+
+def test_warm_up_says_when_it_will_compile(tree_l1, monkeypatch):
+    from tet_adaptive_ros.sim import kernels
+
+    sim = Simulator(tree_l1, {"mode": "adaptive", "fixed": WALL})
+    sim.warm_up()  # compiles what the cache lacks (cache=True writes the index files)
+    assert kernels.cache_is_warm() is True
+    said = []
+    sim.warm_up(log=said.append)
+    assert said == []
+    monkeypatch.setattr(kernels, "cache_is_warm", lambda: False)  # what a fresh install sees
+    sim.warm_up(log=said.append)
+    assert len(said) == 1 and "compiling" in said[0] and "minutes" in said[0]
+    monkeypatch.setattr(kernels, "cache_is_warm", lambda: None)  # unknown: no claim either way
+    sim.warm_up(log=said.append)
+    assert len(said) == 1

@@ -254,7 +254,8 @@ def cmd_run(args):
     tree, simulation = load_simulation_source(args.source, variables=variables, sim_overrides=overrides,
                                               progress=not args.no_progress)
     sim = make_simulator(tree, simulation)
-    sim.warm_up()  # loads (or compiles) the kernels now, so start-up is measured apart
+    # loads (or compiles) the kernels now, so start-up is measured apart
+    sim.warm_up(log=lambda m: print(f"{PROG}: {m}", file=sys.stderr))
     startup = time.perf_counter() - t0
     print(f"{PROG}: {sim.config.mode} front, {len(sim.front_tets)} tets, start-up {startup:.2f} s", file=sys.stderr)
     from .session_cli import run_session_cli, wants_session

@@ -796,3 +796,22 @@ def elastic_energy(local_tets, tet_ids, tet_mat, x, Dm_inv, rest_volume, C):
         e = np.array([E[0, 0], E[1, 1], E[2, 2], 2 * E[1, 2], 2 * E[0, 2], 2 * E[0, 1]])
         acc[i] = 0.5 * rest_volume[t] * (e @ (C[tet_mat[i]] @ e))
     return acc.sum()
+
+
+def cache_is_warm():
+    """Return True when numba's on-disk cache holds the stepping kernels, False when not, None if unknown.
+
+    A cold cache (a fresh install, an edited or upgraded source) means the first
+    ``Simulator.warm_up()`` compiles them, which takes minutes on a small machine; callers say
+    so before it starts. Reads numba's cache index (``Dispatcher._cache``: an index that is
+    missing, of another numba version or of another source stamp loads as empty). That API is
+    not public, hence the None when it is not there.
+    """
+    import pickle
+
+    from . import front
+
+    try:
+        return all(bool(d._cache._cache_file._load_index()) for d in (advance, _chunk_forces, front._tet_strain))
+    except (AttributeError, OSError, EOFError, ValueError, pickle.UnpicklingError):
+        return None

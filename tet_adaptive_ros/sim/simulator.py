@@ -530,12 +530,16 @@ class Simulator:
         """Return the linear momentum of the front, (3,) [kg m/s]."""
         return (self.layout.mass[:, None] * self._v).sum(axis=0)
 
-    def warm_up(self):
+    def warm_up(self, log=None):
         """Step one frame and take it back.
 
         This loads (or compiles) every kernel of the stepping and switching path before the
-        first real frame. The state is unchanged afterwards.
+        first real frame. The state is unchanged afterwards. ``log(message)``, when given, is
+        told first if numba's cache is cold (a fresh install: compiling takes minutes).
         """
+        if log is not None and kernels.cache_is_warm() is False:
+            log("compiling the simulation kernels: the first run after an install or upgrade takes a few "
+                "minutes, later starts load them from numba's cache in seconds")
         snap = self.snapshot()
         last = self.last_stats
         self.step(1.0 / self.config.frame_rate)
