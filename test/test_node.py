@@ -292,8 +292,20 @@ def _tip(client, ids):
     return points(client.last("mesh"))[ids].mean(axis=0)
 
 
+def _rest_points():
+    """The default body's render triangles at rest, as the node's TRIANGLE_LIST lays them out (3F, 3) m.
+
+    From the tree file the node built (the same cache); not from a received mesh, which shows the
+    body wherever it was when this client joined.
+    """
+    from tet_adaptive_ros.bodies import resolve_body
+
+    tree = resolve_body().tree
+    return tree.render_positions[tree.render_faces.reshape(-1)]
+
+
 def _tip_ids(client):
-    rest = points(client.wait_for("mesh")[0][1])
+    rest = _rest_points()
     return np.flatnonzero(rest[:, 0] > 0.19)
 
 
@@ -325,7 +337,8 @@ def test_wrench_moves_the_handle_within_two_frames_then_times_out(node):
 def test_reset_pause_and_step(node):
     proc, client = node
     ids = _tip_ids(client)
-    rest = points(client.wait_for("mesh")[0][1])
+    rest = _rest_points()
+    assert rest.shape == points(client.last("mesh")).shape
     accepted = client.stats()["commands_accepted"]
     t_send = time.monotonic()
     client.wrench("tip", force=(0.0, 0.0, -10.0))
