@@ -293,7 +293,7 @@ def _tip(client, ids):
 
 
 def _rest_points():
-    """The default body's render triangles at rest, as the node's TRIANGLE_LIST lays them out (3F, 3) m.
+    """Return the default body's render triangles at rest as ~/mesh lays them out, (3F, 3) m.
 
     From the tree file the node built (the same cache); not from a received mesh, which shows the
     body wherever it was when this client joined.
