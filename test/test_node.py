@@ -325,12 +325,15 @@ def test_wrench_moves_the_handle_within_two_frames_then_times_out(node):
     two_frames = _first(client, "mesh", t_send, lambda m: _stamp(m) >= t_applied + 2.0 / 60.0 - 1e-9)
     second = points(two_frames)[ids].mean(axis=0)
     assert second[1] - before[1] > 1e-4, second - before  # +y, within two frames of the one that took it
-    _wait_sim(client, 0.4)
-    pushed = _tip(client, ids)
+    # while the force surely acts (the last command + command_timeout_s 0.5 is later than t_applied + 0.5),
+    # picked by stamp: the client may see frames late, and after the timeout the tip swings past its rest
+    held = _first(client, "mesh", t_send, lambda m: t_applied + 0.2 <= _stamp(m) <= t_applied + 0.45)
+    pushed = points(held)[ids].mean(axis=0)
     assert pushed[1] - before[1] > 2e-3
     assert abs(pushed[0] - before[0]) < 0.5 * (pushed[1] - before[1])
-    _wait_sim(client, 2.5)  # command_timeout_s 0.5: the force drops to zero, the tip swings back
-    assert abs(_tip(client, ids)[1] - before[1]) < 0.3 * (pushed[1] - before[1])
+    # the force drops to zero after the timeout and the swing dies out (mass damping)
+    released = _first(client, "mesh", t_send, lambda m: _stamp(m) >= t_applied + 3.0)
+    assert abs(points(released)[ids].mean(axis=0)[1] - before[1]) < 0.3 * (pushed[1] - before[1])
     assert client.stats()["commands_accepted"] >= 3
 
 
@@ -397,9 +400,14 @@ def test_clicked_point_dents_the_body_there(node):
     before = mesh[near].mean(axis=0)
     res = client.set_parameter("poke_force_n", 20.0)
     assert res.successful, res.reason
+    accepted = client.stats()["commands_accepted"]
+    t_send = time.monotonic()
     client.click(target)
-    _wait_sim(client, 0.25)
-    dented = points(client.last("mesh"))[near].mean(axis=0)
+    applied = _first(client, "front_stats", t_send, lambda m: _value(m, "commands_accepted") > accepted)
+    t_applied = _value(applied, "time")
+    # a mesh while the poke pushes (poke_duration_s 0.3 of simulated time), picked by stamp
+    held = _first(client, "mesh", t_send, lambda m: t_applied + 0.15 <= _stamp(m) <= t_applied + 0.28)
+    dented = points(held)[near].mean(axis=0)
     assert before[2] - dented[2] > 1e-3, before - dented  # pushed down, along the inward normal
     assert client.stats()["commands_accepted"] >= 1
 
