@@ -36,3 +36,13 @@ class RecordingError(InputError):
     """
 
     exit_code = 2
+
+
+def exc_text(exc, limit=None):
+    """Return ``str(exc)`` on one line (whitespace runs collapsed), cut to ``limit`` characters.
+
+    For the "(why)" part of a one-line message built from a library's exception, whose text may
+    span lines (YAML marks, numpy's header parser).
+    """
+    text = " ".join(str(exc).split())
+    return text if limit is None else text[:limit]

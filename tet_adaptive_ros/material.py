@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
+from .errors import InputError, exc_text
 
 VOIGT_ORDER = ("xx", "yy", "zz", "yz", "xz", "xy")
 #: (i, j) tensor index pair of each Voigt slot.
@@ -223,7 +223,7 @@ def _read_voxel_grid(path):
             shape, _, dtype = read_header(fh)
         except Exception as exc:  # noqa: BLE001 - numpy's header parser fails in many ways (TokenError ...)
             raise InputError(f"cannot read voxel stiffness file {path}: not a .npy array "
-                             f"({' '.join(str(exc).split())[:120]})") from None
+                             f"({exc_text(exc, 120)})") from None
         if dtype.hasobject or dtype.kind not in "fiu":
             raise InputError(f"voxel stiffness file {path} must hold numbers, got dtype {dtype}")
         if len(shape) != 3:
@@ -235,7 +235,7 @@ def _read_voxel_grid(path):
         try:
             return np.lib.format.read_array(fh, allow_pickle=False)
         except Exception as exc:  # noqa: BLE001 - a truncated or damaged file
-            raise InputError(f"cannot read voxel stiffness file {path}: {' '.join(str(exc).split())[:120]}") from None
+            raise InputError(f"cannot read voxel stiffness file {path}: {exc_text(exc, 120)}") from None
 
 
 def stiffness_from_dict(spec, base_dir=None, where="stiffness"):

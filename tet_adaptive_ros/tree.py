@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import TreeFileError
+from .errors import TreeFileError, exc_text
 from .mesh.topology import TET_FACES, tet_volumes
 
 FORMAT_NAME = "tet_adaptive_tree"
@@ -328,7 +328,7 @@ def _read_header(zf, info, where, name):
     except TreeFileError:
         raise
     except Exception as exc:  # zlib, CRC, header syntax: all "this member is damaged"
-        why = " ".join(str(exc).split())[:120]
+        why = exc_text(exc, 120)
         _fail(where, name, None, f"not a readable .npy array (corrupt or truncated: {why})")
 
 
@@ -395,7 +395,7 @@ def _read_member(zf, m, where, name):
         with zf.open(m.info) as fh:
             arr = np.lib.format.read_array(fh, allow_pickle=False)
     except Exception as exc:  # CRC and zlib errors inside a damaged member
-        _fail(where, name, None, f"is corrupt or truncated ({' '.join(str(exc).split())[:120]})")
+        _fail(where, name, None, f"is corrupt or truncated ({exc_text(exc, 120)})")
     if arr.shape != m.shape or arr.dtype != m.dtype:  # pragma: no cover - read_array keeps both
         _fail(where, name, None, "changed while it was read")
     if arr.dtype.kind == "U":
@@ -409,7 +409,7 @@ def _json_member(text, where, name):
     try:
         value = json.loads(text)
     except (ValueError, RecursionError) as exc:
-        _fail(where, name, None, f"is not valid JSON ({' '.join(str(exc).split())[:80]})")
+        _fail(where, name, None, f"is not valid JSON ({exc_text(exc, 80)})")
     if not isinstance(value, dict):
         _fail(where, name, None, f"must be a JSON object, got {type(value).__name__}")
     return value
@@ -447,7 +447,7 @@ def load_tree(path, validate=True, max_leaves=None) -> TetTree:
             infos = zf.infolist()
         except (zipfile.BadZipFile, zipfile.LargeZipFile, EOFError, OSError, ValueError, NotImplementedError) as exc:
             raise TreeFileError(f"{where}: not a readable tree file (corrupt or truncated: "
-                                f"{' '.join(str(exc).split())[:120]})") from None
+                                f"{exc_text(exc, 120)})") from None
         with zf:
             return _load_zip(zf, infos, where, validate, max_leaves)
     finally:

@@ -36,7 +36,7 @@ from visualization_msgs.msg import Marker
 from .. import __version__, topics
 from ..bodies import resolve_body
 from ..commands import REJECT_REASONS, CommandSettings
-from ..errors import InputError, TetAdaptiveError
+from ..errors import InputError, TetAdaptiveError, exc_text
 from ..msgs import MarkerEncoder, encode_clock, encode_diagnostic_array, time_to_ns
 from ..msgs.cdr import LINE_LIST, TRIANGLE_LIST, format_value
 from ..node_params import BY_NAME, PARAMETERS, check_change
@@ -352,7 +352,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"sim_node: error: {exc}", file=sys.stderr)
         return exc.exit_code
     except ParameterException as exc:  # a value in a params file or on --ros-args of the wrong type or range
-        print(f"sim_node: error: bad parameter: {' '.join(str(exc).split())}", file=sys.stderr)
+        print(f"sim_node: error: bad parameter: {exc_text(exc)}", file=sys.stderr)
         return 2
     finally:
         for sig in previous:  # a second Ctrl-C during the clean-up must not interrupt it

@@ -13,7 +13,7 @@ import stat
 
 import yaml
 
-from ..errors import InputError
+from ..errors import InputError, exc_text
 
 #: largest scene / stiffness YAML file read, bytes
 MAX_YAML_BYTES = 4 << 20
@@ -191,13 +191,13 @@ def read_yaml(text, where="YAML"):
         problem = " ".join(str(exc.problem or exc.context or "syntax error").split())
         raise InputError(f"{where}: not valid YAML: {at}{problem}") from None
     except yaml.YAMLError as exc:
-        raise InputError(f"{where}: not valid YAML: {' '.join(str(exc).split())}") from None
+        raise InputError(f"{where}: not valid YAML: {exc_text(exc)}") from None
     except RecursionError:
         raise InputError(f"{where}: refused: nested too deeply") from None
     except Exception as exc:  # noqa: BLE001 - PyYAML's tag constructors fail in many ways (!!float body,
         # !!timestamp body: ValueError, AttributeError ...); every one of them means "not valid YAML"
         raise InputError(f"{where}: not valid YAML: a value cannot be read "
-                         f"({' '.join(str(exc).split())[:200] or type(exc).__name__})") from None
+                         f"({exc_text(exc, 200) or type(exc).__name__})") from None
     finally:
         if loader is not None:
             loader.dispose()

@@ -18,7 +18,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, exc_text
 from ._compat import ErrorWrapper, pd
 
 #: longest rendering of an offending value in a message
@@ -488,7 +488,7 @@ def parse(model, data, where="", source=None, error=InputError):
     except pd.ValidationError as exc:
         raise error(head + one_line(exc, where, data)) from None
     except (TypeError, ValueError, AssertionError) as exc:
-        raise error(f"{head}{where or '(document)'}: {' '.join(str(exc).split())}") from None
+        raise error(f"{head}{where or '(document)'}: {exc_text(exc)}") from None
     except RecursionError:
         raise error(f"{head}{where or '(document)'}: nested too deeply") from None
 
