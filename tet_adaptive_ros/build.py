@@ -295,7 +295,9 @@ def build_tree(config: SceneConfig, progress=True, min_dihedral=None, repair_sli
     render_tet, render_bary = embed_hierarchy(render_v, pos, tets, offs, topo["tet_children"])
     t_embed = time.perf_counter()
 
-    tree = TetTree(**topo, C=C, valid_range=valid, density=density, youngs=youngs,
+    from .estimate import bounds_gap
+    gap = bounds_gap(offs, topo["tet_parent"], tets, C, volumes)
+    tree = TetTree(**topo, C=C, valid_range=valid, density=density, youngs=youngs, C_bounds_gap=gap,
                    render_positions=np.ascontiguousarray(render_v, dtype=np.float64),
                    render_faces=np.ascontiguousarray(render_f, dtype=np.int32),
                    render_tet=np.ascontiguousarray(render_tet, dtype=np.int32),

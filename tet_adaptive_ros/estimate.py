@@ -817,3 +817,80 @@ def estimate_level(fine_rest, child_local, child_C, alphas=DEFAULT_ALPHAS, T1=1e
             progress(e, P)
     return EstimateResult(C=C, valid_range=vr, fit_residual=res,
                           n_newton_fail=nfail.astype(np.int32), n_clipped=nclip.astype(np.int32))
+
+
+def leaf_ancestors(level_offsets, tet_parent):
+    """Ancestor of every leaf at every level: ``(L, nL)`` int64 global tet ids (row L-1: the leaves)."""
+    offs = np.asarray(level_offsets, dtype=np.int64)
+    L = len(offs) - 1
+    rows = [np.arange(offs[L - 1], offs[L], dtype=np.int64)]
+    for _ in range(L - 1):
+        rows.append(np.asarray(tet_parent, dtype=np.int64)[rows[-1]])
+    return np.stack(rows[::-1]) if rows[0].size else np.zeros((L, 0), dtype=np.int64)
+
+
+def bounds_gap(level_offsets, tet_parent, tets, C, volumes):
+    """How far a tet's ``C`` may be from what its leaves do: the width of their Voigt-Reuss interval.
+
+    For every tet, ``C_V`` (volume average of the leaves' ``C``) and ``C_R`` (inverse of their
+    volume-averaged compliance) bound, in the energy sense, the stiffness of *any* boundary
+    condition or homogenisation of the material they cover; the gap is the largest generalised
+    eigenvalue of ``(C_V - C_R, C)``: the most, relative to the tet's own strain energy
+    ``eps^T C eps``, by which the leaves' admissible responses spread. 0 on leaves and where all
+    the leaves are one material; ~(ln ratio)^2 / 12 for a smooth gradient of modulus ratio
+    ``ratio`` across the patch; of order the contrast for layers or an interface in it, where no
+    constant-strain coarse tet can stand for its leaves in every load (layers: stiff along, soft
+    across).
+
+    The leaves are those of the tet's *patch*: the tet and every tet of its level sharing a vertex
+    with it (weighted by how many vertices they share). A tet beside an interface then counts
+    too: the strain concentrates and changes across a layer or around an inclusion within a
+    tet's width, and a coarse tet there cannot follow it even when its own leaves are one
+    material (measured: a soft layer one level-1 tet thick between stiff ones, pinned at level
+    1, gives 0.64 of the finest level's displacement). The patches grade the front: the
+    finest tets line the interfaces, each coarser level one of its tet widths further out.
+
+    level_offsets (L+1,), tet_parent (T,), tets (T, 4) vertex ids, C (T, 6, 6) Pa (SPD),
+    volumes (T,) m^3.
+    Returns (T,) float64, dimensionless, >= 0.
+    """
+    offs = np.asarray(level_offsets, dtype=np.int64)
+    C = np.asarray(C, dtype=np.float64)
+    T = len(C)
+    gap = np.zeros(T)
+    anc = leaf_ancestors(offs, tet_parent)
+    if anc.shape[1] == 0 or len(offs) < 3:
+        return gap
+    leaves = anc[-1]
+    w = np.asarray(volumes, dtype=np.float64)[leaves]
+    C_leaf = C[leaves].reshape(-1, 36)
+    S_leaf = np.linalg.inv(C[leaves]).reshape(-1, 36)
+    for lev in range(len(offs) - 2):
+        lo, n = int(offs[lev]), int(offs[lev + 1] - offs[lev])
+        idx = anc[lev] - lo
+        wsum = np.bincount(idx, weights=w, minlength=n)
+        CV = np.stack([np.bincount(idx, weights=w * C_leaf[:, j], minlength=n) for j in range(36)], axis=1)
+        SR = np.stack([np.bincount(idx, weights=w * S_leaf[:, j], minlength=n) for j in range(36)], axis=1)
+        # patch sums: each vertex gathers its tets' sums, each tet its 4 vertices'
+        corners = np.asarray(tets[lo:lo + n], dtype=np.int64)
+        uniq, local = np.unique(corners.reshape(-1), return_inverse=True)
+        local = local.reshape(n, 4)
+        rows = np.repeat(np.arange(n), 4)
+
+        def patch(a):
+            at_vertex = np.zeros((len(uniq),) + a.shape[1:])
+            np.add.at(at_vertex, local.reshape(-1), a[rows])
+            return at_vertex[local].sum(axis=1)
+
+        wsum, CV, SR = patch(wsum), patch(CV), patch(SR)
+        CV = CV.reshape(n, 6, 6) / wsum[:, None, None]
+        CR = np.linalg.inv(SR.reshape(n, 6, 6) / wsum[:, None, None])
+        D = CV - CR
+        D = 0.5 * (D + np.swapaxes(D, 1, 2))
+        Lc = np.linalg.cholesky(C[lo:lo + n])
+        X = np.linalg.solve(Lc, D)                           # L^-1 D
+        M = np.linalg.solve(Lc, np.swapaxes(X, 1, 2))        # L^-1 D L^-T (D symmetric)
+        M = 0.5 * (M + np.swapaxes(M, 1, 2))
+        # a one-material patch gives D = 0 up to rounding: clamp the round-off below zero away
+        gap[lo:lo + n] = np.maximum(np.linalg.eigvalsh(M)[:, -1], 0.0)
+    return gap

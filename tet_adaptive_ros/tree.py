@@ -20,7 +20,9 @@ from .errors import TreeFileError, exc_text
 from .mesh.topology import TET_FACES, tet_volumes
 
 FORMAT_NAME = "tet_adaptive_tree"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+#: older versions this build still reads (what they lack is derived at load, see OPTIONAL_MEMBERS)
+READABLE_VERSIONS = (1, 2)
 
 #: local edges of a tet whose midpoints are local vertices 4..9
 LOCAL_EDGES = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]], dtype=np.int64)
@@ -73,6 +75,7 @@ class TetTree:
     valid_range: np.ndarray         # (T, 6, 2) float64
     density: np.ndarray             # (T,) float64, kg/m^3
     youngs: np.ndarray              # (T,) float64, Pa
+    C_bounds_gap: np.ndarray        # (T,) float64, Voigt-Reuss gap of the leaves under each tet (estimate.bounds_gap)
     render_positions: np.ndarray    # (R, 3) float64
     render_faces: np.ndarray        # (F, 3) int32
     render_tet: np.ndarray          # (R, L) int32
@@ -103,11 +106,11 @@ class TetTree:
         """Return the stiffness description as a dict."""
         return json.loads(self.stiffness)
 
-    def compute_hash(self) -> str:
-        """sha256 over every array and the stiffness description (hex)."""
+    def compute_hash(self, without=()) -> str:
+        """sha256 over every array and the stiffness description (hex); ``without``: field names left out."""
         h = hashlib.sha256()
         for f in fields(self):
-            if f.name == "content_hash":
+            if f.name == "content_hash" or f.name in without:
                 continue
             value = getattr(self, f.name)
             h.update(f.name.encode())
@@ -248,6 +251,9 @@ MEMBERS = {
     "valid_range": ("float64", ("T", 6, 2), "", "[lo, hi] strain amplitude per Voigt basis, lo <= 0 <= hi"),
     "density": ("float64", ("T",), "kg/m^3", "mass density"),
     "youngs": ("float64", ("T",), "Pa", "Young's modulus (for colouring)"),
+    "C_bounds_gap": ("float64", ("T",), "", "width of the Voigt-Reuss interval of the leaves under the tet and its "
+                                           "same-level vertex neighbours, relative to its C (estimate.bounds_gap); "
+                                           "0 on leaves; adaptive fronts keep tets above switching.max_bounds_gap off"),
     "render_positions": ("float64", ("R", 3), "m", "render mesh vertices"),
     "render_faces": ("int32", ("F", 3), "", "render mesh triangles"),
     "render_tet": ("int32", ("R", "L"), "", "tet holding each render vertex, per level"),
@@ -256,8 +262,10 @@ MEMBERS = {
     "stiffness": ("str", (), "", "JSON stiffness description (the scene schema's stiffness)"),
     "simulation": ("str", (), "", "JSON simulation block (the scene schema's simulation; optional)"),
 }
-#: members a file may lack (older files): name -> default
-OPTIONAL_MEMBERS = {"simulation": "{}"}
+#: members a file may lack (older files): name -> default (a callable: derived from the tree's other arrays)
+OPTIONAL_MEMBERS = {"simulation": "{}", "C_bounds_gap": None}
+#: members a version-1 file lacks; its content hash was taken without them
+_ADDED_IN_2 = ("C_bounds_gap",)
 #: the array fields of :class:`TetTree`, in file order
 _ARRAYS = [name for name, spec in MEMBERS.items() if spec[0] != "str"]
 #: longest JSON string member, characters
@@ -267,6 +275,8 @@ MIDPOINT_TOL = 1e-9
 EMBED_RECONSTRUCT_TOL = 1e-6
 EMBED_OUTSIDE_TOL = 1e-5   # 10x embedding.OUTSIDE_TOL
 BARY_SUM_TOL = 1e-9
+#: the stored bounds gap against the one recomputed from C (eigenvalues: LAPACK builds may differ in rounding)
+BOUNDS_GAP_TOL = 1e-9
 #: a finite valid-range bound is a strain amplitude; estimation samples lie in (-0.5, 1)
 VALID_RANGE_MAX = 1.0
 
@@ -357,6 +367,8 @@ def _check_headers(members, where, max_leaves):
                                      f"{m.shape}, {m.dtype}) means {m.header_len + data_bytes}")
     dims = {}
     for name in _ARRAYS:
+        if name not in members:  # an older file's optional member, derived after validation
+            continue
         shape = members[name].shape
         spec = MEMBERS[name][1]
         if len(shape) != len(spec):
@@ -421,9 +433,9 @@ def _check_meta(meta, where):
     if meta.get("format") != FORMAT_NAME:
         raise TreeFileError(f"{where}: format is {meta.get('format')!r}, expected {FORMAT_NAME!r}; "
                             f"not a tree file")
-    if meta.get("version") != FORMAT_VERSION or isinstance(meta.get("version"), bool):
+    if meta.get("version") not in READABLE_VERSIONS or isinstance(meta.get("version"), bool):
         raise TreeFileError(f"{where}: tree file version {meta.get('version')!r} is not supported (this build reads "
-                            f"version {FORMAT_VERSION}); rebuild it with tet-adaptive build")
+                            f"versions {', '.join(map(str, READABLE_VERSIONS))}); rebuild it with tet-adaptive build")
     try:
         return TreeMeta.validate(meta)
     except pd.ValidationError as exc:
@@ -479,9 +491,14 @@ def _load_zip(zf, infos, where, validate, max_leaves):
             or m.info.file_size != m.header_len + m.dtype.itemsize:
         raise TreeFileError(f"{where}: missing or unreadable 'meta' record; not a tree file")
     meta = _check_meta(_json_member(_read_member(zf, m, where, "meta"), where, "meta"), where)
-    missing = [k for k in MEMBERS if k not in entries and k not in OPTIONAL_MEMBERS]
+    optional = [k for k in OPTIONAL_MEMBERS if meta.version == 1 or k not in _ADDED_IN_2]
+    missing = [k for k in MEMBERS if k not in entries and k not in optional]
     if missing:
         raise TreeFileError(f"{where}: missing arrays {missing}")
+    if meta.version == 1:
+        newer = [k for k in _ADDED_IN_2 if k in entries]
+        if newer:
+            raise TreeFileError(f"{where}: a version-1 tree file cannot hold {newer} (added in version 2)")
     for name, info in entries.items():
         if name != "meta":
             members[name] = _read_header(zf, info, where, name)
@@ -493,11 +510,20 @@ def _load_zip(zf, infos, where, validate, max_leaves):
     C[:, _TRIU[1], _TRIU[0]] = packed
     data["C"] = C
     texts = {name: data.get(name, OPTIONAL_MEMBERS.get(name)) for name in ("stiffness", "simulation")}
+    derive = [name for name in _ARRAYS if name not in data]  # an older file's: computed from the rest
+    for name in derive:
+        data[name] = np.zeros(len(data["tets"]))
     tree = TetTree(**{name: data[name] for name in _ARRAYS}, stiffness=texts["stiffness"],
                    simulation=texts["simulation"], content_hash=meta.content_hash)
+    if derive and not validate:
+        try:
+            tree.C_bounds_gap = tree_bounds_gap(tree)
+        except (ValueError, IndexError, np.linalg.LinAlgError) as exc:
+            raise TreeFileError(f"{where}: cannot derive 'C_bounds_gap' of a version-1 file: {exc_text(exc, 120)} "
+                                f"(load it with validation to find what is wrong)") from None
     if validate:
-        validate_tree(tree, where=where)
-        actual = tree.compute_hash()
+        validate_tree(tree, where=where, derive=derive)
+        actual = tree.compute_hash(without=_ADDED_IN_2 if meta.version == 1 else ())
         if actual != tree.content_hash:
             raise TreeFileError(f"{where}: content hash mismatch (file says {tree.content_hash[:12]}, "
                                 f"contents give {actual[:12]}): the file was modified or damaged")
@@ -506,7 +532,13 @@ def _load_zip(zf, infos, where, validate, max_leaves):
 
 # ---------------------------------------------------------------------------- validation
 
-def validate_tree(tree: TetTree, where="tree") -> None:
+def tree_bounds_gap(tree: TetTree) -> np.ndarray:
+    """``estimate.bounds_gap`` of a tree's tets (T,), from its ``C`` and rest volumes."""
+    from .estimate import bounds_gap
+    return bounds_gap(tree.level_offsets, tree.tet_parent, tree.tets, tree.C, tree.rest_volumes())
+
+
+def validate_tree(tree: TetTree, where="tree", derive=()) -> None:
     """Check every array of a tree completely; raises :class:`TreeFileError` naming member and index.
 
     - dtypes and shapes exactly as :data:`MEMBERS` says, the members' sizes consistent;
@@ -523,7 +555,9 @@ def validate_tree(tree: TetTree, where="tree") -> None:
     - the stiffness description and simulation block valid under the scene schema, and the
       material consistent with them: the leaves' C, Young's modulus and density what the
       description gives, the parents' density and Young's modulus the volume averages of their
-      children's, the leaves' valid ranges unbounded.
+      children's, the leaves' valid ranges unbounded;
+    - ``C_bounds_gap`` what :func:`tree_bounds_gap` gives from the checked ``C`` (names in
+      ``derive``, the members an older file lacks, are filled in with it instead of compared).
     """
     from .schema.geometry import C_MAX_PA, COORD_MAX_M, DENSITY_MAX, DENSITY_MIN, YOUNGS_MAX_PA, YOUNGS_MIN_PA
 
@@ -797,6 +831,17 @@ def validate_tree(tree: TetTree, where="tree") -> None:
         except (TypeError, ValueError) as exc:
             fail(name, None, f"{name}: {exc}")
     _check_material(tree, json.loads(tree.stiffness), described["stiffness"], vols, is_leaf, fail, first)
+
+    # ---- what the run time derives from C, recomputed (same arithmetic on the same arrays)
+    gap = tree_bounds_gap(tree)
+    if "C_bounds_gap" in derive:
+        tree.C_bounds_gap = gap
+    else:
+        stored = tree.C_bounds_gap
+        bad = first(~(np.abs(stored - gap) <= BOUNDS_GAP_TOL * (1.0 + gap)))
+        if bad is not None:
+            fail("C_bounds_gap", bad, f"is {_v(stored[bad])}, but the leaves' Voigt-Reuss gap under this tet's C "
+                                      f"is {_v(gap[bad])}")
 
 
 #: leaves are recomputed from the stiffness description in chunks of this many (bounds memory)

@@ -22,5 +22,5 @@ class TreeMeta(Strict):
     """``meta`` of a tree file."""
 
     format: FormatName = Field(..., description="the format's name")
-    version: count(ge=1, le=1) = Field(..., description="format version (this build reads 1)")
+    version: count(ge=1, le=2) = Field(..., description="format version (this build writes 2 and reads 1 and 2)")
     content_hash: HexDigest = Field(..., description="sha256 over every array and description")

@@ -183,6 +183,25 @@ def _tet_strain(tets, Dm_inv, x, ids, out):
         out[q, 5] = f[0] * f[1] + f[3] * f[4] + f[6] * f[7]
 
 
+def trusted_tets(model: SimModel, max_bounds_gap) -> np.ndarray:
+    """(T,) bool: the tets that may be on an adaptive front, their leaves' bounds gap at most ``max_bounds_gap``.
+
+    Leaves always may (their gap is 0). See :func:`tet_adaptive_ros.estimate.bounds_gap`.
+    """
+    return model.tree.C_bounds_gap <= max_bounds_gap
+
+
+def descend_to_trusted(model: SimModel, front_tets, trusted) -> np.ndarray:
+    """Replace every front tet that is not ``trusted`` (T,) bool by its children, recursively; sorted int32."""
+    tree = model.tree
+    front = np.asarray(front_tets, dtype=np.int32)
+    while True:
+        bad = ~trusted[front] & (tree.tet_children[front, 0] >= 0)
+        if not bad.any():
+            return np.sort(front).astype(np.int32)
+        front = np.concatenate([front[~bad], tree.tet_children[front[bad]].reshape(-1)])
+
+
 @dataclass
 class SwitchResult:
     """Outcome of one front update."""
@@ -195,6 +214,10 @@ class SwitchResult:
 def update_front(model: SimModel, front_tets, front_strain, positions, cfg, force_refine=None,
                  may_coarsen=None, owner=None) -> SwitchResult:
     """Apply METHOD.md 3.2 to a front: refine out-of-range or high-indicator tets, coarsen safe parents.
+
+    Tets whose leaves' bounds gap exceeds ``cfg.max_bounds_gap`` (:func:`trusted_tets`) refine
+    and are never coarsened to, whatever the strain (a constant-strain tet cannot carry layers
+    or an interface inside it: it is too stiff in some load).
 
     front_tets (nF,) global ids; front_strain (nF, 6) their Voigt strains; positions (V, 3) pool
     positions (used for parents' strains); cfg a SimConfig; force_refine optional (nF,) bool.
@@ -233,7 +256,8 @@ def update_front(model: SimModel, front_tets, front_strain, positions, cfg, forc
     size_weight = 2.0 ** (-cfg.size_exponent * np.arange(model.n_levels))
     indicator[front_tets] *= size_weight[tree.tet_level[front_tets]]
     is_leaf = tree.tet_children[front_tets, 0] < 0
-    refine = ~is_leaf & (out_of_range | (indicator[front_tets] > cfg.T3))
+    trusted = trusted_tets(model, cfg.max_bounds_gap)
+    refine = ~is_leaf & (out_of_range | (indicator[front_tets] > cfg.T3) | ~trusted[front_tets])
     if force_refine is not None:
         refine |= ~is_leaf & force_refine
 
@@ -265,7 +289,7 @@ def update_front(model: SimModel, front_tets, front_strain, positions, cfg, forc
         bend = np.sqrt(((positions[fine[:, 4:]] - straight) ** 2).sum(axis=2)).max(axis=1)
         ok = (in_range & (kid_jump < limit) & (kid_indicator < limit)
               & (bend <= cfg.coarsen_midpoint_tol * model.body_size)
-              & ~refine_full[kids].any(axis=1))
+              & ~refine_full[kids].any(axis=1) & trusted[cand])
         if may_coarsen is not None:
             ok &= may_coarsen[cand]
         coarsen = cand[ok]

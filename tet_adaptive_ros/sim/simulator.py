@@ -21,7 +21,7 @@ from ..errors import InputError
 from . import kernels
 from .config import SimConfig, check_wrench, sim_config_from_dict
 from .config import RegionSpec
-from .front import build_layout, front_owner, tet_strain, update_front
+from .front import build_layout, descend_to_trusted, front_owner, tet_strain, trusted_tets, update_front
 from .loads import fixed_mask, handle_forces, handle_node_weights
 from .model import SimModel, build_model
 from .threads import ThreadPolicy
@@ -104,7 +104,10 @@ class Simulator:
     def _initial_front(self):
         tree = self.model.tree
         level = {"finest": tree.n_levels - 1}.get(self.config.mode, self.config.level)
-        return np.arange(tree.level_offsets[level], tree.level_offsets[level + 1], dtype=np.int32)
+        front = np.arange(tree.level_offsets[level], tree.level_offsets[level + 1], dtype=np.int32)
+        if self.config.mode == "adaptive":  # what the first update would refine anyway, from the start
+            front = descend_to_trusted(self.model, front, trusted_tets(self.model, self.config.max_bounds_gap))
+        return front
 
     def _set_front(self, front_tets):
         """Install a front: rebuild the compact layout and gather the compact state."""
