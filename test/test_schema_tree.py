@@ -471,3 +471,51 @@ def test_files_without_a_simulation_member_still_load(small_tree, tree_file, tmp
         del d["simulation"]
     back = load_tree(edited(tree_file, tmp_path, change))
     assert back.simulation == "{}" and np.array_equal(back.C, small_tree.C)
+
+
+# --------------------------------------------------------------------------- format 2: the bounds gap
+
+def _as_version_1(data):
+    """Members of the same tree as format version 1 wrote it: no C_bounds_gap, hash taken without it."""
+    data = {k: v for k, v in data.items() if k != "C_bounds_gap"}
+    meta = json.loads(str(data["meta"]))
+    C = np.empty((len(data["C"]), 6, 6))
+    C[:, _TRIU[0], _TRIU[1]] = data["C"]
+    C[:, _TRIU[1], _TRIU[0]] = data["C"]
+    kw = {f.name: np.ascontiguousarray(data[f.name]) for f in fields(TetTree)
+          if f.name not in ("C", "stiffness", "simulation", "content_hash", "C_bounds_gap")}
+    tree = TetTree(**kw, C=C, C_bounds_gap=np.zeros(len(C)), stiffness=str(data["stiffness"]),
+                   simulation=str(data["simulation"]))
+    meta.update(version=1, content_hash=tree.compute_hash(without=("C_bounds_gap",)))
+    data["meta"] = np.array(json.dumps(meta))
+    return data
+
+
+def test_a_version_1_file_is_read_and_its_bounds_gap_derived(small_tree, tree_file, tmp_path):
+    path = write_members(tmp_path / "v1.npz", _as_version_1(read_members(tree_file)), recompute_hash=False)
+    for validate in (True, False):
+        back = load_tree(path, validate=validate)
+        np.testing.assert_array_equal(back.C_bounds_gap, small_tree.C_bounds_gap)
+    # its hash is still checked (over what a version-1 file holds)
+    data = _as_version_1(read_members(tree_file))
+    data["simulation"] = np.array(json.dumps({"frame_rate": 30.0}))  # valid: only the hash can tell
+    bad = write_members(tmp_path / "v1_edit.npz", data, recompute_hash=False)
+    with pytest.raises(TreeFileError, match="content hash mismatch"):
+        load_tree(bad)
+
+
+def test_bounds_gap_member_is_checked(tree_file, tmp_path):
+    def change(d):
+        g = d["C_bounds_gap"].copy()
+        g[0] += 0.5
+        d["C_bounds_gap"] = g
+    expect_tree_error(edited(tree_file, tmp_path, change), "'C_bounds_gap'[0]", "Voigt-Reuss gap")
+    gone = edited(tree_file, tmp_path, lambda d: d.pop("C_bounds_gap"), name="gone.npz")
+    expect_tree_error(gone, "missing arrays", "C_bounds_gap")
+
+    def old_with_new(d):
+        v1 = _as_version_1(d)
+        d.clear()
+        d.update(v1, C_bounds_gap=read_members(tree_file)["C_bounds_gap"])
+    expect_tree_error(edited(tree_file, tmp_path, old_with_new, name="mixed.npz", recompute_hash=False),
+                      "version-1 tree file cannot hold", "C_bounds_gap")
