@@ -158,6 +158,16 @@ def test_front_is_graded_around_an_interface_and_stays_coarse_away_from_it():
     assert np.all(np.abs(centroid_z[levels == 1] - SIZE / 2) > LEAF)
     sim = Simulator(model, sim_config_from_dict(LOADED))
     np.testing.assert_array_equal(np.sort(sim.front_tets), np.sort(front))
+    held = sim.untrusted_coarse_tets()
+    assert held["tets"] == int((~trusted).sum()) > 0 and held["on_front"] == 0
+    assert held["volume_fraction"] == pytest.approx(1.0)  # every level-0 cell of this cube touches the interface
+    said = []
+    sim.warm_up(log=said.append)
+    assert any("keeps them finer" in m and f"{held['tets']} coarse tets" in m for m in said), said
+    pinned = Simulator(model, sim_config_from_dict({**LOADED, "mode": "level", "level": 0}))
+    said = []
+    pinned.warm_up(log=said.append)
+    assert pinned.untrusted_coarse_tets()["on_front"] > 0 and any("pinned level 0" in m for m in said), said
     for _ in range(30):  # coarsening never puts an untrusted tet back, whatever the strain
         sim.step(1.0 / 60.0)
         assert trusted[sim.front_tets].all()

@@ -342,6 +342,7 @@ def tree_summary(tree: TetTree, path=None):
         "volume_m3": float(tree.rest_volumes()[tree.level_range(0)].sum()),
         "youngs_range_pa": [float(tree.youngs.min()), float(tree.youngs.max())],
         "stiffness_kind": stiff.get("kind"),
+        "bounds_gap": bounds_gap_report(tree),
         "content_hash": tree.content_hash,
     }
     if path is not None:
@@ -349,6 +350,29 @@ def tree_summary(tree: TetTree, path=None):
         out["file"] = str(path)
         out["file_bytes"] = int(size)
         out["bytes_per_leaf"] = size / max(counts[-1], 1)
+    return out
+
+
+def bounds_gap_report(tree: TetTree):
+    """Per coarse level: the largest and 90th-percentile bounds gap, and the tets an adaptive front keeps off.
+
+    The bound is the tree's own ``simulation.switching.max_bounds_gap`` (or the default); returns a
+    list of ``{"level", "max", "p90", "max_bounds_gap", "held", "held_volume_fraction"}``.
+    """
+    from .sim.config import sim_config_from_dict
+    try:
+        bound = sim_config_from_dict(json.loads(tree.simulation or "{}")).max_bounds_gap
+    except (InputError, ValueError):
+        bound = sim_config_from_dict({}).max_bounds_gap
+    vols = tree.rest_volumes()
+    out = []
+    for lev in range(tree.n_levels - 1):
+        r = tree.level_range(lev)
+        gap, v = tree.C_bounds_gap[r.start:r.stop], vols[r.start:r.stop]
+        held = gap > bound
+        out.append({"level": lev, "max": float(gap.max()), "p90": float(np.percentile(gap, 90)),
+                    "max_bounds_gap": float(bound), "held": int(held.sum()),
+                    "held_volume_fraction": float(v[held].sum() / v.sum())})
     return out
 
 

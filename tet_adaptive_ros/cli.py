@@ -157,6 +157,11 @@ def format_summary(s):
                  f"replaced by its voxelised boundary" if s.get("slivers_repaired") else "")
         lines.append(f"  base tets: smallest dihedral {s['quality'][0]['min_dihedral_deg']:.2f}\u00b0 "
                      f"(bound {s['min_dihedral_bound_deg']:g}\u00b0){fixed}")
+    for g in s.get("bounds_gap", ()):
+        lines.append(f"  level {g['level']}: Voigt-Reuss bounds gap max {g['max']:.3g} (90 % below {g['p90']:.3g}); "
+                     + (f"{g['held']} tets ({100 * g['held_volume_fraction']:.1f} % of the volume) above "
+                        f"{g['max_bounds_gap']:g} stay finer on adaptive fronts" if g["held"] else
+                        f"none above {g['max_bounds_gap']:g}"))
     if "estimation_seconds" in s:
         lines.append(f"  estimation {s['estimation_seconds']:.2f} s "
                      f"(Newton failures {s['newton_failures']}), total {s['total_seconds']:.2f} s")

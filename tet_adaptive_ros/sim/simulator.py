@@ -533,6 +533,22 @@ class Simulator:
         """Return the linear momentum of the front, (3,) [kg m/s]."""
         return (self.layout.mass[:, None] * self._v).sum(axis=0)
 
+    def untrusted_coarse_tets(self):
+        """The coarse tets above ``switching.max_bounds_gap`` (never on an adaptive front).
+
+        Returns ``{"tets", "volume_fraction" (of the level-0 volume, counted on the coarsest level
+        holding each), "max_gap", "on_front" (how many are on the current front: pinned modes)}``.
+        """
+        m = self.model
+        untrusted = ~trusted_tets(m, self.config.max_bounds_gap)
+        # a region counts once: where its coarsest untrusted tet covers it
+        parent = m.tree.tet_parent
+        top = untrusted & ~np.where(parent >= 0, untrusted[np.maximum(parent, 0)], False)
+        total = float(m.rest_volume[m.tree.level_range(0).start:m.tree.level_range(0).stop].sum())
+        return {"tets": int(untrusted.sum()), "volume_fraction": float(m.rest_volume[top].sum() / total),
+                "max_gap": float(m.tree.C_bounds_gap[untrusted].max(initial=0.0)),
+                "on_front": int(untrusted[self.layout.front_tets].sum())}
+
     def warm_up(self, log=None):
         """Step one frame and take it back.
 
@@ -543,6 +559,16 @@ class Simulator:
         if log is not None and kernels.cache_is_warm() is False:
             log("compiling the simulation kernels: the first run after an install or upgrade takes a few "
                 "minutes, later starts load them from numba's cache in seconds")
+        if log is not None:
+            held = self.untrusted_coarse_tets()
+            if held["tets"]:
+                where = (f"the {self.config.mode} front keeps them finer" if self.config.mode == "adaptive"
+                         else f"the pinned level {self.config.level} holds {held['on_front']} of them: its stiffness "
+                              f"there may be off by up to that gap")
+                log(f"{held['tets']} coarse tets ({100 * held['volume_fraction']:.1f} % of the body) cover "
+                    f"material a constant-strain tet cannot carry (layers, inclusions, interfaces: leaves' "
+                    f"Voigt-Reuss gap up to {held['max_gap']:.3g}, above switching.max_bounds_gap "
+                    f"{self.config.max_bounds_gap:g}); {where}")
         snap = self.snapshot()
         last = self.last_stats
         self.step(1.0 / self.config.frame_rate)

@@ -1,0 +1,138 @@
+#!/usr/bin/env python3
+"""Inhomogeneous bodies: the adaptive default against full resolution and uniform levels (issue 11).
+
+    python bench/inhomogeneous.py --json OUT.json [--png DIR] [--duration 1] [--cells 8 2 2]
+                                  [--levels 2] [--only NAME ...] [--reuse-full]
+
+Cantilevers of the paper's box shape (0.4 x 0.1 x 0.1 m, fixed at x = 0, sagging from rest
+under gravity, 60 Hz, Kelvin-Voigt 1e-4 s and mass damping 12 /s as in paper_box.py), each
+with a different inhomogeneity:
+
+- ``gradient``: Young's modulus falling log-linearly from 1e6 Pa at the wall to 2e4 Pa at the tip;
+- ``layers_thin``: horizontal layers one leaf thick, 1e6 / 1e5 Pa (bending across fine layers);
+- ``segments``: four 0.1 m segments along the beam, alternately 1e6 / 1e5 Pa (an inhomogeneity
+  coarser than the level-1 tets: only its three interfaces need the leaves);
+- ``inclusion``: a 1e5 Pa beam with a stiff sphere (1e7 Pa, radius 30 mm) at x = 0.25 m.
+
+For each: the full-resolution run (the reference), the adaptive default, the adaptive default
+without the bounds-gap rule (``switching.max_bounds_gap`` 1e6: how the simulator behaved before
+issue 11), and uniform levels 0 and 1. Errors are METHOD.md 4 (every finest-level vertex against
+the full run, over the box's longest edge, all frames); speed-ups are wall time of the full run
+over the run's. Prints and writes a list of ``{"name", "speedup_total", "err_avg", "err_max",
+"front_tets_mean", "pinned": [{"level", "speedup_total", "err_avg", "err_max"}], "without_gap_rule":
+{...}}``. ``--png DIR`` draws the error against the speed-up of every run per body.
+"""
+
+import argparse
+import json
+import sys
+
+import numpy as np
+
+from _common import build_model, cached_tree, compare, finest_vertices, full_run, public, run
+from tet_adaptive_ros.scene import scene_from_dict
+
+RATE = 60.0
+LENGTH, WIDTH = 0.4, 0.1
+
+
+def bodies(cells, levels):
+    """name -> stiffness description of each bench body."""
+    leaf_z = WIDTH / cells[2] / 2 ** levels
+    n_layers = int(round(WIDTH / leaf_z))
+    layers = [{"shape": "box", "min": [-1, -1, k * leaf_z], "max": [1, 1, (k + 1) * leaf_z], "youngs": 1e6}
+              for k in range(0, n_layers, 2)]
+    segments = [{"shape": "box", "min": [x0, -1, -1], "max": [x0 + 0.1, 1, 1], "youngs": 1e6} for x0 in (0.0, 0.2)]
+    common = {"poisson": 0.3, "density": 1000.0}
+    return {
+        "gradient": {"kind": "gradient", "axis": "x", "youngs_start": 1e6, "youngs_end": 2e4,
+                     "interpolation": "log", **common},
+        "layers_thin": {"kind": "regions", "youngs": 1e5, "regions": layers, **common},
+        "segments": {"kind": "regions", "youngs": 1e5, "regions": segments, **common},
+        "inclusion": {"kind": "regions", "youngs": 1e5, **common,
+                      "regions": [{"shape": "sphere", "center": [0.25, 0.05, 0.05], "radius": 0.03, "youngs": 1e7}]},
+    }
+
+
+def figures(full, res):
+    """The figures of one run against the full one."""
+    c = public(compare(full, res, length=LENGTH))
+    fronts = [s["front_tets"] for s in res["stats"]]
+    return {"speedup_total": c["speedup_total"], "err_avg": c["err_avg"], "err_max": c["err_max"],
+            "front_tets_mean": float(np.mean(fronts)), "seconds": float(res["wall"].sum())}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--json", metavar="OUT.json")
+    ap.add_argument("--png", metavar="DIR", help="write the error / speed-up figure here")
+    ap.add_argument("--duration", type=float, default=1.0)
+    ap.add_argument("--cells", type=int, nargs=3, default=[8, 2, 2])
+    ap.add_argument("--levels", type=int, default=2)
+    ap.add_argument("--only", nargs="*", help="run only these bodies")
+    ap.add_argument("--reuse-full", action="store_true",
+                    help="reuse a cached full-resolution run with the same settings (for iterating)")
+    args = ap.parse_args(argv)
+
+    results = []
+    for name, stiffness in bodies(args.cells, args.levels).items():
+        if args.only and name not in args.only:
+            continue
+        scene = scene_from_dict({
+            "name": name, "levels": args.levels, "stiffness": stiffness,
+            "body": {"kind": "box", "size": [LENGTH, WIDTH, WIDTH], "cells": list(args.cells)},
+            "simulation": {"gravity": [0.0, 0.0, -9.81], "frame_rate": RATE,
+                           "damping": {"kelvin_voigt": 1e-4, "mass": 12.0},
+                           "fixed": [{"name": "wall", "box": {"min": [-1, -1, -1], "max": [1e-6, 1, 1]}}]}})
+        tree = cached_tree(scene, f"inhom-{name}")
+        model = build_model(tree)
+        embed = finest_vertices(tree)
+        base = dict(scene.simulation)
+        full = full_run(model, base, args.duration, RATE, embed, reuse=args.reuse_full)
+        out = {"name": name, "levels": args.levels, "leaves": int(tree.level_offsets[-1] - tree.level_offsets[-2])}
+        out.update(figures(full, run(model, base, args.duration, RATE, embed, f"{name} adaptive")))
+        off = dict(base, switching={"max_bounds_gap": 1e6})
+        out["without_gap_rule"] = figures(full, run(model, off, args.duration, RATE, embed, f"{name} no gap rule"))
+        out["pinned"] = []
+        for level in range(min(2, tree.n_levels - 1)):
+            res = run(model, dict(base, mode="level", level=level), args.duration, RATE, embed, f"{name} level {level}")
+            out["pinned"].append(dict(level=level, **figures(full, res)))
+        out["full_seconds"] = float(full["wall"].sum())
+        out["goals_met"] = bool(out["err_avg"] < 0.0025 and out["err_max"] < 0.01
+                                and all(out["err_max"] < p["err_max"] for p in out["pinned"] if p["level"] == 1))
+        print(json.dumps(out), file=sys.stderr, flush=True)
+        results.append(out)
+    print(json.dumps(results, indent=2))
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(results, fh, indent=2)
+    if args.png and results:
+        plot(args.png, results)
+    return 0
+
+
+def plot(outdir, results):
+    """One panel per body: err_max against speed-up for the adaptive default, without the rule, levels."""
+    from pathlib import Path
+
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(1, len(results), figsize=(3.6 * len(results), 3.4), squeeze=False)
+    for ax, r in zip(axes[0], results):
+        runs = [("adaptive", r, "o"), ("no gap rule", r["without_gap_rule"], "x")]
+        runs += [(f"level {p['level']}", p, "s") for p in r["pinned"]]
+        for label, f, marker in runs:
+            ax.plot(f["speedup_total"], 100 * f["err_max"], marker, label=label, ms=8)
+        ax.axhline(1.0, color="k", lw=0.8, ls=":")
+        ax.set(title=r["name"], xlabel="speed-up vs full", ylabel="max error [% of length]", xscale="log",
+               yscale="log")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    Path(outdir).mkdir(parents=True, exist_ok=True)
+    fig.savefig(Path(outdir) / "inhomogeneous.png", dpi=120)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
