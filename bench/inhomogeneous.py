@@ -9,10 +9,13 @@ under gravity, 60 Hz, Kelvin-Voigt 1e-4 s and mass damping 12 /s as in paper_box
 with a different inhomogeneity:
 
 - ``gradient``: Young's modulus falling log-linearly from 1e6 Pa at the wall to 2e4 Pa at the tip;
-- ``layers_thin``: horizontal layers one leaf thick, 1e6 / 1e5 Pa (bending across fine layers);
-- ``segments``: four 0.1 m segments along the beam, alternately 1e6 / 1e5 Pa (an inhomogeneity
+- ``layers_thin``: horizontal layers one leaf thick, 1e7 / 1e6 Pa (bending across fine layers);
+- ``segments``: four 0.1 m segments along the beam, alternately 1e7 / 1e6 Pa (an inhomogeneity
   coarser than the level-1 tets: only its three interfaces need the leaves);
-- ``inclusion``: a 1e5 Pa beam with a stiff sphere (1e7 Pa, radius 30 mm) at x = 0.25 m.
+- ``inclusion``: a 1e6 Pa beam with a stiff sphere (1e7 Pa, radius 30 mm) at x = 0.25 m.
+
+(1e6 Pa is the paper box's modulus: a softer beam of this shape sags by most of its length,
+far outside the small strains the estimated coarse levels are for.)
 
 For each: the full-resolution run (the reference), the adaptive default, the adaptive default
 without the bounds-gap rule (``switching.max_bounds_gap`` 1e6: how the simulator behaved before
@@ -33,6 +36,7 @@ from _common import build_model, cached_tree, compare, finest_vertices, full_run
 from tet_adaptive_ros.scene import scene_from_dict
 
 RATE = 60.0
+ERR_FLOOR_PCT = 1e-3  # where the figure draws an error of 0
 LENGTH, WIDTH = 0.4, 0.1
 
 
@@ -40,16 +44,16 @@ def bodies(cells, levels):
     """name -> stiffness description of each bench body."""
     leaf_z = WIDTH / cells[2] / 2 ** levels
     n_layers = int(round(WIDTH / leaf_z))
-    layers = [{"shape": "box", "min": [-1, -1, k * leaf_z], "max": [1, 1, (k + 1) * leaf_z], "youngs": 1e6}
+    layers = [{"shape": "box", "min": [-1, -1, k * leaf_z], "max": [1, 1, (k + 1) * leaf_z], "youngs": 1e7}
               for k in range(0, n_layers, 2)]
-    segments = [{"shape": "box", "min": [x0, -1, -1], "max": [x0 + 0.1, 1, 1], "youngs": 1e6} for x0 in (0.0, 0.2)]
+    segments = [{"shape": "box", "min": [x0, -1, -1], "max": [x0 + 0.1, 1, 1], "youngs": 1e7} for x0 in (0.0, 0.2)]
     common = {"poisson": 0.3, "density": 1000.0}
     return {
         "gradient": {"kind": "gradient", "axis": "x", "youngs_start": 1e6, "youngs_end": 2e4,
                      "interpolation": "log", **common},
-        "layers_thin": {"kind": "regions", "youngs": 1e5, "regions": layers, **common},
-        "segments": {"kind": "regions", "youngs": 1e5, "regions": segments, **common},
-        "inclusion": {"kind": "regions", "youngs": 1e5, **common,
+        "layers_thin": {"kind": "regions", "youngs": 1e6, "regions": layers, **common},
+        "segments": {"kind": "regions", "youngs": 1e6, "regions": segments, **common},
+        "inclusion": {"kind": "regions", "youngs": 1e6, **common,
                       "regions": [{"shape": "sphere", "center": [0.25, 0.05, 0.05], "radius": 0.03, "youngs": 1e7}]},
     }
 
@@ -72,7 +76,12 @@ def main(argv=None):
     ap.add_argument("--only", nargs="*", help="run only these bodies")
     ap.add_argument("--reuse-full", action="store_true",
                     help="reuse a cached full-resolution run with the same settings (for iterating)")
+    ap.add_argument("--replot", metavar="IN.json", help="only draw --png from an earlier --json file")
     args = ap.parse_args(argv)
+    if args.replot:
+        with open(args.replot) as fh:
+            plot(args.png or ".", json.load(fh))
+        return 0
 
     results = []
     for name, stiffness in bodies(args.cells, args.levels).items():
@@ -123,7 +132,9 @@ def plot(outdir, results):
         runs = [("adaptive", r, "o"), ("no gap rule", r["without_gap_rule"], "x")]
         runs += [(f"level {p['level']}", p, "s") for p in r["pinned"]]
         for label, f, marker in runs:
-            ax.plot(f["speedup_total"], 100 * f["err_max"], marker, label=label, ms=8)
+            # a run on the full front has no error at all: drawn on the floor, so that it shows
+            err = max(100 * f["err_max"], ERR_FLOOR_PCT)
+            ax.plot(f["speedup_total"], err, marker, label=label + (" (exact)" if err == ERR_FLOOR_PCT else ""), ms=8)
         ax.axhline(1.0, color="k", lw=0.8, ls=":")
         ax.set(title=r["name"], xlabel="speed-up vs full", ylabel="max error [% of length]", xscale="log",
                yscale="log")
