@@ -41,7 +41,7 @@ LENGTH, WIDTH = 0.4, 0.1
 
 
 def bodies(cells, levels):
-    """name -> stiffness description of each bench body."""
+    """Return each bench body's stiffness description by name."""
     leaf_z = WIDTH / cells[2] / 2 ** levels
     n_layers = int(round(WIDTH / leaf_z))
     layers = [{"shape": "box", "min": [-1, -1, k * leaf_z], "max": [1, 1, (k + 1) * leaf_z], "youngs": 1e7}
@@ -59,7 +59,7 @@ def bodies(cells, levels):
 
 
 def figures(full, res):
-    """The figures of one run against the full one."""
+    """Return the figures of one run against the full one."""
     c = public(compare(full, res, length=LENGTH))
     fronts = [s["front_tets"] for s in res["stats"]]
     return {"speedup_total": c["speedup_total"], "err_avg": c["err_avg"], "err_max": c["err_max"],

@@ -30,7 +30,7 @@ SETTLE = 0.5    # s of simulated time; the mass damping below settles it to ~1e-
 # ------------------------------------------------------------------------ the gap, analytically
 
 def _two_level(E_leaves, E_parent, w=None):
-    """A hand-made 2-level structure: one parent over 8 leaves of isotropic moduli ``E_leaves`` (nu 0.3)."""
+    """Make a 2-level structure by hand: one parent over 8 leaves of isotropic moduli ``E_leaves`` (nu 0.3)."""
     offs = np.array([0, 1, 9])
     parent = np.array([-1] + [0] * 8)
     tets = np.arange(36).reshape(9, 4)  # distinct vertices: the parent's patch is itself
@@ -76,7 +76,7 @@ def test_gap_counts_the_vertex_neighbours():
 # ------------------------------------------------------------------------ bodies
 
 def layered(axis, thick, contrast):
-    """The cube in layers ``thick`` leaves thick across ``axis``, stiff ones ``contrast`` x the soft."""
+    """Return the cube's stiffness in layers ``thick`` leaves thick across ``axis``, stiff ones ``contrast`` x soft."""
     n = int(round(SIZE / (LEAF * thick)))
     regions = []
     for k in range(0, n, 2):
@@ -87,7 +87,7 @@ def layered(axis, thick, contrast):
 
 
 def inclusion(matrix, inside):
-    """The cube with a sphere of radius a quarter of its edge at its centre."""
+    """Return the cube's stiffness with a sphere of radius a quarter of its edge at its centre."""
     return {"kind": "regions", "youngs": matrix, "poisson": 0.3, "density": 1000.0,
             "regions": [{"shape": "sphere", "center": [SIZE / 2] * 3, "radius": SIZE / 4, "youngs": inside}]}
 

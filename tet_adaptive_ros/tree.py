@@ -252,8 +252,9 @@ MEMBERS = {
     "density": ("float64", ("T",), "kg/m^3", "mass density"),
     "youngs": ("float64", ("T",), "Pa", "Young's modulus (for colouring)"),
     "C_bounds_gap": ("float64", ("T",), "", "width of the Voigt-Reuss interval of the leaves under the tet and its "
-                                           "same-level vertex neighbours, relative to its C (estimate.bounds_gap); "
-                                           "0 on leaves; adaptive fronts keep tets above switching.max_bounds_gap off"),
+                                            "same-level vertex neighbours, relative to its C (estimate.bounds_gap); "
+                                            "0 on leaves; adaptive fronts keep tets above "
+                                            "switching.max_bounds_gap off"),
     "render_positions": ("float64", ("R", 3), "m", "render mesh vertices"),
     "render_faces": ("int32", ("F", 3), "", "render mesh triangles"),
     "render_tet": ("int32", ("R", "L"), "", "tet holding each render vertex, per level"),

@@ -92,8 +92,8 @@ class Switching(Strict):
                             "midpoints may lie off the parent's straight edges when it coarsens")
     max_bounds_gap: real(ge=0.0, le=1.0e6) = Field(
         0.1, description="in adaptive mode, tets whose leaves' Voigt-Reuss gap (the tree's C_bounds_gap) exceeds "
-                          "this are never on the front, whatever the strain: a constant-strain tet cannot stand for "
-                          "layers or an interface in or beside it (1e6 turns the rule off)")
+                         "this are never on the front, whatever the strain: a constant-strain tet cannot stand for "
+                         "layers or an interface in or beside it (1e6 turns the rule off)")
     update_every: count(ge=1, le=1_000_000, unit=U.frames) = Field(1, description="frames between front updates")
     min_dwell: count(ge=0, le=1_000_000, unit=U.frames) = Field(10, description="frames a refined tet stays refined")
 

@@ -534,7 +534,7 @@ class Simulator:
         return (self.layout.mass[:, None] * self._v).sum(axis=0)
 
     def untrusted_coarse_tets(self):
-        """The coarse tets above ``switching.max_bounds_gap`` (never on an adaptive front).
+        """Count the coarse tets above ``switching.max_bounds_gap`` (never on an adaptive front).
 
         Returns ``{"tets", "volume_fraction" (of the level-0 volume, counted on the coarsest level
         holding each), "max_gap", "on_front" (how many are on the current front: pinned modes)}``.
