@@ -263,7 +263,7 @@ MEMBERS = {
     "stiffness": ("str", (), "", "JSON stiffness description (the scene schema's stiffness)"),
     "simulation": ("str", (), "", "JSON simulation block (the scene schema's simulation; optional)"),
 }
-#: members a file may lack (older files): name -> default (a callable: derived from the tree's other arrays)
+#: members a file may lack (older files): name -> default (None: derived from the other arrays at load)
 OPTIONAL_MEMBERS = {"simulation": "{}", "C_bounds_gap": None}
 #: members a version-1 file lacks; its content hash was taken without them
 _ADDED_IN_2 = ("C_bounds_gap",)
