@@ -20,6 +20,8 @@ def snapshot_to_bytes(snap):
     meta = {}
     for key in ("positions", "velocities", "front_tets", "refined_at"):
         arrays[key] = np.asarray(snap[key])
+    if "implicit_dv" in snap:  # the implicit integrator's warm start (replays stay bitwise)
+        arrays["implicit_dv"] = np.asarray(snap["implicit_dv"])
     for group in ("handle_commands", "pending"):
         names = sorted(snap[group])
         meta[group] = names
@@ -44,6 +46,8 @@ def snapshot_from_bytes(data):
     with np.load(io.BytesIO(data), allow_pickle=False) as z:
         meta = json.loads(str(z["meta"]))
         snap = {k: z[k].copy() for k in ("positions", "velocities", "front_tets", "refined_at")}
+        if "implicit_dv" in z.files:
+            snap["implicit_dv"] = z["implicit_dv"].copy()
         for group in ("handle_commands", "pending"):
             snap[group] = {}
             for i, name in enumerate(meta[group]):

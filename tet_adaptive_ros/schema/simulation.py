@@ -24,6 +24,7 @@ MAX_LOAD = 1.0e6
 
 Load = vec3(ge=-MAX_LOAD, le=MAX_LOAD)
 Mode = choice("adaptive", "finest", "level")
+IntegratorType = choice("explicit", "implicit")
 
 
 class Damping(Strict):
@@ -41,6 +42,25 @@ class Multirate(Strict):
     enabled: Flag = Field(True, description="each tet steps at the largest power-of-2 multiple of the fine "
                                             "substep its own CFL bound allows")
     max_ratio: power_of_two(ge=1, le=1024) = Field(8, description="largest step ratio between classes")
+
+
+class Integrator(Strict):
+    """Time integration (``integrator: explicit|implicit`` is short for ``{type: ...}``; see sim/implicit.py)."""
+
+    type: IntegratorType = Field(
+        "explicit", description="explicit: CFL-bound multi-rate symplectic Euler; implicit: backward Euler, "
+                                "Newton with matrix-free Jacobi-preconditioned conjugate gradients")
+    steps_per_frame: count(ge=1, le=4096) = Field(
+        1, description="(implicit) backward-Euler steps per frame, whatever the CFL bound")
+    newton_iterations: count(ge=1, le=50) = Field(
+        1, description="(implicit) most Newton iterations per step (1: one linearised solve, Baraff-Witkin)")
+    newton_tolerance: real(ge=0.0, le=1.0) = Field(
+        1.0e-3, description="(implicit) Newton stops once the residual force is below this fraction of "
+                            "the step's first")
+    cg_tolerance: real(gt=0.0, le=1.0) = Field(
+        1.0e-4, description="(implicit) conjugate gradients stop at this residual over the right-hand side (2-norm)")
+    cg_max_iterations: count(ge=1, le=100_000) = Field(
+        200, description="(implicit) most conjugate-gradient iterations per Newton iteration")
 
 
 class AutoOrCoord(Leaf):
@@ -199,7 +219,8 @@ class Simulation(Strict):
     gravity: vec3(ge=-1.0e4, le=1.0e4, unit=U.m_per_s2) = Field((0.0, 0.0, -9.81), description="[x, y, z]")
     damping: Damping = Field(Damping(), description="damping")
     cfl: real(ge=1.0e-3, le=1.0) = Field(0.5, description="fraction of each tet's CFL bound h / c used as its step")
-    multirate: Multirate = Field(Multirate(), description="multi-rate stepping")
+    multirate: Multirate = Field(Multirate(), description="multi-rate stepping (explicit integrator)")
+    integrator: Integrator = Field(Integrator(), description="time integration")
     fixed: seq(FixedRegion, max_len=MAX_REGIONS) = Field((), description="regions pinned at rest")
     ground: Ground = Field(Ground(), description="ground plane")
     handles: seq(HandleRegion, max_len=MAX_REGIONS) = Field((), description="regions that take force commands")
@@ -207,6 +228,10 @@ class Simulation(Strict):
     guard: Guard = Field(Guard(), description="divergence guard")
 
     _bools = pd.validator("multirate", "ground", pre=True, allow_reuse=True)(_bool_is_enabled)
+
+    @pd.validator("integrator", pre=True)
+    def _name_is_type(cls, value):
+        return {"type": value} if isinstance(value, str) else value
 
     @pd.validator("fixed", "handles", pre=True)
     def _null_is_empty(cls, value):
@@ -228,5 +253,5 @@ def default_region_name(role, index):
     return f"{role}{index}"
 
 
-__all__ = ["Simulation", "Damping", "Multirate", "Ground", "Switching", "Guard", "FixedRegion",
+__all__ = ["Simulation", "Damping", "Multirate", "Integrator", "Ground", "Switching", "Guard", "FixedRegion",
            "HandleRegion", "MAX_LEVELS", "MAX_REGIONS", "MAX_LOAD", "Name", "default_region_name"]

@@ -37,6 +37,12 @@ FLAT_FIELDS = {
     "cfl": (S.Simulation, "cfl", ("cfl",)),
     "multirate": (S.Multirate, "enabled", ("multirate", "enabled")),
     "max_rate_ratio": (S.Multirate, "max_ratio", ("multirate", "max_ratio")),
+    "integrator": (S.Integrator, "type", ("integrator", "type")),
+    "steps_per_frame": (S.Integrator, "steps_per_frame", ("integrator", "steps_per_frame")),
+    "newton_iterations": (S.Integrator, "newton_iterations", ("integrator", "newton_iterations")),
+    "newton_tolerance": (S.Integrator, "newton_tolerance", ("integrator", "newton_tolerance")),
+    "cg_tolerance": (S.Integrator, "cg_tolerance", ("integrator", "cg_tolerance")),
+    "cg_max_iterations": (S.Integrator, "cg_max_iterations", ("integrator", "cg_max_iterations")),
     "ground_enabled": (S.Ground, "enabled", ("ground", "enabled")),
     "ground_z": (S.Ground, "z", ("ground", "z")),
     "friction": (S.Ground, "friction", ("ground", "friction")),
@@ -107,6 +113,12 @@ class SimConfig:
     cfl: float = _default("cfl")
     multirate: bool = _default("multirate")
     max_rate_ratio: int = _default("max_rate_ratio")
+    integrator: str = _default("integrator")
+    steps_per_frame: int = _default("steps_per_frame")
+    newton_iterations: int = _default("newton_iterations")
+    newton_tolerance: float = _default("newton_tolerance")
+    cg_tolerance: float = _default("cg_tolerance")
+    cg_max_iterations: int = _default("cg_max_iterations")
     fixed: list = field(default_factory=list)
     ground_enabled: bool = False
     ground_z: float | None = _default("ground_z")

@@ -2,7 +2,8 @@
 
 ``Simulator.step(frame_dt)`` advances exactly ``frame_dt`` seconds in substeps chosen from the
 CFL bound of the current front (multi-rate: each front tet steps at the largest power-of-two
-multiple of the fine substep its own CFL bound allows, see ``kernels.advance``), applies the
+multiple of the fine substep its own CFL bound allows, see ``kernels.advance``), or, with
+``integrator: implicit``, in ``steps_per_frame`` backward-Euler steps (``implicit``), applies the
 commands queued since the last frame at the frame boundary, then updates the front. Same inputs
 give bitwise the same results; ``snapshot()`` and ``restore()`` capture and reinstate the whole
 dynamic state.
@@ -18,7 +19,7 @@ import numba
 import numpy as np
 
 from ..errors import InputError
-from . import kernels
+from . import implicit, kernels
 from .config import SimConfig, check_wrench, sim_config_from_dict
 from .config import RegionSpec
 from .front import build_layout, front_owner, tet_strain, update_front
@@ -38,10 +39,11 @@ class FrameStats:
     refinements: int
     coarsenings: int
     hanging: int
-    substeps: int                    # fine substeps
-    dt: float                        # s, fine substep length
+    substeps: int                    # fine substeps (implicit: backward-Euler steps)
+    dt: float                        # s, fine substep length (implicit: step length)
     tets_per_rate: list              # front tets this frame stepped, stepping 1, 2, 4, ... fine substeps at once
-    tet_updates: int                 # tet force evaluations this frame (the cost that counts)
+    tet_updates: int                 # tet force evaluations this frame (the cost that counts; implicit: forces,
+    #                                  tangent products, diagonals and strain passes, each over the front)
     wall_time: float                 # s, wall time of the frame (stepping + front update)
     step_time: float                 # s, wall time of the substeps alone
     max_strain: float
@@ -89,7 +91,10 @@ class Simulator:
         self.frame = 0
         self.handle_commands = {h.name: (h.force.copy(), h.torque.copy()) for h in cfg.handles}
         self._pending = _Pending()
-        self.thread_policy = ThreadPolicy(frame_rate=cfg.frame_rate)  # see set_threads
+        self.thread_policy = ThreadPolicy(frame_rate=cfg.frame_rate)  # see set_threads (explicit only)
+        # implicit integrator: counts (implicit.STAT_*) of the last frame and of the run
+        self.implicit_stats = np.zeros(implicit.N_STATS, dtype=np.int64)
+        self.implicit_totals = np.zeros(implicit.N_STATS, dtype=np.int64)
         self.totals = {"refinements": 0, "coarsenings": 0, "guard_events": 0, "guard_resets": 0,
                        "substeps": 0}
         # frame at which each tet was last refined: a parent may coarsen only min_dwell frames
@@ -111,7 +116,8 @@ class Simulator:
         front_tets = np.asarray(front_tets, dtype=np.int32)
         dt = self._stable_dt(front_tets)
         self._dt_max = float(dt.min())  # the fine substep bound
-        if self.config.multirate:
+        self._layout_implicit = self.config.integrator == "implicit"
+        if self.config.multirate and not self._layout_implicit:  # implicit: every tet takes every step
             # largest r with 2^r dt_fine <= the tet's own bound (1e-9 absorbs the rounding of
             # exact ratios such as a level-0 tet's 4x the leaves' step)
             rate = np.floor(np.log2(dt / self._dt_max * (1.0 + 1e-9))).astype(np.int64)
@@ -131,6 +137,10 @@ class Simulator:
         self._owner = front_owner(self.model, lay.front_tets)
         self._render_embedding = None  # (corner pool ids (R, 4), barycentric (R, 4)) on this front
         self._handle_local = {name: self._handle_nodes(mask) for name, mask in self.handle_masks.items()}
+        # implicit integrator: row-major Dm^-1 and volumes of the front, and the warm start of its
+        # conjugate gradients (the last step's velocity change; a new front starts from zero)
+        self._implicit_B, self._implicit_vol = implicit.front_arrays(self.model, lay)
+        self._dv = np.zeros((n, 3))
 
     def _handle_nodes(self, mask):
         """(compact nodes, weights [kg]) carrying the load of the pool vertices in ``mask`` on this front."""
@@ -285,6 +295,11 @@ class Simulator:
             raise InputError(f"frame_dt must be positive and finite, got {frame_dt!r}")
         t_frame = time.perf_counter()
         cfg = self.config
+        is_implicit = cfg.integrator == "implicit"
+        if is_implicit != self._layout_implicit:  # the integrator was changed: rate classes are rebuilt
+            self._sync_pool()
+            self._set_front(self.layout.front_tets)
+        self.implicit_stats[:] = 0
         self.handle_commands.update(self._pending.handle_forces)
         self._pending = _Pending()
         guard_events = guard_resets = 0
@@ -293,11 +308,15 @@ class Simulator:
         step_time = 0.0
         attempt = 0
         while True:
-            # whole steps of the slowest class per frame, so that every class ends on the frame
-            n_sub = self._fine_substeps(frame_dt) * (2 ** attempt)
+            if is_implicit:
+                n_sub = cfg.steps_per_frame * (2 ** attempt)
+            else:
+                # whole steps of the slowest class per frame, so that every class ends on the frame
+                n_sub = self._fine_substeps(frame_dt) * (2 ** attempt)
             dt = frame_dt / n_sub
             f_ext = self._external_forces()
-            done, updates, seconds = self._advance(n_sub, dt, f_ext)
+            advance = self._advance_implicit if is_implicit else self._advance
+            done, updates, seconds = advance(n_sub, dt, f_ext)
             step_time += seconds
             substeps += done
             tet_updates += updates
@@ -307,6 +326,7 @@ class Simulator:
             guard_events += 1
             bad = ~np.all(np.abs(self._strain) <= cfg.strain_limit, axis=1)
             self._x[:], self._v[:] = x0, v0
+            self._dv[:] = 0.0  # a retry's warm start must not carry the failed attempt
             if attempt >= cfg.max_retries:
                 # could not step it: keep the last good state and stop its motion
                 self._v[:] = 0.0
@@ -342,6 +362,7 @@ class Simulator:
         self.totals["guard_events"] += guard_events
         self.totals["guard_resets"] += guard_resets
         self.totals["substeps"] += substeps
+        self.implicit_totals += self.implicit_stats
         levels = np.bincount(self.model.tree.tet_level[self.layout.front_tets], minlength=self.model.n_levels)
         self.last_stats = FrameStats(
             frame=self.frame, time=self.time, tets_per_level=levels.tolist(),
@@ -392,6 +413,26 @@ class Simulator:
             numba.set_num_threads(cap)
         policy.end_frame()
         return done, updates, seconds
+
+    def _advance_implicit(self, n_sub, dt, f_ext):
+        """Step ``n_sub`` backward-Euler steps of ``dt`` seconds (:mod:`~tet_adaptive_ros.sim.implicit`).
+
+        Returns ``(steps done, tet evaluations, seconds)`` like :meth:`_advance`. The thread
+        policy is bypassed: the tet passes use the calling thread's numba threads (results do
+        not depend on the count).
+        """
+        lay, cfg, m = self.layout, self.config, self.model
+        stats = np.zeros(implicit.N_STATS, dtype=np.int64)
+        t0 = time.perf_counter()
+        done, _ = implicit.implicit_advance(
+            n_sub, dt, lay.local_tets, lay.tet_mat, self._implicit_B, self._implicit_vol, m.C_table, m.C_lame,
+            m.C_isotropic, cfg.kelvin_voigt, self._x, self._v, self._dv, f_ext, lay.mass, lay.free,
+            lay.hang, lay.hang_a, lay.hang_b, cfg.gravity, cfg.mass_damping, self.ground_z, cfg.friction,
+            cfg.ground_enabled, self._strain, cfg.strain_limit, cfg.cg_tolerance, cfg.cg_max_iterations,
+            cfg.newton_iterations, cfg.newton_tolerance, numba.get_num_threads(), stats)
+        seconds = time.perf_counter() - t0
+        self.implicit_stats += stats
+        return int(done), implicit.tet_evaluations(stats, len(lay.front_tets)), seconds
 
     def set_threads(self, threads=0):
         """Set the numba thread count of the substep loop (see :mod:`~tet_adaptive_ros.sim.threads`).
@@ -556,7 +597,14 @@ class Simulator:
                 "pending": {k: (f.copy(), t.copy()) for k, (f, t) in self._pending.handle_forces.items()},
                 "totals": dict(self.totals), "refined_at": self._refined_at.copy(),
                 "runtime_handles": {k: np.flatnonzero(m) for k, m in self.handle_masks.items()
-                                    if k not in self._scene_handles}}
+                                    if k not in self._scene_handles},
+                "implicit_dv": self._pool_dv()}
+
+    def _pool_dv(self):
+        """The implicit warm start (V, 3) [m/s] over the pool (zero off the front)."""
+        out = np.zeros_like(self.positions)
+        out[self.layout.active] = self._dv
+        return out
 
     def restore(self, snap):
         """Reinstate a state taken by :meth:`snapshot`; stepping on gives the same results."""
@@ -574,3 +622,5 @@ class Simulator:
             mask[ids] = True
             self.handle_masks[name] = mask
         self._set_front(np.asarray(snap["front_tets"], dtype=np.int32))
+        if "implicit_dv" in snap:  # older snapshots have none: the warm start is zero then
+            self._dv[:] = np.asarray(snap["implicit_dv"])[self.layout.active]

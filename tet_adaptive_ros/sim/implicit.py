@@ -1,0 +1,656 @@
+"""Implicit integrator: backward Euler on the compact front state, Newton with matrix-free CG.
+
+Selected in a scene with ``simulation.integrator: {type: implicit, steps_per_frame: k, ...}``;
+the explicit multi-rate path (:func:`~tet_adaptive_ros.sim.kernels.advance`) stays the default.
+
+One step of ``h`` seconds solves, for the velocity change ``dv`` of the free vertices,
+
+    R(dv) = M dv - h f(x0 + h v1, v1) - h (f_ext + M g) + h c M v1 = 0,    v1 = v0 + dv,
+
+with ``f`` the St. Venant-Kirchhoff plus Kelvin-Voigt nodal forces of the front (the same
+strain, stress and material table as the explicit kernel), ``M`` the explicit path's lumped
+masses (after hanging elimination), ``c`` the mass-damping rate. Newton iterates
+``J delta = -R`` with
+
+    J p = M (1 + h c) p + h T^T [ h dF S_g + (h + beta) F C sym(F^T dF) ] T p    (per tet, times V Dm^-T),
+
+``dF = dDs Dm^-1`` the deformation-gradient change of the nodal direction ``p``. The
+material term ``F C sym(F^T dF)`` is the stiffness of the elastic stress (times ``h``) and the
+exact velocity derivative of the Kelvin-Voigt stress (times ``beta``); the term
+``h beta sym(Fdot^T dF)`` of the damping stress's position derivative is dropped (it is not
+symmetric and of order ``h beta |Fdot|``). The Newton residual itself is exact, so more
+Newton iterations converge to backward Euler all the same.
+
+SPD-safe choices: the geometric stress ``S_g`` is the tet's second Piola-Kirchhoff stress
+(elastic plus viscous) shifted by ``max(0, -g) I``, ``g`` its Gershgorin lower eigenvalue
+bound, so ``dF S_g`` is positive semi-definite in compression too (it over-stiffens only
+the Newton direction of compressed tets, the residual stays exact); ``C`` is SPD, so ``J`` is
+SPD. Conjugate gradients still check the curvature ``p.Jp``: a non-positive or non-finite
+value stops CG, keeping its last iterate (the best so far in J's norm; a Jacobi step if it
+had none). CG that does not reach ``cg_tolerance`` in ``cg_max_iterations`` keeps its last
+iterate too; both are counted, and the strain guard of :meth:`Simulator.step` catches a step
+that went wrong (retried with twice the steps).
+
+Hanging vertices are eliminated exactly as on the explicit path: the unknowns are the
+non-hanging vertices; a direction is prolonged (``p_h = (p_a + p_b) / 2``, coarsest first)
+before the tets' products and their forces restricted (half to each end, finest first)
+after. The Jacobi preconditioner is the diagonal of the per-tet tangent with the same
+elimination (a hanging vertex's diagonal handed half to each end: an SPD approximation of
+``diag(T^T K T)``, like the explicit path's lumped masses). Fixed vertices are held (their
+rows are zero). CG starts from the previous step's ``dv`` (kept per compact vertex, reset on
+a front change); when that start is worse than zero it starts from zero.
+
+Ground contact is a projection after the solve, the same as the explicit path's: a free
+vertex whose new position ``x0_z + h v1_z`` would go below the plane gets the normal
+velocity that lands it on the plane and Coulomb friction from that impulse; then
+``x1 = x0 + h v1`` and hanging vertices are placed on their edges.
+
+Multi-rate classes do not apply: every front tet takes every implicit step. Forces go into
+``N_CHUNKS`` private buffers reduced in chunk order and every dot product is a serial sum,
+so results are bitwise the same for the same inputs whatever the thread count. The
+simulator's thread policy is bypassed: the tet passes use the caller's numba threads.
+"""
+
+import numpy as np
+from numba import njit, prange
+
+from .kernels import N_CHUNKS, PARALLEL_MIN_TETS
+
+#: entries of the stats array :func:`implicit_advance` fills (counts over the call)
+STAT_FORCES = 0        # force passes over the front (nonlinear residuals)
+STAT_PRODUCTS = 1      # tangent products J p over the front
+STAT_DIAGONALS = 2     # Jacobi-diagonal passes over the front
+STAT_STRAINS = 3       # strain-only passes (the guard's strain at the end of a step)
+STAT_CG = 4            # CG iterations
+STAT_CG_UNCONVERGED = 5  # solves that stopped at cg_max_iterations above the tolerance
+STAT_CG_BREAKDOWN = 6  # solves stopped by non-positive or non-finite curvature
+STAT_NEWTON = 7        # Newton iterations
+N_STATS = 8
+
+
+@njit(nogil=True, cache=True, inline="always")
+def _chunk_bounds(count, c, n_chunks):
+    return (count * c) // n_chunks, (count * (c + 1)) // n_chunks
+
+
+@njit(nogil=True, cache=True, inline="always")
+def _deformation(t, local_tets, B, q):
+    """Row-major (9,) ``Ds Dm^-1`` of tet t over nodal values q (n, 3): F for positions, Fdot for velocities."""
+    i0 = local_tets[t, 0]
+    out = np.empty(9)
+    for r in range(3):
+        a1 = q[local_tets[t, 1], r] - q[i0, r]
+        a2 = q[local_tets[t, 2], r] - q[i0, r]
+        a3 = q[local_tets[t, 3], r] - q[i0, r]
+        for c in range(3):
+            out[3 * r + c] = a1 * B[t, 3 * 0 + c] + a2 * B[t, 3 * 1 + c] + a3 * B[t, 3 * 2 + c]
+    return out
+
+
+@njit(nogil=True, cache=True, inline="always")
+def _sym_ftg(F, G):
+    """Voigt (engineering shear) of sym(F^T G) for row-major F, G (9,): dE of dF = G, or Edot of Fdot = G."""
+    e = np.empty(6)
+    e[0] = F[0] * G[0] + F[3] * G[3] + F[6] * G[6]
+    e[1] = F[1] * G[1] + F[4] * G[4] + F[7] * G[7]
+    e[2] = F[2] * G[2] + F[5] * G[5] + F[8] * G[8]
+    e[3] = F[1] * G[2] + F[4] * G[5] + F[7] * G[8] + F[2] * G[1] + F[5] * G[4] + F[8] * G[7]
+    e[4] = F[0] * G[2] + F[3] * G[5] + F[6] * G[8] + F[2] * G[0] + F[5] * G[3] + F[8] * G[6]
+    e[5] = F[0] * G[1] + F[3] * G[4] + F[6] * G[7] + F[1] * G[0] + F[4] * G[3] + F[7] * G[6]
+    return e
+
+
+@njit(nogil=True, cache=True, inline="always")
+def _stress(m, C, Ciso, iso, e):
+    """Voigt S = C e of material row m (Lame's constants when isotropic, else the full 6x6)."""
+    S = np.empty(6)
+    if iso[m]:
+        lam = Ciso[m, 0]
+        mu = Ciso[m, 1]
+        tr = lam * (e[0] + e[1] + e[2])
+        S[0] = tr + 2.0 * mu * e[0]
+        S[1] = tr + 2.0 * mu * e[1]
+        S[2] = tr + 2.0 * mu * e[2]
+        S[3] = mu * e[3]
+        S[4] = mu * e[4]
+        S[5] = mu * e[5]
+    else:
+        for a in range(6):
+            acc = 0.0
+            for b in range(6):
+                acc += C[m, a, b] * e[b]
+            S[a] = acc
+    return S
+
+
+@njit(nogil=True, cache=True, inline="always")
+def _scatter(t, local_tets, B, vol, F, S, G, scale, buf):
+    """Add ``scale * V (F S + G) Dm^-T`` to the nodes of tet t (node 0 takes minus the others' sum).
+
+    S Voigt (6,), F and G row-major (9,); G may be all zero.
+    """
+    s00 = S[0]; s11 = S[1]; s22 = S[2]; s12 = S[3]; s02 = S[4]; s01 = S[5]
+    P = np.empty(9)
+    for r in range(3):
+        f0 = F[3 * r]; f1 = F[3 * r + 1]; f2 = F[3 * r + 2]
+        P[3 * r + 0] = f0 * s00 + f1 * s01 + f2 * s02 + G[3 * r + 0]
+        P[3 * r + 1] = f0 * s01 + f1 * s11 + f2 * s12 + G[3 * r + 1]
+        P[3 * r + 2] = f0 * s02 + f1 * s12 + f2 * s22 + G[3 * r + 2]
+    w = scale * vol[t]
+    i0 = local_tets[t, 0]
+    for r in range(3):
+        tot = 0.0
+        for k in range(3):
+            # (P Dm^-T)[r, k] = sum_c P[r, c] Dm^-1[k, c]
+            val = w * (P[3 * r] * B[t, 3 * k] + P[3 * r + 1] * B[t, 3 * k + 1] + P[3 * r + 2] * B[t, 3 * k + 2])
+            buf[local_tets[t, k + 1], r] += val
+            tot += val
+        buf[i0, r] -= tot
+
+
+@njit(nogil=True, cache=True)
+def _forces_chunk(lo, hi, local_tets, tet_mat, B, vol, C, Ciso, iso, beta, x, v, Fs, Sg, strain, buf, spd):
+    """Elastic plus Kelvin-Voigt forces of tets lo..hi-1 into buf; keeps F, the shifted stress, the strain.
+
+    Returns the largest |strain component| (NaN counted as inf).
+    """
+    zero = np.zeros(9)
+    peak = 0.0
+    for t in range(lo, hi):
+        F = _deformation(t, local_tets, B, x)
+        e = np.empty(6)
+        e[0] = 0.5 * (F[0] * F[0] + F[3] * F[3] + F[6] * F[6] - 1.0)
+        e[1] = 0.5 * (F[1] * F[1] + F[4] * F[4] + F[7] * F[7] - 1.0)
+        e[2] = 0.5 * (F[2] * F[2] + F[5] * F[5] + F[8] * F[8] - 1.0)
+        e[3] = F[1] * F[2] + F[4] * F[5] + F[7] * F[8]
+        e[4] = F[0] * F[2] + F[3] * F[5] + F[6] * F[8]
+        e[5] = F[0] * F[1] + F[3] * F[4] + F[6] * F[7]
+        s = e.copy()
+        if beta > 0.0:
+            r = _sym_ftg(F, _deformation(t, local_tets, B, v))
+            for q in range(6):
+                s[q] += beta * r[q]
+        S = _stress(tet_mat[t], C, Ciso, iso, s)
+        # forces are -V P Dm^-T
+        _scatter(t, local_tets, B, vol, F, S, zero, -1.0, buf)
+        for q in range(9):
+            Fs[t, q] = F[q]
+        # Gershgorin lower bound of S's eigenvalues: shift so the geometric term is PSD
+        g0 = S[0] - abs(S[5]) - abs(S[4])
+        g1 = S[1] - abs(S[5]) - abs(S[3])
+        g2 = S[2] - abs(S[4]) - abs(S[3])
+        g = min(g0, min(g1, g2))
+        shift = -g if (g < 0.0 and spd) else 0.0
+        for q in range(6):
+            Sg[t, q] = S[q] + (shift if q < 3 else 0.0)
+        for q in range(6):
+            strain[t, q] = e[q]
+            a = abs(e[q])
+            if a != a:
+                a = np.inf
+            peak = a if a > peak else peak
+    return peak
+
+
+@njit(nogil=True, cache=True)
+def _tangent_chunk(lo, hi, local_tets, tet_mat, B, vol, C, Ciso, iso, Fs, Sg, p, a_geo, a_mat, buf):
+    """Add ``V (a_geo dF S_g + a_mat F C sym(F^T dF)) Dm^-T`` of tets lo..hi-1 (direction p (n, 3)) into buf."""
+    for t in range(lo, hi):
+        dF = _deformation(t, local_tets, B, p)
+        F = Fs[t]
+        dS = _stress(tet_mat[t], C, Ciso, iso, _sym_ftg(F, dF))
+        for q in range(6):
+            dS[q] *= a_mat
+        # G = a_geo dF S_g
+        s00 = Sg[t, 0]; s11 = Sg[t, 1]; s22 = Sg[t, 2]; s12 = Sg[t, 3]; s02 = Sg[t, 4]; s01 = Sg[t, 5]
+        G = np.empty(9)
+        for r in range(3):
+            d0 = dF[3 * r]; d1 = dF[3 * r + 1]; d2 = dF[3 * r + 2]
+            G[3 * r + 0] = a_geo * (d0 * s00 + d1 * s01 + d2 * s02)
+            G[3 * r + 1] = a_geo * (d0 * s01 + d1 * s11 + d2 * s12)
+            G[3 * r + 2] = a_geo * (d0 * s02 + d1 * s12 + d2 * s22)
+        _scatter(t, local_tets, B, vol, F, dS, G, 1.0, buf)
+
+
+@njit(nogil=True, cache=True)
+def _diagonal_chunk(lo, hi, local_tets, tet_mat, B, vol, C, Ciso, iso, Fs, Sg, a_geo, a_mat, buf):
+    """Add the diagonal of each tet's tangent (the operator of _tangent_chunk) of tets lo..hi-1 into buf.
+
+    For node k (shape gradient g) and component d, dF = e_d g^T: the entry is
+    ``V (a_geo g.S_g g + a_mat dE.C dE)`` with ``dE = sym(F^T dF)``.
+    """
+    g = np.empty(3)
+    dE = np.empty(6)
+    for t in range(lo, hi):
+        F = Fs[t]
+        m = tet_mat[t]
+        for k in range(4):
+            if k == 0:
+                for c in range(3):
+                    g[c] = -(B[t, c] + B[t, 3 + c] + B[t, 6 + c])
+            else:
+                for c in range(3):
+                    g[c] = B[t, 3 * (k - 1) + c]
+            gsg = (g[0] * (Sg[t, 0] * g[0] + Sg[t, 5] * g[1] + Sg[t, 4] * g[2])
+                   + g[1] * (Sg[t, 5] * g[0] + Sg[t, 1] * g[1] + Sg[t, 3] * g[2])
+                   + g[2] * (Sg[t, 4] * g[0] + Sg[t, 3] * g[1] + Sg[t, 2] * g[2]))
+            for d in range(3):
+                f0 = F[3 * d]; f1 = F[3 * d + 1]; f2 = F[3 * d + 2]
+                dE[0] = f0 * g[0]
+                dE[1] = f1 * g[1]
+                dE[2] = f2 * g[2]
+                dE[3] = f1 * g[2] + f2 * g[1]
+                dE[4] = f0 * g[2] + f2 * g[0]
+                dE[5] = f0 * g[1] + f1 * g[0]
+                dS = _stress(m, C, Ciso, iso, dE)
+                q = 0.0
+                for a in range(6):
+                    q += dE[a] * dS[a]
+                buf[local_tets[t, k], d] += vol[t] * (a_geo * gsg + a_mat * q)
+
+
+@njit(nogil=True, cache=True)
+def _strain_chunk(lo, hi, local_tets, B, x, strain):
+    """Green strains (Voigt) of tets lo..hi-1 into strain; returns the largest |component| (NaN as inf)."""
+    peak = 0.0
+    for t in range(lo, hi):
+        F = _deformation(t, local_tets, B, x)
+        strain[t, 0] = 0.5 * (F[0] * F[0] + F[3] * F[3] + F[6] * F[6] - 1.0)
+        strain[t, 1] = 0.5 * (F[1] * F[1] + F[4] * F[4] + F[7] * F[7] - 1.0)
+        strain[t, 2] = 0.5 * (F[2] * F[2] + F[5] * F[5] + F[8] * F[8] - 1.0)
+        strain[t, 3] = F[1] * F[2] + F[4] * F[5] + F[7] * F[8]
+        strain[t, 4] = F[0] * F[2] + F[3] * F[5] + F[6] * F[8]
+        strain[t, 5] = F[0] * F[1] + F[3] * F[4] + F[6] * F[7]
+        for q in range(6):
+            a = abs(strain[t, q])
+            if a != a:
+                a = np.inf
+            peak = a if a > peak else peak
+    return peak
+
+
+@njit(nogil=True, cache=True)
+def chunk_ranges(local_tets, n, n_chunks):
+    """(vlo, vhi) (n_chunks,) int64: the compact vertex range each fixed chunk of front tets touches."""
+    nF = local_tets.shape[0]
+    vlo = np.empty(n_chunks, dtype=np.int64)
+    vhi = np.empty(n_chunks, dtype=np.int64)
+    for c in range(n_chunks):
+        lo, hi = _chunk_bounds(nF, c, n_chunks)
+        a = n
+        b = -1
+        for t in range(lo, hi):
+            for k in range(4):
+                q = local_tets[t, k]
+                a = min(a, q)
+                b = max(b, q)
+        vlo[c] = a
+        vhi[c] = b
+    return vlo, vhi
+
+
+@njit(nogil=True, cache=True)
+def _zero_chunks(fbuf, vlo, vhi):
+    for c in range(fbuf.shape[0]):
+        for i in range(vlo[c], vhi[c] + 1):
+            fbuf[c, i, 0] = 0.0
+            fbuf[c, i, 1] = 0.0
+            fbuf[c, i, 2] = 0.0
+
+
+@njit(nogil=True, cache=True)
+def _reduce(fbuf, vlo, vhi, out):
+    """out = the chunk buffers summed in chunk order (out (n, 3) is overwritten)."""
+    for i in range(out.shape[0]):
+        a0 = 0.0; a1 = 0.0; a2 = 0.0
+        for c in range(fbuf.shape[0]):
+            if vlo[c] <= i and i <= vhi[c]:
+                a0 += fbuf[c, i, 0]; a1 += fbuf[c, i, 1]; a2 += fbuf[c, i, 2]
+        out[i, 0] = a0; out[i, 1] = a1; out[i, 2] = a2
+
+
+@njit(nogil=True, cache=True)
+def _prolong(q, hang, hang_a, hang_b):
+    """Hanging entries of q (n, 3) set to their edge midpoints, coarsest first (ends that hang come first)."""
+    for k in range(hang.shape[0]):
+        h = hang[k]; a = hang_a[k]; b = hang_b[k]
+        for d in range(3):
+            q[h, d] = 0.5 * (q[a, d] + q[b, d])
+
+
+@njit(nogil=True, cache=True)
+def _restrict(y, hang, hang_a, hang_b, weight):
+    """Hand each hanging entry of y (n, 3) to its edge ends, ``weight`` to each, finest first."""
+    for k in range(hang.shape[0] - 1, -1, -1):
+        h = hang[k]; a = hang_a[k]; b = hang_b[k]
+        for d in range(3):
+            part = weight * y[h, d]
+            y[a, d] += part
+            y[b, d] += part
+            y[h, d] = 0.0
+
+
+@njit(nogil=True, parallel=True, cache=True)
+def reduced_forces(local_tets, tet_mat, B, vol, C, Ciso, iso, beta, x, v, hang, hang_a, hang_b, fbuf, vlo, vhi,
+                   Fs, Sg, strain, out, threads, spd=True):
+    """Internal (elastic + Kelvin-Voigt) forces [N] (n, 3) in the reduced space, into ``out``.
+
+    x, v (n, 3) compact positions [m] and velocities [m/s] with hanging vertices on their
+    edges; forces on hanging vertices are handed half to each edge end (their rows zero).
+    Fs (nF, 9), Sg (nF, 6), strain (nF, 6) receive each tet's F, SPD-shifted stress [Pa] and
+    Green strain. B (nF, 9) row-major Dm^-1 [1/m], vol (nF,) [m^3]. ``spd``: shift the stress
+    kept for the geometric stiffness by its Gershgorin bound (False keeps the exact stress, for
+    checking the tangent against finite differences). Returns the peak strain.
+    """
+    n_chunks = fbuf.shape[0]
+    nF = local_tets.shape[0]
+    peaks = np.zeros(n_chunks)
+    _zero_chunks(fbuf, vlo, vhi)
+    if threads > 1 and nF >= PARALLEL_MIN_TETS:
+        for c in prange(n_chunks):
+            lo, hi = _chunk_bounds(nF, c, n_chunks)
+            peaks[c] = _forces_chunk(lo, hi, local_tets, tet_mat, B, vol, C, Ciso, iso, beta, x, v, Fs, Sg,
+                                     strain, fbuf[c], spd)
+    else:
+        for c in range(n_chunks):
+            lo, hi = _chunk_bounds(nF, c, n_chunks)
+            peaks[c] = _forces_chunk(lo, hi, local_tets, tet_mat, B, vol, C, Ciso, iso, beta, x, v, Fs, Sg,
+                                     strain, fbuf[c], spd)
+    _reduce(fbuf, vlo, vhi, out)
+    _restrict(out, hang, hang_a, hang_b, 0.5)
+    peak = 0.0
+    for c in range(n_chunks):
+        peak = peaks[c] if not (peaks[c] <= peak) else peak
+    return peak
+
+
+@njit(nogil=True, parallel=True, cache=True)
+def reduced_tangent(local_tets, tet_mat, B, vol, C, Ciso, iso, Fs, Sg, p, a_geo, a_mat, hang, hang_a, hang_b,
+                    fbuf, vlo, vhi, out, threads):
+    """``out = T^T K T p`` (n, 3) [N per unit of p]: the tets' tangent on the reduced direction p.
+
+    ``K = V (a_geo dF S_g + a_mat F C sym(F^T dF)) Dm^-T`` per tet at the F and S_g of the last
+    :func:`reduced_forces`. p's hanging entries are overwritten by prolongation (coarsest
+    first); the result's are handed to the edge ends (finest first) and zero.
+    """
+    n_chunks = fbuf.shape[0]
+    nF = local_tets.shape[0]
+    _prolong(p, hang, hang_a, hang_b)
+    _zero_chunks(fbuf, vlo, vhi)
+    if threads > 1 and nF >= PARALLEL_MIN_TETS:
+        for c in prange(n_chunks):
+            lo, hi = _chunk_bounds(nF, c, n_chunks)
+            _tangent_chunk(lo, hi, local_tets, tet_mat, B, vol, C, Ciso, iso, Fs, Sg, p, a_geo, a_mat, fbuf[c])
+    else:
+        for c in range(n_chunks):
+            lo, hi = _chunk_bounds(nF, c, n_chunks)
+            _tangent_chunk(lo, hi, local_tets, tet_mat, B, vol, C, Ciso, iso, Fs, Sg, p, a_geo, a_mat, fbuf[c])
+    _reduce(fbuf, vlo, vhi, out)
+    _restrict(out, hang, hang_a, hang_b, 0.5)
+
+
+@njit(nogil=True, parallel=True, cache=True)
+def reduced_diagonal(local_tets, tet_mat, B, vol, C, Ciso, iso, Fs, Sg, a_geo, a_mat, hang, hang_a, hang_b,
+                     fbuf, vlo, vhi, out, threads):
+    """Diagonal (n, 3) of the tets' tangent (see :func:`reduced_tangent`), hanging entries handed half to each end."""
+    n_chunks = fbuf.shape[0]
+    nF = local_tets.shape[0]
+    _zero_chunks(fbuf, vlo, vhi)
+    if threads > 1 and nF >= PARALLEL_MIN_TETS:
+        for c in prange(n_chunks):
+            lo, hi = _chunk_bounds(nF, c, n_chunks)
+            _diagonal_chunk(lo, hi, local_tets, tet_mat, B, vol, C, Ciso, iso, Fs, Sg, a_geo, a_mat, fbuf[c])
+    else:
+        for c in range(n_chunks):
+            lo, hi = _chunk_bounds(nF, c, n_chunks)
+            _diagonal_chunk(lo, hi, local_tets, tet_mat, B, vol, C, Ciso, iso, Fs, Sg, a_geo, a_mat, fbuf[c])
+    _reduce(fbuf, vlo, vhi, out)
+    _restrict(out, hang, hang_a, hang_b, 0.5)
+
+
+@njit(nogil=True, parallel=True, cache=True)
+def _strains(local_tets, B, x, strain, threads):
+    n_chunks = N_CHUNKS
+    nF = local_tets.shape[0]
+    peaks = np.zeros(n_chunks)
+    if threads > 1 and nF >= PARALLEL_MIN_TETS:
+        for c in prange(n_chunks):
+            lo, hi = _chunk_bounds(nF, c, n_chunks)
+            peaks[c] = _strain_chunk(lo, hi, local_tets, B, x, strain)
+    else:
+        for c in range(n_chunks):
+            lo, hi = _chunk_bounds(nF, c, n_chunks)
+            peaks[c] = _strain_chunk(lo, hi, local_tets, B, x, strain)
+    peak = 0.0
+    for c in range(n_chunks):
+        peak = peaks[c] if not (peaks[c] <= peak) else peak
+    return peak
+
+
+@njit(nogil=True, cache=True)
+def _dot(a, b, free):
+    s = 0.0
+    for i in range(a.shape[0]):
+        if free[i]:
+            s += a[i, 0] * b[i, 0] + a[i, 1] * b[i, 1] + a[i, 2] * b[i, 2]
+    return s
+
+
+@njit(nogil=True, cache=True)
+def _apply(local_tets, tet_mat, B, vol, C, Ciso, iso, Fs, Sg, p, h, beta, mdiag, free, hang, hang_a, hang_b,
+           fbuf, vlo, vhi, out, threads):
+    """out = J p on the free entries (zero elsewhere): ``M (1 + h c) p + h T^T K T p``."""
+    reduced_tangent(local_tets, tet_mat, B, vol, C, Ciso, iso, Fs, Sg, p, h, h + beta, hang, hang_a, hang_b,
+                    fbuf, vlo, vhi, out, threads)
+    for i in range(out.shape[0]):
+        for d in range(3):
+            out[i, d] = mdiag[i] * p[i, d] + h * out[i, d] if free[i] else 0.0
+
+
+@njit(nogil=True, cache=True)
+def _cg(local_tets, tet_mat, B, vol, C, Ciso, iso, Fs, Sg, h, beta, mdiag, free, hang, hang_a, hang_b,
+        fbuf, vlo, vhi, b, x, diag, tol, max_iter, threads, stats):
+    """Jacobi-preconditioned CG for J x = b on the free entries; x (n, 3) holds the start and the result."""
+    n = b.shape[0]
+    r = np.zeros((n, 3))
+    z = np.zeros((n, 3))
+    p = np.zeros((n, 3))
+    Ap = np.zeros((n, 3))
+    bb = _dot(b, b, free)
+    if not (bb > 0.0):
+        x[:] = 0.0
+        return
+    for i in range(n):
+        for d in range(3):
+            x[i, d] = x[i, d] if free[i] else 0.0
+    _apply(local_tets, tet_mat, B, vol, C, Ciso, iso, Fs, Sg, x.copy(), h, beta, mdiag, free, hang, hang_a, hang_b,
+           fbuf, vlo, vhi, Ap, threads)
+    stats[STAT_PRODUCTS] += 1
+    for i in range(n):
+        for d in range(3):
+            r[i, d] = b[i, d] - Ap[i, d]
+    rr = _dot(r, r, free)
+    if not (rr < bb):  # the warm start is no better than zero (or not finite): start from zero
+        x[:] = 0.0
+        r[:] = b
+        rr = bb
+    limit = tol * tol * bb
+    if rr <= limit:
+        return
+    for i in range(n):
+        for d in range(3):
+            z[i, d] = r[i, d] / diag[i, d] if free[i] else 0.0
+            p[i, d] = z[i, d]
+    rz = _dot(r, z, free)
+    for k in range(max_iter):
+        _apply(local_tets, tet_mat, B, vol, C, Ciso, iso, Fs, Sg, p, h, beta, mdiag, free, hang, hang_a, hang_b,
+               fbuf, vlo, vhi, Ap, threads)
+        stats[STAT_PRODUCTS] += 1
+        stats[STAT_CG] += 1
+        pAp = _dot(p, Ap, free)
+        if not (pAp > 0.0 and pAp < np.inf):
+            stats[STAT_CG_BREAKDOWN] += 1
+            if k == 0:  # nothing to keep: one Jacobi step (the preconditioner is SPD)
+                for i in range(n):
+                    for d in range(3):
+                        x[i, d] += z[i, d]
+            return
+        alpha = rz / pAp
+        for i in range(n):
+            for d in range(3):
+                x[i, d] += alpha * p[i, d]
+                r[i, d] -= alpha * Ap[i, d]
+        rr = _dot(r, r, free)
+        if rr <= limit:
+            return
+        for i in range(n):
+            for d in range(3):
+                z[i, d] = r[i, d] / diag[i, d] if free[i] else 0.0
+        rz_new = _dot(r, z, free)
+        ratio = rz_new / rz
+        rz = rz_new
+        for i in range(n):
+            for d in range(3):
+                p[i, d] = z[i, d] + ratio * p[i, d]
+    stats[STAT_CG_UNCONVERGED] += 1
+
+
+@njit(nogil=True, cache=True)
+def implicit_advance(n_steps, h, local_tets, tet_mat, B, vol, C, Ciso, iso, beta, x, v, dv_prev, f_ext, mass, free,
+                     hang, hang_a, hang_b, gravity, mass_damping, ground_z, friction, use_ground, strain_out,
+                     strain_limit, cg_tol, cg_max, newton_iters, newton_tol, threads, stats):
+    """Advance the compact state ``n_steps`` backward-Euler steps of ``h`` seconds (module docstring).
+
+    local_tets (nF, 4) compact ids; tet_mat (nF,) rows of C (M, 6, 6) [Pa] with Ciso (M, 2),
+    iso (M,) its isotropic views; B (nF, 9) row-major Dm^-1 [1/m]; vol (nF,) [m^3]; beta the
+    Kelvin-Voigt time [s]; x, v (n, 3) [m, m/s] updated in place; dv_prev (n, 3) [m/s] the
+    warm start, updated; f_ext (n, 3) [N] held over the call; mass (n,) [kg] after hanging
+    elimination; free (n,) bool; hang, hang_a, hang_b (h,) compact ids coarsest first; gravity
+    (3,) [m/s^2]; mass_damping [1/s]; ground plane z [m] with friction when use_ground;
+    strain_out (nF, 6) receives the strains at the end of the last step. stats (N_STATS,)
+    int64 accumulates the STAT_* counts. Returns ``(steps done, peak strain)``: fewer than
+    ``n_steps`` when a strain component of a step's result exceeded ``strain_limit`` or was
+    NaN; x and v then hold the last good step and strain_out the strains that tripped it.
+    """
+    n = x.shape[0]
+    nF = local_tets.shape[0]
+    fbuf = np.empty((N_CHUNKS, n, 3))
+    vlo, vhi = chunk_ranges(local_tets, n, N_CHUNKS)
+    Fs = np.empty((nF, 9))
+    Sg = np.empty((nF, 6))
+    fint = np.empty((n, 3))
+    fconst = np.empty((n, 3))
+    R = np.empty((n, 3))
+    rhs = np.empty((n, 3))
+    delta = np.empty((n, 3))
+    diag = np.empty((n, 3))
+    dv = np.empty((n, 3))
+    v1 = np.empty((n, 3))
+    xt = np.empty((n, 3))
+    x_good = x.copy()
+    v_good = v.copy()
+    mdiag = np.empty(n)
+    for i in range(n):
+        mdiag[i] = mass[i] * (1.0 + h * mass_damping)
+    # external forces reduced once: half of a hanging vertex's to each end, as on the explicit path
+    for i in range(n):
+        for d in range(3):
+            fconst[i, d] = f_ext[i, d]
+    _restrict(fconst, hang, hang_a, hang_b, 0.5)
+    for i in range(n):
+        for d in range(3):
+            fconst[i, d] += mass[i] * gravity[d]
+    peak = 0.0
+    for s in range(n_steps):
+        for i in range(n):
+            for d in range(3):
+                dv[i, d] = 0.0
+        r0 = 0.0
+        for it in range(newton_iters):
+            for i in range(n):
+                for d in range(3):
+                    v1[i, d] = v[i, d] + dv[i, d]
+            _prolong(v1, hang, hang_a, hang_b)
+            for i in range(n):
+                for d in range(3):
+                    xt[i, d] = x[i, d] + h * v1[i, d]
+            reduced_forces(local_tets, tet_mat, B, vol, C, Ciso, iso, beta, xt, v1, hang, hang_a, hang_b, fbuf,
+                           vlo, vhi, Fs, Sg, strain_out, fint, threads, True)
+            stats[STAT_FORCES] += 1
+            for i in range(n):
+                for d in range(3):
+                    if free[i]:
+                        R[i, d] = (mass[i] * dv[i, d] - h * (fint[i, d] + fconst[i, d])
+                                   + h * mass_damping * mass[i] * v1[i, d])
+                    else:
+                        R[i, d] = 0.0
+            rn = np.sqrt(_dot(R, R, free))
+            if it == 0:
+                r0 = rn
+            elif rn <= newton_tol * r0:
+                break
+            stats[STAT_NEWTON] += 1
+            reduced_diagonal(local_tets, tet_mat, B, vol, C, Ciso, iso, Fs, Sg, h, h + beta, hang, hang_a, hang_b,
+                             fbuf, vlo, vhi, diag, threads)
+            stats[STAT_DIAGONALS] += 1
+            for i in range(n):
+                for d in range(3):
+                    diag[i, d] = mdiag[i] + h * diag[i, d]
+                    rhs[i, d] = -R[i, d]
+                    # the first solve starts from the last step's velocity change (the whole dv)
+                    delta[i, d] = dv_prev[i, d] if it == 0 else 0.0
+            _cg(local_tets, tet_mat, B, vol, C, Ciso, iso, Fs, Sg, h, beta, mdiag, free, hang, hang_a, hang_b,
+                fbuf, vlo, vhi, rhs, delta, diag, cg_tol, cg_max, threads, stats)
+            for i in range(n):
+                for d in range(3):
+                    dv[i, d] += delta[i, d] if free[i] else 0.0
+        for i in range(n):
+            for d in range(3):
+                dv_prev[i, d] = dv[i, d]
+                v1[i, d] = v[i, d] + dv[i, d] if free[i] else 0.0
+        if use_ground:  # post-solve projection, as on the explicit path
+            for i in range(n):
+                if free[i] and x[i, 2] + h * v1[i, 2] < ground_z:
+                    dvn = (ground_z - x[i, 2]) / h - v1[i, 2]
+                    v1[i, 2] += dvn
+                    vt = np.sqrt(v1[i, 0] ** 2 + v1[i, 1] ** 2)
+                    if vt > 0.0:
+                        scale = max(0.0, 1.0 - friction * abs(dvn) / vt)
+                        v1[i, 0] *= scale
+                        v1[i, 1] *= scale
+        for i in range(n):
+            if free[i]:
+                for d in range(3):
+                    v[i, d] = v1[i, d]
+                    x[i, d] += h * v1[i, d]
+        _prolong(v, hang, hang_a, hang_b)
+        _prolong(x, hang, hang_a, hang_b)
+        step_peak = _strains(local_tets, B, x, strain_out, threads)
+        stats[STAT_STRAINS] += 1
+        peak = max(peak, step_peak)
+        if not (step_peak <= strain_limit):
+            x[:] = x_good
+            v[:] = v_good
+            return s, step_peak
+        x_good[:] = x
+        v_good[:] = v
+    return n_steps, peak
+
+
+def front_arrays(model, layout):
+    """Per-front static arrays of the implicit kernels: ``(B (nF, 9) row-major Dm^-1 [1/m], vol (nF,) [m^3])``."""
+    ft = layout.front_tets
+    B = np.ascontiguousarray(model.Dm_inv[ft].reshape(len(ft), 9))
+    return B, np.ascontiguousarray(model.rest_volume[ft])
+
+
+def tet_evaluations(stats, n_front):
+    """Tet evaluations [count] of a stats array: forces + J p products + diagonals + strain passes, times nF."""
+    return int(n_front * (stats[STAT_FORCES] + stats[STAT_PRODUCTS] + stats[STAT_DIAGONALS] + stats[STAT_STRAINS]))
+
+
+def stats_dict(stats):
+    """Name each entry of a stats array (a dict of ints)."""
+    names = ("forces", "products", "diagonals", "strains", "cg_iterations", "cg_unconverged", "cg_breakdowns",
+             "newton_iterations")
+    return {k: int(stats[i]) for i, k in enumerate(names)}
