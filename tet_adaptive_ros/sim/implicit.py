@@ -54,7 +54,12 @@ simulator's thread policy is bypassed: the tet passes use the caller's numba thr
 import numpy as np
 from numba import njit, prange
 
-from .kernels import N_CHUNKS, PARALLEL_MIN_TETS
+from .kernels import N_CHUNKS
+
+#: a pass over fewer front tets than this runs on the calling thread (the same chunks, so the
+#: same bits): a CG iteration is two fork/joins, and on a machine whose other core is busy a
+#: join waits for a descheduled thread; the simulator's default also keeps smaller fronts on one thread
+PARALLEL_MIN_TETS = 4096
 
 #: entries of the stats array :func:`implicit_advance` fills (counts over the call)
 STAT_FORCES = 0        # force passes over the front (nonlinear residuals)
@@ -73,79 +78,90 @@ def _chunk_bounds(count, c, n_chunks):
     return (count * c) // n_chunks, (count * (c + 1)) // n_chunks
 
 
+# The per-tet helpers pass 3x3 and Voigt quantities as tuples of scalars: small numpy arrays
+# made per tet would be heap allocations in the innermost loops (they cost more than the math).
+
+
 @njit(nogil=True, cache=True, inline="always")
 def _deformation(t, local_tets, B, q):
-    """Row-major (9,) ``Ds Dm^-1`` of tet t over nodal values q (n, 3): F for positions, Fdot for velocities."""
-    i0 = local_tets[t, 0]
-    out = np.empty(9)
-    for r in range(3):
-        a1 = q[local_tets[t, 1], r] - q[i0, r]
-        a2 = q[local_tets[t, 2], r] - q[i0, r]
-        a3 = q[local_tets[t, 3], r] - q[i0, r]
-        for c in range(3):
-            out[3 * r + c] = a1 * B[t, 3 * 0 + c] + a2 * B[t, 3 * 1 + c] + a3 * B[t, 3 * 2 + c]
-    return out
+    """Row-major 9-tuple ``Ds Dm^-1`` of tet t over nodal values q (n, 3): F for positions, Fdot for velocities."""
+    i0 = local_tets[t, 0]; i1 = local_tets[t, 1]; i2 = local_tets[t, 2]; i3 = local_tets[t, 3]
+    b00 = B[t, 0]; b01 = B[t, 1]; b02 = B[t, 2]
+    b10 = B[t, 3]; b11 = B[t, 4]; b12 = B[t, 5]
+    b20 = B[t, 6]; b21 = B[t, 7]; b22 = B[t, 8]
+    a1 = q[i1, 0] - q[i0, 0]; a2 = q[i2, 0] - q[i0, 0]; a3 = q[i3, 0] - q[i0, 0]
+    c1 = q[i1, 1] - q[i0, 1]; c2 = q[i2, 1] - q[i0, 1]; c3 = q[i3, 1] - q[i0, 1]
+    d1 = q[i1, 2] - q[i0, 2]; d2 = q[i2, 2] - q[i0, 2]; d3 = q[i3, 2] - q[i0, 2]
+    return (a1 * b00 + a2 * b10 + a3 * b20, a1 * b01 + a2 * b11 + a3 * b21, a1 * b02 + a2 * b12 + a3 * b22,
+            c1 * b00 + c2 * b10 + c3 * b20, c1 * b01 + c2 * b11 + c3 * b21, c1 * b02 + c2 * b12 + c3 * b22,
+            d1 * b00 + d2 * b10 + d3 * b20, d1 * b01 + d2 * b11 + d3 * b21, d1 * b02 + d2 * b12 + d3 * b22)
+
+
+@njit(nogil=True, cache=True, inline="always")
+def _green(F):
+    """Voigt Green strain 0.5 (F^T F - I) (engineering shear) of a row-major 9-tuple."""
+    return (0.5 * (F[0] * F[0] + F[3] * F[3] + F[6] * F[6] - 1.0),
+            0.5 * (F[1] * F[1] + F[4] * F[4] + F[7] * F[7] - 1.0),
+            0.5 * (F[2] * F[2] + F[5] * F[5] + F[8] * F[8] - 1.0),
+            F[1] * F[2] + F[4] * F[5] + F[7] * F[8],
+            F[0] * F[2] + F[3] * F[5] + F[6] * F[8],
+            F[0] * F[1] + F[3] * F[4] + F[6] * F[7])
 
 
 @njit(nogil=True, cache=True, inline="always")
 def _sym_ftg(F, G):
-    """Voigt (engineering shear) of sym(F^T G) for row-major F, G (9,): dE of dF = G, or Edot of Fdot = G."""
-    e = np.empty(6)
-    e[0] = F[0] * G[0] + F[3] * G[3] + F[6] * G[6]
-    e[1] = F[1] * G[1] + F[4] * G[4] + F[7] * G[7]
-    e[2] = F[2] * G[2] + F[5] * G[5] + F[8] * G[8]
-    e[3] = F[1] * G[2] + F[4] * G[5] + F[7] * G[8] + F[2] * G[1] + F[5] * G[4] + F[8] * G[7]
-    e[4] = F[0] * G[2] + F[3] * G[5] + F[6] * G[8] + F[2] * G[0] + F[5] * G[3] + F[8] * G[6]
-    e[5] = F[0] * G[1] + F[3] * G[4] + F[6] * G[7] + F[1] * G[0] + F[4] * G[3] + F[7] * G[6]
-    return e
+    """Voigt (engineering shear) of sym(F^T G) for row-major 9-tuples: dE of dF = G, or Edot of Fdot = G."""
+    return (F[0] * G[0] + F[3] * G[3] + F[6] * G[6],
+            F[1] * G[1] + F[4] * G[4] + F[7] * G[7],
+            F[2] * G[2] + F[5] * G[5] + F[8] * G[8],
+            F[1] * G[2] + F[4] * G[5] + F[7] * G[8] + F[2] * G[1] + F[5] * G[4] + F[8] * G[7],
+            F[0] * G[2] + F[3] * G[5] + F[6] * G[8] + F[2] * G[0] + F[5] * G[3] + F[8] * G[6],
+            F[0] * G[1] + F[3] * G[4] + F[6] * G[7] + F[1] * G[0] + F[4] * G[3] + F[7] * G[6])
 
 
 @njit(nogil=True, cache=True, inline="always")
 def _stress(m, C, Ciso, iso, e):
-    """Voigt S = C e of material row m (Lame's constants when isotropic, else the full 6x6)."""
-    S = np.empty(6)
+    """Voigt 6-tuple S = C e of material row m (Lame's constants when isotropic, else the full 6x6)."""
+    e0, e1, e2, e3, e4, e5 = e
     if iso[m]:
         lam = Ciso[m, 0]
         mu = Ciso[m, 1]
-        tr = lam * (e[0] + e[1] + e[2])
-        S[0] = tr + 2.0 * mu * e[0]
-        S[1] = tr + 2.0 * mu * e[1]
-        S[2] = tr + 2.0 * mu * e[2]
-        S[3] = mu * e[3]
-        S[4] = mu * e[4]
-        S[5] = mu * e[5]
-    else:
-        for a in range(6):
-            acc = 0.0
-            for b in range(6):
-                acc += C[m, a, b] * e[b]
-            S[a] = acc
-    return S
+        tr = lam * (e0 + e1 + e2)
+        return (tr + 2.0 * mu * e0, tr + 2.0 * mu * e1, tr + 2.0 * mu * e2, mu * e3, mu * e4, mu * e5)
+    return (C[m, 0, 0] * e0 + C[m, 0, 1] * e1 + C[m, 0, 2] * e2 + C[m, 0, 3] * e3 + C[m, 0, 4] * e4 + C[m, 0, 5] * e5,
+            C[m, 1, 0] * e0 + C[m, 1, 1] * e1 + C[m, 1, 2] * e2 + C[m, 1, 3] * e3 + C[m, 1, 4] * e4 + C[m, 1, 5] * e5,
+            C[m, 2, 0] * e0 + C[m, 2, 1] * e1 + C[m, 2, 2] * e2 + C[m, 2, 3] * e3 + C[m, 2, 4] * e4 + C[m, 2, 5] * e5,
+            C[m, 3, 0] * e0 + C[m, 3, 1] * e1 + C[m, 3, 2] * e2 + C[m, 3, 3] * e3 + C[m, 3, 4] * e4 + C[m, 3, 5] * e5,
+            C[m, 4, 0] * e0 + C[m, 4, 1] * e1 + C[m, 4, 2] * e2 + C[m, 4, 3] * e3 + C[m, 4, 4] * e4 + C[m, 4, 5] * e5,
+            C[m, 5, 0] * e0 + C[m, 5, 1] * e1 + C[m, 5, 2] * e2 + C[m, 5, 3] * e3 + C[m, 5, 4] * e4 + C[m, 5, 5] * e5)
 
 
 @njit(nogil=True, cache=True, inline="always")
-def _scatter(t, local_tets, B, vol, F, S, G, scale, buf):
-    """Add ``scale * V (F S + G) Dm^-T`` to the nodes of tet t (node 0 takes minus the others' sum).
+def _times_sym(A, S):
+    """Row-major 9-tuple A S for a row-major 9-tuple A and a Voigt symmetric S."""
+    s00, s11, s22, s12, s02, s01 = S
+    return (A[0] * s00 + A[1] * s01 + A[2] * s02, A[0] * s01 + A[1] * s11 + A[2] * s12,
+            A[0] * s02 + A[1] * s12 + A[2] * s22,
+            A[3] * s00 + A[4] * s01 + A[5] * s02, A[3] * s01 + A[4] * s11 + A[5] * s12,
+            A[3] * s02 + A[4] * s12 + A[5] * s22,
+            A[6] * s00 + A[7] * s01 + A[8] * s02, A[6] * s01 + A[7] * s11 + A[8] * s12,
+            A[6] * s02 + A[7] * s12 + A[8] * s22)
 
-    S Voigt (6,), F and G row-major (9,); G may be all zero.
-    """
-    s00 = S[0]; s11 = S[1]; s22 = S[2]; s12 = S[3]; s02 = S[4]; s01 = S[5]
-    P = np.empty(9)
+
+@njit(nogil=True, cache=True, inline="always")
+def _scatter(t, local_tets, B, w, P, buf):
+    """Add ``w P Dm^-T`` (P a row-major 9-tuple) to the nodes of tet t; node 0 takes minus the others' sum."""
+    i0 = local_tets[t, 0]; i1 = local_tets[t, 1]; i2 = local_tets[t, 2]; i3 = local_tets[t, 3]
     for r in range(3):
-        f0 = F[3 * r]; f1 = F[3 * r + 1]; f2 = F[3 * r + 2]
-        P[3 * r + 0] = f0 * s00 + f1 * s01 + f2 * s02 + G[3 * r + 0]
-        P[3 * r + 1] = f0 * s01 + f1 * s11 + f2 * s12 + G[3 * r + 1]
-        P[3 * r + 2] = f0 * s02 + f1 * s12 + f2 * s22 + G[3 * r + 2]
-    w = scale * vol[t]
-    i0 = local_tets[t, 0]
-    for r in range(3):
-        tot = 0.0
-        for k in range(3):
-            # (P Dm^-T)[r, k] = sum_c P[r, c] Dm^-1[k, c]
-            val = w * (P[3 * r] * B[t, 3 * k] + P[3 * r + 1] * B[t, 3 * k + 1] + P[3 * r + 2] * B[t, 3 * k + 2])
-            buf[local_tets[t, k + 1], r] += val
-            tot += val
-        buf[i0, r] -= tot
+        p0 = w * P[3 * r]; p1 = w * P[3 * r + 1]; p2 = w * P[3 * r + 2]
+        # (P Dm^-T)[r, k] = sum_c P[r, c] Dm^-1[k, c]
+        h1 = p0 * B[t, 0] + p1 * B[t, 1] + p2 * B[t, 2]
+        h2 = p0 * B[t, 3] + p1 * B[t, 4] + p2 * B[t, 5]
+        h3 = p0 * B[t, 6] + p1 * B[t, 7] + p2 * B[t, 8]
+        buf[i1, r] += h1
+        buf[i2, r] += h2
+        buf[i3, r] += h3
+        buf[i0, r] -= h1 + h2 + h3
 
 
 @njit(nogil=True, cache=True)
@@ -154,25 +170,19 @@ def _forces_chunk(lo, hi, local_tets, tet_mat, B, vol, C, Ciso, iso, beta, x, v,
 
     Returns the largest |strain component| (NaN counted as inf).
     """
-    zero = np.zeros(9)
     peak = 0.0
     for t in range(lo, hi):
         F = _deformation(t, local_tets, B, x)
-        e = np.empty(6)
-        e[0] = 0.5 * (F[0] * F[0] + F[3] * F[3] + F[6] * F[6] - 1.0)
-        e[1] = 0.5 * (F[1] * F[1] + F[4] * F[4] + F[7] * F[7] - 1.0)
-        e[2] = 0.5 * (F[2] * F[2] + F[5] * F[5] + F[8] * F[8] - 1.0)
-        e[3] = F[1] * F[2] + F[4] * F[5] + F[7] * F[8]
-        e[4] = F[0] * F[2] + F[3] * F[5] + F[6] * F[8]
-        e[5] = F[0] * F[1] + F[3] * F[4] + F[6] * F[7]
-        s = e.copy()
+        e = _green(F)
         if beta > 0.0:
             r = _sym_ftg(F, _deformation(t, local_tets, B, v))
-            for q in range(6):
-                s[q] += beta * r[q]
+            s = (e[0] + beta * r[0], e[1] + beta * r[1], e[2] + beta * r[2],
+                 e[3] + beta * r[3], e[4] + beta * r[4], e[5] + beta * r[5])
+        else:
+            s = e
         S = _stress(tet_mat[t], C, Ciso, iso, s)
-        # forces are -V P Dm^-T
-        _scatter(t, local_tets, B, vol, F, S, zero, -1.0, buf)
+        # forces are -V P Dm^-T, P = F S
+        _scatter(t, local_tets, B, -vol[t], _times_sym(F, S), buf)
         for q in range(9):
             Fs[t, q] = F[q]
         # Gershgorin lower bound of S's eigenvalues: shift so the geometric term is PSD
@@ -197,19 +207,14 @@ def _tangent_chunk(lo, hi, local_tets, tet_mat, B, vol, C, Ciso, iso, Fs, Sg, p,
     """Add ``V (a_geo dF S_g + a_mat F C sym(F^T dF)) Dm^-T`` of tets lo..hi-1 (direction p (n, 3)) into buf."""
     for t in range(lo, hi):
         dF = _deformation(t, local_tets, B, p)
-        F = Fs[t]
+        F = (Fs[t, 0], Fs[t, 1], Fs[t, 2], Fs[t, 3], Fs[t, 4], Fs[t, 5], Fs[t, 6], Fs[t, 7], Fs[t, 8])
         dS = _stress(tet_mat[t], C, Ciso, iso, _sym_ftg(F, dF))
-        for q in range(6):
-            dS[q] *= a_mat
-        # G = a_geo dF S_g
-        s00 = Sg[t, 0]; s11 = Sg[t, 1]; s22 = Sg[t, 2]; s12 = Sg[t, 3]; s02 = Sg[t, 4]; s01 = Sg[t, 5]
-        G = np.empty(9)
-        for r in range(3):
-            d0 = dF[3 * r]; d1 = dF[3 * r + 1]; d2 = dF[3 * r + 2]
-            G[3 * r + 0] = a_geo * (d0 * s00 + d1 * s01 + d2 * s02)
-            G[3 * r + 1] = a_geo * (d0 * s01 + d1 * s11 + d2 * s12)
-            G[3 * r + 2] = a_geo * (d0 * s02 + d1 * s12 + d2 * s22)
-        _scatter(t, local_tets, B, vol, F, dS, G, 1.0, buf)
+        A = _times_sym(F, dS)
+        G = _times_sym(dF, (Sg[t, 0], Sg[t, 1], Sg[t, 2], Sg[t, 3], Sg[t, 4], Sg[t, 5]))
+        P = (a_mat * A[0] + a_geo * G[0], a_mat * A[1] + a_geo * G[1], a_mat * A[2] + a_geo * G[2],
+             a_mat * A[3] + a_geo * G[3], a_mat * A[4] + a_geo * G[4], a_mat * A[5] + a_geo * G[5],
+             a_mat * A[6] + a_geo * G[6], a_mat * A[7] + a_geo * G[7], a_mat * A[8] + a_geo * G[8])
+        _scatter(t, local_tets, B, vol[t], P, buf)
 
 
 @njit(nogil=True, cache=True)
@@ -219,34 +224,26 @@ def _diagonal_chunk(lo, hi, local_tets, tet_mat, B, vol, C, Ciso, iso, Fs, Sg, a
     For node k (shape gradient g) and component d, dF = e_d g^T: the entry is
     ``V (a_geo g.S_g g + a_mat dE.C dE)`` with ``dE = sym(F^T dF)``.
     """
-    g = np.empty(3)
-    dE = np.empty(6)
     for t in range(lo, hi):
-        F = Fs[t]
         m = tet_mat[t]
+        s00 = Sg[t, 0]; s11 = Sg[t, 1]; s22 = Sg[t, 2]; s12 = Sg[t, 3]; s02 = Sg[t, 4]; s01 = Sg[t, 5]
         for k in range(4):
             if k == 0:
-                for c in range(3):
-                    g[c] = -(B[t, c] + B[t, 3 + c] + B[t, 6 + c])
+                g0 = -(B[t, 0] + B[t, 3] + B[t, 6])
+                g1 = -(B[t, 1] + B[t, 4] + B[t, 7])
+                g2 = -(B[t, 2] + B[t, 5] + B[t, 8])
             else:
-                for c in range(3):
-                    g[c] = B[t, 3 * (k - 1) + c]
-            gsg = (g[0] * (Sg[t, 0] * g[0] + Sg[t, 5] * g[1] + Sg[t, 4] * g[2])
-                   + g[1] * (Sg[t, 5] * g[0] + Sg[t, 1] * g[1] + Sg[t, 3] * g[2])
-                   + g[2] * (Sg[t, 4] * g[0] + Sg[t, 3] * g[1] + Sg[t, 2] * g[2]))
+                g0 = B[t, 3 * k - 3]; g1 = B[t, 3 * k - 2]; g2 = B[t, 3 * k - 1]
+            gsg = (g0 * (s00 * g0 + s01 * g1 + s02 * g2) + g1 * (s01 * g0 + s11 * g1 + s12 * g2)
+                   + g2 * (s02 * g0 + s12 * g1 + s22 * g2))
+            i = local_tets[t, k]
             for d in range(3):
-                f0 = F[3 * d]; f1 = F[3 * d + 1]; f2 = F[3 * d + 2]
-                dE[0] = f0 * g[0]
-                dE[1] = f1 * g[1]
-                dE[2] = f2 * g[2]
-                dE[3] = f1 * g[2] + f2 * g[1]
-                dE[4] = f0 * g[2] + f2 * g[0]
-                dE[5] = f0 * g[1] + f1 * g[0]
+                f0 = Fs[t, 3 * d]; f1 = Fs[t, 3 * d + 1]; f2 = Fs[t, 3 * d + 2]
+                dE = (f0 * g0, f1 * g1, f2 * g2, f1 * g2 + f2 * g1, f0 * g2 + f2 * g0, f0 * g1 + f1 * g0)
                 dS = _stress(m, C, Ciso, iso, dE)
-                q = 0.0
-                for a in range(6):
-                    q += dE[a] * dS[a]
-                buf[local_tets[t, k], d] += vol[t] * (a_geo * gsg + a_mat * q)
+                q = (dE[0] * dS[0] + dE[1] * dS[1] + dE[2] * dS[2] + dE[3] * dS[3] + dE[4] * dS[4]
+                     + dE[5] * dS[5])
+                buf[i, d] += vol[t] * (a_geo * gsg + a_mat * q)
 
 
 @njit(nogil=True, cache=True)
@@ -254,15 +251,10 @@ def _strain_chunk(lo, hi, local_tets, B, x, strain):
     """Green strains (Voigt) of tets lo..hi-1 into strain; returns the largest |component| (NaN as inf)."""
     peak = 0.0
     for t in range(lo, hi):
-        F = _deformation(t, local_tets, B, x)
-        strain[t, 0] = 0.5 * (F[0] * F[0] + F[3] * F[3] + F[6] * F[6] - 1.0)
-        strain[t, 1] = 0.5 * (F[1] * F[1] + F[4] * F[4] + F[7] * F[7] - 1.0)
-        strain[t, 2] = 0.5 * (F[2] * F[2] + F[5] * F[5] + F[8] * F[8] - 1.0)
-        strain[t, 3] = F[1] * F[2] + F[4] * F[5] + F[7] * F[8]
-        strain[t, 4] = F[0] * F[2] + F[3] * F[5] + F[6] * F[8]
-        strain[t, 5] = F[0] * F[1] + F[3] * F[4] + F[6] * F[7]
+        e = _green(_deformation(t, local_tets, B, x))
         for q in range(6):
-            a = abs(strain[t, q])
+            strain[t, q] = e[q]
+            a = abs(e[q])
             if a != a:
                 a = np.inf
             peak = a if a > peak else peak
@@ -344,7 +336,7 @@ def reduced_forces(local_tets, tet_mat, B, vol, C, Ciso, iso, beta, x, v, hang, 
     """
     n_chunks = fbuf.shape[0]
     nF = local_tets.shape[0]
-    peaks = np.zeros(n_chunks)
+    peaks = np.empty(n_chunks)  # not np.zeros: in a parallel=True function that is a fork/join
     _zero_chunks(fbuf, vlo, vhi)
     if threads > 1 and nF >= PARALLEL_MIN_TETS:
         for c in prange(n_chunks):
@@ -412,7 +404,7 @@ def reduced_diagonal(local_tets, tet_mat, B, vol, C, Ciso, iso, Fs, Sg, a_geo, a
 def _strains(local_tets, B, x, strain, threads):
     n_chunks = N_CHUNKS
     nF = local_tets.shape[0]
-    peaks = np.zeros(n_chunks)
+    peaks = np.empty(n_chunks)  # not np.zeros: in a parallel=True function that is a fork/join
     if threads > 1 and nF >= PARALLEL_MIN_TETS:
         for c in prange(n_chunks):
             lo, hi = _chunk_bounds(nF, c, n_chunks)

@@ -417,19 +417,25 @@ class Simulator:
     def _advance_implicit(self, n_sub, dt, f_ext):
         """Step ``n_sub`` backward-Euler steps of ``dt`` seconds (:mod:`~tet_adaptive_ros.sim.implicit`).
 
-        Returns ``(steps done, tet evaluations, seconds)`` like :meth:`_advance`. The thread
-        policy is bypassed: the tet passes use the calling thread's numba threads (results do
-        not depend on the count).
+        Returns ``(steps done, tet evaluations, seconds)`` like :meth:`_advance`. The measuring
+        thread policy is bypassed (a frame of one or a few steps cannot be sliced into probes):
+        ``set_threads(k)`` caps the threads at k; by default the tet passes of fronts under
+        ``implicit.PARALLEL_MIN_TETS`` run on the calling thread and larger ones on all the
+        calling thread's numba threads. Results do not depend on the count.
         """
         lay, cfg, m = self.layout, self.config, self.model
         stats = np.zeros(implicit.N_STATS, dtype=np.int64)
+        cap = numba.get_num_threads()
+        threads = min(cap, self.thread_policy.threads) if self.thread_policy.threads >= 1 else cap
+        if self.thread_policy.threads == 0 and len(lay.front_tets) < implicit.PARALLEL_MIN_TETS:
+            threads = 1
         t0 = time.perf_counter()
         done, _ = implicit.implicit_advance(
             n_sub, dt, lay.local_tets, lay.tet_mat, self._implicit_B, self._implicit_vol, m.C_table, m.C_lame,
             m.C_isotropic, cfg.kelvin_voigt, self._x, self._v, self._dv, f_ext, lay.mass, lay.free,
             lay.hang, lay.hang_a, lay.hang_b, cfg.gravity, cfg.mass_damping, self.ground_z, cfg.friction,
             cfg.ground_enabled, self._strain, cfg.strain_limit, cfg.cg_tolerance, cfg.cg_max_iterations,
-            cfg.newton_iterations, cfg.newton_tolerance, numba.get_num_threads(), stats)
+            cfg.newton_iterations, cfg.newton_tolerance, threads, stats)
         seconds = time.perf_counter() - t0
         self.implicit_stats += stats
         return int(done), implicit.tet_evaluations(stats, len(lay.front_tets)), seconds
