@@ -3,6 +3,7 @@
 
     python bench/realtime.py --json OUT.json [--busy] [--scenes box bunny ...] [--duration 5]
                              [--repeats 1] [--liver-mesh PATH]
+                             [--integrator explicit|implicit] [--steps-per-frame K] [--cg-tolerance X]
 
 Each scene (its mesh from ``../shared/data/models/``) is built once (cached under
 ``bench/.cache/``) and run unpaced for ``--duration`` s at 60 Hz at its defaults, with a scripted
@@ -18,6 +19,11 @@ same run at the default threads with a busy-loop process pinned to one core besi
 ``real_time_factor_busy_1thread`` (the same with one numba thread). Scenes: ``box`` is the
 shipped box scene, the paper's box (98304 leaves, 1 MPa); ``box_1level`` the same box at one
 level (12288 leaves); ``node_default`` the ROS node's default body.
+
+``--integrator implicit`` runs the scenes with the backward-Euler integrator
+(``simulation.integrator``, with ``--steps-per-frame`` and ``--cg-tolerance``; the scene's
+other keys unchanged) and adds the implicit counts per frame (``implicit``: force passes,
+tangent products, CG iterations, unconverged solves; ``tet_updates_per_frame`` counts them all).
 
 Timings on a shared machine are noisy: ``--repeats N`` runs each case N times and reports
 the best (``*_runs`` hold all). Not a timed test: it only prints figures.
@@ -40,7 +46,7 @@ import numpy as np
 from _common import ROOT, cached_tree
 from tet_adaptive_ros.material import Region
 from tet_adaptive_ros.scene import load_scene
-from tet_adaptive_ros.sim import Simulator, sim_config_from_dict
+from tet_adaptive_ros.sim import Simulator, implicit, sim_config_from_dict
 
 MODELS = ROOT.parent / "shared" / "data" / "models"
 RATE = 60.0
@@ -141,10 +147,26 @@ def run_once(tree, simulation, spec, duration, threads=None):
             "kernel_fraction": step / wall,   # the rest: front updates, loads, Python per frame
             "worst_frame_ms": 1e3 * float(np.max(walls)),
             "threads": numba.get_num_threads(),
+            "integrator": sim.config.integrator,
+            "tet_updates_per_frame": updates / n,
+            "implicit": ({k: v / n for k, v in implicit.stats_dict(sim.implicit_totals).items()}
+                         if sim.config.integrator == "implicit" else None),
             "thread_choices": policy.summary() if policy is not None and hasattr(policy, "summary") else None,
         }
     finally:
         numba.set_num_threads(before)
+
+
+def with_integrator(simulation, kind=None, steps_per_frame=None, cg_tolerance=None):
+    """Return a copy of a ``simulation:`` block with its integrator keys overridden (None: kept)."""
+    out = dict(simulation)
+    integ = out.get("integrator", {})
+    integ = dict({"type": integ} if isinstance(integ, str) else integ)
+    for key, value in (("type", kind), ("steps_per_frame", steps_per_frame), ("cg_tolerance", cg_tolerance)):
+        if value is not None:
+            integ[key] = value
+    out["integrator"] = integ
+    return out
 
 
 def best_of(runs):
@@ -161,12 +183,17 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--busy", action="store_true",
                     help="also run each scene beside a busy-loop process pinned to one core (default and 1 thread)")
+    ap.add_argument("--integrator", choices=("explicit", "implicit"), default=None,
+                    help="override the scenes' simulation.integrator.type")
+    ap.add_argument("--steps-per-frame", type=int, default=None, help="implicit steps per frame (default: the key's)")
+    ap.add_argument("--cg-tolerance", type=float, default=None, help="implicit CG tolerance (default: the key's)")
     ap.add_argument("--liver-mesh", help="another liver mesh from ../shared/data/models (e.g. liver_sofa_tet596.msh)")
     args = ap.parse_args(argv)
 
     out = []
     for name in args.scenes:
         tree, simulation, spec = load(name, args.liver_mesh)
+        simulation = with_integrator(simulation, args.integrator, args.steps_per_frame, args.cg_tolerance)
         runs = [run_once(tree, simulation, spec, args.duration) for _ in range(args.repeats)]
         row = {"scene": name, **best_of(runs), "leaves": int(tree.level_offsets[-1] - tree.level_offsets[-2]),
                "min_dihedral_deg": float(_min_dihedral(tree))}

@@ -9,7 +9,7 @@ from test_sim import WALL, _kick, _mixed_front, box_tree
 
 from tet_adaptive_ros.errors import InputError
 from tet_adaptive_ros.sim import SimConfig, Simulator, sim_config_from_dict
-from tet_adaptive_ros.sim import implicit as I
+from tet_adaptive_ros.sim import implicit as imp
 from tet_adaptive_ros.sim.config import validate_sim_update
 
 
@@ -35,8 +35,8 @@ class _Front:
         self.iso = m.C_isotropic if iso is None else iso
         self.n = len(lay.active)
         self.nF = len(lay.front_tets)
-        self.fbuf = np.zeros((I.N_CHUNKS, self.n, 3))
-        self.vlo, self.vhi = I.chunk_ranges(lay.local_tets, self.n, I.N_CHUNKS)
+        self.fbuf = np.zeros((imp.N_CHUNKS, self.n, 3))
+        self.vlo, self.vhi = imp.chunk_ranges(lay.local_tets, self.n, imp.N_CHUNKS)
         self.Fs = np.zeros((self.nF, 9))
         self.Sg = np.zeros((self.nF, 6))
         self.strain = np.zeros((self.nF, 6))
@@ -44,35 +44,35 @@ class _Front:
     def forces(self, x, v, beta=0.0, spd=False):
         out = np.zeros((self.n, 3))
         lay = self.lay
-        I.reduced_forces(lay.local_tets, lay.tet_mat, self.sim._implicit_B, self.sim._implicit_vol, self.C, self.Ciso,
-                         self.iso, beta, x, v, lay.hang, lay.hang_a, lay.hang_b, self.fbuf, self.vlo, self.vhi,
-                         self.Fs, self.Sg, self.strain, out, 1, spd)
+        imp.reduced_forces(lay.local_tets, lay.tet_mat, self.sim._implicit_B, self.sim._implicit_vol, self.C,
+                           self.Ciso, self.iso, beta, x, v, lay.hang, lay.hang_a, lay.hang_b, self.fbuf, self.vlo,
+                           self.vhi, self.Fs, self.Sg, self.strain, out, 1, spd)
         return out
 
     def tangent(self, p, a_geo, a_mat):
         out = np.zeros((self.n, 3))
         lay = self.lay
-        I.reduced_tangent(lay.local_tets, lay.tet_mat, self.sim._implicit_B, self.sim._implicit_vol, self.C,
-                          self.Ciso, self.iso, self.Fs, self.Sg, p.copy(), a_geo, a_mat, lay.hang, lay.hang_a,
-                          lay.hang_b, self.fbuf, self.vlo, self.vhi, out, 1)
+        imp.reduced_tangent(lay.local_tets, lay.tet_mat, self.sim._implicit_B, self.sim._implicit_vol, self.C,
+                            self.Ciso, self.iso, self.Fs, self.Sg, p.copy(), a_geo, a_mat, lay.hang, lay.hang_a,
+                            lay.hang_b, self.fbuf, self.vlo, self.vhi, out, 1)
         return out
 
     def diagonal(self, a_geo, a_mat):
         out = np.zeros((self.n, 3))
         lay = self.lay
-        I.reduced_diagonal(lay.local_tets, lay.tet_mat, self.sim._implicit_B, self.sim._implicit_vol, self.C,
-                           self.Ciso, self.iso, self.Fs, self.Sg, a_geo, a_mat, lay.hang, lay.hang_a, lay.hang_b,
-                           self.fbuf, self.vlo, self.vhi, out, 1)
+        imp.reduced_diagonal(lay.local_tets, lay.tet_mat, self.sim._implicit_B, self.sim._implicit_vol, self.C,
+                             self.Ciso, self.iso, self.Fs, self.Sg, a_geo, a_mat, lay.hang, lay.hang_a, lay.hang_b,
+                             self.fbuf, self.vlo, self.vhi, out, 1)
         return out
 
     def prolong(self, q):
         q = q.copy()
-        I._prolong(q, self.lay.hang, self.lay.hang_a, self.lay.hang_b)
+        imp._prolong(q, self.lay.hang, self.lay.hang_a, self.lay.hang_b)
         return q
 
 
 def _deformed(front, rng, scale=0.03):
-    """A random deformation (hanging vertices on their edges) of the front's rest state."""
+    """Return a random deformation (hanging vertices on their edges) of the front's rest state."""
     x = front.sim._x + rng.normal(scale=scale * 0.05, size=front.sim._x.shape)
     return front.prolong(x)
 
@@ -117,7 +117,7 @@ def test_tangent_equals_finite_difference_of_the_force_on_a_mixed_front(tree_l1,
                            "hang": lay.hang[:0], "hang_a": lay.hang_a[:0], "hang_b": lay.hang_b[:0]})
     one.nF = 1
     one.Fs, one.Sg, one.strain = np.zeros((1, 9)), np.zeros((1, 6)), np.zeros((1, 6))
-    one.vlo, one.vhi = I.chunk_ranges(one.lay.local_tets, one.n, I.N_CHUNKS)
+    one.vlo, one.vhi = imp.chunk_ranges(one.lay.local_tets, one.n, imp.N_CHUNKS)
     B_all, vol_all = sim._implicit_B, sim._implicit_vol
     sim._implicit_B, sim._implicit_vol = B_all[t:t + 1], vol_all[t:t + 1]
     try:
@@ -191,7 +191,7 @@ def test_cg_reaches_its_tolerance_on_the_newton_system(tree_l1):
         x0, v0 = sim._x.copy(), sim._v.copy()
         h = 1 / 60
         sim.step(h)
-        assert sim.implicit_stats[I.STAT_CG_UNCONVERGED] == 0 and sim.implicit_stats[I.STAT_CG_BREAKDOWN] == 0
+        assert sim.implicit_stats[imp.STAT_CG_UNCONVERGED] == 0 and sim.implicit_stats[imp.STAT_CG_BREAKDOWN] == 0
         dv = sim._dv
         fint = front.forces(x0 + h * v0, v0, cfg.kelvin_voigt, spd=True)
         mass, free, c = lay.mass[:, None], lay.free[:, None], cfg.mass_damping
@@ -212,9 +212,9 @@ def test_implicit_cantilever_settles_to_the_explicit_sag():
     for _ in range(40):
         ex.step(1 / 40)
     sag_ex = (ex.vertex_positions() - tree.rest_positions)[tip, 2].mean()
-    im = Simulator(tree, {**common, "integrator": {"type": "implicit", "newton_iterations": 4,
-                                                     "newton_tolerance": 1e-8, "cg_tolerance": 1e-8,
-                                                     "cg_max_iterations": 2000}})
+    integ = {"type": "implicit", "newton_iterations": 4, "newton_tolerance": 1e-8, "cg_tolerance": 1e-8,
+             "cg_max_iterations": 2000}
+    im = Simulator(tree, {**common, "integrator": integ})
     for _ in range(40):
         im.step(1 / 40)
     sag_im = (im.vertex_positions() - tree.rest_positions)[tip, 2].mean()

@@ -292,7 +292,7 @@ def _zero_chunks(fbuf, vlo, vhi):
 
 @njit(nogil=True, cache=True)
 def _reduce(fbuf, vlo, vhi, out):
-    """out = the chunk buffers summed in chunk order (out (n, 3) is overwritten)."""
+    """Set out (n, 3) to the chunk buffers summed in chunk order."""
     for i in range(out.shape[0]):
         a0 = 0.0; a1 = 0.0; a2 = 0.0
         for c in range(fbuf.shape[0]):
@@ -325,7 +325,7 @@ def _restrict(y, hang, hang_a, hang_b, weight):
 @njit(nogil=True, parallel=True, cache=True)
 def reduced_forces(local_tets, tet_mat, B, vol, C, Ciso, iso, beta, x, v, hang, hang_a, hang_b, fbuf, vlo, vhi,
                    Fs, Sg, strain, out, threads, spd=True):
-    """Internal (elastic + Kelvin-Voigt) forces [N] (n, 3) in the reduced space, into ``out``.
+    """Compute the internal (elastic + Kelvin-Voigt) forces [N] (n, 3) in the reduced space into ``out``.
 
     x, v (n, 3) compact positions [m] and velocities [m/s] with hanging vertices on their
     edges; forces on hanging vertices are handed half to each edge end (their rows zero).
@@ -431,7 +431,7 @@ def _dot(a, b, free):
 @njit(nogil=True, cache=True)
 def _apply(local_tets, tet_mat, B, vol, C, Ciso, iso, Fs, Sg, p, h, beta, mdiag, free, hang, hang_a, hang_b,
            fbuf, vlo, vhi, out, threads):
-    """out = J p on the free entries (zero elsewhere): ``M (1 + h c) p + h T^T K T p``."""
+    """Set out to J p on the free entries (zero elsewhere): ``M (1 + h c) p + h T^T K T p``."""
     reduced_tangent(local_tets, tet_mat, B, vol, C, Ciso, iso, Fs, Sg, p, h, h + beta, hang, hang_a, hang_b,
                     fbuf, vlo, vhi, out, threads)
     for i in range(out.shape[0]):

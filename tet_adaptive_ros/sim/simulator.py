@@ -607,7 +607,7 @@ class Simulator:
                 "implicit_dv": self._pool_dv()}
 
     def _pool_dv(self):
-        """The implicit warm start (V, 3) [m/s] over the pool (zero off the front)."""
+        """Return the implicit warm start (V, 3) [m/s] over the pool (zero off the front)."""
         out = np.zeros_like(self.positions)
         out[self.layout.active] = self._dv
         return out
