@@ -58,7 +58,7 @@ class Integrator(Strict):
         1.0e-3, description="(implicit) Newton stops once the residual force is below this fraction of "
                             "the step's first")
     cg_tolerance: real(gt=0.0, le=1.0) = Field(
-        1.0e-4, description="(implicit) conjugate gradients stop at this residual over the right-hand side (2-norm)")
+        1.0e-3, description="(implicit) conjugate gradients stop at this residual over the right-hand side (2-norm)")
     cg_max_iterations: count(ge=1, le=100_000) = Field(
         200, description="(implicit) most conjugate-gradient iterations per Newton iteration")
 
