@@ -219,8 +219,9 @@ def test_implicit_cantilever_settles_to_the_explicit_sag():
         im.step(1 / 40)
     sag_im = (im.vertex_positions() - tree.rest_positions)[tip, 2].mean()
     assert sag_ex < 0
-    # explicit multi-rate leaves an offset of ~0.04 % at rest; both settle to a few 1e-5 relative
-    assert abs(sag_im - sag_ex) < 2e-3 * abs(sag_ex), (sag_im, sag_ex)
+    # both reach the same discrete static equilibrium (measured: 3e-12 relative; scikit-fem's
+    # independent linear solve of the same mesh, test_sim, is 1e-4 away)
+    assert abs(sag_im - sag_ex) < 1e-8 * abs(sag_ex), (sag_im, sag_ex)
     assert np.abs(im.vertex_velocities()).max() < 1e-3 * abs(sag_ex)
 
 
@@ -398,3 +399,20 @@ def test_cli_runs_a_scene_with_the_implicit_integrator(tet_adaptive_exe, tmp_pat
                           timeout=600)
     assert proc.returncode != 0 and "simulation.integrator.steps_per_frame" in proc.stderr, proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def test_recorded_snapshot_keeps_the_warm_start(tree_l1):
+    """A snapshot through record/state.py's bytes restores the CG warm start: replays stay bitwise."""
+    from tet_adaptive_ros.record.state import snapshot_from_bytes, snapshot_to_bytes
+
+    sim = _implicit(tree_l1, mode="level", fixed=WALL)
+    sim.set_front(_mixed_front(tree_l1))
+    for _ in range(3):
+        sim.step(1 / 60)
+    assert sim._dv.any()
+    data = snapshot_to_bytes(sim.snapshot())
+    sim.step(1 / 60)
+    x = sim.vertex_positions()
+    sim.restore(snapshot_from_bytes(data))
+    sim.step(1 / 60)
+    assert np.array_equal(sim.vertex_positions(), x)
