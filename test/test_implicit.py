@@ -416,3 +416,17 @@ def test_recorded_snapshot_keeps_the_warm_start(tree_l1):
     sim.restore(snapshot_from_bytes(data))
     sim.step(1 / 60)
     assert np.array_equal(sim.vertex_positions(), x)
+
+
+def test_warm_up_says_when_the_implicit_kernels_will_compile(tree_l1, monkeypatch):
+    sim = _implicit(tree_l1, mode="level", fixed=WALL)
+    sim.step(1 / 60)
+    assert imp.cache_is_warm() is True
+    said = []
+    monkeypatch.setattr(imp, "cache_is_warm", lambda: False)
+    sim.warm_up(log=said.append)
+    assert len(said) == 1 and "compiling" in said[0]
+    explicit = Simulator(tree_l1, {"mode": "level", "fixed": WALL})
+    said.clear()
+    explicit.warm_up(log=said.append)  # an explicit scene does not wait for the implicit kernels
+    assert said == []

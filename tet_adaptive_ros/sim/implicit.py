@@ -646,3 +646,17 @@ def stats_dict(stats):
     names = ("forces", "products", "diagonals", "strains", "cg_iterations", "cg_unconverged", "cg_breakdowns",
              "newton_iterations")
     return {k: int(stats[i]) for i, k in enumerate(names)}
+
+
+def cache_is_warm():
+    """Return True when numba's on-disk cache holds the implicit kernels, False when not, None if unknown.
+
+    The same reading of numba's cache index as :func:`~tet_adaptive_ros.sim.kernels.cache_is_warm`.
+    """
+    import pickle
+
+    try:
+        kernels = (implicit_advance, reduced_forces, reduced_tangent)
+        return all(bool(d._cache._cache_file._load_index()) for d in kernels)
+    except (AttributeError, OSError, EOFError, ValueError, pickle.UnpicklingError):
+        return None

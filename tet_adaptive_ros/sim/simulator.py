@@ -584,7 +584,10 @@ class Simulator:
         first real frame. The state is unchanged afterwards. ``log(message)``, when given, is
         told first if numba's cache is cold (a fresh install: compiling takes minutes).
         """
-        if log is not None and kernels.cache_is_warm() is False:
+        cold = kernels.cache_is_warm() is False
+        if self.config.integrator == "implicit":  # its kernels are compiled on their first use
+            cold = cold or implicit.cache_is_warm() is False
+        if log is not None and cold:
             log("compiling the simulation kernels: the first run after an install or upgrade takes a few "
                 "minutes, later starts load them from numba's cache in seconds")
         snap = self.snapshot()
