@@ -430,3 +430,21 @@ def test_warm_up_says_when_the_implicit_kernels_will_compile(tree_l1, monkeypatc
     said.clear()
     explicit.warm_up(log=said.append)  # an explicit scene does not wait for the implicit kernels
     assert said == []
+
+
+def test_bitwise_the_same_on_one_and_two_threads():
+    """A front above implicit.PARALLEL_MIN_TETS: the parallel passes sum in the same chunk order."""
+    import numba
+    if numba.config.NUMBA_NUM_THREADS < 2:
+        pytest.skip("numba has one thread here")
+    tree = box_tree(cells=(16, 4, 4), levels=1)
+    out = []
+    for threads in (1, 2):
+        sim = _implicit(tree, mode="finest", fixed=WALL)
+        assert len(sim.layout.front_tets) >= imp.PARALLEL_MIN_TETS
+        sim.set_threads(threads)
+        for _ in range(2):
+            sim.step(1 / 60)
+        out.append(sim.vertex_positions())
+    assert np.array_equal(out[0], out[1])
+    assert not np.array_equal(out[0], tree.rest_positions)

@@ -58,7 +58,7 @@ from .kernels import N_CHUNKS
 
 #: a pass over fewer front tets than this runs on the calling thread (the same chunks, so the
 #: same bits): a CG iteration is two fork/joins, and on a machine whose other core is busy a
-#: join waits for a descheduled thread; the simulator's default also keeps smaller fronts on one thread
+#: join waits for a descheduled thread (the simulator's default is one thread throughout)
 PARALLEL_MIN_TETS = 4096
 
 #: entries of the stats array :func:`implicit_advance` fills (counts over the call)

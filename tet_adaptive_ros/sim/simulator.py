@@ -419,16 +419,15 @@ class Simulator:
 
         Returns ``(steps done, tet evaluations, seconds)`` like :meth:`_advance`. The measuring
         thread policy is bypassed (a frame of one or a few steps cannot be sliced into probes):
-        ``set_threads(k)`` caps the threads at k; by default the tet passes of fronts under
-        ``implicit.PARALLEL_MIN_TETS`` run on the calling thread and larger ones on all the
-        calling thread's numba threads. Results do not depend on the count.
+        by default (``set_threads(0)``) every pass runs on the calling thread, the safe choice
+        on a shared machine, where a CG iteration's two fork/joins wait for a descheduled
+        thread (the bunny ran 4x slower per tet on two threads beside another process);
+        ``set_threads(k)`` with k >= 2 lets fronts of ``implicit.PARALLEL_MIN_TETS`` tets or more
+        use up to k. Results do not depend on the count.
         """
         lay, cfg, m = self.layout, self.config, self.model
         stats = np.zeros(implicit.N_STATS, dtype=np.int64)
-        cap = numba.get_num_threads()
-        threads = min(cap, self.thread_policy.threads) if self.thread_policy.threads >= 1 else cap
-        if self.thread_policy.threads == 0 and len(lay.front_tets) < implicit.PARALLEL_MIN_TETS:
-            threads = 1
+        threads = min(numba.get_num_threads(), max(1, self.thread_policy.threads))
         t0 = time.perf_counter()
         done, _ = implicit.implicit_advance(
             n_sub, dt, lay.local_tets, lay.tet_mat, self._implicit_B, self._implicit_vol, m.C_table, m.C_lame,
