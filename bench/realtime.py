@@ -4,6 +4,7 @@
     python bench/realtime.py --json OUT.json [--busy] [--scenes box bunny ...] [--duration 5]
                              [--repeats 1] [--liver-mesh PATH]
                              [--integrator explicit|implicit] [--steps-per-frame K] [--cg-tolerance X]
+                             [--newton-iterations N]
 
 Each scene (its mesh from ``../shared/data/models/``) is built once (cached under
 ``bench/.cache/``) and run unpaced for ``--duration`` s at 60 Hz at its defaults, with a scripted
@@ -21,7 +22,7 @@ shipped box scene, the paper's box (98304 leaves, 1 MPa); ``box_1level`` the sam
 level (12288 leaves); ``node_default`` the ROS node's default body.
 
 ``--integrator implicit`` runs the scenes with the backward-Euler integrator
-(``simulation.integrator``, with ``--steps-per-frame`` and ``--cg-tolerance``; the scene's
+(``simulation.integrator``, with ``--steps-per-frame``, ``--cg-tolerance``, ``--newton-iterations``; the scene's
 other keys unchanged) and adds the implicit counts per frame (``implicit``: force passes,
 tangent products, CG iterations, unconverged solves; ``tet_updates_per_frame`` counts them all).
 
@@ -157,12 +158,13 @@ def run_once(tree, simulation, spec, duration, threads=None):
         numba.set_num_threads(before)
 
 
-def with_integrator(simulation, kind=None, steps_per_frame=None, cg_tolerance=None):
+def with_integrator(simulation, kind=None, steps_per_frame=None, cg_tolerance=None, newton_iterations=None):
     """Return a copy of a ``simulation:`` block with its integrator keys overridden (None: kept)."""
     out = dict(simulation)
     integ = out.get("integrator", {})
     integ = dict({"type": integ} if isinstance(integ, str) else integ)
-    for key, value in (("type", kind), ("steps_per_frame", steps_per_frame), ("cg_tolerance", cg_tolerance)):
+    for key, value in (("type", kind), ("steps_per_frame", steps_per_frame), ("cg_tolerance", cg_tolerance),
+                       ("newton_iterations", newton_iterations)):
         if value is not None:
             integ[key] = value
     out["integrator"] = integ
@@ -187,13 +189,15 @@ def main(argv=None):
                     help="override the scenes' simulation.integrator.type")
     ap.add_argument("--steps-per-frame", type=int, default=None, help="implicit steps per frame (default: the key's)")
     ap.add_argument("--cg-tolerance", type=float, default=None, help="implicit CG tolerance (default: the key's)")
+    ap.add_argument("--newton-iterations", type=int, default=None, help="implicit Newton iterations (default: 1)")
     ap.add_argument("--liver-mesh", help="another liver mesh from ../shared/data/models (e.g. liver_sofa_tet596.msh)")
     args = ap.parse_args(argv)
 
     out = []
     for name in args.scenes:
         tree, simulation, spec = load(name, args.liver_mesh)
-        simulation = with_integrator(simulation, args.integrator, args.steps_per_frame, args.cg_tolerance)
+        simulation = with_integrator(simulation, args.integrator, args.steps_per_frame, args.cg_tolerance,
+                                     args.newton_iterations)
         runs = [run_once(tree, simulation, spec, args.duration) for _ in range(args.repeats)]
         row = {"scene": name, **best_of(runs), "leaves": int(tree.level_offsets[-1] - tree.level_offsets[-2]),
                "min_dihedral_deg": float(_min_dihedral(tree))}
