@@ -203,6 +203,7 @@ def test_cg_reaches_its_tolerance_on_the_newton_system(tree_l1):
         assert rel > tol * 1e-3 or tol == 1e-8  # it stopped at the tolerance, not far below it
 
 
+@pytest.mark.slow
 def test_implicit_cantilever_settles_to_the_explicit_sag():
     """Static equilibrium: the settled implicit sag matches the settled explicit sag (same discrete statics)."""
     tree = box_tree(youngs=2e7)
@@ -212,9 +213,7 @@ def test_implicit_cantilever_settles_to_the_explicit_sag():
     for _ in range(40):
         ex.step(1 / 40)
     sag_ex = (ex.vertex_positions() - tree.rest_positions)[tip, 2].mean()
-    integ = {"type": "implicit", "newton_iterations": 4, "newton_tolerance": 1e-8, "cg_tolerance": 1e-8,
-             "cg_max_iterations": 2000}
-    im = Simulator(tree, {**common, "integrator": integ})
+    im = Simulator(tree, {**common, "integrator": "implicit"})  # the defaults: one Newton iteration, CG 1e-3
     for _ in range(40):
         im.step(1 / 40)
     sag_im = (im.vertex_positions() - tree.rest_positions)[tip, 2].mean()
@@ -242,6 +241,7 @@ def test_momentum_conserved_to_the_solver_tolerance(tree_l1, front):
     assert np.abs(sim.momentum() - p0).max() < 1e-9 * scale, np.abs(sim.momentum() - p0).max() / scale
 
 
+@pytest.mark.slow
 def test_free_vibration_energy_never_increases(tree_l1):
     """Backward Euler dissipates: with no damping at all the energy still only falls."""
     sim = _implicit(tree_l1, mode="finest", gravity=[0, 0, 0], damping={"kelvin_voigt": 0.0},
