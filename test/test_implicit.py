@@ -224,23 +224,6 @@ def test_implicit_cantilever_settles_to_the_explicit_sag():
     assert np.abs(im.vertex_velocities()).max() < 1e-3 * abs(sag_ex)
 
 
-@pytest.mark.parametrize("front", ["finest", "mixed"])
-def test_momentum_conserved_to_the_solver_tolerance(tree_l1, front):
-    sim = _implicit(tree_l1, mode="level", gravity=[0, 0, 0],
-                    integrator={"cg_tolerance": 1e-12, "cg_max_iterations": 5000, "newton_iterations": 2})
-    if front == "mixed":
-        sim.set_front(_mixed_front(tree_l1))
-        assert len(sim.layout.hang) > 0
-    else:
-        sim.set_front(np.arange(*tree_l1.level_offsets[1:3]).astype(np.int32))
-    _kick(sim)
-    p0 = sim.momentum()
-    scale = np.sum(sim.layout.mass * np.linalg.norm(sim.vertex_velocities()[sim.layout.active], axis=1))
-    for _ in range(10):
-        sim.step(1 / 60)
-    assert np.abs(sim.momentum() - p0).max() < 1e-9 * scale, np.abs(sim.momentum() - p0).max() / scale
-
-
 @pytest.mark.slow
 def test_free_vibration_energy_never_increases(tree_l1):
     """Backward Euler dissipates: with no damping at all the energy still only falls."""

@@ -84,13 +84,22 @@ def _kick(sim, seed=0):
                   velocities=rng.normal(scale=0.05, size=x.shape))
 
 
+# implicit: to the solver's tolerance, so solved tightly
+INTEGRATORS = {"explicit": {"type": "explicit"},
+               "implicit": {"type": "implicit", "cg_tolerance": 1e-12, "cg_max_iterations": 5000,
+                            "newton_iterations": 2}}
+
+
+@pytest.mark.parametrize("integrator", list(INTEGRATORS))
 @pytest.mark.parametrize("front", ["finest", "mixed"])
-def test_momentum_conserved_without_external_force(tree_l1, front):
-    sim = Simulator(tree_l1, {"mode": "level", "level": 0, "gravity": [0, 0, 0]})
+def test_momentum_conserved_without_external_force(tree_l1, front, integrator):
+    sim = Simulator(tree_l1, {"mode": "level", "level": 0, "gravity": [0, 0, 0],
+                              "integrator": INTEGRATORS[integrator]})
     if front == "mixed":
         sim.set_front(_mixed_front(tree_l1))
         assert len(sim.layout.hang) > 0
-        assert len(sim.layout.rate_offsets) == 3  # two rate classes: the multi-rate impulses too
+        if integrator == "explicit":
+            assert len(sim.layout.rate_offsets) == 3  # two rate classes: the multi-rate impulses too
     else:
         sim.set_front(np.arange(*tree_l1.level_offsets[1:3]).astype(np.int32))
     _kick(sim)

@@ -54,7 +54,7 @@ simulator's thread policy is bypassed: the tet passes use the caller's numba thr
 import numpy as np
 from numba import njit, prange
 
-from .kernels import N_CHUNKS
+from .kernels import N_CHUNKS, _nan_inf, cached_in_index
 
 #: a pass over fewer front tets than this runs on the calling thread (the same chunks, so the
 #: same bits): a CG iteration is two fork/joins, and on a machine whose other core is busy a
@@ -164,6 +164,16 @@ def _scatter(t, local_tets, B, w, P, buf):
         buf[i0, r] -= h1 + h2 + h3
 
 
+@njit(nogil=True, cache=True, inline="always")
+def _store_strain(t, e, strain, peak):
+    """Write tet t's strain e (6-tuple) into strain; return the running largest |component| (NaN as inf)."""
+    for q in range(6):
+        strain[t, q] = e[q]
+        a = _nan_inf(abs(e[q]))
+        peak = a if a > peak else peak
+    return peak
+
+
 @njit(nogil=True, cache=True)
 def _forces_chunk(lo, hi, local_tets, tet_mat, B, vol, C, Ciso, iso, beta, x, v, Fs, Sg, strain, buf, spd):
     """Elastic plus Kelvin-Voigt forces of tets lo..hi-1 into buf; keeps F, the shifted stress, the strain.
@@ -193,12 +203,7 @@ def _forces_chunk(lo, hi, local_tets, tet_mat, B, vol, C, Ciso, iso, beta, x, v,
         shift = -g if (g < 0.0 and spd) else 0.0
         for q in range(6):
             Sg[t, q] = S[q] + (shift if q < 3 else 0.0)
-        for q in range(6):
-            strain[t, q] = e[q]
-            a = abs(e[q])
-            if a != a:
-                a = np.inf
-            peak = a if a > peak else peak
+        peak = _store_strain(t, e, strain, peak)
     return peak
 
 
@@ -252,12 +257,7 @@ def _strain_chunk(lo, hi, local_tets, B, x, strain):
     peak = 0.0
     for t in range(lo, hi):
         e = _green(_deformation(t, local_tets, B, x))
-        for q in range(6):
-            strain[t, q] = e[q]
-            a = abs(e[q])
-            if a != a:
-                a = np.inf
-            peak = a if a > peak else peak
+        peak = _store_strain(t, e, strain, peak)
     return peak
 
 
@@ -653,10 +653,4 @@ def cache_is_warm():
 
     The same reading of numba's cache index as :func:`~tet_adaptive_ros.sim.kernels.cache_is_warm`.
     """
-    import pickle
-
-    try:
-        kernels = (implicit_advance, reduced_forces, reduced_tangent)
-        return all(bool(d._cache._cache_file._load_index()) for d in kernels)
-    except (AttributeError, OSError, EOFError, ValueError, pickle.UnpicklingError):
-        return None
+    return cached_in_index((implicit_advance, reduced_forces, reduced_tangent))

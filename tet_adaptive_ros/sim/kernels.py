@@ -807,11 +807,16 @@ def cache_is_warm():
     missing, of another numba version or of another source stamp loads as empty). That API is
     not public, hence the None when it is not there.
     """
-    import pickle
-
     from . import front
 
+    return cached_in_index((advance, _chunk_forces, front._tet_strain))
+
+
+def cached_in_index(dispatchers):
+    """Return True when numba's cache index holds every one of ``dispatchers``, False if not, None if unknown."""
+    import pickle
+
     try:
-        return all(bool(d._cache._cache_file._load_index()) for d in (advance, _chunk_forces, front._tet_strain))
+        return all(bool(d._cache._cache_file._load_index()) for d in dispatchers)
     except (AttributeError, OSError, EOFError, ValueError, pickle.UnpicklingError):
         return None

@@ -140,9 +140,11 @@ class Simulator:
         self._owner = front_owner(self.model, lay.front_tets)
         self._render_embedding = None  # (corner pool ids (R, 4), barycentric (R, 4)) on this front
         self._handle_local = {name: self._handle_nodes(mask) for name, mask in self.handle_masks.items()}
-        # implicit integrator: row-major Dm^-1 and volumes of the front, and the warm start of its
+        # implicit integrator: row-major Dm^-1 and volumes of the front (gathered only for an implicit
+        # layout: step() rebuilds the layout when the integrator changes), and the warm start of its
         # conjugate gradients (the last step's velocity change; a new front starts from zero)
-        self._implicit_B, self._implicit_vol = implicit.front_arrays(self.model, lay)
+        self._implicit_B, self._implicit_vol = (implicit.front_arrays(self.model, lay) if self._layout_implicit
+                                                else (None, None))
         self._dv = np.zeros((n, 3))
 
     def _handle_nodes(self, mask):
