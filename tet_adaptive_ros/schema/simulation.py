@@ -114,6 +114,10 @@ class Switching(Strict):
         0.1, description="in adaptive mode, tets whose leaves' Voigt-Reuss gap (the tree's C_bounds_gap) exceeds "
                          "this are never on the front, whatever the strain: a constant-strain tet cannot stand for "
                          "layers or an interface in or beside it (1e6 turns the rule off)")
+    stress_offset: Flag = Field(
+        False, description="a tet that coarsens keeps the difference between its children's forces and its own as "
+                           "a prestress (its stress offset), so that it starts in their equilibrium instead of "
+                           "springing back; dropped when it refines")
     update_every: count(ge=1, le=1_000_000, unit=U.frames) = Field(1, description="frames between front updates")
     min_dwell: count(ge=0, le=1_000_000, unit=U.frames) = Field(10, description="frames a refined tet stays refined")
 

@@ -19,7 +19,7 @@ import numba
 import numpy as np
 
 from ..errors import InputError
-from . import implicit, kernels
+from . import implicit, kernels, offsets
 from .config import SimConfig, check_wrench, sim_config_from_dict
 from .config import RegionSpec
 from .front import build_layout, descend_to_trusted, front_owner, tet_strain, trusted_tets, update_front
@@ -101,6 +101,10 @@ class Simulator:
         # later, which stops a vibrating body from flickering between levels every frame
         self._refined_at = np.full(len(m.tets), -(1 << 30), dtype=np.int64)
         self._scene_handles = frozenset(self.handle_masks)
+        # stress offsets (switching.stress_offset): global ids (k,) sorted and their Voigt 2nd
+        # Piola-Kirchhoff prestress (k, 6) [Pa], taken when a tet coarsened (see offsets.py)
+        self._offset_ids = np.zeros(0, dtype=np.int32)
+        self._offset_values = np.zeros((0, 6))
         self._set_front(self._initial_front())
         self.last_stats = None
         self._initial_state = self.snapshot()
@@ -140,6 +144,10 @@ class Simulator:
         self._owner = front_owner(self.model, lay.front_tets)
         self._render_embedding = None  # (corner pool ids (R, 4), barycentric (R, 4)) on this front
         self._handle_local = {name: self._handle_nodes(mask) for name, mask in self.handle_masks.items()}
+        # the front rows of the tets that hold a stress offset (all of them are on this front)
+        row_of = np.full(len(self.model.tets), -1, dtype=np.int64)
+        row_of[lay.front_tets] = np.arange(len(lay.front_tets))
+        self._offset_rows = row_of[self._offset_ids]
         # implicit integrator: row-major Dm^-1 and volumes of the front (gathered only for an implicit
         # layout: step() rebuilds the layout when the integrator changes), and the warm start of its
         # conjugate gradients (the last step's velocity change; a new front starts from zero)
@@ -262,8 +270,7 @@ class Simulator:
         if not np.all(leaves == 1):
             raise InputError("the front must cover every leaf exactly once (a tet and its ancestor, or a gap)")
         self._sync_pool()
-        self._initialise_new_vertices(front_tets)
-        self._set_front(front_tets)
+        self._switch_front(front_tets)
 
     def set_state(self, positions=None, velocities=None):
         """Overwrite the pool positions and/or velocities (V, 3) [m, m/s] of the front's vertices.
@@ -345,8 +352,7 @@ class Simulator:
                 if res.refined:
                     self.totals["refinements"] += res.refined
                     self._mark_refined(res.front_tets)
-                    self._initialise_new_vertices(res.front_tets)
-                    self._set_front(res.front_tets)
+                    self._switch_front(res.front_tets)
                     x0, v0 = self._x.copy(), self._v.copy()
         max_strain = float(np.abs(self._strain).max(initial=0.0)) if guard_resets == 0 else float("nan")
         per_rate = np.diff(self.layout.rate_offsets).tolist()
@@ -360,8 +366,7 @@ class Simulator:
             refined, coarsened = res.refined, res.coarsened
             self._mark_refined(res.front_tets)
             if refined or coarsened:
-                self._initialise_new_vertices(res.front_tets)
-                self._set_front(res.front_tets)
+                self._switch_front(res.front_tets)
         self.totals["refinements"] += refined
         self.totals["coarsenings"] += coarsened
         self.totals["guard_events"] += guard_events
@@ -485,7 +490,60 @@ class Simulator:
             if np.any(force) or np.any(torque):
                 nodes, weights = self._handle_local[name]
                 handle_forces(self._x, nodes, weights, force, torque, f_ext)
+        if len(self._offset_rows):
+            # the prestress of the offset tets at the frame's start deformation: held for the frame
+            # like the handles' loads (it turns with the tet from frame to frame)
+            lay = self.layout
+            local = lay.local_tets[self._offset_rows]
+            ids = lay.front_tets[self._offset_rows]
+            F = offsets.deformation_gradients(self._x[local], self.model.Dm_inv[ids])
+            forces = offsets.stress_forces(F, self.model.Dm_inv[ids], self.model.rest_volume[ids], self._offset_values)
+            np.add.at(f_ext, local.reshape(-1), forces.reshape(-1, 3))
         return f_ext
+
+    def _switch_front(self, new_front):
+        """Move from the current front to ``new_front`` (pool state synced): offsets, new vertices, layout.
+
+        With ``switching.stress_offset``, every tet that coarsens takes a stress offset from the
+        tets it replaces (:func:`offsets.coarsening_offsets`); offsets of tets that leave the
+        front are dropped.
+        """
+        new_front = np.asarray(new_front, dtype=np.int32)
+        m = self.model
+        old = self.layout.front_tets
+        on_new = np.zeros(len(m.tets), dtype=bool)
+        on_new[new_front] = True
+        keep = on_new[self._offset_ids]
+        ids, values = self._offset_ids[keep], self._offset_values[keep]
+        if self.config.stress_offset:
+            new_owner = front_owner(m, new_front)
+            holder = new_owner[old]
+            moved = (holder >= 0) & (holder != old)  # old tets now inside a coarser new one
+            if moved.any():
+                replaced = old[moved]
+                coarse, replaced_by = np.unique(holder[moved], return_inverse=True)
+                had = np.zeros((len(replaced), 6))
+                if len(self._offset_ids):
+                    at = np.searchsorted(self._offset_ids, replaced)
+                    at = np.minimum(at, len(self._offset_ids) - 1)
+                    hit = self._offset_ids[at] == replaced
+                    had[hit] = self._offset_values[at[hit]]
+                new_values, _ = offsets.coarsening_offsets(m, coarse, replaced, replaced_by.reshape(-1),
+                                                           self.positions, had)
+                ids = np.concatenate([ids, coarse.astype(np.int32)])
+                values = np.concatenate([values, new_values])
+                order = np.argsort(ids, kind="stable")
+                ids, values = ids[order], values[order]
+        self._offset_ids, self._offset_values = ids.astype(np.int32), np.ascontiguousarray(values)
+        self._initialise_new_vertices(new_front)
+        self._set_front(new_front)
+
+    def stress_offsets(self):
+        """Return ``(tet_ids (k,) int32, offsets (k, 6) [Pa])``: the front tets that hold a stress offset (copies).
+
+        Voigt second Piola-Kirchhoff prestress in each tet's material frame (``switching.stress_offset``).
+        """
+        return self._offset_ids.copy(), self._offset_values.copy()
 
     def _initialise_new_vertices(self, new_front):
         """Give vertices that join the front the position and velocity of their edge midpoint.
@@ -573,6 +631,10 @@ class Simulator:
         kinetic = 0.5 * float(np.sum(lay.mass * np.sum(self._v ** 2, axis=1)))
         elastic = float(kernels.elastic_energy(lay.local_tets, lay.front_tets, lay.tet_mat, self._x,
                                                self.model.Dm_inv, self.model.rest_volume, self.model.C_table))
+        if len(self._offset_rows):  # the prestress's work V S_off . e
+            ids = lay.front_tets[self._offset_rows]
+            F = offsets.deformation_gradients(self._x[lay.local_tets[self._offset_rows]], self.model.Dm_inv[ids])
+            elastic += float(offsets.prestress_energy(F, self.model.rest_volume[ids], self._offset_values).sum())
         potential = -float(np.sum(lay.mass * (self._x @ self.config.gravity)))
         return {"kinetic": kinetic, "elastic": elastic, "potential": potential,
                 "total": kinetic + elastic + potential}
@@ -637,7 +699,8 @@ class Simulator:
                 "totals": dict(self.totals), "refined_at": self._refined_at.copy(),
                 "runtime_handles": {k: np.flatnonzero(m) for k, m in self.handle_masks.items()
                                     if k not in self._scene_handles},
-                "implicit_dv": self._pool_dv()}
+                "implicit_dv": self._pool_dv(),
+                "stress_offsets": (self._offset_ids.copy(), self._offset_values.copy())}
 
     def _pool_dv(self):
         """Return the implicit warm start (V, 3) [m/s] over the pool (zero off the front)."""
@@ -660,6 +723,9 @@ class Simulator:
             mask = np.zeros(len(self.positions), dtype=bool)
             mask[ids] = True
             self.handle_masks[name] = mask
+        ids, values = snap.get("stress_offsets", (np.zeros(0, dtype=np.int32), np.zeros((0, 6))))
+        self._offset_ids = np.asarray(ids, dtype=np.int32).copy()
+        self._offset_values = np.asarray(values, dtype=np.float64).reshape(-1, 6).copy()
         self._set_front(np.asarray(snap["front_tets"], dtype=np.int32))
         if "implicit_dv" in snap:  # older snapshots have none: the warm start is zero then
             self._dv[:] = np.asarray(snap["implicit_dv"])[self.layout.active]

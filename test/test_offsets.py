@@ -1,0 +1,163 @@
+"""Stress offsets at coarsening (switching.stress_offset): the coarse tet starts in its children's equilibrium."""
+
+import numpy as np
+import pytest
+
+from test_sim import box_tree
+from tet_adaptive_ros.sim import Simulator
+from tet_adaptive_ros.sim import offsets
+from tet_adaptive_ros.sim.model import build_model
+
+RATE = 60.0
+WALL = [{"name": "wall", "box": {"min": [-1, -1, -1], "max": [1e-6, 1, 1]}}]
+
+
+@pytest.fixture(scope="module")
+def soft_model():
+    """A soft 0.4 m cantilever (1e5 Pa, 1 level: 192 level-0 tets over 1536 leaves)."""
+    return build_model(box_tree(cells=(8, 2, 2), levels=1, youngs=1e5))
+
+
+def _config(**extra):
+    cfg = {"gravity": [0.0, 0.0, -9.81], "frame_rate": RATE, "fixed": WALL,
+           "damping": {"kelvin_voigt": 1e-4, "mass": 30.0}, "mode": "finest"}
+    cfg.update(extra)
+    return cfg
+
+
+@pytest.fixture(scope="module")
+def sagging(soft_model):
+    """The cantilever settled 2 s at the leaves (a snapshot)."""
+    sim = Simulator(soft_model, _config())
+    for _ in range(int(2 * RATE)):
+        sim.step(1.0 / RATE)
+    return sim.snapshot()
+
+
+def _level(model, lev):
+    lo, hi = model.tree.level_offsets[lev], model.tree.level_offsets[lev + 1]
+    return np.arange(lo, hi, dtype=np.int32)
+
+
+def test_affine_homogeneous_gives_no_offset(soft_model):
+    """Children under the parent's own affine map and the same C exert its forces: offsets vanish."""
+    m = soft_model
+    rng = np.random.default_rng(3)
+    F = np.eye(3) + 0.05 * rng.standard_normal((3, 3))
+    positions = m.rest_positions @ F.T + np.array([0.01, -0.02, 0.03])
+    coarse = _level(m, 0)
+    kids = m.tree.tet_children[coarse]
+    replaced = kids.reshape(-1)
+    out, misfit = offsets.coarsening_offsets(m, coarse, replaced, np.repeat(np.arange(len(coarse)), 8), positions)
+    scale = np.abs(offsets.elastic_forces(m, coarse, positions)).max() / m.rest_volume[coarse].max() ** (2 / 3)
+    assert np.abs(out).max() < 1e-9 * max(scale, 1.0)
+    assert misfit.max() < 1.0  # a relative misfit of a zero difference: any value < 1 is round-off
+
+
+def test_prestress_forces_are_the_gradient_of_its_work(soft_model):
+    """Forces of an offset are -d(V S_off . e)/dx (finite differences), with no net force or torque."""
+    m = soft_model
+    rng = np.random.default_rng(5)
+    ids = _level(m, 0)[:6]
+    positions = m.rest_positions + 0.003 * rng.standard_normal(m.rest_positions.shape)
+    S = 1e3 * rng.standard_normal((len(ids), 6))
+    corners = positions[m.tets[ids]]
+    f = offsets.stress_forces(offsets.deformation_gradients(corners, m.Dm_inv[ids]), m.Dm_inv[ids],
+                              m.rest_volume[ids], S)
+
+    def work(c):
+        return offsets.prestress_energy(offsets.deformation_gradients(c, m.Dm_inv[ids]), m.rest_volume[ids], S)
+
+    h = 1e-7
+    for node in range(4):
+        for d in range(3):
+            cp, cm = corners.copy(), corners.copy()
+            cp[:, node, d] += h
+            cm[:, node, d] -= h
+            grad = (work(cp) - work(cm)) / (2 * h)
+            np.testing.assert_allclose(f[:, node, d], -grad, rtol=1e-5, atol=1e-9 * np.abs(f).max())
+    np.testing.assert_allclose(f.sum(axis=1), 0.0, atol=1e-12 * np.abs(f).max())
+    torque = np.cross(corners, f).sum(axis=1)
+    np.testing.assert_allclose(torque, 0.0, atol=1e-10 * np.abs(f).max())
+
+
+def test_coarsening_a_sagging_body_does_not_spring_back(soft_model, sagging):
+    """Pinned to level 0 from a settled leaf state, the offset front goes on as the leaves do.
+
+    Without offsets the coarse front (stiffer in bending, its edges straightened) springs up by
+    tens of millimetres; with them its corners follow the leaf run's continuation.
+    """
+    m = soft_model
+    corners = np.unique(m.tets[_level(m, 0)])
+    moved = {}
+    for label, cfg in (("leaves", _config()), ("plain", _config()),
+                       ("offset", _config(switching={"stress_offset": True}))):
+        sim = Simulator(m, cfg)
+        sim.restore(sagging)
+        start = sim.vertex_positions()[corners]
+        if label != "leaves":
+            sim.set_front(_level(m, 0))
+        for _ in range(int(RATE // 2)):
+            sim.step(1.0 / RATE)
+        moved[label] = np.abs(sim.vertex_positions()[corners] - start).max()
+        if label == "offset":
+            ids, values = sim.stress_offsets()
+            np.testing.assert_array_equal(ids, _level(m, 0))
+            assert np.all(np.isfinite(values)) and np.abs(values).max() > 0
+    assert moved["plain"] > 10 * moved["leaves"]
+    assert abs(moved["offset"] - moved["leaves"]) < 0.5 * moved["leaves"] + 1e-4
+
+
+def test_offsets_drop_on_refinement_and_survive_snapshots(soft_model, sagging):
+    """Refined tets lose their offset; snapshot / restore carries the offsets bitwise."""
+    m = soft_model
+    sim = Simulator(m, _config(switching={"stress_offset": True}))
+    sim.restore(sagging)
+    sim.set_front(_level(m, 0))
+    sim.step(1.0 / RATE)
+    snap = sim.snapshot()
+    after = [sim.step(1.0 / RATE) and sim.vertex_positions() for _ in range(3)][-1]
+    sim.restore(snap)
+    again = [sim.step(1.0 / RATE) and sim.vertex_positions() for _ in range(3)][-1]
+    np.testing.assert_array_equal(after, again)
+    # refine the first 10 level-0 tets: their offsets go, the others stay
+    lvl0 = _level(m, 0)
+    front = np.concatenate([lvl0[10:], m.tree.tet_children[lvl0[:10]].reshape(-1)])
+    sim.set_front(front)
+    ids, _ = sim.stress_offsets()
+    np.testing.assert_array_equal(ids, lvl0[10:])
+    # coarsening tets that hold offsets hands theirs on through their forces: back to level 0
+    # (the 10 refined ones get new offsets from their children, the others keep theirs)
+    before = dict(zip(*sim.stress_offsets()))
+    sim.set_front(lvl0)
+    ids, values = sim.stress_offsets()
+    np.testing.assert_array_equal(ids, lvl0)
+    for t, v in zip(ids[10:], values[10:]):
+        np.testing.assert_array_equal(v, before[t])
+
+
+def test_prestressed_front_conserves_energy(soft_model, sagging):
+    """Undamped, without gravity, the offset front's energy (the prestress's work counted) is conserved.
+
+    The body swings up (the gravity it was balanced against is gone): as well as the plain front
+    does at the same step, at frames short enough for the prestress, held over each frame, to
+    follow the swing (600 Hz here: at 60 Hz such a swing keeps 3 %).
+    """
+    m = soft_model
+    spread = {}
+    for off in (False, True):
+        cfg = _config(gravity=[0.0, 0.0, 0.0], damping={"kelvin_voigt": 0.0, "mass": 0.0}, frame_rate=600.0,
+                      switching={"stress_offset": off}, multirate={"enabled": False})
+        sim = Simulator(m, cfg)
+        sim.restore(sagging)
+        sim.set_front(_level(m, 0))
+        energies = []
+        for _ in range(300):
+            sim.step(1.0 / 600.0)
+            energies.append(sim.energy())
+        total = np.array([e["total"] for e in energies])
+        kinetic = np.array([e["kinetic"] for e in energies])
+        assert kinetic.max() > 0.1  # J: it swings
+        spread[off] = np.ptp(total) / kinetic.max()
+    assert spread[True] < 0.015
+    assert spread[True] < 1.5 * spread[False]

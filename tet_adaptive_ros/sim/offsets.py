@@ -1,0 +1,136 @@
+"""Stress offsets: a coarse tet that takes over from finer ones starts in their equilibrium.
+
+When a coarse tet replaces finer front tets, its elastic forces at the current deformation are
+not theirs: their edge midpoints snap onto its straight edges, its estimated ``C`` is not their
+inhomogeneous material, and a linear tet is stiffer in bending than its children. Left alone,
+a settled, sagging body springs back at every coarsening (issue 11). Switched on with
+``switching.stress_offset``, the simulator takes at each coarsening a **stress offset** for the
+new coarse tet: the constant second Piola-Kirchhoff stress ``S_off`` (Voigt 6, Pa, material
+frame) whose corner forces make up the difference between the replaced tets' forces, carried to
+the coarse tet's corners by its linear interpolation, and the coarse tet's own. A tet has 12
+force components, 6 of them rigid (net force and torque, zero for both force sets), so the 6
+stresses represent the difference exactly up to the small torque of moving midpoint forces onto
+straight edges (a least-squares fit). From then on the tet is prestressed, ``P = F (C e + S_off)``:
+the offset turns with the tet and does work ``V S_off . e`` (counted in the elastic energy).
+It stays while the tet is on the front and is dropped when the tet refines (the children carry
+the state from there); a tet that coarsens further hands its offset on through its forces.
+
+Everything is vectorised numpy over the tets involved (coarsening events and the front tets that
+hold an offset), nothing loops per tet in Python.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .model import SimModel
+
+# Voigt index pairs with engineering shear (kernels._green): e = (E00, E11, E22, 2E12, 2E02, 2E01)
+_VOIGT_I = np.array([0, 1, 2, 1, 0, 0])
+_VOIGT_J = np.array([0, 1, 2, 2, 2, 1])
+
+
+def deformation_gradients(corners, Dm_inv):
+    """F (k, 3, 3) of tets with deformed corners (k, 4, 3) [m] and rest Dm^-1 (k, 3, 3) [1/m]."""
+    Ds = np.transpose(corners[:, 1:] - corners[:, :1], (0, 2, 1))  # columns are edges
+    return Ds @ Dm_inv
+
+
+def green_strain(F):
+    """Voigt Green strain (k, 6) with engineering shear of F (k, 3, 3)."""
+    E = 0.5 * (np.transpose(F, (0, 2, 1)) @ F - np.eye(3))
+    e = E[:, _VOIGT_I, _VOIGT_J]
+    e[:, 3:] *= 2.0
+    return e
+
+
+def _tensor(S):
+    """Symmetric (k, 3, 3) of Voigt stresses (k, 6) (stresses: no factor 2 on the shear)."""
+    out = np.empty((len(S), 3, 3))
+    out[:, _VOIGT_I, _VOIGT_J] = S
+    out[:, _VOIGT_J, _VOIGT_I] = S
+    return out
+
+
+def stress_forces(F, Dm_inv, volume, S):
+    """Nodal forces (k, 4, 3) [N] of second Piola-Kirchhoff stresses S (k, 6) [Pa] in tets with F (k, 3, 3).
+
+    ``f = -V P Dm^-T`` with ``P = F S`` for nodes 1..3 (columns), node 0 the negative sum, as the
+    kernels compute it; ``volume`` (k,) m^3.
+    """
+    H = -volume[:, None, None] * (F @ _tensor(S) @ np.transpose(Dm_inv, (0, 2, 1)))
+    forces = np.empty((len(F), 4, 3))
+    forces[:, 1:] = np.transpose(H, (0, 2, 1))
+    forces[:, 0] = -forces[:, 1:].sum(axis=1)
+    return forces
+
+
+def elastic_forces(model: SimModel, tet_ids, positions, offsets=None):
+    """St. Venant-Kirchhoff nodal forces (k, 4, 3) [N] of global tets ``tet_ids`` (k,) over pool ``positions`` (V, 3).
+
+    ``offsets`` (k, 6) [Pa], when given, is added to each tet's stress (a prestress).
+    """
+    ids = np.asarray(tet_ids, dtype=np.int64)
+    F = deformation_gradients(positions[model.tets[ids]], model.Dm_inv[ids])
+    S = np.einsum("kij,kj->ki", model.C_table[model.material_index[ids]], green_strain(F))
+    if offsets is not None:
+        S = S + offsets
+    return stress_forces(F, model.Dm_inv[ids], model.rest_volume[ids], S)
+
+
+def rest_barycentric(model: SimModel, tet_ids, points):
+    """Barycentric coordinates (k, 4) of rest-space ``points`` (k, 3) [m] in global tets ``tet_ids`` (k,)."""
+    ids = np.asarray(tet_ids, dtype=np.int64)
+    X0 = model.rest_positions[model.tets[ids, 0]]
+    lam = np.einsum("kij,kj->ki", model.Dm_inv[ids], points - X0)
+    return np.concatenate([1.0 - lam.sum(axis=1, keepdims=True), lam], axis=1)
+
+
+def coarsening_offsets(model: SimModel, coarse, replaced, replaced_by, positions, replaced_offsets=None):
+    """Stress offsets (k, 6) [Pa] for coarse tets that take over from finer front tets.
+
+    ``coarse`` (k,) global ids of the new coarse tets; ``replaced`` (m,) the front tets they
+    replace and ``replaced_by`` (m,) the row in ``coarse`` of each one's ancestor;
+    ``positions`` (V, 3) the pool positions of the front being left [m];
+    ``replaced_offsets`` (m, 6) the offsets those tets carried (zero if None). Returns
+    ``(offsets (k, 6), misfit (k,))``: misfit is the part of the force difference the 6 stresses
+    cannot carry, relative to it (rigid-body torque of straightening the edges; ~0).
+    """
+    coarse = np.asarray(coarse, dtype=np.int64)
+    replaced = np.asarray(replaced, dtype=np.int64)
+    replaced_by = np.asarray(replaced_by, dtype=np.int64)
+    k = len(coarse)
+    if k == 0:
+        return np.zeros((0, 6)), np.zeros(0)
+    fine = elastic_forces(model, replaced, positions, replaced_offsets)  # (m, 4, 3)
+    # carried to the coarse corners by the coarse tet's linear interpolation: the virtual work of
+    # the fine forces under the coarse shape functions (what the hanging elimination does)
+    nodes = model.tets[replaced].reshape(-1)
+    owner = np.repeat(replaced_by, 4)
+    bary = rest_barycentric(model, coarse[owner], model.rest_positions[nodes])  # (4m, 4)
+    target = np.zeros((k, 4, 3))
+    np.add.at(target, owner, bary[:, :, None] * fine.reshape(-1, 1, 3))
+    F = deformation_gradients(positions[model.tets[coarse]], model.Dm_inv[coarse])
+    own = np.einsum("kij,kj->ki", model.C_table[model.material_index[coarse]], green_strain(F))
+    Dm_inv, vol = model.Dm_inv[coarse], model.rest_volume[coarse]
+    diff = (target - stress_forces(F, Dm_inv, vol, own)).reshape(k, 12)
+    # the force map is linear in S: its 6 columns are the forces of unit stresses
+    A = np.stack([stress_forces(F, Dm_inv, vol, np.broadcast_to(np.eye(6)[j], (k, 6))).reshape(k, 12)
+                  for j in range(6)], axis=2)  # (k, 12, 6)
+    AtA = np.transpose(A, (0, 2, 1)) @ A
+    Atd = np.einsum("kij,ki->kj", A, diff)
+    offsets = np.linalg.solve(AtA, Atd[:, :, None])[:, :, 0]
+    misfit = (np.linalg.norm(np.einsum("kij,kj->ki", A, offsets) - diff, axis=1)
+              / np.maximum(np.linalg.norm(diff, axis=1), 1e-300))
+    bad = ~np.all(np.isfinite(offsets), axis=1)
+    offsets[bad] = 0.0  # a degenerate tet (cannot happen for a valid state) keeps no offset
+    return offsets, misfit
+
+
+def prestress_energy(F, volume, offsets):
+    """Work [J] (k,) of prestresses ``offsets`` (k, 6) [Pa] over Green strains of F (k, 3, 3): V S_off . e."""
+    return volume * np.einsum("ki,ki->k", offsets, green_strain(F))
+
+
+__all__ = ["deformation_gradients", "green_strain", "stress_forces", "elastic_forces", "rest_barycentric",
+           "coarsening_offsets", "prestress_energy"]
