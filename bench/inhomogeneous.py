@@ -76,6 +76,10 @@ def main(argv=None):
     ap.add_argument("--only", nargs="*", help="run only these bodies")
     ap.add_argument("--reuse-full", action="store_true",
                     help="reuse a cached full-resolution run with the same settings (for iterating)")
+    ap.add_argument("--switching", default="{}", metavar="JSON",
+                    help='more switching settings of the adaptive runs, e.g. \'{"indicator": "traction"}\'')
+    ap.add_argument("--no-gap-rule-run", action="store_true", help="skip the run without the bounds-gap rule")
+    ap.add_argument("--no-pinned", action="store_true", help="skip the pinned levels' runs")
     ap.add_argument("--replot", metavar="IN.json", help="only draw --png from an earlier --json file")
     args = ap.parse_args(argv)
     if args.replot:
@@ -98,12 +102,15 @@ def main(argv=None):
         embed = finest_vertices(tree)
         base = dict(scene.simulation)
         full = full_run(model, base, args.duration, RATE, embed, reuse=args.reuse_full)
-        out = {"name": name, "levels": args.levels, "leaves": int(tree.level_offsets[-1] - tree.level_offsets[-2])}
-        out.update(figures(full, run(model, base, args.duration, RATE, embed, f"{name} adaptive")))
-        off = dict(base, switching={"max_bounds_gap": 1e6})
-        out["without_gap_rule"] = figures(full, run(model, off, args.duration, RATE, embed, f"{name} no gap rule"))
+        out = {"name": name, "levels": args.levels, "leaves": int(tree.level_offsets[-1] - tree.level_offsets[-2]),
+               "switching": json.loads(args.switching)}
+        adaptive = dict(base, switching=json.loads(args.switching))
+        out.update(figures(full, run(model, adaptive, args.duration, RATE, embed, f"{name} adaptive")))
+        if not args.no_gap_rule_run:
+            off = dict(base, switching=dict(json.loads(args.switching), max_bounds_gap=1e6))
+            out["without_gap_rule"] = figures(full, run(model, off, args.duration, RATE, embed, f"{name} no gap rule"))
         out["pinned"] = []
-        for level in range(min(2, tree.n_levels - 1)):
+        for level in range(0 if args.no_pinned else min(2, tree.n_levels - 1)):
             res = run(model, dict(base, mode="level", level=level), args.duration, RATE, embed, f"{name} level {level}")
             out["pinned"].append(dict(level=level, **figures(full, res)))
         out["full_seconds"] = float(full["wall"].sum())
@@ -129,7 +136,7 @@ def plot(outdir, results):
     import matplotlib.pyplot as plt
     fig, axes = plt.subplots(1, len(results), figsize=(3.6 * len(results), 3.4), squeeze=False)
     for ax, r in zip(axes[0], results):
-        runs = [("adaptive", r, "o"), ("no gap rule", r["without_gap_rule"], "x")]
+        runs = [("adaptive", r, "o")] + ([("no gap rule", r["without_gap_rule"], "x")] if "without_gap_rule" in r else [])
         runs += [(f"level {p['level']}", p, "s") for p in r["pinned"]]
         for label, f, marker in runs:
             # a run on the full front has no error at all: drawn on the floor, so that it shows

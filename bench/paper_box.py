@@ -38,6 +38,8 @@ def main(argv=None):
                     help="also run these levels pinned (mode=level) as reference points")
     ap.add_argument("--reuse-full", action="store_true",
                     help="reuse a cached full-resolution run with the same settings (for iterating)")
+    ap.add_argument("--switching", default="{}", metavar="JSON",
+                    help='more switching settings of the adaptive runs, e.g. \'{"indicator": "traction"}\'')
     args = ap.parse_args(argv)
 
     scene = default_box_scene().with_overrides(body=BoxBody(cells=tuple(args.cells)), levels=args.levels)
@@ -48,7 +50,7 @@ def main(argv=None):
     full = full_run(model, base, args.duration, RATE, embed, reuse=args.reuse_full)
 
     def adaptive(T3):
-        sim = dict(base, mode="adaptive", switching=dict(base.get("switching", {}), T3=T3))
+        sim = dict(base, mode="adaptive", switching=dict(base.get("switching", {}), **json.loads(args.switching), T3=T3))
         res = run(model, sim, args.duration, RATE, embed, f"adaptive T3={T3:g}")
         cmp = compare(full, res, length=max(scene.body.size))
         cmp["T3"] = T3
@@ -70,6 +72,7 @@ def main(argv=None):
     at_tip = tree.rest_positions[embed[0], 0] > 0.4 - 1e-9
     out["final_tip_deflection_m"] = float(
         (full["positions"][-1, :, 2] - tree.rest_positions[embed[0], 2])[at_tip].mean())
+    out["switching"] = json.loads(args.switching)
     out["sweep"] = [public(c) for c in sweep]
     if pinned:
         out["pinned_levels"] = pinned

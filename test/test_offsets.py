@@ -161,3 +161,24 @@ def test_prestressed_front_conserves_energy(soft_model, sagging):
         spread[off] = np.ptp(total) / kinetic.max()
     assert spread[True] < 0.015
     assert spread[True] < 1.5 * spread[False]
+
+
+def test_refining_puts_the_vertices_back_where_they_left(soft_model, sagging):
+    """Coarsen a bent leaf front to level 0 and refine it at once: every vertex is back (round-off).
+
+    The left vertices keep their offset from their edge midpoints in the coarse tet's rest
+    space; without stress_offset they come back on the straight edges.
+    """
+    m = soft_model
+    leaves = np.arange(*m.tree.level_offsets[1:3]).astype(np.int32)
+    for off in (True, False):
+        sim = Simulator(m, _config(switching={"stress_offset": off}))
+        sim.restore(sagging)
+        before = sim.vertex_positions()
+        sim.set_front(_level(m, 0))
+        sim.set_front(leaves)
+        gap = np.abs(sim.vertex_positions() - before).max()
+        if off:
+            assert gap < 1e-12
+        else:
+            assert gap > 1e-5  # m: the sag bends the edges by tens of micrometres

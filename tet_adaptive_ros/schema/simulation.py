@@ -25,6 +25,7 @@ MAX_LOAD = 1.0e6
 Load = vec3(ge=-MAX_LOAD, le=MAX_LOAD)
 Mode = choice("adaptive", "finest", "level")
 IntegratorType = choice("explicit", "implicit")
+Indicator = choice("strain", "traction")
 
 
 class Damping(Strict):
@@ -114,6 +115,10 @@ class Switching(Strict):
         0.1, description="in adaptive mode, tets whose leaves' Voigt-Reuss gap (the tree's C_bounds_gap) exceeds "
                          "this are never on the front, whatever the strain: a constant-strain tet cannot stand for "
                          "layers or an interface in or beside it (1e6 turns the rule off)")
+    indicator: Indicator = Field(
+        "strain", description="what jumps between front neighbours the refinement indicator compares: the "
+                              "strain, or the stress traction on the shared face (continuous across material "
+                              "interfaces, so an inhomogeneous body refines only where it is not resolved)")
     stress_offset: Flag = Field(
         False, description="a tet that coarsens keeps the difference between its children's forces and its own as "
                            "a prestress (its stress offset), so that it starts in their equilibrium instead of "

@@ -52,6 +52,7 @@ FLAT_FIELDS = {
     "coarsen_indicator": (S.Switching, "coarsen_indicator", ("switching", "coarsen_indicator")),
     "max_bounds_gap": (S.Switching, "max_bounds_gap", ("switching", "max_bounds_gap")),
     "stress_offset": (S.Switching, "stress_offset", ("switching", "stress_offset")),
+    "indicator": (S.Switching, "indicator", ("switching", "indicator")),
     "update_every": (S.Switching, "update_every", ("switching", "update_every")),
     "min_dwell": (S.Switching, "min_dwell", ("switching", "min_dwell")),
     "size_exponent": (S.Switching, "size_exponent", ("switching", "size_exponent")),
@@ -132,6 +133,7 @@ class SimConfig:
     coarsen_indicator: float = _default("coarsen_indicator")
     max_bounds_gap: float = _default("max_bounds_gap")
     stress_offset: bool = _default("stress_offset")
+    indicator: str = _default("indicator")
     update_every: int = _default("update_every")
     min_dwell: int = _default("min_dwell")
     size_exponent: float = _default("size_exponent")

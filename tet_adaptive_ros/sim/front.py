@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from ..mesh.topology import TET_FACES
 from .model import SimModel
 
 
@@ -202,6 +203,50 @@ def descend_to_trusted(model: SimModel, front_tets, trusted) -> np.ndarray:
         front = np.concatenate([front[~bad], tree.tet_children[front[bad]].reshape(-1)])
 
 
+def jump_measure(model: SimModel, tet_ids, strain, indicator):
+    """The quantity whose jumps between front tets the indicator compares, (k, 6) Voigt, strain units.
+
+    ``"strain"``: the Green strain itself (k, 6). ``"traction"``: the second Piola-Kirchhoff
+    stress ``C e`` of each tet's own material over the body's stiffest modulus (the largest
+    eigenvalue of any ``C``), a stress in strain units: across a material interface stress
+    tractions are continuous where strains are not, so an inhomogeneous body that is resolved
+    shows no jumps, and one that is not (bending on coarse tets) does.
+    """
+    strain = np.asarray(strain, dtype=np.float64)
+    if indicator == "strain":
+        return strain
+    C = model.C_table[model.material_index[np.asarray(tet_ids)]]
+    return np.einsum("kij,kj->ki", C, strain) / model.stiffest_modulus
+
+
+def _voigt_tensor(q):
+    """Symmetric (k, 3, 3) of Voigt stresses (k, 6)."""
+    out = np.empty((len(q), 3, 3))
+    ii, jj = np.array([0, 1, 2, 1, 0, 0]), np.array([0, 1, 2, 2, 2, 1])
+    out[:, ii, jj] = q
+    out[:, jj, ii] = q
+    return out
+
+
+def _face_normals(model: SimModel, tet_ids):
+    """Unit rest-space normals (k, 4, 3) of the faces opposite each node of tets ``tet_ids`` (k,)."""
+    p = model.rest_positions[model.tets[tet_ids]][:, TET_FACES]  # (k, 4, 3 corners, 3)
+    n = np.cross(p[:, :, 1] - p[:, :, 0], p[:, :, 2] - p[:, :, 0])
+    return n / np.linalg.norm(n, axis=2, keepdims=True)
+
+
+def _face_jumps(model, front_tets, q, own, has, pos_of, indicator):
+    """(nF, 4) magnitude of the jump of ``q`` to the front tet across each face (0 where none)."""
+    other = q[pos_of[np.maximum(own, 0)]]  # (nF, 4, 6)
+    if indicator == "strain":
+        jump = np.sqrt(((q[:, None, :] - other) ** 2).sum(axis=2))
+    else:  # the traction on the shared face: the part of the stress that must be continuous
+        n = _face_normals(model, front_tets)
+        diff = _voigt_tensor((q[:, None, :] - other).reshape(-1, 6)).reshape(len(q), 4, 3, 3)
+        jump = np.linalg.norm(np.einsum("kfij,kfj->kfi", diff, n), axis=2)
+    return np.where(has, jump, 0.0)
+
+
 @dataclass
 class SwitchResult:
     """Outcome of one front update."""
@@ -221,8 +266,10 @@ def update_front(model: SimModel, front_tets, front_strain, positions, cfg, forc
 
     front_tets (nF,) global ids; front_strain (nF, 6) their Voigt strains; positions (V, 3) pool
     positions (used for parents' strains); cfg a SimConfig; force_refine optional (nF,) bool.
-    Refinement: any ``alpha^(m)`` outside ``valid_range`` or the strain jump to a face neighbour
-    on the front, over the largest strain on the front (floored), above ``T3``. Coarsening needs
+    Refinement: any ``alpha^(m)`` outside ``valid_range`` or the jump to a face neighbour on the
+    front, over the largest value on the front (floored), above ``T3``; the jump of the strain,
+    or with ``cfg.indicator`` "traction" of the stress traction on the shared face
+    (:func:`jump_measure`). Coarsening needs
     all three paper conditions plus hysteresis: the parent's strain inside its range shrunk by
     ``coarsen_hysteresis``, all 8 children on the front, and every child's strain jump to the
     parent and its own indicator below ``coarsen_indicator * T3`` (judged at the parent's size),
@@ -239,14 +286,15 @@ def update_front(model: SimModel, front_tets, front_strain, positions, cfg, forc
     pos_of[front_tets] = np.arange(len(front_tets), dtype=np.int32)
     vr = tree.valid_range[front_tets]
     out_of_range = np.any((eps <= vr[:, :, 0]) | (eps >= vr[:, :, 1]), axis=1)
-    scale = max(float(np.sqrt((eps ** 2).sum(axis=1)).max(initial=0.0)), cfg.strain_floor)
+    kind = cfg.indicator
+    q = jump_measure(model, front_tets, eps, kind)
+    scale = max(float(np.sqrt((q ** 2).sum(axis=1)).max(initial=0.0)), cfg.strain_floor)
     if owner is None:
         owner = front_owner(model, front_tets)
     nbr = model.face_neighbors[front_tets]
     own = np.where(nbr >= 0, owner[np.maximum(nbr, 0)], -1)
     has = own >= 0
-    jump = np.where(has, np.sqrt(((eps[:, None, :] - eps[pos_of[np.maximum(own, 0)]]) ** 2).sum(axis=2)), 0.0)
-    jump /= scale
+    jump = _face_jumps(model, front_tets, q, own, has, pos_of, kind) / scale
     indicator = np.zeros(T)
     indicator[front_tets] = jump.max(axis=1)
     # a jump between a fine tet and its coarser neighbour also flags the coarser one
@@ -277,7 +325,8 @@ def update_front(model: SimModel, front_tets, front_strain, positions, cfg, forc
         # and the children's jumps stand for the jumps it would show
         w_parent = size_weight[tree.tet_level[cand]]
         w_kids = size_weight[tree.tet_level[kids[:, 0]]]
-        kid_jump = (np.sqrt(((eps[pos_of[kids]] - eps_parent[:, None, :]) ** 2).sum(axis=2)).max(axis=1) / scale
+        q_parent = jump_measure(model, cand, eps_parent, kind)
+        kid_jump = (np.sqrt(((q[pos_of[kids]] - q_parent[:, None, :]) ** 2).sum(axis=2)).max(axis=1) / scale
                     * w_parent)
         kid_indicator = indicator[kids].max(axis=1) / w_kids * w_parent
         limit = cfg.coarsen_indicator * cfg.T3

@@ -22,6 +22,7 @@ hold an offset), nothing loops per tet in Python.
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 from .model import SimModel
 
@@ -127,10 +128,67 @@ def coarsening_offsets(model: SimModel, coarse, replaced, replaced_by, positions
     return offsets, misfit
 
 
+@njit(nogil=True, cache=True)
+def add_prestress_forces(local, ids, x, Dm_inv, volume, offsets, out):
+    """Add the nodal forces of prestresses to ``out`` (n, 3) [N]: :func:`stress_forces` per tet, scattered.
+
+    local (k, 4) compact vertex ids of the tets; ids (k,) their global ids (rows of Dm_inv (T, 3, 3)
+    and volume (T,)); x (n, 3) compact positions [m]; offsets (k, 6) Voigt [Pa]. Runs once a
+    frame over the front tets holding an offset (one pass, no temporaries).
+    """
+    for q in range(local.shape[0]):
+        t = ids[q]
+        i0 = local[q, 0]
+        F = np.empty((3, 3))
+        for r in range(3):
+            a1 = x[local[q, 1], r] - x[i0, r]
+            a2 = x[local[q, 2], r] - x[i0, r]
+            a3 = x[local[q, 3], r] - x[i0, r]
+            for c in range(3):
+                F[r, c] = a1 * Dm_inv[t, 0, c] + a2 * Dm_inv[t, 1, c] + a3 * Dm_inv[t, 2, c]
+        s0, s1, s2, s3, s4, s5 = offsets[q, 0], offsets[q, 1], offsets[q, 2], offsets[q, 3], offsets[q, 4], offsets[q, 5]
+        vol = volume[t]
+        for r in range(3):
+            # row r of P = F S (S symmetric from Voigt: s3 = S12, s4 = S02, s5 = S01)
+            p0 = F[r, 0] * s0 + F[r, 1] * s5 + F[r, 2] * s4
+            p1 = F[r, 0] * s5 + F[r, 1] * s1 + F[r, 2] * s3
+            p2 = F[r, 0] * s4 + F[r, 1] * s3 + F[r, 2] * s2
+            total = 0.0
+            for j in range(3):  # node j + 1: -V (P Dm^-T)[r, j]
+                h = -vol * (p0 * Dm_inv[t, j, 0] + p1 * Dm_inv[t, j, 1] + p2 * Dm_inv[t, j, 2])
+                out[local[q, j + 1], r] += h
+                total += h
+            out[i0, r] -= total
+
+
+def lookup(ids, values, query):
+    """Rows of a sparse table for ``query`` (q,): ``(values (q, ...) zero where absent, found (q,) bool)``.
+
+    ``ids`` (k,) sorted unique keys, ``values`` (k, ...) their rows.
+    """
+    query = np.asarray(query)
+    out = np.zeros((len(query),) + values.shape[1:])
+    if len(ids) == 0 or len(query) == 0:
+        return out, np.zeros(len(query), dtype=bool)
+    at = np.minimum(np.searchsorted(ids, query), len(ids) - 1)
+    found = ids[at] == query
+    out[found] = values[at[found]]
+    return out, found
+
+
+def merge(ids, values, new_ids, new_values):
+    """Sparse table ``(ids, values)`` with the rows ``new_ids`` (m,) set to ``new_values`` (replacing), sorted."""
+    keep = ~np.isin(ids, new_ids)
+    ids = np.concatenate([ids[keep], np.asarray(new_ids, dtype=ids.dtype)])
+    values = np.concatenate([values[keep], new_values])
+    order = np.argsort(ids, kind="stable")
+    return ids[order], np.ascontiguousarray(values[order])
+
+
 def prestress_energy(F, volume, offsets):
     """Work [J] (k,) of prestresses ``offsets`` (k, 6) [Pa] over Green strains of F (k, 3, 3): V S_off . e."""
     return volume * np.einsum("ki,ki->k", offsets, green_strain(F))
 
 
 __all__ = ["deformation_gradients", "green_strain", "stress_forces", "elastic_forces", "rest_barycentric",
-           "coarsening_offsets", "prestress_energy"]
+           "coarsening_offsets", "add_prestress_forces", "prestress_energy", "lookup", "merge"]

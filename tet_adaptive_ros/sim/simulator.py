@@ -105,6 +105,10 @@ class Simulator:
         # Piola-Kirchhoff prestress (k, 6) [Pa], taken when a tet coarsened (see offsets.py)
         self._offset_ids = np.zeros(0, dtype=np.int32)
         self._offset_values = np.zeros((0, 6))
+        # and the vertices off the front that left it then: pool ids (k,) sorted and their offset
+        # from their parent edge's midpoint in the holding tet's rest space (k, 3) [m]
+        self._detail_ids = np.zeros(0, dtype=np.int32)
+        self._detail_values = np.zeros((0, 3))
         self._set_front(self._initial_front())
         self.last_stats = None
         self._initial_state = self.snapshot()
@@ -148,6 +152,8 @@ class Simulator:
         row_of = np.full(len(self.model.tets), -1, dtype=np.int64)
         row_of[lay.front_tets] = np.arange(len(lay.front_tets))
         self._offset_rows = row_of[self._offset_ids]
+        self._offset_local = np.ascontiguousarray(lay.local_tets[self._offset_rows])
+        self._offset_front_ids = np.ascontiguousarray(lay.front_tets[self._offset_rows])
         # implicit integrator: row-major Dm^-1 and volumes of the front (gathered only for an implicit
         # layout: step() rebuilds the layout when the integrator changes), and the warm start of its
         # conjugate gradients (the last step's velocity change; a new front starts from zero)
@@ -493,20 +499,19 @@ class Simulator:
         if len(self._offset_rows):
             # the prestress of the offset tets at the frame's start deformation: held for the frame
             # like the handles' loads (it turns with the tet from frame to frame)
-            lay = self.layout
-            local = lay.local_tets[self._offset_rows]
-            ids = lay.front_tets[self._offset_rows]
-            F = offsets.deformation_gradients(self._x[local], self.model.Dm_inv[ids])
-            forces = offsets.stress_forces(F, self.model.Dm_inv[ids], self.model.rest_volume[ids], self._offset_values)
-            np.add.at(f_ext, local.reshape(-1), forces.reshape(-1, 3))
+            offsets.add_prestress_forces(self._offset_local, self._offset_front_ids, self._x, self.model.Dm_inv,
+                                         self.model.rest_volume, self._offset_values, f_ext)
         return f_ext
 
     def _switch_front(self, new_front):
         """Move from the current front to ``new_front`` (pool state synced): offsets, new vertices, layout.
 
         With ``switching.stress_offset``, every tet that coarsens takes a stress offset from the
-        tets it replaces (:func:`offsets.coarsening_offsets`); offsets of tets that leave the
-        front are dropped.
+        tets it replaces (:func:`offsets.coarsening_offsets`), and the vertices that leave the
+        front keep their offset from their parent edge's midpoint, in the rest space of the
+        coarse tet that holds them (``F^-1`` of it), so that refining puts them back where the
+        body had them, turned and stretched with it. Offsets of tets that leave the front are
+        dropped.
         """
         new_front = np.asarray(new_front, dtype=np.int32)
         m = self.model
@@ -514,7 +519,7 @@ class Simulator:
         on_new = np.zeros(len(m.tets), dtype=bool)
         on_new[new_front] = True
         keep = on_new[self._offset_ids]
-        ids, values = self._offset_ids[keep], self._offset_values[keep]
+        self._offset_ids, self._offset_values = self._offset_ids[keep], self._offset_values[keep]
         if self.config.stress_offset:
             new_owner = front_owner(m, new_front)
             holder = new_owner[old]
@@ -522,21 +527,31 @@ class Simulator:
             if moved.any():
                 replaced = old[moved]
                 coarse, replaced_by = np.unique(holder[moved], return_inverse=True)
-                had = np.zeros((len(replaced), 6))
-                if len(self._offset_ids):
-                    at = np.searchsorted(self._offset_ids, replaced)
-                    at = np.minimum(at, len(self._offset_ids) - 1)
-                    hit = self._offset_ids[at] == replaced
-                    had[hit] = self._offset_values[at[hit]]
+                had, _ = offsets.lookup(self._offset_ids, self._offset_values, replaced)
                 new_values, _ = offsets.coarsening_offsets(m, coarse, replaced, replaced_by.reshape(-1),
                                                            self.positions, had)
-                ids = np.concatenate([ids, coarse.astype(np.int32)])
-                values = np.concatenate([values, new_values])
-                order = np.argsort(ids, kind="stable")
-                ids, values = ids[order], values[order]
-        self._offset_ids, self._offset_values = ids.astype(np.int32), np.ascontiguousarray(values)
+                self._offset_ids, self._offset_values = offsets.merge(self._offset_ids, self._offset_values,
+                                                                      coarse.astype(np.int32), new_values)
+                self._keep_details(new_front, new_owner)
         self._initialise_new_vertices(new_front)
         self._set_front(new_front)
+
+    def _keep_details(self, new_front, new_owner):
+        """Store the rest-space offsets from their edge midpoints (k, 3) of the vertices leaving the front."""
+        m, tree = self.model, self.model.tree
+        still = np.zeros(len(self.positions), dtype=bool)
+        still[m.tets[new_front].reshape(-1)] = True
+        leaving = self.layout.active[~still[self.layout.active]]
+        if len(leaving) == 0:
+            return
+        holder = new_owner[m.vertex_leaf_tet[leaving]]
+        ends = tree.vertex_parent_edge[leaving]
+        detail = self.positions[leaving] - 0.5 * (self.positions[ends[:, 0]] + self.positions[ends[:, 1]])
+        F = offsets.deformation_gradients(self.positions[m.tets[holder]], m.Dm_inv[holder])
+        rest_detail = np.linalg.solve(F, detail[:, :, None])[:, :, 0]
+        rest_detail[~np.all(np.isfinite(rest_detail), axis=1)] = 0.0
+        self._detail_ids, self._detail_values = offsets.merge(self._detail_ids, self._detail_values,
+                                                              leaving.astype(np.int32), rest_detail)
 
     def stress_offsets(self):
         """Return ``(tet_ids (k,) int32, offsets (k, 6) [Pa])``: the front tets that hold a stress offset (copies).
@@ -549,7 +564,9 @@ class Simulator:
         """Give vertices that join the front the position and velocity of their edge midpoint.
 
         Processed coarsest first so that a new vertex on an edge of new vertices sees them set.
-        Momentum is kept: lumped masses integrate the interpolated (linear) velocity exactly.
+        Momentum is kept: lumped masses integrate the interpolated (linear) velocity exactly. A
+        vertex that left the front with ``switching.stress_offset`` on gets its kept offset from the
+        midpoint back, mapped by the current ``F`` of the tet that held it (see _switch_front).
         """
         tree = self.model.tree
         was_active = np.zeros(len(self.positions), dtype=bool)
@@ -560,11 +577,22 @@ class Simulator:
             return
         new = new[np.argsort(tree.vertex_level[new], kind="stable")]
         levels = tree.vertex_level[new]
+        detail, kept = offsets.lookup(self._detail_ids, self._detail_values, new)
+        holder = self._owner[self.model.vertex_leaf_tet[new]]  # the front tet that held each one
         for lev in np.unique(levels):  # a handful of levels, not a loop per vertex
-            ids = new[levels == lev]
+            sel = levels == lev
+            ids = new[sel]
             a, b = tree.vertex_parent_edge[ids, 0], tree.vertex_parent_edge[ids, 1]
             self.positions[ids] = 0.5 * (self.positions[a] + self.positions[b])
             self.velocities[ids] = 0.5 * (self.velocities[a] + self.velocities[b])
+            back = sel & kept & ~self.fixed[new]
+            if back.any():  # where the body had them when they left (switching.stress_offset)
+                h = holder[back]
+                F = offsets.deformation_gradients(self.positions[self.model.tets[h]], self.model.Dm_inv[h])
+                self.positions[new[back]] += np.einsum("kij,kj->ki", F, detail[back])
+        if kept.any():
+            gone = np.isin(self._detail_ids, new)
+            self._detail_ids, self._detail_values = self._detail_ids[~gone], self._detail_values[~gone]
 
     # ------------------------------------------------------------------ outputs
     def vertex_positions(self):
@@ -700,7 +728,8 @@ class Simulator:
                 "runtime_handles": {k: np.flatnonzero(m) for k, m in self.handle_masks.items()
                                     if k not in self._scene_handles},
                 "implicit_dv": self._pool_dv(),
-                "stress_offsets": (self._offset_ids.copy(), self._offset_values.copy())}
+                "stress_offsets": (self._offset_ids.copy(), self._offset_values.copy()),
+                "vertex_details": (self._detail_ids.copy(), self._detail_values.copy())}
 
     def _pool_dv(self):
         """Return the implicit warm start (V, 3) [m/s] over the pool (zero off the front)."""
@@ -726,6 +755,9 @@ class Simulator:
         ids, values = snap.get("stress_offsets", (np.zeros(0, dtype=np.int32), np.zeros((0, 6))))
         self._offset_ids = np.asarray(ids, dtype=np.int32).copy()
         self._offset_values = np.asarray(values, dtype=np.float64).reshape(-1, 6).copy()
+        ids, values = snap.get("vertex_details", (np.zeros(0, dtype=np.int32), np.zeros((0, 3))))
+        self._detail_ids = np.asarray(ids, dtype=np.int32).copy()
+        self._detail_values = np.asarray(values, dtype=np.float64).reshape(-1, 3).copy()
         self._set_front(np.asarray(snap["front_tets"], dtype=np.int32))
         if "implicit_dv" in snap:  # older snapshots have none: the warm start is zero then
             self._dv[:] = np.asarray(snap["implicit_dv"])[self.layout.active]

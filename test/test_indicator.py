@@ -1,0 +1,72 @@
+"""The refinement indicator's two measures: strain jumps and stress-traction jumps (switching.indicator)."""
+
+import numpy as np
+import pytest
+
+from test_sim import box_tree
+from tet_adaptive_ros.sim.config import sim_config_from_dict
+from tet_adaptive_ros.sim.front import jump_measure, tet_strain, update_front
+from tet_adaptive_ros.sim.model import build_model
+
+SOFT, STIFF = 1e5, 1e6
+
+
+@pytest.fixture(scope="module")
+def two_material_bar():
+    """A 0.4 m bar, stiff for x < 0.2 and soft beyond, Poisson 0 (the interface on level-0 faces)."""
+    stiffness = {"kind": "regions", "youngs": SOFT, "poisson": 0.0,
+                 "regions": [{"shape": "box", "min": [-1, -1, -1], "max": [0.2, 1, 1], "youngs": STIFF}]}
+    return build_model(box_tree(cells=(8, 2, 2), levels=1, stiffness=stiffness))
+
+
+def _stretched(model, stress):
+    """Exact uniaxial stress state (Poisson 0): strain stress / E on each side, displacements continuous."""
+    x = model.rest_positions[:, 0]
+    e_stiff, e_soft = stress / STIFF, stress / SOFT
+    u = np.where(x < 0.2, e_stiff * x, e_stiff * 0.2 + e_soft * (x - 0.2))
+    out = model.rest_positions.copy()
+    out[:, 0] += u
+    return out
+
+
+def _cfg(indicator):
+    # the bounds-gap rule off and no floor: what the indicator alone says, at any load size
+    return sim_config_from_dict({"switching": {"indicator": indicator, "max_bounds_gap": 1e6, "strain_floor": 0.0}})
+
+
+def test_traction_is_stress_in_strain_units(two_material_bar):
+    m = two_material_bar
+    ids = np.arange(*m.tree.level_offsets[:2])
+    strain = tet_strain(m, ids, _stretched(m, 10.0))
+    q = jump_measure(m, ids, strain, "traction")
+    # uniaxial stress 10 Pa (to round-off of the tiny Green strain's square) over the stiffest modulus
+    np.testing.assert_allclose(q[:, 0], 10.0 / STIFF, rtol=1e-3)
+    np.testing.assert_allclose(q[:, 1:], 0.0, atol=1e-9 * 10.0 / STIFF)
+    np.testing.assert_array_equal(jump_measure(m, ids, strain, "strain"), strain)
+
+
+@pytest.mark.parametrize("indicator, refines", [("strain", True), ("traction", False)])
+def test_resolved_interface_refines_only_on_strain_jumps(two_material_bar, indicator, refines):
+    """Level 0 holds the exact solution of a bar stretched across its interface.
+
+    Its strain jumps 10x there (the stiffness ratio) while the traction is continuous: the strain
+    indicator refines the interface tets for nothing, the traction indicator leaves them.
+    """
+    m = two_material_bar
+    front = np.arange(*m.tree.level_offsets[:2]).astype(np.int32)
+    positions = _stretched(m, 10.0)
+    res = update_front(m, front, tet_strain(m, front, positions), positions, _cfg(indicator))
+    assert (res.refined > 0) == refines, res
+
+
+@pytest.mark.parametrize("indicator", ["strain", "traction"])
+def test_bending_on_coarse_tets_refines_with_either(indicator):
+    """A homogeneous cantilever bent on level 0: the jumps between its tets flag it with both measures."""
+    m = build_model(box_tree(cells=(8, 2, 2), levels=1))
+    front = np.arange(*m.tree.level_offsets[:2]).astype(np.int32)
+    rest = m.rest_positions
+    bent = rest.copy()
+    bent[:, 2] += 0.02 * (rest[:, 0] / 0.4) ** 2
+    bent[:, 0] -= 0.1 * (rest[:, 2] - 0.05) * (rest[:, 0] / 0.4)  # plane sections turn with the bend
+    res = update_front(m, front, tet_strain(m, front, bent), bent, _cfg(indicator))
+    assert res.refined > 0
