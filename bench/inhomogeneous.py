@@ -136,7 +136,9 @@ def plot(outdir, results):
     import matplotlib.pyplot as plt
     fig, axes = plt.subplots(1, len(results), figsize=(3.6 * len(results), 3.4), squeeze=False)
     for ax, r in zip(axes[0], results):
-        runs = [("adaptive", r, "o")] + ([("no gap rule", r["without_gap_rule"], "x")] if "without_gap_rule" in r else [])
+        runs = [("adaptive", r, "o")]
+        if "without_gap_rule" in r:
+            runs.append(("no gap rule", r["without_gap_rule"], "x"))
         runs += [(f"level {p['level']}", p, "s") for p in r["pinned"]]
         for label, f, marker in runs:
             # a run on the full front has no error at all: drawn on the floor, so that it shows

@@ -50,7 +50,8 @@ def main(argv=None):
     full = full_run(model, base, args.duration, RATE, embed, reuse=args.reuse_full)
 
     def adaptive(T3):
-        sim = dict(base, mode="adaptive", switching=dict(base.get("switching", {}), **json.loads(args.switching), T3=T3))
+        switching = dict(base.get("switching", {}), **json.loads(args.switching), T3=T3)
+        sim = dict(base, mode="adaptive", switching=switching)
         res = run(model, sim, args.duration, RATE, embed, f"adaptive T3={T3:g}")
         cmp = compare(full, res, length=max(scene.body.size))
         cmp["T3"] = T3

@@ -13,7 +13,7 @@ SOFT, STIFF = 1e5, 1e6
 
 @pytest.fixture(scope="module")
 def two_material_bar():
-    """A 0.4 m bar, stiff for x < 0.2 and soft beyond, Poisson 0 (the interface on level-0 faces)."""
+    """Build a 0.4 m bar, stiff for x < 0.2 and soft beyond, Poisson 0 (the interface on level-0 faces)."""
     stiffness = {"kind": "regions", "youngs": SOFT, "poisson": 0.0,
                  "regions": [{"shape": "box", "min": [-1, -1, -1], "max": [0.2, 1, 1], "youngs": STIFF}]}
     return build_model(box_tree(cells=(8, 2, 2), levels=1, stiffness=stiffness))
@@ -34,14 +34,14 @@ def _cfg(indicator):
     return sim_config_from_dict({"switching": {"indicator": indicator, "max_bounds_gap": 1e6, "strain_floor": 0.0}})
 
 
-def test_traction_is_stress_in_strain_units(two_material_bar):
+def test_traction_measure_is_the_stress(two_material_bar):
     m = two_material_bar
     ids = np.arange(*m.tree.level_offsets[:2])
     strain = tet_strain(m, ids, _stretched(m, 10.0))
     q = jump_measure(m, ids, strain, "traction")
-    # uniaxial stress 10 Pa (to round-off of the tiny Green strain's square) over the stiffest modulus
-    np.testing.assert_allclose(q[:, 0], 10.0 / STIFF, rtol=1e-3)
-    np.testing.assert_allclose(q[:, 1:], 0.0, atol=1e-9 * 10.0 / STIFF)
+    # uniaxial stress 10 Pa on both sides (to the tiny Green strain's square)
+    np.testing.assert_allclose(q[:, 0], 10.0, rtol=1e-3)
+    np.testing.assert_allclose(q[:, 1:], 0.0, atol=1e-9 * 10.0)
     np.testing.assert_array_equal(jump_measure(m, ids, strain, "strain"), strain)
 
 

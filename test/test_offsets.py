@@ -14,7 +14,7 @@ WALL = [{"name": "wall", "box": {"min": [-1, -1, -1], "max": [1e-6, 1, 1]}}]
 
 @pytest.fixture(scope="module")
 def soft_model():
-    """A soft 0.4 m cantilever (1e5 Pa, 1 level: 192 level-0 tets over 1536 leaves)."""
+    """Build a soft 0.4 m cantilever (1e5 Pa, 1 level: 192 level-0 tets over 1536 leaves)."""
     return build_model(box_tree(cells=(8, 2, 2), levels=1, youngs=1e5))
 
 
@@ -27,7 +27,7 @@ def _config(**extra):
 
 @pytest.fixture(scope="module")
 def sagging(soft_model):
-    """The cantilever settled 2 s at the leaves (a snapshot)."""
+    """Settle the cantilever 2 s at the leaves; return the snapshot."""
     sim = Simulator(soft_model, _config())
     for _ in range(int(2 * RATE)):
         sim.step(1.0 / RATE)
@@ -50,7 +50,8 @@ def test_affine_homogeneous_gives_no_offset(soft_model):
     replaced = kids.reshape(-1)
     out, misfit = offsets.coarsening_offsets(m, coarse, replaced, np.repeat(np.arange(len(coarse)), 8), positions)
     scale = np.abs(offsets.elastic_forces(m, coarse, positions)).max() / m.rest_volume[coarse].max() ** (2 / 3)
-    assert np.abs(out).max() < 1e-9 * max(scale, 1.0)
+    assert np.abs(out[:, :6]).max() < 1e-9 * max(scale, 1.0)
+    np.testing.assert_allclose(out[:, 6:], offsets.green_strain(np.broadcast_to(F, (len(coarse), 3, 3))), atol=1e-15)
     assert misfit.max() < 1.0  # a relative misfit of a zero difference: any value < 1 is round-off
 
 
@@ -61,12 +62,13 @@ def test_prestress_forces_are_the_gradient_of_its_work(soft_model):
     ids = _level(m, 0)[:6]
     positions = m.rest_positions + 0.003 * rng.standard_normal(m.rest_positions.shape)
     S = 1e3 * rng.standard_normal((len(ids), 6))
+    rows = np.concatenate([S, np.zeros((len(ids), 6))], axis=1)  # taken at rest: acting in full
     corners = positions[m.tets[ids]]
     f = offsets.stress_forces(offsets.deformation_gradients(corners, m.Dm_inv[ids]), m.Dm_inv[ids],
                               m.rest_volume[ids], S)
 
     def work(c):
-        return offsets.prestress_energy(offsets.deformation_gradients(c, m.Dm_inv[ids]), m.rest_volume[ids], S)
+        return offsets.prestress_energy(offsets.deformation_gradients(c, m.Dm_inv[ids]), m.rest_volume[ids], rows)
 
     h = 1e-7
     for node in range(4):
@@ -79,6 +81,37 @@ def test_prestress_forces_are_the_gradient_of_its_work(soft_model):
     np.testing.assert_allclose(f.sum(axis=1), 0.0, atol=1e-12 * np.abs(f).max())
     torque = np.cross(corners, f).sum(axis=1)
     np.testing.assert_allclose(torque, 0.0, atol=1e-10 * np.abs(f).max())
+
+
+def test_an_offset_tet_refines_when_its_strain_leaves_the_coarsening_state():
+    e0 = np.array([[1e-2, 0, 0, 0, 0, 2e-2]] * 4)
+    rows = np.concatenate([np.ones((4, 6)), e0], axis=1)
+    e = np.array([[1e-2, 0, 0, 0, 0, 2e-2], [0] * 6, [0.8e-2, 0, 0, 0, 0, 1.6e-2], [1e-2, 0, 0, 0, 0, 0]])
+    np.testing.assert_array_equal(offsets.departed(e, rows), [False, True, False, True])
+    # an offset taken near rest is judged against the floor, not its tiny strain
+    tiny = np.concatenate([np.ones((2, 6)), np.full((2, 6), 1e-7)], axis=1)
+    floor = offsets.DEPARTURE_FLOOR
+    moved = np.array([[1e-7 + 0.4 * floor] + [1e-7] * 5, [1e-7 + 0.6 * floor] + [1e-7] * 5])
+    np.testing.assert_array_equal(offsets.departed(moved, tiny), [False, True])
+
+
+def test_a_body_coarsened_under_load_comes_back_to_rest(soft_model, sagging):
+    """Coarsened while sagging, then gravity off: the offset tets refine as they straighten, and the body is at rest.
+
+    (A kept offset would hold it bent by about the springback it prevented, tens of mm.)
+    """
+    m = soft_model
+    sim = Simulator(m, _config(mode="adaptive", switching={"stress_offset": True}))
+    sim.restore(sagging)
+    sag = np.abs(sim.vertex_positions() - m.rest_positions).max()
+    sim.set_front(_level(m, 0))
+    assert len(sim.stress_offsets()[0]) == len(_level(m, 0))
+    sim.config.gravity = [0.0, 0.0, 0.0]
+    for _ in range(int(3 * RATE)):
+        sim.step(1.0 / RATE)
+    assert sag > 0.1  # m
+    assert sim.totals["refinements"] > 0
+    assert np.abs(sim.vertex_positions() - m.rest_positions).max() < 0.01 * sag
 
 
 def test_coarsening_a_sagging_body_does_not_spring_back(soft_model, sagging):
@@ -101,7 +134,7 @@ def test_coarsening_a_sagging_body_does_not_spring_back(soft_model, sagging):
             sim.step(1.0 / RATE)
         moved[label] = np.abs(sim.vertex_positions()[corners] - start).max()
         if label == "offset":
-            ids, values = sim.stress_offsets()
+            ids, values, _ = sim.stress_offsets()
             np.testing.assert_array_equal(ids, _level(m, 0))
             assert np.all(np.isfinite(values)) and np.abs(values).max() > 0
     assert moved["plain"] > 10 * moved["leaves"]
@@ -124,13 +157,13 @@ def test_offsets_drop_on_refinement_and_survive_snapshots(soft_model, sagging):
     lvl0 = _level(m, 0)
     front = np.concatenate([lvl0[10:], m.tree.tet_children[lvl0[:10]].reshape(-1)])
     sim.set_front(front)
-    ids, _ = sim.stress_offsets()
+    ids = sim.stress_offsets()[0]
     np.testing.assert_array_equal(ids, lvl0[10:])
     # coarsening tets that hold offsets hands theirs on through their forces: back to level 0
     # (the 10 refined ones get new offsets from their children, the others keep theirs)
-    before = dict(zip(*sim.stress_offsets()))
+    before = dict(zip(*sim.stress_offsets()[:2]))
     sim.set_front(lvl0)
-    ids, values = sim.stress_offsets()
+    ids, values, _ = sim.stress_offsets()
     np.testing.assert_array_equal(ids, lvl0)
     for t, v in zip(ids[10:], values[10:]):
         np.testing.assert_array_equal(v, before[t])
@@ -141,7 +174,7 @@ def test_prestressed_front_conserves_energy(soft_model, sagging):
 
     The body swings up (the gravity it was balanced against is gone): as well as the plain front
     does at the same step, at frames short enough for the prestress, held over each frame, to
-    follow the swing (600 Hz here: at 60 Hz such a swing keeps 3 %).
+    follow the swing (600 Hz here: at 60 Hz such a swing keeps 3 %). Pinned: the offsets stay.
     """
     m = soft_model
     spread = {}

@@ -204,19 +204,19 @@ def descend_to_trusted(model: SimModel, front_tets, trusted) -> np.ndarray:
 
 
 def jump_measure(model: SimModel, tet_ids, strain, indicator):
-    """The quantity whose jumps between front tets the indicator compares, (k, 6) Voigt, strain units.
+    """Return the quantity whose jumps between front tets the indicator compares, (k, 6) Voigt.
 
-    ``"strain"``: the Green strain itself (k, 6). ``"traction"``: the second Piola-Kirchhoff
-    stress ``C e`` of each tet's own material over the body's stiffest modulus (the largest
-    eigenvalue of any ``C``), a stress in strain units: across a material interface stress
-    tractions are continuous where strains are not, so an inhomogeneous body that is resolved
-    shows no jumps, and one that is not (bending on coarse tets) does.
+    ``"strain"``: the Green strain itself. ``"traction"``: the second Piola-Kirchhoff stress
+    ``C e`` of each tet's own material [Pa]; across a material interface its traction is
+    continuous where the strain is not, so an inhomogeneous body that is resolved shows no
+    jumps, and one that is not (bending on coarse tets) does. Its jumps are read in strain
+    units, over the softer side's modulus (:func:`_jump_sizes`).
     """
     strain = np.asarray(strain, dtype=np.float64)
     if indicator == "strain":
         return strain
     C = model.C_table[model.material_index[np.asarray(tet_ids)]]
-    return np.einsum("kij,kj->ki", C, strain) / model.stiffest_modulus
+    return np.einsum("kij,kj->ki", C, strain)
 
 
 def _voigt_tensor(q):
@@ -229,22 +229,35 @@ def _voigt_tensor(q):
 
 
 def _face_normals(model: SimModel, tet_ids):
-    """Unit rest-space normals (k, 4, 3) of the faces opposite each node of tets ``tet_ids`` (k,)."""
+    """Return the unit rest-space normals (k, 4, 3) of the faces opposite each node of tets ``tet_ids`` (k,)."""
     p = model.rest_positions[model.tets[tet_ids]][:, TET_FACES]  # (k, 4, 3 corners, 3)
     n = np.cross(p[:, :, 1] - p[:, :, 0], p[:, :, 2] - p[:, :, 0])
     return n / np.linalg.norm(n, axis=2, keepdims=True)
 
 
-def _face_jumps(model, front_tets, q, own, has, pos_of, indicator):
-    """(nF, 4) magnitude of the jump of ``q`` to the front tet across each face (0 where none)."""
-    other = q[pos_of[np.maximum(own, 0)]]  # (nF, 4, 6)
+def _jump_sizes(model, ids_a, q_a, ids_b, q_b, indicator, normals=None):
+    """Size of the jump of the measure between tets a (k,) and b (k, f): (k, f), strain units.
+
+    The strain: the norm of the difference. The traction: the norm of the stress difference
+    (times the face normals (k, f, 3) when given: the traction on the shared face) over the
+    smaller modulus (``tet_modulus``) of the two, the strain that error makes on the softer side.
+    """
+    diff = q_a[:, None, :] - q_b
     if indicator == "strain":
-        jump = np.sqrt(((q[:, None, :] - other) ** 2).sum(axis=2))
-    else:  # the traction on the shared face: the part of the stress that must be continuous
-        n = _face_normals(model, front_tets)
-        diff = _voigt_tensor((q[:, None, :] - other).reshape(-1, 6)).reshape(len(q), 4, 3, 3)
-        jump = np.linalg.norm(np.einsum("kfij,kfj->kfi", diff, n), axis=2)
-    return np.where(has, jump, 0.0)
+        return np.sqrt((diff ** 2).sum(axis=2))
+    if normals is None:
+        size = np.sqrt((diff ** 2).sum(axis=2))
+    else:
+        k, f = diff.shape[:2]
+        size = np.linalg.norm(np.einsum("kfij,kfj->kfi", _voigt_tensor(diff.reshape(-1, 6)).reshape(k, f, 3, 3),
+                                        normals), axis=2)
+    return size / np.minimum(model.tet_modulus[ids_a][:, None], model.tet_modulus[ids_b])
+
+
+def _magnitude(model, tet_ids, q, indicator):
+    """(k,) size of the measure in strain units (the stress over the tet's own modulus)."""
+    size = np.sqrt((q ** 2).sum(axis=1))
+    return size if indicator == "strain" else size / model.tet_modulus[tet_ids]
 
 
 @dataclass
@@ -288,13 +301,16 @@ def update_front(model: SimModel, front_tets, front_strain, positions, cfg, forc
     out_of_range = np.any((eps <= vr[:, :, 0]) | (eps >= vr[:, :, 1]), axis=1)
     kind = cfg.indicator
     q = jump_measure(model, front_tets, eps, kind)
-    scale = max(float(np.sqrt((q ** 2).sum(axis=1)).max(initial=0.0)), cfg.strain_floor)
+    scale = max(float(_magnitude(model, front_tets, q, kind).max(initial=0.0)), cfg.strain_floor)
     if owner is None:
         owner = front_owner(model, front_tets)
     nbr = model.face_neighbors[front_tets]
     own = np.where(nbr >= 0, owner[np.maximum(nbr, 0)], -1)
     has = own >= 0
-    jump = _face_jumps(model, front_tets, q, own, has, pos_of, kind) / scale
+    other = np.maximum(own, 0)
+    normals = None if kind == "strain" else _face_normals(model, front_tets)
+    jump = _jump_sizes(model, front_tets, q, other, q[pos_of[other]], kind, normals)
+    jump = np.where(has, jump, 0.0) / scale
     indicator = np.zeros(T)
     indicator[front_tets] = jump.max(axis=1)
     # a jump between a fine tet and its coarser neighbour also flags the coarser one
@@ -326,8 +342,7 @@ def update_front(model: SimModel, front_tets, front_strain, positions, cfg, forc
         w_parent = size_weight[tree.tet_level[cand]]
         w_kids = size_weight[tree.tet_level[kids[:, 0]]]
         q_parent = jump_measure(model, cand, eps_parent, kind)
-        kid_jump = (np.sqrt(((q[pos_of[kids]] - q_parent[:, None, :]) ** 2).sum(axis=2)).max(axis=1) / scale
-                    * w_parent)
+        kid_jump = _jump_sizes(model, cand, q_parent, kids, q[pos_of[kids]], kind).max(axis=1) / scale * w_parent
         kid_indicator = indicator[kids].max(axis=1) / w_kids * w_parent
         limit = cfg.coarsen_indicator * cfg.T3
         # what coarsening moves at once: the 6 edge midpoints snap onto the parent's straight

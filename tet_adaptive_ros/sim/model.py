@@ -42,7 +42,7 @@ class SimModel:
     boundary_vertices: np.ndarray  # finer-level vertices on each tet's boundary (not its nodes)
     vertex_leaf_tet: np.ndarray  # (V,) int32 one leaf tet having the vertex as a node
     vertex_leaf_mass: np.ndarray  # (V,) kg lumped mass of the vertex at the finest level
-    stiffest_modulus: float = 0.0  # Pa, the largest eigenvalue of any tet's C
+    tet_modulus: np.ndarray | None = None  # (T,) Pa, the largest eigenvalue of each tet's C
 
     @property
     def n_levels(self):
@@ -144,4 +144,4 @@ def build_model(tree: TetTree) -> SimModel:
         face_neighbors=_face_neighbors(tets, tree.level_offsets),
         boundary_ptr=ptr, boundary_vertices=bverts,
         vertex_leaf_tet=vertex_leaf_tet, vertex_leaf_mass=vertex_leaf_mass,
-        stiffest_modulus=float(lam_max.max()))
+        tet_modulus=lam_max)

@@ -11,9 +11,17 @@ the coarse tet's corners by its linear interpolation, and the coarse tet's own. 
 force components, 6 of them rigid (net force and torque, zero for both force sets), so the 6
 stresses represent the difference exactly up to the small torque of moving midpoint forces onto
 straight edges (a least-squares fit). From then on the tet is prestressed, ``P = F (C e + S_off)``:
-the offset turns with the tet and does work ``V S_off . e`` (counted in the elastic energy).
-It stays while the tet is on the front and is dropped when the tet refines (the children carry
-the state from there); a tet that coarsens further hands its offset on through its forces.
+the offset turns with the tet and does work ``V S_off . e`` (counted in the elastic energy, a
+conservative force). It stays while the tet is on the front and is dropped when the tet refines
+(the children carry the state from there); a tet that coarsens further hands its offset on
+through its forces.
+
+An offset holds near the state it was taken in, ``e0`` (the tet's Green strain at coarsening):
+a body that coarsened while loaded and is then let go would keep the offset's share of the load
+and stay bent. So an offset tet whose strain leaves ``e0`` by more than :data:`DEPARTURE` of
+``|e0|`` (:func:`departed`) refines, and its children relax from where it was. (Scaling the
+offset down with the strain instead is not conservative: it gained or lost half the energy of a
+free swing in the tests.) An offset is a row of 12: ``S_off`` (6, Pa) then ``e0`` (6).
 
 Everything is vectorised numpy over the tets involved (coarsening events and the front tets that
 hold an offset), nothing loops per tet in Python.
@@ -66,6 +74,19 @@ def stress_forces(F, Dm_inv, volume, S):
     return forces
 
 
+#: an offset tet refines when its Green strain leaves the one it coarsened at, e0, by more than
+#: this fraction of max(|e0|, DEPARTURE_FLOOR)
+DEPARTURE = 0.5
+DEPARTURE_FLOOR = 1e-3
+
+
+def departed(strain, offset_rows):
+    """(k,) bool: the tets whose Green strain ``strain`` (k, 6) has left their offset's ``e0`` (see DEPARTURE)."""
+    e0 = offset_rows[:, 6:]
+    moved = np.sqrt(((strain - e0) ** 2).sum(axis=1))
+    return moved > DEPARTURE * np.maximum(np.sqrt((e0 ** 2).sum(axis=1)), DEPARTURE_FLOOR)
+
+
 def elastic_forces(model: SimModel, tet_ids, positions, offsets=None):
     """St. Venant-Kirchhoff nodal forces (k, 4, 3) [N] of global tets ``tet_ids`` (k,) over pool ``positions`` (V, 3).
 
@@ -93,16 +114,17 @@ def coarsening_offsets(model: SimModel, coarse, replaced, replaced_by, positions
     ``coarse`` (k,) global ids of the new coarse tets; ``replaced`` (m,) the front tets they
     replace and ``replaced_by`` (m,) the row in ``coarse`` of each one's ancestor;
     ``positions`` (V, 3) the pool positions of the front being left [m];
-    ``replaced_offsets`` (m, 6) the offsets those tets carried (zero if None). Returns
-    ``(offsets (k, 6), misfit (k,))``: misfit is the part of the force difference the 6 stresses
-    cannot carry, relative to it (rigid-body torque of straightening the edges; ~0).
+    ``replaced_offsets`` (m, 6) the stresses their offsets exerted [Pa] (zero if None). Returns
+    ``(offsets (k, 12), misfit (k,))``: each offset row is ``S_off`` (6) and the coarse tet's
+    Green strain now (6); misfit is the part of the force difference the 6 stresses cannot
+    carry, relative to it (rigid-body torque of straightening the edges; ~0).
     """
     coarse = np.asarray(coarse, dtype=np.int64)
     replaced = np.asarray(replaced, dtype=np.int64)
     replaced_by = np.asarray(replaced_by, dtype=np.int64)
     k = len(coarse)
     if k == 0:
-        return np.zeros((0, 6)), np.zeros(0)
+        return np.zeros((0, 12)), np.zeros(0)
     fine = elastic_forces(model, replaced, positions, replaced_offsets)  # (m, 4, 3)
     # carried to the coarse corners by the coarse tet's linear interpolation: the virtual work of
     # the fine forces under the coarse shape functions (what the hanging elimination does)
@@ -125,7 +147,7 @@ def coarsening_offsets(model: SimModel, coarse, replaced, replaced_by, positions
               / np.maximum(np.linalg.norm(diff, axis=1), 1e-300))
     bad = ~np.all(np.isfinite(offsets), axis=1)
     offsets[bad] = 0.0  # a degenerate tet (cannot happen for a valid state) keeps no offset
-    return offsets, misfit
+    return np.concatenate([offsets, green_strain(F)], axis=1), misfit
 
 
 @njit(nogil=True, cache=True)
@@ -134,7 +156,8 @@ def add_prestress_forces(local, ids, x, Dm_inv, volume, offsets, out):
 
     local (k, 4) compact vertex ids of the tets; ids (k,) their global ids (rows of Dm_inv (T, 3, 3)
     and volume (T,)); x (n, 3) compact positions [m]; offsets (k, 6) Voigt [Pa]. Runs once a
-    frame over the front tets holding an offset (one pass, no temporaries).
+    frame over the front tets holding an offset (one pass, no temporaries); the first 6 of each
+    offset row (12,) are its stress.
     """
     for q in range(local.shape[0]):
         t = ids[q]
@@ -146,7 +169,8 @@ def add_prestress_forces(local, ids, x, Dm_inv, volume, offsets, out):
             a3 = x[local[q, 3], r] - x[i0, r]
             for c in range(3):
                 F[r, c] = a1 * Dm_inv[t, 0, c] + a2 * Dm_inv[t, 1, c] + a3 * Dm_inv[t, 2, c]
-        s0, s1, s2, s3, s4, s5 = offsets[q, 0], offsets[q, 1], offsets[q, 2], offsets[q, 3], offsets[q, 4], offsets[q, 5]
+        s0, s1, s2 = offsets[q, 0], offsets[q, 1], offsets[q, 2]
+        s3, s4, s5 = offsets[q, 3], offsets[q, 4], offsets[q, 5]
         vol = volume[t]
         for r in range(3):
             # row r of P = F S (S symmetric from Voigt: s3 = S12, s4 = S02, s5 = S01)
@@ -186,9 +210,10 @@ def merge(ids, values, new_ids, new_values):
 
 
 def prestress_energy(F, volume, offsets):
-    """Work [J] (k,) of prestresses ``offsets`` (k, 6) [Pa] over Green strains of F (k, 3, 3): V S_off . e."""
-    return volume * np.einsum("ki,ki->k", offsets, green_strain(F))
+    """Work [J] (k,) of offsets (k, 12) over the Green strains of F (k, 3, 3): ``V S_off . e``."""
+    return volume * np.einsum("ki,ki->k", offsets[:, :6], green_strain(F))
 
 
 __all__ = ["deformation_gradients", "green_strain", "stress_forces", "elastic_forces", "rest_barycentric",
-           "coarsening_offsets", "add_prestress_forces", "prestress_energy", "lookup", "merge"]
+           "coarsening_offsets", "add_prestress_forces", "prestress_energy", "lookup", "merge", "departed",
+           "DEPARTURE", "DEPARTURE_FLOOR"]

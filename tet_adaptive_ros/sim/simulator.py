@@ -101,10 +101,10 @@ class Simulator:
         # later, which stops a vibrating body from flickering between levels every frame
         self._refined_at = np.full(len(m.tets), -(1 << 30), dtype=np.int64)
         self._scene_handles = frozenset(self.handle_masks)
-        # stress offsets (switching.stress_offset): global ids (k,) sorted and their Voigt 2nd
-        # Piola-Kirchhoff prestress (k, 6) [Pa], taken when a tet coarsened (see offsets.py)
+        # stress offsets (switching.stress_offset): global ids (k,) sorted and their rows (k, 12):
+        # Voigt 2nd Piola-Kirchhoff prestress [Pa] and the Green strain it was taken at (offsets.py)
         self._offset_ids = np.zeros(0, dtype=np.int32)
-        self._offset_values = np.zeros((0, 6))
+        self._offset_values = np.zeros((0, 12))
         # and the vertices off the front that left it then: pool ids (k,) sorted and their offset
         # from their parent edge's midpoint in the holding tet's rest space (k, 3) [m]
         self._detail_ids = np.zeros(0, dtype=np.int32)
@@ -367,7 +367,12 @@ class Simulator:
         refined = coarsened = 0
         if cfg.mode == "adaptive" and self.frame % cfg.update_every == 0:
             self._sync_pool()
+            departed = None
+            if len(self._offset_rows):  # offsets hold near the state they were taken in
+                departed = np.zeros(len(self.layout.front_tets), dtype=bool)
+                departed[self._offset_rows] = offsets.departed(self._strain[self._offset_rows], self._offset_values)
             res = update_front(self.model, self.layout.front_tets, self._strain, self.positions, cfg,
+                               force_refine=departed,
                                may_coarsen=self.frame - self._refined_at >= cfg.min_dwell, owner=self._owner)
             refined, coarsened = res.refined, res.coarsened
             self._mark_refined(res.front_tets)
@@ -527,7 +532,8 @@ class Simulator:
             if moved.any():
                 replaced = old[moved]
                 coarse, replaced_by = np.unique(holder[moved], return_inverse=True)
-                had, _ = offsets.lookup(self._offset_ids, self._offset_values, replaced)
+                rows, _ = offsets.lookup(self._offset_ids, self._offset_values, replaced)
+                had = rows[:, :6]
                 new_values, _ = offsets.coarsening_offsets(m, coarse, replaced, replaced_by.reshape(-1),
                                                            self.positions, had)
                 self._offset_ids, self._offset_values = offsets.merge(self._offset_ids, self._offset_values,
@@ -554,11 +560,13 @@ class Simulator:
                                                               leaving.astype(np.int32), rest_detail)
 
     def stress_offsets(self):
-        """Return ``(tet_ids (k,) int32, offsets (k, 6) [Pa])``: the front tets that hold a stress offset (copies).
+        """Return ``(tet_ids (k,) int32, offsets (k, 6) [Pa], strains (k, 6))`` of the front tets holding one (copies).
 
-        Voigt second Piola-Kirchhoff prestress in each tet's material frame (``switching.stress_offset``).
+        Voigt second Piola-Kirchhoff prestress in each tet's material frame and the Green strain
+        it was taken at (``switching.stress_offset``; the tet refines when its strain leaves that one,
+        :func:`offsets.departed`).
         """
-        return self._offset_ids.copy(), self._offset_values.copy()
+        return (self._offset_ids.copy(), self._offset_values[:, :6].copy(), self._offset_values[:, 6:].copy())
 
     def _initialise_new_vertices(self, new_front):
         """Give vertices that join the front the position and velocity of their edge midpoint.
@@ -754,7 +762,7 @@ class Simulator:
             self.handle_masks[name] = mask
         ids, values = snap.get("stress_offsets", (np.zeros(0, dtype=np.int32), np.zeros((0, 6))))
         self._offset_ids = np.asarray(ids, dtype=np.int32).copy()
-        self._offset_values = np.asarray(values, dtype=np.float64).reshape(-1, 6).copy()
+        self._offset_values = np.asarray(values, dtype=np.float64).reshape(-1, 12).copy()
         ids, values = snap.get("vertex_details", (np.zeros(0, dtype=np.int32), np.zeros((0, 3))))
         self._detail_ids = np.asarray(ids, dtype=np.int32).copy()
         self._detail_values = np.asarray(values, dtype=np.float64).reshape(-1, 3).copy()
