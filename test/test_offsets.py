@@ -83,16 +83,18 @@ def test_prestress_forces_are_the_gradient_of_its_work(soft_model):
     np.testing.assert_allclose(torque, 0.0, atol=1e-10 * np.abs(f).max())
 
 
-def test_an_offset_tet_refines_when_its_strain_leaves_the_coarsening_state():
-    e0 = np.array([[1e-2, 0, 0, 0, 0, 2e-2]] * 4)
-    rows = np.concatenate([np.ones((4, 6)), e0], axis=1)
-    e = np.array([[1e-2, 0, 0, 0, 0, 2e-2], [0] * 6, [0.8e-2, 0, 0, 0, 0, 1.6e-2], [1e-2, 0, 0, 0, 0, 0]])
-    np.testing.assert_array_equal(offsets.departed(e, rows), [False, True, False, True])
-    # an offset taken near rest is judged against the floor, not its tiny strain
+def test_an_offset_tet_refines_when_it_unloads():
+    e0 = np.array([[1e-2, 0, 0, 0, 0, 2e-2]] * 5)
+    rows = np.concatenate([np.ones((5, 6)), e0], axis=1)
+    e = np.array([[1e-2, 0, 0, 0, 0, 2e-2],      # where it was
+                  [0] * 6,                        # at rest: unloaded
+                  [0.4e-2, 0, 0, 0, 0, 0.8e-2],  # unloaded past half
+                  [3e-2, 0, 0, 0, 0, 6e-2],      # loaded on: the indicator's business
+                  [1e-2, 0, 0, 5e-2, 0, 2e-2]])  # loaded across
+    np.testing.assert_array_equal(offsets.departed(e, rows), [False, True, True, False, False])
+    # an offset taken near rest (below the floor strain) stays whatever the strain does
     tiny = np.concatenate([np.ones((2, 6)), np.full((2, 6), 1e-7)], axis=1)
-    floor = offsets.DEPARTURE_FLOOR
-    moved = np.array([[1e-7 + 0.4 * floor] + [1e-7] * 5, [1e-7 + 0.6 * floor] + [1e-7] * 5])
-    np.testing.assert_array_equal(offsets.departed(moved, tiny), [False, True])
+    np.testing.assert_array_equal(offsets.departed(np.zeros((2, 6)), tiny), [False, False])
 
 
 def test_a_body_coarsened_under_load_comes_back_to_rest(soft_model, sagging):

@@ -16,12 +16,14 @@ conservative force). It stays while the tet is on the front and is dropped when 
 (the children carry the state from there); a tet that coarsens further hands its offset on
 through its forces.
 
-An offset holds near the state it was taken in, ``e0`` (the tet's Green strain at coarsening):
+An offset belongs to the state it was taken in, ``e0`` (the tet's Green strain at coarsening):
 a body that coarsened while loaded and is then let go would keep the offset's share of the load
-and stay bent. So an offset tet whose strain leaves ``e0`` by more than :data:`DEPARTURE` of
-``|e0|`` (:func:`departed`) refines, and its children relax from where it was. (Scaling the
-offset down with the strain instead is not conservative: it gained or lost half the energy of a
-free swing in the tests.) An offset is a row of 12: ``S_off`` (6, Pa) then ``e0`` (6).
+and stay bent. So an offset tet that unloads, its strain's share along ``e0`` falling below
+:data:`DEPARTURE` (:func:`departed`), refines, and its children relax from where it was.
+(Loading on, or across, is left to the indicator: refining on every strain change churned the
+front of a pushed bunny at 4x the cost. Scaling the offset down with the strain instead is not
+conservative: it gained or lost half the energy of a free swing in the tests.) An offset is a
+row of 12: ``S_off`` (6, Pa) then ``e0`` (6).
 
 Everything is vectorised numpy over the tets involved (coarsening events and the front tets that
 hold an offset), nothing loops per tet in Python.
@@ -74,17 +76,18 @@ def stress_forces(F, Dm_inv, volume, S):
     return forces
 
 
-#: an offset tet refines when its Green strain leaves the one it coarsened at, e0, by more than
-#: this fraction of max(|e0|, DEPARTURE_FLOOR)
+#: an offset tet refines when its Green strain's share along the one it coarsened at, e . e0 / |e0|^2,
+#: falls below this (it unloads); offsets taken below DEPARTURE_FLOOR strain (near rest) stay
 DEPARTURE = 0.5
 DEPARTURE_FLOOR = 1e-3
 
 
 def departed(strain, offset_rows):
-    """(k,) bool: the tets whose Green strain ``strain`` (k, 6) has left their offset's ``e0`` (see DEPARTURE)."""
+    """(k,) bool: the offset tets that unload, Green strain ``strain`` (k, 6) against their ``e0`` (see DEPARTURE)."""
     e0 = offset_rows[:, 6:]
-    moved = np.sqrt(((strain - e0) ** 2).sum(axis=1))
-    return moved > DEPARTURE * np.maximum(np.sqrt((e0 ** 2).sum(axis=1)), DEPARTURE_FLOOR)
+    norm2 = (e0 ** 2).sum(axis=1)
+    share = (strain * e0).sum(axis=1) / np.maximum(norm2, DEPARTURE_FLOOR ** 2)
+    return (norm2 > DEPARTURE_FLOOR ** 2) & (share < DEPARTURE)
 
 
 def elastic_forces(model: SimModel, tet_ids, positions, offsets=None):
