@@ -84,14 +84,15 @@ def test_prestress_forces_are_the_gradient_of_its_work(soft_model):
 
 
 def test_an_offset_tet_refines_when_it_unloads():
-    e0 = np.array([[1e-2, 0, 0, 0, 0, 2e-2]] * 5)
-    rows = np.concatenate([np.ones((5, 6)), e0], axis=1)
+    e0 = np.array([[1e-2, 0, 0, 0, 0, 2e-2]] * 6)
+    rows = np.concatenate([np.ones((6, 6)), e0], axis=1)
     e = np.array([[1e-2, 0, 0, 0, 0, 2e-2],      # where it was
                   [0] * 6,                        # at rest: unloaded
-                  [0.4e-2, 0, 0, 0, 0, 0.8e-2],  # unloaded past half
+                  [0.05e-2, 0, 0, 0, 0, 0.1e-2],  # nearly unloaded
                   [3e-2, 0, 0, 0, 0, 6e-2],      # loaded on: the indicator's business
-                  [1e-2, 0, 0, 5e-2, 0, 2e-2]])  # loaded across
-    np.testing.assert_array_equal(offsets.departed(e, rows), [False, True, True, False, False])
+                  [1e-2, 0, 0, 5e-2, 0, 2e-2],   # loaded across
+                  [0.5e-2, 0, 0, 0, 0, 1e-2]])   # half unloaded: still its state
+    np.testing.assert_array_equal(offsets.departed(e, rows), [False, True, True, False, False, False])
     # an offset taken near rest (below the floor strain) stays whatever the strain does
     tiny = np.concatenate([np.ones((2, 6)), np.full((2, 6), 1e-7)], axis=1)
     np.testing.assert_array_equal(offsets.departed(np.zeros((2, 6)), tiny), [False, False])
@@ -125,7 +126,7 @@ def test_coarsening_a_sagging_body_does_not_spring_back(soft_model, sagging):
     m = soft_model
     corners = np.unique(m.tets[_level(m, 0)])
     moved = {}
-    for label, cfg in (("leaves", _config()), ("plain", _config()),
+    for label, cfg in (("leaves", _config()), ("plain", _config(switching={"stress_offset": False})),
                        ("offset", _config(switching={"stress_offset": True}))):
         sim = Simulator(m, cfg)
         sim.restore(sagging)

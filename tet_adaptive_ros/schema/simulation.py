@@ -120,7 +120,7 @@ class Switching(Strict):
                               "strain, or the stress traction on the shared face (continuous across material "
                               "interfaces, so an inhomogeneous body refines only where it is not resolved)")
     stress_offset: Flag = Field(
-        False, description="a tet that coarsens keeps the difference between its children's forces and its own as "
+        True, description="a tet that coarsens keeps the difference between its children's forces and its own as "
                            "a prestress (its stress offset), so that it starts in their equilibrium instead of "
                            "springing back; dropped when it refines")
     update_every: count(ge=1, le=1_000_000, unit=U.frames) = Field(1, description="frames between front updates")

@@ -21,7 +21,8 @@ a body that coarsened while loaded and is then let go would keep the offset's sh
 and stay bent. So an offset tet that unloads, its strain's share along ``e0`` falling below
 :data:`DEPARTURE` (:func:`departed`), refines, and its children relax from where it was.
 (Loading on, or across, is left to the indicator: refining on every strain change churned the
-front of a pushed bunny at 4x the cost. Scaling the offset down with the strain instead is not
+front of the pushed bunny, ``bench/local_push.py``, at 4x the cost; refining below a share of
+0.5 cost 28 % more tet updates than 0.1 for 0.05 % of err_max. Scaling the offset down with the strain instead is not
 conservative: it gained or lost half the energy of a free swing in the tests.) An offset is a
 row of 12: ``S_off`` (6, Pa) then ``e0`` (6).
 
@@ -78,7 +79,7 @@ def stress_forces(F, Dm_inv, volume, S):
 
 #: an offset tet refines when its Green strain's share along the one it coarsened at, e . e0 / |e0|^2,
 #: falls below this (it unloads); offsets taken below DEPARTURE_FLOOR strain (near rest) stay
-DEPARTURE = 0.5
+DEPARTURE = 0.1
 DEPARTURE_FLOOR = 1e-3
 
 
