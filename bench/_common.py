@@ -114,7 +114,11 @@ def compare(full, adaptive, length):
     err = np.linalg.norm(adaptive["positions"].astype(np.float64) - full["positions"], axis=2) / length
     ratios = [wa[i:i + tenth].sum() / wf[i:i + tenth].sum() for i in range(0, n - tenth + 1, tenth)]
     worst_frame, worst_vertex = np.unravel_index(int(np.argmax(err)), err.shape)
+    # the same ratio in tet force evaluations: what the speed-up would be on a machine whose
+    # speed does not change between the two runs (this VM's does, by up to 2x within minutes)
+    updates = [sum(s["tet_updates"] for s in r["stats"]) for r in (full, adaptive)]
     return {
+        "speedup_updates": float(updates[0] / max(updates[1], 1)),
         "speedup_first_frames": float(wf[:3].sum() / wa[:3].sum()),
         "speedup_tenth": float(wf[:tenth].sum() / wa[:tenth].sum()),
         "speedup_total": float(wf.sum() / wa.sum()),

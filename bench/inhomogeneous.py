@@ -62,7 +62,8 @@ def figures(full, res):
     """Return the figures of one run against the full one."""
     c = public(compare(full, res, length=LENGTH))
     fronts = [s["front_tets"] for s in res["stats"]]
-    return {"speedup_total": c["speedup_total"], "err_avg": c["err_avg"], "err_max": c["err_max"],
+    return {"speedup_total": c["speedup_total"], "speedup_updates": c["speedup_updates"],
+            "err_avg": c["err_avg"], "err_max": c["err_max"],
             "front_tets_mean": float(np.mean(fronts)), "seconds": float(res["wall"].sum())}
 
 

@@ -121,8 +121,8 @@ class Switching(Strict):
                               "interfaces, so an inhomogeneous body refines only where it is not resolved)")
     stress_offset: Flag = Field(
         True, description="a tet that coarsens keeps the difference between its children's forces and its own as "
-                           "a prestress (its stress offset), so that it starts in their equilibrium instead of "
-                           "springing back; dropped when it refines")
+                          "a prestress (its stress offset), so that it starts in their equilibrium instead of "
+                          "springing back; dropped when it refines or unloads")
     update_every: count(ge=1, le=1_000_000, unit=U.frames) = Field(1, description="frames between front updates")
     min_dwell: count(ge=0, le=1_000_000, unit=U.frames) = Field(10, description="frames a refined tet stays refined")
 
