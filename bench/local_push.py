@@ -49,7 +49,7 @@ def main(argv=None):
                     help="children coarsen when their jumps stay below this fraction of T3")
     ap.add_argument("--switching", default="{}", metavar="JSON",
                     help='more switching settings, e.g. \'{"coarsen_midpoint_tol": 3e-4}\'')
-    ap.add_argument("--sweep", type=float, nargs="*", default=[1e-4, 2e-4, 3e-4],
+    ap.add_argument("--sweep", type=float, nargs="*", default=[1e-4, 1.5e-4, 3e-4],
                     help="also run these switching.coarsen_midpoint_tol values")
     ap.add_argument("--reuse-full", action="store_true",
                     help="reuse the cached settled state and full-resolution run (for iterating)")

@@ -109,7 +109,7 @@ class Switching(Strict):
     coarsen_indicator: real(ge=0.0, le=1.0) = Field(
         0.3, description="children coarsen below coarsen_indicator * T3")
     coarsen_midpoint_tol: real(ge=0.0, le=1.0) = Field(
-        1.5e-4, description="how far (fraction of the body's longest bounding-box edge) the children's edge "
+        2e-4, description="how far (fraction of the body's longest bounding-box edge) the children's edge "
                             "midpoints may lie off the parent's straight edges when it coarsens")
     max_bounds_gap: real(ge=0.0, le=1.0e6) = Field(
         0.1, description="in adaptive mode, tets whose leaves' Voigt-Reuss gap (the tree's C_bounds_gap) exceeds "
