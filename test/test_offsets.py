@@ -218,3 +218,26 @@ def test_refining_puts_the_vertices_back_where_they_left(soft_model, sagging):
             assert gap < 1e-12
         else:
             assert gap > 1e-5  # m: the sag bends the edges by tens of micrometres
+
+
+def test_recorded_snapshot_keeps_offsets_and_details(soft_model, sagging):
+    """A snapshot through record/state.py (a recording's initial state) keeps both tables: replays stay bitwise."""
+    from tet_adaptive_ros.record.state import snapshot_from_bytes, snapshot_to_bytes
+
+    m = soft_model
+    sim = Simulator(m, _config(switching={"stress_offset": True}))
+    sim.restore(sagging)
+    sim.set_front(_level(m, 0))
+    sim.step(1.0 / RATE)
+    data = snapshot_to_bytes(sim.snapshot())
+    leaves = np.arange(*m.tree.level_offsets[1:3]).astype(np.int32)
+    sim.step(1.0 / RATE)
+    sim.set_front(leaves)  # the kept details come back here
+    sim.step(1.0 / RATE)
+    expected = sim.vertex_positions()
+    sim.restore(snapshot_from_bytes(data))
+    assert len(sim.stress_offsets()[0]) == len(_level(m, 0))
+    sim.step(1.0 / RATE)
+    sim.set_front(leaves)
+    sim.step(1.0 / RATE)
+    np.testing.assert_array_equal(sim.vertex_positions(), expected)

@@ -12,6 +12,7 @@ import json
 import numpy as np
 
 STATE_ATTACHMENT = "initial_state.npz"
+_SPARSE = ("stress_offsets", "vertex_details")  # snapshot keys holding (ids, values) tables
 
 
 def snapshot_to_bytes(snap):
@@ -22,6 +23,11 @@ def snapshot_to_bytes(snap):
         arrays[key] = np.asarray(snap[key])
     if "implicit_dv" in snap:  # the implicit integrator's warm start (replays stay bitwise)
         arrays["implicit_dv"] = np.asarray(snap["implicit_dv"])
+    for key in _SPARSE:  # stress offsets and the vertex details they keep (replays stay bitwise)
+        if key in snap:
+            ids, values = snap[key]
+            arrays[f"{key}_ids"] = np.asarray(ids, dtype=np.int32)
+            arrays[f"{key}_values"] = np.asarray(values, dtype=np.float64)
     for group in ("handle_commands", "pending"):
         names = sorted(snap[group])
         meta[group] = names
@@ -48,6 +54,9 @@ def snapshot_from_bytes(data):
         snap = {k: z[k].copy() for k in ("positions", "velocities", "front_tets", "refined_at")}
         if "implicit_dv" in z.files:
             snap["implicit_dv"] = z["implicit_dv"].copy()
+        for key in _SPARSE:  # older recordings have none: restore starts without them
+            if f"{key}_ids" in z.files:
+                snap[key] = (z[f"{key}_ids"].copy(), z[f"{key}_values"].copy())
         for group in ("handle_commands", "pending"):
             snap[group] = {}
             for i, name in enumerate(meta[group]):
