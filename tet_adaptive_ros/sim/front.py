@@ -14,6 +14,7 @@ from numba import njit
 
 from ..mesh.topology import TET_FACES
 from .model import SimModel
+from .offsets import stress_tensor
 
 
 @dataclass
@@ -219,15 +220,6 @@ def jump_measure(model: SimModel, tet_ids, strain, indicator):
     return np.einsum("kij,kj->ki", C, strain)
 
 
-def _voigt_tensor(q):
-    """Symmetric (k, 3, 3) of Voigt stresses (k, 6)."""
-    out = np.empty((len(q), 3, 3))
-    ii, jj = np.array([0, 1, 2, 1, 0, 0]), np.array([0, 1, 2, 2, 2, 1])
-    out[:, ii, jj] = q
-    out[:, jj, ii] = q
-    return out
-
-
 def _face_normals(model: SimModel, tet_ids):
     """Return the unit rest-space normals (k, 4, 3) of the faces opposite each node of tets ``tet_ids`` (k,)."""
     p = model.rest_positions[model.tets[tet_ids]][:, TET_FACES]  # (k, 4, 3 corners, 3)
@@ -249,7 +241,7 @@ def _jump_sizes(model, ids_a, q_a, ids_b, q_b, indicator, normals=None):
         size = np.sqrt((diff ** 2).sum(axis=2))
     else:
         k, f = diff.shape[:2]
-        size = np.linalg.norm(np.einsum("kfij,kfj->kfi", _voigt_tensor(diff.reshape(-1, 6)).reshape(k, f, 3, 3),
+        size = np.linalg.norm(np.einsum("kfij,kfj->kfi", stress_tensor(diff.reshape(-1, 6)).reshape(k, f, 3, 3),
                                         normals), axis=2)
     return size / np.minimum(model.tet_modulus[ids_a][:, None], model.tet_modulus[ids_b])
 

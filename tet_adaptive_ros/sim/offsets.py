@@ -22,9 +22,9 @@ and stay bent. So an offset tet that unloads, its strain's share along ``e0`` fa
 :data:`DEPARTURE` (:func:`departed`), refines, and its children relax from where it was.
 (Loading on, or across, is left to the indicator: refining on every strain change churned the
 front of the pushed bunny, ``bench/local_push.py``, at 4x the cost; refining below a share of
-0.5 cost 28 % more tet updates than 0.1 for 0.05 % of err_max. Scaling the offset down with the strain instead is not
-conservative: it gained or lost half the energy of a free swing in the tests.) An offset is a
-row of 12: ``S_off`` (6, Pa) then ``e0`` (6).
+0.5 cost 28 % more tet updates than 0.1 for 0.05 % of err_max. Scaling the offset down with the
+strain instead is not conservative: it gained or lost half the energy of a free swing in the
+tests.) An offset is a row of 12: ``S_off`` (6, Pa) then ``e0`` (6).
 
 Everything is vectorised numpy over the tets involved (coarsening events and the front tets that
 hold an offset), nothing loops per tet in Python.
@@ -56,8 +56,8 @@ def green_strain(F):
     return e
 
 
-def _tensor(S):
-    """Symmetric (k, 3, 3) of Voigt stresses (k, 6) (stresses: no factor 2 on the shear)."""
+def stress_tensor(S):
+    """Return the symmetric (k, 3, 3) of Voigt stresses (k, 6) (stresses: no factor 2 on the shear)."""
     out = np.empty((len(S), 3, 3))
     out[:, _VOIGT_I, _VOIGT_J] = S
     out[:, _VOIGT_J, _VOIGT_I] = S
@@ -70,7 +70,7 @@ def stress_forces(F, Dm_inv, volume, S):
     ``f = -V P Dm^-T`` with ``P = F S`` for nodes 1..3 (columns), node 0 the negative sum, as the
     kernels compute it; ``volume`` (k,) m^3.
     """
-    H = -volume[:, None, None] * (F @ _tensor(S) @ np.transpose(Dm_inv, (0, 2, 1)))
+    H = -volume[:, None, None] * (F @ stress_tensor(S) @ np.transpose(Dm_inv, (0, 2, 1)))
     forces = np.empty((len(F), 4, 3))
     forces[:, 1:] = np.transpose(H, (0, 2, 1))
     forces[:, 0] = -forces[:, 1:].sum(axis=1)
@@ -218,6 +218,6 @@ def prestress_energy(F, volume, offsets):
     return volume * np.einsum("ki,ki->k", offsets[:, :6], green_strain(F))
 
 
-__all__ = ["deformation_gradients", "green_strain", "stress_forces", "elastic_forces", "rest_barycentric",
-           "coarsening_offsets", "add_prestress_forces", "prestress_energy", "lookup", "merge", "departed",
-           "DEPARTURE", "DEPARTURE_FLOOR"]
+__all__ = ["deformation_gradients", "green_strain", "stress_tensor", "stress_forces", "elastic_forces",
+           "rest_barycentric", "coarsening_offsets", "add_prestress_forces", "prestress_energy", "lookup", "merge",
+           "departed", "DEPARTURE", "DEPARTURE_FLOOR"]
