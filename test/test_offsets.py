@@ -39,6 +39,14 @@ def _level(model, lev):
     return np.arange(lo, hi, dtype=np.int32)
 
 
+def _coarsened(model, sagging, cfg):
+    """Return a Simulator with ``cfg`` in the sagging leaf state, its front then set to level 0."""
+    sim = Simulator(model, cfg)
+    sim.restore(sagging)
+    sim.set_front(_level(model, 0))
+    return sim
+
+
 def test_affine_homogeneous_gives_no_offset(soft_model):
     """Children under the parent's own affine map and the same C exert its forces: offsets vanish."""
     m = soft_model
@@ -104,10 +112,8 @@ def test_a_body_coarsened_under_load_comes_back_to_rest(soft_model, sagging):
     (A kept offset would hold it bent by about the springback it prevented, tens of mm.)
     """
     m = soft_model
-    sim = Simulator(m, _config(mode="adaptive", switching={"stress_offset": True}))
-    sim.restore(sagging)
-    sag = np.abs(sim.vertex_positions() - m.rest_positions).max()
-    sim.set_front(_level(m, 0))
+    sag = np.abs(sagging["positions"] - m.rest_positions).max()  # the leaves hold every vertex
+    sim = _coarsened(m, sagging, _config(mode="adaptive", switching={"stress_offset": True}))
     assert len(sim.stress_offsets()[0]) == len(_level(m, 0))
     sim.config.gravity = [0.0, 0.0, 0.0]
     for _ in range(int(3 * RATE)):
@@ -147,9 +153,7 @@ def test_coarsening_a_sagging_body_does_not_spring_back(soft_model, sagging):
 def test_offsets_drop_on_refinement_and_survive_snapshots(soft_model, sagging):
     """Refined tets lose their offset; snapshot / restore carries the offsets bitwise."""
     m = soft_model
-    sim = Simulator(m, _config(switching={"stress_offset": True}))
-    sim.restore(sagging)
-    sim.set_front(_level(m, 0))
+    sim = _coarsened(m, sagging, _config(switching={"stress_offset": True}))
     sim.step(1.0 / RATE)
     snap = sim.snapshot()
     after = [sim.step(1.0 / RATE) and sim.vertex_positions() for _ in range(3)][-1]
@@ -184,9 +188,7 @@ def test_prestressed_front_conserves_energy(soft_model, sagging):
     for off in (False, True):
         cfg = _config(gravity=[0.0, 0.0, 0.0], damping={"kelvin_voigt": 0.0, "mass": 0.0}, frame_rate=600.0,
                       switching={"stress_offset": off}, multirate={"enabled": False})
-        sim = Simulator(m, cfg)
-        sim.restore(sagging)
-        sim.set_front(_level(m, 0))
+        sim = _coarsened(m, sagging, cfg)
         energies = []
         for _ in range(300):
             sim.step(1.0 / 600.0)
@@ -206,7 +208,7 @@ def test_refining_puts_the_vertices_back_where_they_left(soft_model, sagging):
     space; without stress_offset they come back on the straight edges.
     """
     m = soft_model
-    leaves = np.arange(*m.tree.level_offsets[1:3]).astype(np.int32)
+    leaves = _level(m, 1)
     for off in (True, False):
         sim = Simulator(m, _config(switching={"stress_offset": off}))
         sim.restore(sagging)
@@ -225,12 +227,10 @@ def test_recorded_snapshot_keeps_offsets_and_details(soft_model, sagging):
     from tet_adaptive_ros.record.state import snapshot_from_bytes, snapshot_to_bytes
 
     m = soft_model
-    sim = Simulator(m, _config(switching={"stress_offset": True}))
-    sim.restore(sagging)
-    sim.set_front(_level(m, 0))
+    sim = _coarsened(m, sagging, _config(switching={"stress_offset": True}))
     sim.step(1.0 / RATE)
     data = snapshot_to_bytes(sim.snapshot())
-    leaves = np.arange(*m.tree.level_offsets[1:3]).astype(np.int32)
+    leaves = _level(m, 1)
     sim.step(1.0 / RATE)
     sim.set_front(leaves)  # the kept details come back here
     sim.step(1.0 / RATE)
