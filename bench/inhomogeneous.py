@@ -88,6 +88,7 @@ def main(argv=None):
             plot(args.png or ".", json.load(fh))
         return 0
 
+    switching = json.loads(args.switching)
     results = []
     for name, stiffness in bodies(args.cells, args.levels).items():
         if args.only and name not in args.only:
@@ -104,11 +105,11 @@ def main(argv=None):
         base = dict(scene.simulation)
         full = full_run(model, base, args.duration, RATE, embed, reuse=args.reuse_full)
         out = {"name": name, "levels": args.levels, "leaves": int(tree.level_offsets[-1] - tree.level_offsets[-2]),
-               "switching": json.loads(args.switching)}
-        adaptive = dict(base, switching=json.loads(args.switching))
+               "switching": switching}
+        adaptive = dict(base, switching=switching)
         out.update(figures(full, run(model, adaptive, args.duration, RATE, embed, f"{name} adaptive")))
         if not args.no_gap_rule_run:
-            off = dict(base, switching=dict(json.loads(args.switching), max_bounds_gap=1e6))
+            off = dict(base, switching=dict(switching, max_bounds_gap=1e6))
             out["without_gap_rule"] = figures(full, run(model, off, args.duration, RATE, embed, f"{name} no gap rule"))
         out["pinned"] = []
         for level in range(0 if args.no_pinned else min(2, tree.n_levels - 1)):

@@ -41,6 +41,7 @@ def main(argv=None):
     ap.add_argument("--switching", default="{}", metavar="JSON",
                     help='more switching settings of the adaptive runs, e.g. \'{"indicator": "traction"}\'')
     args = ap.parse_args(argv)
+    extra_switching = json.loads(args.switching)
 
     scene = default_box_scene().with_overrides(body=BoxBody(cells=tuple(args.cells)), levels=args.levels)
     tree = cached_tree(scene, "paper_box")
@@ -50,7 +51,7 @@ def main(argv=None):
     full = full_run(model, base, args.duration, RATE, embed, reuse=args.reuse_full)
 
     def adaptive(T3):
-        switching = dict(base.get("switching", {}), **json.loads(args.switching), T3=T3)
+        switching = dict(base.get("switching", {}), **extra_switching, T3=T3)
         sim = dict(base, mode="adaptive", switching=switching)
         res = run(model, sim, args.duration, RATE, embed, f"adaptive T3={T3:g}")
         cmp = compare(full, res, length=max(scene.body.size))
@@ -73,7 +74,7 @@ def main(argv=None):
     at_tip = tree.rest_positions[embed[0], 0] > 0.4 - 1e-9
     out["final_tip_deflection_m"] = float(
         (full["positions"][-1, :, 2] - tree.rest_positions[embed[0], 2])[at_tip].mean())
-    out["switching"] = json.loads(args.switching)
+    out["switching"] = extra_switching
     out["sweep"] = [public(c) for c in sweep]
     if pinned:
         out["pinned_levels"] = pinned

@@ -16,6 +16,15 @@ def tet_volumes(vertices, tets):
     return np.einsum("ij,ij->i", e[:, 0], np.cross(e[:, 1], e[:, 2])) / 6.0
 
 
+def tet_face_normals(vertices, tets):
+    """Outward normals (M, 4, 3) of each tet's faces opposite its nodes, twice the face's area long (m^2).
+
+    ``tets`` (M, 4) positively oriented over ``vertices`` (N, 3).
+    """
+    p = np.asarray(vertices, dtype=np.float64)[np.asarray(tets)][:, TET_FACES]  # (M, 4 faces, 3 corners, 3)
+    return np.cross(p[:, :, 1] - p[:, :, 0], p[:, :, 2] - p[:, :, 0])
+
+
 def _face_keys(tets):
     faces = np.asarray(tets, dtype=np.int64)[:, TET_FACES]        # (M, 4, 3)
     key = np.sort(faces.reshape(-1, 3), axis=1)

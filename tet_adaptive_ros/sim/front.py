@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from ..mesh.topology import TET_FACES
+from ..mesh.topology import tet_face_normals
 from .model import SimModel
 from .offsets import stress_tensor
 
@@ -222,8 +222,7 @@ def jump_measure(model: SimModel, tet_ids, strain, indicator):
 
 def _face_normals(model: SimModel, tet_ids):
     """Return the unit rest-space normals (k, 4, 3) of the faces opposite each node of tets ``tet_ids`` (k,)."""
-    p = model.rest_positions[model.tets[tet_ids]][:, TET_FACES]  # (k, 4, 3 corners, 3)
-    n = np.cross(p[:, :, 1] - p[:, :, 0], p[:, :, 2] - p[:, :, 0])
+    n = tet_face_normals(model.rest_positions, model.tets[tet_ids])
     return n / np.linalg.norm(n, axis=2, keepdims=True)
 
 
@@ -235,14 +234,14 @@ def _jump_sizes(model, ids_a, q_a, ids_b, q_b, indicator, normals=None):
     smaller modulus (``tet_modulus``) of the two, the strain that error makes on the softer side.
     """
     diff = q_a[:, None, :] - q_b
-    if indicator == "strain":
-        return np.sqrt((diff ** 2).sum(axis=2))
-    if normals is None:
+    if indicator == "strain" or normals is None:
         size = np.sqrt((diff ** 2).sum(axis=2))
     else:
         k, f = diff.shape[:2]
         size = np.linalg.norm(np.einsum("kfij,kfj->kfi", stress_tensor(diff.reshape(-1, 6)).reshape(k, f, 3, 3),
                                         normals), axis=2)
+    if indicator == "strain":
+        return size
     return size / np.minimum(model.tet_modulus[ids_a][:, None], model.tet_modulus[ids_b])
 
 

@@ -10,8 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..mesh.topology import TET_FACES as _FACES
-from ..mesh.topology import tet_face_neighbors
+from ..mesh.topology import tet_face_neighbors, tet_face_normals
 from ..tree import TetTree
 from .kernels import pack_materials
 
@@ -42,7 +41,7 @@ class SimModel:
     boundary_vertices: np.ndarray  # finer-level vertices on each tet's boundary (not its nodes)
     vertex_leaf_tet: np.ndarray  # (V,) int32 one leaf tet having the vertex as a node
     vertex_leaf_mass: np.ndarray  # (V,) kg lumped mass of the vertex at the finest level
-    tet_modulus: np.ndarray | None = None  # (T,) Pa, the largest eigenvalue of each tet's C
+    tet_modulus: np.ndarray      # (T,) Pa, the largest eigenvalue of each tet's C
 
     @property
     def n_levels(self):
@@ -112,9 +111,7 @@ def build_model(tree: TetTree) -> SimModel:
     Dm = np.stack([pos[tets[:, j]] - x0 for j in (1, 2, 3)], axis=-1)  # columns are edges
     vol = np.linalg.det(Dm) / 6.0
     Dm_inv = np.ascontiguousarray(np.linalg.inv(Dm))
-    p = pos[tets]
-    normals = np.cross(p[:, _FACES[:, 1]] - p[:, _FACES[:, 0]], p[:, _FACES[:, 2]] - p[:, _FACES[:, 0]])
-    max_area = 0.5 * np.linalg.norm(normals, axis=2).max(axis=1)
+    max_area = 0.5 * np.linalg.norm(tet_face_normals(pos, tets), axis=2).max(axis=1)
     min_alt = 3.0 * vol / max_area
     lam_max = np.linalg.eigvalsh(tree.C)[:, -1]
     wave = np.sqrt(lam_max / tree.density)

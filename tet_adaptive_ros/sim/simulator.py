@@ -122,8 +122,11 @@ class Simulator:
             front = descend_to_trusted(self.model, front, trusted_tets(self.model, self.config.max_bounds_gap))
         return front
 
-    def _set_front(self, front_tets):
-        """Install a front: rebuild the compact layout and gather the compact state."""
+    def _set_front(self, front_tets, owner=None):
+        """Install a front: rebuild the compact layout and gather the compact state.
+
+        ``owner`` is :func:`front_owner` of it when the caller has it already.
+        """
         front_tets = np.asarray(front_tets, dtype=np.int32)
         dt = self._stable_dt(front_tets)
         self._dt_max = float(dt.min())  # the fine substep bound
@@ -145,7 +148,7 @@ class Simulator:
         # guard) read the state the body is in, not zeros, until the next substep overwrites them
         self._strain = np.ascontiguousarray(tet_strain(self.model, lay.front_tets, self.positions))
         # (T,) front tet holding each tet; the handles and every output below read it
-        self._owner = front_owner(self.model, lay.front_tets)
+        self._owner = front_owner(self.model, lay.front_tets) if owner is None else owner
         self._render_embedding = None  # (corner pool ids (R, 4), barycentric (R, 4)) on this front
         self._handle_local = {name: self._handle_nodes(mask) for name, mask in self.handle_masks.items()}
         # the front rows of the tets that hold a stress offset (all of them are on this front)
@@ -521,12 +524,10 @@ class Simulator:
         new_front = np.asarray(new_front, dtype=np.int32)
         m = self.model
         old = self.layout.front_tets
-        on_new = np.zeros(len(m.tets), dtype=bool)
-        on_new[new_front] = True
-        keep = on_new[self._offset_ids]
+        new_owner = front_owner(m, new_front)  # the new layout's too
+        keep = new_owner[self._offset_ids] == self._offset_ids  # still on the front
         self._offset_ids, self._offset_values = self._offset_ids[keep], self._offset_values[keep]
         if self.config.stress_offset:
-            new_owner = front_owner(m, new_front)
             holder = new_owner[old]
             moved = (holder >= 0) & (holder != old)  # old tets now inside a coarser new one
             if moved.any():
@@ -540,7 +541,7 @@ class Simulator:
                                                                       coarse.astype(np.int32), new_values)
                 self._keep_details(new_front, new_owner)
         self._initialise_new_vertices(new_front)
-        self._set_front(new_front)
+        self._set_front(new_front, owner=new_owner)
 
     def _keep_details(self, new_front, new_owner):
         """Store the rest-space offsets from their edge midpoints (k, 3) of the vertices leaving the front."""
@@ -668,8 +669,8 @@ class Simulator:
         elastic = float(kernels.elastic_energy(lay.local_tets, lay.front_tets, lay.tet_mat, self._x,
                                                self.model.Dm_inv, self.model.rest_volume, self.model.C_table))
         if len(self._offset_rows):  # the prestress's work V S_off . e
-            ids = lay.front_tets[self._offset_rows]
-            F = offsets.deformation_gradients(self._x[lay.local_tets[self._offset_rows]], self.model.Dm_inv[ids])
+            ids = self._offset_front_ids
+            F = offsets.deformation_gradients(self._x[self._offset_local], self.model.Dm_inv[ids])
             elastic += float(offsets.prestress_energy(F, self.model.rest_volume[ids], self._offset_values).sum())
         potential = -float(np.sum(lay.mass * (self._x @ self.config.gravity)))
         return {"kinetic": kinetic, "elastic": elastic, "potential": potential,
@@ -760,7 +761,7 @@ class Simulator:
             mask = np.zeros(len(self.positions), dtype=bool)
             mask[ids] = True
             self.handle_masks[name] = mask
-        ids, values = snap.get("stress_offsets", (np.zeros(0, dtype=np.int32), np.zeros((0, 6))))
+        ids, values = snap.get("stress_offsets", (np.zeros(0, dtype=np.int32), np.zeros((0, 12))))
         self._offset_ids = np.asarray(ids, dtype=np.int32).copy()
         self._offset_values = np.asarray(values, dtype=np.float64).reshape(-1, 12).copy()
         ids, values = snap.get("vertex_details", (np.zeros(0, dtype=np.int32), np.zeros((0, 3))))
