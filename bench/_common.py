@@ -48,6 +48,63 @@ def finest_vertices(tree):
     return ids, tet, bary
 
 
+class _Run:
+    """One simulator stepped a frame at a time, recording what :func:`run` returns."""
+
+    def __init__(self, model, simulation, embed, label, schedule=None, start=None):
+        self.sim = Simulator(model, sim_config_from_dict(simulation))
+        if start is not None:
+            self.sim.restore(start)
+        self.sim.warm_up()  # what a node does at start-up: no first-call cost in the timed frames
+        self.embed, self.label, self.schedule = embed, label, schedule
+        self.walls, self.stats, self.positions = [], [], []
+        self.elapsed = 0.0
+
+    def frame(self, k, rate):
+        """Step frame ``k``; the first 3 are timed as the best of REPEAT_FIRST runs from the same state."""
+        sim = self.sim
+        if self.schedule:
+            self.schedule(sim, k / rate)
+        best = np.inf
+        if k < 3:
+            before = sim.snapshot()
+        t_start = time.perf_counter()
+        for attempt in range(REPEAT_FIRST if k < 3 else 1):
+            if attempt:  # the same frame again from the same state (bitwise the same result)
+                sim.restore(before)
+            t0 = time.perf_counter()
+            st = sim.step(1.0 / rate)
+            best = min(best, time.perf_counter() - t0)
+        self.elapsed += time.perf_counter() - t_start
+        self.walls.append(best)
+        self.stats.append(st.as_dict())
+        self.positions.append(sim.interpolated_positions(self.embed[1], self.embed[2]).astype(np.float32))
+        if (k + 1) % int(rate) == 0:
+            print(f"  {self.label}: t={st.time:.2f} s  tets/level={st.tets_per_level}  substeps={st.substeps}  "
+                  f"frame {1e3 * np.mean(self.walls[-int(rate):]):.1f} ms  wall {self.elapsed:.0f} s",
+                  file=sys.stderr, flush=True)
+
+    def result(self):
+        """Return ``{"wall": (frames,) s, "stats": [FrameStats dicts], "positions": (frames, K, 3) float32}``."""
+        return {"wall": np.array(self.walls), "stats": self.stats, "positions": np.stack(self.positions)}
+
+
+def run_interleaved(model, simulations, duration, rate, embed, schedule=None, start=None):
+    """Step several runs of one model in turn, a frame of each, and return ``{label: run() result}``.
+
+    ``simulations`` maps a label to a ``simulation:`` dict. Interleaving makes the wall-time
+    ratios fair on a machine whose speed drifts (this VM's changed by up to 2x within
+    minutes): frame k of every run is timed within seconds of the others' frame k, not one
+    whole run after another. Each run keeps its own simulator, so the results are those of
+    separate runs (bitwise: nothing is shared but the read-only model).
+    """
+    runs = {label: _Run(model, sim, embed, label, schedule, start) for label, sim in simulations.items()}
+    for k in range(int(round(duration * rate))):
+        for r in runs.values():
+            r.frame(k, rate)
+    return {label: r.result() for label, r in runs.items()}
+
+
 def run(model, simulation, duration, rate, embed, label, schedule=None, start=None):
     """Step one simulator; returns per-frame wall times, stats and finest-vertex positions.
 
@@ -55,55 +112,42 @@ def run(model, simulation, duration, rate, embed, label, schedule=None, start=No
     ``start`` is a snapshot to start from (its front too, then the mode's own switching).
     The first 3 frames are timed as the best of REPEAT_FIRST runs from the same state.
     """
-    sim = Simulator(model, sim_config_from_dict(simulation))
-    if start is not None:
-        sim.restore(start)
-    sim.warm_up()  # what a node does at start-up: no first-call cost in the timed frames
-    n = int(round(duration * rate))
-    walls, stats, positions = [], [], []
-    t_start = time.perf_counter()
-    for k in range(n):
-        if schedule:
-            schedule(sim, k / rate)
-        best = np.inf
-        if k < 3:
-            before = sim.snapshot()
-        for attempt in range(REPEAT_FIRST if k < 3 else 1):
-            if attempt:  # the same frame again from the same state (bitwise the same result)
-                sim.restore(before)
-            t0 = time.perf_counter()
-            st = sim.step(1.0 / rate)
-            best = min(best, time.perf_counter() - t0)
-        walls.append(best)
-        stats.append(st.as_dict())
-        positions.append(sim.interpolated_positions(embed[1], embed[2]).astype(np.float32))
-        if (k + 1) % int(rate) == 0:
-            print(f"  {label}: t={st.time:.2f} s  tets/level={st.tets_per_level}  substeps={st.substeps}  "
-                  f"frame {1e3 * np.mean(walls[-int(rate):]):.1f} ms  wall {time.perf_counter() - t_start:.0f} s",
-                  file=sys.stderr, flush=True)
-    return {"wall": np.array(walls), "stats": stats, "positions": np.stack(positions)}
+    return run_interleaved(model, {label: simulation}, duration, rate, embed, schedule, start)[label]
 
 
-def full_run(model, simulation, duration, rate, embed, schedule=None, start=None, schedule_key="", reuse=False):
-    """Run the full-resolution reference.
+FULL = "full"  # the label of the full-resolution run in :func:`paired_runs`
 
-    With ``reuse``, it is loaded from bench/.cache when an identical one (tree, settings,
-    duration, schedule) was run before.
 
-    Reuse is for iterating on the adaptive side only: its wall times are those of the earlier
-    run on this machine, and a change of the simulator's code is not part of the key.
+def paired_runs(model, simulation, variants, duration, rate, embed, schedule=None, start=None, schedule_key="",
+                reuse=False):
+    """Run the full-resolution reference and the ``variants`` (label -> simulation dict) interleaved.
+
+    Returns ``(full, {label: result})`` (results as :func:`run`'s; ``full["interleaved"]`` says
+    whether the full run was stepped with them). The full run is
+    ``simulation`` in ``mode: finest``, stepped frame by frame in turn with the variants
+    (:func:`run_interleaved`) so that their wall-time ratios compare like with like, and saved
+    to bench/.cache. With ``reuse``, an identical earlier full run (tree, settings, duration,
+    schedule) is loaded instead and only the variants run: for iterating on the adaptive side;
+    its wall times are then those of the earlier run (a different moment of the machine), and a
+    change of the simulator's code is not part of the key.
     """
     key = hashlib.sha256(json.dumps([model.tree.content_hash, simulation, duration, rate, schedule_key,
                                      start is not None], sort_keys=True, default=str).encode()).hexdigest()[:16]
     path = CACHE / f"full-{key}.npz"
     if reuse and path.exists():
         data = np.load(path, allow_pickle=False)
-        print(f"  full: reused {path.name} (wall times from that run)", file=sys.stderr)
-        return {"wall": data["wall"], "positions": data["positions"], "stats": json.loads(str(data["stats"]))}
-    res = run(model, dict(simulation, mode="finest"), duration, rate, embed, "full", schedule=schedule, start=start)
+        print(f"  full: reused {path.name} (wall times from that run, not interleaved)", file=sys.stderr)
+        full = {"wall": data["wall"], "positions": data["positions"], "stats": json.loads(str(data["stats"])),
+                "interleaved": False}
+        return full, run_interleaved(model, variants, duration, rate, embed, schedule, start)
+    if FULL in variants:
+        raise ValueError(f"the label {FULL!r} is the full run's")
+    results = run_interleaved(model, {FULL: dict(simulation, mode="finest"), **variants}, duration, rate, embed,
+                              schedule, start)
+    full = dict(results.pop(FULL), interleaved=True)
     CACHE.mkdir(parents=True, exist_ok=True)
-    np.savez(path, wall=res["wall"], positions=res["positions"], stats=json.dumps(res["stats"]))
-    return res
+    np.savez(path, wall=full["wall"], positions=full["positions"], stats=json.dumps(full["stats"]))
+    return full, results
 
 
 def compare(full, adaptive, length):
@@ -186,4 +230,5 @@ def public(cmp):
     return {k: v for k, v in cmp.items() if not k.endswith("_per_frame")}
 
 
-__all__ = ["cached_tree", "finest_vertices", "run", "full_run", "compare", "plots", "public", "build_model", "ROOT"]
+__all__ = ["cached_tree", "finest_vertices", "run", "run_interleaved", "paired_runs", "compare", "plots", "public",
+           "build_model", "ROOT"]

@@ -21,9 +21,11 @@ For each: the full-resolution run (the reference), the adaptive default, the ada
 without the bounds-gap rule (``switching.max_bounds_gap`` 1e6: how the simulator behaved before
 issue 11), and uniform levels 0 and 1. Errors are METHOD.md 4 (every finest-level vertex against
 the full run, over the box's longest edge, all frames); speed-ups are wall time of the full run
-over the run's. Prints and writes a list of ``{"name", "speedup_total", "err_avg", "err_max",
-"front_tets_mean", "pinned": [{"level", "speedup_total", "err_avg", "err_max"}], "without_gap_rule":
-{...}}``. ``--png DIR`` draws the error against the speed-up of every run per body.
+over the run's, all runs of a body stepped interleaved, a frame of each in turn
+(``_common.run_interleaved``), so that the ratios are taken at the same moments of the machine.
+Prints and writes a list of ``{"name", "speedup_total", "err_avg", "err_max", "front_tets_mean",
+"pinned": [{"level", "speedup_total", "err_avg", "err_max"}], "without_gap_rule": {...}}``.
+``--png DIR`` draws the error against the speed-up of every run per body.
 """
 
 import argparse
@@ -32,7 +34,7 @@ import sys
 
 import numpy as np
 
-from _common import build_model, cached_tree, compare, finest_vertices, full_run, public, run
+from _common import build_model, cached_tree, compare, finest_vertices, paired_runs, public
 from tet_adaptive_ros.scene import scene_from_dict
 
 RATE = 60.0
@@ -103,18 +105,20 @@ def main(argv=None):
         model = build_model(tree)
         embed = finest_vertices(tree)
         base = dict(scene.simulation)
-        full = full_run(model, base, args.duration, RATE, embed, reuse=args.reuse_full)
-        out = {"name": name, "levels": args.levels, "leaves": int(tree.level_offsets[-1] - tree.level_offsets[-2]),
-               "switching": switching}
         adaptive = dict(base, switching=switching)
-        out.update(figures(full, run(model, adaptive, args.duration, RATE, embed, f"{name} adaptive")))
+        variants = {"adaptive": adaptive}
         if not args.no_gap_rule_run:
-            off = dict(base, switching=dict(switching, max_bounds_gap=1e6))
-            out["without_gap_rule"] = figures(full, run(model, off, args.duration, RATE, embed, f"{name} no gap rule"))
-        out["pinned"] = []
-        for level in range(0 if args.no_pinned else min(2, tree.n_levels - 1)):
-            res = run(model, dict(base, mode="level", level=level), args.duration, RATE, embed, f"{name} level {level}")
-            out["pinned"].append(dict(level=level, **figures(full, res)))
+            variants["no gap rule"] = dict(base, switching=dict(switching, max_bounds_gap=1e6))
+        levels = list(range(0 if args.no_pinned else min(2, tree.n_levels - 1)))
+        variants.update({f"level {level}": dict(base, mode="level", level=level) for level in levels})
+        full, res = paired_runs(model, base, {f"{name} {k}": v for k, v in variants.items()}, args.duration, RATE,
+                                embed, reuse=args.reuse_full)
+        out = {"name": name, "levels": args.levels, "leaves": int(tree.level_offsets[-1] - tree.level_offsets[-2]),
+               "switching": switching, "interleaved": full["interleaved"]}
+        out.update(figures(full, res[f"{name} adaptive"]))
+        if not args.no_gap_rule_run:
+            out["without_gap_rule"] = figures(full, res[f"{name} no gap rule"])
+        out["pinned"] = [dict(level=level, **figures(full, res[f"{name} level {level}"])) for level in levels]
         out["full_seconds"] = float(full["wall"].sum())
         out["goals_met"] = bool(out["err_avg"] < 0.0025 and out["err_max"] < 0.01
                                 and all(out["err_max"] < p["err_max"] for p in out["pinned"] if p["level"] == 1))

@@ -13,7 +13,9 @@ starts at the leaves and coarsens where it may). Adaptive vs full resolution on 
 over the bunny's longest bounding-box edge. Damping as in paper_box.py (Kelvin-Voigt 1e-4 s,
 mass 8 /s to settle the drop onto the ground). ``sweep`` repeats the adaptive run for values
 of ``switching.coarsen_midpoint_tol``, the setting that trades speed for accuracy here (how far
-coarsening may move the settled, sagging body at once).
+coarsening may move the settled, sagging body at once). The full run and every adaptive one step
+interleaved, a frame of each in turn (``_common.run_interleaved``): their wall-time ratios are
+taken at the same moments of the machine.
 """
 
 import argparse
@@ -25,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from _common import CACHE, ROOT, build_model, cached_tree, compare, finest_vertices, full_run, plots, public, run
+from _common import CACHE, ROOT, build_model, cached_tree, compare, finest_vertices, paired_runs, plots, public
 from tet_adaptive_ros.sim import Simulator, sim_config_from_dict
 from tet_adaptive_ros.sim.config import SimConfig
 from tet_adaptive_ros.mesh.voxel import winding_numbers
@@ -85,16 +87,23 @@ def main(argv=None):
             settled.write_bytes(pickle.dumps(start))
             print(f"  settled {args.settle:g} s, max speed {np.abs(settler.velocities).max():.2e} m/s",
                   file=sys.stderr)
-    full = full_run(model, base, args.duration, RATE, embed, schedule=schedule, start=start,
-                    schedule_key=f"push {args.force} N for {args.push} s, settled {args.settle} s",
-                    reuse=args.reuse_full)
     inside = winding_numbers(tree.rest_positions[embed[0]], tree.render_positions, tree.render_faces) > 0.5
 
     def adaptive(extra):
         switching = dict(json.loads(args.switching), T3=args.T3, coarsen_indicator=args.coarsen_indicator,
                          **extra)
-        res = run(model, dict(base, mode="adaptive", switching=switching), args.duration, RATE, embed,
-                  f"adaptive {extra}", schedule=schedule, start=start)
+        return dict(base, mode="adaptive", switching=switching)
+
+    tols = [None] + list(args.sweep or [])  # None: the default
+    labels = ["adaptive" if tol is None else f"adaptive coarsen_midpoint_tol={tol:g}" for tol in tols]
+    variants = {label: adaptive({} if tol is None else {"coarsen_midpoint_tol": tol})
+                for label, tol in zip(labels, tols)}
+    full, results = paired_runs(model, base, variants, args.duration, RATE, embed, schedule=schedule, start=start,
+                                schedule_key=f"push {args.force} N for {args.push} s, settled {args.settle} s",
+                                reuse=args.reuse_full)
+
+    def figures(label):
+        res = results[label]
         cmp = compare(full, res, length)
         out = public(cmp)
         # METHOD.md 4 measures every finest vertex, including the voxel cover's corners outside
@@ -109,14 +118,14 @@ def main(argv=None):
                                 "rest_position_m": worst_rest.round(4).tolist(),
                                 "inside_surface_bbox": bool(np.all((worst_rest >= tree.render_positions.min(0))
                                                                    & (worst_rest <= tree.render_positions.max(0))))}
-        out.update({"switching": switching, "adaptive_seconds": float(res["wall"].sum())})
+        out.update({"switching": variants[label]["switching"], "adaptive_seconds": float(res["wall"].sum())})
         return res, cmp, out
 
-    res, cmp, out = adaptive({})
-    out.update({"full_seconds": float(full["wall"].sum()), "length_m": length,
+    res, cmp, out = figures(labels[0])
+    out.update({"full_seconds": float(full["wall"].sum()), "interleaved": full["interleaved"], "length_m": length,
                 "leaves": int(tree.level_offsets[-1] - tree.level_offsets[-2])})
     if args.sweep:  # the accuracy / speed trade-off of coarsening
-        out["sweep"] = [adaptive({"coarsen_midpoint_tol": tol})[2] for tol in args.sweep]
+        out["sweep"] = [figures(label)[2] for label in labels[1:]]
     print(json.dumps(out, indent=2))
     if args.json:
         with open(args.json, "w") as fh:

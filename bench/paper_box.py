@@ -10,14 +10,16 @@ Both runs use the same tree, 60 Hz frames, the same damping: Kelvin-Voigt 1e-4 s
 mass-proportional 12 /s that only serves to bring the sag to equilibrium within the run
 (the paper's box reaches equilibrium in about 2 s). Errors are METHOD.md 4: every finest-level
 vertex, placed by the front tet that holds it, against the full-resolution run, over the
-box's longest edge.
+box's longest edge. All runs (full, the T3 sweep, the pinned levels) step interleaved, a
+frame of each in turn, so that their wall-time ratios are taken at the same moments of the
+machine (``_common.run_interleaved``).
 """
 
 import argparse
 import json
 import sys
 
-from _common import build_model, cached_tree, compare, finest_vertices, full_run, plots, public, run
+from _common import build_model, cached_tree, compare, finest_vertices, paired_runs, plots, public
 from tet_adaptive_ros.scene import BoxBody, default_box_scene
 from tet_adaptive_ros.sim.config import SimConfig
 
@@ -48,28 +50,27 @@ def main(argv=None):
     model = build_model(tree)
     embed = finest_vertices(tree)
     base = dict(scene.simulation, damping={"kelvin_voigt": 1e-4, "mass": 12.0}, frame_rate=RATE)
-    full = full_run(model, base, args.duration, RATE, embed, reuse=args.reuse_full)
+    length = max(scene.body.size)
 
     def adaptive(T3):
-        switching = dict(base.get("switching", {}), **extra_switching, T3=T3)
-        sim = dict(base, mode="adaptive", switching=switching)
-        res = run(model, sim, args.duration, RATE, embed, f"adaptive T3={T3:g}")
-        cmp = compare(full, res, length=max(scene.body.size))
-        cmp["T3"] = T3
-        return res, cmp
+        return dict(base, mode="adaptive", switching=dict(base.get("switching", {}), **extra_switching, T3=T3))
 
-    main_res, main_cmp = adaptive(args.T3)
-    sweep = [main_cmp]
-    for T3 in args.sweep:
-        if T3 != args.T3:
-            sweep.append(adaptive(T3)[1])
+    T3s = [args.T3] + [T3 for T3 in args.sweep if T3 != args.T3]
+    variants = {f"adaptive T3={T3:g}": adaptive(T3) for T3 in T3s}
+    variants.update({f"level {level}": dict(base, mode="level", level=level) for level in args.pinned})
+    full, results = paired_runs(model, base, variants, args.duration, RATE, embed, reuse=args.reuse_full)
+    sweep = []
+    for T3 in T3s:
+        cmp = compare(full, results[f"adaptive T3={T3:g}"], length=length)
+        cmp["T3"] = T3
+        sweep.append(cmp)
+    main_res, main_cmp = results[f"adaptive T3={args.T3:g}"], sweep[0]
     sweep.sort(key=lambda c: c["T3"])
-    pinned = []
-    for level in args.pinned:
-        res = run(model, dict(base, mode="level", level=level), args.duration, RATE, embed, f"level {level}")
-        pinned.append(dict(public(compare(full, res, length=max(scene.body.size))), level=level))
+    pinned = [dict(public(compare(full, results[f"level {level}"], length=length)), level=level)
+              for level in args.pinned]
     out = public(main_cmp)
     out["full_seconds"] = float(full["wall"].sum())
+    out["interleaved"] = full["interleaved"]
     out["adaptive_seconds"] = float(main_res["wall"].sum())
     at_tip = tree.rest_positions[embed[0], 0] > 0.4 - 1e-9
     out["final_tip_deflection_m"] = float(
