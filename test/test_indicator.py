@@ -70,3 +70,58 @@ def test_bending_on_coarse_tets_refines_with_either(indicator):
     bent[:, 0] -= 0.1 * (rest[:, 2] - 0.05) * (rest[:, 0] / 0.4)  # plane sections turn with the bend
     res = update_front(m, front, tet_strain(m, front, bent), bent, _cfg(indicator))
     assert res.refined > 0
+
+
+def _reference_indicator(m, front, q, traction):
+    """Compute the face-jump indicator in plain numpy, over (nF, 4, 6) arrays (what the kernel replaced)."""
+    from tet_adaptive_ros.mesh.topology import tet_face_normals
+    from tet_adaptive_ros.sim.front import front_owner
+    from tet_adaptive_ros.sim.offsets import stress_tensor
+
+    T = len(m.tets)
+    pos_of = np.full(T, -1)
+    pos_of[front] = np.arange(len(front))
+    owner = front_owner(m, front)
+    nbr = m.face_neighbors[front]
+    own = np.where(nbr >= 0, owner[np.maximum(nbr, 0)], -1)
+    has = own >= 0
+    other = np.maximum(own, 0)
+    diff = q[:, None, :] - q[pos_of[other]]
+    if traction:
+        n = tet_face_normals(m.rest_positions, m.tets[front])
+        n /= np.linalg.norm(n, axis=2, keepdims=True)
+        size = np.linalg.norm(np.einsum("kfij,kfj->kfi", stress_tensor(diff.reshape(-1, 6)).reshape(-1, 4, 3, 3), n),
+                              axis=2)
+        size /= np.minimum(m.tet_modulus[front][:, None], m.tet_modulus[other])
+    else:
+        size = np.sqrt((diff ** 2).sum(axis=2))
+    size = np.where(has, size, 0.0)
+    out = np.zeros(T)
+    out[front] = size.max(axis=1)
+    np.maximum.at(out, own[has], size[has])
+    return out
+
+
+@pytest.mark.parametrize("indicator", ["strain", "traction"])
+def test_face_jump_kernel_matches_numpy(two_material_bar, indicator):
+    """The indicator's one-pass kernel gives the plain numpy jumps on a front of two levels (hanging faces)."""
+    from tet_adaptive_ros.sim.front import _face_jump_indicator, _face_normals, front_owner
+
+    m = two_material_bar
+    level0 = np.arange(*m.tree.level_offsets[:2])
+    refined = level0[::3]
+    front = np.sort(np.concatenate([np.setdiff1d(level0, refined), m.tree.tet_children[refined].reshape(-1)]))
+    front = front.astype(np.int32)
+    rng = np.random.default_rng(3)
+    positions = m.rest_positions + 0.01 * rng.standard_normal(m.rest_positions.shape)
+    q = jump_measure(m, front, tet_strain(m, front, positions), indicator)
+    pos_of = np.full(len(m.tets), -1, dtype=np.int32)
+    pos_of[front] = np.arange(len(front), dtype=np.int32)
+    traction = indicator == "traction"
+    normals = _face_normals(m, front) if traction else np.empty((0, 4, 3))
+    got = np.zeros(len(m.tets))
+    _face_jump_indicator(front, q, pos_of, front_owner(m, front), m.face_neighbors, normals, m.tet_modulus, traction,
+                         1.0, got)
+    want = _reference_indicator(m, front, q, traction)
+    assert np.count_nonzero(want) > len(front) // 2
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-300)

@@ -14,7 +14,6 @@ from numba import njit
 
 from ..mesh.topology import tet_face_normals
 from .model import SimModel
-from .offsets import stress_tensor
 
 
 @dataclass
@@ -56,6 +55,23 @@ def _eliminate_mass(m, hang, hang_a, hang_b):
         m[h] = 0.0
 
 
+@njit(nogil=True, cache=True)
+def _by_first_use(ids, n_ids):
+    """Return the distinct values (k,) int32 of ``ids`` (m,) in [0, n_ids) by first appearance, and where (k,)."""
+    seen = np.zeros(n_ids, dtype=np.bool_)
+    values = np.empty(ids.shape[0], dtype=np.int32)
+    where = np.empty(ids.shape[0], dtype=np.int64)
+    k = 0
+    for p in range(ids.shape[0]):
+        v = ids[p]
+        if not seen[v]:
+            seen[v] = True
+            values[k] = v
+            where[k] = p
+            k += 1
+    return values[:k], where[:k]
+
+
 def _csr_gather(ptr, data, rows):
     """Concatenate data[ptr[r]:ptr[r+1]] for every r in rows (vectorised)."""
     starts, ends = ptr[rows], ptr[rows + 1]
@@ -90,16 +106,15 @@ def build_layout(model: SimModel, front_tets, fixed_mask, rate=None) -> FrontLay
     # front tets then share nearby compact vertices (cache locality of the kernel's gathers and
     # scatters), and each fixed chunk of front tets touches a narrow vertex range, the only part
     # of its force buffer the kernel zeroes and reduces
-    uniq, first = np.unique(tets.reshape(-1), return_index=True)
-    by_use = np.argsort(first, kind="stable")
-    active = uniq[by_use].astype(np.int32)
+    active, first = _by_first_use(tets.reshape(-1), len(model.rest_positions))
     # a vertex steps with its fastest tet: the first that uses it, the front being by class
     vrate_pool = np.zeros(len(model.rest_positions), dtype=np.int64)
-    vrate_pool[active] = rate[first[by_use] // 4]
+    vrate_pool[active] = rate[first // 4]
     on_front = np.zeros(len(model.rest_positions), dtype=bool)
     on_front[active] = True
-    covered = np.unique(_csr_gather(model.boundary_ptr, model.boundary_vertices, front_tets))
-    hanging = covered[on_front[covered]]
+    covered = np.zeros(len(model.rest_positions), dtype=bool)
+    covered[_csr_gather(model.boundary_ptr, model.boundary_vertices, front_tets)] = True
+    hanging = np.flatnonzero(covered & on_front)
     hanging = hanging[np.argsort(tree.vertex_level[hanging], kind="stable")]
     edge = tree.vertex_parent_edge[hanging]
     if np.any(~on_front[edge]):  # cannot happen for a valid cut; a broken front must not go unnoticed
@@ -226,23 +241,61 @@ def _face_normals(model: SimModel, tet_ids):
     return n / np.linalg.norm(n, axis=2, keepdims=True)
 
 
-def _jump_sizes(model, ids_a, q_a, ids_b, q_b, indicator, normals=None):
-    """Size of the jump of the measure between tets a (k,) and b (k, f): (k, f), strain units.
+@njit(nogil=True, cache=True, inline="always")
+def _jump_size(q_a, i, q_b, j, normals, i_n, f, modulus, t_a, t_b, traction):
+    """Size of the jump from row i of q_a to row j of q_b (strain units; see :func:`_jump_sizes`)."""
+    d0 = q_a[i, 0] - q_b[j, 0]
+    d1 = q_a[i, 1] - q_b[j, 1]
+    d2 = q_a[i, 2] - q_b[j, 2]
+    d3 = q_a[i, 3] - q_b[j, 3]
+    d4 = q_a[i, 4] - q_b[j, 4]
+    d5 = q_a[i, 5] - q_b[j, 5]
+    if not traction:
+        return np.sqrt(d0 * d0 + d1 * d1 + d2 * d2 + d3 * d3 + d4 * d4 + d5 * d5)
+    if normals.shape[0] == 0:
+        size = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2 + d3 * d3 + d4 * d4 + d5 * d5)
+    else:  # the traction (Voigt stress tensor xx yy zz yz xz xy times the face's normal)
+        n0, n1, n2 = normals[i_n, f, 0], normals[i_n, f, 1], normals[i_n, f, 2]
+        t0 = d0 * n0 + d5 * n1 + d4 * n2
+        t1 = d5 * n0 + d1 * n1 + d3 * n2
+        t2 = d4 * n0 + d3 * n1 + d2 * n2
+        size = np.sqrt(t0 * t0 + t1 * t1 + t2 * t2)
+    return size / min(modulus[t_a], modulus[t_b])
 
-    The strain: the norm of the difference. The traction: the norm of the stress difference
-    (times the face normals (k, f, 3) when given: the traction on the shared face) over the
-    smaller modulus (``tet_modulus``) of the two, the strain that error makes on the softer side.
+
+@njit(nogil=True, cache=True)
+def _face_jump_indicator(front_tets, q, pos_of, owner, face_neighbors, normals, modulus, traction, scale,
+                         indicator):
+    """Largest jump (over ``scale``) of each front tet to the front tets across its faces, into indicator (T,).
+
+    A jump between a fine tet and its coarser neighbour also flags the coarser one. One pass,
+    no (nF, 4, 6) temporaries: it runs every frame on fronts of 10^4-10^5 tets.
     """
-    diff = q_a[:, None, :] - q_b
-    if indicator == "strain" or normals is None:
-        size = np.sqrt((diff ** 2).sum(axis=2))
-    else:
-        k, f = diff.shape[:2]
-        size = np.linalg.norm(np.einsum("kfij,kfj->kfi", stress_tensor(diff.reshape(-1, 6)).reshape(k, f, 3, 3),
-                                        normals), axis=2)
-    if indicator == "strain":
-        return size
-    return size / np.minimum(model.tet_modulus[ids_a][:, None], model.tet_modulus[ids_b])
+    for i in range(front_tets.shape[0]):
+        t = front_tets[i]
+        for f in range(4):
+            nb = face_neighbors[t, f]
+            if nb < 0:
+                continue
+            o = owner[nb]
+            if o < 0:  # refined beyond: its own finer tets see this one as their coarser neighbour
+                continue
+            size = _jump_size(q, i, q, pos_of[o], normals, i, f, modulus, t, o, traction) / scale
+            indicator[t] = max(indicator[t], size)
+            indicator[o] = max(indicator[o], size)
+
+
+@njit(nogil=True, cache=True)
+def _child_jumps(q_parent, parents, q, pos_of, kids, modulus, traction):
+    """(k,) largest jump from each parent's measure q_parent (k, 6) to its children's on the front (rows of q)."""
+    out = np.zeros(parents.shape[0])
+    no_normals = np.empty((0, 4, 3))
+    for i in range(parents.shape[0]):
+        for c in range(kids.shape[1]):
+            kid = kids[i, c]
+            out[i] = max(out[i], _jump_size(q_parent, i, q, pos_of[kid], no_normals, 0, 0, modulus, parents[i], kid,
+                                            traction))
+    return out
 
 
 def _magnitude(model, tet_ids, q, indicator):
@@ -295,17 +348,11 @@ def update_front(model: SimModel, front_tets, front_strain, positions, cfg, forc
     scale = max(float(_magnitude(model, front_tets, q, kind).max(initial=0.0)), cfg.strain_floor)
     if owner is None:
         owner = front_owner(model, front_tets)
-    nbr = model.face_neighbors[front_tets]
-    own = np.where(nbr >= 0, owner[np.maximum(nbr, 0)], -1)
-    has = own >= 0
-    other = np.maximum(own, 0)
-    normals = None if kind == "strain" else _face_normals(model, front_tets)
-    jump = _jump_sizes(model, front_tets, q, other, q[pos_of[other]], kind, normals)
-    jump = np.where(has, jump, 0.0) / scale
+    traction = kind == "traction"
+    normals = _face_normals(model, front_tets) if traction else np.empty((0, 4, 3))
     indicator = np.zeros(T)
-    indicator[front_tets] = jump.max(axis=1)
-    # a jump between a fine tet and its coarser neighbour also flags the coarser one
-    np.maximum.at(indicator, own[has], jump[has])
+    _face_jump_indicator(front_tets, np.ascontiguousarray(q), pos_of, owner, model.face_neighbors, normals,
+                         model.tet_modulus, traction, scale, indicator)
     # size weight: a strain error over a tet of size h displaces the body by ~ h times it, so
     # a tet half the size matters 2^-p as much (p = size_exponent; 0 = the plain jump)
     size_weight = 2.0 ** (-cfg.size_exponent * np.arange(model.n_levels))
@@ -333,7 +380,8 @@ def update_front(model: SimModel, front_tets, front_strain, positions, cfg, forc
         w_parent = size_weight[tree.tet_level[cand]]
         w_kids = size_weight[tree.tet_level[kids[:, 0]]]
         q_parent = jump_measure(model, cand, eps_parent, kind)
-        kid_jump = _jump_sizes(model, cand, q_parent, kids, q[pos_of[kids]], kind).max(axis=1) / scale * w_parent
+        kid_jump = _child_jumps(np.ascontiguousarray(q_parent), cand, np.ascontiguousarray(q), pos_of, kids,
+                                model.tet_modulus, traction) / scale * w_parent
         kid_indicator = indicator[kids].max(axis=1) / w_kids * w_parent
         limit = cfg.coarsen_indicator * cfg.T3
         # what coarsening moves at once: the 6 edge midpoints snap onto the parent's straight

@@ -7,6 +7,7 @@ Everything here is derived once from a :class:`~tet_adaptive_ros.tree.TetTree` a
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -48,7 +49,7 @@ class SimModel:
         """Return the number of levels."""
         return self.tree.n_levels
 
-    @property
+    @cached_property
     def body_size(self):
         """Longest edge [m] of the rest bounding box (the length errors are measured against)."""
         return float(np.ptp(self.rest_positions, axis=0).max())

@@ -136,7 +136,9 @@ def coarsening_offsets(model: SimModel, coarse, replaced, replaced_by, positions
     owner = np.repeat(replaced_by, 4)
     bary = rest_barycentric(model, coarse[owner], model.rest_positions[nodes])  # (4m, 4)
     target = np.zeros((k, 4, 3))
-    np.add.at(target, owner, bary[:, :, None] * fine.reshape(-1, 1, 3))
+    carried = (bary[:, :, None] * fine.reshape(-1, 1, 3)).reshape(-1, 12)
+    for c in range(12):  # a bincount per component: np.add.at's order, 10x faster
+        target.reshape(k, 12)[:, c] = np.bincount(owner, weights=carried[:, c], minlength=k)
     F = deformation_gradients(positions[model.tets[coarse]], model.Dm_inv[coarse])
     own = np.einsum("kij,kj->ki", model.C_table[model.material_index[coarse]], green_strain(F))
     Dm_inv, vol = model.Dm_inv[coarse], model.rest_volume[coarse]

@@ -580,8 +580,9 @@ class Simulator:
         tree = self.model.tree
         was_active = np.zeros(len(self.positions), dtype=bool)
         was_active[self.layout.active] = True
-        now = np.unique(self.model.tets[new_front])
-        new = now[~was_active[now]]
+        now = np.zeros(len(self.positions), dtype=bool)
+        now[self.model.tets[new_front]] = True
+        new = np.flatnonzero(now & ~was_active)
         if len(new) == 0:
             return
         new = new[np.argsort(tree.vertex_level[new], kind="stable")]
