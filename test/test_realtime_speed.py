@@ -72,8 +72,8 @@ def test_policy_falls_back_within_the_frame_a_core_is_taken_and_comes_back():
     # the frame the core is taken: one slice of four at the stalled cost, the rest on one thread
     assert walls[100] < (0.25 * 300e-9 + 0.75 * 18e-9) * 64 * 1000 * 1.01
     assert walls[101:200].mean() < 1.1 * 64 * 1000 * 18e-9   # one thread while the core is busy
-    # two again once it is free, at the latest one longest probe interval (4 s = 240 frames) later
-    assert walls[200 + 240 + 10:].mean() < 1.1 * 64 * 1000 * 10e-9
+    # two again once it is free, at the latest one longest probe interval (1 s = 60 frames) later
+    assert walls[200 + 60 + 10:].mean() < 1.1 * 64 * 1000 * 10e-9
     assert p.current == 2
 
 

@@ -37,7 +37,10 @@ class ThreadPolicy:
     threads: int = 0
     frame_rate: float = 60.0
     probe_interval_s: float = 0.25     # first re-check, and again after a switch or a stall
-    max_interval_s: float = 4.0        # longest time between re-checks while the answer holds
+    # longest time between re-checks while the answer holds: a probe that lost to noise (another
+    # process's burst on this VM) keeps the slower count until the next one, so not long; an
+    # aborted probe costs a small fraction of one frame
+    max_interval_s: float = 1.0
     margin: float = 0.1                # more threads must be this much cheaper per tet update
     stall_factor: float = 2.0          # a slice this much dearer than the recent cost: back to 1
     abort_factor: float = 2.0          # a probe piece this much dearer than the current: stop it
