@@ -1,12 +1,15 @@
 """Simulator physics: cantilever vs an independent FEM solve, conservation laws, switching."""
 
+import hypothesis.extra.numpy as st_np
+import hypothesis.strategies as st_hyp
 import numpy as np
 import pytest
+from hypothesis import given, settings
 
 from tet_adaptive_ros.build import build_tree
 from tet_adaptive_ros.scene import scene_from_dict
 from tet_adaptive_ros.sim import Simulator
-from tet_adaptive_ros.sim.front import update_front
+from tet_adaptive_ros.sim.front import rate_classes, update_front
 
 WALL = [{"shape": "box", "min": [-1, -1, -1], "max": [1e-6, 1, 1]}]
 
@@ -384,3 +387,41 @@ def test_warm_up_says_when_it_will_compile(tree_l1, monkeypatch):
     monkeypatch.setattr(kernels, "cache_is_warm", lambda: None)  # unknown: no claim either way
     sim.warm_up(log=said.append)
     assert len(said) == 1
+
+
+def _updates_per_second(dt_fine, rate):
+    return float((2.0 ** -rate.astype(float)).sum() / dt_fine)
+
+
+def test_rate_classes_put_the_bulk_at_its_own_step():
+    """A few stiff tets at a third of the bulk's step: the bulk takes all of its own, they the rest."""
+    dt = np.concatenate([np.full(10, 1.0), np.full(1000, 3.09)])
+    dt_fine, rate = rate_classes(dt, max_ratio=8)
+    assert dt_fine == pytest.approx(3.09 / 4)  # the bulk steps 4 fine substeps, exactly its bound
+    assert np.all(rate[:10] == 0) and np.all(rate[10:] == 2)
+    # quantised from the stiffest tet the bulk would step 2 x 1.0, two thirds of its own bound
+    assert _updates_per_second(dt_fine, rate) < 0.7 * (10 + 1000 / 2)
+    # one step everywhere: nothing to gain, the stiffest tet's own step
+    dt_fine, rate = rate_classes(np.full(50, 0.3), max_ratio=8)
+    assert dt_fine == pytest.approx(0.3, rel=1e-8) and np.all(rate == 0)
+    # exact powers of two stay exact (a level-0 tet's 4x the leaves' step)
+    dt_fine, rate = rate_classes(np.array([1.0, 2.0, 4.0, 4.0]), max_ratio=8)
+    assert dt_fine == pytest.approx(1.0, rel=1e-8) and rate.tolist() == [0, 1, 2, 2]
+    # no multi-rate beyond the cap: 1 and 100 with a ratio cap of 4
+    dt_fine, rate = rate_classes(np.array([1.0, 100.0]), max_ratio=4)
+    assert dt_fine == pytest.approx(1.0, rel=1e-8) and rate.tolist() == [0, 2]
+
+
+@given(st_np.arrays(np.float64, st_hyp.integers(1, 60), elements=st_hyp.floats(1e-6, 1e-2)),
+       st_hyp.sampled_from([1, 2, 8, 64]))
+@settings(max_examples=200, deadline=None)
+def test_rate_classes_are_stable_and_never_dearer(dt, max_ratio):
+    """Every tet steps within its bound, no class above the cap, and no fine step in [dt_min/2, dt_min] is cheaper."""
+    dt_fine, rate = rate_classes(dt, max_ratio)
+    assert np.all(2.0 ** rate * dt_fine <= dt * (1 + 1e-9)) and rate.min() == 0
+    assert rate.max() <= np.log2(max_ratio)
+    cost = _updates_per_second(dt_fine, rate)
+    cap = int(round(np.log2(max_ratio)))
+    for s in np.linspace(0.5 + 1e-6, 1.0, 200):  # a brute-force scan of the fine step
+        r = np.clip(np.floor(np.log2(dt / (s * dt.min()) * (1 + 1e-9))), 0, cap)
+        assert cost <= _updates_per_second(s * dt.min(), r) * (1 + 1e-6)

@@ -83,6 +83,45 @@ def _csr_gather(ptr, data, rows):
     return data[np.arange(total) + offs]
 
 
+def rate_classes(dt, max_ratio):
+    """Choose the fine substep and the rate class of each tet of a multi-rate front.
+
+    ``dt`` (nF,) [s] is each tet's own stable step; class r steps ``2^r`` fine substeps at once,
+    ``2^r dt_fine <= dt``, r at most ``log2(max_ratio)``. Returns ``(dt_fine [s], rate (nF,)
+    int64)``. ``dt_fine`` is the stiffest tet's step or up to 2x below it, whichever makes the
+    fewest tet updates per second, ``sum 2^-r / dt_fine``. Quantising from the stiffest tet alone
+    can cost almost 2x: on the paper box's front a few hundred leaves bound the step at a third of
+    the level-1 bulk's, so the bulk stepped at 2 fine substeps (2/3 of its own step) where at a
+    substep a quarter of its own step it takes 4 (all of it), the leaves a few more.
+    """
+    dt = np.asarray(dt, dtype=np.float64)
+    cap = int(round(np.log2(max_ratio)))
+    if len(dt) == 0:
+        return 0.0, np.zeros(0, dtype=np.int64)
+    dt_min = float(dt.min())
+    ratio = dt / dt_min * (1.0 + 1e-9)  # 1e-9: exact ratios (a level-0 tet's 4x) stay exact
+    below = np.floor(np.log2(ratio))    # each tet's class at dt_fine = dt_min
+    fold = ratio / 2.0 ** below         # in [1, 2): at dt_fine = s dt_min, s in (1/2, 1], a tet
+    #                                     is one class higher where fold >= 2 s (up to the cap)
+    weight = 2.0 ** -np.minimum(below, cap)
+    gain = np.where(below < cap, 0.5 * weight, 0.0)
+    order = np.argsort(-fold, kind="stable")
+    s = np.concatenate([[1.0], fold[order] / 2.0])
+    cost = (weight.sum() - np.concatenate([[0.0], np.cumsum(gain[order])])) / s
+    # s = 1/2 lifts every tet a class (the same updates, twice the substeps, class 0 empty)
+    cost[1:][s[1:] <= 0.5 * (1.0 + 1e-6)] = np.inf
+    best = int(np.argmin(cost))
+    if cost[best] >= cost[0] * (1.0 - 1e-6):  # no real gain: the fewest substeps
+        best = 0
+    # classes from the same comparison as the cost (not from a log of the new ratio, whose
+    # rounding can drop the tet that set dt_fine a class); the 1e-9 back, so that it steps
+    # within its bound, not 1e-9 beyond it
+    lifted = fold >= 2.0 * s[best] if best else np.zeros(len(dt), dtype=bool)
+    dt_fine = dt_min * s[best] / (1.0 + 1e-9)
+    rate = below.astype(np.int64) + lifted
+    return dt_fine, np.clip(rate, 0, cap)
+
+
 def build_layout(model: SimModel, front_tets, fixed_mask, rate=None) -> FrontLayout:
     """Active vertices, hanging vertices (ordered coarsest first) and lumped masses of a front.
 

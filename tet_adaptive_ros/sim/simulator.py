@@ -22,7 +22,8 @@ from ..errors import InputError
 from . import implicit, kernels, offsets
 from .config import SimConfig, check_wrench, sim_config_from_dict
 from .config import RegionSpec
-from .front import build_layout, descend_to_trusted, front_owner, tet_strain, trusted_tets, update_front
+from .front import (build_layout, descend_to_trusted, front_owner, rate_classes, tet_strain, trusted_tets,
+                    update_front)
 from .loads import fixed_mask, handle_forces, handle_node_weights
 from .model import SimModel, build_model
 from .threads import ThreadPolicy
@@ -129,14 +130,11 @@ class Simulator:
         """
         front_tets = np.asarray(front_tets, dtype=np.int32)
         dt = self._stable_dt(front_tets)
-        self._dt_max = float(dt.min())  # the fine substep bound
         self._layout_implicit = self.config.integrator == "implicit"
         if self.config.multirate and not self._layout_implicit:  # implicit: every tet takes every step
-            # largest r with 2^r dt_fine <= the tet's own bound (1e-9 absorbs the rounding of
-            # exact ratios such as a level-0 tet's 4x the leaves' step)
-            rate = np.floor(np.log2(dt / self._dt_max * (1.0 + 1e-9))).astype(np.int64)
-            rate = np.clip(rate, 0, int(round(math.log2(self.config.max_rate_ratio))))
+            self._dt_max, rate = rate_classes(dt, self.config.max_rate_ratio)  # the fine substep bound
         else:
+            self._dt_max = float(dt.min())
             rate = np.zeros(len(front_tets), dtype=np.int64)
         self.layout = lay = build_layout(self.model, front_tets, self.fixed, rate)
         self._x = np.ascontiguousarray(self.positions[lay.active])
