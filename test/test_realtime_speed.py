@@ -72,9 +72,25 @@ def test_policy_falls_back_within_the_frame_a_core_is_taken_and_comes_back():
     # the frame the core is taken: one slice of four at the stalled cost, the rest on one thread
     assert walls[100] < (0.25 * 300e-9 + 0.75 * 18e-9) * 64 * 1000 * 1.01
     assert walls[101:200].mean() < 1.1 * 64 * 1000 * 18e-9   # one thread while the core is busy
-    # two again once it is free, at the latest one longest probe interval (1 s = 60 frames) later
-    assert walls[200 + 60 + 10:].mean() < 1.1 * 64 * 1000 * 10e-9
+    # two again once it is free, at the latest one longest probe interval (4 s = 240 frames) later
+    assert walls[200 + 240 + 10:].mean() < 1.1 * 64 * 1000 * 10e-9
     assert p.current == 2
+
+
+def test_policy_rechecks_soon_after_a_narrow_loss():
+    """A probe that met noise (two threads 5 % dearer once) does not keep two threads off for long."""
+    p = ThreadPolicy()
+
+    def cost(f, k):
+        if k == 1:
+            return 18e-9
+        return 19e-9 if f < 240 else 10e-9  # two threads lose narrowly for 4 s, then pay
+
+    walls = drive(p, 480, cost)
+    assert p.current == 2
+    # two threads within one narrow interval (1 s = 60 frames) of the change; backing off as
+    # after a busy core (up to 4 s) would keep one thread until frame ~465
+    assert walls[240 + 60 + 10:].mean() < 1.1 * 64 * 1000 * 10e-9
 
 
 def test_policy_fixed_count_and_fronts_too_small_for_threads():

@@ -10,9 +10,10 @@ slice at the end of a frame with the other (about ``probe_fraction`` of the fram
 of whole steps of the slowest class), comparing the cost per tet update of the two in the
 same frame. A probe that is clearly losing stops after its first piece. The policy switches
 when the other count is clearly cheaper (more threads must win by ``margin``) and probes less
-often while the answer holds (the interval doubles, or quadruples after a lost-by-far probe, up
-to ``max_interval_s``). While more than one thread is in use a frame is stepped in a few
-slices, and a slice that costs ``stall_factor`` times the recent cost (a core was taken) sends
+often while the answer holds: the interval doubles up to ``max_interval_narrow_s`` after a probe
+that lost narrowly (it may have met noise), and quadruples up to ``max_interval_s`` after one
+that lost by far (a busy core, where every probe costs frames). While more than one thread is
+in use a frame is stepped in a few slices, and a slice that costs ``stall_factor`` times the recent cost (a core was taken) sends
 the rest of the frame and the frames after it to one thread at once.
 
 None of this changes results: the kernel sums forces in a fixed chunk order whatever the
@@ -37,10 +38,13 @@ class ThreadPolicy:
     threads: int = 0
     frame_rate: float = 60.0
     probe_interval_s: float = 0.25     # first re-check, and again after a switch or a stall
-    # longest time between re-checks while the answer holds: a probe that lost to noise (another
-    # process's burst on this VM) keeps the slower count until the next one, so not long; an
-    # aborted probe costs a small fraction of one frame
-    max_interval_s: float = 1.0
+    # longest time between re-checks while the answer holds, after probes lost by far (a busy
+    # core: two threads then cost 5-200x per update, so a probe costs frames) and after probes
+    # lost narrowly (maybe noise: a burst on the host kept the pushed bunny on one thread for
+    # 1.6 s of 2 s at 4 s, while two threads were 1.6x cheaper; at 1 s for all, --busy runs
+    # kept 0.72-0.87 of their one-thread speed instead of 0.89-1.13)
+    max_interval_s: float = 4.0
+    max_interval_narrow_s: float = 1.0
     margin: float = 0.1                # more threads must be this much cheaper per tet update
     stall_factor: float = 2.0          # a slice this much dearer than the recent cost: back to 1
     abort_factor: float = 2.0          # a probe piece this much dearer than the current: stop it
@@ -170,8 +174,9 @@ class ThreadPolicy:
             self.switches += 1
             self._interval = self._frames(self.probe_interval_s)
         else:
-            grow = 4 if c_alt > self.abort_factor * c_cur else 2
-            self._interval = min(grow * self._interval, self._frames(self.max_interval_s))
+            far = c_alt > self.abort_factor * c_cur
+            cap = self.max_interval_s if far else self.max_interval_narrow_s
+            self._interval = min((4 if far else 2) * self._interval, self._frames(cap))
 
     def summary(self):
         """Return a JSON-able account of the choices (costs in ns per tet update)."""
