@@ -13,8 +13,9 @@ when the other count is clearly cheaper (more threads must win by ``margin``) an
 often while the answer holds: the interval doubles up to ``max_interval_narrow_s`` after a probe
 that lost narrowly (it may have met noise), and quadruples up to ``max_interval_s`` after one
 that lost by far (a busy core, where every probe costs frames). While more than one thread is
-in use a frame is stepped in a few slices, and a slice that costs ``stall_factor`` times the recent cost (a core was taken) sends
-the rest of the frame and the frames after it to one thread at once.
+in use a frame is stepped in a few slices, and a slice that costs ``stall_factor`` times the
+recent cost (a core was taken) sends the rest of the frame and the frames after it to one
+thread at once.
 
 None of this changes results: the kernel sums forces in a fixed chunk order whatever the
 thread count, and a frame sliced at steps of the slowest class gives the same bits as one call.
