@@ -139,8 +139,8 @@ def test_same_bits_whatever_the_threads_and_the_slices_of_a_frame():
     assert len(one[4].layout.rate_offsets) > 2 and len(one[4].layout.hang) > 0
     two = run(2, ThreadPolicy(threads=2))
     # measured, with a probe (one thread) every frame and the two-thread frames cut in three slices
-    sliced = run(2, ThreadPolicy(current=2, probe_interval_s=0.0, max_interval_s=0.0, slices_when_parallel=3,
-                                 margin=-1e9, stall_factor=1e9, abort_factor=1e9))
+    sliced = run(2, ThreadPolicy(current=2, probe_interval_s=0.0, max_interval_s=0.0, max_interval_narrow_s=0.0,
+                                 slices_when_parallel=3, margin=-1e9, stall_factor=1e9, abort_factor=1e9))
     assert sliced[4].thread_policy.probes >= 10 and sliced[4].thread_policy.current == 2
     for other in (two, sliced):
         for a, b in zip(one[:3], other[:3]):
