@@ -49,7 +49,7 @@ def finest_vertices(tree):
 
 
 class _Run:
-    """One simulator stepped a frame at a time, recording what :func:`run` returns."""
+    """One simulator stepped a frame at a time, recording its wall times, stats and positions."""
 
     def __init__(self, model, simulation, embed, label, schedule=None, start=None):
         self.sim = Simulator(model, sim_config_from_dict(simulation))
@@ -90,9 +90,12 @@ class _Run:
 
 
 def run_interleaved(model, simulations, duration, rate, embed, schedule=None, start=None):
-    """Step several runs of one model in turn, a frame of each, and return ``{label: run() result}``.
+    """Step several runs of one model in turn, a frame of each, and return ``{label: result}``.
 
-    ``simulations`` maps a label to a ``simulation:`` dict. Interleaving makes the wall-time
+    ``simulations`` maps a label to a ``simulation:`` dict; a result is ``_Run.result()``'s
+    per-frame wall times, stats and finest-vertex positions. ``schedule(sim, t)`` is called
+    before each frame (commands at frame boundaries); ``start`` is a snapshot to start from (its
+    front too, then the mode's own switching). Interleaving makes the wall-time
     ratios fair on a machine whose speed drifts (this VM's changed by up to 2x within
     minutes): frame k of every run is timed within seconds of the others' frame k, not one
     whole run after another. Each run keeps its own simulator, so the results are those of
@@ -105,16 +108,6 @@ def run_interleaved(model, simulations, duration, rate, embed, schedule=None, st
     return {label: r.result() for label, r in runs.items()}
 
 
-def run(model, simulation, duration, rate, embed, label, schedule=None, start=None):
-    """Step one simulator; returns per-frame wall times, stats and finest-vertex positions.
-
-    ``schedule(sim, t)`` is called before each frame (commands at frame boundaries);
-    ``start`` is a snapshot to start from (its front too, then the mode's own switching).
-    The first 3 frames are timed as the best of REPEAT_FIRST runs from the same state.
-    """
-    return run_interleaved(model, {label: simulation}, duration, rate, embed, schedule, start)[label]
-
-
 FULL = "full"  # the label of the full-resolution run in :func:`paired_runs`
 
 
@@ -122,7 +115,7 @@ def paired_runs(model, simulation, variants, duration, rate, embed, schedule=Non
                 reuse=False):
     """Run the full-resolution reference and the ``variants`` (label -> simulation dict) interleaved.
 
-    Returns ``(full, {label: result})`` (results as :func:`run`'s; ``full["interleaved"]`` says
+    Returns ``(full, {label: result})`` (results as :func:`run_interleaved`'s; ``full["interleaved"]`` says
     whether the full run was stepped with them). The full run is
     ``simulation`` in ``mode: finest``, stepped frame by frame in turn with the variants
     (:func:`run_interleaved`) so that their wall-time ratios compare like with like, and saved
@@ -230,5 +223,5 @@ def public(cmp):
     return {k: v for k, v in cmp.items() if not k.endswith("_per_frame")}
 
 
-__all__ = ["cached_tree", "finest_vertices", "run", "run_interleaved", "paired_runs", "compare", "plots", "public",
+__all__ = ["cached_tree", "finest_vertices", "run_interleaved", "paired_runs", "compare", "plots", "public",
            "build_model", "ROOT"]

@@ -282,24 +282,28 @@ def _face_normals(model: SimModel, tet_ids):
 
 @njit(nogil=True, cache=True, inline="always")
 def _jump_size(q_a, i, q_b, j, normals, i_n, f, modulus, t_a, t_b, traction):
-    """Size of the jump from row i of q_a to row j of q_b (strain units; see :func:`_jump_sizes`)."""
+    """Size of the jump of the measure from row i of q_a (k, 6) to row j of q_b, in strain units.
+
+    The strain: the norm of the difference. The traction: the norm of the stress difference
+    (times face f's unit normal ``normals[i_n, f]`` when normals (k, 4, 3) are given: the traction
+    on the shared face) over the smaller ``modulus`` of tets t_a and t_b, the strain that error
+    makes on the softer side.
+    """
     d0 = q_a[i, 0] - q_b[j, 0]
     d1 = q_a[i, 1] - q_b[j, 1]
     d2 = q_a[i, 2] - q_b[j, 2]
     d3 = q_a[i, 3] - q_b[j, 3]
     d4 = q_a[i, 4] - q_b[j, 4]
     d5 = q_a[i, 5] - q_b[j, 5]
-    if not traction:
-        return np.sqrt(d0 * d0 + d1 * d1 + d2 * d2 + d3 * d3 + d4 * d4 + d5 * d5)
-    if normals.shape[0] == 0:
-        size = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2 + d3 * d3 + d4 * d4 + d5 * d5)
-    else:  # the traction (Voigt stress tensor xx yy zz yz xz xy times the face's normal)
+    if traction and normals.shape[0] > 0:  # Voigt stress tensor (xx yy zz yz xz xy) times the normal
         n0, n1, n2 = normals[i_n, f, 0], normals[i_n, f, 1], normals[i_n, f, 2]
         t0 = d0 * n0 + d5 * n1 + d4 * n2
         t1 = d5 * n0 + d1 * n1 + d3 * n2
         t2 = d4 * n0 + d3 * n1 + d2 * n2
         size = np.sqrt(t0 * t0 + t1 * t1 + t2 * t2)
-    return size / min(modulus[t_a], modulus[t_b])
+    else:
+        size = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2 + d3 * d3 + d4 * d4 + d5 * d5)
+    return size / min(modulus[t_a], modulus[t_b]) if traction else size
 
 
 @njit(nogil=True, cache=True)
@@ -383,14 +387,14 @@ def update_front(model: SimModel, front_tets, front_strain, positions, cfg, forc
     vr = tree.valid_range[front_tets]
     out_of_range = np.any((eps <= vr[:, :, 0]) | (eps >= vr[:, :, 1]), axis=1)
     kind = cfg.indicator
-    q = jump_measure(model, front_tets, eps, kind)
+    q = np.ascontiguousarray(jump_measure(model, front_tets, eps, kind))  # rows the kernels read
     scale = max(float(_magnitude(model, front_tets, q, kind).max(initial=0.0)), cfg.strain_floor)
     if owner is None:
         owner = front_owner(model, front_tets)
     traction = kind == "traction"
     normals = _face_normals(model, front_tets) if traction else np.empty((0, 4, 3))
     indicator = np.zeros(T)
-    _face_jump_indicator(front_tets, np.ascontiguousarray(q), pos_of, owner, model.face_neighbors, normals,
+    _face_jump_indicator(front_tets, q, pos_of, owner, model.face_neighbors, normals,
                          model.tet_modulus, traction, scale, indicator)
     # size weight: a strain error over a tet of size h displaces the body by ~ h times it, so
     # a tet half the size matters 2^-p as much (p = size_exponent; 0 = the plain jump)
@@ -419,7 +423,7 @@ def update_front(model: SimModel, front_tets, front_strain, positions, cfg, forc
         w_parent = size_weight[tree.tet_level[cand]]
         w_kids = size_weight[tree.tet_level[kids[:, 0]]]
         q_parent = jump_measure(model, cand, eps_parent, kind)
-        kid_jump = _child_jumps(np.ascontiguousarray(q_parent), cand, np.ascontiguousarray(q), pos_of, kids,
+        kid_jump = _child_jumps(np.ascontiguousarray(q_parent), cand, q, pos_of, kids,
                                 model.tet_modulus, traction) / scale * w_parent
         kid_indicator = indicator[kids].max(axis=1) / w_kids * w_parent
         limit = cfg.coarsen_indicator * cfg.T3
