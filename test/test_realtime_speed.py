@@ -59,6 +59,17 @@ def test_policy_takes_two_threads_where_they_pay_and_one_where_a_core_is_busy():
     assert quiet[30:].mean() < 1.1 * 64 * 1000 * 10e-9
 
 
+def test_policy_decides_in_the_first_frames_of_a_new_simulator():
+    """The first probe only warms the counts up (first slices are not measurements): the next frame decides.
+
+    Waiting a whole probe interval instead kept every new simulator on one thread for 0.25 s.
+    """
+    p = ThreadPolicy()
+    walls = drive(p, 30, lambda f, k: 10e-9 if k == 2 else 18e-9)
+    assert p.current == 2 and p.switches == 1
+    assert walls[2:].mean() < 1.05 * 64 * 1000 * 10e-9  # the later probes of one thread cost a little
+
+
 def test_policy_falls_back_within_the_frame_a_core_is_taken_and_comes_back():
     p = ThreadPolicy()
 

@@ -151,7 +151,11 @@ class ThreadPolicy:
 
     def end_frame(self):
         """Fold the frame's measurements in and choose the thread count of the next frames."""
-        if self.threads or not self._frame_cost:
+        if self.threads:
+            return
+        if not self._frame_cost:
+            if self._probe:  # a probe frame of first slices only (see below)
+                self._since_probe = self._interval
             return
         measured = {k: s / u for k, (s, u) in self._frame_cost.items()}
         main = max(self._frame_cost, key=lambda k: self._frame_cost[k][1])
@@ -162,12 +166,17 @@ class ThreadPolicy:
             # the latest measurement counts most: the front and the machine both change
             self.cost[k] = c if old is None else 0.5 * (old + c)
         alt, cur = self._probe, self.current
-        if not alt or alt not in measured or alt == cur:
+        if not alt or alt == cur:
+            return
+        c_cur = measured.get(cur, c_cur_old)
+        if alt not in measured or c_cur is None:
+            # the probe could not decide: one of the two counts only ran its first slice (not a
+            # measurement). Probe again next frame, not one interval later: a new simulator's
+            # first probe is such a frame, and it kept two threads off the first 0.25 s of
+            # every run (the pushed bunny's full front: 84 ns per update instead of 41)
+            self._since_probe = self._interval
             return
         c_alt = measured[alt]
-        c_cur = measured.get(cur, c_cur_old)
-        if c_cur is None:
-            return
         c_few, c_many = (c_alt, c_cur) if alt < cur else (c_cur, c_alt)
         best = max(alt, cur) if c_many < (1.0 - self.margin) * c_few else min(alt, cur)
         if best != cur:
