@@ -85,8 +85,13 @@ class _Run:
                   file=sys.stderr, flush=True)
 
     def result(self):
-        """Return ``{"wall": (frames,) s, "stats": [FrameStats dicts], "positions": (frames, K, 3) float32}``."""
-        return {"wall": np.array(self.walls), "stats": self.stats, "positions": np.stack(self.positions)}
+        """Return ``{"wall": (frames,) s, "stats": [FrameStats dicts], "positions": (frames, K, 3) float32, "threads"}``.
+
+        ``threads``: the thread policy's account (:meth:`ThreadPolicy.summary`), how much of the run
+        had two threads: on this VM a second thread's worth changes from minute to minute.
+        """
+        return {"wall": np.array(self.walls), "stats": self.stats, "positions": np.stack(self.positions),
+                "threads": self.sim.thread_policy.summary()}
 
 
 def run_interleaved(model, simulations, duration, rate, embed, schedule=None, start=None):
@@ -131,6 +136,7 @@ def paired_runs(model, simulation, variants, duration, rate, embed, schedule=Non
         data = np.load(path, allow_pickle=False)
         print(f"  full: reused {path.name} (wall times from that run, not interleaved)", file=sys.stderr)
         full = {"wall": data["wall"], "positions": data["positions"], "stats": json.loads(str(data["stats"])),
+                "threads": json.loads(str(data["threads"])) if "threads" in data.files else None,
                 "interleaved": False}
         return full, run_interleaved(model, variants, duration, rate, embed, schedule, start)
     if FULL in variants:
@@ -139,7 +145,8 @@ def paired_runs(model, simulation, variants, duration, rate, embed, schedule=Non
                               schedule, start)
     full = dict(results.pop(FULL), interleaved=True)
     CACHE.mkdir(parents=True, exist_ok=True)
-    np.savez(path, wall=full["wall"], positions=full["positions"], stats=json.dumps(full["stats"]))
+    np.savez(path, wall=full["wall"], positions=full["positions"], stats=json.dumps(full["stats"]),
+             threads=json.dumps(full["threads"]))
     return full, results
 
 
@@ -154,6 +161,7 @@ def compare(full, adaptive, length):
     # the same ratio in tet force evaluations: what the speed-up would be on a machine whose
     # speed does not change between the two runs (this VM's does, by up to 2x within minutes)
     updates = [sum(s["tet_updates"] for s in r["stats"]) for r in (full, adaptive)]
+    stepping = [sum(s["step_time"] for s in r["stats"]) for r in (full, adaptive)]
     return {
         "speedup_updates": float(updates[0] / max(updates[1], 1)),
         "speedup_first_frames": float(wf[:3].sum() / wa[:3].sum()),
@@ -167,6 +175,10 @@ def compare(full, adaptive, length):
         "tets_start": int(adaptive["stats"][0]["front_tets"]),
         "tets_end": int(adaptive["stats"][-1]["front_tets"]),
         "tets_full": int(full["stats"][0]["front_tets"]),
+        # the substeps' cost per tet update of each run (the rest of the wall-time gap is switching)
+        "ns_per_tet_update": {"full": 1e9 * stepping[0] / max(updates[0], 1),
+                              "adaptive": 1e9 * stepping[1] / max(updates[1], 1)},
+        "threads": {"full": full.get("threads"), "adaptive": adaptive.get("threads")},
         "err_avg_per_frame": err.mean(axis=1),
         "err_max_per_frame": err.max(axis=1),
     }
