@@ -85,7 +85,7 @@ class _Run:
                   file=sys.stderr, flush=True)
 
     def result(self):
-        """Return ``{"wall": (frames,) s, "stats": [FrameStats dicts], "positions": (frames, K, 3) float32, "threads"}``.
+        """Return ``{"wall": (frames,) s, "stats": [FrameStats], "positions": (frames, K, 3) float32, "threads"}``.
 
         ``threads``: the thread policy's account (:meth:`ThreadPolicy.summary`), how much of the run
         had two threads: on this VM a second thread's worth changes from minute to minute.
