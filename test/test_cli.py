@@ -209,10 +209,19 @@ def test_run_scene_in_pinned_mode(tet_adaptive_exe, tmp_path):
     (["run", "/nonexistent/tree.npz"], 3, "no such tree file"),
     (["run", "{tree}", "--duration", "-1"], 2, "duration"),
     (["run", "{tree}", "--mode", "level", "--level", "7"], 2, "simulation.level: must be an integer in [0, 4], got 7"),
+    # said before any work: out of the schema's range (1e-4 Hz would step one 10000 s frame), shorter than a frame
+    (["run", "{tree}", "--frame-rate", "1e-4"], 2, "--frame-rate: simulation.frame_rate: must be a number in "
+                                                   "[0.001, 10000] (Hz), got 0.0001"),
+    (["run", "{tree}", "--frame-rate", "2e4"], 2, "must be a number in [0.001, 10000]"),
+    (["run", "{tree}", "--frame-rate", "0.01", "--duration", "1"], 2, "shorter than one frame"),
+    (["run", "{tree}", "--json", "/nonexistent/x.json"], 2,
+     "/nonexistent/x.json: the folder /nonexistent does not exist"),
+    (["run", "{tree}", "--json", "{dir}"], 2, "is a directory, not a JSON file"),
+    (["run", "{tree}", "--record", "{dir}"], 2, "is a directory, not a recording"),
 ])
 def test_run_bad_input(tet_adaptive_exe, box_tree, args, code, fragment):
     out, _ = box_tree
-    args = [a.replace("{tree}", str(out)) for a in args]
+    args = [a.replace("{tree}", str(out)).replace("{dir}", str(out.parent)) for a in args]
     assert_clean_error(run(tet_adaptive_exe, *args), code, fragment)
 
 

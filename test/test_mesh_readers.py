@@ -354,3 +354,38 @@ def test_surface_errors(tmp_path):
     (tmp_path / "e.obj").write_text("# nothing\n")
     with pytest.raises(InputError, match="empty"):
         read_surface_mesh(tmp_path / "e.obj")
+
+
+def test_surface_text_not_utf8_and_stray_bytes(tmp_path):
+    """A Latin-1 comment, an ASCII STL named in Latin-1, a binary STL with stray bytes: all read as the clean file."""
+    m = trimesh.creation.box(extents=(1.0, 2.0, 3.0))
+    m.export(tmp_path / "b.obj")
+    ref = read_surface_mesh(tmp_path / "b.obj")
+    (tmp_path / "c.obj").write_bytes(b"# caf\xe9 (Latin-1)\n" + (tmp_path / "b.obj").read_bytes())
+    v, f = read_surface_mesh(tmp_path / "c.obj")
+    np.testing.assert_array_equal(v, ref[0])
+    np.testing.assert_array_equal(f, ref[1])
+    ascii_stl = trimesh.exchange.stl.export_stl_ascii(m).replace("solid", "solid caf\xe9", 1)
+    (tmp_path / "a.stl").write_bytes(ascii_stl.encode("latin-1"))
+    binary = trimesh.exchange.stl.export_stl(m)
+    (tmp_path / "p.stl").write_bytes(binary + b"\0\0\0\0\n")
+    for name in ("a.stl", "p.stl"):
+        v, f = read_surface_mesh(tmp_path / name)
+        assert trimesh.Trimesh(v, f).volume == pytest.approx(6.0), name
+
+
+def test_surface_corrupt_files_are_named(tmp_path):
+    m = trimesh.creation.box()
+    binary = trimesh.exchange.stl.export_stl(m)
+    (tmp_path / "t.stl").write_bytes(binary[:200])
+    with pytest.raises(InputError, match=r"cut short: .* 12 triangles \(684 bytes\), the file has 200 "):
+        read_surface_mesh(tmp_path / "t.stl")
+    lines = trimesh.exchange.obj.export_obj(m).splitlines()
+    at = next(i for i, line in enumerate(lines) if line.startswith("v "))
+    nan = lines[:at] + ["v nan 0 0"] + lines[at + 1:]
+    (tmp_path / "n.obj").write_text("\n".join(nan) + "\n")
+    with pytest.raises(InputError, match="NaN or infinite"):
+        read_surface_mesh(tmp_path / "n.obj")
+    (tmp_path / "i.obj").write_text("\n".join(lines + ["f 1 2 99999"]) + "\n")
+    with pytest.raises(InputError, match="a face refers to a vertex that does not exist"):
+        read_surface_mesh(tmp_path / "i.obj")

@@ -222,3 +222,20 @@ def test_write_is_atomic(tree, tmp_path):
     save_tree(tree, path)
     assert not (tmp_path / "t.npz.part").exists()
     assert zipfile.is_zipfile(path)
+
+
+def test_failed_write_leaves_nothing_behind(tree, tmp_path, monkeypatch):
+    """A write that fails (full disk, file size limit, Ctrl-C) keeps the old file and leaves no .part."""
+    path = tmp_path / "t.npz"
+    save_tree(tree, path)
+    before = path.read_bytes()
+
+    def full_disk(fh, **arrays):
+        fh.write(b"PK half a file")
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(np, "savez_compressed", full_disk)
+    with pytest.raises(OSError, match="No space left"):
+        save_tree(tree, path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["t.npz"]
+    assert path.read_bytes() == before

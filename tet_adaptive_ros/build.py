@@ -233,8 +233,8 @@ def check_base_quality(body, verts, tets, render_v, render_f, min_dihedral=MIN_D
         return verts, tets, report
     where = getattr(body, "path", None) or body.kind
     if not repair or isinstance(body, BoxBody) or body.kind != "tetmesh":
-        hint = ("pass --repair-slivers (repair=True) to voxelise its boundary surface instead, as surface meshes "
-                "are, or --min-dihedral 0 to accept them" if body.kind == "tetmesh"
+        hint = ("pass --repair-slivers (build_tree(..., repair_slivers=True) in Python) to voxelise its boundary "
+                "surface instead, as surface meshes are, or --min-dihedral 0 to accept them" if body.kind == "tetmesh"
                 else "use more voxel cells or --min-dihedral 0")
         raise InputError(f"{where}: {slivers} of {len(tets)} base tets have a dihedral angle below "
                          f"{min_dihedral:g} degrees (smallest {dihedral.min():.2f}): slivers force tiny time "

@@ -111,15 +111,16 @@ def scene_from_args(args):
                                       ("cells_along_longest", args.cells)) if v is not None}
     if mesh_changes:
         if not isinstance(body, sc.MeshBody):
-            raise InputError(f"--{'/--'.join(k.replace('_', '-') for k in mesh_changes)} "
-                             f"only apply to a mesh body")
+            flags = ["--cells" if k == "cells_along_longest" else "--" + k.replace("_", "-") for k in mesh_changes]
+            raise InputError(f"{'/'.join(flags)} {'applies' if len(flags) == 1 else 'apply'} only to a mesh body")
         d = {"kind": body.kind, "path": str(body.path), "up": body.up, "scale": body.scale,
              "fit_size": body.fit_size, "on_ground": body.on_ground,
              "cells_along_longest": body.cells_along_longest}
         d.update(mesh_changes)
         if args.cells is not None:
             d["cells_along_longest"] = args.cells
-        body = sc.parse_body(d, cfg.base_dir, where="command line")
+        flags = " ".join(f"--{'cells' if k == 'cells_along_longest' else k.replace('_', '-')}" for k in mesh_changes)
+        body = sc.parse_body(d, cfg.base_dir, where=f"command line ({flags})")
     changes = {"body": body}
     if args.levels is not None:
         changes["levels"] = args.levels
@@ -245,9 +246,23 @@ def cmd_run(args):
 
     if not (args.duration > 0 and math.isfinite(args.duration)):
         raise InputError(f"--duration must be positive, got {args.duration}")
-    if args.frame_rate is not None and not (args.frame_rate > 0 and math.isfinite(args.frame_rate)):
-        raise InputError(f"--frame-rate must be positive, got {args.frame_rate}")
     overrides = {}
+    if args.frame_rate is not None:
+        from .sim import sim_config_from_dict
+
+        try:  # the simulation block's own range, said before any work
+            sim_config_from_dict({"frame_rate": args.frame_rate})
+        except InputError as exc:
+            raise InputError(f"--frame-rate: {exc}") from None
+        if args.duration * args.frame_rate < 0.5:
+            raise InputError(f"--duration {args.duration:g} s is shorter than one frame at --frame-rate "
+                             f"{args.frame_rate:g} Hz ({1.0 / args.frame_rate:g} s)")
+        overrides["frame_rate"] = args.frame_rate
+    from .schema.files import check_output_file
+    if args.json:
+        check_output_file(args.json, "JSON file")
+    if getattr(args, "record", None):
+        check_output_file(args.record, "recording")
     if args.mode:
         overrides["mode"] = args.mode
     if args.level is not None:

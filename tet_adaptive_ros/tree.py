@@ -306,9 +306,13 @@ def save_tree(tree: TetTree, path) -> str:
     arrays["simulation"] = np.array(tree.simulation)
     path = Path(path)
     tmp = path.with_name(path.name + ".part")
-    with open(tmp, "wb") as fh:  # write then rename so a crash never leaves a truncated file
-        np.savez_compressed(fh, **arrays)
-    tmp.replace(path)
+    try:  # write then rename so a crash never leaves a truncated file
+        with open(tmp, "wb") as fh:
+            np.savez_compressed(fh, **arrays)
+        tmp.replace(path)
+    except BaseException:  # a full disk, a file size limit, Ctrl-C: no half-written .part left behind
+        tmp.unlink(missing_ok=True)
+        raise
     return tree.content_hash
 
 

@@ -2,7 +2,7 @@
 # up as a surgical user expects to find it: held over an area, at rest, damped like tissue, with
 # a probe to push. Takes a surface mesh, voxelised like the other scenes (45-degree tets):
 #   tet-adaptive build config/scenes/liver.yaml --mesh ../shared/data/models/liver_sofa_5k_remeshed.obj --out liver.tree.npz
-# SOFA's coarse tet mesh (liver_sofa_tet596.msh) has slivers (smallest dihedral angle 5.2 degrees)
+# SOFA's coarse tet mesh (liver_sofa_tet596.msh) has slivers (smallest dihedral angle 6.2 degrees)
 # that force ~150k substeps per second and tear under gravity: `build` refuses it (bound 10
 # degrees) unless given --repair-slivers, which voxelises its boundary surface instead.
 # The SOFA liver is Y-up and nominally in cm; it is fitted to 20 cm and put on the ground, so the

@@ -15,6 +15,7 @@ loop runs per node or per element (only per entity block or section).
 from __future__ import annotations
 
 import base64
+import io
 import lzma
 import re
 import xml.etree.ElementTree as ET
@@ -830,6 +831,34 @@ def read_tet_mesh(path):
     return _finish(path, coords, tets)
 
 
+class _CutShort(ValueError):
+    """A binary mesh file shorter than its header says."""
+
+
+def _as_utf8_text(data, ext):
+    """Return a text mesh file's bytes as UTF-8 (Latin-1 read where it is not UTF-8); binary files unchanged.
+
+    trimesh decodes text that is not UTF-8 with ``charset_normalizer``, an optional dependency:
+    a Latin-1 comment (an accented letter) in an OBJ would fail to load without it.
+    """
+    if ext in (".ply", ".glb"):  # binary bodies behind a text header, or binary
+        return data
+    try:
+        data.decode("utf-8")
+        text = True
+    except UnicodeDecodeError:
+        text = False
+    if ext == ".stl" and len(data) >= 84:
+        n = int.from_bytes(data[80:84], "little")
+        size = 84 + 50 * n
+        if n and size <= len(data) < size + 50:
+            return data[:size]  # a binary STL (whatever its header says), a few stray bytes after it dropped
+        if n and len(data) < size and not data.lstrip()[:5].lower() == b"solid":  # not ASCII either
+            raise _CutShort(f"not an STL, or a binary STL cut short: its header announces {n} triangles "
+                            f"({size} bytes), the file has {len(data)} bytes")
+    return data if text else data.decode("latin-1").encode("utf-8")
+
+
 def read_surface_mesh(path):
     """Read a closed triangle surface (OBJ, STL, PLY, OFF, ... via trimesh).
 
@@ -842,16 +871,29 @@ def read_surface_mesh(path):
     path = Path(path)
     if not path.is_file():
         raise _err(path, "no such file")
+    ext = path.suffix.lower()
     try:
-        mesh = trimesh.load(str(path), force="mesh")
+        data = _as_utf8_text(path.read_bytes(), ext)
+        # unprocessed first, so that a NaN coordinate is named instead of dropped (trimesh's
+        # processing removes it and the surface then has holes)
+        mesh = trimesh.load(io.BytesIO(data), file_type=ext.lstrip("."), force="mesh", process=False)
+    except _CutShort as e:
+        raise _err(path, f"malformed file: {e}") from None
+    except OSError as e:
+        raise _err(path, f"cannot read: {e.strerror or e}") from None
+    except IndexError:
+        raise _err(path, "malformed file: a face refers to a vertex that does not exist") from None
+    except ImportError:  # trimesh's last resort for undecodable text (charset_normalizer)
+        raise _err(path, "malformed file: neither a valid binary file nor text") from None
     except Exception as e:  # trimesh raises many kinds for broken files
         raise _err(path, f"cannot read surface mesh: {type(e).__name__}: {e}") from None
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0 or len(mesh.vertices) == 0:
         raise _err(path, "the surface mesh is empty (no triangles)")
+    if not np.all(np.isfinite(np.asarray(mesh.vertices, dtype=np.float64))):
+        raise _err(path, "vertices contain NaN or infinite coordinates")
+    mesh.process(validate=False)  # what trimesh.load does by default: merge duplicate vertices
     v = np.asarray(mesh.vertices, dtype=np.float64)
     f = np.asarray(mesh.faces, dtype=np.int64)
-    if not np.all(np.isfinite(v)):
-        raise _err(path, "vertices contain NaN or infinite coordinates")
     edges = np.sort(f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
     _, counts = np.unique(edges, axis=0, return_counts=True)
     n_boundary, n_nonmanifold = int((counts == 1).sum()), int((counts > 2).sum())

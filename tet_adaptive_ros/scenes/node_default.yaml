@@ -1,6 +1,6 @@
 # The node's default body (used when neither tree_file nor scene_file is set): a soft
 # cantilever, 0.2 x 0.08 x 0.08 m, fixed to a wall at x = 0, with a handle `tip` on its free
-# end (x >= 0.175 m). 5 x 2 x 2 cubes (6 tets each: 60 base tets), 1 level (480 leaves).
+# end (x >= 0.175 m). 5 x 2 x 2 cubes (6 tets each: 120 base tets), 1 level (960 leaves).
 # Sized to run faster than real time on one core of a 2-core machine, pushed or at rest
 # (README, "The ROS 2 node"): E = 0.2 MPa (a firm gel) sags ~1.5 cm under gravity; mass
 # damping 4 /s (about 15 % of critical at its first bending mode, ~5 Hz) lets it settle in

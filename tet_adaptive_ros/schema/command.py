@@ -66,11 +66,13 @@ def check_file(path, mesh=None):
             c = scene.body.cells
             size = estimate_build(6 * c[0] * c[1] * c[2], scene.levels).text()
         else:
-            size = f"{scene.body.kind} body {scene.body.path.name}, {scene.levels} levels"
+            plural = "s" if scene.levels != 1 else ""
+            size = f"{scene.body.kind} body {scene.body.path.name}, {scene.levels} level{plural}"
         return f"{path}: valid scene '{scene.name}' ({size})"
     from ..tree import load_tree
     tree = load_tree(path)
-    return (f"{path}: valid tree file ({tree.n_levels} levels, {len(tree.tets)} tets, "
+    plural = "s" if tree.n_levels != 1 else ""
+    return (f"{path}: valid tree file ({tree.n_levels} level{plural}, {len(tree.tets)} tets, "
             f"{len(tree.rest_positions)} vertices, render mesh {len(tree.render_positions)} vertices)")
 
 

@@ -47,10 +47,31 @@ def open_regular(path, what="file", error=InputError):
             raise error(f"{path}: is {kind}, not a regular {what}")
         if hasattr(os, "set_blocking"):
             os.set_blocking(fd, True)
-        return os.fdopen(fd, "rb")
     except BaseException:
         os.close(fd)
         raise
+    # past this point the file object owns fd: closing fd again on an interrupt (Ctrl-C landing
+    # inside fdopen) raised EBADF and hid the KeyboardInterrupt
+    return os.fdopen(fd, "rb")
+
+
+def check_output_file(path, what="output file", error=InputError):
+    """Refuse, before any work, an output ``path`` that cannot be written; returns it as a ``Path``.
+
+    Its folder must exist and be writable, and the path must not be a folder itself (one-line
+    ``error`` otherwise), so that a long run does not end in a traceback with nothing saved.
+    """
+    from pathlib import Path
+
+    out = Path(path).expanduser()
+    folder = out.parent if str(out.parent) else Path(".")
+    if out.is_dir():
+        raise error(f"{path}: is a directory, not a {what}")
+    if not folder.is_dir():
+        raise error(f"{path}: the folder {folder} does not exist")
+    if not os.access(folder, os.W_OK | os.X_OK) or (out.exists() and not os.access(out, os.W_OK)):
+        raise error(f"{path}: cannot write the {what} (permission denied)")
+    return out
 
 
 def read_limited(path, max_bytes, what="file", error=InputError):
