@@ -215,14 +215,14 @@ def test_run_scene_in_pinned_mode(tet_adaptive_exe, tmp_path):
     (["run", "{tree}", "--frame-rate", "2e4"], 2, "must be a number in [0.001, 10000]"),
     (["run", "{tree}", "--frame-rate", "0.01", "--duration", "1"], 2, "shorter than one frame"),
     (["run", "{tree}", "--json", "/nonexistent/x.json"], 2,
-     "/nonexistent/x.json: the folder /nonexistent does not exist"),
-    (["run", "{tree}", "--json", "{dir}"], 2, "is a directory, not a JSON file"),
-    (["run", "{tree}", "--record", "{dir}"], 2, "is a directory, not a recording"),
+     "cannot write the JSON file /nonexistent/x.json: the folder /nonexistent does not exist"),
+    (["run", "{tree}", "--json", "{dir}"], 2, "cannot write the JSON file {dir}: it is a directory"),
+    (["run", "{tree}", "--record", "{dir}"], 2, "cannot write the recording {dir}: it is a directory"),
 ])
 def test_run_bad_input(tet_adaptive_exe, box_tree, args, code, fragment):
     out, _ = box_tree
     args = [a.replace("{tree}", str(out)).replace("{dir}", str(out.parent)) for a in args]
-    assert_clean_error(run(tet_adaptive_exe, *args), code, fragment)
+    assert_clean_error(run(tet_adaptive_exe, *args), code, fragment.replace("{dir}", str(out.parent)))
 
 
 def test_bad_simulation_block_fails_at_build(tet_adaptive_exe, tmp_path):

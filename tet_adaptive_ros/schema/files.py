@@ -66,11 +66,11 @@ def check_output_file(path, what="output file", error=InputError):
     out = Path(path).expanduser()
     folder = out.parent if str(out.parent) else Path(".")
     if out.is_dir():
-        raise error(f"{path}: is a directory, not a {what}")
+        raise error(f"cannot write the {what} {path}: it is a directory")
     if not folder.is_dir():
-        raise error(f"{path}: the folder {folder} does not exist")
+        raise error(f"cannot write the {what} {path}: the folder {folder} does not exist")
     if not os.access(folder, os.W_OK | os.X_OK) or (out.exists() and not os.access(out, os.W_OK)):
-        raise error(f"{path}: cannot write the {what} (permission denied)")
+        raise error(f"cannot write the {what} {path}: permission denied")
     return out
 
 
