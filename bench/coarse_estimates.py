@@ -31,55 +31,27 @@ import dataclasses
 import json
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from _common import build_model
-from tet_adaptive_ros.build import build_tree
 from tet_adaptive_ros.estimate import leaf_ancestors
 from tet_adaptive_ros.material import isotropic_C
-from tet_adaptive_ros.scene import scene_from_dict
-from tet_adaptive_ros.sim import Simulator, sim_config_from_dict
+from tet_adaptive_ros.mesh import boundary_faces
 
-SIZE, CELLS, LEVELS = 0.1, 2, 2
-LEAF = SIZE / CELLS / 2 ** LEVELS
-SOFT, LOAD, SETTLE = 1.0e4, 0.5, 0.5
-LOADED = {"gravity": [0.0, 0.0, 0.0], "damping": {"mass": 40.0},
-          "fixed": [{"box": {"min": [-1, -1, -1], "max": [1, 1, 1e-6]}}],
-          "handles": [{"name": "top", "box": {"min": [-1, -1, SIZE - 1e-6], "max": [1, 1, 1]},
-                       "force": [0.0, 0.0, -LOAD]}]}
+# the cubes, their load and settling are the tests' own: the figures here are about the bodies they check
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "test"))
+from test_inhomogeneous import CASES, LEVELS, SOFT, cube_tree, settled_top  # noqa: E402
+
 VOIGT = [(0, 0), (1, 1), (2, 2), (1, 2), (0, 2), (0, 1)]
-
-
-def layered(axis, thick, contrast):
-    """Return the stiffness of layers ``thick`` leaves thick across ``axis``, the stiff ones ``contrast`` x soft."""
-    regions = []
-    for k in range(0, int(round(SIZE / (LEAF * thick))), 2):
-        lo, hi = [-1.0] * 3, [1.0] * 3
-        lo[axis], hi[axis] = k * LEAF * thick, (k + 1) * LEAF * thick
-        regions.append({"shape": "box", "min": lo, "max": hi, "youngs": SOFT * contrast})
-    return {"kind": "regions", "youngs": SOFT, "poisson": 0.3, "density": 1000.0, "regions": regions}
-
-
-def inclusion(matrix, inside):
-    """Return the stiffness of a sphere (radius a quarter of the edge) at the cube's centre."""
-    return {"kind": "regions", "youngs": matrix, "poisson": 0.3, "density": 1000.0,
-            "regions": [{"shape": "sphere", "center": [SIZE / 2] * 3, "radius": SIZE / 4, "youngs": inside}]}
-
-
-# name -> (stiffness, (layer normal axis, contrast) or None)
-CASES = {
-    "layers across, 1 leaf, x100": (layered(2, 1, 100.0), (2, 100.0)),
-    "layers across, 2 leaves, x100": (layered(2, 2, 100.0), (2, 100.0)),
-    "layers across, 1 leaf, x10": (layered(2, 1, 10.0), (2, 10.0)),
-    "layers along, 1 leaf, x100": (layered(0, 1, 100.0), (0, 100.0)),
-    "layers along, 2 leaves, x10": (layered(0, 2, 10.0), (0, 10.0)),
-    "layers along, 2 leaves, x100": (layered(0, 2, 100.0), (0, 100.0)),
-    "stiff inclusion": (inclusion(SOFT, 100.0 * SOFT), None),
-    "soft inclusion": (inclusion(100.0 * SOFT, SOFT), None),
-}
+# the layered cases: (layer normal axis, contrast), for their exact laminate C
+LAMINATES = {"layers across, 1 leaf, x100": (2, 100.0), "layers across, 2 leaves, x100": (2, 100.0),
+             "layers across, 1 leaf, x10": (2, 10.0), "layers along, 1 leaf, x100": (0, 100.0),
+             "layers along, 2 leaves, x10": (0, 10.0), "layers along, 2 leaves, x100": (0, 100.0)}
+assert set(LAMINATES) <= set(CASES), "a layered case the tests do not have"
 
 
 def laminate_C(C_phases, fractions, axis):
@@ -134,10 +106,8 @@ def oversampled_C(tree):
     K = sp.csr_matrix((Ke.reshape(-1), (np.repeat(dof, 12, axis=1).reshape(-1), np.tile(dof, (1, 12)).reshape(-1))),
                       shape=(3 * len(X), 3 * len(X)))
     degree = np.bincount(leaves.reshape(-1), minlength=len(X))
-    faces = np.sort(leaves[:, [[1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2]]].reshape(-1, 3), axis=1)
-    uniq, count = np.unique(faces, axis=0, return_counts=True)
     on_surface = np.zeros(len(X), dtype=bool)
-    on_surface[uniq[count == 1].reshape(-1)] = True
+    on_surface[boundary_faces(leaves).reshape(-1)] = True
     anc = leaf_ancestors(offs, tree.tet_parent)
     C = tree.C.copy()
     for lev in range(L - 2, -1, -1):
@@ -174,35 +144,23 @@ def oversampled_C(tree):
     return C
 
 
-def settled_top(model, **simulation):
-    """Mean z displacement [m] of the top face after SETTLE s."""
-    sim = Simulator(model, sim_config_from_dict({**LOADED, **simulation}))
-    for _ in range(int(round(SETTLE * 60))):
-        sim.step(1.0 / 60.0)
-    top = model.rest_positions[:, 2] > SIZE - 1e-6
-    return float((sim.vertex_positions()[top, 2] - model.rest_positions[top, 2]).mean())
-
-
 def run_case(name):
     """Return the figures of one case."""
-    stiffness, layers = CASES[name]
-    scene = {"name": "cube", "body": {"kind": "box", "size": [SIZE] * 3, "cells": [CELLS] * 3},
-             "levels": LEVELS, "stiffness": stiffness}
-    tree, _ = build_tree(scene_from_dict(scene), progress=False)
+    tree = cube_tree(CASES[name][0])
     t0 = time.perf_counter()
     variants = {"estimate": tree.C, "oversampled": oversampled_C(tree)}
     fit_seconds = time.perf_counter() - t0
-    if layers is not None:
-        axis, contrast = layers
+    if name in LAMINATES:
+        axis, contrast = LAMINATES[name]
         C = tree.C.copy()
         C[:int(tree.level_offsets[-2])] = laminate_C(isotropic_C(np.array([SOFT, contrast * SOFT]), 0.3),
                                                      [0.5, 0.5], axis)
         variants["laminate"] = C
-    finest = settled_top(build_model(tree), mode="finest")
+    finest = settled_top(build_model(tree), mode="finest")[0]
     out = {"name": name, "finest_m": finest, "oversampled_fit_seconds": fit_seconds}
     for level in range(LEVELS):
         out[f"level_{level}"] = {label: settled_top(build_model(dataclasses.replace(tree, C=C)), mode="level",
-                                                    level=level) / finest for label, C in variants.items()}
+                                                    level=level)[0] / finest for label, C in variants.items()}
     return out
 
 

@@ -29,6 +29,7 @@ from .errors import InputError
 from .mesh.topology import tet_volumes
 from .material import isotropic_C, stiffness_from_dict
 from .scene import BoxBody, SceneConfig
+from .schema.files import check_output_file
 from .tree import CHILD_LOCAL, TetTree, quality_report, save_tree, subdivide
 
 #: barycentric sample points per leaf: centroid + Keast's 4-point rule (a, b, b, b)
@@ -381,9 +382,7 @@ def build_and_save(config: SceneConfig, out, progress=True, min_dihedral=None, r
 
     ``min_dihedral`` and ``repair_slivers`` as in :func:`build_tree`.
     """
-    out = Path(out)
-    if not out.parent.is_dir():  # say so before spending the build's time
-        raise InputError(f"{out}: the output folder {out.parent} does not exist")
+    out = check_output_file(out, "tree file")  # say so before spending the build's time
     tree, summary = build_tree(config, progress=progress, min_dihedral=min_dihedral, repair_slivers=repair_slivers)
     t0 = time.perf_counter()
     try:

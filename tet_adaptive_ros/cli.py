@@ -110,8 +110,8 @@ def scene_from_args(args):
                                       ("fit_size", args.fit_size),
                                       ("cells_along_longest", args.cells)) if v is not None}
     if mesh_changes:
+        flags = ["--cells" if k == "cells_along_longest" else "--" + k.replace("_", "-") for k in mesh_changes]
         if not isinstance(body, sc.MeshBody):
-            flags = ["--cells" if k == "cells_along_longest" else "--" + k.replace("_", "-") for k in mesh_changes]
             raise InputError(f"{'/'.join(flags)} {'applies' if len(flags) == 1 else 'apply'} only to a mesh body")
         d = {"kind": body.kind, "path": str(body.path), "up": body.up, "scale": body.scale,
              "fit_size": body.fit_size, "on_ground": body.on_ground,
@@ -119,8 +119,7 @@ def scene_from_args(args):
         d.update(mesh_changes)
         if args.cells is not None:
             d["cells_along_longest"] = args.cells
-        flags = " ".join(f"--{'cells' if k == 'cells_along_longest' else k.replace('_', '-')}" for k in mesh_changes)
-        body = sc.parse_body(d, cfg.base_dir, where=f"command line ({flags})")
+        body = sc.parse_body(d, cfg.base_dir, where=f"command line ({' '.join(flags)})")
     changes = {"body": body}
     if args.levels is not None:
         changes["levels"] = args.levels

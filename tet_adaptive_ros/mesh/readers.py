@@ -843,11 +843,6 @@ def _as_utf8_text(data, ext):
     """
     if ext in (".ply", ".glb"):  # binary bodies behind a text header, or binary
         return data
-    try:
-        data.decode("utf-8")
-        text = True
-    except UnicodeDecodeError:
-        text = False
     if ext == ".stl" and len(data) >= 84:
         n = int.from_bytes(data[80:84], "little")
         size = 84 + 50 * n
@@ -856,7 +851,11 @@ def _as_utf8_text(data, ext):
         if n and len(data) < size and not data.lstrip()[:5].lower() == b"solid":  # not ASCII either
             raise _CutShort(f"not an STL, or a binary STL cut short: its header announces {n} triangles "
                             f"({size} bytes), the file has {len(data)} bytes")
-    return data if text else data.decode("latin-1").encode("utf-8")
+    try:
+        data.decode("utf-8")
+        return data
+    except UnicodeDecodeError:
+        return data.decode("latin-1").encode("utf-8")
 
 
 def read_surface_mesh(path):

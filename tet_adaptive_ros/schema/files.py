@@ -10,6 +10,7 @@
 import os
 import re
 import stat
+from pathlib import Path
 
 import yaml
 
@@ -61,8 +62,6 @@ def check_output_file(path, what="output file", error=InputError):
     Its folder must exist and be writable, and the path must not be a folder itself (one-line
     ``error`` otherwise), so that a long run does not end in a traceback with nothing saved.
     """
-    from pathlib import Path
-
     out = Path(path).expanduser()
     folder = out.parent if str(out.parent) else Path(".")
     if out.is_dir():
