@@ -102,8 +102,12 @@ def load(name, liver_mesh=None):
     return tree, dict(scene.simulation or {}), spec
 
 
-def run_once(tree, simulation, spec, duration, threads=None):
-    """Run a scene once, unpaced, and return its figures; ``threads``: numba threads (None: as they are)."""
+def run_once(tree, simulation, spec, duration, threads=None, snapshots=()):
+    """Run a scene once, unpaced, and return its figures; ``threads``: numba threads (None: as they are).
+
+    ``snapshots``: frame numbers after which the vertex pool's positions (V, 3) [m] are kept, returned
+    under ``"positions"`` ({frame: array}; not JSON).
+    """
     before = numba.get_num_threads()
     if threads is not None:
         numba.set_num_threads(threads)
@@ -122,7 +126,7 @@ def run_once(tree, simulation, spec, duration, threads=None):
         force = np.asarray(spec["force"], dtype=np.float64)
         sim.warm_up()
         n = int(round(duration * RATE))
-        walls, stats = [], []
+        walls, stats, positions = [], [], {}
         for k in range(n):
             t = k / RATE
             ramp = np.clip((t - PUSH_START) / PUSH_RAMP, 0.0, 1.0) if t < PUSH_END else 0.0
@@ -131,6 +135,8 @@ def run_once(tree, simulation, spec, duration, threads=None):
             st = sim.step(1.0 / RATE)
             walls.append(time.perf_counter() - t0)
             stats.append(st)
+            if k + 1 in snapshots:
+                positions[k + 1] = sim.vertex_positions()
         wall = float(np.sum(walls))
         step = float(sum(s.step_time for s in stats))
         updates = int(sum(s.tet_updates for s in stats))
@@ -153,6 +159,7 @@ def run_once(tree, simulation, spec, duration, threads=None):
             "implicit": ({k: v / n for k, v in implicit.stats_dict(sim.implicit_totals).items()}
                          if sim.config.integrator == "implicit" else None),
             "thread_choices": policy.summary() if policy is not None and hasattr(policy, "summary") else None,
+            **({"positions": positions, "body_size": sim.model.body_size} if snapshots else {}),
         }
     finally:
         numba.set_num_threads(before)

@@ -134,8 +134,11 @@ def test_energy_damped_never_increases_and_undamped_bounded(tree_l1):
         steps += st.substeps
         series.append(free.energy()["total"] / e0 - 1.0)
     series = np.array(series)
-    # symplectic Euler: the energy read at whole steps oscillates but does not drift
-    assert np.abs(series).max() < 0.15, np.abs(series).max()
+    # symplectic Euler: the energy read at whole steps oscillates but does not drift; read there it
+    # is off by O((omega dt)^2) in the kick's fastest modes (0.10 at cfl 0.5, 0.19 at the default 0.7).
+    # At cfl 0.8 the energy drifts (+0.05 over the run: a step resonance of the nonlinear body), at 0.9
+    # it grows until the guard steps in: the drift check below is what holds the default down.
+    assert np.abs(series).max() < 0.25, np.abs(series).max()
     assert abs(series[-20:].mean() - series[:20].mean()) < 0.02, (series[:20].mean(), series[-20:].mean())
 
 
@@ -319,7 +322,7 @@ def test_multirate_undamped_energy_bounded_on_a_mixed_front(tree_l1):
         series.append(sim.energy()["total"] / e0 - 1.0)
     series = np.array(series)
     assert len(sim.layout.rate_offsets) == 3
-    assert np.abs(series).max() < 0.15, np.abs(series).max()
+    assert np.abs(series).max() < 0.25, np.abs(series).max()  # at whole steps: see the single-rate test
     assert abs(series[-20:].mean() - series[:20].mean()) < 0.02, (series[:20].mean(), series[-20:].mean())
 
 

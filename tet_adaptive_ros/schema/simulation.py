@@ -231,7 +231,10 @@ class Simulation(Strict):
         None, description="a run length kept with the scene (not used by the simulator)")
     gravity: vec3(ge=-1.0e4, le=1.0e4, unit=U.m_per_s2) = Field((0.0, 0.0, -9.81), description="[x, y, z]")
     damping: Damping = Field(Damping(), description="damping")
-    cfl: real(ge=1.0e-3, le=1.0) = Field(0.5, description="fraction of each tet's CFL bound h / c used as its step")
+    cfl: real(ge=1.0e-3, le=2.0) = Field(
+        0.7, description="fraction of each tet's CFL bound h / c used as its step (h / c is within 6 % of the "
+                         "tet's own exact bound; undamped bodies drift from 0.8, damped scenes go unstable near "
+                         "1.6: README 'Substeps', bench/step_bound.py)")
     multirate: Multirate = Field(Multirate(), description="multi-rate stepping (explicit integrator)")
     integrator: Integrator = Field(Integrator(), description="time integration")
     fixed: seq(FixedRegion, max_len=MAX_REGIONS) = Field((), description="regions pinned at rest")
