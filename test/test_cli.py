@@ -82,6 +82,15 @@ def test_missing_mesh(tet_adaptive_exe, tmp_path):
                        2, "no such mesh file")
 
 
+def test_bad_mesh_flag_values_name_the_flag(tet_adaptive_exe, models_dir, tmp_path):
+    mesh = models_dir / "bunny_sofa_2.7k.stl"
+    for flag, value, why in (("--cells", "0", "must be an integer in [1, 1024], got 0"),
+                             ("--fit-size", "-1", "got -1")):
+        proc = run(tet_adaptive_exe, "build", "--mesh", mesh, flag, value, "--out", tmp_path / "x.npz")
+        assert_clean_error(proc, 2, f"{flag}: ")
+        assert why in proc.stderr and "mesh flags" not in proc.stderr, proc.stderr
+
+
 def test_scene_needs_mesh(tet_adaptive_exe, tmp_path):
     import pathlib
     scene = pathlib.Path(__file__).resolve().parents[1] / "config" / "scenes" / "bunny.yaml"

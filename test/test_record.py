@@ -228,6 +228,14 @@ def test_compare_full_writes_the_figures(session, tmp_path):
     with pytest.raises(InputError):
         parse_compare("level:x")
     assert parse_compare("T3:0.2") == {"switching": {"T3": 0.2}}
+    # out of range: said before anything is replayed
+    with pytest.raises(InputError, match=r"--compare 'T3:nan': .*T3"):
+        parse_compare("T3:nan")
+    with pytest.raises(InputError, match=r"--compare 'level:-1': .*level"):
+        parse_compare("level:-1")
+    with pytest.raises(InputError, match=rf"the tree has levels 0 to {source.tree.n_levels - 1}"):
+        parse_compare(f"level:{source.tree.n_levels}", source.tree)
+    assert parse_compare("level:1", source.tree) == {"mode": "level", "level": 1}
 
 
 def test_stock_ros2_bag_replays_with_tree(tree_file, tmp_path):
@@ -377,6 +385,22 @@ def run_cli(tet_adaptive_exe, *args):
     return subprocess.run([tet_adaptive_exe, *map(str, args)], capture_output=True, text=True, env=ENV, timeout=300)
 
 
+def test_cli_session_options_are_checked_before_the_build(tet_adaptive_exe, tmp_path):
+    """A bad --commands file or --mesh-rate is said at once: the scene (here a big one) is never built."""
+    scene = tmp_path / "big.yaml"
+    scene.write_text("body: {kind: box, size: [1, 1, 1], cells: [40, 40, 40]}\nlevels: 2\n"
+                     "stiffness: {kind: constant, youngs: 1.0e5, poisson: 0.3}\n")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("commands:\n  - at: 1\n    wrench: {handle: tip, force: [1, 2]}\n")
+    p = run_cli(tet_adaptive_exe, "run", scene, "--commands", bad)
+    assert p.returncode == 2, p.stderr
+    assert p.stderr.startswith("tet-adaptive: error:") and "three numbers" in p.stderr and "bad.yaml" in p.stderr
+    assert "build" not in p.stdout + p.stderr.split("\n", 1)[-1] and "Traceback" not in p.stderr
+    p = run_cli(tet_adaptive_exe, "run", scene, "--record", tmp_path / "x.mcap", "--mesh-rate", "nan")
+    assert p.returncode == 2 and "--mesh-rate must be a finite number >= 0, got nan" in p.stderr, p.stderr
+    assert not (tmp_path / "x.mcap").exists()
+
+
 def test_cli_run_record_report_replay_recover(tet_adaptive_exe, tree_file, tmp_path):
     cmds = tmp_path / "push.yaml"
     cmds.write_text("commands:\n  - at: 0.05\n    wrench: {handle: tip, force: [0, 0, -3]}\n"
@@ -398,6 +422,13 @@ def test_cli_run_record_report_replay_recover(tet_adaptive_exe, tree_file, tmp_p
     assert "Traceback" not in p.stderr
     p = run_cli(tet_adaptive_exe, "recover", cut, tmp_path / "whole.mcap")
     assert p.returncode == 0 and "recovered" in p.stdout
+    stub = tmp_path / "stub.mcap"  # cut before its first complete chunk: nothing to recover, and said so
+    data = out.read_bytes()
+    header_end = 17 + int.from_bytes(data[9:17], "little")  # magic, then the header record (opcode, length)
+    stub.write_bytes(data[:header_end + 5])
+    p = run_cli(tet_adaptive_exe, "recover", stub, tmp_path / "none.mcap")
+    assert p.returncode == 1 and "no message of" in p.stderr and "first complete chunk" in p.stderr, p.stderr
+    assert "recovered" not in p.stdout and "Traceback" not in p.stderr
     notree = tmp_path / "notree.mcap"
     p = run_cli(tet_adaptive_exe, "run", tree_file, "--duration", "0.1", "--record", notree, "--no-record-tree")
     assert p.returncode == 0, p.stderr

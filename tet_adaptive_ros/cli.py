@@ -110,7 +110,8 @@ def scene_from_args(args):
                                       ("fit_size", args.fit_size),
                                       ("cells_along_longest", args.cells)) if v is not None}
     if mesh_changes:
-        flags = ["--cells" if k == "cells_along_longest" else "--" + k.replace("_", "-") for k in mesh_changes]
+        flag_of = {k: "--cells" if k == "cells_along_longest" else "--" + k.replace("_", "-") for k in mesh_changes}
+        flags = list(flag_of.values())
         if not isinstance(body, sc.MeshBody):
             raise InputError(f"{'/'.join(flags)} {'applies' if len(flags) == 1 else 'apply'} only to a mesh body")
         d = {"kind": body.kind, "path": str(body.path), "up": body.up, "scale": body.scale,
@@ -119,7 +120,15 @@ def scene_from_args(args):
         d.update(mesh_changes)
         if args.cells is not None:
             d["cells_along_longest"] = args.cells
-        body = sc.parse_body(d, cfg.base_dir, where=f"command line ({' '.join(flags)})")
+        where = "mesh flags"
+        try:
+            body = sc.parse_body(d, cfg.base_dir, where=where)
+        except InputError as exc:  # name the flag the user typed, not the scene key it sets
+            text = str(exc)
+            for key, flag in flag_of.items():
+                if text.startswith(f"{where}.{key}:"):
+                    raise InputError(flag + text[len(f"{where}.{key}"):]) from None
+            raise
     changes = {"body": body}
     if args.levels is not None:
         changes["levels"] = args.levels
@@ -262,6 +271,8 @@ def cmd_run(args):
         check_output_file(args.json, "JSON file")
     if getattr(args, "record", None):
         check_output_file(args.record, "recording")
+    from .session_cli import check_session_args, run_session_cli, wants_session
+    script = check_session_args(args)  # a bad --commands file or --mesh-rate: said before the build
     if args.mode:
         overrides["mode"] = args.mode
     if args.level is not None:
@@ -277,9 +288,8 @@ def cmd_run(args):
     sim.warm_up(log=lambda m: print(f"{PROG}: {m}", file=sys.stderr))
     startup = time.perf_counter() - t0
     print(f"{PROG}: {sim.config.mode} front, {len(sim.front_tets)} tets, start-up {startup:.2f} s", file=sys.stderr)
-    from .session_cli import run_session_cli, wants_session
     if wants_session(args):
-        return run_session_cli(args, tree, simulation, sim, startup)
+        return run_session_cli(args, tree, simulation, sim, startup, script)
     summary = run_headless(sim, args.duration, frame_rate=args.frame_rate,
                            on_second=lambda s: print(_format_second(s), flush=True))
     rtf = summary.frames[-1]["time"] / summary.wall_seconds if summary.wall_seconds > 0 else float("inf")

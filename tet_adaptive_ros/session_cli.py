@@ -52,15 +52,34 @@ def _tree_bytes(source, tree):
         os.unlink(tmp)
 
 
-def run_session_cli(args, tree, simulation, sim, startup):
-    """``run`` with ``--commands``/``--record``: a headless session, recorded if asked."""
-    from .commands import CommandScript, CommandSettings, load_commands_file
+def check_session_args(args):
+    """Check ``run``'s session options before anything is built or loaded; return the command script.
+
+    Returns None when ``run`` was not asked for a session. A bad ``--commands`` file or
+    ``--mesh-rate`` is an :class:`~tet_adaptive_ros.errors.InputError` now, not after a long build.
+    """
+    import math
+
+    from .commands import CommandScript, load_commands_file
+
+    if not wants_session(args):
+        return None
+    if not (args.mesh_rate >= 0 and math.isfinite(args.mesh_rate)):
+        raise InputError(f"--mesh-rate must be a finite number >= 0, got {args.mesh_rate}")
+    return load_commands_file(args.commands) if args.commands else CommandScript()
+
+
+def run_session_cli(args, tree, simulation, sim, startup, script=None):
+    """``run`` with ``--commands``/``--record``: a headless session, recorded if asked.
+
+    ``script``: the command script from :func:`check_session_args` (read again when None).
+    """
+    from .commands import CommandSettings
     from .record.writer import SessionRecorder
     from .session import run_session, session_metadata
 
-    if not (args.mesh_rate >= 0):
-        raise InputError(f"--mesh-rate must be >= 0, got {args.mesh_rate}")
-    script = load_commands_file(args.commands) if args.commands else CommandScript()
+    if script is None:
+        script = check_session_args(args)
     settings = CommandSettings(frame_id=script.frame_id)
     rate = float(args.frame_rate or sim.config.frame_rate)
     recorded_settings = dict(simulation, frame_rate=rate)
@@ -119,6 +138,8 @@ def cmd_replay(args):
 
     overrides_b = parse_compare(args.compare) if args.compare else None
     source = load_replay_source(args.recording, tree_path=args.tree)
+    if args.compare:  # a level the tree lacks: said now, not after the replay
+        parse_compare(args.compare, source.tree)
     rec = source.recording
     recorder = None
     if args.record:
@@ -222,6 +243,10 @@ def cmd_recover(args):
     from .record.reader import recover
 
     kept, whole = recover(args.input, args.output)
+    if kept == 0 and not whole:  # an empty output would read as a success
+        print(f"{PROG}: warning: no message of {args.input} could be recovered: it was cut before its first "
+              f"complete chunk; {args.output} holds no message", file=sys.stderr)
+        return 1
     print(f"recovered {kept} messages into {args.output}"
           + (" (the input was already whole)" if whole else " (the input was cut short; kept every complete chunk)"))
     return 0

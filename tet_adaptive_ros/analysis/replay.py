@@ -344,22 +344,34 @@ def replay(source: ReplaySource, overrides=None, check=False, recorder=None, tol
     return result
 
 
-def parse_compare(spec):
+def parse_compare(spec, tree=None):
     """Return the settings overrides of a ``--compare`` spec.
 
     ``full`` (mode finest), ``level:N`` (mode level, level N), ``T3:X`` (the refinement threshold).
+    ``tree``: when given, a level must be one of its levels. The values are checked against the
+    simulation schema here, before anything is replayed.
     """
     from ..errors import InputError
+    from ..sim import sim_config_from_dict
 
     spec = str(spec).strip()
     if spec == "full":
         return {"mode": "finest"}
     kind, _, value = spec.partition(":")
+    overrides = None
     try:
         if kind == "level":
-            return {"mode": "level", "level": int(value)}
-        if kind == "T3":
-            return {"switching": {"T3": float(value)}}
+            overrides = {"mode": "level", "level": int(value)}
+        elif kind == "T3":
+            overrides = {"switching": {"T3": float(value)}}
     except ValueError:
         pass
-    raise InputError(f"--compare {spec!r}: expected full, level:N or T3:X")
+    if overrides is None:
+        raise InputError(f"--compare {spec!r}: expected full, level:N or T3:X")
+    try:
+        sim_config_from_dict(overrides)
+    except InputError as exc:
+        raise InputError(f"--compare {spec!r}: {exc}") from None
+    if tree is not None and kind == "level" and overrides["level"] >= tree.n_levels:
+        raise InputError(f"--compare {spec!r}: the tree has levels 0 to {tree.n_levels - 1}")
+    return overrides
