@@ -125,3 +125,47 @@ def test_face_jump_kernel_matches_numpy(two_material_bar, indicator):
     want = _reference_indicator(m, front, q, traction)
     assert np.count_nonzero(want) > len(front) // 2
     np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-300)
+
+
+def test_front_index_and_kernels_give_update_front_its_old_answer(two_material_bar):
+    """The per-front index and the two kernels say what the numpy expressions they replace say."""
+    from tet_adaptive_ros.sim.front import _EDGE_A, _EDGE_B, _midpoint_bend, _out_of_range, front_index
+
+    m = two_material_bar
+    tree = m.tree
+    rng = np.random.default_rng(4)
+    leaves = np.arange(*tree.level_offsets[1:3]).astype(np.int32)
+    pos = m.rest_positions + rng.normal(scale=2e-3, size=m.rest_positions.shape)
+    # midpoint distances from the straight edges, NaN kept where a vertex is NaN
+    parents = np.arange(*tree.level_offsets[:2])
+    fine = np.ascontiguousarray(tree.tet_fine_vertices[parents])
+    bad = pos.copy()
+    bad[fine[3, 7]] = np.nan
+    for p in (pos, bad):
+        corners = p[fine[:, :4]]
+        straight = 0.5 * (corners[:, _EDGE_A] + corners[:, _EDGE_B])
+        want = np.sqrt(((p[fine[:, 4:]] - straight) ** 2).sum(axis=2)).max(axis=1)
+        got = np.empty(len(parents))
+        _midpoint_bend(p, fine, got)
+        np.testing.assert_array_equal(got, want)
+    np.testing.assert_array_equal(np.isnan(got), np.any(fine == fine[3, 7], axis=1))  # the parents it is on
+    # out of range: at or beyond either end of any component; NaN is not out of range
+    eps = rng.normal(scale=0.3, size=(len(leaves), 6))
+    eps[5, 2] = np.nan
+    vr = tree.valid_range[leaves]
+    eps[::7, 1] = vr[::7, 1, 1]  # at the upper end: out
+    eps[3::7, 4] = vr[3::7, 4, 0] - 1.0  # below the lower end: out
+    got = np.empty(len(leaves), dtype=bool)
+    _out_of_range(eps, vr, got)
+    np.testing.assert_array_equal(got, np.any((eps <= vr[:, :, 0]) | (eps >= vr[:, :, 1]), axis=1))
+    assert 0 < got.sum() < len(got)
+    # an index passed in, one for another front (ignored) and none give the same switch
+    cfg = _cfg("strain")
+    pos = m.rest_positions * [1.001, 1.0, 1.0]  # a uniform stretch: every parent may coarsen
+    strain = tet_strain(m, leaves, pos)
+    plain = update_front(m, leaves, strain, pos, cfg)
+    for index in (front_index(m, leaves), front_index(m, parents)):
+        res = update_front(m, leaves, strain, pos, cfg, index=index)
+        np.testing.assert_array_equal(res.front_tets, plain.front_tets)
+        assert (res.refined, res.coarsened) == (plain.refined, plain.coarsened)
+    assert plain.coarsened > 0  # the candidates were judged

@@ -46,6 +46,77 @@ _EDGE_A = np.array([0, 0, 0, 1, 1, 2])  # the local edges of the midpoints m4..m
 _EDGE_B = np.array([1, 2, 3, 2, 3, 3])
 
 
+@dataclass
+class FrontIndex:
+    """The index arrays of one front that :func:`update_front` reads every frame.
+
+    They change only with the front (:func:`front_index`), so the simulator keeps them per
+    layout. nF front tets, P parents with all 8 children on the front (the coarsening
+    candidates), T tets in the tree.
+    """
+
+    front_tets: np.ndarray     # (nF,) int32 global tet ids
+    pos_of: np.ndarray         # (T,) int32 front row of each front tet, -1 elsewhere
+    valid_range: np.ndarray    # (nF, 6, 2) each front tet's valid strain range (lower, upper)
+    level: np.ndarray          # (nF,) level of each front tet
+    is_leaf: np.ndarray        # (nF,) bool
+    cand: np.ndarray           # (P,) int32 coarsening candidates
+    kids: np.ndarray           # (P, 8) their children
+    cand_range: np.ndarray     # (P, 6, 2) their valid strain ranges
+    fine: np.ndarray           # (P, 10) their corner and edge-midpoint vertices (tree.tet_fine_vertices)
+
+
+def front_index(model: SimModel, front_tets) -> FrontIndex:
+    """Gather a front's :class:`FrontIndex` (front_tets (nF,) global ids)."""
+    tree = model.tree
+    T = len(model.tets)
+    front_tets = np.asarray(front_tets, dtype=np.int32)
+    pos_of = np.full(T, -1, dtype=np.int32)
+    pos_of[front_tets] = np.arange(len(front_tets), dtype=np.int32)
+    parents = tree.tet_parent[front_tets]
+    counts = np.bincount(parents[parents >= 0], minlength=T)
+    cand = np.flatnonzero(counts == 8).astype(np.int32)
+    return FrontIndex(front_tets=front_tets, pos_of=pos_of, valid_range=tree.valid_range[front_tets],
+                      level=tree.tet_level[front_tets], is_leaf=tree.tet_children[front_tets, 0] < 0,
+                      cand=cand, kids=tree.tet_children[cand], cand_range=tree.valid_range[cand],
+                      fine=np.ascontiguousarray(tree.tet_fine_vertices[cand]))
+
+
+@njit(nogil=True, cache=True)
+def _out_of_range(eps, valid_range, out):
+    """Set out (k,) bool: a Voigt strain component of row i (eps (k, 6)) at or beyond its range (k, 6, 2)."""
+    for i in range(eps.shape[0]):
+        bad = False
+        for c in range(6):
+            e = eps[i, c]
+            if e <= valid_range[i, c, 0] or e >= valid_range[i, c, 1]:
+                bad = True
+        out[i] = bad
+
+
+@njit(nogil=True, cache=True)
+def _midpoint_bend(positions, fine, out):
+    """Set out (P,) [m]: the farthest of each parent's 6 edge-midpoint vertices from its straight edge.
+
+    positions (V, 3) [m]; fine (P, 10) corner and midpoint vertex ids; NaN if any distance is NaN.
+    """
+    for p in range(fine.shape[0]):
+        worst = 0.0
+        nan = False
+        for e in range(6):
+            a = fine[p, _EDGE_A[e]]
+            b = fine[p, _EDGE_B[e]]
+            m = fine[p, 4 + e]
+            s = 0.0
+            for d in range(3):
+                dx = positions[m, d] - 0.5 * (positions[a, d] + positions[b, d])
+                s += dx * dx
+            r = np.sqrt(s)
+            nan = nan or r != r
+            worst = r if r > worst else worst
+        out[p] = np.nan if nan else worst
+
+
 @njit(nogil=True, cache=True)
 def _eliminate_mass(m, hang, hang_a, hang_b):
     for k in range(hang.shape[0] - 1, -1, -1):
@@ -357,7 +428,7 @@ class SwitchResult:
 
 
 def update_front(model: SimModel, front_tets, front_strain, positions, cfg, force_refine=None,
-                 may_coarsen=None, owner=None) -> SwitchResult:
+                 may_coarsen=None, owner=None, index=None) -> SwitchResult:
     """Apply METHOD.md 3.2 to a front: refine out-of-range or high-indicator tets, coarsen safe parents.
 
     Tets whose leaves' bounds gap exceeds ``cfg.max_bounds_gap`` (:func:`trusted_tets`) refine
@@ -376,16 +447,18 @@ def update_front(model: SimModel, front_tets, front_strain, positions, cfg, forc
     and the 6 edge midpoints within ``coarsen_midpoint_tol`` (a fraction of the body's longest
     bounding-box edge) of the parent's straight edges; ``may_coarsen`` (T,) bool,
     if given, vetoes parents refined too recently (the simulator's minimum dwell); ``owner``
-    (T,) is :func:`front_owner` of this front when the caller has it.
+    (T,) is :func:`front_owner` of this front and ``index`` its :func:`front_index` when the
+    caller has them.
     """
     tree = model.tree
     T = len(model.tets)
     front_tets = np.asarray(front_tets, dtype=np.int32)
-    eps = np.asarray(front_strain)
-    pos_of = np.full(T, -1, dtype=np.int32)  # front position of each front tet (strain row)
-    pos_of[front_tets] = np.arange(len(front_tets), dtype=np.int32)
-    vr = tree.valid_range[front_tets]
-    out_of_range = np.any((eps <= vr[:, :, 0]) | (eps >= vr[:, :, 1]), axis=1)
+    if index is None or not (index.front_tets is front_tets or np.array_equal(index.front_tets, front_tets)):
+        index = front_index(model, front_tets)
+    eps = np.ascontiguousarray(front_strain, dtype=np.float64)
+    pos_of = index.pos_of  # front position of each front tet (strain row)
+    out_of_range = np.empty(len(front_tets), dtype=np.bool_)
+    _out_of_range(eps, index.valid_range, out_of_range)
     kind = cfg.indicator
     q = np.ascontiguousarray(jump_measure(model, front_tets, eps, kind))  # rows the kernels read
     scale = max(float(_magnitude(model, front_tets, q, kind).max(initial=0.0)), cfg.strain_floor)
@@ -399,24 +472,22 @@ def update_front(model: SimModel, front_tets, front_strain, positions, cfg, forc
     # size weight: a strain error over a tet of size h displaces the body by ~ h times it, so
     # a tet half the size matters 2^-p as much (p = size_exponent; 0 = the plain jump)
     size_weight = 2.0 ** (-cfg.size_exponent * np.arange(model.n_levels))
-    indicator[front_tets] *= size_weight[tree.tet_level[front_tets]]
-    is_leaf = tree.tet_children[front_tets, 0] < 0
+    indicator[front_tets] *= size_weight[index.level]
+    is_leaf = index.is_leaf
     trusted = trusted_tets(model, cfg.max_bounds_gap)
     refine = ~is_leaf & (out_of_range | (indicator[front_tets] > cfg.T3) | ~trusted[front_tets])
     if force_refine is not None:
         refine |= ~is_leaf & force_refine
 
     # fine -> coarse candidates: parents with all 8 children on the front
-    parents = tree.tet_parent[front_tets]
-    counts = np.bincount(parents[parents >= 0], minlength=T)
-    cand = np.flatnonzero(counts == 8).astype(np.int32)
+    cand = index.cand
     coarsen = np.zeros(0, dtype=np.int32)
     if len(cand):
-        kids = tree.tet_children[cand]
+        kids = index.kids
         refine_full = np.zeros(T, dtype=bool)
         refine_full[front_tets[refine]] = True
         eps_parent = tet_strain(model, cand, positions)
-        pr = tree.valid_range[cand] * cfg.coarsen_hysteresis
+        pr = index.cand_range * cfg.coarsen_hysteresis
         in_range = np.all((eps_parent > pr[:, :, 0]) & (eps_parent < pr[:, :, 1]), axis=1)
         # judged at the parent's size: coarsening puts the parent's discretisation on the front,
         # and the children's jumps stand for the jumps it would show
@@ -429,10 +500,8 @@ def update_front(model: SimModel, front_tets, front_strain, positions, cfg, forc
         limit = cfg.coarsen_indicator * cfg.T3
         # what coarsening moves at once: the 6 edge midpoints snap onto the parent's straight
         # edges; allowed only while they lie within coarsen_midpoint_tol of the body's size
-        fine = tree.tet_fine_vertices[cand]
-        corners = positions[fine[:, :4]]
-        straight = 0.5 * (corners[:, _EDGE_A] + corners[:, _EDGE_B])
-        bend = np.sqrt(((positions[fine[:, 4:]] - straight) ** 2).sum(axis=2)).max(axis=1)
+        bend = np.empty(len(cand))
+        _midpoint_bend(np.ascontiguousarray(positions, dtype=np.float64), index.fine, bend)
         ok = (in_range & (kid_jump < limit) & (kid_indicator < limit)
               & (bend <= cfg.coarsen_midpoint_tol * model.body_size)
               & ~refine_full[kids].any(axis=1) & trusted[cand])

@@ -22,8 +22,8 @@ from ..errors import InputError
 from . import implicit, kernels, offsets
 from .config import SimConfig, check_wrench, sim_config_from_dict
 from .config import RegionSpec
-from .front import (build_layout, descend_to_trusted, front_owner, rate_classes, tet_strain, trusted_tets,
-                    update_front)
+from .front import (build_layout, descend_to_trusted, front_index, front_owner, rate_classes, tet_strain,
+                    trusted_tets, update_front)
 from .loads import fixed_mask, handle_forces, handle_node_weights
 from .model import SimModel, build_model
 from .threads import ThreadPolicy
@@ -147,6 +147,7 @@ class Simulator:
         self._strain = np.ascontiguousarray(tet_strain(self.model, lay.front_tets, self.positions))
         # (T,) front tet holding each tet; the handles and every output below read it
         self._owner = front_owner(self.model, lay.front_tets) if owner is None else owner
+        self._index = None  # its front_index, gathered when switching first reads it
         self._render_embedding = None  # (corner pool ids (R, 4), barycentric (R, 4)) on this front
         self._handle_local = {name: self._handle_nodes(mask) for name, mask in self.handle_masks.items()}
         # the front rows of the tets that hold a stress offset (all of them are on this front)
@@ -183,6 +184,12 @@ class Simulator:
         zeta = 0.5 * self.config.kelvin_voigt * omega
         dt = (2.0 / omega) * (np.sqrt(1.0 + zeta ** 2) - zeta)
         return self.config.cfl * dt
+
+    def _front_index(self):
+        """Return the current front's :class:`~tet_adaptive_ros.sim.front.FrontIndex` (gathered once per layout)."""
+        if self._index is None:
+            self._index = front_index(self.model, self.layout.front_tets)
+        return self._index
 
     def _sync_pool(self):
         """Write the compact state back into the pool arrays."""
@@ -355,7 +362,7 @@ class Simulator:
             if cfg.mode == "adaptive" and bad.any():
                 self._sync_pool()
                 res = update_front(self.model, self.layout.front_tets, self._strain, self.positions, cfg,
-                                   force_refine=bad)
+                                   force_refine=bad, owner=self._owner, index=self._front_index())
                 if res.refined:
                     self.totals["refinements"] += res.refined
                     self._mark_refined(res.front_tets)
@@ -374,7 +381,8 @@ class Simulator:
                 departed[self._offset_rows] = offsets.departed(self._strain[self._offset_rows], self._offset_values)
             res = update_front(self.model, self.layout.front_tets, self._strain, self.positions, cfg,
                                force_refine=departed,
-                               may_coarsen=self.frame - self._refined_at >= cfg.min_dwell, owner=self._owner)
+                               may_coarsen=self.frame - self._refined_at >= cfg.min_dwell, owner=self._owner,
+                               index=self._front_index())
             refined, coarsened = res.refined, res.coarsened
             self._mark_refined(res.front_tets)
             if refined or coarsened:
