@@ -33,44 +33,17 @@ import json
 import sys
 
 import numpy as np
-import scipy.sparse as sp
-import scipy.sparse.linalg as sla
 
 import realtime
+from tet_adaptive_ros.analysis import step_bound
 from tet_adaptive_ros.sim.model import build_model
-
-
-def strain_matrices(Dm_inv):
-    """Strain-displacement matrices B (T, 6, 12) of linear tets (Voigt, engineering shear) from Dm^-1 (T, 3, 3)."""
-    grads = np.concatenate([-Dm_inv.sum(axis=1, keepdims=True), Dm_inv], axis=1)  # (T, 4, 3) [1/m]
-    B = np.zeros((len(Dm_inv), 6, 12))
-    for k in range(4):
-        gx, gy, gz = grads[:, k, 0], grads[:, k, 1], grads[:, k, 2]
-        c = 3 * k
-        B[:, 0, c], B[:, 1, c + 1], B[:, 2, c + 2] = gx, gy, gz
-        B[:, 3, c + 1], B[:, 3, c + 2] = gz, gy
-        B[:, 4, c], B[:, 4, c + 2] = gz, gx
-        B[:, 5, c], B[:, 5, c + 1] = gy, gx
-    return B
 
 
 def level_bounds(model, level):
     """Undamped step bounds [s] of one level: each tet's ``h / c`` (T,) and exact ``2 / omega_e`` (T,), the level's."""
-    tree = model.tree
-    ids = np.arange(tree.level_offsets[level], tree.level_offsets[level + 1])
-    B = strain_matrices(model.Dm_inv[ids])
-    K = model.rest_volume[ids, None, None] * np.einsum("tji,tjk,tkl->til", B, model.C[ids], B)  # (T, 12, 12) N/m
-    omega_e = np.sqrt(np.linalg.eigvalsh(K)[:, -1] / model.lumped_mass[ids])
-    tets = model.tets[ids]
-    dofs = (3 * tets[:, :, None] + np.arange(3)).reshape(len(ids), 12)
-    n = 3 * len(model.rest_positions)
-    K_level = sp.csr_matrix((K.ravel(), (np.repeat(dofs, 12, axis=1).ravel(), np.tile(dofs, (1, 12)).ravel())),
-                            shape=(n, n))
-    mass = np.bincount(dofs.ravel(), weights=np.repeat(model.lumped_mass[ids], 12), minlength=n)
-    used = np.flatnonzero(mass > 0)
-    scale = sp.diags(1.0 / np.sqrt(mass[used]))
-    lam = sla.eigsh(scale @ K_level[used][:, used] @ scale, k=1, which="LA", return_eigenvectors=False)[0]
-    return model.min_altitude[ids] / model.wave_speed[ids], 2.0 / omega_e, 2.0 / np.sqrt(lam)
+    ids = np.arange(model.tree.level_offsets[level], model.tree.level_offsets[level + 1])
+    return (model.min_altitude[ids] / model.wave_speed[ids], step_bound.element_bounds(model, ids),
+            step_bound.front_bound(model, ids))
 
 
 def bound_rows(tree):
