@@ -50,9 +50,9 @@ _EDGE_B = np.array([1, 2, 3, 2, 3, 3])
 class FrontIndex:
     """The index arrays of one front that :func:`update_front` reads every frame.
 
-    They change only with the front (:func:`front_index`), so the simulator keeps them per
-    layout. nF front tets, P parents with all 8 children on the front (the coarsening
-    candidates), T tets in the tree.
+    They change only with the front (:func:`front_index`), so the simulator gathers them with
+    each layout (and reads ``pos_of`` for its stress-offset rows). nF front tets, P parents with
+    all 8 children on the front (the coarsening candidates), T tets in the tree.
     """
 
     front_tets: np.ndarray     # (nF,) int32 global tet ids

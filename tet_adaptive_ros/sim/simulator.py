@@ -147,13 +147,11 @@ class Simulator:
         self._strain = np.ascontiguousarray(tet_strain(self.model, lay.front_tets, self.positions))
         # (T,) front tet holding each tet; the handles and every output below read it
         self._owner = front_owner(self.model, lay.front_tets) if owner is None else owner
-        self._index = None  # its front_index, gathered when switching first reads it
+        self._index = front_index(self.model, lay.front_tets)  # what switching reads every frame
         self._render_embedding = None  # (corner pool ids (R, 4), barycentric (R, 4)) on this front
         self._handle_local = {name: self._handle_nodes(mask) for name, mask in self.handle_masks.items()}
         # the front rows of the tets that hold a stress offset (all of them are on this front)
-        row_of = np.full(len(self.model.tets), -1, dtype=np.int64)
-        row_of[lay.front_tets] = np.arange(len(lay.front_tets))
-        self._offset_rows = row_of[self._offset_ids]
+        self._offset_rows = self._index.pos_of[self._offset_ids]
         self._offset_local = np.ascontiguousarray(lay.local_tets[self._offset_rows])
         self._offset_front_ids = np.ascontiguousarray(lay.front_tets[self._offset_rows])
         # implicit integrator: row-major Dm^-1 and volumes of the front (gathered only for an implicit
@@ -184,12 +182,6 @@ class Simulator:
         zeta = 0.5 * self.config.kelvin_voigt * omega
         dt = (2.0 / omega) * (np.sqrt(1.0 + zeta ** 2) - zeta)
         return self.config.cfl * dt
-
-    def _front_index(self):
-        """Return the current front's :class:`~tet_adaptive_ros.sim.front.FrontIndex` (gathered once per layout)."""
-        if self._index is None:
-            self._index = front_index(self.model, self.layout.front_tets)
-        return self._index
 
     def _sync_pool(self):
         """Write the compact state back into the pool arrays."""
@@ -362,7 +354,7 @@ class Simulator:
             if cfg.mode == "adaptive" and bad.any():
                 self._sync_pool()
                 res = update_front(self.model, self.layout.front_tets, self._strain, self.positions, cfg,
-                                   force_refine=bad, owner=self._owner, index=self._front_index())
+                                   force_refine=bad, owner=self._owner, index=self._index)
                 if res.refined:
                     self.totals["refinements"] += res.refined
                     self._mark_refined(res.front_tets)
@@ -382,7 +374,7 @@ class Simulator:
             res = update_front(self.model, self.layout.front_tets, self._strain, self.positions, cfg,
                                force_refine=departed,
                                may_coarsen=self.frame - self._refined_at >= cfg.min_dwell, owner=self._owner,
-                               index=self._front_index())
+                               index=self._index)
             refined, coarsened = res.refined, res.coarsened
             self._mark_refined(res.front_tets)
             if refined or coarsened:
