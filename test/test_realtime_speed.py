@@ -159,6 +159,54 @@ def test_same_bits_whatever_the_threads_and_the_slices_of_a_frame():
         assert one[3].substeps == other[3].substeps and one[3].tet_updates == other[3].tet_updates
 
 
+def _advance_from(sim, n_sub, threads, cap, strain_limit):
+    """Run the substep kernel once from the simulator's state; return (done, peak, x, v, strains)."""
+    lay, cfg, m = sim.layout, sim.config, sim.model
+    x, v = sim._x.copy(), sim._v.copy()
+    strain = np.zeros_like(sim._strain)
+    f_ext = np.zeros_like(x)
+    f_ext[:, 2] = -0.5
+    before = numba.get_num_threads()
+    numba.set_num_threads(cap)
+    try:
+        done, peak = kernels.advance(
+            n_sub, 2e-5, lay.rate_offsets, lay.vert_offsets, lay.vert_rate, lay.local_tets, lay.tet_mat, x, v,
+            lay.rest, m.C_table, m.C_packed, m.C_lame, m.C_isotropic, cfg.kelvin_voigt, np.zeros_like(sim._fbuf),
+            np.zeros_like(sim._f), f_ext, lay.inv_mass, lay.free, lay.hang, lay.hang_a, lay.hang_b, cfg.gravity,
+            cfg.mass_damping, sim.ground_z, cfg.friction, cfg.ground_enabled, strain, strain_limit, threads)
+    finally:
+        numba.set_num_threads(before)
+    return done, peak, x, v, strain
+
+
+@pytest.mark.skipif(numba.config.NUMBA_NUM_THREADS < 2, reason="needs two numba threads")
+def test_guard_and_serial_fallback_of_the_threaded_region_give_the_one_thread_bits():
+    tree = _graded_box()
+    base = np.arange(tree.level_offsets[0], tree.level_offsets[1])
+    front = np.sort(np.concatenate([base[4:], tree.tet_children[base[:4]].reshape(-1)])).astype(np.int32)
+    sim = Simulator(tree, {"mode": "level", "fixed": WALL, "handles": TIP})
+    sim.set_front(front)
+    for _ in range(3):
+        sim.set_handle_force("tip", force=[0.0, 0.0, -40.0])
+        sim.step(1 / 60)
+    n_sub = 8 * (1 << (len(sim.layout.rate_offsets) - 2))
+    free_run = _advance_from(sim, n_sub, 1, 1, 1.0)
+    assert free_run[0] == n_sub
+    # a strain limit the pushed box passes a few substeps in: the guard stops every variant there
+    limit = 1.0005 * float(np.abs(sim.render_fields()["strain"]).max())
+    one = _advance_from(sim, n_sub, 1, 1, limit)
+    assert 0 < one[0] < n_sub and one[1] > limit
+    variants = {"two threads": _advance_from(sim, n_sub, 2, 2, limit),
+                # numba runs the region's two iterations on one thread: the kernel steps alone
+                "fallback": _advance_from(sim, n_sub, 2, 1, limit),
+                "two threads, no guard": _advance_from(sim, n_sub, 2, 2, 1.0)}
+    for name, other in variants.items():
+        ref = free_run if name.endswith("no guard") else one
+        assert other[0] == ref[0] and other[1] == ref[1], name
+        for a, b in zip(ref[2:], other[2:]):
+            assert np.array_equal(a, b), name
+
+
 def test_set_threads_validates_and_a_fixed_count_runs():
     cfg = scene_from_dict({"body": {"kind": "box", "size": [0.2, 0.05, 0.05], "cells": [2, 1, 1]}, "levels": 1,
                            "stiffness": {"kind": "constant", "youngs": 1e5}})
