@@ -392,6 +392,55 @@ def test_warm_up_says_when_it_will_compile(tree_l1, monkeypatch):
     assert len(said) == 1
 
 
+_NO_COMPILE_AFTER_WARM_UP = r"""
+import sys
+import numpy as np
+from numba.core.registry import CPUDispatcher
+from tet_adaptive_ros.build import build_tree
+from tet_adaptive_ros.scene import scene_from_dict
+from tet_adaptive_ros.sim import Simulator, front, implicit, kernels, offsets
+
+def loaded():
+    return {(m.__name__, k): len(d.signatures) for m in (front, kernels, offsets, implicit)
+            for k, d in vars(m).items() if isinstance(d, CPUDispatcher)}
+
+cfg = scene_from_dict({"body": {"kind": "box", "size": [0.4, 0.1, 0.1], "cells": [8, 2, 2]}, "levels": 1,
+                       "stiffness": {"kind": "constant", "youngs": 1e5, "poisson": 0.3}})
+tree = build_tree(cfg, progress=False)[0]
+sim = Simulator(tree, {"mode": "adaptive", "fixed": [{"box": {"min": [-1, -1, -1], "max": [1e-6, 1, 1]}}],
+                       "handles": [{"name": "tip", "box": {"min": [0.39, -1, -1], "max": [1, 1, 1]}}]})
+assert set(sim.model.tree.tet_level[sim.front_tets].tolist()) == {0}, "starts at its coarsest level"
+sim.warm_up()
+before = loaded()
+refined = coarsened = 0
+for k in range(60):
+    sim.set_handle_force("tip", force=[0.0, 0.0, -3.0 if k < 30 else 0.0])
+    st = sim.step(1 / 60)
+    refined += st.refinements
+    coarsened += st.coarsenings
+after = loaded()
+grew = sorted(k for k in after if after[k] > before.get(k, 0))
+print(refined, coarsened, grew)
+"""
+
+
+def test_no_kernel_compiles_in_a_frame_after_warm_up():
+    """A body that starts at its coarsest level loads every switching kernel in warm_up, not in its first refinement.
+
+    In a fresh process (a dispatcher's loaded signatures are per process): after warm_up, frames that
+    refine and coarsen add no compiled or loaded kernel version, so none can stall a running frame.
+    """
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", _NO_COMPILE_AFTER_WARM_UP], capture_output=True, text=True,
+                         timeout=600)
+    assert out.returncode == 0, out.stderr
+    refined, coarsened, grew = out.stdout.strip().splitlines()[-1].split(" ", 2)
+    assert int(refined) > 0 and int(coarsened) > 0
+    assert grew == "[]"
+
+
 def _updates_per_second(dt_fine, rate):
     return float((2.0 ** -rate.astype(float)).sum() / dt_fine)
 

@@ -412,6 +412,27 @@ def _child_jumps(q_parent, parents, q, pos_of, kids, modulus, traction):
     return out
 
 
+def load_switching_kernels(model: SimModel, positions):
+    """Load (or compile) the switching kernels that run only once a coarsening candidate exists.
+
+    A front with no parent whose 8 children are all on it (a body that starts at its coarsest
+    level) never calls them in the frame ``Simulator.warm_up`` steps, so on a cold numba cache
+    the first candidate would compile them inside a running frame (about 1.6 s). They are
+    called here on empty rows of the arrays :func:`update_front` passes them (same dtypes and
+    layouts: the same compiled versions). positions (V, 3) [m] the vertex pool.
+    """
+    tree = model.tree
+    none = np.zeros(0, dtype=np.int32)
+    rows = np.zeros((0, 6))
+    pos_of = np.full(1, -1, dtype=np.int32)
+    kids = np.ascontiguousarray(tree.tet_children[none])
+    for traction in (False, True):
+        _child_jumps(rows, none, rows, pos_of, kids, model.tet_modulus, traction)
+    _midpoint_bend(np.ascontiguousarray(positions, dtype=np.float64),
+                   np.ascontiguousarray(tree.tet_fine_vertices[none]), np.empty(0))
+    tet_strain(model, none, positions)
+
+
 def _magnitude(model, tet_ids, q, indicator):
     """(k,) size of the measure in strain units (the stress over the tet's own modulus)."""
     size = np.sqrt((q ** 2).sum(axis=1))

@@ -22,8 +22,8 @@ from ..errors import InputError
 from . import implicit, kernels, offsets
 from .config import SimConfig, check_wrench, sim_config_from_dict
 from .config import RegionSpec
-from .front import (build_layout, descend_to_trusted, front_index, front_owner, rate_classes, tet_strain,
-                    trusted_tets, update_front)
+from .front import (build_layout, descend_to_trusted, front_index, front_owner, load_switching_kernels,
+                    rate_classes, tet_strain, trusted_tets, update_front)
 from .loads import fixed_mask, handle_forces, handle_node_weights
 from .model import SimModel, build_model
 from .threads import ThreadPolicy
@@ -723,6 +723,13 @@ class Simulator:
         self.step(1.0 / self.config.frame_rate)
         self.restore(snap)
         self.last_stats = last
+        # what runs only once the front has coarsening candidates or offset tets, which the
+        # warm-up frame may not have: loaded now, not compiled inside a running frame
+        load_switching_kernels(self.model, self.positions)
+        lay = self.layout
+        offsets.add_prestress_forces(np.ascontiguousarray(lay.local_tets[:0]), np.ascontiguousarray(lay.front_tets[:0]),
+                                     self._x, self.model.Dm_inv, self.model.rest_volume, np.zeros((0, 12)),
+                                     np.zeros_like(self._x))
 
     # ------------------------------------------------------------------ snapshot / restore
     def snapshot(self):
