@@ -180,7 +180,7 @@ def _advance_from(sim, n_sub, threads, cap, strain_limit):
 
 
 @pytest.mark.skipif(numba.config.NUMBA_NUM_THREADS < 2, reason="needs two numba threads")
-def test_guard_and_serial_fallback_of_the_threaded_region_give_the_one_thread_bits():
+def test_guard_stops_two_threads_at_the_one_thread_substep_with_its_bits():
     tree = _graded_box()
     base = np.arange(tree.level_offsets[0], tree.level_offsets[1])
     front = np.sort(np.concatenate([base[4:], tree.tet_children[base[:4]].reshape(-1)])).astype(np.int32)
@@ -197,8 +197,8 @@ def test_guard_and_serial_fallback_of_the_threaded_region_give_the_one_thread_bi
     one = _advance_from(sim, n_sub, 1, 1, limit)
     assert 0 < one[0] < n_sub and one[1] > limit
     variants = {"two threads": _advance_from(sim, n_sub, 2, 2, limit),
-                # numba runs the region's two iterations on one thread: the kernel steps alone
-                "fallback": _advance_from(sim, n_sub, 2, 1, limit),
+                # two threads asked for while numba has one: its parallel loops run on the caller
+                "two asked, one there": _advance_from(sim, n_sub, 2, 1, limit),
                 "two threads, no guard": _advance_from(sim, n_sub, 2, 2, 1.0)}
     for name, other in variants.items():
         ref = free_run if name.endswith("no guard") else one

@@ -13,10 +13,6 @@ and reduced in chunk order: the sum order never depends on thread scheduling, so
 bitwise repeatable for the same inputs and the same chunk count (which is fixed, not the
 thread count).
 
-With more than one thread, ``advance`` keeps its threads in one parallel region for all its
-substeps and they meet at spinning barriers (:mod:`~tet_adaptive_ros.sim.spin`, ~0.15 us)
-instead of a fork/join of the pool per pass (~4 us, two a substep).
-
 The force pass is scalar-compute bound (~400 flops per tet with damping), so each chunk works
 in blocks of ``BLOCK`` tets: a gather of vertex differences into a small SoA scratch, a
 branch-free compute loop over the block that LLVM vectorizes (4 tets per AVX2 instruction),
@@ -32,12 +28,11 @@ the Voigt convention of :mod:`tet_adaptive_ros.material`; damping is Kelvin-Voig
 import numpy as np
 from numba import njit, prange
 
-from . import spin
-
 N_CHUNKS = 8  # fixed so results do not depend on the number of threads
 BLOCK = 64    # tets per gather / compute / scatter block (its scratch rows stay in L1)
-# fronts below both sizes step on the calling thread only (the thread policy does not try two):
-# a few hundred tets a substep do not pay for starting the region and its barriers
+# below these sizes a substep's pass runs on the calling thread (same chunks, same order, so the
+# same bits): a fork/join costs more than a few hundred tets, and multi-rate fronts have many
+# substeps on which only a small fine part fires
 PARALLEL_MIN_TETS = 512
 PARALLEL_MIN_VERTICES = 1024
 
@@ -666,11 +661,8 @@ def advance(n_sub, dt, rate_offsets, vert_offsets, vert_rate, local_tets, tet_ma
     [m]; x, v, f (n, 3); fbuf (N_CHUNKS, n, 3) scratch; inv_mass (n,) [1/kg]; free (n,) bool;
     hang, hang_a, hang_b (h,) compact ids coarsest first;
     strain_out (nF, 6) receives each tet's Voigt strain at its last firing.
-    ``threads``: numba threads of the calling thread. With one, every pass runs on the calling
-    thread (a parallel region costs a fork/join even on one thread); with more, the threads
-    stay in one parallel region for all ``n_sub`` substeps and meet at spinning barriers
-    (:mod:`~tet_adaptive_ros.sim.spin`) instead of a fork/join per pass. Either way a substep's
-    chunks and vertices are the same and summed in the same order: the same bits.
+    ``threads``: numba threads of the calling thread; with one, every pass runs on the calling
+    thread (a parallel region costs a fork/join even on one thread).
     Returns ``(substeps_done, max_strain)``: fewer than ``n_sub`` when a strain component
     exceeded ``strain_limit`` or was NaN (the divergence guard); the state then holds the
     last good substep (finite) and strain_out the strains of the firing that tripped it.
@@ -700,196 +692,91 @@ def advance(n_sub, dt, rate_offsets, vert_offsets, vert_rate, local_tets, tet_ma
             _pack_vertex(i, X, x, v, state)
         for c in range(n_chunks):
             _chunk_ranges(c, rate_offsets, local_tets, n, fbuf, vlo, vhi)
-    max_strain = 0.0
-    if threads > 1:
-        sync = np.empty(spin.SYNC_SIZE, dtype=np.int64)
-        spin.reset(sync)
-        for tid in prange(threads):
-            _region(np.int64(tid), threads, sync, n_sub, dt, rate_offsets, vert_offsets, vert_rate, local_tets,
-                    tet_mat, state, C, Cp, Ciso, iso, beta, fbuf, f, f_ext, inv_mass, free, hang, hang_a,
-                    hang_b, gravity, mass_damping, ground_z, friction, use_ground, strain_out, strain_limit,
-                    chunk_max, vlo, vhi, scratch)
-        if spin.atomic_load(sync, spin.MODE) == spin.MODE_PARALLEL:
-            done = spin.atomic_load(sync, spin.RESULT)
-            if done < n_sub:
-                _guard_pass(done, n_sub, rate_offsets, local_tets, tet_mat, state, C, Cp, Ciso, iso, beta,
-                            fbuf, strain_out, scratch, vlo, vhi)
-                _unpack(state, x, v, 1)
-                return done, spin.atomic_load_float(sync, spin.RESULT + 2)
-            _unpack(state, x, v, threads)
-            return n_sub, spin.atomic_load_float(sync, spin.RESULT + 1)
-        # numba ran the region's iterations one after another: step on this thread
     n_hang = hang.shape[0]
+    max_strain = 0.0
     for s in range(n_sub):
         depth = _due_depth(s, R)
         count = rate_offsets[depth + 1]
-        wlo, whi = _kept_strains(s, n_sub, depth, rate_offsets)
-        for c in range(n_chunks):
-            lo, hi = _chunk_bounds(count, c, n_chunks)
-            chunk_max[c] = _chunk_forces(lo, hi, rate_offsets, local_tets, tet_mat, state, C, Cp, Ciso, iso, beta,
-                                         scratch[c], fbuf[c], strain_out, wlo, whi)
+        # the class whose last firing of this call is now keeps its strains (at most one)
+        wlo = 0
+        whi = 0
+        for r in range(depth + 1):
+            if n_sub - (1 << r) == s:
+                wlo = rate_offsets[r]
+                whi = rate_offsets[r + 1]
+        lo_d = vlo[depth]
+        hi_d = vhi[depth]
+        if count >= PARALLEL_MIN_TETS and threads > 1:
+            for c in prange(n_chunks):
+                lo, hi = _chunk_bounds(count, c, n_chunks)
+                chunk_max[c] = _chunk_forces(lo, hi, rate_offsets, local_tets, tet_mat, state, C, Cp, Ciso, iso, beta,
+                                             scratch[c], fbuf[c], strain_out, wlo, whi)
+        else:  # the same chunks in the same order on this thread: no fork/join for a few tets
+            for c in range(n_chunks):
+                lo, hi = _chunk_bounds(count, c, n_chunks)
+                chunk_max[c] = _chunk_forces(lo, hi, rate_offsets, local_tets, tet_mat, state, C, Cp, Ciso, iso, beta,
+                                             scratch[c], fbuf[c], strain_out, wlo, whi)
         peak = _largest(chunk_max)
         max_strain = max(max_strain, peak)
         if not (peak <= strain_limit):
-            _guard_pass(s, n_sub, rate_offsets, local_tets, tet_mat, state, C, Cp, Ciso, iso, beta,
-                        fbuf, strain_out, scratch, vlo, vhi)
-            _unpack(state, x, v, 1)
+            # the same pass again, now keeping all the firing tets' strains for the guard
+            for c in prange(n_chunks):
+                lo, hi = _chunk_bounds(count, c, n_chunks)
+                _chunk_forces(lo, hi, rate_offsets, local_tets, tet_mat, state, C, Cp, Ciso, iso, beta,
+                              scratch[c], fbuf[c], strain_out, 0, count)
+            # the buffers hold this pass's forces: clear them for the next call
+            for c in prange(n_chunks):
+                for i in range(lo_d[c], hi_d[c] + 1):
+                    fbuf[c, i, 0] = 0.0
+                    fbuf[c, i, 1] = 0.0
+                    fbuf[c, i, 2] = 0.0
+            _unpack(state, x, v, threads)
             return s, peak
         n_step = vert_offsets[depth + 1]  # the vertices that step now
-        _vertex_pass(0, n_step, depth, dt, fbuf, f_ext, vlo[depth], vhi[depth], f, vert_rate, state, inv_mass,
-                     free, gravity, mass_damping, ground_z, friction, use_ground, n_hang)
-        if n_hang:
-            _hang_forces(depth, f, vert_rate, hang, hang_a, hang_b)
-            _vertex_kick(0, n_step, dt, f, vert_rate, state, inv_mass, free, gravity, mass_damping, ground_z,
-                         friction, use_ground)
-            _hang_positions(depth, state, vert_rate, hang, hang_a, hang_b)
-    _unpack(state, x, v, 1)
+        par = n_step >= PARALLEL_MIN_VERTICES and threads > 1
+        if n_hang == 0:  # nothing couples vertices: reduce and integrate in one sweep
+            if par:
+                for i in prange(n_step):
+                    _gather_integrate(i, dt, fbuf, f_ext, lo_d, hi_d, f, vert_rate, state, inv_mass, free,
+                                      gravity, mass_damping, ground_z, friction, use_ground)
+            else:
+                for i in range(n_step):
+                    _gather_integrate(i, dt, fbuf, f_ext, lo_d, hi_d, f, vert_rate, state, inv_mass, free,
+                                      gravity, mass_damping, ground_z, friction, use_ground)
+            continue
+        if par:
+            for i in prange(n_step):
+                _gather_force(i, fbuf, f_ext, lo_d, hi_d, f, float(1 << vert_rate[i]))
+        else:
+            for i in range(n_step):
+                _gather_force(i, fbuf, f_ext, lo_d, hi_d, f, float(1 << vert_rate[i]))
+        for k in range(n_hang - 1, -1, -1):
+            h = hang[k]
+            if vert_rate[h] > depth:
+                continue
+            a = hang_a[k]; b = hang_b[k]
+            for d in range(3):
+                half = 0.5 * f[h, d]
+                f[a, d] += half
+                f[b, d] += half
+                f[h, d] = 0.0
+        if par:
+            for i in prange(n_step):
+                _integrate(i, dt, float(1 << vert_rate[i]), f, state, inv_mass, free, gravity,
+                           mass_damping, ground_z, friction, use_ground)
+        else:
+            for i in range(n_step):
+                _integrate(i, dt, float(1 << vert_rate[i]), f, state, inv_mass, free, gravity,
+                           mass_damping, ground_z, friction, use_ground)
+        for k in range(n_hang):
+            h = hang[k]
+            if vert_rate[h] > depth:
+                continue
+            a = hang_a[k]; b = hang_b[k]
+            for q in range(3, 9):
+                state[h, q] = 0.5 * (state[a, q] + state[b, q])
+    _unpack(state, x, v, threads)
     return n_sub, max_strain
-
-
-@njit(nogil=True, cache=True, inline="always")
-def _kept_strains(s, n_sub, depth, rate_offsets):
-    """Tet range whose strains substep s keeps: the class whose last firing of the call it is (at most one)."""
-    wlo = 0
-    whi = 0
-    for r in range(depth + 1):
-        if n_sub - (1 << r) == s:
-            wlo = rate_offsets[r]
-            whi = rate_offsets[r + 1]
-    return wlo, whi
-
-
-@njit(nogil=True, cache=True)
-def _guard_pass(s, n_sub, rate_offsets, local_tets, tet_mat, state, C, Cp, Ciso, iso, beta, fbuf, strain_out,
-                scratch, vlo, vhi):
-    """Redo substep s's force pass keeping every firing tet's strain for the guard; clear the buffers after it."""
-    n_chunks = fbuf.shape[0]
-    depth = _due_depth(s, rate_offsets.shape[0] - 2)
-    count = rate_offsets[depth + 1]
-    for c in range(n_chunks):
-        lo, hi = _chunk_bounds(count, c, n_chunks)
-        _chunk_forces(lo, hi, rate_offsets, local_tets, tet_mat, state, C, Cp, Ciso, iso, beta,
-                      scratch[c], fbuf[c], strain_out, 0, count)
-    # the buffers hold this pass's forces (twice): clear them for the next call
-    for c in range(n_chunks):
-        for i in range(vlo[depth, c], vhi[depth, c] + 1):
-            fbuf[c, i, 0] = 0.0
-            fbuf[c, i, 1] = 0.0
-            fbuf[c, i, 2] = 0.0
-
-
-@njit(nogil=True, cache=True, inline="always")
-def _vertex_pass(v_lo, v_hi, depth, dt, fbuf, f_ext, lo_d, hi_d, f, vert_rate, state, inv_mass, free, gravity,
-                 mass_damping, ground_z, friction, use_ground, n_hang):
-    """Reduce the forces of vertices v_lo..v_hi-1, and step them when no hanging vertex couples vertices."""
-    if n_hang == 0:
-        for i in range(v_lo, v_hi):
-            _gather_integrate(i, dt, fbuf, f_ext, lo_d, hi_d, f, vert_rate, state, inv_mass, free,
-                              gravity, mass_damping, ground_z, friction, use_ground)
-    else:
-        for i in range(v_lo, v_hi):
-            _gather_force(i, fbuf, f_ext, lo_d, hi_d, f, float(1 << vert_rate[i]))
-
-
-@njit(nogil=True, cache=True, inline="always")
-def _vertex_kick(v_lo, v_hi, dt, f, vert_rate, state, inv_mass, free, gravity, mass_damping, ground_z, friction,
-                 use_ground):
-    """Step vertices v_lo..v_hi-1 with their reduced forces f."""
-    for i in range(v_lo, v_hi):
-        _integrate(i, dt, float(1 << vert_rate[i]), f, state, inv_mass, free, gravity,
-                   mass_damping, ground_z, friction, use_ground)
-
-
-@njit(nogil=True, cache=True, inline="always")
-def _hang_forces(depth, f, vert_rate, hang, hang_a, hang_b):
-    """Move the forces of the hanging vertices stepping now half to each edge end, finest first."""
-    for k in range(hang.shape[0] - 1, -1, -1):
-        h = hang[k]
-        if vert_rate[h] > depth:
-            continue
-        a = hang_a[k]; b = hang_b[k]
-        for d in range(3):
-            half = 0.5 * f[h, d]
-            f[a, d] += half
-            f[b, d] += half
-            f[h, d] = 0.0
-
-
-@njit(nogil=True, cache=True, inline="always")
-def _hang_positions(depth, state, vert_rate, hang, hang_a, hang_b):
-    """Place the hanging vertices stepping now at their edge midpoints, coarsest first."""
-    for k in range(hang.shape[0]):
-        h = hang[k]
-        if vert_rate[h] > depth:
-            continue
-        a = hang_a[k]; b = hang_b[k]
-        for q in range(3, 9):
-            state[h, q] = 0.5 * (state[a, q] + state[b, q])
-
-
-@njit(nogil=True, cache=True)
-def _region(tid, threads, sync, n_sub, dt, rate_offsets, vert_offsets, vert_rate, local_tets, tet_mat,
-            state, C, Cp, Ciso, iso, beta, fbuf, f, f_ext, inv_mass, free, hang, hang_a, hang_b, gravity,
-            mass_damping, ground_z, friction, use_ground, strain_out, strain_limit, chunk_max, vlo, vhi, scratch):
-    """Thread ``tid`` of ``threads`` stepping the substeps of :func:`advance` in one parallel region.
-
-    Thread t takes chunks ``N_CHUNKS t / threads`` up to ``N_CHUNKS (t + 1) / threads`` of each
-    force pass and the same share of the stepping vertices, and the threads meet at a barrier
-    after each pass (the hanging-vertex passes, sequential by nature, on thread 0 between
-    barriers). Every thread reads the same chunk maxima after the force pass, so all stop at
-    the same substep when the guard trips; thread 0 leaves the substeps done, the largest strain and
-    the guard's peak in ``sync[spin.RESULT:]``. Does nothing when
-    :func:`~tet_adaptive_ros.sim.spin.enter` finds the threads not running concurrently.
-    """
-    if not spin.enter(sync, tid, threads):
-        return
-    n_chunks = fbuf.shape[0]
-    R = rate_offsets.shape[0] - 2
-    n_hang = hang.shape[0]
-    c_lo = (n_chunks * tid) // threads
-    c_hi = (n_chunks * (tid + 1)) // threads
-    max_strain = 0.0
-    for s in range(n_sub):
-        depth = _due_depth(s, R)
-        count = rate_offsets[depth + 1]
-        wlo, whi = _kept_strains(s, n_sub, depth, rate_offsets)
-        for c in range(c_lo, c_hi):
-            lo, hi = _chunk_bounds(count, c, n_chunks)
-            chunk_max[c] = _chunk_forces(lo, hi, rate_offsets, local_tets, tet_mat, state, C, Cp, Ciso, iso, beta,
-                                         scratch[c], fbuf[c], strain_out, wlo, whi)
-        spin.barrier(sync, threads)
-        peak = _largest(chunk_max)
-        max_strain = max(max_strain, peak)
-        if not (peak <= strain_limit):
-            if tid == 0:
-                _hand_back(sync, s, max_strain, peak)
-            return
-        n_step = vert_offsets[depth + 1]
-        v_lo = (n_step * tid) // threads
-        v_hi = (n_step * (tid + 1)) // threads
-        _vertex_pass(v_lo, v_hi, depth, dt, fbuf, f_ext, vlo[depth], vhi[depth], f, vert_rate, state, inv_mass,
-                     free, gravity, mass_damping, ground_z, friction, use_ground, n_hang)
-        spin.barrier(sync, threads)
-        if n_hang == 0:
-            continue
-        if tid == 0:
-            _hang_forces(depth, f, vert_rate, hang, hang_a, hang_b)
-        spin.barrier(sync, threads)
-        _vertex_kick(v_lo, v_hi, dt, f, vert_rate, state, inv_mass, free, gravity, mass_damping, ground_z,
-                     friction, use_ground)
-        spin.barrier(sync, threads)
-        if tid == 0:
-            _hang_positions(depth, state, vert_rate, hang, hang_a, hang_b)
-        spin.barrier(sync, threads)
-    if tid == 0:
-        _hand_back(sync, n_sub, max_strain, 0.0)
-
-
-@njit(nogil=True, cache=True, inline="always")
-def _hand_back(sync, done, max_strain, peak):
-    spin.atomic_store(sync, spin.RESULT, done)
-    spin.atomic_store_float(sync, spin.RESULT + 1, max_strain)
-    spin.atomic_store_float(sync, spin.RESULT + 2, peak)
 
 
 @njit(nogil=True, parallel=True, cache=True)

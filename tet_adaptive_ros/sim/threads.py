@@ -1,11 +1,10 @@
 """How many numba threads the substep loop uses: chosen and re-checked at run time by measuring.
 
-The threads of :func:`~tet_adaptive_ros.sim.kernels.advance` meet at a barrier after every
-pass of every substep. On a machine where another process holds a core, the thread that shares
-it is descheduled for a time slice at a time and every barrier waits for it: two threads then
-run many times slower than one. How much a second thread gains on a quiet machine depends on the front
-too (a few hundred tets do not pay for the barriers, and two threads on this project's 2-core VMs
-run a compute-bound pass only 1.3-1.5x faster than one). So :class:`ThreadPolicy` measures instead
+Every substep of :func:`~tet_adaptive_ros.sim.kernels.advance` ends in a fork/join over the
+numba threads. On a machine where another process holds a core, the thread that shares it is
+descheduled for a time slice at a time and every join waits for it: two threads then run many
+times slower than one. How much a second thread gains on a quiet machine depends on the front
+too (a few hundred tets do not pay for a fork/join). So :class:`ThreadPolicy` measures instead
 of guessing. It steps with one thread count (``current``) and, every so often, steps a short
 slice at the end of a frame with the other (about ``probe_fraction`` of the frame, in pieces
 of whole steps of the slowest class), comparing the cost per tet update of the two in the
