@@ -28,10 +28,11 @@ TIP = [{"name": "tip", "box": {"min": [0.39, -1, -1], "max": [1, 1, 1]}}]
 
 # ------------------------------------------------------------------ the thread policy, scripted
 
-def drive(policy, frames, cost, n_sub=64, period=8, cap=2, updates_per_substep=1000):
+def drive(policy, frames, cost, n_sub=64, period=8, cap=2, updates_per_substep=1000, per_call=0.0):
     """Step ``frames`` frames through the policy and return the wall time per frame.
 
-    The machine's cost per tet update [s] is ``cost(frame, threads)``.
+    The machine's cost per tet update [s] is ``cost(frame, threads)``, plus ``per_call`` [s] for
+    every slice (a kernel call's fixed cost).
     """
     walls = []
     for f in range(frames):
@@ -40,7 +41,7 @@ def drive(policy, frames, cost, n_sub=64, period=8, cap=2, updates_per_substep=1
         while (part := policy.next_slice()) is not None:
             n, k = part
             assert n % period == 0 and n > 0 and 1 <= k <= cap
-            seconds = cost(f, k) * n * updates_per_substep
+            seconds = cost(f, k) * n * updates_per_substep + per_call
             policy.record(k, seconds, n * updates_per_substep)
             wall += seconds
         policy.end_frame()
@@ -57,6 +58,22 @@ def test_policy_takes_two_threads_where_they_pay_and_one_where_a_core_is_busy():
     assert busy.sum() < 1.1 * 300 * 64 * 1000 * 20e-9
     # on the quiet machine it runs two threads after the first probes
     assert quiet[30:].mean() < 1.1 * 64 * 1000 * 10e-9
+
+
+def test_policy_compares_probe_pieces_with_pieces_of_their_size():
+    """A fixed cost per kernel call makes short slices dearer per update on any thread count.
+
+    A probe piece of one step (here 8 substeps, 8000 updates: 1.1x the cost of the updates
+    themselves at two threads) compared with the frame's long slices would lose; compared with
+    reference pieces of its size it wins, as the two threads do on whole frames.
+    """
+    p = ThreadPolicy()
+    walls = drive(p, 120, lambda f, k: 10e-9 if k == 2 else 14e-9, n_sub=192, per_call=90e-6)
+    assert p.current == 2 and p.switches == 1
+    assert walls[30:].mean() < 0.85 * (192 * 1000 * 14e-9 + 90e-6)  # two threads' frames, probes included
+    one = ThreadPolicy()  # where one thread is the cheaper, the pieces say so too
+    drive(one, 120, lambda f, k: 14e-9 if k == 2 else 12e-9, n_sub=192, per_call=90e-6)
+    assert one.current == 1 and one.switches == 0
 
 
 def test_policy_decides_in_the_first_frames_of_a_new_simulator():
@@ -80,12 +97,22 @@ def test_policy_falls_back_within_the_frame_a_core_is_taken_and_comes_back():
 
     walls = drive(p, 600, cost)
     assert p.stalls >= 1
-    # the frame the core is taken: one slice of four at the stalled cost, the rest on one thread
-    assert walls[100] < (0.25 * 300e-9 + 0.75 * 18e-9) * 64 * 1000 * 1.01
+    # the frame the core is taken: two slices of four at the stalled cost (one could be a host
+    # hiccup), the rest on one thread
+    assert walls[100] < (0.5 * 300e-9 + 0.5 * 18e-9) * 64 * 1000 * 1.01
     assert walls[101:200].mean() < 1.1 * 64 * 1000 * 18e-9   # one thread while the core is busy
     # two again once it is free, at the latest one longest probe interval (4 s = 240 frames) later
     assert walls[200 + 240 + 10:].mean() < 1.1 * 64 * 1000 * 10e-9
     assert p.current == 2
+
+
+def test_policy_stays_on_two_threads_through_a_single_dear_slice():
+    """One slice in a hundred meets a host hiccup (3x its cost): not a busy core, no stall."""
+    p = ThreadPolicy()
+    slices = iter(range(10**6))
+    walls = drive(p, 300, lambda f, k: (30e-9 if next(slices) % 100 == 99 else 10e-9) if k == 2 else 18e-9)
+    assert p.current == 2 and p.stalls == 0
+    assert walls[30:].mean() < 1.15 * 64 * 1000 * 10e-9
 
 
 def test_policy_rechecks_soon_after_a_narrow_loss():

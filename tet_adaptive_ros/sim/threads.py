@@ -7,15 +7,20 @@ times slower than one. How much a second thread gains on a quiet machine depends
 too (a few hundred tets do not pay for a fork/join). So :class:`ThreadPolicy` measures instead
 of guessing. It steps with one thread count (``current``) and, every so often, steps a short
 slice at the end of a frame with the other (about ``probe_fraction`` of the frame, in pieces
-of whole steps of the slowest class), comparing the cost per tet update of the two in the
-same frame. A probe that is clearly losing stops after its first piece. The policy switches
+of whole steps of the slowest class), each piece after a reference piece of the same size
+with the current count, and compares the cost per tet update of the probe pieces with that of
+the reference pieces: pieces of equal size carry the same per-call cost (packing the state,
+numba's argument unboxing: 60-100 us, a third of a one-step piece of the liver), which a
+comparison with the frame's long slices counted against the probe (it kept the liver and the
+bunny on one thread, at 0.78x and 0.80x of their two-thread speed). A probe that is clearly
+losing stops after its first piece. The policy switches
 when the other count is clearly cheaper (more threads must win by ``margin``) and probes less
 often while the answer holds: the interval doubles up to ``max_interval_narrow_s`` after a probe
 that lost narrowly (it may have met noise), and quadruples up to ``max_interval_s`` after one
 that lost by far (a busy core, where every probe costs frames). While more than one thread is
-in use a frame is stepped in a few slices, and a slice that costs ``stall_factor`` times the
-recent cost (a core was taken) sends the rest of the frame and the frames after it to one
-thread at once.
+in use a frame is stepped in a few slices, and ``stall_slices`` slices in a row that cost
+``stall_factor`` times the recent cost (a core was taken) send the rest of the frame and the
+frames after it to one thread at once.
 
 None of this changes results: the kernel sums forces in a fixed chunk order whatever the
 thread count, and a frame sliced at steps of the slowest class gives the same bits as one call.
@@ -24,6 +29,9 @@ thread count, and a frame sliced at steps of the slowest class gives the same bi
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+
+
+MAIN, REF, PROBE = 0, 1, 2  # kinds of slice: the frame's own, a probe's reference piece, a probe piece
 
 
 @dataclass
@@ -47,10 +55,13 @@ class ThreadPolicy:
     max_interval_s: float = 4.0
     max_interval_narrow_s: float = 1.0
     margin: float = 0.1                # more threads must be this much cheaper per tet update
-    stall_factor: float = 2.0          # a slice this much dearer than the recent cost: back to 1
+    stall_factor: float = 2.0          # slices this much dearer than the recent cost: back to 1
+    # that many in a row: on these VMs a single slice meets a host hiccup now and then, and
+    # one was enough to send the quiet liver and bunny back to one thread about once a second
+    stall_slices: int = 2
     abort_factor: float = 2.0          # a probe piece this much dearer than the current: stop it
-    probe_fraction: float = 0.125      # of a frame's substeps
-    probe_pieces: int = 4              # a probe in at most this many pieces (early stop)
+    probe_fraction: float = 0.25       # of a frame's substeps (and as many in its reference pieces)
+    probe_pieces: int = 2              # a probe in at most this many pieces (the first wakes the threads up)
     slices_when_parallel: int = 4      # a multi-thread frame in this many slices (stall checks)
     current: int = 1
     cost: dict = field(default_factory=dict)       # threads -> recent s per tet update
@@ -61,10 +72,13 @@ class ThreadPolicy:
     stalls: int = 0
     _interval: int = 1
     _since_probe: int = 0
-    _plan: list = field(default_factory=list)      # [(substeps, threads, is_probe)]
+    _plan: list = field(default_factory=list)      # [(substeps, threads, kind)]: kind MAIN, REF or PROBE
     _probe: int = 0
     _frame_cost: dict = field(default_factory=dict)  # threads -> (s, updates) of this frame
+    _pair_cost: dict = field(default_factory=dict)   # REF / PROBE -> (s, updates) of this frame's pieces
     _seen: set = field(default_factory=set)
+    _probe_started: bool = False
+    _dear: int = 0                                    # main slices in a row above stall_factor
 
     def __post_init__(self):
         self.threads = int(self.threads)
@@ -84,31 +98,40 @@ class ThreadPolicy:
         """
         cap = max(1, int(cap))
         self._frame_cost = {}
+        self._pair_cost = {}
         self._probe = 0
+        self._probe_started = False
         if self.threads or cap == 1 or not parallel_possible:
-            self._plan = [(n_sub, min(self.threads, cap) if self.threads else 1, False)]
+            self._plan = [(n_sub, min(self.threads, cap) if self.threads else 1, MAIN)]
             return
         self.current = min(self.current, cap)
         other = 1 if self.current > 1 else cap
         steps = n_sub // period
-        probe = 0
+        probe = paired = 0
         self._since_probe += 1
         if self._since_probe >= self._interval:
-            probe = max(1, min(steps, int(round(steps * self.probe_fraction))))
+            if steps >= 2:  # a reference piece of the same size before each probe piece
+                probe = max(1, min(steps // 2, int(round(steps * self.probe_fraction))))
+                paired = probe
+            else:  # a frame of one step: all of it, against the count's recent cost
+                probe = steps
             self._probe = other
             self._since_probe = 0
             self.probes += 1
-            steps -= probe
+            steps -= probe + paired
         plan = []
         parts = max(1, min(self.slices_when_parallel if self.current > 1 else 1, steps))
         for j in range(parts if steps else 0):
             k = (steps * (j + 1)) // parts - (steps * j) // parts
-            plan.append((k * period, self.current, False))
-        # the probe goes last, on a state the frame's other slices left warm in cache
+            plan.append((k * period, self.current, MAIN))
+        # the probe goes last, on a state the frame's other slices left warm in cache, each piece
+        # after a reference piece of its size with the current count
         pieces = max(1, min(self.probe_pieces, probe))
         for j in range(pieces if probe else 0):
             k = (probe * (j + 1)) // pieces - (probe * j) // pieces
-            plan.append((k * period, other, True))
+            if paired:
+                plan.append((k * period, self.current, REF))
+            plan.append((k * period, other, PROBE))
         self._plan = plan
 
     def next_slice(self):
@@ -120,7 +143,7 @@ class ThreadPolicy:
 
     def record(self, threads, seconds, tet_updates):
         """Account for the slice just stepped: ``seconds`` of wall time for ``tet_updates`` tet updates."""
-        n, _, is_probe = self._plan.pop(0)
+        n, _, kind = self._plan.pop(0)
         if self.threads or tet_updates <= 0:
             return
         if threads not in self._seen:
@@ -129,23 +152,42 @@ class ThreadPolicy:
             self._seen.add(threads)
             return
         c = seconds / tet_updates
-        s, u = self._frame_cost.get(threads, (0.0, 0))
-        self._frame_cost[threads] = (s + seconds, u + tet_updates)
-        if is_probe:
-            cs, cu = self._frame_cost.get(self.current, (0.0, 0))
-            ref = cs / cu if cu else self.cost.get(self.current)
-            if ref is not None and c > self.abort_factor * ref and any(p for _, _, p in self._plan):
-                # clearly losing: the rest of the probe with the current count
+        more_probe = any(k == PROBE for _, _, k in self._plan)
+        # the first probe piece wakes the other count's threads (an idle vCPU, cold caches: on
+        # the liver 1.4x the cost of the pieces after it), so it is not measured when others follow
+        warming = kind == PROBE and not self._probe_started and more_probe
+        if kind == PROBE:
+            self._probe_started = True
+        # the frame's own slices and the probe's pieces are kept apart: a short piece carries a
+        # kernel call's fixed cost, and compared with long slices it reads as dearer per update
+        costs = self._frame_cost if kind == MAIN else self._pair_cost
+        key = threads if kind == MAIN else kind
+        if not warming:
+            s, u = costs.get(key, (0.0, 0))
+            costs[key] = (s + seconds, u + tet_updates)
+        if kind == REF:
+            return
+        if kind == PROBE:
+            rs, ru = self._pair_cost.get(REF, (0.0, 0))
+            ref = rs / ru if ru else self.cost.get(self.current)
+            if ref is not None and c > self.abort_factor * ref and more_probe:
+                # clearly losing: the rest of the probe with the current count, and this piece is
+                # the probe's measurement, warming or not (a busy core, not a cold one)
+                if warming:
+                    self._pair_cost[PROBE] = (seconds, tet_updates)
                 self.aborted_probes += 1
-                self._plan = [(m, self.current, False) for m, _, _ in self._plan]
+                self._plan = [(m, self.current, MAIN) for m, _, _ in self._plan]
             return
         ref = self.cost.get(threads)
-        if threads > 1 and ref is not None and c > self.stall_factor * ref:
+        dear = threads > 1 and ref is not None and c > self.stall_factor * ref
+        self._dear = self._dear + 1 if dear else 0
+        if self._dear >= self.stall_slices:
             # a core was taken: the rest of this frame and the frames after it on one thread
+            self._dear = 0
             self.stalls += 1
             self.current = 1
             self._probe = 0
-            self._plan = [(m, 1, False) for m, _, _ in self._plan]
+            self._plan = [(m, 1, MAIN) for m, _, _ in self._plan]
             self._since_probe = 0
             self._interval = self._frames(self.probe_interval_s)
 
@@ -153,40 +195,53 @@ class ThreadPolicy:
         """Fold the frame's measurements in and choose the thread count of the next frames."""
         if self.threads:
             return
-        if not self._frame_cost:
-            if self._probe:  # a probe frame of first slices only (see below)
-                self._since_probe = self._interval
-            return
-        measured = {k: s / u for k, (s, u) in self._frame_cost.items()}
-        main = max(self._frame_cost, key=lambda k: self._frame_cost[k][1])
-        self.frames[main] = self.frames.get(main, 0) + 1
+        if self._frame_cost:
+            main = max(self._frame_cost, key=lambda k: self._frame_cost[k][1])
+            self.frames[main] = self.frames.get(main, 0) + 1
         c_cur_old = self.cost.get(self.current)
+        measured = {k: s / u for k, (s, u) in self._frame_cost.items()}
         for k, c in measured.items():
-            old = self.cost.get(k)
-            # the latest measurement counts most: the front and the machine both change
-            self.cost[k] = c if old is None else 0.5 * (old + c)
+            self._fold(k, c)
         alt, cur = self._probe, self.current
         if not alt or alt == cur:
             return
-        c_cur = measured.get(cur, c_cur_old)
-        if alt not in measured or c_cur is None:
-            # the probe could not decide: one of the two counts only ran its first slice (not a
+        if PROBE not in self._pair_cost:
+            # the probe could not decide: its pieces were the count's first slices (not a
             # measurement). Probe again next frame, not one interval later: a new simulator's
             # first probe is such a frame, and it kept two threads off the first 0.25 s of
             # every run (the pushed bunny's full front: 84 ns per update instead of 41)
             self._since_probe = self._interval
             return
-        c_alt = measured[alt]
+        ps, pu = self._pair_cost[PROBE]
+        c_alt = ps / pu
+        if REF in self._pair_cost:  # like with like: the reference pieces of the probe's size
+            rs, ru = self._pair_cost[REF]
+            c_cur = rs / ru
+        else:  # a frame of one step, all probe: against the current count's recent cost
+            c_cur = measured.get(cur, c_cur_old)
+        if alt not in self.cost:
+            self._fold(alt, c_alt)
+        if c_cur is None:
+            self._since_probe = self._interval
+            return
         c_few, c_many = (c_alt, c_cur) if alt < cur else (c_cur, c_alt)
         best = max(alt, cur) if c_many < (1.0 - self.margin) * c_few else min(alt, cur)
         if best != cur:
             self.current = best
             self.switches += 1
             self._interval = self._frames(self.probe_interval_s)
+            # the stall check compares the new count's slices with this; a probe piece's cost
+            # includes a call's fixed cost, so it errs high (no false stall)
+            self._fold(alt, c_alt)
         else:
             far = c_alt > self.abort_factor * c_cur
             cap = self.max_interval_s if far else self.max_interval_narrow_s
             self._interval = min((4 if far else 2) * self._interval, self._frames(cap))
+
+    def _fold(self, threads, c):
+        old = self.cost.get(threads)
+        # the latest measurement counts most: the front and the machine both change
+        self.cost[threads] = c if old is None else 0.5 * (old + c)
 
     def summary(self):
         """Return a JSON-able account of the choices (costs in ns per tet update)."""
