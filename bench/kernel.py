@@ -50,7 +50,8 @@ def time_advance(sim, C_table, tet_mat, substeps, repeats):
         return kernels.advance(n, 1e-5, lay.rate_offsets, lay.vert_offsets, lay.vert_rate, lay.local_tets, tet_mat,
                                sim._x, sim._v, lay.rest, C_table,
                                *packed,
-                               cfg.kelvin_voigt, sim._fbuf, sim._f, f_ext, lay.inv_mass, lay.free,
+                               cfg.kelvin_voigt, sim._fbuf, sim._chunk_vlo, sim._chunk_vhi, sim._f, f_ext,
+                               lay.inv_mass, lay.free,
                                lay.hang, lay.hang_a, lay.hang_b, cfg.gravity, cfg.mass_damping,
                                0.0, 0.0, False, sim._strain, 10.0, numba.get_num_threads())
 

@@ -120,7 +120,8 @@ def test_kernels_release_the_gil(body):
     strain = np.zeros((len(lay.front_tets), 6))
     fbuf = np.zeros((kernels.N_CHUNKS, len(x), 3))
     args = (lay.rate_offsets, lay.vert_offsets, lay.vert_rate, lay.local_tets, lay.tet_mat, x, v, lay.rest,
-            m.C_table, m.C_packed, m.C_lame, m.C_isotropic, c.kelvin_voigt, fbuf, np.zeros_like(x),
+            m.C_table, m.C_packed, m.C_lame, m.C_isotropic, c.kelvin_voigt, fbuf,
+            *kernels.chunk_vertex_ranges(lay.rate_offsets, lay.local_tets, len(x), kernels.N_CHUNKS), np.zeros_like(x),
             np.zeros_like(x), lay.inv_mass, lay.free, lay.hang, lay.hang_a, lay.hang_b, c.gravity, 0.0, 0.0,
             0.5, False, strain, 10.0, 1)
     period = 1 << (len(lay.rate_offsets) - 2)

@@ -187,23 +187,25 @@ def test_same_bits_whatever_the_threads_and_the_slices_of_a_frame():
 
 
 def _advance_from(sim, n_sub, threads, cap, strain_limit):
-    """Run the substep kernel once from the simulator's state; return (done, peak, x, v, strains)."""
+    """Run the substep kernel once from the simulator's state; return (done, peak, x, v, strains, force buffers)."""
     lay, cfg, m = sim.layout, sim.config, sim.model
     x, v = sim._x.copy(), sim._v.copy()
     strain = np.zeros_like(sim._strain)
     f_ext = np.zeros_like(x)
     f_ext[:, 2] = -0.5
+    fbuf = np.zeros_like(sim._fbuf)
     before = numba.get_num_threads()
     numba.set_num_threads(cap)
     try:
         done, peak = kernels.advance(
             n_sub, 2e-5, lay.rate_offsets, lay.vert_offsets, lay.vert_rate, lay.local_tets, lay.tet_mat, x, v,
-            lay.rest, m.C_table, m.C_packed, m.C_lame, m.C_isotropic, cfg.kelvin_voigt, np.zeros_like(sim._fbuf),
-            np.zeros_like(sim._f), f_ext, lay.inv_mass, lay.free, lay.hang, lay.hang_a, lay.hang_b, cfg.gravity,
+            lay.rest, m.C_table, m.C_packed, m.C_lame, m.C_isotropic, cfg.kelvin_voigt, fbuf,
+            sim._chunk_vlo, sim._chunk_vhi, np.zeros_like(sim._f), f_ext, lay.inv_mass, lay.free, lay.hang,
+            lay.hang_a, lay.hang_b, cfg.gravity,
             cfg.mass_damping, sim.ground_z, cfg.friction, cfg.ground_enabled, strain, strain_limit, threads)
     finally:
         numba.set_num_threads(before)
-    return done, peak, x, v, strain
+    return done, peak, x, v, strain, fbuf
 
 
 @pytest.mark.skipif(numba.config.NUMBA_NUM_THREADS < 2, reason="needs two numba threads")
@@ -232,6 +234,7 @@ def test_guard_stops_two_threads_at_the_one_thread_substep_with_its_bits():
         assert other[0] == ref[0] and other[1] == ref[1], name
         for a, b in zip(ref[2:], other[2:]):
             assert np.array_equal(a, b), name
+        assert not other[5].any(), name  # the force buffers are left zero, guard or not: no call clears them
 
 
 def test_set_threads_validates_and_a_fixed_count_runs():

@@ -559,28 +559,30 @@ def _pack_vertex(i, X, x, v, state):
         state[i, 6 + d] = v[i, d]
 
 
-@njit(nogil=True, cache=True, inline="always")
-def _chunk_ranges(c, rate_offsets, local_tets, n, fbuf, vlo, vhi):
-    """Find the vertex range [vlo, vhi] of chunk c for each depth (classes 0..d firing).
+@njit(nogil=True, cache=True)
+def chunk_vertex_ranges(rate_offsets, local_tets, n, n_chunks):
+    """Return ``(vlo, vhi)`` (R + 1, n_chunks) int64: the compact vertex range each chunk's tets touch.
 
-    Zeroes that part of its force buffer (later substeps find it zeroed by the reduction).
+    Row d is for the substeps at which classes 0..d fire (tets 0..rate_offsets[d+1]-1, split
+    in ``n_chunks`` chunks as :func:`advance` splits them); an empty chunk has vlo n, vhi -1.
+    They depend only on the layout, so the caller computes them once per front.
     """
-    n_chunks = fbuf.shape[0]
-    for dd in range(rate_offsets.shape[0] - 1):
-        lo, hi = _chunk_bounds(rate_offsets[dd + 1], c, n_chunks)
-        a = n
-        b = -1
-        for i in range(lo, hi):
-            for k in range(4):
-                q = local_tets[i, k]
-                a = min(a, q)
-                b = max(b, q)
-        vlo[dd, c] = a
-        vhi[dd, c] = b
-        for i in range(a, b + 1):
-            fbuf[c, i, 0] = 0.0
-            fbuf[c, i, 1] = 0.0
-            fbuf[c, i, 2] = 0.0
+    R = rate_offsets.shape[0] - 2
+    vlo = np.empty((R + 1, n_chunks), dtype=np.int64)
+    vhi = np.empty((R + 1, n_chunks), dtype=np.int64)
+    for dd in range(R + 1):
+        for c in range(n_chunks):
+            lo, hi = _chunk_bounds(rate_offsets[dd + 1], c, n_chunks)
+            a = n
+            b = -1
+            for i in range(lo, hi):
+                for k in range(4):
+                    q = local_tets[i, k]
+                    a = min(a, q)
+                    b = max(b, q)
+            vlo[dd, c] = a
+            vhi[dd, c] = b
+    return vlo, vhi
 
 
 @njit(nogil=True, parallel=True, cache=True, inline="always")
@@ -632,7 +634,7 @@ def _chunk_bounds(count, c, n_chunks):
 
 @njit(nogil=True, parallel=True, cache=True)
 def advance(n_sub, dt, rate_offsets, vert_offsets, vert_rate, local_tets, tet_mat, x, v, X, C, Cp, Ciso,
-            iso, beta, fbuf, f, f_ext, inv_mass, free, hang, hang_a, hang_b, gravity, mass_damping,
+            iso, beta, fbuf, vlo, vhi, f, f_ext, inv_mass, free, hang, hang_a, hang_b, gravity, mass_damping,
             ground_z, friction, use_ground, strain_out, strain_limit, threads):
     """Advance the compact state ``n_sub`` fine substeps of ``dt`` seconds (multi-rate symplectic Euler).
 
@@ -658,7 +660,8 @@ def advance(n_sub, dt, rate_offsets, vert_offsets, vert_rate, local_tets, tet_ma
 
     local_tets (nF, 4) compact ids; tet_mat (nF,) int32 material ids into the table C (M, 6, 6)
     [Pa], with Cp, Ciso, iso its :func:`pack_materials` views; X (n, 3) compact rest positions
-    [m]; x, v, f (n, 3); fbuf (N_CHUNKS, n, 3) scratch; inv_mass (n,) [1/kg]; free (n,) bool;
+    [m]; x, v, f (n, 3); fbuf (N_CHUNKS, n, 3) scratch, zero on entry (every call leaves it zero);
+    vlo, vhi the layout's :func:`chunk_vertex_ranges`; inv_mass (n,) [1/kg]; free (n,) bool;
     hang, hang_a, hang_b (h,) compact ids coarsest first;
     strain_out (nF, 6) receives each tet's Voigt strain at its last firing.
     ``threads``: numba threads of the calling thread; with one, every pass runs on the calling
@@ -673,11 +676,6 @@ def advance(n_sub, dt, rate_offsets, vert_offsets, vert_rate, local_tets, tet_ma
     # no numpy fills here: in a parallel=True function np.zeros / np.full are parallel loops,
     # a fork/join each; with one thread every loop of this call runs on the calling thread
     chunk_max = np.empty(n_chunks)
-    # vertex range each chunk touches when classes 0..d fire (the tets 0..rate_offsets[d+1]-1):
-    # only that part of its buffer is written, reduced and zeroed (narrow when the compact
-    # vertices are numbered by first use along the front)
-    vlo = np.empty((R + 1, n_chunks), dtype=np.int64)
-    vhi = np.empty((R + 1, n_chunks), dtype=np.int64)
     scratch = np.empty((n_chunks, _ROWS * BLOCK))
     # rest position, position, velocity per vertex: the kernel's working copy of X, x, v
     # (one or two cache lines per gathered vertex instead of three), written back on return
@@ -685,13 +683,9 @@ def advance(n_sub, dt, rate_offsets, vert_offsets, vert_rate, local_tets, tet_ma
     if threads > 1:
         for i in prange(n):
             _pack_vertex(i, X, x, v, state)
-        for c in prange(n_chunks):
-            _chunk_ranges(c, rate_offsets, local_tets, n, fbuf, vlo, vhi)
     else:
         for i in range(n):
             _pack_vertex(i, X, x, v, state)
-        for c in range(n_chunks):
-            _chunk_ranges(c, rate_offsets, local_tets, n, fbuf, vlo, vhi)
     n_hang = hang.shape[0]
     max_strain = 0.0
     for s in range(n_sub):

@@ -141,7 +141,9 @@ class Simulator:
         self._v = np.ascontiguousarray(self.velocities[lay.active])
         n = len(lay.active)
         self._f = np.zeros((n, 3))
-        self._fbuf = np.zeros((kernels.N_CHUNKS, n, 3))
+        self._fbuf = np.zeros((kernels.N_CHUNKS, n, 3))  # the kernel keeps it zero between calls
+        ranges = kernels.chunk_vertex_ranges(lay.rate_offsets, lay.local_tets, n, kernels.N_CHUNKS)
+        self._chunk_vlo, self._chunk_vhi = ranges  # per depth and chunk: the vertices its tets touch
         # the strains of the new front at the current deformation, so that the outputs (and the
         # guard) read the state the body is in, not zeros, until the next substep overwrites them
         self._strain = np.ascontiguousarray(tet_strain(self.model, lay.front_tets, self.positions))
@@ -420,7 +422,8 @@ class Simulator:
                 k, _ = kernels.advance(
                     n, dt, lay.rate_offsets, lay.vert_offsets, lay.vert_rate, lay.local_tets, lay.tet_mat,
                     self._x, self._v, lay.rest, m.C_table, m.C_packed, m.C_lame, m.C_isotropic,
-                    cfg.kelvin_voigt, self._fbuf, self._f, f_ext, lay.inv_mass, lay.free,
+                    cfg.kelvin_voigt, self._fbuf, self._chunk_vlo, self._chunk_vhi, self._f, f_ext,
+                    lay.inv_mass, lay.free,
                     lay.hang, lay.hang_a, lay.hang_b, cfg.gravity, cfg.mass_damping, self.ground_z,
                     cfg.friction, cfg.ground_enabled, self._strain, cfg.strain_limit, threads)
                 elapsed = time.perf_counter() - t0

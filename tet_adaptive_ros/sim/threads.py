@@ -7,13 +7,13 @@ times slower than one. How much a second thread gains on a quiet machine depends
 too (a few hundred tets do not pay for a fork/join). So :class:`ThreadPolicy` measures instead
 of guessing. It steps with one thread count (``current``) and, every so often, steps a short
 slice at the end of a frame with the other (about ``probe_fraction`` of the frame, in pieces
-of whole steps of the slowest class), each piece after a reference piece of the same size
-with the current count, and compares the cost per tet update of the probe pieces with that of
-the reference pieces: pieces of equal size carry the same per-call cost (packing the state,
-numba's argument unboxing: 60-100 us, a third of a one-step piece of the liver), which a
-comparison with the frame's long slices counted against the probe (it kept the liver and the
-bunny on one thread, at 0.78x and 0.80x of their two-thread speed). A probe that is clearly
-losing stops after its first piece. The policy switches
+of whole steps of the slowest class): one step that wakes the other count's threads (an idle
+vCPU, cold caches: not measured), then a reference piece with the current count and a probe
+piece of the same size with the other, and compares the cost per tet update of the two pieces:
+pieces of equal size carry the same per-call cost (numba's argument unboxing, packing the
+state: 15-90 us), which a comparison with the frame's long slices counted against the probe
+(it kept the liver and the bunny on one thread, at 0.78x and 0.80x of their two-thread speed).
+A probe whose first step is clearly losing (a busy core) stops there. The policy switches
 when the other count is clearly cheaper (more threads must win by ``margin``) and probes less
 often while the answer holds: the interval doubles up to ``max_interval_narrow_s`` after a probe
 that lost narrowly (it may have met noise), and quadruples up to ``max_interval_s`` after one
@@ -60,8 +60,7 @@ class ThreadPolicy:
     # one was enough to send the quiet liver and bunny back to one thread about once a second
     stall_slices: int = 2
     abort_factor: float = 2.0          # a probe piece this much dearer than the current: stop it
-    probe_fraction: float = 0.25       # of a frame's substeps (and as many in its reference pieces)
-    probe_pieces: int = 2              # a probe in at most this many pieces (the first wakes the threads up)
+    probe_fraction: float = 0.25       # of a frame's steps, its warming step included (and a reference piece)
     slices_when_parallel: int = 4      # a multi-thread frame in this many slices (stall checks)
     current: int = 1
     cost: dict = field(default_factory=dict)       # threads -> recent s per tet update
@@ -107,31 +106,32 @@ class ThreadPolicy:
         self.current = min(self.current, cap)
         other = 1 if self.current > 1 else cap
         steps = n_sub // period
-        probe = paired = 0
+        probe = 0   # the measured probe steps (as many again in the reference piece)
+        warm = 0    # one step with the other count first: wakes its threads, detects a busy core
         self._since_probe += 1
         if self._since_probe >= self._interval:
-            if steps >= 2:  # a reference piece of the same size before each probe piece
-                probe = max(1, min(steps // 2, int(round(steps * self.probe_fraction))))
-                paired = probe
-            else:  # a frame of one step: all of it, against the count's recent cost
+            if steps >= 3:
+                warm = 1
+                probe = max(1, min((steps - 1) // 2, int(round(steps * self.probe_fraction)) - 1))
+                steps -= warm + 2 * probe
+            else:  # a frame of one or two steps: all of it, against the count's recent cost
                 probe = steps
+                steps = 0
             self._probe = other
             self._since_probe = 0
             self.probes += 1
-            steps -= probe + paired
         plan = []
         parts = max(1, min(self.slices_when_parallel if self.current > 1 else 1, steps))
         for j in range(parts if steps else 0):
             k = (steps * (j + 1)) // parts - (steps * j) // parts
             plan.append((k * period, self.current, MAIN))
-        # the probe goes last, on a state the frame's other slices left warm in cache, each piece
-        # after a reference piece of its size with the current count
-        pieces = max(1, min(self.probe_pieces, probe))
-        for j in range(pieces if probe else 0):
-            k = (probe * (j + 1)) // pieces - (probe * j) // pieces
-            if paired:
-                plan.append((k * period, self.current, REF))
-            plan.append((k * period, other, PROBE))
+        # the probe goes last, on a state the frame's other slices left warm in cache: the warming
+        # step, then a reference piece with the current count and the probe piece of its size
+        if warm:
+            plan += [(warm * period, other, PROBE), (probe * period, self.current, REF),
+                     (probe * period, other, PROBE)]
+        elif probe:
+            plan.append((probe * period, other, PROBE))
         self._plan = plan
 
     def next_slice(self):
