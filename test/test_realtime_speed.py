@@ -60,6 +60,15 @@ def test_policy_takes_two_threads_where_they_pay_and_one_where_a_core_is_busy():
     assert quiet[30:].mean() < 1.1 * 64 * 1000 * 10e-9
 
 
+def test_policy_stops_a_probe_on_a_busy_core_within_its_first_step():
+    """A busy core makes two threads 150x dearer: no probe, a new simulator's first included, runs on past one step."""
+    p = ThreadPolicy()
+    walls = drive(p, 300, lambda f, k: 3000e-9 if k == 2 else 20e-9, n_sub=256)
+    assert p.current == 1 and p.aborted_probes == p.probes >= 2
+    # each probe costs one step (of 32 a frame) at 150x: 5 frames' time
+    assert walls.sum() < (300 + 5 * p.probes + 1) * 256 * 1000 * 20e-9
+
+
 def test_policy_compares_probe_pieces_with_pieces_of_their_size():
     """A fixed cost per kernel call makes short slices dearer per update on any thread count.
 
@@ -84,7 +93,9 @@ def test_policy_decides_in_the_first_frames_of_a_new_simulator():
     p = ThreadPolicy()
     walls = drive(p, 30, lambda f, k: 10e-9 if k == 2 else 18e-9)
     assert p.current == 2 and p.switches == 1
-    assert walls[2:].mean() < 1.05 * 64 * 1000 * 10e-9  # the later probes of one thread cost a little
+    # the later probes of one thread (a warming step, a reference and a probe piece, every 0.25 s
+    # at first) cost a little
+    assert walls[2:].mean() < 1.1 * 64 * 1000 * 10e-9
 
 
 def test_policy_falls_back_within_the_frame_a_core_is_taken_and_comes_back():

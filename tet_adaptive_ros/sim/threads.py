@@ -14,7 +14,8 @@ pieces of equal size carry the same per-call cost (numba's argument unboxing, pa
 state: 15-90 us), which a comparison with the frame's long slices counted against the probe
 (it kept the liver and the bunny on one thread, at 0.78x and 0.80x of their two-thread speed).
 A probe whose first step is clearly losing (a busy core) stops there. The policy switches
-when the other count is clearly cheaper (more threads must win by ``margin``) and probes less
+when the other count is clearly cheaper (more threads must win by ``margin``, in two probes in
+a row) and probes less
 often while the answer holds: the interval doubles up to ``max_interval_narrow_s`` after a probe
 that lost narrowly (it may have met noise), and quadruples up to ``max_interval_s`` after one
 that lost by far (a busy core, where every probe costs frames). While more than one thread is
@@ -78,6 +79,7 @@ class ThreadPolicy:
     _seen: set = field(default_factory=set)
     _probe_started: bool = False
     _dear: int = 0                                    # main slices in a row above stall_factor
+    _confirmed: bool = False                          # the last probe found more threads cheaper
 
     def __post_init__(self):
         self.threads = int(self.threads)
@@ -109,7 +111,9 @@ class ThreadPolicy:
         probe = 0   # the measured probe steps (as many again in the reference piece)
         warm = 0    # one step with the other count first: wakes its threads, detects a busy core
         self._since_probe += 1
-        if self._since_probe >= self._interval:
+        # not before the current count has a cost to stop a losing probe against (a new
+        # simulator's first frame: a busy core made such a probe cost 37 frames at 150x)
+        if self._since_probe >= self._interval and self.current in self.cost:
             if steps >= 3:
                 warm = 1
                 probe = max(1, min((steps - 1) // 2, int(round(steps * self.probe_fraction)) - 1))
@@ -146,13 +150,16 @@ class ThreadPolicy:
         n, _, kind = self._plan.pop(0)
         if self.threads or tet_updates <= 0:
             return
-        if threads not in self._seen:
-            # the first slice of a count pays one-time costs (loading the kernels, starting the
-            # thread pool): not a measurement
-            self._seen.add(threads)
-            return
         c = seconds / tet_updates
         more_probe = any(k == PROBE for _, _, k in self._plan)
+        if threads not in self._seen:
+            # the first slice of a count pays one-time costs (loading the kernels, starting the
+            # thread pool): not a measurement, but a probe that dear still stops (a busy core
+            # made the node body's first probe, unstopped, cost 36 frames)
+            self._seen.add(threads)
+            if kind == PROBE and more_probe and self._too_dear(c):
+                self._abort_probe(seconds, tet_updates)
+            return
         # the first probe piece wakes the other count's threads (an idle vCPU, cold caches: on
         # the liver 1.4x the cost of the pieces after it), so it is not measured when others follow
         warming = kind == PROBE and not self._probe_started and more_probe
@@ -168,15 +175,8 @@ class ThreadPolicy:
         if kind == REF:
             return
         if kind == PROBE:
-            rs, ru = self._pair_cost.get(REF, (0.0, 0))
-            ref = rs / ru if ru else self.cost.get(self.current)
-            if ref is not None and c > self.abort_factor * ref and more_probe:
-                # clearly losing: the rest of the probe with the current count, and this piece is
-                # the probe's measurement, warming or not (a busy core, not a cold one)
-                if warming:
-                    self._pair_cost[PROBE] = (seconds, tet_updates)
-                self.aborted_probes += 1
-                self._plan = [(m, self.current, MAIN) for m, _, _ in self._plan]
+            if more_probe and self._too_dear(c):
+                self._abort_probe(seconds, tet_updates)
             return
         ref = self.cost.get(threads)
         dear = threads > 1 and ref is not None and c > self.stall_factor * ref
@@ -190,6 +190,18 @@ class ThreadPolicy:
             self._plan = [(m, 1, MAIN) for m, _, _ in self._plan]
             self._since_probe = 0
             self._interval = self._frames(self.probe_interval_s)
+
+    def _too_dear(self, c):
+        """Tell whether a probe piece at ``c`` s per update is clearly losing (abort_factor over the reference)."""
+        rs, ru = self._pair_cost.get(REF, (0.0, 0))
+        ref = rs / ru if ru else self.cost.get(self.current)
+        return ref is not None and c > self.abort_factor * ref
+
+    def _abort_probe(self, seconds, tet_updates):
+        """Step the rest of the probe with the current count; this piece is its measurement (a busy core)."""
+        self._pair_cost[PROBE] = (seconds, tet_updates)
+        self.aborted_probes += 1
+        self._plan = [(m, self.current, MAIN) for m, _, _ in self._plan]
 
     def end_frame(self):
         """Fold the frame's measurements in and choose the thread count of the next frames."""
@@ -226,6 +238,13 @@ class ThreadPolicy:
             return
         c_few, c_many = (c_alt, c_cur) if alt < cur else (c_cur, c_alt)
         best = max(alt, cur) if c_many < (1.0 - self.margin) * c_few else min(alt, cur)
+        if best > cur and not self._confirmed:
+            # more threads only on a second win in a row: on a busy core a probe piece can fall in
+            # a time slice the other process left free, and each wrong switch costs stalled slices
+            self._confirmed = True
+            self._since_probe = self._interval
+            return
+        self._confirmed = False
         if best != cur:
             self.current = best
             self.switches += 1
