@@ -156,7 +156,8 @@ def test_policy_fixed_count_and_fronts_too_small_for_threads():
 # ------------------------------------------------------------------ the same bits whatever the threads
 
 def _graded_box():
-    cfg = scene_from_dict({"body": {"kind": "box", "size": [0.4, 0.1, 0.1], "cells": [8, 2, 2]}, "levels": 1,
+    # big enough for the thread policy to try two threads (kernels.THREADS_MIN_FRONT_TETS)
+    cfg = scene_from_dict({"body": {"kind": "box", "size": [0.4, 0.1, 0.1], "cells": [8, 4, 4]}, "levels": 1,
                            "stiffness": {"kind": "gradient", "axis": "x", "youngs_start": 1e6, "youngs_end": 5e4,
                                          "poisson": 0.3}})
     return build_tree(cfg, progress=False)[0]
@@ -232,8 +233,8 @@ def test_guard_stops_two_threads_at_the_one_thread_substep_with_its_bits():
     n_sub = 8 * (1 << (len(sim.layout.rate_offsets) - 2))
     free_run = _advance_from(sim, n_sub, 1, 1, 1.0)
     assert free_run[0] == n_sub
-    # a strain limit the pushed box passes a few substeps in: the guard stops every variant there
-    limit = 1.0005 * float(np.abs(sim.render_fields()["strain"]).max())
+    # a strain limit the pushed box passes during the call: the guard stops every variant there
+    limit = 0.995 * free_run[1]
     one = _advance_from(sim, n_sub, 1, 1, limit)
     assert 0 < one[0] < n_sub and one[1] > limit
     variants = {"two threads": _advance_from(sim, n_sub, 2, 2, limit),

@@ -37,9 +37,17 @@ PARALLEL_MIN_TETS = 512
 PARALLEL_MIN_VERTICES = 1024
 
 
+# fronts smaller than this step on one thread whatever the thread policy: two fork/joins a
+# substep (~8 us) outweigh what a second thread saves on a few hundred tets (1.3-1.5x on these
+# VMs), and the policy's probes cost frames on a busy core. The node's body (750 tets) never
+# ran a two-thread frame on a quiet machine, and its probes cost 10-15 % on a busy one.
+THREADS_MIN_FRONT_TETS = 2048
+
+
 def can_use_threads(n_front_tets, n_vertices):
-    """Tell whether any pass of :func:`advance` on a front of this size runs in parallel."""
-    return n_front_tets >= PARALLEL_MIN_TETS or n_vertices >= PARALLEL_MIN_VERTICES
+    """Tell whether the thread policy may step a front of this size on more than one thread."""
+    return n_front_tets >= THREADS_MIN_FRONT_TETS and (n_front_tets >= PARALLEL_MIN_TETS
+                                                       or n_vertices >= PARALLEL_MIN_VERTICES)
 
 
 # Rows of the per-chunk scratch, each BLOCK doubles with one column per tet of the block. One
