@@ -16,7 +16,9 @@ tet); ``ns_per_tet_substep_distinct_anisotropic_C`` with every tet its own aniso
 cached under ``bench/.cache/`` (estimating 100k leaves takes ~30 s); delete the file to rebuild it.
 ``mid_fronts_ns_per_tet_substep``: the homogeneous figure of pinned one-level boxes of 1536 to
 12288 leaves (the same work per timed run), and ``mid_front_ratio_max`` the worst of them over
-the big front's (issue 10's goal: within 1.5x).
+the big front's (issue 10's goal: within 1.5x). ``us_per_call``: the fixed cost of one call
+on the big front, timed with no substep (argument unboxing, packing the vertex state and writing
+it back): what a short slice of a frame pays on top of its substeps.
 """
 
 import argparse
@@ -122,12 +124,16 @@ def main():
     C_aniso = np.ascontiguousarray(C_distinct + C_distinct[:, :1, :1] * (P + np.swapaxes(P, 1, 2)) * 0.5)
     t_aniso = time_advance(sim, C_aniso, mat_distinct, args.substeps, args.repeats)
 
+    sim._x[:], sim._v[:] = x0, v0
+    t_call = time_advance(sim, m.C_table, lay.tet_mat, 0, 20 * args.repeats)
+
     per = args.substeps * n_front
     mid = {} if args.no_mid else mid_fronts(args.substeps, args.repeats)
     big = t_homog / per * 1e9
     out = {"ns_per_tet_substep": t_homog / per * 1e9,
            "ns_per_tet_substep_distinct_C": t_dist / per * 1e9,
            "ns_per_tet_substep_distinct_anisotropic_C": t_aniso / per * 1e9,
+           "us_per_call": t_call * 1e6,
            "front_tets": n_front, "vertices": int(len(lay.active)), "materials": int(len(m.C_table)),
            "threads": numba.get_num_threads(), "substeps": args.substeps, "repeats": args.repeats,
            "mid_fronts_ns_per_tet_substep": mid,
