@@ -4,7 +4,8 @@ Every substep of :func:`~tet_adaptive_ros.sim.kernels.advance` ends in a fork/jo
 numba threads. On a machine where another process holds a core, the thread that shares it is
 descheduled for a time slice at a time and every join waits for it: two threads then run many
 times slower than one. How much a second thread gains on a quiet machine depends on the front
-too (a few hundred tets do not pay for a fork/join). So :class:`ThreadPolicy` measures instead
+too (fronts under ``kernels.THREADS_MIN_FRONT_TETS`` do not pay for the fork/joins and are
+never tried on more threads). So :class:`ThreadPolicy` measures instead
 of guessing. It steps with one thread count (``current``) and, every so often, steps a short
 slice at the end of a frame with the other (about ``probe_fraction`` of the frame, in pieces
 of whole steps of the slowest class): one step that wakes the other count's threads (an idle
@@ -15,8 +16,7 @@ state: 15-90 us), which a comparison with the frame's long slices counted agains
 (it kept the liver and the bunny on one thread, at 0.78x and 0.80x of their two-thread speed).
 A probe whose first step is clearly losing (a busy core) stops there. The policy switches
 when the other count is clearly cheaper (more threads must win by ``margin``, in two probes in
-a row) and probes less
-often while the answer holds: the interval doubles up to ``max_interval_narrow_s`` after a probe
+a row) and probes less often while the answer holds: the interval doubles up to ``max_interval_narrow_s`` after a probe
 that lost narrowly (it may have met noise), and quadruples up to ``max_interval_s`` after one
 that lost by far (a busy core, where every probe costs frames). While more than one thread is
 in use a frame is stepped in a few slices, and ``stall_slices`` slices in a row that cost
