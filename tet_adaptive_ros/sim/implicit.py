@@ -54,7 +54,7 @@ simulator's thread policy is bypassed: the tet passes use the caller's numba thr
 import numpy as np
 from numba import njit, prange
 
-from .kernels import N_CHUNKS, _nan_inf, cached_in_index
+from .kernels import N_CHUNKS, _chunk_bounds, _nan_inf, cached_in_index, chunk_vertex_ranges
 
 #: a pass over fewer front tets than this runs on the calling thread (the same chunks, so the
 #: same bits): a CG iteration is two fork/joins, and on a machine whose other core is busy a
@@ -71,11 +71,6 @@ STAT_CG_UNCONVERGED = 5  # solves that stopped at cg_max_iterations above the to
 STAT_CG_BREAKDOWN = 6  # solves stopped by non-positive or non-finite curvature
 STAT_NEWTON = 7        # Newton iterations
 N_STATS = 8
-
-
-@njit(nogil=True, cache=True, inline="always")
-def _chunk_bounds(count, c, n_chunks):
-    return (count * c) // n_chunks, (count * (c + 1)) // n_chunks
 
 
 # The per-tet helpers pass 3x3 and Voigt quantities as tuples of scalars: small numpy arrays
@@ -263,22 +258,14 @@ def _strain_chunk(lo, hi, local_tets, B, x, strain):
 
 @njit(nogil=True, cache=True)
 def chunk_ranges(local_tets, n, n_chunks):
-    """(vlo, vhi) (n_chunks,) int64: the compact vertex range each fixed chunk of front tets touches."""
-    nF = local_tets.shape[0]
-    vlo = np.empty(n_chunks, dtype=np.int64)
-    vhi = np.empty(n_chunks, dtype=np.int64)
-    for c in range(n_chunks):
-        lo, hi = _chunk_bounds(nF, c, n_chunks)
-        a = n
-        b = -1
-        for t in range(lo, hi):
-            for k in range(4):
-                q = local_tets[t, k]
-                a = min(a, q)
-                b = max(b, q)
-        vlo[c] = a
-        vhi[c] = b
-    return vlo, vhi
+    """(vlo, vhi) (n_chunks,) int64: the compact vertex range each fixed chunk of front tets touches.
+
+    The explicit kernel's :func:`~tet_adaptive_ros.sim.kernels.chunk_vertex_ranges` for a front
+    of one rate class (every tet fires every step).
+    """
+    one_class = np.array([0, local_tets.shape[0]], dtype=np.int64)
+    vlo, vhi = chunk_vertex_ranges(one_class, local_tets, n, n_chunks)
+    return vlo[0].copy(), vhi[0].copy()
 
 
 @njit(nogil=True, cache=True)
