@@ -16,12 +16,12 @@ state: 15-90 us), which a comparison with the frame's long slices counted agains
 (it kept the liver and the bunny on one thread, at 0.78x and 0.80x of their two-thread speed).
 A probe whose first step is clearly losing (a busy core) stops there. The policy switches
 when the other count is clearly cheaper (more threads must win by ``margin``, in two probes in
-a row) and probes less often while the answer holds: the interval doubles up to ``max_interval_narrow_s`` after a probe
-that lost narrowly (it may have met noise), and quadruples up to ``max_interval_s`` after one
-that lost by far (a busy core, where every probe costs frames). While more than one thread is
-in use a frame is stepped in a few slices, and ``stall_slices`` slices in a row that cost
-``stall_factor`` times the recent cost (a core was taken) send the rest of the frame and the
-frames after it to one thread at once.
+a row) and probes less often while the answer holds: the interval doubles up to
+``max_interval_narrow_s`` after a probe that lost narrowly (it may have met noise), and
+quadruples up to ``max_interval_s`` after one that lost by far (a busy core, where every probe
+costs frames). While more than one thread is in use a frame is stepped in a few slices, and
+``stall_slices`` slices in a row that cost ``stall_factor`` times the recent cost (a core was
+taken) send the rest of the frame and the frames after it to one thread at once.
 
 None of this changes results: the kernel sums forces in a fixed chunk order whatever the
 thread count, and a frame sliced at steps of the slowest class gives the same bits as one call.
