@@ -218,9 +218,10 @@ def test_implicit_cantilever_settles_to_the_explicit_sag():
         im.step(1 / 40)
     sag_im = (im.vertex_positions() - tree.rest_positions)[tip, 2].mean()
     assert sag_ex < 0
-    # both reach the same discrete static equilibrium (measured: 3e-12 relative; scikit-fem's
-    # independent linear solve of the same mesh, test_sim, is 1e-4 away)
-    assert abs(sag_im - sag_ex) < 1e-8 * abs(sag_ex), (sag_im, sag_ex)
+    # both reach the same discrete static equilibrium (measured: 1.3e-8 relative, what the
+    # explicit kernel's float32 force pass holds forces to; 3e-12 when it computed in float64;
+    # scikit-fem's independent linear solve of the same mesh, test_sim, is 1e-4 away)
+    assert abs(sag_im - sag_ex) < 1e-6 * abs(sag_ex), (sag_im, sag_ex)
     assert np.abs(im.vertex_velocities()).max() < 1e-3 * abs(sag_ex)
 
 

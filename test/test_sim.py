@@ -375,6 +375,76 @@ def test_isotropic_material_path_matches_the_general_one():
     assert np.abs(runs[0] - runs[1]).max() < 1e-7 * disp
 
 
+def _kernel_forces(sim, x, C_table):
+    """Elastic nodal forces (n, 3) [N] of the explicit kernel at compact positions x, no damping."""
+    from tet_adaptive_ros.sim import kernels
+    lay = sim.layout
+    n = len(lay.active)
+    assert len(lay.rate_offsets) == 2 and len(lay.hang) == 0  # one class: every vertex reduced
+    fbuf = np.zeros((kernels.N_CHUNKS, n, 3))
+    vlo, vhi = kernels.chunk_vertex_ranges(lay.rate_offsets, lay.local_tets, n, kernels.N_CHUNKS)
+    f = np.zeros((n, 3))
+    kernels.advance(1, 1e-9, lay.rate_offsets, lay.vert_offsets, lay.vert_rate, lay.local_tets, lay.tet_mat,
+                    x.copy(), np.zeros((n, 3)), lay.rest, C_table, *kernels.pack_materials(C_table), 0.0,
+                    fbuf, vlo, vhi, f, np.zeros((n, 3)), lay.inv_mass, lay.free, lay.hang, lay.hang_a,
+                    lay.hang_b, np.zeros(3), 0.0, 0.0, 0.0, False, np.zeros((len(lay.front_tets), 6)), 10.0, 1)
+    assert not fbuf.any()  # the call leaves its buffers zero
+    return f
+
+
+def _reference_forces(lay, x, C_table):
+    """St. Venant-Kirchhoff nodal forces in float64 numpy, written independently of the kernel."""
+    X = lay.rest[lay.local_tets]                       # (nF, 4, 3)
+    Dm = np.swapaxes(X[:, 1:] - X[:, :1], 1, 2)        # columns are the rest edges
+    Ds = np.swapaxes(x[lay.local_tets][:, 1:] - x[lay.local_tets][:, :1], 1, 2)
+    Dm_inv = np.linalg.inv(Dm)
+    F = Ds @ Dm_inv
+    E = 0.5 * (np.swapaxes(F, 1, 2) @ F - np.eye(3))
+    e = np.stack([E[:, 0, 0], E[:, 1, 1], E[:, 2, 2], 2 * E[:, 1, 2], 2 * E[:, 0, 2], 2 * E[:, 0, 1]], axis=1)
+    s = np.einsum("kij,kj->ki", C_table[lay.tet_mat], e)
+    S = np.stack([[s[:, 0], s[:, 5], s[:, 4]], [s[:, 5], s[:, 1], s[:, 3]], [s[:, 4], s[:, 3], s[:, 2]]])
+    S = np.moveaxis(S, 2, 0)
+    H = -(np.abs(np.linalg.det(Dm)) / 6.0)[:, None, None] * (F @ S @ np.swapaxes(Dm_inv, 1, 2))
+    forces = np.zeros_like(x)
+    for k in range(3):
+        np.add.at(forces, lay.local_tets[:, k + 1], H[:, :, k])
+        np.add.at(forces, lay.local_tets[:, 0], -H[:, :, k])
+    return forces
+
+
+@pytest.mark.parametrize("strain", [1e-6, 1e-3, 0.2])
+@pytest.mark.parametrize("rotated", [False, True])
+def test_kernel_forces_match_a_float64_reference(tree_l1, strain, rotated):
+    """The float32 force pass against float64 numpy, from strains of 1e-6 to 0.2, rotated or not.
+
+    The kernel takes Green's strain from the displacement gradient, so small strains keep their
+    relative digits; under a large rotation the float32 gradient holds strains to an absolute
+    ~1e-7, which the bound allows at the smallest strain.
+    """
+    sim = Simulator(tree_l1, {"mode": "finest", "fixed": WALL})
+    lay = sim.layout
+    rng = np.random.default_rng(1)
+    # an affine stretch of the given size plus a random perturbation of a tenth of it
+    A = np.eye(3) + strain * rng.uniform(-1, 1, (3, 3))
+    x = lay.rest @ A.T + 0.1 * strain * 0.0125 * rng.uniform(-1, 1, lay.rest.shape)
+    if rotated:
+        ax = np.array([1.0, 2.0, 3.0]) / np.sqrt(14.0)
+        K = np.array([[0, -ax[2], ax[1]], [ax[2], 0, -ax[0]], [-ax[1], ax[0], 0]])
+        R = np.eye(3) + np.sin(1.2) * K + (1 - np.cos(1.2)) * K @ K
+        x = x @ R.T + np.array([0.3, -0.2, 0.1])
+    C = sim.model.C_table
+    got, want = _kernel_forces(sim, x, C), _reference_forces(lay, x, C)
+    scale = np.abs(want).max()
+    assert scale > 0
+    # the force of a unit strain on a tet's vertex: what an absolute strain error costs
+    unit = C[lay.tet_mat[0], 0, 0] * (6.0 * sim.model.rest_volume[lay.front_tets].mean()) ** (2 / 3)
+    err = np.abs(got - want).max()
+    assert err < 3e-6 * scale + (3e-7 * unit if rotated else 0.0)
+    if rotated:  # a rigid motion alone: no force but that of the float32 strain's rounding
+        rigid = np.abs(_kernel_forces(sim, lay.rest @ R.T + 0.05, C)).max()
+        assert rigid < 3e-7 * unit
+
+
 def test_warm_up_says_when_it_will_compile(tree_l1, monkeypatch):
     from tet_adaptive_ros.sim import kernels
 

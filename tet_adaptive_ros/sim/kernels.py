@@ -13,10 +13,17 @@ and reduced in chunk order: the sum order never depends on thread scheduling, so
 bitwise repeatable for the same inputs and the same chunk count (which is fixed, not the
 thread count).
 
-The force pass is scalar-compute bound (~400 flops per tet with damping), so each chunk works
-in blocks of ``BLOCK`` tets: a gather of vertex differences into a small SoA scratch, a
-branch-free compute loop over the block that LLVM vectorizes (4 tets per AVX2 instruction),
-and a scatter in tet order. Only the vertex range a chunk touches is zeroed and reduced
+The force pass is compute bound (~400 flops per tet with damping), so each chunk works in
+blocks of ``BLOCK`` tets: a gather of vertex differences into a small SoA scratch, a
+branch-free compute loop over the block that LLVM vectorizes, and a scatter in tet order.
+The compute loop runs in float32 (8 tets per AVX2 instruction: 6.4 ns a tet on one core of
+the 2-core VM against 13.6 in float64), the state and the force sums stay float64. The
+gather forms displacement differences in float64, so Green's strain, taken from the
+displacement gradient, keeps float32's relative 1e-7 at any strain; under a large rotation
+the gradient is O(1) and the strain holds an absolute ~1e-7 (a stress noise of 1e-7 of
+Young's modulus, 10 nm on a 10 cm body). The node-0 force of each tet is formed in float64
+from the other three, so a tet's four forces sum to zero and momentum is kept to the
+float64 rounding of the sums. Only the vertex range a chunk touches is zeroed and reduced
 (narrow because :func:`~tet_adaptive_ros.sim.front.build_layout` numbers compact vertices by
 first use along the front), and strains are stored only for the substep that is returned.
 
@@ -57,7 +64,7 @@ _R = 0        # 9 rows: rest edges X_k - X_0 (Dm), row-major r00 r01 r02 r10 ...
 _D = 9        # 9 rows: deformed edges (Ds)
 _W = 18       # 9 rows: velocity differences (d Ds / dt)
 _C = 27       # 36 rows: the tet's C row-major (only filled for blocks of mixed materials)
-_F = 63       # 12 rows: force on node k, component d at _F + 3 k + d
+_F = 63       # 12 rows: force on node k, component d at _F + 3 k + d (node 0's rows unused)
 _E = 75       # 6 rows: Voigt strain
 _M = 81       # 1 row: largest |strain component| of the tet, NaN counted as inf
 _ROWS = 82
@@ -67,6 +74,18 @@ _ROWS = 82
 # 1/det is an early exit that blocks vectorization; a degenerate tet now gives inf/NaN
 # strains, which the divergence guard reports.
 _FM = {"contract"}
+
+# the force pass computes in float32 (8 tets per AVX2 instruction instead of 4) from float64
+# state: the gather forms displacement differences in float64, so the float32 displacement
+# gradient H holds even a 1e-6 strain to a relative 1e-7, and Green's strain is taken as
+# H + H^T + H^T H, not F^T F - I (which would cancel to an absolute 6e-8). Forces are summed,
+# and vertices stepped, in float64.
+_F32 = np.float32
+_HALF = np.float32(0.5)
+_ONE = np.float32(1.0)
+_TWO = np.float32(2.0)
+_SIXTH = np.float32(1.0 / 6.0)
+_INF32 = np.float32(np.inf)
 
 
 @njit(nogil=True, cache=True, fastmath=_FM, error_model="numpy", inline="always")
@@ -84,9 +103,9 @@ def _dm_inv(G, j):
     c10 = r12 * r20 - r10 * r22; c11 = r00 * r22 - r02 * r20; c12 = r02 * r10 - r00 * r12
     c20 = r10 * r21 - r11 * r20; c21 = r01 * r20 - r00 * r21; c22 = r00 * r11 - r01 * r10
     det = r00 * c00 + r01 * c10 + r02 * c20
-    inv = 1.0 / det
+    inv = _ONE / det
     return (c00 * inv, c01 * inv, c02 * inv, c10 * inv, c11 * inv, c12 * inv,
-            c20 * inv, c21 * inv, c22 * inv, det / 6.0)
+            c20 * inv, c21 * inv, c22 * inv, det * _SIXTH)
 
 
 @njit(nogil=True, cache=True, fastmath=_FM, error_model="numpy", inline="always")
@@ -108,14 +127,14 @@ def _times_dm_inv(G, j, row, b00, b01, b02, b10, b11, b12, b20, b21, b22):
 
 
 @njit(nogil=True, cache=True, fastmath=_FM, error_model="numpy", inline="always")
-def _green(f00, f01, f02, f10, f11, f12, f20, f21, f22):
-    """Green strain 0.5 (F^T F - I), Voigt with engineering shear."""
-    return (0.5 * (f00 * f00 + f10 * f10 + f20 * f20 - 1.0),
-            0.5 * (f01 * f01 + f11 * f11 + f21 * f21 - 1.0),
-            0.5 * (f02 * f02 + f12 * f12 + f22 * f22 - 1.0),
-            f01 * f02 + f11 * f12 + f21 * f22,
-            f00 * f02 + f10 * f12 + f20 * f22,
-            f00 * f01 + f10 * f11 + f20 * f21)
+def _green(h00, h01, h02, h10, h11, h12, h20, h21, h22):
+    """Green strain 0.5 (H + H^T + H^T H) of the displacement gradient H = F - I, Voigt with engineering shear."""
+    return (h00 + _HALF * (h00 * h00 + h10 * h10 + h20 * h20),
+            h11 + _HALF * (h01 * h01 + h11 * h11 + h21 * h21),
+            h22 + _HALF * (h02 * h02 + h12 * h12 + h22 * h22),
+            h12 + h21 + (h01 * h02 + h11 * h12 + h21 * h22),
+            h02 + h20 + (h00 * h02 + h10 * h12 + h20 * h22),
+            h01 + h10 + (h00 * h01 + h10 * h11 + h20 * h21))
 
 
 @njit(nogil=True, cache=True, fastmath=_FM, error_model="numpy", inline="always")
@@ -131,13 +150,17 @@ def _rate(f00, f01, f02, f10, f11, f12, f20, f21, f22, g00, g01, g02, g10, g11, 
 
 @njit(nogil=True, cache=True, fastmath=_FM, error_model="numpy", inline="always")
 def _strain(G, j, damp, beta):
-    """F (9), Voigt strain e (6) and the strain that is stressed, s = e + beta d(eps)/dt (6).
+    """F (9), Voigt strain e (6) and the strain that is stressed, s = e + beta d(eps)/dt (6), float32.
 
-    ``damp`` is a literal at every call site, so each loop is specialised without a branch.
+    ``damp`` is a literal at every call site, so each loop is specialised without a branch;
+    ``beta`` is float32.
     """
     b00, b01, b02, b10, b11, b12, b20, b21, b22, vol = _dm_inv(G, j)
-    f00, f01, f02, f10, f11, f12, f20, f21, f22 = _times_dm_inv(G, j, _D, b00, b01, b02, b10, b11, b12, b20, b21, b22)
-    e0, e1, e2, e3, e4, e5 = _green(f00, f01, f02, f10, f11, f12, f20, f21, f22)
+    h00, h01, h02, h10, h11, h12, h20, h21, h22 = _times_dm_inv(G, j, _D, b00, b01, b02, b10, b11, b12, b20, b21, b22)
+    e0, e1, e2, e3, e4, e5 = _green(h00, h01, h02, h10, h11, h12, h20, h21, h22)
+    f00 = _ONE + h00; f01 = h01; f02 = h02
+    f10 = h10; f11 = _ONE + h11; f12 = h12
+    f20 = h20; f21 = h21; f22 = _ONE + h22
     s0 = e0; s1 = e1; s2 = e2; s3 = e3; s4 = e4; s5 = e5
     if damp:
         g00, g01, g02, g10, g11, g12, g20, g21, g22 = _times_dm_inv(G, j, _W, b00, b01, b02, b10, b11, b12,
@@ -201,7 +224,8 @@ def _store(G, j, b, vol, f, e, S00, S11, S22, S12, S02, S01):
     p20 = f20 * S00 + f21 * S01 + f22 * S02
     p21 = f20 * S01 + f21 * S11 + f22 * S12
     p22 = f20 * S02 + f21 * S12 + f22 * S22
-    # H = -vol P Dm^-T : column k is the force on node k+1; node 0 takes minus their sum
+    # H = -vol P Dm^-T : column k is the force on node k+1; node 0 takes minus their sum, which
+    # the scatter forms in float64 so that the four forces still sum to zero (momentum)
     h10 = -vol * (p00 * b00 + p01 * b01 + p02 * b02)
     h11 = -vol * (p10 * b00 + p11 * b01 + p12 * b02)
     h12 = -vol * (p20 * b00 + p21 * b01 + p22 * b02)
@@ -211,9 +235,6 @@ def _store(G, j, b, vol, f, e, S00, S11, S22, S12, S02, S01):
     h30 = -vol * (p00 * b20 + p01 * b21 + p02 * b22)
     h31 = -vol * (p10 * b20 + p11 * b21 + p12 * b22)
     h32 = -vol * (p20 * b20 + p21 * b21 + p22 * b22)
-    G[(_F + 0) * B + j] = -(h10 + h20 + h30)
-    G[(_F + 1) * B + j] = -(h11 + h21 + h31)
-    G[(_F + 2) * B + j] = -(h12 + h22 + h32)
     G[(_F + 3) * B + j] = h10
     G[(_F + 4) * B + j] = h11
     G[(_F + 5) * B + j] = h12
@@ -231,18 +252,23 @@ def _store(G, j, b, vol, f, e, S00, S11, S22, S12, S02, S01):
     G[(_E + 4) * B + j] = e4
     G[(_E + 5) * B + j] = e5
     # largest magnitude, NaN counted as inf (selects, so the loop stays branch-free)
-    m = _nan_inf(abs(e0))
-    m = _max(m, _nan_inf(abs(e1)))
-    m = _max(m, _nan_inf(abs(e2)))
-    m = _max(m, _nan_inf(abs(e3)))
-    m = _max(m, _nan_inf(abs(e4)))
-    m = _max(m, _nan_inf(abs(e5)))
+    m = _nan_inf32(abs(e0))
+    m = _max(m, _nan_inf32(abs(e1)))
+    m = _max(m, _nan_inf32(abs(e2)))
+    m = _max(m, _nan_inf32(abs(e3)))
+    m = _max(m, _nan_inf32(abs(e4)))
+    m = _max(m, _nan_inf32(abs(e5)))
     G[_M * B + j] = m
 
 
 @njit(nogil=True, cache=True, inline="always")
 def _nan_inf(a):
     return a if a == a else np.inf
+
+
+@njit(nogil=True, cache=True, inline="always")
+def _nan_inf32(a):
+    return a if a == a else _INF32
 
 
 @njit(nogil=True, cache=True, inline="always")
@@ -254,14 +280,22 @@ def _max(a, b):
 def _block_uniform(G, nb, C, t, beta, damp, w):
     """Compute the forces (times the impulse weight w) of the nb gathered tets of a block.
 
-    They all use material row t of C (M, 6, 6).
+    They all use material row t of C (M, 6, 6) [Pa]; the block computes in float32.
     """
-    c00 = C[t, 0, 0]; c01 = C[t, 0, 1]; c02 = C[t, 0, 2]; c03 = C[t, 0, 3]; c04 = C[t, 0, 4]; c05 = C[t, 0, 5]
-    c10 = C[t, 1, 0]; c11 = C[t, 1, 1]; c12 = C[t, 1, 2]; c13 = C[t, 1, 3]; c14 = C[t, 1, 4]; c15 = C[t, 1, 5]
-    c20 = C[t, 2, 0]; c21 = C[t, 2, 1]; c22 = C[t, 2, 2]; c23 = C[t, 2, 3]; c24 = C[t, 2, 4]; c25 = C[t, 2, 5]
-    c30 = C[t, 3, 0]; c31 = C[t, 3, 1]; c32 = C[t, 3, 2]; c33 = C[t, 3, 3]; c34 = C[t, 3, 4]; c35 = C[t, 3, 5]
-    c40 = C[t, 4, 0]; c41 = C[t, 4, 1]; c42 = C[t, 4, 2]; c43 = C[t, 4, 3]; c44 = C[t, 4, 4]; c45 = C[t, 4, 5]
-    c50 = C[t, 5, 0]; c51 = C[t, 5, 1]; c52 = C[t, 5, 2]; c53 = C[t, 5, 3]; c54 = C[t, 5, 4]; c55 = C[t, 5, 5]
+    beta32 = _F32(beta)
+    w32 = _F32(w)
+    c00 = _F32(C[t, 0, 0]); c01 = _F32(C[t, 0, 1]); c02 = _F32(C[t, 0, 2])
+    c03 = _F32(C[t, 0, 3]); c04 = _F32(C[t, 0, 4]); c05 = _F32(C[t, 0, 5])
+    c10 = _F32(C[t, 1, 0]); c11 = _F32(C[t, 1, 1]); c12 = _F32(C[t, 1, 2])
+    c13 = _F32(C[t, 1, 3]); c14 = _F32(C[t, 1, 4]); c15 = _F32(C[t, 1, 5])
+    c20 = _F32(C[t, 2, 0]); c21 = _F32(C[t, 2, 1]); c22 = _F32(C[t, 2, 2])
+    c23 = _F32(C[t, 2, 3]); c24 = _F32(C[t, 2, 4]); c25 = _F32(C[t, 2, 5])
+    c30 = _F32(C[t, 3, 0]); c31 = _F32(C[t, 3, 1]); c32 = _F32(C[t, 3, 2])
+    c33 = _F32(C[t, 3, 3]); c34 = _F32(C[t, 3, 4]); c35 = _F32(C[t, 3, 5])
+    c40 = _F32(C[t, 4, 0]); c41 = _F32(C[t, 4, 1]); c42 = _F32(C[t, 4, 2])
+    c43 = _F32(C[t, 4, 3]); c44 = _F32(C[t, 4, 4]); c45 = _F32(C[t, 4, 5])
+    c50 = _F32(C[t, 5, 0]); c51 = _F32(C[t, 5, 1]); c52 = _F32(C[t, 5, 2])
+    c53 = _F32(C[t, 5, 3]); c54 = _F32(C[t, 5, 4]); c55 = _F32(C[t, 5, 5])
     # isotropic and cubic C: no normal-shear coupling, diagonal shear block. The zero terms
     # are skipped (12 of 36 products); adding an exact zero changes no finite nonzero sum.
     ortho = True
@@ -272,27 +306,27 @@ def _block_uniform(G, nb, C, t, beta, damp, w):
                     ortho = False
     if ortho and damp:
         for j in range(nb):
-            b, vol, f, e, s = _strain(G, j, True, beta)
-            _store(G, j, b, vol * w, f, e, c00 * s[0] + c01 * s[1] + c02 * s[2],
+            b, vol, f, e, s = _strain(G, j, True, beta32)
+            _store(G, j, b, vol * w32, f, e, c00 * s[0] + c01 * s[1] + c02 * s[2],
                    c10 * s[0] + c11 * s[1] + c12 * s[2], c20 * s[0] + c21 * s[1] + c22 * s[2],
                    c33 * s[3], c44 * s[4], c55 * s[5])
     elif ortho:
         for j in range(nb):
-            b, vol, f, e, s = _strain(G, j, False, beta)
-            _store(G, j, b, vol * w, f, e, c00 * s[0] + c01 * s[1] + c02 * s[2],
+            b, vol, f, e, s = _strain(G, j, False, beta32)
+            _store(G, j, b, vol * w32, f, e, c00 * s[0] + c01 * s[1] + c02 * s[2],
                    c10 * s[0] + c11 * s[1] + c12 * s[2], c20 * s[0] + c21 * s[1] + c22 * s[2],
                    c33 * s[3], c44 * s[4], c55 * s[5])
     elif damp:
         for j in range(nb):
-            b, vol, f, e, s = _strain(G, j, True, beta)
-            _store(G, j, b, vol * w, f, e,
+            b, vol, f, e, s = _strain(G, j, True, beta32)
+            _store(G, j, b, vol * w32, f, e,
                    _dot6(c00, c01, c02, c03, c04, c05, s), _dot6(c10, c11, c12, c13, c14, c15, s),
                    _dot6(c20, c21, c22, c23, c24, c25, s), _dot6(c30, c31, c32, c33, c34, c35, s),
                    _dot6(c40, c41, c42, c43, c44, c45, s), _dot6(c50, c51, c52, c53, c54, c55, s))
     else:
         for j in range(nb):
-            b, vol, f, e, s = _strain(G, j, False, beta)
-            _store(G, j, b, vol * w, f, e,
+            b, vol, f, e, s = _strain(G, j, False, beta32)
+            _store(G, j, b, vol * w32, f, e,
                    _dot6(c00, c01, c02, c03, c04, c05, s), _dot6(c10, c11, c12, c13, c14, c15, s),
                    _dot6(c20, c21, c22, c23, c24, c25, s), _dot6(c30, c31, c32, c33, c34, c35, s),
                    _dot6(c40, c41, c42, c43, c44, c45, s), _dot6(c50, c51, c52, c53, c54, c55, s))
@@ -301,16 +335,18 @@ def _block_uniform(G, nb, C, t, beta, damp, w):
 @njit(nogil=True, cache=True, fastmath=_FM, error_model="numpy")
 def _block_mixed(G, nb, beta, damp, w):
     """Compute the forces (times w) of the nb gathered tets of a block whose C rows were gathered into the _C rows."""
+    beta32 = _F32(beta)
+    w32 = _F32(w)
     if damp:
         for j in range(nb):
-            b, vol, f, e, s = _strain(G, j, True, beta)
-            _store(G, j, b, vol * w, f, e, _dot6_gathered(G, j, 0, s), _dot6_gathered(G, j, 1, s),
+            b, vol, f, e, s = _strain(G, j, True, beta32)
+            _store(G, j, b, vol * w32, f, e, _dot6_gathered(G, j, 0, s), _dot6_gathered(G, j, 1, s),
                    _dot6_gathered(G, j, 2, s), _dot6_gathered(G, j, 3, s),
                    _dot6_gathered(G, j, 4, s), _dot6_gathered(G, j, 5, s))
     else:
         for j in range(nb):
-            b, vol, f, e, s = _strain(G, j, False, beta)
-            _store(G, j, b, vol * w, f, e, _dot6_gathered(G, j, 0, s), _dot6_gathered(G, j, 1, s),
+            b, vol, f, e, s = _strain(G, j, False, beta32)
+            _store(G, j, b, vol * w32, f, e, _dot6_gathered(G, j, 0, s), _dot6_gathered(G, j, 1, s),
                    _dot6_gathered(G, j, 2, s), _dot6_gathered(G, j, 3, s),
                    _dot6_gathered(G, j, 4, s), _dot6_gathered(G, j, 5, s))
 
@@ -318,16 +354,18 @@ def _block_mixed(G, nb, beta, damp, w):
 @njit(nogil=True, cache=True, fastmath=_FM, error_model="numpy")
 def _block_packed(G, nb, beta, damp, w):
     """Compute the forces (times w) of the nb gathered tets of a block whose packed C were gathered."""
+    beta32 = _F32(beta)
+    w32 = _F32(w)
     if damp:
         for j in range(nb):
-            b, vol, f, e, s = _strain(G, j, True, beta)
-            _store(G, j, b, vol * w, f, e, _dot6_packed(G, j, 0, s), _dot6_packed(G, j, 1, s),
+            b, vol, f, e, s = _strain(G, j, True, beta32)
+            _store(G, j, b, vol * w32, f, e, _dot6_packed(G, j, 0, s), _dot6_packed(G, j, 1, s),
                    _dot6_packed(G, j, 2, s), _dot6_packed(G, j, 3, s),
                    _dot6_packed(G, j, 4, s), _dot6_packed(G, j, 5, s))
     else:
         for j in range(nb):
-            b, vol, f, e, s = _strain(G, j, False, beta)
-            _store(G, j, b, vol * w, f, e, _dot6_packed(G, j, 0, s), _dot6_packed(G, j, 1, s),
+            b, vol, f, e, s = _strain(G, j, False, beta32)
+            _store(G, j, b, vol * w32, f, e, _dot6_packed(G, j, 0, s), _dot6_packed(G, j, 1, s),
                    _dot6_packed(G, j, 2, s), _dot6_packed(G, j, 3, s),
                    _dot6_packed(G, j, 4, s), _dot6_packed(G, j, 5, s))
 
@@ -339,14 +377,16 @@ def _block_iso(G, nb, beta, damp, w):
     (lambda, mu) are gathered into the first two _C rows: S = lambda tr(s) I + 2 mu s
     (engineering shear: mu gamma).
     """
+    beta32 = _F32(beta)
+    w32 = _F32(w)
     if damp:
         for j in range(nb):
-            b, vol, f, e, s = _strain(G, j, True, beta)
-            _store_iso(G, j, b, vol * w, f, e, s)
+            b, vol, f, e, s = _strain(G, j, True, beta32)
+            _store_iso(G, j, b, vol * w32, f, e, s)
     else:
         for j in range(nb):
-            b, vol, f, e, s = _strain(G, j, False, beta)
-            _store_iso(G, j, b, vol * w, f, e, s)
+            b, vol, f, e, s = _strain(G, j, False, beta32)
+            _store_iso(G, j, b, vol * w32, f, e, s)
 
 
 @njit(nogil=True, cache=True, fastmath=_FM, error_model="numpy", inline="always")
@@ -356,16 +396,18 @@ def _store_iso(G, j, b, vol, f, e, s):
     lam = G[_C * B + j]
     mu = G[(_C + 1) * B + j]
     tr = lam * (s[0] + s[1] + s[2])
-    m2 = 2.0 * mu
+    m2 = _TWO * mu
     _store(G, j, b, vol, f, e, tr + m2 * s[0], tr + m2 * s[1], tr + m2 * s[2], mu * s[3], mu * s[4], mu * s[5])
 
 
 @njit(nogil=True, cache=True, inline="always")
-def _gather(G, start, nb, local_tets, tet_mat, t0, state, nq):
-    """Vertex differences of tets start..start+nb-1 into the _R, _D (and _W) rows of G.
+def _gather(G, start, nb, local_tets, tet_mat, t0, state, damp):
+    """Vertex differences of tets start..start+nb-1 into the _R, _D (and _W) rows of G (float32).
 
-    nq (a literal: 6 without, 9 with velocities) state columns; the rows follow the state
-    columns X, x, v. Returns whether all these tets use material row t0.
+    Row 3 d + k of each group is component d of edge k (vertex k+1 minus vertex 0): rest
+    edges (_R), displacement differences (_D: deformed minus rest edge, taken in float64 so
+    that small strains keep their digits), velocity differences (_W, only when ``damp``, a
+    literal). Returns whether all these tets use material row t0.
     """
     B = BLOCK
     uniform = True
@@ -374,11 +416,21 @@ def _gather(G, start, nb, local_tets, tet_mat, t0, state, nq):
         # ids are valid compact ids; unsigned indexing skips the negative-index wraparound
         i0 = np.uint32(local_tets[i, 0]); i1 = np.uint32(local_tets[i, 1])
         i2 = np.uint32(local_tets[i, 2]); i3 = np.uint32(local_tets[i, 3])
-        for q in range(nq):
-            a = state[i0, q]
-            G[(3 * q + 0) * B + j] = state[i1, q] - a
-            G[(3 * q + 1) * B + j] = state[i2, q] - a
-            G[(3 * q + 2) * B + j] = state[i3, q] - a
+        for d in range(3):
+            a = state[i0, d]
+            r1 = state[i1, d] - a; r2 = state[i2, d] - a; r3 = state[i3, d] - a
+            G[(_R + 3 * d) * B + j] = r1
+            G[(_R + 3 * d + 1) * B + j] = r2
+            G[(_R + 3 * d + 2) * B + j] = r3
+            a = state[i0, 3 + d]
+            G[(_D + 3 * d) * B + j] = (state[i1, 3 + d] - a) - r1
+            G[(_D + 3 * d + 1) * B + j] = (state[i2, 3 + d] - a) - r2
+            G[(_D + 3 * d + 2) * B + j] = (state[i3, 3 + d] - a) - r3
+            if damp:
+                a = state[i0, 6 + d]
+                G[(_W + 3 * d) * B + j] = state[i1, 6 + d] - a
+                G[(_W + 3 * d + 1) * B + j] = state[i2, 6 + d] - a
+                G[(_W + 3 * d + 2) * B + j] = state[i3, 6 + d] - a
         if tet_mat[i] != t0:
             uniform = False
     return uniform
@@ -412,9 +464,9 @@ def _chunk_forces(lo, hi, rate_offsets, local_tets, tet_mat, state, C, Cp, Ciso,
             nb = min(B, seg_hi - start)
             t0 = tet_mat[start]
             if damp:  # velocities only feed the damping
-                uniform = _gather(G, start, nb, local_tets, tet_mat, t0, state, 9)
+                uniform = _gather(G, start, nb, local_tets, tet_mat, t0, state, True)
             else:
-                uniform = _gather(G, start, nb, local_tets, tet_mat, t0, state, 6)
+                uniform = _gather(G, start, nb, local_tets, tet_mat, t0, state, False)
             all_iso = not uniform
             if all_iso:  # gather Lame's constants; stop at the first anisotropic tet
                 for j in range(nb):
@@ -446,10 +498,13 @@ def _chunk_forces(lo, hi, rate_offsets, local_tets, tet_mat, state, C, Cp, Ciso,
                 i0 = np.uint32(local_tets[i, 0]); i1 = np.uint32(local_tets[i, 1])
                 i2 = np.uint32(local_tets[i, 2]); i3 = np.uint32(local_tets[i, 3])
                 for d in range(3):
-                    buf[i0, d] += G[(_F + d) * B + j]
-                    buf[i1, d] += G[(_F + 3 + d) * B + j]
-                    buf[i2, d] += G[(_F + 6 + d) * B + j]
-                    buf[i3, d] += G[(_F + 9 + d) * B + j]
+                    g1 = np.float64(G[(_F + 3 + d) * B + j])
+                    g2 = np.float64(G[(_F + 6 + d) * B + j])
+                    g3 = np.float64(G[(_F + 9 + d) * B + j])
+                    buf[i0, d] -= g1 + g2 + g3
+                    buf[i1, d] += g1
+                    buf[i2, d] += g2
+                    buf[i3, d] += g3
                 a = G[_M * B + j]
                 m = a if a > m else m
             if start >= wlo and start + nb <= whi:
@@ -507,56 +562,48 @@ def pack_materials(C):
     return P, Ciso, iso
 
 
-@njit(nogil=True, cache=True, inline="always")
-def _gather_force(i, fbuf, f_ext, vlo, vhi, f, w):
-    """Set f[i] = w f_ext[i] + the chunk buffers in chunk order (forces weighted to impulse / dt).
+@njit(nogil=True, cache=True)
+def _step_vertices(lo, hi, dt, fbuf, f_ext, vlo, vhi, f, vert_rate, state, inv_mass, free, gravity,
+                   mass_damping, ground_z, friction, use_ground, reduce, integrate):
+    """Reduce the forces of compact vertices lo..hi-1 (``reduce``) and/or step them (``integrate``).
 
-    The entries read are zeroed for the next substep (while in cache, not in a separate sweep).
+    Reduce: f[i] = w f_ext[i] + the chunk buffers in chunk order, w = 2^vert_rate[i] (forces
+    weighted to impulse / dt); the entries read are zeroed for the next substep (while in
+    cache, not in a separate sweep). Integrate: a symplectic Euler step of w dt seconds of
+    the free vertices (state columns 3..5 positions, 6..8 velocities) with ground contact;
+    f holds impulse / dt, so the kick is dt f / m.
+
+    One call per vertex range, its loop written out: an inlined per-vertex helper taking
+    arrays keeps a reference-count increment and decrement per array and call in the loop
+    when its body branches (numba's pruning misses them), ~25 ns a vertex.
     """
-    a0 = w * f_ext[i, 0]; a1 = w * f_ext[i, 1]; a2 = w * f_ext[i, 2]
-    for c in range(fbuf.shape[0]):
-        if vlo[c] <= i and i <= vhi[c]:  # chunks not touching i hold no force on it
-            # indexed in place: a view fbuf[c] per vertex and chunk would cost a reference count each
-            a0 += fbuf[c, i, 0]; a1 += fbuf[c, i, 1]; a2 += fbuf[c, i, 2]
-            fbuf[c, i, 0] = 0.0; fbuf[c, i, 1] = 0.0; fbuf[c, i, 2] = 0.0
-    f[i, 0] = a0; f[i, 1] = a1; f[i, 2] = a2
-
-
-@njit(nogil=True, cache=True, inline="always")
-def _integrate(i, dt, w, f, state, inv_mass, free, gravity, mass_damping, ground_z, friction,
-               use_ground):
-    """Symplectic Euler step of w dt seconds of vertex i (free vertices only) with ground contact.
-
-    It acts on the position (state columns 3..5) and velocity (6..8) of the state array.
-    f (n, 3) holds impulse / dt, so the kick is dt f / m.
-    """
-    if not free[i]:
-        return
-    im = inv_mass[i]
-    h = w * dt
-    for d in range(3):
-        state[i, 6 + d] += dt * (f[i, d] * im) + h * (gravity[d] - mass_damping * state[i, 6 + d])
-    if use_ground:
-        if state[i, 5] + h * state[i, 8] < ground_z:
-            # normal impulse that lands the vertex on the plane; Coulomb friction from it
-            dvn = (ground_z - state[i, 5]) / h - state[i, 8]
-            state[i, 8] += dvn
-            vt = np.sqrt(state[i, 6] ** 2 + state[i, 7] ** 2)
-            if vt > 0.0:
-                scale = max(0.0, 1.0 - friction * abs(dvn) / vt)
-                state[i, 6] *= scale
-                state[i, 7] *= scale
-    for d in range(3):
-        state[i, 3 + d] += h * state[i, 6 + d]
-
-
-@njit(nogil=True, cache=True, inline="always")
-def _gather_integrate(i, dt, fbuf, f_ext, vlo, vhi, f, vert_rate, state, inv_mass, free, gravity,
-                      mass_damping, ground_z, friction, use_ground):
-    """Reduce the force of vertex i and step it (when no hanging vertex couples vertices)."""
-    w = float(1 << vert_rate[i])
-    _gather_force(i, fbuf, f_ext, vlo, vhi, f, w)
-    _integrate(i, dt, w, f, state, inv_mass, free, gravity, mass_damping, ground_z, friction, use_ground)
+    for i in range(lo, hi):
+        w = float(1 << vert_rate[i])
+        if reduce:
+            a0 = w * f_ext[i, 0]; a1 = w * f_ext[i, 1]; a2 = w * f_ext[i, 2]
+            for c in range(fbuf.shape[0]):
+                if vlo[c] <= i and i <= vhi[c]:  # chunks not touching i hold no force on it
+                    a0 += fbuf[c, i, 0]; a1 += fbuf[c, i, 1]; a2 += fbuf[c, i, 2]
+                    fbuf[c, i, 0] = 0.0; fbuf[c, i, 1] = 0.0; fbuf[c, i, 2] = 0.0
+            f[i, 0] = a0; f[i, 1] = a1; f[i, 2] = a2
+        if not (integrate and free[i]):
+            continue
+        im = inv_mass[i]
+        h = w * dt
+        for d in range(3):
+            state[i, 6 + d] += dt * (f[i, d] * im) + h * (gravity[d] - mass_damping * state[i, 6 + d])
+        if use_ground:
+            if state[i, 5] + h * state[i, 8] < ground_z:
+                # normal impulse that lands the vertex on the plane; Coulomb friction from it
+                dvn = (ground_z - state[i, 5]) / h - state[i, 8]
+                state[i, 8] += dvn
+                vt = np.sqrt(state[i, 6] ** 2 + state[i, 7] ** 2)
+                if vt > 0.0:
+                    scale = max(0.0, 1.0 - friction * abs(dvn) / vt)
+                    state[i, 6] *= scale
+                    state[i, 7] *= scale
+        for d in range(3):
+            state[i, 3 + d] += h * state[i, 6 + d]
 
 
 @njit(nogil=True, cache=True, inline="always")
@@ -684,7 +731,7 @@ def advance(n_sub, dt, rate_offsets, vert_offsets, vert_rate, local_tets, tet_ma
     # no numpy fills here: in a parallel=True function np.zeros / np.full are parallel loops,
     # a fork/join each; with one thread every loop of this call runs on the calling thread
     chunk_max = np.empty(n_chunks)
-    scratch = np.empty((n_chunks, _ROWS * BLOCK))
+    scratch = np.empty((n_chunks, _ROWS * BLOCK), dtype=np.float32)
     # rest position, position, velocity per vertex: the kernel's working copy of X, x, v
     # (one or two cache lines per gathered vertex instead of three), written back on return
     state = np.empty((n, 9))
@@ -735,23 +782,18 @@ def advance(n_sub, dt, rate_offsets, vert_offsets, vert_rate, local_tets, tet_ma
             _unpack(state, x, v, threads)
             return s, peak
         n_step = vert_offsets[depth + 1]  # the vertices that step now
-        par = n_step >= PARALLEL_MIN_VERTICES and threads > 1
-        if n_hang == 0:  # nothing couples vertices: reduce and integrate in one sweep
-            if par:
-                for i in prange(n_step):
-                    _gather_integrate(i, dt, fbuf, f_ext, lo_d, hi_d, f, vert_rate, state, inv_mass, free,
-                                      gravity, mass_damping, ground_z, friction, use_ground)
-            else:
-                for i in range(n_step):
-                    _gather_integrate(i, dt, fbuf, f_ext, lo_d, hi_d, f, vert_rate, state, inv_mass, free,
-                                      gravity, mass_damping, ground_z, friction, use_ground)
-            continue
-        if par:
-            for i in prange(n_step):
-                _gather_force(i, fbuf, f_ext, lo_d, hi_d, f, float(1 << vert_rate[i]))
+        # nothing couples vertices without hanging ones: reduce and integrate in one sweep
+        fused = n_hang == 0
+        if n_step >= PARALLEL_MIN_VERTICES and threads > 1:
+            for c in prange(n_chunks):
+                lo, hi = _chunk_bounds(n_step, c, n_chunks)
+                _step_vertices(lo, hi, dt, fbuf, f_ext, lo_d, hi_d, f, vert_rate, state, inv_mass, free, gravity,
+                               mass_damping, ground_z, friction, use_ground, True, fused)
         else:
-            for i in range(n_step):
-                _gather_force(i, fbuf, f_ext, lo_d, hi_d, f, float(1 << vert_rate[i]))
+            _step_vertices(0, n_step, dt, fbuf, f_ext, lo_d, hi_d, f, vert_rate, state, inv_mass, free, gravity,
+                           mass_damping, ground_z, friction, use_ground, True, fused)
+        if fused:
+            continue
         for k in range(n_hang - 1, -1, -1):
             h = hang[k]
             if vert_rate[h] > depth:
@@ -762,14 +804,14 @@ def advance(n_sub, dt, rate_offsets, vert_offsets, vert_rate, local_tets, tet_ma
                 f[a, d] += half
                 f[b, d] += half
                 f[h, d] = 0.0
-        if par:
-            for i in prange(n_step):
-                _integrate(i, dt, float(1 << vert_rate[i]), f, state, inv_mass, free, gravity,
-                           mass_damping, ground_z, friction, use_ground)
+        if n_step >= PARALLEL_MIN_VERTICES and threads > 1:
+            for c in prange(n_chunks):
+                lo, hi = _chunk_bounds(n_step, c, n_chunks)
+                _step_vertices(lo, hi, dt, fbuf, f_ext, lo_d, hi_d, f, vert_rate, state, inv_mass, free, gravity,
+                               mass_damping, ground_z, friction, use_ground, False, True)
         else:
-            for i in range(n_step):
-                _integrate(i, dt, float(1 << vert_rate[i]), f, state, inv_mass, free, gravity,
-                           mass_damping, ground_z, friction, use_ground)
+            _step_vertices(0, n_step, dt, fbuf, f_ext, lo_d, hi_d, f, vert_rate, state, inv_mass, free, gravity,
+                           mass_damping, ground_z, friction, use_ground, False, True)
         for k in range(n_hang):
             h = hang[k]
             if vert_rate[h] > depth:
