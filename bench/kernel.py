@@ -1,7 +1,7 @@
 """Kernel benchmark: ns per front tet per substep of the force + integration kernel.
 
     python bench/kernel.py --json OUT.json [--cells 16 4 4] [--levels 2] [--substeps 40] [--repeats 15]
-                           [--threads N] [--no-mid]
+                           [--threads N] [--no-mid] [--parts]
 
 Builds the paper's box (0.4 x 0.1 x 0.1 m, 16x4x4 cells x 6 tets, 2 levels = 98304 leaves),
 pins the front to the finest level and times ``kernels.advance`` (strain, S = C eps with
@@ -18,7 +18,10 @@ cached under ``bench/.cache/`` (estimating 100k leaves takes ~30 s); delete the 
 12288 leaves (the same work per timed run), and ``mid_front_ratio_max`` the worst of them over
 the big front's (issue 10's goal: within 1.5x). ``us_per_call``: the fixed cost of one call
 on the big front, timed with no substep (argument unboxing, packing the vertex state and writing
-it back): what a short slice of a frame pays on top of its substeps.
+it back): what a short slice of a frame pays on top of its substeps. ``--parts`` adds
+``parts_ns_per_tet_1thread``: the gather, the compute loop, the scatter and the vertex pass, each
+timed alone on one thread (their sum is below the kernel's one-thread figure: run alone, each
+part has the caches to itself).
 """
 
 import argparse
@@ -67,6 +70,67 @@ def time_advance(sim, C_table, tet_mat, substeps, repeats):
     return best
 
 
+def kernel_parts(sim, repeats):
+    """Return ns per tet of the force pass's parts on one thread, each timed alone.
+
+    ``gather`` (vertex differences into a block's scratch), ``compute`` (the vectorised float32
+    loop of one block, its scratch in L1), ``scatter`` (the forces into a chunk buffer), and
+    ``vertex_pass`` (reduce and integrate every vertex; per tet of the front): where a
+    tet-substep's time goes, for whoever makes the kernel faster next.
+    """
+    from numba import njit
+    K, B = kernels, kernels.BLOCK
+
+    @njit(cache=False)
+    def gather(G, local_tets, tet_mat, state, n):
+        for start in range(0, n - B + 1, B):
+            K._gather(G, start, B, local_tets, tet_mat, tet_mat[start], state, True)
+
+    @njit(cache=False)
+    def compute(G, n, C, beta):
+        for _ in range(0, n - B + 1, B):
+            K._block_uniform(G, B, C, 0, beta, True, 1.0)
+
+    @njit(cache=False)
+    def scatter(G, local_tets, buf, n):
+        for start in range(0, n - B + 1, B):
+            for j in range(B):  # as _chunk_forces scatters
+                i = start + j
+                for d in range(3):
+                    g1 = np.float64(G[(K._F + 3 + d) * B + j])
+                    g2 = np.float64(G[(K._F + 6 + d) * B + j])
+                    g3 = np.float64(G[(K._F + 9 + d) * B + j])
+                    buf[local_tets[i, 0], d] -= g1 + g2 + g3
+                    buf[local_tets[i, 1], d] += g1
+                    buf[local_tets[i, 2], d] += g2
+                    buf[local_tets[i, 3], d] += g3
+
+    lay = sim.layout
+    n, nv = len(lay.front_tets), len(lay.active)
+    state = np.concatenate([lay.rest, sim._x, sim._v], axis=1)
+    G = np.zeros(K._ROWS * B, dtype=np.float32)
+    K._gather(G, 0, B, lay.local_tets, lay.tet_mat, lay.tet_mat[0], state, True)
+    buf, fbuf, f = np.zeros((nv, 3)), np.zeros((K.N_CHUNKS, nv, 3)), np.zeros((nv, 3))
+    depth = len(lay.rate_offsets) - 2
+    runs = {"gather": lambda: gather(G.copy(), lay.local_tets, lay.tet_mat, state, n),
+            "compute": lambda: compute(G, n, sim.model.C_table, sim.config.kelvin_voigt),
+            "scatter": lambda: scatter(G, lay.local_tets, buf, n),
+            "vertex_pass": lambda: K._step_vertices(0, nv, 1e-7, fbuf, f, sim._chunk_vlo[depth],
+                                                    sim._chunk_vhi[depth], f, lay.vert_rate, state.copy(),
+                                                    lay.inv_mass, lay.free, sim.config.gravity, 0.0, 0.0, 0.0,
+                                                    False, True, True)}
+    out = {}
+    for name, run in runs.items():
+        run()
+        best = np.inf
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            run()
+            best = min(best, time.perf_counter() - t0)
+        out[name] = best / n * 1e9
+    return out
+
+
 MID_CELLS = [(8, 2, 2), (8, 4, 2), (8, 4, 4), (16, 4, 4)]  # one level: 1536, 3072, 6144, 12288 leaves
 
 
@@ -97,6 +161,8 @@ def main():
                     "quiet moments are short)")
     ap.add_argument("--threads", type=int, help="numba threads (default: numba's)")
     ap.add_argument("--no-mid", action="store_true", help="skip the mid-sized fronts")
+    ap.add_argument("--parts", action="store_true", help="also time the force pass's parts alone on one thread "
+                    "(compiles four small kernels, ~30 s)")
     args = ap.parse_args()
     if args.threads:
         numba.set_num_threads(args.threads)
@@ -128,6 +194,7 @@ def main():
     t_call = time_advance(sim, m.C_table, lay.tet_mat, 0, 20 * args.repeats)
 
     per = args.substeps * n_front
+    parts = kernel_parts(sim, args.repeats) if args.parts else None
     mid = {} if args.no_mid else mid_fronts(args.substeps, args.repeats)
     big = t_homog / per * 1e9
     out = {"ns_per_tet_substep": t_homog / per * 1e9,
@@ -137,7 +204,8 @@ def main():
            "front_tets": n_front, "vertices": int(len(lay.active)), "materials": int(len(m.C_table)),
            "threads": numba.get_num_threads(), "substeps": args.substeps, "repeats": args.repeats,
            "mid_fronts_ns_per_tet_substep": mid,
-           "mid_front_ratio_max": max(mid.values()) / big if mid else None}
+           "mid_front_ratio_max": max(mid.values()) / big if mid else None,
+           "parts_ns_per_tet_1thread": parts}
     print(json.dumps(out, indent=2))
     if args.json:
         with open(args.json, "w") as fh:

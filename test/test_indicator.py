@@ -156,7 +156,7 @@ def test_front_index_and_kernels_give_update_front_its_old_answer(two_material_b
     eps[::7, 1] = vr[::7, 1, 1]  # at the upper end: out
     eps[3::7, 4] = vr[3::7, 4, 0] - 1.0  # below the lower end: out
     got = np.empty(len(leaves), dtype=bool)
-    _out_of_range(eps, vr, got)
+    _out_of_range(eps, tree.valid_range, leaves, got)
     np.testing.assert_array_equal(got, np.any((eps <= vr[:, :, 0]) | (eps >= vr[:, :, 1]), axis=1))
     assert 0 < got.sum() < len(got)
     # an index passed in, one for another front (ignored) and none give the same switch

@@ -57,7 +57,6 @@ class FrontIndex:
 
     front_tets: np.ndarray     # (nF,) int32 global tet ids
     pos_of: np.ndarray         # (T,) int32 front row of each front tet, -1 elsewhere
-    valid_range: np.ndarray    # (nF, 6, 2) each front tet's valid strain range (lower, upper)
     level: np.ndarray          # (nF,) level of each front tet
     is_leaf: np.ndarray        # (nF,) bool
     cand: np.ndarray           # (P,) int32 coarsening candidates
@@ -76,20 +75,24 @@ def front_index(model: SimModel, front_tets) -> FrontIndex:
     parents = tree.tet_parent[front_tets]
     counts = np.bincount(parents[parents >= 0], minlength=T)
     cand = np.flatnonzero(counts == 8).astype(np.int32)
-    return FrontIndex(front_tets=front_tets, pos_of=pos_of, valid_range=tree.valid_range[front_tets],
+    return FrontIndex(front_tets=front_tets, pos_of=pos_of,
                       level=tree.tet_level[front_tets], is_leaf=tree.tet_children[front_tets, 0] < 0,
                       cand=cand, kids=tree.tet_children[cand], cand_range=tree.valid_range[cand],
                       fine=np.ascontiguousarray(tree.tet_fine_vertices[cand]))
 
 
 @njit(nogil=True, cache=True)
-def _out_of_range(eps, valid_range, out):
-    """Set out (k,) bool: a Voigt strain component of row i (eps (k, 6)) at or beyond its range (k, 6, 2)."""
+def _out_of_range(eps, valid_range, ids, out):
+    """Set out (k,) bool: a Voigt strain component of row i (eps (k, 6)) at or beyond the range of tet ids[i].
+
+    valid_range (T, 6, 2) is the tree's, read in place (a per-front copy cost 0.2 ms a front change).
+    """
     for i in range(eps.shape[0]):
+        t = ids[i]
         bad = False
         for c in range(6):
             e = eps[i, c]
-            if e <= valid_range[i, c, 0] or e >= valid_range[i, c, 1]:
+            if e <= valid_range[t, c, 0] or e >= valid_range[t, c, 1]:
                 bad = True
         out[i] = bad
 
@@ -171,12 +174,15 @@ def rate_classes(dt, max_ratio):
         return 0.0, np.zeros(0, dtype=np.int64)
     dt_min = float(dt.min())
     ratio = dt / dt_min * (1.0 + 1e-9)  # 1e-9: exact ratios (a level-0 tet's 4x) stay exact
-    below = np.floor(np.log2(ratio))    # each tet's class at dt_fine = dt_min
-    fold = ratio / 2.0 ** below         # in [1, 2): at dt_fine = s dt_min, s in (1/2, 1], a tet
+    below = np.floor(np.log2(ratio)).astype(np.int64)  # each tet's class at dt_fine = dt_min
+    fold = np.ldexp(ratio, -below)      # in [1, 2): at dt_fine = s dt_min, s in (1/2, 1], a tet
     #                                     is one class higher where fold >= 2 s (up to the cap)
-    weight = 2.0 ** -np.minimum(below, cap)
+    weight = np.ldexp(1.0, -np.minimum(below, cap))  # exact powers of two
     gain = np.where(below < cap, 0.5 * weight, 0.0)
-    order = np.argsort(-fold, kind="stable")
+    # any order of equal folds gives the same answer: the gains are powers of two, so their
+    # partial sums are exact, and the result depends only on the chosen s (a fold value), so
+    # the unstable sort (half the stable one's 0.4 ms on a 5k-tet front) will do
+    order = np.argsort(-fold)
     s = np.concatenate([[1.0], fold[order] / 2.0])
     cost = (weight.sum() - np.concatenate([[0.0], np.cumsum(gain[order])])) / s
     # s = 1/2 lifts every tet a class (the same updates, twice the substeps, class 0 empty)
@@ -189,7 +195,7 @@ def rate_classes(dt, max_ratio):
     # within its bound, not 1e-9 beyond it
     lifted = fold >= 2.0 * s[best] if best else np.zeros(len(dt), dtype=bool)
     dt_fine = dt_min * s[best] / (1.0 + 1e-9)
-    rate = below.astype(np.int64) + lifted
+    rate = below + lifted
     return dt_fine, np.clip(rate, 0, cap)
 
 
@@ -291,23 +297,33 @@ def tet_strain(model: SimModel, tet_ids, positions):
 
 @njit(nogil=True, cache=True)
 def _tet_strain(tets, Dm_inv, x, ids, out):
-    # one pass with scalars, no (k, 3, 3) temporaries: runs on every front change and update
+    # one pass with scalars, no temporaries (a small np.zeros per tet was a heap allocation
+    # each, 0.4 ms of every 5k-tet front change): runs on every front change and update
     for q in range(ids.shape[0]):
         t = ids[q]
         i0, i1, i2, i3 = tets[t, 0], tets[t, 1], tets[t, 2], tets[t, 3]
-        f = np.zeros(9)  # row-major F; small fixed size, stays in registers after unrolling
-        for r in range(3):
-            a1 = x[i1, r] - x[i0, r]
-            a2 = x[i2, r] - x[i0, r]
-            a3 = x[i3, r] - x[i0, r]
-            for c in range(3):
-                f[3 * r + c] = a1 * Dm_inv[t, 0, c] + a2 * Dm_inv[t, 1, c] + a3 * Dm_inv[t, 2, c]
-        out[q, 0] = 0.5 * (f[0] * f[0] + f[3] * f[3] + f[6] * f[6] - 1.0)
-        out[q, 1] = 0.5 * (f[1] * f[1] + f[4] * f[4] + f[7] * f[7] - 1.0)
-        out[q, 2] = 0.5 * (f[2] * f[2] + f[5] * f[5] + f[8] * f[8] - 1.0)
-        out[q, 3] = f[1] * f[2] + f[4] * f[5] + f[7] * f[8]
-        out[q, 4] = f[0] * f[2] + f[3] * f[5] + f[6] * f[8]
-        out[q, 5] = f[0] * f[1] + f[3] * f[4] + f[6] * f[7]
+        b00 = Dm_inv[t, 0, 0]; b01 = Dm_inv[t, 0, 1]; b02 = Dm_inv[t, 0, 2]
+        b10 = Dm_inv[t, 1, 0]; b11 = Dm_inv[t, 1, 1]; b12 = Dm_inv[t, 1, 2]
+        b20 = Dm_inv[t, 2, 0]; b21 = Dm_inv[t, 2, 1]; b22 = Dm_inv[t, 2, 2]
+        # row r of F = (x_k - x_0)_r over k, times Dm^-1
+        a1 = x[i1, 0] - x[i0, 0]; a2 = x[i2, 0] - x[i0, 0]; a3 = x[i3, 0] - x[i0, 0]
+        f0 = a1 * b00 + a2 * b10 + a3 * b20
+        f1 = a1 * b01 + a2 * b11 + a3 * b21
+        f2 = a1 * b02 + a2 * b12 + a3 * b22
+        a1 = x[i1, 1] - x[i0, 1]; a2 = x[i2, 1] - x[i0, 1]; a3 = x[i3, 1] - x[i0, 1]
+        f3 = a1 * b00 + a2 * b10 + a3 * b20
+        f4 = a1 * b01 + a2 * b11 + a3 * b21
+        f5 = a1 * b02 + a2 * b12 + a3 * b22
+        a1 = x[i1, 2] - x[i0, 2]; a2 = x[i2, 2] - x[i0, 2]; a3 = x[i3, 2] - x[i0, 2]
+        f6 = a1 * b00 + a2 * b10 + a3 * b20
+        f7 = a1 * b01 + a2 * b11 + a3 * b21
+        f8 = a1 * b02 + a2 * b12 + a3 * b22
+        out[q, 0] = 0.5 * (f0 * f0 + f3 * f3 + f6 * f6 - 1.0)
+        out[q, 1] = 0.5 * (f1 * f1 + f4 * f4 + f7 * f7 - 1.0)
+        out[q, 2] = 0.5 * (f2 * f2 + f5 * f5 + f8 * f8 - 1.0)
+        out[q, 3] = f1 * f2 + f4 * f5 + f7 * f8
+        out[q, 4] = f0 * f2 + f3 * f5 + f6 * f8
+        out[q, 5] = f0 * f1 + f3 * f4 + f6 * f7
 
 
 def trusted_tets(model: SimModel, max_bounds_gap) -> np.ndarray:
@@ -479,7 +495,7 @@ def update_front(model: SimModel, front_tets, front_strain, positions, cfg, forc
     eps = np.ascontiguousarray(front_strain, dtype=np.float64)
     pos_of = index.pos_of  # front position of each front tet (strain row)
     out_of_range = np.empty(len(front_tets), dtype=np.bool_)
-    _out_of_range(eps, index.valid_range, out_of_range)
+    _out_of_range(eps, tree.valid_range, front_tets, out_of_range)
     kind = cfg.indicator
     q = np.ascontiguousarray(jump_measure(model, front_tets, eps, kind))  # rows the kernels read
     scale = max(float(_magnitude(model, front_tets, q, kind).max(initial=0.0)), cfg.strain_floor)
