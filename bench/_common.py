@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -14,6 +15,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from tet_adaptive_ros.build import build_tree  # noqa: E402
+from tet_adaptive_ros.errors import InputError  # noqa: E402
+from tet_adaptive_ros.schema.files import check_output_file  # noqa: E402
 from tet_adaptive_ros.embedding import embed_hierarchy  # noqa: E402
 from tet_adaptive_ros.sim import Simulator, sim_config_from_dict  # noqa: E402
 from tet_adaptive_ros.sim.model import build_model  # noqa: E402
@@ -23,6 +26,44 @@ CACHE = ROOT / "bench" / ".cache"
 # the first 3 frames of a run (speedup_first_frames) take some tens of milliseconds adaptive, where
 # a 2-core machine's timing noise is large: each is timed as the best of this many repeats
 REPEAT_FIRST = 3
+
+
+def parse_bench_args(ap, argv=None):
+    """``ap.parse_args(argv)``, then refuse ``--json`` / ``--png`` paths that cannot be written.
+
+    A bench runs for minutes: a results file in a missing folder or a figure folder that cannot
+    be made must stop it at the start (argparse's usage error, exit 2), not at the end with
+    nothing saved. ``--png DIR`` is created when missing.
+    """
+    args = ap.parse_args(argv)
+    try:
+        if getattr(args, "json", None):
+            check_output_file(args.json, "results file")
+        if getattr(args, "png", None):
+            folder = Path(args.png)
+            try:
+                folder.mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                raise InputError(f"cannot make the figure folder {args.png}: {exc.strerror}") from None
+            check_output_file(folder / "figure.png", "figure folder")
+    except InputError as exc:
+        ap.error(str(exc))
+    return args
+
+
+def write_results(results, path, echo=True):
+    """Print ``results`` as indented JSON (unless ``echo`` is False) and write it to ``path`` if given.
+
+    The file is written whole or not at all (a ``.part`` file renamed into place), so an
+    interrupted write never leaves half a results file where the last good one was.
+    """
+    text = json.dumps(results, indent=2) + "\n"
+    if echo:
+        print(text, end="", flush=True)
+    if path:
+        part = Path(str(path) + ".part")
+        part.write_text(text)
+        os.replace(part, path)
 
 
 def cached_tree(scene, label):

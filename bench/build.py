@@ -11,7 +11,6 @@ The numba kernels are compiled (or loaded from cache) by a tiny warm-up build fi
 """
 
 import argparse
-import json
 import sys
 import tempfile
 import time
@@ -19,6 +18,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from _common import parse_bench_args, write_results  # noqa: E402
 from tet_adaptive_ros.build import build_and_save  # noqa: E402
 from tet_adaptive_ros.scene import BoxBody, default_box_scene  # noqa: E402
 
@@ -30,7 +30,7 @@ def main(argv=None):
     ap.add_argument("--levels", type=int, default=2)
     ap.add_argument("--gradient", action="store_true",
                     help="inhomogeneous variant: E from 1e6 to 1e4 Pa (log) along x")
-    args = ap.parse_args(argv)
+    args = parse_bench_args(ap, argv)
 
     base = default_box_scene()
     with tempfile.TemporaryDirectory() as tmp:
@@ -59,8 +59,7 @@ def main(argv=None):
     }
     for k, v in result.items():
         print(f"{k:>20}: {v}")
-    if args.json:
-        Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
+    write_results(result, args.json, echo=False)
     return 0
 
 

@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 import time
 from pathlib import Path
@@ -37,7 +36,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from _common import build_model
+from _common import build_model, parse_bench_args, write_results
 from tet_adaptive_ros.estimate import leaf_ancestors
 from tet_adaptive_ros.material import isotropic_C
 from tet_adaptive_ros.mesh import boundary_faces
@@ -168,7 +167,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--json", metavar="OUT.json")
     ap.add_argument("--only", nargs="*", help="run only the cases whose name contains one of these")
-    args = ap.parse_args(argv)
+    args = parse_bench_args(ap, argv)
     names = [n for n in CASES if not args.only or any(o in n for o in args.only)]
     if not names:
         ap.error(f"no case matches {args.only}; cases: {list(CASES)}")
@@ -178,10 +177,7 @@ def main(argv=None):
         print(f"{name:30s} " + "  ".join(f"L{lv} " + " ".join(f"{k} {v:.3f}" for k, v in r[f"level_{lv}"].items())
                                          for lv in range(LEVELS)), file=sys.stderr, flush=True)
         results.append(r)
-    print(json.dumps(results, indent=2))
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(results, fh, indent=2)
+    write_results(results, args.json)
 
 
 if __name__ == "__main__":

@@ -40,7 +40,7 @@ import time
 import numba
 import numpy as np
 
-from _common import ROOT, cached_tree
+from _common import ROOT, cached_tree, parse_bench_args, write_results
 from tet_adaptive_ros.scene import load_scene
 from tet_adaptive_ros.sim import Simulator, implicit, sim_config_from_dict
 
@@ -142,7 +142,7 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, nargs="*", default=[1, 2, 4], help="implicit steps per frame")
     ap.add_argument("--cg-tolerances", type=float, nargs="*", default=[1e-3, 1e-5])
     ap.add_argument("--threads", type=int, default=1)
-    args = ap.parse_args(argv)
+    args = parse_bench_args(ap, argv)
     numba.set_num_threads(min(args.threads, numba.config.NUMBA_NUM_THREADS))
 
     out = []
@@ -164,9 +164,7 @@ def main(argv=None):
                 row.update(body=name, integrator="implicit", steps_per_frame=k, cg_tolerance=tol)
                 print(json.dumps(row), flush=True)
                 out.append(row)
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(out, fh, indent=2)
+    write_results(out, args.json, echo=False)
     return 0
 
 

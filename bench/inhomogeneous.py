@@ -34,7 +34,8 @@ import sys
 
 import numpy as np
 
-from _common import build_model, cached_tree, compare, finest_vertices, paired_runs, public
+from _common import (build_model, cached_tree, compare, finest_vertices, paired_runs, parse_bench_args, public,
+                     write_results)
 from tet_adaptive_ros.scene import scene_from_dict
 
 RATE = 60.0
@@ -84,7 +85,7 @@ def main(argv=None):
     ap.add_argument("--no-gap-rule-run", action="store_true", help="skip the run without the bounds-gap rule")
     ap.add_argument("--no-pinned", action="store_true", help="skip the pinned levels' runs")
     ap.add_argument("--replot", metavar="IN.json", help="only draw --png from an earlier --json file")
-    args = ap.parse_args(argv)
+    args = parse_bench_args(ap, argv)
     if args.replot:
         with open(args.replot) as fh:
             plot(args.png or ".", json.load(fh))
@@ -124,10 +125,7 @@ def main(argv=None):
                                 and all(out["err_max"] < p["err_max"] for p in out["pinned"] if p["level"] == 1))
         print(json.dumps(out), file=sys.stderr, flush=True)
         results.append(out)
-    print(json.dumps(results, indent=2))
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(results, fh, indent=2)
+    write_results(results, args.json)
     if args.png and results:
         plot(args.png, results)
     return 0

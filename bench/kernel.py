@@ -25,13 +25,12 @@ part has the caches to itself).
 """
 
 import argparse
-import json
 import time
 
 import numba  # noqa: E402
 import numpy as np  # noqa: E402
 
-from _common import cached_tree  # noqa: E402
+from _common import cached_tree, parse_bench_args, write_results  # noqa: E402
 from tet_adaptive_ros.scene import BoxBody, default_box_scene  # noqa: E402
 from tet_adaptive_ros.sim import Simulator, kernels  # noqa: E402
 
@@ -96,14 +95,16 @@ def kernel_parts(sim, repeats):
         for start in range(0, n - B + 1, B):
             for j in range(B):  # as _chunk_forces scatters
                 i = start + j
+                i0 = np.uint32(local_tets[i, 0]); i1 = np.uint32(local_tets[i, 1])
+                i2 = np.uint32(local_tets[i, 2]); i3 = np.uint32(local_tets[i, 3])
                 for d in range(3):
                     g1 = np.float64(G[(K._F + 3 + d) * B + j])
                     g2 = np.float64(G[(K._F + 6 + d) * B + j])
                     g3 = np.float64(G[(K._F + 9 + d) * B + j])
-                    buf[local_tets[i, 0], d] -= g1 + g2 + g3
-                    buf[local_tets[i, 1], d] += g1
-                    buf[local_tets[i, 2], d] += g2
-                    buf[local_tets[i, 3], d] += g3
+                    buf[i0, d] -= g1 + g2 + g3
+                    buf[i1, d] += g1
+                    buf[i2, d] += g2
+                    buf[i3, d] += g3
 
     lay = sim.layout
     n, nv = len(lay.front_tets), len(lay.active)
@@ -163,7 +164,7 @@ def main():
     ap.add_argument("--no-mid", action="store_true", help="skip the mid-sized fronts")
     ap.add_argument("--parts", action="store_true", help="also time the force pass's parts alone on one thread "
                     "(compiles four small kernels, ~30 s)")
-    args = ap.parse_args()
+    args = parse_bench_args(ap)
     if args.threads:
         numba.set_num_threads(args.threads)
     tree = box_tree(tuple(args.cells), args.levels)
@@ -206,10 +207,7 @@ def main():
            "mid_fronts_ns_per_tet_substep": mid,
            "mid_front_ratio_max": max(mid.values()) / big if mid else None,
            "parts_ns_per_tet_1thread": parts}
-    print(json.dumps(out, indent=2))
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(out, fh, indent=2)
+    write_results(out, args.json)
 
 
 if __name__ == "__main__":

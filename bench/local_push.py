@@ -27,7 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-from _common import CACHE, ROOT, build_model, cached_tree, compare, finest_vertices, paired_runs, plots, public
+from _common import (CACHE, ROOT, build_model, cached_tree, compare, finest_vertices, paired_runs, parse_bench_args,
+                     plots, public, write_results)
 from tet_adaptive_ros.sim import Simulator, sim_config_from_dict
 from tet_adaptive_ros.sim.config import SimConfig
 from tet_adaptive_ros.mesh.voxel import winding_numbers
@@ -57,7 +58,7 @@ def main(argv=None):
                     help="reuse the cached settled state and full-resolution run (for iterating)")
     ap.add_argument("--settle", type=float, default=1.0,
                     help="seconds of full-resolution settling under gravity before the timed runs (not timed)")
-    args = ap.parse_args(argv)
+    args = parse_bench_args(ap, argv)
 
     scene = load_scene(ROOT / "config" / "scenes" / "bunny.yaml", variables={"mesh": str(Path(args.mesh).resolve())})
     scene = scene.with_overrides(body=replace(scene.body, cells_along_longest=args.cells), levels=args.levels)
@@ -126,10 +127,7 @@ def main(argv=None):
                 "leaves": int(tree.level_offsets[-1] - tree.level_offsets[-2])})
     if args.sweep:  # the accuracy / speed trade-off of coarsening
         out["sweep"] = [figures(label)[2] for label in labels[1:]]
-    print(json.dumps(out, indent=2))
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(out, fh, indent=2)
+    write_results(out, args.json)
     if args.png:
         plots(args.png, "local_push", full, res, cmp, RATE)
     return 0

@@ -25,7 +25,6 @@ Prints and writes one JSON object. Not a test: the figures depend on the machine
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import re
 import signal
@@ -37,6 +36,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from _common import parse_bench_args, write_results
 
 ROOT = Path(__file__).resolve().parents[1]
 MODELS = ROOT.parent / "shared" / "data" / "models"
@@ -89,7 +90,7 @@ def main(argv=None):
     ap.add_argument("--force", type=float, default=None, help="push force, N (default: by scene)")
     ap.add_argument("--threads", type=int, default=1, help="the node's numba_threads")
     ap.add_argument("--json", metavar="OUT.json")
-    args = ap.parse_args(argv)
+    args = parse_bench_args(ap, argv)
 
     tmp = Path(tempfile.mkdtemp(prefix="node_rate_"))
     env = dict(os.environ, ROS_DOMAIN_ID=str(100 + os.getpid() % 100), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
@@ -243,9 +244,7 @@ def main(argv=None):
         "substeps_per_frame_mean": round(float(np.mean(substeps)), 1) if substeps else None,
         "startup_s": round(startup_s, 2), "startup_node_s": startup_node_s,
     }
-    print(json.dumps(result, indent=2))
-    if args.json:
-        Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
+    write_results(result, args.json)
     return 0
 
 

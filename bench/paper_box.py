@@ -19,7 +19,8 @@ import argparse
 import json
 import sys
 
-from _common import build_model, cached_tree, compare, finest_vertices, paired_runs, plots, public
+from _common import (build_model, cached_tree, compare, finest_vertices, paired_runs, parse_bench_args, plots, public,
+                     write_results)
 from tet_adaptive_ros.scene import BoxBody, default_box_scene
 from tet_adaptive_ros.sim.config import SimConfig
 
@@ -42,7 +43,7 @@ def main(argv=None):
                     help="reuse a cached full-resolution run with the same settings (for iterating)")
     ap.add_argument("--switching", default="{}", metavar="JSON",
                     help='more switching settings of the adaptive runs, e.g. \'{"indicator": "traction"}\'')
-    args = ap.parse_args(argv)
+    args = parse_bench_args(ap, argv)
     extra_switching = json.loads(args.switching)
 
     scene = default_box_scene().with_overrides(body=BoxBody(cells=tuple(args.cells)), levels=args.levels)
@@ -79,10 +80,7 @@ def main(argv=None):
     out["sweep"] = [public(c) for c in sweep]
     if pinned:
         out["pinned_levels"] = pinned
-    print(json.dumps(out, indent=2))
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(out, fh, indent=2)
+    write_results(out, args.json)
     if args.png:
         plots(args.png, "paper_box", full, main_res, main_cmp, RATE, sweep=sweep)
     return 0

@@ -44,7 +44,7 @@ from dataclasses import replace
 import numba
 import numpy as np
 
-from _common import ROOT, cached_tree
+from _common import ROOT, cached_tree, parse_bench_args, write_results
 from tet_adaptive_ros.material import Region
 from tet_adaptive_ros.scene import load_scene
 from tet_adaptive_ros.sim import Simulator, implicit, sim_config_from_dict
@@ -198,7 +198,7 @@ def main(argv=None):
     ap.add_argument("--cg-tolerance", type=float, default=None, help="implicit CG tolerance (default: the key's)")
     ap.add_argument("--newton-iterations", type=int, default=None, help="implicit Newton iterations (default: 1)")
     ap.add_argument("--liver-mesh", help="another liver mesh from ../shared/data/models (e.g. liver_sofa_tet596.msh)")
-    args = ap.parse_args(argv)
+    args = parse_bench_args(ap, argv)
 
     out = []
     for name in args.scenes:
@@ -222,9 +222,7 @@ def main(argv=None):
             row["busy_keeps"] = row["real_time_factor_busy"] / row["real_time_factor_busy_1thread"]
         print(json.dumps(row), flush=True)
         out.append(row)
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(out, fh, indent=2)
+    write_results(out, args.json, echo=False)
     return 0
 
 

@@ -22,7 +22,6 @@ writer thread writing zstd chunks every second). Prints and writes:
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import sys
 import tempfile
@@ -33,6 +32,7 @@ from types import SimpleNamespace
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from _common import parse_bench_args, write_results  # noqa: E402
 from tet_adaptive_ros.analysis.replay import load_replay_source, replay  # noqa: E402
 from tet_adaptive_ros.bodies import resolve_body  # noqa: E402
 from tet_adaptive_ros.commands import CommandProcessor, CommandSettings  # noqa: E402
@@ -87,7 +87,7 @@ def main(argv=None):
     p.add_argument("--json", metavar="OUT.json")
     p.add_argument("--duration", type=float, default=30.0, help="simulated seconds per run (default 30)")
     p.add_argument("--repeats", type=int, default=3, help="paired runs; the best of each is kept")
-    args = p.parse_args(argv)
+    args = parse_bench_args(p, argv)
     sys.setswitchinterval(SWITCH_INTERVAL_S)  # as the node sets it (the writer thread shares the GIL)
     body = resolve_body()
     tmp = Path(tempfile.mkdtemp(prefix="tet_rec_bench_"))
@@ -127,8 +127,7 @@ def main(argv=None):
     }
     for k, v in out.items():
         print(f"{k:>24}: {v:.4g}" if isinstance(v, float) else f"{k:>24}: {v}")
-    if args.json:
-        Path(args.json).write_text(json.dumps(out, indent=2))
+    write_results(out, args.json, echo=False)
     return 0
 
 

@@ -35,6 +35,7 @@ import sys
 import numpy as np
 
 import realtime
+from _common import parse_bench_args, write_results
 from tet_adaptive_ros.analysis import step_bound
 from tet_adaptive_ros.sim.model import build_model
 
@@ -121,7 +122,7 @@ def main(argv=None):
     ap.add_argument("--mode", choices=("adaptive", "finest"), default=None, help="front mode (default: the scene's)")
     ap.add_argument("--no-bound", action="store_true", help="skip the eigenvalue bounds")
     ap.add_argument("--undamped", action="store_true", help="no damping at all (Kelvin-Voigt and mass 0)")
-    args = ap.parse_args(argv)
+    args = parse_bench_args(ap, argv)
     out = []
     for name in args.scenes:
         tree, simulation, spec = realtime.load(name)
@@ -133,9 +134,7 @@ def main(argv=None):
             print(json.dumps({"scene": name, "bound": row["bound"]}), flush=True)
         row["sweep"] = sweep_rows(tree, simulation, spec, args.cfl, args.duration, args.mode)
         out.append(row)
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(out, fh, indent=2)
+    write_results(out, args.json, echo=False)
     if args.png:
         from pathlib import Path
         plot(out, Path(args.png) / "step_bound.png")
