@@ -61,7 +61,7 @@ def can_use_threads(n_front_tets, n_vertices):
 # flat array with compile-time row offsets: LLVM then sees constant distances between all rows
 # and vectorizes the compute loop without runtime alias checks.
 _R = 0        # 9 rows: rest edges X_k - X_0 (Dm), row-major r00 r01 r02 r10 ...
-_D = 9        # 9 rows: deformed edges (Ds)
+_D = 9        # 9 rows: displacement differences (Ds - Dm, formed in float64)
 _W = 18       # 9 rows: velocity differences (d Ds / dt)
 _C = 27       # 36 rows: the tet's C row-major (only filled for blocks of mixed materials)
 _F = 63       # 12 rows: force on node k, component d at _F + 3 k + d (node 0's rows unused)
