@@ -48,10 +48,13 @@ def time_advance(sim, C_table, tet_mat, substeps, repeats):
     lay, cfg = sim.layout, sim.config
     f_ext = np.zeros_like(sim._x)
     packed = kernels.pack_materials(C_table)
+    state = kernels.make_state(lay.rest, sim._x, sim._v)
 
     def run(n):
+        kernels.pack_state(lay.rest, sim._x, sim._v, state)  # as Simulator._advance does once a frame
         # same arguments as Simulator.step (ground off, a strain limit that never trips)
-        return kernels.advance(n, 1e-5, lay.rate_offsets, lay.vert_offsets, lay.vert_rate, lay.local_tets, tet_mat,
+        return kernels.advance(n, 1e-5, lay.rate_offsets, lay.vert_offsets, lay.vert_rate, lay.local_tets,
+                               lay.rest_shape, tet_mat, state,
                                sim._x, sim._v, lay.rest, C_table,
                                *packed,
                                cfg.kelvin_voigt, sim._fbuf, sim._chunk_vlo, sim._chunk_vhi, sim._f, f_ext,
@@ -81,9 +84,9 @@ def kernel_parts(sim, repeats):
     K, B = kernels, kernels.BLOCK
 
     @njit(cache=False)
-    def gather(G, local_tets, tet_mat, state, n):
+    def gather(G, local_tets, tet_mat, state, rest_shape, n):
         for start in range(0, n - B + 1, B):
-            K._gather(G, start, B, local_tets, tet_mat, tet_mat[start], state, True)
+            K._gather(G, start, B, local_tets, tet_mat, tet_mat[start], state, rest_shape, True)
 
     @njit(cache=False)
     def compute(G, n, C, beta):
@@ -108,12 +111,12 @@ def kernel_parts(sim, repeats):
 
     lay = sim.layout
     n, nv = len(lay.front_tets), len(lay.active)
-    state = np.concatenate([lay.rest, sim._x, sim._v], axis=1)
+    state = K.make_state(lay.rest, sim._x, sim._v)
     G = np.zeros(K._ROWS * B, dtype=np.float32)
-    K._gather(G, 0, B, lay.local_tets, lay.tet_mat, lay.tet_mat[0], state, True)
+    K._gather(G, 0, B, lay.local_tets, lay.tet_mat, lay.tet_mat[0], state, lay.rest_shape, True)
     buf, fbuf, f = np.zeros((nv, 3)), np.zeros((K.N_CHUNKS, nv, 3)), np.zeros((nv, 3))
     depth = len(lay.rate_offsets) - 2
-    runs = {"gather": lambda: gather(G.copy(), lay.local_tets, lay.tet_mat, state, n),
+    runs = {"gather": lambda: gather(G.copy(), lay.local_tets, lay.tet_mat, state, lay.rest_shape, n),
             "compute": lambda: compute(G, n, sim.model.C_table, sim.config.kelvin_voigt),
             "scatter": lambda: scatter(G, lay.local_tets, buf, n),
             "vertex_pass": lambda: K._step_vertices(0, nv, 1e-7, fbuf, f, sim._chunk_vlo[depth],

@@ -119,8 +119,9 @@ def test_kernels_release_the_gil(body):
     v = np.zeros_like(x)
     strain = np.zeros((len(lay.front_tets), 6))
     fbuf = np.zeros((kernels.N_CHUNKS, len(x), 3))
-    args = (lay.rate_offsets, lay.vert_offsets, lay.vert_rate, lay.local_tets, lay.tet_mat, x, v, lay.rest,
-            m.C_table, m.C_packed, m.C_lame, m.C_isotropic, c.kelvin_voigt, fbuf,
+    args = (lay.rate_offsets, lay.vert_offsets, lay.vert_rate, lay.local_tets, lay.rest_shape, lay.tet_mat,
+            kernels.make_state(lay.rest, x, v), x, v, lay.rest, m.C_table, m.C_packed, m.C_lame, m.C_isotropic,
+            c.kelvin_voigt, fbuf,
             *kernels.chunk_vertex_ranges(lay.rate_offsets, lay.local_tets, len(x), kernels.N_CHUNKS), np.zeros_like(x),
             np.zeros_like(x), lay.inv_mass, lay.free, lay.hang, lay.hang_a, lay.hang_b, c.gravity, 0.0, 0.0,
             0.5, False, strain, 10.0, 1)

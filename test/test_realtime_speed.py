@@ -210,8 +210,9 @@ def _advance_from(sim, n_sub, threads, cap, strain_limit):
     numba.set_num_threads(cap)
     try:
         done, peak = kernels.advance(
-            n_sub, 2e-5, lay.rate_offsets, lay.vert_offsets, lay.vert_rate, lay.local_tets, lay.tet_mat, x, v,
-            lay.rest, m.C_table, m.C_packed, m.C_lame, m.C_isotropic, cfg.kelvin_voigt, fbuf,
+            n_sub, 2e-5, lay.rate_offsets, lay.vert_offsets, lay.vert_rate, lay.local_tets, lay.rest_shape, lay.tet_mat,
+            kernels.make_state(lay.rest, x, v), x, v, lay.rest, m.C_table, m.C_packed, m.C_lame, m.C_isotropic,
+            cfg.kelvin_voigt, fbuf,
             sim._chunk_vlo, sim._chunk_vhi, np.zeros_like(sim._f), f_ext, lay.inv_mass, lay.free, lay.hang,
             lay.hang_a, lay.hang_b, cfg.gravity,
             cfg.mass_damping, sim.ground_z, cfg.friction, cfg.ground_enabled, strain, strain_limit, threads)

@@ -384,8 +384,10 @@ def _kernel_forces(sim, x, C_table):
     fbuf = np.zeros((kernels.N_CHUNKS, n, 3))
     vlo, vhi = kernels.chunk_vertex_ranges(lay.rate_offsets, lay.local_tets, n, kernels.N_CHUNKS)
     f = np.zeros((n, 3))
-    kernels.advance(1, 1e-9, lay.rate_offsets, lay.vert_offsets, lay.vert_rate, lay.local_tets, lay.tet_mat,
-                    x.copy(), np.zeros((n, 3)), lay.rest, C_table, *kernels.pack_materials(C_table), 0.0,
+    v = np.zeros((n, 3))
+    kernels.advance(1, 1e-9, lay.rate_offsets, lay.vert_offsets, lay.vert_rate, lay.local_tets, lay.rest_shape,
+                    lay.tet_mat, kernels.make_state(lay.rest, x, v), x.copy(), v, lay.rest, C_table,
+                    *kernels.pack_materials(C_table), 0.0,
                     fbuf, vlo, vhi, f, np.zeros((n, 3)), lay.inv_mass, lay.free, lay.hang, lay.hang_a,
                     lay.hang_b, np.zeros(3), 0.0, 0.0, 0.0, False, np.zeros((len(lay.front_tets), 6)), 10.0, 1)
     assert not fbuf.any()  # the call leaves its buffers zero

@@ -32,6 +32,7 @@ class FrontLayout:
     local_tets: np.ndarray     # (nF, 4) int32 compact vertex ids
     tet_mat: np.ndarray        # (nF,) int32 material rows (model.C_table) of the front tets
     rest: np.ndarray           # (n, 3) compact rest positions, m
+    rest_shape: np.ndarray     # (10, nF) float32 the front tets' model.rest_shape columns (Dm^-1, volume)
     hang: np.ndarray           # (h,) int32 compact ids of hanging vertices, coarsest first
     hang_a: np.ndarray         # (h,) int32 compact ids of the ends of their parent edges
     hang_b: np.ndarray         # (h,)
@@ -267,7 +268,8 @@ def build_layout(model: SimModel, front_tets, fixed_mask, rate=None) -> FrontLay
     return FrontLayout(front_tets=front_tets, rate_offsets=rate_offsets, vert_offsets=vert_offsets,
                        vert_rate=vert_rate.astype(np.int8), active=active, local_of=local_of, local_tets=local_tets,
                        tet_mat=model.material_index[front_tets],
-                       rest=np.ascontiguousarray(model.rest_positions[active]), hang=hang.astype(np.int32),
+                       rest=np.ascontiguousarray(model.rest_positions[active]),
+                       rest_shape=np.ascontiguousarray(model.rest_shape[:, front_tets]), hang=hang.astype(np.int32),
                        hang_a=ends[:, 0].astype(np.int32), hang_b=ends[:, 1].astype(np.int32),
                        mass=mass, inv_mass=inv_mass,
                        free=free, fixed=fixed)

@@ -18,14 +18,17 @@ blocks of ``BLOCK`` tets: a gather of vertex differences into a small SoA scratc
 branch-free compute loop over the block that LLVM vectorizes, and a scatter in tet order.
 The compute loop runs in float32 (8 tets per AVX2 instruction: 6.4 ns a tet on one core of
 the 2-core VM against 13.6 in float64), the state and the force sums stay float64. The
-gather forms displacement differences in float64, so Green's strain, taken from the
-displacement gradient, keeps float32's relative 1e-7 at any strain; under a large rotation
-the gradient is O(1) and the strain holds an absolute ~1e-7 (a stress noise of 1e-7 of
-Young's modulus, 10 nm on a 10 cm body). The node-0 force of each tet is formed in float64
-from the other three, so a tet's four forces sum to zero and momentum is kept to the
-float64 rounding of the sums. Only the vertex range a chunk touches is zeroed and reduced
-(narrow because :func:`~tet_adaptive_ros.sim.front.build_layout` numbers compact vertices by
-first use along the front), and strains are stored only for the substep that is returned.
+vertex state holds displacements (:func:`make_state`: one aligned cache line a vertex, no
+rest position to gather) and each tet's Dm^-1 and volume are read in order from the layout's
+``rest_shape``, not recomputed. The gather forms displacement differences in float64, so
+Green's strain, taken from the displacement gradient, keeps float32's relative 1e-7 at any
+strain; under a large rotation the gradient is O(1) and the strain holds an absolute ~1e-7
+(a stress noise of 1e-7 of Young's modulus, 10 nm on a 10 cm body). The node-0 force of each
+tet is formed in float64 from the other three, so a tet's four forces sum to zero and
+momentum is kept to the float64 rounding of the sums. Only the vertex range a chunk touches
+is zeroed and reduced (narrow because :func:`~tet_adaptive_ros.sim.front.build_layout`
+numbers compact vertices by first use along the front), and strains are stored only for the
+substep that is returned.
 
 Strain is Green's ``E = 0.5 (F^T F - I)``, stress second Piola-Kirchhoff ``S = C eps`` with
 the Voigt convention of :mod:`tet_adaptive_ros.material`; damping is Kelvin-Voigt,
@@ -60,14 +63,23 @@ def can_use_threads(n_front_tets, n_vertices):
 # Rows of the per-chunk scratch, each BLOCK doubles with one column per tet of the block. One
 # flat array with compile-time row offsets: LLVM then sees constant distances between all rows
 # and vectorizes the compute loop without runtime alias checks.
-_R = 0        # 9 rows: rest edges X_k - X_0 (Dm), row-major r00 r01 r02 r10 ...
-_D = 9        # 9 rows: displacement differences (Ds - Dm, formed in float64)
-_W = 18       # 9 rows: velocity differences (d Ds / dt)
-_C = 27       # 36 rows: the tet's C row-major (only filled for blocks of mixed materials)
-_F = 63       # 12 rows: force on node k, component d at _F + 3 k + d (node 0's rows unused)
-_E = 75       # 6 rows: Voigt strain
-_M = 81       # 1 row: largest |strain component| of the tet, NaN counted as inf
-_ROWS = 82
+_R = 0        # 10 rows: the layout's rest_shape (Dm^-1 row-major, then the rest volume)
+_D = 10       # 9 rows: displacement differences (Ds - Dm, formed in float64)
+_W = 19       # 9 rows: velocity differences (d Ds / dt)
+_C = 28       # 36 rows: the tet's C row-major (only filled for blocks of mixed materials)
+_F = 64       # 12 rows: force on node k, component d at _F + 3 k + d (node 0's rows unused)
+_E = 76       # 6 rows: Voigt strain
+_M = 82       # 1 row: largest |strain component| of the tet, NaN counted as inf
+_ROWS = 83
+
+# Columns of the kernel's vertex state (n, STATE_COLS), rows 64-byte aligned (:func:`make_state`):
+# the displacement u = x - X (so the gather reads Ds - Dm as u_k - u_0, no rest position), the
+# velocity, and the rest height (ground contact). It persists across the calls of a frame, so
+# that slicing a frame changes no bit; x = X + u is written out after every call.
+STATE_COLS = 8
+_SU = 0
+_SV = 3
+_SZ = 6
 
 # FMA contraction only: results stay deterministic for a given build (no reassociation).
 # The compute loops use error_model="numpy": the Python-style ZeroDivisionError check on
@@ -84,28 +96,21 @@ _F32 = np.float32
 _HALF = np.float32(0.5)
 _ONE = np.float32(1.0)
 _TWO = np.float32(2.0)
-_SIXTH = np.float32(1.0 / 6.0)
 _INF32 = np.float32(np.inf)
 
 
 @njit(nogil=True, cache=True, fastmath=_FM, error_model="numpy", inline="always")
 def _dm_inv(G, j):
-    """Dm^-1 (row-major 9) and rest volume of column j from its gathered rest edges.
+    """Dm^-1 (row-major 9) and rest volume of column j, copied from the layout's rest_shape.
 
-    Recomputed rather than loaded: 9 doubles per tet streamed from RAM cost more than the ~60
-    flops of an adjugate inverse on vertex data that stays in cache.
+    Loaded (40 B a tet, read in order) rather than recomputed from gathered rest positions: the
+    gather then reads no rest position (the state holds displacements) and the compute loop
+    skips an adjugate inverse.
     """
     B = BLOCK
-    r00 = G[(_R + 0) * B + j]; r01 = G[(_R + 1) * B + j]; r02 = G[(_R + 2) * B + j]
-    r10 = G[(_R + 3) * B + j]; r11 = G[(_R + 4) * B + j]; r12 = G[(_R + 5) * B + j]
-    r20 = G[(_R + 6) * B + j]; r21 = G[(_R + 7) * B + j]; r22 = G[(_R + 8) * B + j]
-    c00 = r11 * r22 - r12 * r21; c01 = r02 * r21 - r01 * r22; c02 = r01 * r12 - r02 * r11
-    c10 = r12 * r20 - r10 * r22; c11 = r00 * r22 - r02 * r20; c12 = r02 * r10 - r00 * r12
-    c20 = r10 * r21 - r11 * r20; c21 = r01 * r20 - r00 * r21; c22 = r00 * r11 - r01 * r10
-    det = r00 * c00 + r01 * c10 + r02 * c20
-    inv = _ONE / det
-    return (c00 * inv, c01 * inv, c02 * inv, c10 * inv, c11 * inv, c12 * inv,
-            c20 * inv, c21 * inv, c22 * inv, det * _SIXTH)
+    return (G[(_R + 0) * B + j], G[(_R + 1) * B + j], G[(_R + 2) * B + j],
+            G[(_R + 3) * B + j], G[(_R + 4) * B + j], G[(_R + 5) * B + j],
+            G[(_R + 6) * B + j], G[(_R + 7) * B + j], G[(_R + 8) * B + j], G[(_R + 9) * B + j])
 
 
 @njit(nogil=True, cache=True, fastmath=_FM, error_model="numpy", inline="always")
@@ -401,15 +406,19 @@ def _store_iso(G, j, b, vol, f, e, s):
 
 
 @njit(nogil=True, cache=True, inline="always")
-def _gather(G, start, nb, local_tets, tet_mat, t0, state, damp):
-    """Vertex differences of tets start..start+nb-1 into the _R, _D (and _W) rows of G (float32).
+def _gather(G, start, nb, local_tets, tet_mat, t0, state, rest_shape, damp):
+    """Rest data and vertex differences of tets start..start+nb-1 into the _R, _D (and _W) rows of G (float32).
 
-    Row 3 d + k of each group is component d of edge k (vertex k+1 minus vertex 0): rest
-    edges (_R), displacement differences (_D: deformed minus rest edge, taken in float64 so
-    that small strains keep their digits), velocity differences (_W, only when ``damp``, a
-    literal). Returns whether all these tets use material row t0.
+    _R: the tets' rest_shape columns (10, nF). Row 3 d + k of the other groups is component d
+    of edge k (vertex k+1 minus vertex 0): displacement differences (_D: u_k - u_0 of the
+    state's float64 displacements, so that small strains keep their digits), velocity
+    differences (_W, only when ``damp``, a literal). Returns whether all these tets use
+    material row t0.
     """
     B = BLOCK
+    for k in range(10):  # contiguous rows: vector copies
+        for j in range(nb):
+            G[(_R + k) * B + j] = rest_shape[k, start + j]
     uniform = True
     for j in range(nb):
         i = start + j
@@ -417,34 +426,29 @@ def _gather(G, start, nb, local_tets, tet_mat, t0, state, damp):
         i0 = np.uint32(local_tets[i, 0]); i1 = np.uint32(local_tets[i, 1])
         i2 = np.uint32(local_tets[i, 2]); i3 = np.uint32(local_tets[i, 3])
         for d in range(3):
-            a = state[i0, d]
-            r1 = state[i1, d] - a; r2 = state[i2, d] - a; r3 = state[i3, d] - a
-            G[(_R + 3 * d) * B + j] = r1
-            G[(_R + 3 * d + 1) * B + j] = r2
-            G[(_R + 3 * d + 2) * B + j] = r3
-            a = state[i0, 3 + d]
-            G[(_D + 3 * d) * B + j] = (state[i1, 3 + d] - a) - r1
-            G[(_D + 3 * d + 1) * B + j] = (state[i2, 3 + d] - a) - r2
-            G[(_D + 3 * d + 2) * B + j] = (state[i3, 3 + d] - a) - r3
+            a = state[i0, _SU + d]
+            G[(_D + 3 * d) * B + j] = state[i1, _SU + d] - a
+            G[(_D + 3 * d + 1) * B + j] = state[i2, _SU + d] - a
+            G[(_D + 3 * d + 2) * B + j] = state[i3, _SU + d] - a
             if damp:
-                a = state[i0, 6 + d]
-                G[(_W + 3 * d) * B + j] = state[i1, 6 + d] - a
-                G[(_W + 3 * d + 1) * B + j] = state[i2, 6 + d] - a
-                G[(_W + 3 * d + 2) * B + j] = state[i3, 6 + d] - a
+                a = state[i0, _SV + d]
+                G[(_W + 3 * d) * B + j] = state[i1, _SV + d] - a
+                G[(_W + 3 * d + 1) * B + j] = state[i2, _SV + d] - a
+                G[(_W + 3 * d + 2) * B + j] = state[i3, _SV + d] - a
         if tet_mat[i] != t0:
             uniform = False
     return uniform
 
 
 @njit(nogil=True, cache=True)
-def _chunk_forces(lo, hi, rate_offsets, local_tets, tet_mat, state, C, Cp, Ciso, iso, beta, G, buf,
+def _chunk_forces(lo, hi, rate_offsets, local_tets, rest_shape, tet_mat, state, C, Cp, Ciso, iso, beta, G, buf,
                   strain_out, wlo, whi):
     """Add the forces of front tets lo..hi-1 into buf (n, 3), which the caller keeps zeroed.
 
     Tets of rate class r (positions rate_offsets[r]..rate_offsets[r+1]-1) step 2^r fine
     substeps at once: their forces are weighted by 2^r (the impulse of that longer step).
-    state (n, 9) holds per vertex its rest position, position and velocity (one or two cache
-    lines per vertex gathered instead of three). Blocks of BLOCK tets, never straddling a class
+    state (n, STATE_COLS) is the vertex state of :func:`make_state` (one cache line a vertex),
+    rest_shape (10, nF) the layout's Dm^-1 and volumes. Blocks of BLOCK tets, never straddling a class
     boundary: a gather of vertex differences (and of the materials when they differ: Lame's
     (lambda, mu) from Ciso (M, 2) when all are isotropic (iso (M,) bool), else the C rows from
     Cp (M, 21), the packed upper triangles, when it has rows, else from C) into the scratch G
@@ -464,9 +468,9 @@ def _chunk_forces(lo, hi, rate_offsets, local_tets, tet_mat, state, C, Cp, Ciso,
             nb = min(B, seg_hi - start)
             t0 = tet_mat[start]
             if damp:  # velocities only feed the damping
-                uniform = _gather(G, start, nb, local_tets, tet_mat, t0, state, True)
+                uniform = _gather(G, start, nb, local_tets, tet_mat, t0, state, rest_shape, True)
             else:
-                uniform = _gather(G, start, nb, local_tets, tet_mat, t0, state, False)
+                uniform = _gather(G, start, nb, local_tets, tet_mat, t0, state, rest_shape, False)
             all_iso = not uniform
             if all_iso:  # gather Lame's constants; stop at the first anisotropic tet
                 for j in range(nb):
@@ -570,7 +574,7 @@ def _step_vertices(lo, hi, dt, fbuf, f_ext, vlo, vhi, f, vert_rate, state, inv_m
     Reduce: f[i] = w f_ext[i] + the chunk buffers in chunk order, w = 2^vert_rate[i] (forces
     weighted to impulse / dt); the entries read are zeroed for the next substep (while in
     cache, not in a separate sweep). Integrate: a symplectic Euler step of w dt seconds of
-    the free vertices (state columns 3..5 positions, 6..8 velocities) with ground contact;
+    the free vertices (the state's displacements and velocities) with ground contact;
     f holds impulse / dt, so the kick is dt f / m.
 
     One call per vertex range, its loop written out: an inlined per-vertex helper taking
@@ -591,27 +595,53 @@ def _step_vertices(lo, hi, dt, fbuf, f_ext, vlo, vhi, f, vert_rate, state, inv_m
         im = inv_mass[i]
         h = w * dt
         for d in range(3):
-            state[i, 6 + d] += dt * (f[i, d] * im) + h * (gravity[d] - mass_damping * state[i, 6 + d])
+            state[i, _SV + d] += dt * (f[i, d] * im) + h * (gravity[d] - mass_damping * state[i, _SV + d])
         if use_ground:
-            if state[i, 5] + h * state[i, 8] < ground_z:
+            z = state[i, _SZ] + state[i, _SU + 2]
+            if z + h * state[i, _SV + 2] < ground_z:
                 # normal impulse that lands the vertex on the plane; Coulomb friction from it
-                dvn = (ground_z - state[i, 5]) / h - state[i, 8]
-                state[i, 8] += dvn
-                vt = np.sqrt(state[i, 6] ** 2 + state[i, 7] ** 2)
+                dvn = (ground_z - z) / h - state[i, _SV + 2]
+                state[i, _SV + 2] += dvn
+                vt = np.sqrt(state[i, _SV] ** 2 + state[i, _SV + 1] ** 2)
                 if vt > 0.0:
                     scale = max(0.0, 1.0 - friction * abs(dvn) / vt)
-                    state[i, 6] *= scale
-                    state[i, 7] *= scale
+                    state[i, _SV] *= scale
+                    state[i, _SV + 1] *= scale
         for d in range(3):
-            state[i, 3 + d] += h * state[i, 6 + d]
+            state[i, _SU + d] += h * state[i, _SV + d]
 
 
-@njit(nogil=True, cache=True, inline="always")
-def _pack_vertex(i, X, x, v, state):
-    for d in range(3):
-        state[i, d] = X[i, d]
-        state[i, 3 + d] = x[i, d]
-        state[i, 6 + d] = v[i, d]
+def make_state(X, x, v):
+    """Return a new explicit-kernel vertex state (n, STATE_COLS) of X, x [m] and v [m/s] (n, 3).
+
+    X rest positions, x positions, v velocities.
+
+    Columns: displacement ``x - X``, velocity, rest height ``X_z``, zero. Rows are 64-byte
+    aligned (a view into a slightly larger buffer), so a gathered vertex is one cache line.
+    :func:`advance` steps it in place and writes x, v from it after every call; a caller packs
+    it (:func:`pack_state`) once per frame, or whenever x or v change outside the kernel, and
+    passes the same array to every call of the frame.
+    """
+    n = len(X)
+    raw = np.empty(n * STATE_COLS + 8)
+    off = (-raw.ctypes.data % 64) // 8
+    state = raw[off:off + n * STATE_COLS].reshape(n, STATE_COLS)
+    pack_state(X, x, v, state)
+    return state
+
+
+@njit(nogil=True, cache=True)
+def pack_state(X, x, v, state):
+    """Fill a :func:`make_state` array (n, STATE_COLS) from X, x, v (n, 3) in place.
+
+    Reusing one array per front: a fresh 1 MB one costs ~0.5 ms of page faults per frame.
+    """
+    for i in range(X.shape[0]):
+        for d in range(3):
+            state[i, _SU + d] = x[i, d] - X[i, d]
+            state[i, _SV + d] = v[i, d]
+        state[i, _SZ] = X[i, 2]
+        state[i, _SZ + 1] = 0.0
 
 
 @njit(nogil=True, cache=True)
@@ -641,18 +671,18 @@ def chunk_vertex_ranges(rate_offsets, local_tets, n, n_chunks):
 
 
 @njit(nogil=True, parallel=True, cache=True, inline="always")
-def _unpack(state, x, v, threads):
-    """Copy the positions and velocities of the state array back into x and v."""
+def _unpack(state, X, x, v, threads):
+    """Write x = X + u and v from the state array."""
     if threads > 1:
         for i in prange(x.shape[0]):
             for d in range(3):
-                x[i, d] = state[i, 3 + d]
-                v[i, d] = state[i, 6 + d]
+                x[i, d] = X[i, d] + state[i, _SU + d]
+                v[i, d] = state[i, _SV + d]
     else:
         for i in range(x.shape[0]):
             for d in range(3):
-                x[i, d] = state[i, 3 + d]
-                v[i, d] = state[i, 6 + d]
+                x[i, d] = X[i, d] + state[i, _SU + d]
+                v[i, d] = state[i, _SV + d]
 
 
 @njit(nogil=True, cache=True)
@@ -688,9 +718,9 @@ def _chunk_bounds(count, c, n_chunks):
 
 
 @njit(nogil=True, parallel=True, cache=True)
-def advance(n_sub, dt, rate_offsets, vert_offsets, vert_rate, local_tets, tet_mat, x, v, X, C, Cp, Ciso,
-            iso, beta, fbuf, vlo, vhi, f, f_ext, inv_mass, free, hang, hang_a, hang_b, gravity, mass_damping,
-            ground_z, friction, use_ground, strain_out, strain_limit, threads):
+def advance(n_sub, dt, rate_offsets, vert_offsets, vert_rate, local_tets, rest_shape, tet_mat, state, x, v, X,
+            C, Cp, Ciso, iso, beta, fbuf, vlo, vhi, f, f_ext, inv_mass, free, hang, hang_a, hang_b, gravity,
+            mass_damping, ground_z, friction, use_ground, strain_out, strain_limit, threads):
     """Advance the compact state ``n_sub`` fine substeps of ``dt`` seconds (multi-rate symplectic Euler).
 
     Front tets are ordered by rate class: class r (positions ``rate_offsets[r]`` to
@@ -713,9 +743,12 @@ def advance(n_sub, dt, rate_offsets, vert_offsets, vert_rate, local_tets, tet_ma
     (3,) [m/s^2], mass damping [1/s] and ground contact, then hanging vertices placed at their
     edge midpoints.
 
-    local_tets (nF, 4) compact ids; tet_mat (nF,) int32 material ids into the table C (M, 6, 6)
-    [Pa], with Cp, Ciso, iso its :func:`pack_materials` views; X (n, 3) compact rest positions
-    [m]; x, v, f (n, 3); fbuf (N_CHUNKS, n, 3) scratch, zero on entry (every call leaves it zero);
+    local_tets (nF, 4) compact ids; rest_shape (10, nF) float32 the layout's Dm^-1 and volumes;
+    tet_mat (nF,) int32 material ids into the table C (M, 6, 6) [Pa], with Cp, Ciso, iso its
+    :func:`pack_materials` views; state the :func:`make_state` of X (n, 3) compact rest
+    positions [m] and of the positions and velocities, stepped in place; x, v (n, 3) receive
+    its positions and velocities on return; f (n, 3); fbuf (N_CHUNKS, n, 3) scratch, zero on entry
+    (every call leaves it zero);
     vlo, vhi the layout's :func:`chunk_vertex_ranges`; inv_mass (n,) [1/kg]; free (n,) bool;
     hang, hang_a, hang_b (h,) compact ids coarsest first;
     strain_out (nF, 6) receives each tet's Voigt strain at its last firing.
@@ -726,21 +759,11 @@ def advance(n_sub, dt, rate_offsets, vert_offsets, vert_rate, local_tets, tet_ma
     last good substep (finite) and strain_out the strains of the firing that tripped it.
     """
     n_chunks = fbuf.shape[0]
-    n = x.shape[0]
     R = rate_offsets.shape[0] - 2
     # no numpy fills here: in a parallel=True function np.zeros / np.full are parallel loops,
     # a fork/join each; with one thread every loop of this call runs on the calling thread
     chunk_max = np.empty(n_chunks)
     scratch = np.empty((n_chunks, _ROWS * BLOCK), dtype=np.float32)
-    # rest position, position, velocity per vertex: the kernel's working copy of X, x, v
-    # (one or two cache lines per gathered vertex instead of three), written back on return
-    state = np.empty((n, 9))
-    if threads > 1:
-        for i in prange(n):
-            _pack_vertex(i, X, x, v, state)
-    else:
-        for i in range(n):
-            _pack_vertex(i, X, x, v, state)
     n_hang = hang.shape[0]
     max_strain = 0.0
     for s in range(n_sub):
@@ -758,20 +781,20 @@ def advance(n_sub, dt, rate_offsets, vert_offsets, vert_rate, local_tets, tet_ma
         if count >= PARALLEL_MIN_TETS and threads > 1:
             for c in prange(n_chunks):
                 lo, hi = _chunk_bounds(count, c, n_chunks)
-                chunk_max[c] = _chunk_forces(lo, hi, rate_offsets, local_tets, tet_mat, state, C, Cp, Ciso, iso, beta,
-                                             scratch[c], fbuf[c], strain_out, wlo, whi)
+                chunk_max[c] = _chunk_forces(lo, hi, rate_offsets, local_tets, rest_shape, tet_mat, state, C, Cp,
+                                             Ciso, iso, beta, scratch[c], fbuf[c], strain_out, wlo, whi)
         else:  # the same chunks in the same order on this thread: no fork/join for a few tets
             for c in range(n_chunks):
                 lo, hi = _chunk_bounds(count, c, n_chunks)
-                chunk_max[c] = _chunk_forces(lo, hi, rate_offsets, local_tets, tet_mat, state, C, Cp, Ciso, iso, beta,
-                                             scratch[c], fbuf[c], strain_out, wlo, whi)
+                chunk_max[c] = _chunk_forces(lo, hi, rate_offsets, local_tets, rest_shape, tet_mat, state, C, Cp,
+                                             Ciso, iso, beta, scratch[c], fbuf[c], strain_out, wlo, whi)
         peak = _largest(chunk_max)
         max_strain = max(max_strain, peak)
         if not (peak <= strain_limit):
             # the same pass again, now keeping all the firing tets' strains for the guard
             for c in prange(n_chunks):
                 lo, hi = _chunk_bounds(count, c, n_chunks)
-                _chunk_forces(lo, hi, rate_offsets, local_tets, tet_mat, state, C, Cp, Ciso, iso, beta,
+                _chunk_forces(lo, hi, rate_offsets, local_tets, rest_shape, tet_mat, state, C, Cp, Ciso, iso, beta,
                               scratch[c], fbuf[c], strain_out, 0, count)
             # the buffers hold this pass's forces: clear them for the next call
             for c in prange(n_chunks):
@@ -779,7 +802,7 @@ def advance(n_sub, dt, rate_offsets, vert_offsets, vert_rate, local_tets, tet_ma
                     fbuf[c, i, 0] = 0.0
                     fbuf[c, i, 1] = 0.0
                     fbuf[c, i, 2] = 0.0
-            _unpack(state, x, v, threads)
+            _unpack(state, X, x, v, threads)
             return s, peak
         n_step = vert_offsets[depth + 1]  # the vertices that step now
         # nothing couples vertices without hanging ones: reduce and integrate in one sweep
@@ -817,9 +840,10 @@ def advance(n_sub, dt, rate_offsets, vert_offsets, vert_rate, local_tets, tet_ma
             if vert_rate[h] > depth:
                 continue
             a = hang_a[k]; b = hang_b[k]
-            for q in range(3, 9):
+            # rest positions of hanging vertices are their edges' midpoints: so are displacements
+            for q in range(_SU, _SV + 3):
                 state[h, q] = 0.5 * (state[a, q] + state[b, q])
-    _unpack(state, x, v, threads)
+    _unpack(state, X, x, v, threads)
     return n_sub, max_strain
 
 

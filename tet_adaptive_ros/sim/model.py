@@ -28,6 +28,7 @@ class SimModel:
     tets: np.ndarray             # (T, 4) int32
     Dm_inv: np.ndarray           # (T, 3, 3) inverse rest edge matrix, 1/m
     rest_volume: np.ndarray      # (T,) m^3
+    rest_shape: np.ndarray       # (10, T) float32: Dm^-1 row-major (1/m), then the rest volume (m^3)
     C: np.ndarray                # (T, 6, 6) Pa
     material_index: np.ndarray   # (T,) int32 row of each tet in C_table
     C_table: np.ndarray          # (M, 6, 6) Pa, the distinct elasticity matrices
@@ -104,6 +105,19 @@ def _boundary_vertices(tree: TetTree):
     return np.cumsum(ptr), c.astype(np.int32)
 
 
+def rest_shape(Dm_inv, volume):
+    """Return the explicit kernel's per-tet rest data (10, T) float32 from Dm^-1 (T, 3, 3) [1/m] and volumes (T,) [m^3].
+
+    Rows 0..8: Dm^-1 row-major, row 9: the volume. Struct-of-arrays, so that a kernel block
+    copies each row of its tets with contiguous vector loads; float32 like the force pass that
+    reads it (rounded from the float64 inverse, not inverted in float32).
+    """
+    out = np.empty((10, len(volume)), dtype=np.float32)
+    out[:9] = np.asarray(Dm_inv).reshape(len(volume), 9).T
+    out[9] = volume
+    return out
+
+
 def build_model(tree: TetTree) -> SimModel:
     """Precompute the simulator's static data from a tree."""
     pos = tree.rest_positions
@@ -135,7 +149,7 @@ def build_model(tree: TetTree) -> SimModel:
     C_packed, C_lame, C_isotropic = pack_materials(C_table)
     return SimModel(
         tree=tree, rest_positions=np.ascontiguousarray(pos), tets=np.ascontiguousarray(tets),
-        Dm_inv=Dm_inv, rest_volume=vol, C=np.ascontiguousarray(tree.C),
+        Dm_inv=Dm_inv, rest_volume=vol, rest_shape=rest_shape(Dm_inv, vol), C=np.ascontiguousarray(tree.C),
         material_index=material_index.reshape(-1).astype(np.int32),
         C_table=C_table, C_packed=C_packed, C_lame=C_lame, C_isotropic=C_isotropic,
         lumped_mass=tree.density * vol / 4.0, wave_speed=wave, min_altitude=min_alt,

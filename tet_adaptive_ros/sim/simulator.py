@@ -141,6 +141,7 @@ class Simulator:
         self._v = np.ascontiguousarray(self.velocities[lay.active])
         n = len(lay.active)
         self._f = np.zeros((n, 3))
+        self._state = kernels.make_state(lay.rest, self._x, self._v)  # the explicit kernel's, packed per frame
         self._fbuf = np.zeros((kernels.N_CHUNKS, n, 3))  # the kernel keeps it zero between calls
         ranges = kernels.chunk_vertex_ranges(lay.rate_offsets, lay.local_tets, n, kernels.N_CHUNKS)
         self._chunk_vlo, self._chunk_vhi = ranges  # per depth and chunk: the vertices its tets touch
@@ -410,6 +411,10 @@ class Simulator:
         policy.begin_frame(n_sub, period, cap, kernels.can_use_threads(len(lay.front_tets), len(lay.active)))
         done = updates = 0
         seconds = 0.0
+        # the kernel's vertex state (displacements) lives through the frame's slices: x is
+        # written out from it after each, and a slice never re-reads it (that would round)
+        state = self._state
+        kernels.pack_state(lay.rest, self._x, self._v, state)
         try:
             while True:
                 part = policy.next_slice()
@@ -420,8 +425,8 @@ class Simulator:
                 t0 = time.perf_counter()
                 # the kernel's peak strain includes earlier firings; the frame reports each tet's last
                 k, _ = kernels.advance(
-                    n, dt, lay.rate_offsets, lay.vert_offsets, lay.vert_rate, lay.local_tets, lay.tet_mat,
-                    self._x, self._v, lay.rest, m.C_table, m.C_packed, m.C_lame, m.C_isotropic,
+                    n, dt, lay.rate_offsets, lay.vert_offsets, lay.vert_rate, lay.local_tets, lay.rest_shape,
+                    lay.tet_mat, state, self._x, self._v, lay.rest, m.C_table, m.C_packed, m.C_lame, m.C_isotropic,
                     cfg.kelvin_voigt, self._fbuf, self._chunk_vlo, self._chunk_vhi, self._f, f_ext,
                     lay.inv_mass, lay.free,
                     lay.hang, lay.hang_a, lay.hang_b, cfg.gravity, cfg.mass_damping, self.ground_z,
