@@ -447,6 +447,33 @@ def test_kernel_forces_match_a_float64_reference(tree_l1, strain, rotated):
         assert rigid < 3e-7 * unit
 
 
+def test_kernel_state_holds_displacements_in_aligned_rows(tree_l1):
+    """The explicit kernel's inputs: displacement rows on cache-line boundaries, and rest_shape (Dm^-1, volume)."""
+    from tet_adaptive_ros.sim import kernels
+    sim = Simulator(tree_l1, {"mode": "finest", "fixed": WALL})
+    lay, m = sim.layout, sim.model
+    rng = np.random.default_rng(3)
+    x = lay.rest + 1e-3 * rng.standard_normal(lay.rest.shape)
+    v = rng.standard_normal(lay.rest.shape)
+    state = kernels.make_state(lay.rest, x, v)
+    assert state.shape == (len(x), kernels.STATE_COLS) and state.flags.c_contiguous
+    assert state.ctypes.data % 64 == 0 and state.strides[0] == 64
+    assert np.array_equal(state[:, 0:3], x - lay.rest) and np.array_equal(state[:, 3:6], v)
+    assert np.array_equal(state[:, 6], lay.rest[:, 2]) and not state[:, 7].any()
+    kernels.pack_state(lay.rest, lay.rest, np.zeros_like(v), state)  # refilled in place
+    assert not state[:, :6].any()
+    # the layout's rest_shape: the model's float64 Dm^-1 and volumes, rounded once to float32
+    ft = lay.front_tets
+    assert lay.rest_shape.dtype == np.float32 and lay.rest_shape.shape == (10, len(ft))
+    assert np.array_equal(lay.rest_shape[:9].T, m.Dm_inv[ft].reshape(-1, 9).astype(np.float32))
+    assert np.array_equal(lay.rest_shape[9], m.rest_volume[ft].astype(np.float32))
+    # Dm^-1 maps the rest edges to the identity
+    X = lay.rest[lay.local_tets]
+    Dm = np.swapaxes(X[:, 1:] - X[:, :1], 1, 2)
+    ident = Dm @ lay.rest_shape[:9].T.reshape(-1, 3, 3).astype(np.float64)
+    assert np.abs(ident - np.eye(3)).max() < 1e-6
+
+
 def test_warm_up_says_when_it_will_compile(tree_l1, monkeypatch):
     from tet_adaptive_ros.sim import kernels
 

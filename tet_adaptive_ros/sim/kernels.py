@@ -41,10 +41,12 @@ from numba import njit, prange
 N_CHUNKS = 8  # fixed so results do not depend on the number of threads
 BLOCK = 64    # tets per gather / compute / scatter block (its scratch rows stay in L1)
 # below these sizes a substep's pass runs on the calling thread (same chunks, same order, so the
-# same bits): a fork/join costs more than a few hundred tets, and multi-rate fronts have many
-# substeps on which only a small fine part fires
-PARALLEL_MIN_TETS = 512
-PARALLEL_MIN_VERTICES = 1024
+# same bits). An OpenMP fork/join costs ~1.6 us, a tet 30-70 ns on one core of these VMs: on the
+# realtime box's front (296 fine tets firing alone at 3 of 4 substeps, 7.6k at the fourth) these
+# thresholds ran 2-9 % faster than 512 / 1024 (old and new kernels alternating call by call in
+# one process, two threads); 128 vertices instead of 256 gained nothing
+PARALLEL_MIN_TETS = 128
+PARALLEL_MIN_VERTICES = 256
 
 
 # fronts smaller than this step on one thread whatever the thread policy: two fork/joins a
