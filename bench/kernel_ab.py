@@ -1,0 +1,164 @@
+"""A/B of the explicit kernel: another checkout's ``kernels.advance`` against this one's, call by call, in one process.
+
+    python bench/kernel_ab.py --other OTHER [--json OUT.json] [--threads 2] [--pairs 30]
+                              [--fronts big realtime_box]
+
+On a shared VM the speed of separate runs drifts by 1.5x within minutes, so two versions of
+the kernel timed one after the other say little about a 10 % change. Here both run in the same
+process on the same front and state, alternating: each pair is an old call then a new one
+seconds apart, and the figure is the median over the pairs of new / old (with each side's
+best and median ns per tet update).
+
+``--other`` is a ``kernels.py`` file, or a checkout whose ``tet_adaptive_ros/sim/kernels.py``
+is meant. It is imported as a top-level module ``kernels`` (numba caches it beside its file).
+It may take this checkout's ``advance`` arguments, or those before the displacement state
+(``x, v, X`` without ``rest_shape`` and ``state``, before 122a6b9); both are detected.
+
+Fronts: ``big``, the paper box's 98304 leaves pinned (40 substeps, a small random velocity
+field); ``realtime_box``, the front of ``bench/realtime.py``'s box scene at t = 1.83 s of its
+push (mixed levels, several rate classes, hanging vertices), one frame of substeps. Not a
+timed test: it prints figures.
+"""
+
+import argparse
+import importlib
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numba
+import numpy as np
+
+from _common import parse_bench_args, write_results
+from tet_adaptive_ros.sim import Simulator, kernels
+
+RATE = 60.0
+
+
+def load_other(path):
+    """Import the other ``kernels.py`` (a file, or a checkout root) as a top-level module."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "tet_adaptive_ros" / "sim" / "kernels.py"
+    if not path.is_file():
+        raise SystemExit(f"kernel_ab: no kernels.py at {path}")
+    if "kernels" in sys.modules:
+        raise SystemExit("kernel_ab: a module named 'kernels' is already imported")
+    sys.path.insert(0, str(path.parent))
+    try:
+        return importlib.import_module("kernels")
+    finally:
+        sys.path.pop(0)
+
+
+def commit_of(folder):
+    """Return the short commit of the git checkout holding ``folder`` (None if it is not one)."""
+    try:
+        res = subprocess.run(["git", "-C", str(folder), "rev-parse", "--short", "HEAD"], capture_output=True,
+                             text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return res.stdout.strip() or None if res.returncode == 0 else None
+
+
+def big_front():
+    """Return ``(simulator, n_sub, dt)``: the paper box's leaves pinned, a small random velocity field."""
+    from kernel import WALL, box_tree
+    sim = Simulator(box_tree((16, 4, 4), 2), {"mode": "finest", "fixed": WALL})
+    rng = np.random.default_rng(0)
+    sim._v[:] = np.where(sim.layout.free[:, None], 1e-3 * rng.standard_normal(sim._v.shape), 0.0)
+    return sim, 40, 1e-5
+
+
+def realtime_box_front(frames=110):
+    """Return ``(simulator, n_sub, dt)`` at frame ``frames`` of ``bench/realtime.py``'s box scene and push."""
+    import realtime as rt
+    from tet_adaptive_ros.material import Region
+    from tet_adaptive_ros.sim import sim_config_from_dict
+    tree, simulation, spec = rt.load("box")
+    sim = Simulator(tree, sim_config_from_dict(simulation))
+    probe = spec["probe"]
+    sim.add_handle("bench_probe", region=Region(name="bench_probe", shape="sphere", youngs=1.0, poisson=0.3,
+                                                params={"center": list(probe["center"]), "radius": probe["radius"]}))
+    force = np.asarray(spec["force"], dtype=np.float64)
+    sim.warm_up()
+    for k in range(frames):
+        t = k / RATE
+        ramp = np.clip((t - rt.PUSH_START) / rt.PUSH_RAMP, 0.0, 1.0) if t < rt.PUSH_END else 0.0
+        sim.set_handle_force("bench_probe", force=ramp * force)
+        sim.step(1.0 / RATE)
+    n_sub = sim._fine_substeps(1.0 / RATE)
+    return sim, n_sub, 1.0 / RATE / n_sub
+
+
+def compare(other, sim, n_sub, dt, threads, pairs):
+    """Time ``pairs`` alternating calls of the other and this ``advance`` from the same state; return figures."""
+    lay, cfg, m = sim.layout, sim.config, sim.model
+    n = len(lay.active)
+    x0, v0 = sim._x.copy(), sim._v.copy()
+    f_ext = np.zeros((n, 3))
+    fbuf, f, strain = np.zeros_like(sim._fbuf), np.zeros_like(sim._f), np.zeros_like(sim._strain)
+    state = kernels.make_state(lay.rest, x0, v0)
+    other_state = other.make_state(lay.rest, x0, v0) if hasattr(other, "make_state") else None
+
+    def tail():
+        return (m.C_table, m.C_packed, m.C_lame, m.C_isotropic, cfg.kelvin_voigt, fbuf, sim._chunk_vlo, sim._chunk_vhi,
+                f, f_ext, lay.inv_mass, lay.free, lay.hang, lay.hang_a, lay.hang_b, cfg.gravity, cfg.mass_damping,
+                sim.ground_z, cfg.friction, cfg.ground_enabled, strain, 10.0, threads)
+
+    def run(mod, st):
+        x, v = x0.copy(), v0.copy()
+        t0 = time.perf_counter()
+        if st is None:  # the arguments before the displacement state
+            mod.advance(n_sub, dt, lay.rate_offsets, lay.vert_offsets, lay.vert_rate, lay.local_tets, lay.tet_mat,
+                        x, v, lay.rest, *tail())
+        else:  # packing the state once a frame is part of the cost, as in Simulator._advance
+            mod.pack_state(lay.rest, x, v, st)
+            mod.advance(n_sub, dt, lay.rate_offsets, lay.vert_offsets, lay.vert_rate, lay.local_tets,
+                        lay.rest_shape, lay.tet_mat, st, x, v, lay.rest, *tail())
+        return time.perf_counter() - t0
+
+    R = len(lay.rate_offsets) - 2
+    updates = sum((n_sub >> r) * int(lay.rate_offsets[r + 1] - lay.rate_offsets[r]) for r in range(R + 1))
+    run(other, other_state)  # compiles or loads both before timing
+    run(kernels, state)
+    t_other, t_this = np.empty(pairs), np.empty(pairs)
+    for k in range(pairs):
+        t_other[k] = run(other, other_state)
+        t_this[k] = run(kernels, state)
+    ns_other, ns_this = t_other / updates * 1e9, t_this / updates * 1e9
+    return {"front_tets": int(len(lay.front_tets)), "rate_classes": np.diff(lay.rate_offsets).tolist(),
+            "hanging": int(len(lay.hang)), "substeps": int(n_sub), "tet_updates": int(updates),
+            "other_ns_per_tet_update": {"best": float(ns_other.min()), "median": float(np.median(ns_other))},
+            "this_ns_per_tet_update": {"best": float(ns_this.min()), "median": float(np.median(ns_this))},
+            "this_over_other_median": float(np.median(t_this / t_other))}
+
+
+FRONTS = {"big": big_front, "realtime_box": realtime_box_front}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--other", required=True, help="the other kernels.py, or a checkout holding one")
+    ap.add_argument("--json", help="write the figures to this file")
+    ap.add_argument("--threads", type=int, default=2, help="numba threads of both kernels")
+    ap.add_argument("--pairs", type=int, default=30)
+    ap.add_argument("--fronts", nargs="+", choices=sorted(FRONTS), default=["big", "realtime_box"])
+    args = parse_bench_args(ap, argv)
+    if args.pairs < 1 or not 1 <= args.threads <= numba.config.NUMBA_NUM_THREADS:
+        ap.error(f"--pairs must be >= 1 and --threads in [1, {numba.config.NUMBA_NUM_THREADS}]")
+    other = load_other(args.other)
+    out = {"other": os.path.abspath(other.__file__), "other_commit": commit_of(Path(other.__file__).parent),
+           "this_commit": commit_of(Path(__file__).parent), "threads": args.threads, "pairs": args.pairs}
+    for name in args.fronts:
+        sim, n_sub, dt = FRONTS[name]()
+        numba.set_num_threads(args.threads)
+        out[name] = compare(other, sim, n_sub, dt, args.threads, args.pairs)
+        print(f"{name}: this / other {out[name]['this_over_other_median']:.3f}", file=sys.stderr, flush=True)
+    write_results(out, args.json)
+
+
+if __name__ == "__main__":
+    main()
