@@ -7,7 +7,8 @@ On a shared VM the speed of separate runs drifts by 1.5x within minutes, so two 
 the kernel timed one after the other say little about a 10 % change. Here both run in the same
 process on the same front and state, alternating: each pair is an old call then a new one
 seconds apart, and the figure is the median over the pairs of new / old (with each side's
-best and median ns per tet update).
+best and median ns per tet update), and whether both stepped the same bits (``same_bits``, with
+the largest position difference).
 
 ``--other`` is a ``kernels.py`` file, or a checkout whose ``tet_adaptive_ros/sim/kernels.py``
 is meant. It is imported as a top-level module ``kernels`` (numba caches it beside its file).
@@ -118,22 +119,25 @@ def compare(other, sim, n_sub, dt, threads, pairs):
             mod.pack_state(lay.rest, x, v, st)
             mod.advance(n_sub, dt, lay.rate_offsets, lay.vert_offsets, lay.vert_rate, lay.local_tets,
                         lay.rest_shape, lay.tet_mat, st, x, v, lay.rest, *tail())
-        return time.perf_counter() - t0
+        return time.perf_counter() - t0, x, v
 
     R = len(lay.rate_offsets) - 2
     updates = sum((n_sub >> r) * int(lay.rate_offsets[r + 1] - lay.rate_offsets[r]) for r in range(R + 1))
-    run(other, other_state)  # compiles or loads both before timing
-    run(kernels, state)
+    _, x_other, v_other = run(other, other_state)  # compiles or loads both before timing
+    _, x_this, v_this = run(kernels, state)
     t_other, t_this = np.empty(pairs), np.empty(pairs)
     for k in range(pairs):
-        t_other[k] = run(other, other_state)
-        t_this[k] = run(kernels, state)
+        t_other[k] = run(other, other_state)[0]
+        t_this[k] = run(kernels, state)[0]
     ns_other, ns_this = t_other / updates * 1e9, t_this / updates * 1e9
     return {"front_tets": int(len(lay.front_tets)), "rate_classes": np.diff(lay.rate_offsets).tolist(),
             "hanging": int(len(lay.hang)), "substeps": int(n_sub), "tet_updates": int(updates),
             "other_ns_per_tet_update": {"best": float(ns_other.min()), "median": float(np.median(ns_other))},
             "this_ns_per_tet_update": {"best": float(ns_this.min()), "median": float(np.median(ns_this))},
-            "this_over_other_median": float(np.median(t_this / t_other))}
+            "this_over_other_median": float(np.median(t_this / t_other)),
+            # a pure speed change steps the same bits; a changed rounding shows here
+            "same_bits": bool(np.array_equal(x_this, x_other) and np.array_equal(v_this, v_other)),
+            "max_position_difference_m": float(np.abs(x_this - x_other).max())}
 
 
 FRONTS = {"big": big_front, "realtime_box": realtime_box_front}
