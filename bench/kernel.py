@@ -43,6 +43,18 @@ def box_tree(cells, levels):
     return cached_tree(scene, "paper_box")
 
 
+def pinned_box(tree):
+    """Return ``(simulator, rng)``: ``tree``'s finest level pinned, the wall fixed, a small random velocity field.
+
+    The velocities (1 mm/s, from ``np.random.default_rng(0)``, which is returned for further
+    draws) make the damping term work on non-zero data.
+    """
+    sim = Simulator(tree, {"mode": "finest", "fixed": WALL})
+    rng = np.random.default_rng(0)
+    sim._v[:] = np.where(sim.layout.free[:, None], 1e-3 * rng.standard_normal(sim._v.shape), 0.0)
+    return sim, rng
+
+
 def time_advance(sim, C_table, tet_mat, substeps, repeats):
     """Best wall time [s] of ``repeats`` calls of ``advance`` for ``substeps`` substeps."""
     lay, cfg = sim.layout, sim.config
@@ -144,9 +156,7 @@ def mid_fronts(substeps, repeats):
     out = {}
     for cells in MID_CELLS:
         scene = default_box_scene().with_overrides(body=BoxBody(cells=cells), levels=1)
-        sim = Simulator(build_tree(scene, progress=False)[0], {"mode": "finest", "fixed": WALL})
-        rng = np.random.default_rng(0)
-        sim._v[:] = np.where(sim.layout.free[:, None], 1e-3 * rng.standard_normal(sim._v.shape), 0.0)
+        sim, _ = pinned_box(build_tree(scene, progress=False)[0])
         n = len(sim.layout.front_tets)
         # the same work per run as the big front, so that timer and call overheads weigh the same
         k = max(substeps, substeps * 98304 // n)
@@ -171,12 +181,9 @@ def main():
     if args.threads:
         numba.set_num_threads(args.threads)
     tree = box_tree(tuple(args.cells), args.levels)
-    sim = Simulator(tree, {"mode": "finest", "fixed": WALL})
+    sim, rng = pinned_box(tree)
     lay, m = sim.layout, sim.model
     n_front = len(lay.front_tets)
-    # a small random velocity field so that the damping term works on non-zero data
-    rng = np.random.default_rng(0)
-    sim._v[:] = np.where(lay.free[:, None], 1e-3 * rng.standard_normal(sim._v.shape), 0.0)
     v0, x0 = sim._v.copy(), sim._x.copy()
 
     t_homog = time_advance(sim, m.C_table, lay.tet_mat, args.substeps, args.repeats)

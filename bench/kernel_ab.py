@@ -35,8 +35,6 @@ import numpy as np
 from _common import parse_bench_args, write_results
 from tet_adaptive_ros.sim import Simulator, kernels
 
-RATE = 60.0
-
 
 def load_other(path):
     """Import the other ``kernels.py`` (a file, or a checkout root) as a top-level module."""
@@ -66,32 +64,23 @@ def commit_of(folder):
 
 def big_front():
     """Return ``(simulator, n_sub, dt)``: the paper box's leaves pinned, a small random velocity field."""
-    from kernel import WALL, box_tree
-    sim = Simulator(box_tree((16, 4, 4), 2), {"mode": "finest", "fixed": WALL})
-    rng = np.random.default_rng(0)
-    sim._v[:] = np.where(sim.layout.free[:, None], 1e-3 * rng.standard_normal(sim._v.shape), 0.0)
-    return sim, 40, 1e-5
+    from kernel import box_tree, pinned_box
+    return pinned_box(box_tree((16, 4, 4), 2))[0], 40, 1e-5
 
 
 def realtime_box_front(frames=110):
     """Return ``(simulator, n_sub, dt)`` at frame ``frames`` of ``bench/realtime.py``'s box scene and push."""
     import realtime as rt
-    from tet_adaptive_ros.material import Region
     from tet_adaptive_ros.sim import sim_config_from_dict
     tree, simulation, spec = rt.load("box")
     sim = Simulator(tree, sim_config_from_dict(simulation))
-    probe = spec["probe"]
-    sim.add_handle("bench_probe", region=Region(name="bench_probe", shape="sphere", youngs=1.0, poisson=0.3,
-                                                params={"center": list(probe["center"]), "radius": probe["radius"]}))
-    force = np.asarray(spec["force"], dtype=np.float64)
+    handle = rt.add_probe(sim, spec)
     sim.warm_up()
     for k in range(frames):
-        t = k / RATE
-        ramp = np.clip((t - rt.PUSH_START) / rt.PUSH_RAMP, 0.0, 1.0) if t < rt.PUSH_END else 0.0
-        sim.set_handle_force("bench_probe", force=ramp * force)
-        sim.step(1.0 / RATE)
-    n_sub = sim._fine_substeps(1.0 / RATE)
-    return sim, n_sub, 1.0 / RATE / n_sub
+        sim.set_handle_force(handle, force=rt.push_force(spec, k / rt.RATE))
+        sim.step(1.0 / rt.RATE)
+    n_sub = sim._fine_substeps(1.0 / rt.RATE)
+    return sim, n_sub, 1.0 / rt.RATE / n_sub
 
 
 def compare(other, sim, n_sub, dt, threads, pairs):

@@ -102,6 +102,30 @@ def load(name, liver_mesh=None):
     return tree, dict(scene.simulation or {}), spec
 
 
+def add_probe(sim, spec):
+    """Return the name of the handle a scene's scripted push acts on, adding it to ``sim`` when needed.
+
+    The scene's own handle where ``spec["probe"]`` names one it has; else a sphere made at run
+    time (a center and radius, or on the topmost rest point for a name the scene lacks).
+    """
+    probe = spec["probe"]
+    if isinstance(probe, str) and probe in sim.handle_names:
+        return probe
+    if isinstance(probe, str):
+        rest = sim.model.rest_positions
+        probe = dict(center=rest[np.argmax(rest[:, 2])].tolist(), radius=0.1 * sim.model.body_size)
+    handle = "bench_probe"
+    sim.add_handle(handle, region=Region(name=handle, shape="sphere", youngs=1.0, poisson=0.3,
+                                         params={"center": list(probe["center"]), "radius": probe["radius"]}))
+    return handle
+
+
+def push_force(spec, t):
+    """Return the scripted push (3,) [N] at time ``t`` [s]: ramped in from PUSH_START, held, released at PUSH_END."""
+    ramp = np.clip((t - PUSH_START) / PUSH_RAMP, 0.0, 1.0) if t < PUSH_END else 0.0
+    return ramp * np.asarray(spec["force"], dtype=np.float64)
+
+
 def run_once(tree, simulation, spec, duration, threads=None, snapshots=()):
     """Run a scene once, unpaced, and return its figures; ``threads``: numba threads (None: as they are).
 
@@ -113,24 +137,12 @@ def run_once(tree, simulation, spec, duration, threads=None, snapshots=()):
         numba.set_num_threads(threads)
     try:
         sim = Simulator(tree, sim_config_from_dict(simulation))
-        probe = spec["probe"]
-        if isinstance(probe, str) and probe in sim.handle_names:
-            handle = probe
-        else:  # a sphere made at run time (a scene without the named handle: on its topmost point)
-            if isinstance(probe, str):
-                rest = sim.model.rest_positions
-                probe = dict(center=rest[np.argmax(rest[:, 2])].tolist(), radius=0.1 * sim.model.body_size)
-            handle = "bench_probe"
-            sim.add_handle(handle, region=Region(name=handle, shape="sphere", youngs=1.0, poisson=0.3,
-                                                 params={"center": list(probe["center"]), "radius": probe["radius"]}))
-        force = np.asarray(spec["force"], dtype=np.float64)
+        handle = add_probe(sim, spec)
         sim.warm_up()
         n = int(round(duration * RATE))
         walls, stats, positions = [], [], {}
         for k in range(n):
-            t = k / RATE
-            ramp = np.clip((t - PUSH_START) / PUSH_RAMP, 0.0, 1.0) if t < PUSH_END else 0.0
-            sim.set_handle_force(handle, force=ramp * force)
+            sim.set_handle_force(handle, force=push_force(spec, k / RATE))
             t0 = time.perf_counter()
             st = sim.step(1.0 / RATE)
             walls.append(time.perf_counter() - t0)
