@@ -491,6 +491,24 @@ def test_warm_up_says_when_it_will_compile(tree_l1, monkeypatch):
     assert len(said) == 1
 
 
+def test_warm_up_says_when_nothing_holds_the_body(tree_l1):
+    """A bare tree (no fixed region, no ground) is told it falls, and it does: at g, as one rigid body."""
+    said = []
+    free = Simulator(tree_l1, {"mode": "finest"})
+    free.warm_up(log=said.append)
+    assert any("falls freely" in m for m in said), said
+    z0 = free.vertex_positions()[:, 2]
+    n = [free.step(1 / 60).substeps for _ in range(6)]
+    drop = z0 - free.vertex_positions()[:, 2]
+    steps = sum(n)  # symplectic Euler: v kicks first, so N equal steps drop g T^2 (1 + 1/N) / 2
+    assert len(set(n)) == 1 and drop.mean() == pytest.approx(0.5 * 9.81 * 0.1 ** 2 * (1 + 1 / steps), rel=1e-9)
+    assert np.ptp(drop) < 1e-9
+    for held in ({"fixed": WALL}, {"ground": {"enabled": True}}, {"gravity": [0.0, 0.0, 0.0]}):
+        said = []
+        Simulator(tree_l1, dict(held, mode="finest")).warm_up(log=said.append)
+        assert not any("falls freely" in m for m in said), (held, said)
+
+
 _NO_COMPILE_AFTER_WARM_UP = r"""
 import sys
 import numpy as np
@@ -509,7 +527,12 @@ tree = build_tree(cfg, progress=False)[0]
 sim = Simulator(tree, {"mode": "adaptive", "fixed": [{"box": {"min": [-1, -1, -1], "max": [1e-6, 1, 1]}}],
                        "handles": [{"name": "tip", "box": {"min": [0.39, -1, -1], "max": [1, 1, 1]}}]})
 assert set(sim.model.tree.tet_level[sim.front_tets].tolist()) == {0}, "starts at its coarsest level"
+said_cold = kernels.cache_is_warm() is False
 sim.warm_up()
+compiled = sorted(k for m in (front, kernels, offsets, implicit) for k, d in vars(m).items()
+                  if isinstance(d, CPUDispatcher) and sum(d.stats.cache_misses.values()))
+# what warm_up's log says must be what happens: cold exactly when something compiles
+assert said_cold == bool(compiled), (said_cold, compiled)
 before = loaded()
 refined = coarsened = 0
 for k in range(60):
@@ -527,7 +550,8 @@ def test_no_kernel_compiles_in_a_frame_after_warm_up():
     """A body that starts at its coarsest level loads every switching kernel in warm_up, not in its first refinement.
 
     In a fresh process (a dispatcher's loaded signatures are per process): after warm_up, frames that
-    refine and coarsen add no compiled or loaded kernel version, so none can stall a running frame.
+    refine and coarsen add no compiled or loaded kernel version, so none can stall a running frame;
+    and ``kernels.cache_is_warm()`` said cold exactly when warm_up compiled something.
     """
     import subprocess
     import sys

@@ -640,4 +640,4 @@ def cache_is_warm():
 
     The same reading of numba's cache index as :func:`~tet_adaptive_ros.sim.kernels.cache_is_warm`.
     """
-    return cached_in_index((implicit_advance, reduced_forces, reduced_tangent))
+    return cached_in_index((implicit_advance,))

@@ -875,11 +875,14 @@ def cache_is_warm():
     ``Simulator.warm_up()`` compiles them, which takes minutes on a small machine; callers say
     so before it starts. Reads numba's cache index (``Dispatcher._cache``: an index that is
     missing, of another numba version or of another source stamp loads as empty). That API is
-    not public, hence the None when it is not there.
+    not public, hence the None when it is not there. Only the entry points the stepping path
+    calls from Python are read: a cached caller holds its callees' code, and numba writes a
+    callee's own index only when it compiles it, so a callee's index can be empty (or of another
+    source stamp) while nothing needs compiling.
     """
     from . import front
 
-    return cached_in_index((advance, _chunk_forces, front._tet_strain))
+    return cached_in_index((advance, pack_state, chunk_vertex_ranges, front._tet_strain))
 
 
 def cached_in_index(dispatchers):

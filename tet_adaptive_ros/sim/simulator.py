@@ -708,7 +708,9 @@ class Simulator:
 
         This loads (or compiles) every kernel of the stepping and switching path before the
         first real frame. The state is unchanged afterwards. ``log(message)``, when given, is
-        told first if numba's cache is cold (a fresh install: compiling takes minutes).
+        told first if numba's cache is cold (a fresh install: compiling takes minutes), then
+        what the user should know before the body moves: nothing holds it (it falls freely),
+        coarse tets that cannot carry their leaves.
         """
         cold = kernels.cache_is_warm() is False
         if self.config.integrator == "implicit":  # its kernels are compiled on their first use
@@ -717,6 +719,12 @@ class Simulator:
             log("compiling the simulation kernels: the first run after an install or upgrade takes a few "
                 "minutes, later starts load them from numba's cache in seconds")
         if log is not None:
+            cfg = self.config
+            if not self.fixed.any() and not cfg.ground_enabled and np.any(cfg.gravity != 0.0):
+                # a tree built from a bare mesh has an empty simulation block: say why it drops away
+                log(f"nothing holds the body (no simulation.fixed region, ground plane off): it falls freely "
+                    f"under gravity ({', '.join(f'{g:g}' for g in cfg.gravity)}) m/s^2; set simulation.fixed, or "
+                    f"simulation.ground {{enabled: true}} to rest it on the plane z = {self.ground_z:.4g} m")
             held = self.untrusted_coarse_tets()
             if held["tets"]:
                 where = (f"the {self.config.mode} front keeps them finer" if self.config.mode == "adaptive"
