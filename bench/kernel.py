@@ -51,28 +51,26 @@ def pinned_box(tree):
     """
     sim = Simulator(tree, {"mode": "finest", "fixed": WALL})
     rng = np.random.default_rng(0)
-    sim._v[:] = np.where(sim.layout.free[:, None], 1e-3 * rng.standard_normal(sim._v.shape), 0.0)
+    v = sim.front_velocities  # a view: the state the kernel steps
+    v[:] = np.where(sim.layout.free[:, None], 1e-3 * rng.standard_normal(v.shape), 0.0)
     return sim, rng
 
 
 def time_advance(sim, C_table, tet_mat, substeps, repeats):
-    """Best wall time [s] of ``repeats`` calls of ``advance`` for ``substeps`` substeps."""
-    lay, cfg = sim.layout, sim.config
-    f_ext = np.zeros_like(sim._x)
-    packed = kernels.pack_materials(C_table)
-    state = kernels.make_state(lay.rest, sim._x, sim._v)
+    """Best wall time [s] of ``repeats`` calls of ``advance`` for ``substeps`` substeps.
+
+    Steps copies of the simulator's state (its own stays as it was), with materials ``C_table``
+    indexed by ``tet_mat``, the ground off and a strain limit that never trips.
+    """
+    args = sim.explicit_kernel_arguments(substeps, 1e-5, numba.get_num_threads())
+    args.update(zip(("Cp", "Ciso", "iso"), kernels.pack_materials(C_table)), C=C_table, tet_mat=tet_mat,
+                ground_z=0.0, friction=0.0, use_ground=False, strain_limit=10.0)
+    X = sim.layout.rest
 
     def run(n):
-        kernels.pack_state(lay.rest, sim._x, sim._v, state)  # as Simulator._advance does once a frame
-        # same arguments as Simulator.step (ground off, a strain limit that never trips)
-        return kernels.advance(n, 1e-5, lay.rate_offsets, lay.vert_offsets, lay.vert_rate, lay.local_tets,
-                               lay.rest_shape, tet_mat, state,
-                               sim._x, sim._v, lay.rest, C_table,
-                               *packed,
-                               cfg.kelvin_voigt, sim._fbuf, sim._chunk_vlo, sim._chunk_vhi, sim._f, f_ext,
-                               lay.inv_mass, lay.free,
-                               lay.hang, lay.hang_a, lay.hang_b, cfg.gravity, cfg.mass_damping,
-                               0.0, 0.0, False, sim._strain, 10.0, numba.get_num_threads())
+        kernels.pack_state(X, args["x"], args["v"], args["state"])  # as Simulator._advance does once a frame
+        args["n_sub"] = n
+        return kernels.advance(*args.values())
 
     run(5)
     best = np.inf
@@ -123,7 +121,9 @@ def kernel_parts(sim, repeats):
 
     lay = sim.layout
     n, nv = len(lay.front_tets), len(lay.active)
-    state = K.make_state(lay.rest, sim._x, sim._v)
+    state = K.make_state(lay.rest, sim.front_positions, sim.front_velocities)
+    ka = sim.explicit_kernel_arguments(0, 0.0)
+    vlo, vhi = ka["vlo"], ka["vhi"]
     G = np.zeros(K._ROWS * B, dtype=np.float32)
     K._gather(G, 0, B, lay.local_tets, lay.tet_mat, lay.tet_mat[0], state, lay.rest_shape, True)
     buf, fbuf, f = np.zeros((nv, 3)), np.zeros((K.N_CHUNKS, nv, 3)), np.zeros((nv, 3))
@@ -131,8 +131,8 @@ def kernel_parts(sim, repeats):
     runs = {"gather": lambda: gather(G.copy(), lay.local_tets, lay.tet_mat, state, lay.rest_shape, n),
             "compute": lambda: compute(G, n, sim.model.C_table, sim.config.kelvin_voigt),
             "scatter": lambda: scatter(G, lay.local_tets, buf, n),
-            "vertex_pass": lambda: K._step_vertices(0, nv, 1e-7, fbuf, f, sim._chunk_vlo[depth],
-                                                    sim._chunk_vhi[depth], f, lay.vert_rate, state.copy(),
+            "vertex_pass": lambda: K._step_vertices(0, nv, 1e-7, fbuf, f, vlo[depth],
+                                                    vhi[depth], f, lay.vert_rate, state.copy(),
                                                     lay.inv_mass, lay.free, sim.config.gravity, 0.0, 0.0, 0.0,
                                                     False, True, True)}
     out = {}
@@ -184,24 +184,19 @@ def main():
     sim, rng = pinned_box(tree)
     lay, m = sim.layout, sim.model
     n_front = len(lay.front_tets)
-    v0, x0 = sim._v.copy(), sim._x.copy()
-
     t_homog = time_advance(sim, m.C_table, lay.tet_mat, args.substeps, args.repeats)
-    sim._x[:], sim._v[:] = x0, v0
     # every front tet its own row: C scaled by a distinct factor close to 1 (stays isotropic
     # and SPD), as an inhomogeneous body's leaves have
     scale = 1.0 + 1e-3 * rng.random(n_front)
     C_distinct = np.ascontiguousarray(m.C_table[lay.tet_mat] * scale[:, None, None])
     mat_distinct = np.arange(n_front, dtype=np.int32)
     t_dist = time_advance(sim, C_distinct, mat_distinct, args.substeps, args.repeats)
-    sim._x[:], sim._v[:] = x0, v0
     # every tet its own anisotropic row (a small symmetric perturbation), as estimated coarse
     # tets of an inhomogeneous body have: the general 21-entry path
     P = 1e-3 * rng.standard_normal((n_front, 6, 6))
     C_aniso = np.ascontiguousarray(C_distinct + C_distinct[:, :1, :1] * (P + np.swapaxes(P, 1, 2)) * 0.5)
     t_aniso = time_advance(sim, C_aniso, mat_distinct, args.substeps, args.repeats)
 
-    sim._x[:], sim._v[:] = x0, v0
     t_call = time_advance(sim, m.C_table, lay.tet_mat, 0, 20 * args.repeats)
 
     per = args.substeps * n_front

@@ -79,45 +79,39 @@ def realtime_box_front(frames=110):
     for k in range(frames):
         sim.set_handle_force(handle, force=rt.push_force(spec, k / rt.RATE))
         sim.step(1.0 / rt.RATE)
-    n_sub = sim._fine_substeps(1.0 / rt.RATE)
+    n_sub = sim.fine_substeps(1.0 / rt.RATE)
     return sim, n_sub, 1.0 / rt.RATE / n_sub
 
 
 def compare(other, sim, n_sub, dt, threads, pairs):
     """Time ``pairs`` alternating calls of the other and this ``advance`` from the same state; return figures."""
-    lay, cfg, m = sim.layout, sim.config, sim.model
-    n = len(lay.active)
-    x0, v0 = sim._x.copy(), sim._v.copy()
-    f_ext = np.zeros((n, 3))
-    fbuf, f, strain = np.zeros_like(sim._fbuf), np.zeros_like(sim._f), np.zeros_like(sim._strain)
-    state = kernels.make_state(lay.rest, x0, v0)
+    lay = sim.layout
+    args = sim.explicit_kernel_arguments(n_sub, dt, threads)  # copies: each run starts from x0, v0
+    args["strain_limit"] = 10.0
+    x0, v0 = args["x"].copy(), args["v"].copy()
+    tail = list(args.values())[list(args).index("C"):]
     other_state = other.make_state(lay.rest, x0, v0) if hasattr(other, "make_state") else None
-
-    def tail():
-        return (m.C_table, m.C_packed, m.C_lame, m.C_isotropic, cfg.kelvin_voigt, fbuf, sim._chunk_vlo, sim._chunk_vhi,
-                f, f_ext, lay.inv_mass, lay.free, lay.hang, lay.hang_a, lay.hang_b, cfg.gravity, cfg.mass_damping,
-                sim.ground_z, cfg.friction, cfg.ground_enabled, strain, 10.0, threads)
 
     def run(mod, st):
         x, v = x0.copy(), v0.copy()
         t0 = time.perf_counter()
         if st is None:  # the arguments before the displacement state
             mod.advance(n_sub, dt, lay.rate_offsets, lay.vert_offsets, lay.vert_rate, lay.local_tets, lay.tet_mat,
-                        x, v, lay.rest, *tail())
+                        x, v, lay.rest, *tail)
         else:  # packing the state once a frame is part of the cost, as in Simulator._advance
             mod.pack_state(lay.rest, x, v, st)
             mod.advance(n_sub, dt, lay.rate_offsets, lay.vert_offsets, lay.vert_rate, lay.local_tets,
-                        lay.rest_shape, lay.tet_mat, st, x, v, lay.rest, *tail())
+                        lay.rest_shape, lay.tet_mat, st, x, v, lay.rest, *tail)
         return time.perf_counter() - t0, x, v
 
     R = len(lay.rate_offsets) - 2
     updates = sum((n_sub >> r) * int(lay.rate_offsets[r + 1] - lay.rate_offsets[r]) for r in range(R + 1))
     _, x_other, v_other = run(other, other_state)  # compiles or loads both before timing
-    _, x_this, v_this = run(kernels, state)
+    _, x_this, v_this = run(kernels, args["state"])
     t_other, t_this = np.empty(pairs), np.empty(pairs)
     for k in range(pairs):
         t_other[k] = run(other, other_state)[0]
-        t_this[k] = run(kernels, state)[0]
+        t_this[k] = run(kernels, args["state"])[0]
     ns_other, ns_this = t_other / updates * 1e9, t_this / updates * 1e9
     return {"front_tets": int(len(lay.front_tets)), "rate_classes": np.diff(lay.rate_offsets).tolist(),
             "hanging": int(len(lay.hang)), "substeps": int(n_sub), "tet_updates": int(updates),

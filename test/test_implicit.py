@@ -35,6 +35,7 @@ class _Front:
         self.iso = m.C_isotropic if iso is None else iso
         self.n = len(lay.active)
         self.nF = len(lay.front_tets)
+        self.B, self.vol = imp.front_arrays(m, lay)
         self.fbuf = np.zeros((imp.N_CHUNKS, self.n, 3))
         self.vlo, self.vhi = imp.chunk_ranges(lay.local_tets, self.n, imp.N_CHUNKS)
         self.Fs = np.zeros((self.nF, 9))
@@ -44,7 +45,7 @@ class _Front:
     def forces(self, x, v, beta=0.0, spd=False):
         out = np.zeros((self.n, 3))
         lay = self.lay
-        imp.reduced_forces(lay.local_tets, lay.tet_mat, self.sim._implicit_B, self.sim._implicit_vol, self.C,
+        imp.reduced_forces(lay.local_tets, lay.tet_mat, self.B, self.vol, self.C,
                            self.Ciso, self.iso, beta, x, v, lay.hang, lay.hang_a, lay.hang_b, self.fbuf, self.vlo,
                            self.vhi, self.Fs, self.Sg, self.strain, out, 1, spd)
         return out
@@ -52,7 +53,7 @@ class _Front:
     def tangent(self, p, a_geo, a_mat):
         out = np.zeros((self.n, 3))
         lay = self.lay
-        imp.reduced_tangent(lay.local_tets, lay.tet_mat, self.sim._implicit_B, self.sim._implicit_vol, self.C,
+        imp.reduced_tangent(lay.local_tets, lay.tet_mat, self.B, self.vol, self.C,
                             self.Ciso, self.iso, self.Fs, self.Sg, p.copy(), a_geo, a_mat, lay.hang, lay.hang_a,
                             lay.hang_b, self.fbuf, self.vlo, self.vhi, out, 1)
         return out
@@ -60,7 +61,7 @@ class _Front:
     def diagonal(self, a_geo, a_mat):
         out = np.zeros((self.n, 3))
         lay = self.lay
-        imp.reduced_diagonal(lay.local_tets, lay.tet_mat, self.sim._implicit_B, self.sim._implicit_vol, self.C,
+        imp.reduced_diagonal(lay.local_tets, lay.tet_mat, self.B, self.vol, self.C,
                              self.Ciso, self.iso, self.Fs, self.Sg, a_geo, a_mat, lay.hang, lay.hang_a, lay.hang_b,
                              self.fbuf, self.vlo, self.vhi, out, 1)
         return out
@@ -73,7 +74,7 @@ class _Front:
 
 def _deformed(front, rng, scale=0.03):
     """Return a random deformation (hanging vertices on their edges) of the front's rest state."""
-    x = front.sim._x + rng.normal(scale=scale * 0.05, size=front.sim._x.shape)
+    x = front.sim.front_positions + rng.normal(scale=scale * 0.05, size=front.sim.front_positions.shape)
     return front.prolong(x)
 
 
@@ -118,22 +119,18 @@ def test_tangent_equals_finite_difference_of_the_force_on_a_mixed_front(tree_l1,
     one.nF = 1
     one.Fs, one.Sg, one.strain = np.zeros((1, 9)), np.zeros((1, 6)), np.zeros((1, 6))
     one.vlo, one.vhi = imp.chunk_ranges(one.lay.local_tets, one.n, imp.N_CHUNKS)
-    B_all, vol_all = sim._implicit_B, sim._implicit_vol
-    sim._implicit_B, sim._implicit_vol = B_all[t:t + 1], vol_all[t:t + 1]
-    try:
-        fd = -(one.forces(x + 1e-6 * p, v) - one.forces(x - 1e-6 * p, v)) / 2e-6
-        one.forces(x, v)
-        kp = one.tangent(p, 1.0, 1.0)
-        assert np.abs(kp - fd).max() < 1e-6 * np.abs(fd).max()
-        # the diagonal is the tangent's: e_i.K e_i for each of the tet's 12 entries
-        diag = one.diagonal(1.0, 1.0)
-        for node in lay.local_tets[t]:
-            for d in range(3):
-                e = np.zeros_like(x)
-                e[node, d] = 1.0
-                assert one.tangent(e, 1.0, 1.0)[node, d] == pytest.approx(diag[node, d], rel=1e-10)
-    finally:
-        sim._implicit_B, sim._implicit_vol = B_all, vol_all
+    one.B, one.vol = one.B[t:t + 1], one.vol[t:t + 1]
+    fd = -(one.forces(x + 1e-6 * p, v) - one.forces(x - 1e-6 * p, v)) / 2e-6
+    one.forces(x, v)
+    kp = one.tangent(p, 1.0, 1.0)
+    assert np.abs(kp - fd).max() < 1e-6 * np.abs(fd).max()
+    # the diagonal is the tangent's: e_i.K e_i for each of the tet's 12 entries
+    diag = one.diagonal(1.0, 1.0)
+    for node in lay.local_tets[t]:
+        for d in range(3):
+            e = np.zeros_like(x)
+            e[node, d] = 1.0
+            assert one.tangent(e, 1.0, 1.0)[node, d] == pytest.approx(diag[node, d], rel=1e-10)
 
 
 def test_damping_tangent_equals_finite_difference_in_velocity(tree_l1):
@@ -159,7 +156,7 @@ def test_spd_shift_keeps_the_operator_positive_and_is_exact_without_compression(
     rng = np.random.default_rng(7)
     free = sim.layout.free
     # a strongly compressed state: the exact geometric stiffness is indefinite there
-    x = front.prolong(sim._x * 0.6 + rng.normal(scale=2e-3, size=sim._x.shape))
+    x = front.prolong(sim.front_positions * 0.6 + rng.normal(scale=2e-3, size=sim.front_positions.shape))
     front.forces(x, np.zeros_like(x), spd=False)
     exact_min = min(np.sum(p * front.tangent(p, 1.0, 0.0)) for p in
                     (front.prolong(np.where(free[:, None], rng.normal(size=x.shape), 0.0)) for _ in range(20)))
@@ -171,7 +168,7 @@ def test_spd_shift_keeps_the_operator_positive_and_is_exact_without_compression(
         assert np.sum(p * front.tangent(p, 1.0, 1.0)) > 0.0
     assert np.all(front.diagonal(1.0, 1.0)[free] > 0)
     # uniform stretch: S is positive, no shift, the SPD tangent is the exact one
-    x = front.prolong(sim._x * np.array([1.02, 1.01, 1.03]))
+    x = front.prolong(sim.front_positions * np.array([1.02, 1.01, 1.03]))
     front.forces(x, np.zeros_like(x), spd=False)
     p = front.prolong(rng.normal(size=x.shape))
     exact = front.tangent(p, 1.0, 1.0)
@@ -188,11 +185,11 @@ def test_cg_reaches_its_tolerance_on_the_newton_system(tree_l1):
         _kick(sim)
         front = _Front(sim)
         cfg, lay = sim.config, sim.layout
-        x0, v0 = sim._x.copy(), sim._v.copy()
+        x0, v0 = sim.front_positions.copy(), sim.front_velocities.copy()
         h = 1 / 60
         sim.step(h)
         assert sim.implicit_stats[imp.STAT_CG_UNCONVERGED] == 0 and sim.implicit_stats[imp.STAT_CG_BREAKDOWN] == 0
-        dv = sim._dv
+        dv = sim.implicit_warm_start
         fint = front.forces(x0 + h * v0, v0, cfg.kelvin_voigt, spd=True)
         mass, free, c = lay.mass[:, None], lay.free[:, None], cfg.mass_damping
         R = np.where(free, -h * (fint + mass * cfg.gravity) + h * c * mass * v0, 0.0)
@@ -293,7 +290,7 @@ def test_guard_retries_with_more_steps_then_resets():
     assert not np.isnan(sim.energy()["total"])
     # NaN from a non-finite state is caught the same way
     sim = _implicit(tree, **cfg)
-    sim._x[sim.layout.free.nonzero()[0][0]] = np.nan
+    sim.front_positions[sim.layout.free.nonzero()[0][0]] = np.nan
     st = sim.step(1 / 30)
     assert st.guard_events > 0 and st.guard_resets == 1
 
@@ -319,7 +316,7 @@ def test_adaptive_snapshot_restore_and_handles_with_implicit(tree_l1):
     assert (sim.vertex_positions() - tree_l1.rest_positions)[tip, 2].mean() < 0
     sim.reset()
     assert np.allclose(sim.vertex_positions(), tree_l1.rest_positions, rtol=0, atol=1e-15)
-    assert not sim._dv.any()
+    assert not sim.implicit_warm_start.any()
     # switching the integrator at run time rebuilds the rate classes
     sim.config = validate_sim_update(sim.config, {"integrator": "explicit"})
     sim.set_handle_force("tip", force=[0, 0, -5.0])
@@ -393,7 +390,7 @@ def test_recorded_snapshot_keeps_the_warm_start(tree_l1):
     sim.set_front(_mixed_front(tree_l1))
     for _ in range(3):
         sim.step(1 / 60)
-    assert sim._dv.any()
+    assert sim.implicit_warm_start.any()
     data = snapshot_to_bytes(sim.snapshot())
     sim.step(1 / 60)
     x = sim.vertex_positions()

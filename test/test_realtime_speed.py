@@ -200,25 +200,18 @@ def test_same_bits_whatever_the_threads_and_the_slices_of_a_frame():
 
 def _advance_from(sim, n_sub, threads, cap, strain_limit):
     """Run the substep kernel once from the simulator's state; return (done, peak, x, v, strains, force buffers)."""
-    lay, cfg, m = sim.layout, sim.config, sim.model
-    x, v = sim._x.copy(), sim._v.copy()
-    strain = np.zeros_like(sim._strain)
-    f_ext = np.zeros_like(x)
+    f_ext = np.zeros_like(sim.front_positions)
     f_ext[:, 2] = -0.5
-    fbuf = np.zeros_like(sim._fbuf)
+    args = sim.explicit_kernel_arguments(n_sub, 2e-5, threads, f_ext)  # copies: the simulator is not touched
+    args["strain_out"][:] = 0.0
+    args["strain_limit"] = strain_limit
     before = numba.get_num_threads()
     numba.set_num_threads(cap)
     try:
-        done, peak = kernels.advance(
-            n_sub, 2e-5, lay.rate_offsets, lay.vert_offsets, lay.vert_rate, lay.local_tets, lay.rest_shape, lay.tet_mat,
-            kernels.make_state(lay.rest, x, v), x, v, lay.rest, m.C_table, m.C_packed, m.C_lame, m.C_isotropic,
-            cfg.kelvin_voigt, fbuf,
-            sim._chunk_vlo, sim._chunk_vhi, np.zeros_like(sim._f), f_ext, lay.inv_mass, lay.free, lay.hang,
-            lay.hang_a, lay.hang_b, cfg.gravity,
-            cfg.mass_damping, sim.ground_z, cfg.friction, cfg.ground_enabled, strain, strain_limit, threads)
+        done, peak = kernels.advance(*args.values())
     finally:
         numba.set_num_threads(before)
-    return done, peak, x, v, strain, fbuf
+    return done, peak, args["x"], args["v"], args["strain_out"], args["fbuf"]
 
 
 @pytest.mark.skipif(numba.config.NUMBA_NUM_THREADS < 2, reason="needs two numba threads")

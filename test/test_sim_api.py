@@ -179,3 +179,32 @@ def test_set_state_keeps_hanging_vertices_on_their_edges(tree_l1):
     np.testing.assert_allclose(got[lay.hang], 0.5 * (got[lay.hang_a] + got[lay.hang_b]), atol=1e-15)
     with pytest.raises(InputError, match="finite array"):
         sim.set_state(velocities=np.full(x.shape, np.nan))
+
+
+def test_explicit_kernel_arguments_step_a_frame_as_step_does(tree_l1):
+    """One call of the kernel with the public arguments is bitwise the frame step() takes, and touches nothing.
+
+    On a mixed front (rate classes, hanging vertices), with gravity and a kick: what kernel tests and
+    benchmarks call instead of the simulator's private buffers.
+    """
+    from tet_adaptive_ros.sim import kernels
+
+    sim = Simulator(tree_l1, {"mode": "level", "fixed": WALL, "damping": {"kelvin_voigt": 1e-3}})
+    sim.set_front(_mixed_front(tree_l1))
+    assert len(sim.layout.hang) and len(sim.layout.rate_offsets) > 2
+    free = sim.layout.free
+    sim.front_velocities[free] = np.random.default_rng(3).normal(scale=0.05, size=(int(free.sum()), 3))
+    sim.step(1 / 60)  # a deformed, moving start
+    x0, v0 = sim.front_positions.copy(), sim.front_velocities.copy()
+    n_sub = sim.fine_substeps(1 / 60)
+    args = sim.explicit_kernel_arguments(n_sub, 1 / 60 / n_sub)
+    assert list(args) == list(kernels.advance.py_func.__code__.co_varnames[:len(args)])
+    done, _ = kernels.advance(*args.values())
+    assert done == n_sub
+    assert np.array_equal(sim.front_positions, x0) and np.array_equal(sim.front_velocities, v0)  # copies
+    st = sim.step(1 / 60)
+    assert st.substeps == n_sub
+    assert np.array_equal(sim.front_positions, args["x"]) and np.array_equal(sim.front_velocities, args["v"])
+    assert not args["fbuf"].any()  # the kernel leaves its buffers zero
+    # the front state is the simulator's own (a view): a velocity written there is stepped
+    assert sim.front_positions is sim.front_positions and not np.shares_memory(args["x"], sim.front_positions)

@@ -141,7 +141,8 @@ class Simulator:
         self._v = np.ascontiguousarray(self.velocities[lay.active])
         n = len(lay.active)
         self._f = np.zeros((n, 3))
-        self._state = kernels.make_state(lay.rest, self._x, self._v)  # the explicit kernel's, packed per frame
+        # the explicit kernel's vertex state, packed at each frame's start (an implicit layout has none)
+        self._state = None if self._layout_implicit else kernels.make_state(lay.rest, self._x, self._v)
         self._fbuf = np.zeros((kernels.N_CHUNKS, n, 3))  # the kernel keeps it zero between calls
         ranges = kernels.chunk_vertex_ranges(lay.rate_offsets, lay.local_tets, n, kernels.N_CHUNKS)
         self._chunk_vlo, self._chunk_vhi = ranges  # per depth and chunk: the vertices its tets touch
@@ -258,6 +259,55 @@ class Simulator:
         """(nF,) int32 global ids of the current front."""
         return self.layout.front_tets
 
+    @property
+    def front_positions(self):
+        """(n, 3) [m] positions of the front's vertices (``layout.active`` order): the array the kernels step.
+
+        A view, not a copy: what is written here is what the next frame steps, unchecked (for
+        kernel tests and benchmarks; :meth:`set_state` validates and keeps hanging vertices on
+        their edges).
+        """
+        return self._x
+
+    @property
+    def front_velocities(self):
+        """(n, 3) [m/s] velocities of the front's vertices, a view like :attr:`front_positions`."""
+        return self._v
+
+    @property
+    def implicit_warm_start(self):
+        """(n, 3) [m/s] the last implicit step's velocity change (its CG's warm start; zero on a new front), a copy."""
+        return self._dv.copy()
+
+    def explicit_kernel_arguments(self, n_sub, dt, threads=1, f_ext=None, own=False):
+        """Return the arguments of :func:`~tet_adaptive_ros.sim.kernels.advance` on this front, a dict in its order.
+
+        ``n_sub`` fine substeps of ``dt`` seconds on ``threads`` numba threads, external forces
+        ``f_ext`` (n, 3) [N] (zero if None). With ``own`` False (the default) the arrays the
+        kernel steps (state, positions, velocities, force buffers, strains) are fresh copies of
+        the simulator's, so ``kernels.advance(*args.values())`` leaves the simulator as it was;
+        with True they are its own (what :meth:`step` passes). Entries can be replaced by name
+        before the call (another material table: ``C`` with its :func:`kernels.pack_materials`
+        views ``Cp``, ``Ciso``, ``iso``).
+        """
+        lay, cfg, m = self.layout, self.config, self.model
+        x, v = (self._x, self._v) if own else (self._x.copy(), self._v.copy())
+        if own:
+            state, fbuf, f, strain = self._state, self._fbuf, self._f, self._strain
+        else:
+            state = kernels.make_state(lay.rest, x, v)
+            fbuf, f, strain = np.zeros_like(self._fbuf), np.zeros_like(self._f), self._strain.copy()
+        return {"n_sub": int(n_sub), "dt": float(dt), "rate_offsets": lay.rate_offsets,
+                "vert_offsets": lay.vert_offsets, "vert_rate": lay.vert_rate, "local_tets": lay.local_tets,
+                "rest_shape": lay.rest_shape, "tet_mat": lay.tet_mat, "state": state, "x": x, "v": v,
+                "X": lay.rest, "C": m.C_table, "Cp": m.C_packed, "Ciso": m.C_lame, "iso": m.C_isotropic,
+                "beta": cfg.kelvin_voigt, "fbuf": fbuf, "vlo": self._chunk_vlo, "vhi": self._chunk_vhi, "f": f,
+                "f_ext": np.zeros_like(x) if f_ext is None else f_ext, "inv_mass": lay.inv_mass,
+                "free": lay.free, "hang": lay.hang, "hang_a": lay.hang_a, "hang_b": lay.hang_b,
+                "gravity": cfg.gravity, "mass_damping": cfg.mass_damping, "ground_z": self.ground_z,
+                "friction": cfg.friction, "use_ground": cfg.ground_enabled, "strain_out": strain,
+                "strain_limit": cfg.strain_limit, "threads": int(threads)}
+
     def set_front(self, front_tets):
         """Install a front (nF,) of global tet ids that covers the body once, e.g. to pin one in ``mode: level``.
 
@@ -333,7 +383,7 @@ class Simulator:
                 n_sub = cfg.steps_per_frame * (2 ** attempt)
             else:
                 # whole steps of the slowest class per frame, so that every class ends on the frame
-                n_sub = self._fine_substeps(frame_dt) * (2 ** attempt)
+                n_sub = self.fine_substeps(frame_dt) * (2 ** attempt)
             dt = frame_dt / n_sub
             f_ext = self._external_forces()
             advance = self._advance_implicit if is_implicit else self._advance
@@ -404,7 +454,7 @@ class Simulator:
         Returns ``(substeps done, tet updates, seconds)``. Slices start on steps of the slowest
         class, so the result is bitwise that of one call whatever the slicing.
         """
-        lay, cfg, m = self.layout, self.config, self.model
+        lay = self.layout
         cap = numba.get_num_threads()
         policy = self.thread_policy
         period = 1 << (len(lay.rate_offsets) - 2)
@@ -413,8 +463,8 @@ class Simulator:
         seconds = 0.0
         # the kernel's vertex state (displacements) lives through the frame's slices: x is
         # written out from it after each, and a slice never re-reads it (that would round)
-        state = self._state
-        kernels.pack_state(lay.rest, self._x, self._v, state)
+        args = self.explicit_kernel_arguments(n_sub, dt, f_ext=f_ext, own=True)
+        kernels.pack_state(lay.rest, self._x, self._v, args["state"])
         try:
             while True:
                 part = policy.next_slice()
@@ -422,15 +472,10 @@ class Simulator:
                     break
                 n, threads = part
                 numba.set_num_threads(threads)
+                args["n_sub"], args["threads"] = n, threads
                 t0 = time.perf_counter()
                 # the kernel's peak strain includes earlier firings; the frame reports each tet's last
-                k, _ = kernels.advance(
-                    n, dt, lay.rate_offsets, lay.vert_offsets, lay.vert_rate, lay.local_tets, lay.rest_shape,
-                    lay.tet_mat, state, self._x, self._v, lay.rest, m.C_table, m.C_packed, m.C_lame, m.C_isotropic,
-                    cfg.kelvin_voigt, self._fbuf, self._chunk_vlo, self._chunk_vhi, self._f, f_ext,
-                    lay.inv_mass, lay.free,
-                    lay.hang, lay.hang_a, lay.hang_b, cfg.gravity, cfg.mass_damping, self.ground_z,
-                    cfg.friction, cfg.ground_enabled, self._strain, cfg.strain_limit, threads)
+                k, _ = kernels.advance(*args.values())
                 elapsed = time.perf_counter() - t0
                 u = self._tet_updates(k)
                 policy.record(threads, elapsed, u)
@@ -481,8 +526,12 @@ class Simulator:
             raise InputError(f"threads must be 0 (measured) or a positive count, got {threads}")
         self.thread_policy = ThreadPolicy(threads=threads, frame_rate=self.config.frame_rate)
 
-    def _fine_substeps(self, frame_dt):
-        """Fine substeps of a frame: a multiple of 2^R (R the slowest class) under the bound."""
+    def fine_substeps(self, frame_dt):
+        """Fine substeps [count] the next explicit frame of ``frame_dt`` seconds takes on the current front.
+
+        A multiple of 2^R (R the slowest rate class) whose step stays under the front's bound;
+        a guard retry takes twice as many.
+        """
         period = 1 << (len(self.layout.rate_offsets) - 2)
         return period * max(1, math.ceil(frame_dt / (period * self._dt_max) - 1e-9))
 
