@@ -119,12 +119,12 @@ def test_face_jump_kernel_matches_numpy(two_material_bar, indicator):
     pos_of[front] = np.arange(len(front), dtype=np.int32)
     traction = indicator == "traction"
     normals = _face_normals(m, front) if traction else np.empty((0, 4, 3))
-    got = np.zeros(len(m.tets))
+    got = np.zeros(len(front))  # front rows
     _face_jump_indicator(front, q, pos_of, front_owner(m, front), m.face_neighbors, normals, m.tet_modulus, traction,
                          1.0, got)
-    want = _reference_indicator(m, front, q, traction)
-    assert np.count_nonzero(want) > len(front) // 2
-    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-300)
+    want = _reference_indicator(m, front, q, traction)  # (T,), by global id
+    assert np.count_nonzero(want) > len(front) // 2 and np.count_nonzero(want) == np.count_nonzero(want[front])
+    np.testing.assert_allclose(got, want[front], rtol=1e-12, atol=1e-300)
 
 
 def test_front_index_and_kernels_give_update_front_its_old_answer(two_material_bar):

@@ -398,10 +398,11 @@ def _jump_size(q_a, i, q_b, j, normals, i_n, f, modulus, t_a, t_b, traction):
 @njit(nogil=True, cache=True)
 def _face_jump_indicator(front_tets, q, pos_of, owner, face_neighbors, normals, modulus, traction, scale,
                          indicator):
-    """Largest jump (over ``scale``) of each front tet to the front tets across its faces, into indicator (T,).
+    """Largest jump (over ``scale``) of each front tet to the front tets across its faces, into indicator (nF,).
 
-    A jump between a fine tet and its coarser neighbour also flags the coarser one. One pass,
-    no (nF, 4, 6) temporaries: it runs every frame on fronts of 10^4-10^5 tets.
+    indicator holds front rows (row i is front_tets[i]; pos_of (T,) maps a tet to its row). A
+    jump between a fine tet and its coarser neighbour also flags the coarser one. One pass, no
+    (nF, 4, 6) temporaries: it runs every frame on fronts of 10^4-10^5 tets.
     """
     for i in range(front_tets.shape[0]):
         t = front_tets[i]
@@ -412,9 +413,41 @@ def _face_jump_indicator(front_tets, q, pos_of, owner, face_neighbors, normals, 
             o = owner[nb]
             if o < 0:  # refined beyond: its own finer tets see this one as their coarser neighbour
                 continue
-            size = _jump_size(q, i, q, pos_of[o], normals, i, f, modulus, t, o, traction) / scale
-            indicator[t] = max(indicator[t], size)
-            indicator[o] = max(indicator[o], size)
+            j = pos_of[o]
+            size = _jump_size(q, i, q, j, normals, i, f, modulus, t, o, traction) / scale
+            indicator[i] = max(indicator[i], size)
+            indicator[j] = max(indicator[j], size)
+
+
+@njit(nogil=True, cache=True)
+def _largest_magnitude(q, front_tets, modulus, traction):
+    """Largest size of the measure rows q (nF, 6) in strain units (over the tet's modulus for a traction); NaN wins."""
+    m = 0.0
+    for i in range(q.shape[0]):
+        s = 0.0
+        for c in range(6):  # numpy's order for a row of 6: the same bits as np.sqrt((q ** 2).sum(axis=1))
+            s += q[i, c] * q[i, c]
+        r = np.sqrt(s)
+        if traction:
+            r = r / modulus[front_tets[i]]
+        if r != r:
+            return r
+        m = r if r > m else m
+    return m
+
+
+@njit(nogil=True, cache=True)
+def _refine_flags(front_tets, out_of_range, indicator, level, size_weight, is_leaf, trusted, T3, force, refine):
+    """Weight indicator (nF,) by size_weight[level] in place and set refine (nF,) bool.
+
+    A front tet refines unless it is a leaf when it is out of range, its weighted indicator
+    exceeds T3, it is not trusted (T,) or ``force`` (nF,) bool (empty: none) says so.
+    """
+    forced = force.shape[0] > 0
+    for i in range(front_tets.shape[0]):
+        indicator[i] *= size_weight[level[i]]
+        r = out_of_range[i] or indicator[i] > T3 or not trusted[front_tets[i]] or (forced and force[i])
+        refine[i] = r and not is_leaf[i]
 
 
 @njit(nogil=True, cache=True)
@@ -449,12 +482,6 @@ def load_switching_kernels(model: SimModel, positions):
     _midpoint_bend(np.ascontiguousarray(positions, dtype=np.float64),
                    np.ascontiguousarray(tree.tet_fine_vertices[none]), np.empty(0))
     tet_strain(model, none, positions)
-
-
-def _magnitude(model, tet_ids, q, indicator):
-    """(k,) size of the measure in strain units (the stress over the tet's own modulus)."""
-    size = np.sqrt((q ** 2).sum(axis=1))
-    return size if indicator == "strain" else size / model.tet_modulus[tet_ids]
 
 
 @dataclass
@@ -499,32 +526,30 @@ def update_front(model: SimModel, front_tets, front_strain, positions, cfg, forc
     out_of_range = np.empty(len(front_tets), dtype=np.bool_)
     _out_of_range(eps, tree.valid_range, front_tets, out_of_range)
     kind = cfg.indicator
+    traction = kind == "traction"
     q = np.ascontiguousarray(jump_measure(model, front_tets, eps, kind))  # rows the kernels read
-    scale = max(float(_magnitude(model, front_tets, q, kind).max(initial=0.0)), cfg.strain_floor)
+    largest = _largest_magnitude(q, front_tets, model.tet_modulus, traction)
+    scale = largest if not cfg.strain_floor > largest else cfg.strain_floor  # max(), NaN kept
     if owner is None:
         owner = front_owner(model, front_tets)
-    traction = kind == "traction"
     normals = _face_normals(model, front_tets) if traction else np.empty((0, 4, 3))
-    indicator = np.zeros(T)
+    indicator = np.zeros(len(front_tets))  # front rows
     _face_jump_indicator(front_tets, q, pos_of, owner, model.face_neighbors, normals,
                          model.tet_modulus, traction, scale, indicator)
     # size weight: a strain error over a tet of size h displaces the body by ~ h times it, so
     # a tet half the size matters 2^-p as much (p = size_exponent; 0 = the plain jump)
     size_weight = 2.0 ** (-cfg.size_exponent * np.arange(model.n_levels))
-    indicator[front_tets] *= size_weight[index.level]
-    is_leaf = index.is_leaf
     trusted = trusted_tets(model, cfg.max_bounds_gap)
-    refine = ~is_leaf & (out_of_range | (indicator[front_tets] > cfg.T3) | ~trusted[front_tets])
-    if force_refine is not None:
-        refine |= ~is_leaf & force_refine
+    refine = np.empty(len(front_tets), dtype=np.bool_)
+    force = np.zeros(0, dtype=np.bool_) if force_refine is None else np.ascontiguousarray(force_refine, dtype=np.bool_)
+    _refine_flags(front_tets, out_of_range, indicator, index.level, size_weight, index.is_leaf, trusted,
+                  float(cfg.T3), force, refine)
 
     # fine -> coarse candidates: parents with all 8 children on the front
     cand = index.cand
     coarsen = np.zeros(0, dtype=np.int32)
     if len(cand):
         kids = index.kids
-        refine_full = np.zeros(T, dtype=bool)
-        refine_full[front_tets[refine]] = True
         eps_parent = tet_strain(model, cand, positions)
         pr = index.cand_range * cfg.coarsen_hysteresis
         in_range = np.all((eps_parent > pr[:, :, 0]) & (eps_parent < pr[:, :, 1]), axis=1)
@@ -535,7 +560,8 @@ def update_front(model: SimModel, front_tets, front_strain, positions, cfg, forc
         q_parent = jump_measure(model, cand, eps_parent, kind)
         kid_jump = _child_jumps(np.ascontiguousarray(q_parent), cand, q, pos_of, kids,
                                 model.tet_modulus, traction) / scale * w_parent
-        kid_indicator = indicator[kids].max(axis=1) / w_kids * w_parent
+        kid_rows = pos_of[kids]  # (P, 8): all 8 are on the front
+        kid_indicator = indicator[kid_rows].max(axis=1) / w_kids * w_parent
         limit = cfg.coarsen_indicator * cfg.T3
         # what coarsening moves at once: the 6 edge midpoints snap onto the parent's straight
         # edges; allowed only while they lie within coarsen_midpoint_tol of the body's size
@@ -543,7 +569,7 @@ def update_front(model: SimModel, front_tets, front_strain, positions, cfg, forc
         _midpoint_bend(np.ascontiguousarray(positions, dtype=np.float64), index.fine, bend)
         ok = (in_range & (kid_jump < limit) & (kid_indicator < limit)
               & (bend <= cfg.coarsen_midpoint_tol * model.body_size)
-              & ~refine_full[kids].any(axis=1) & trusted[cand])
+              & ~refine[kid_rows].any(axis=1) & trusted[cand])
         if may_coarsen is not None:
             ok &= may_coarsen[cand]
         coarsen = cand[ok]
