@@ -63,6 +63,50 @@ def test_affine_homogeneous_gives_no_offset(soft_model):
     assert misfit.max() < 1.0  # a relative misfit of a zero difference: any value < 1 is round-off
 
 
+def _offsets_numpy(model, coarse, replaced, replaced_by, positions, replaced_offsets):
+    """The offsets written out in numpy from the module's public pieces: the reference for the kernel."""
+    fine = offsets.elastic_forces(model, replaced, positions, replaced_offsets)  # (m, 4, 3)
+    nodes = model.tets[replaced].reshape(-1)
+    owner = np.repeat(replaced_by, 4)
+    bary = offsets.rest_barycentric(model, coarse[owner], model.rest_positions[nodes])  # (4m, 4)
+    target = np.zeros((len(coarse), 12))
+    np.add.at(target, owner, (bary[:, :, None] * fine.reshape(-1, 1, 3)).reshape(-1, 12))
+    F = offsets.deformation_gradients(positions[model.tets[coarse]], model.Dm_inv[coarse])
+    e = offsets.green_strain(F)
+    Dm_inv, vol = model.Dm_inv[coarse], model.rest_volume[coarse]
+    own = offsets.elastic_forces(model, coarse, positions).reshape(-1, 12)
+    A = np.stack([offsets.stress_forces(F, Dm_inv, vol, np.broadcast_to(np.eye(6)[j], (len(coarse), 6))).reshape(-1, 12)
+                  for j in range(6)], axis=2)
+    diff = target - own
+    sol = np.concatenate([np.linalg.lstsq(A[i], diff[i], rcond=None)[0] for i in range(len(coarse))]).reshape(-1, 6)
+    misfit = np.linalg.norm(np.einsum("kij,kj->ki", A, sol) - diff, axis=1) / np.linalg.norm(diff, axis=1)
+    return sol, e, misfit
+
+
+def test_offsets_kernel_matches_the_numpy_least_squares(soft_model):
+    """Random large deformation, replaced tets with their own offsets, parents in shuffled order."""
+    m = soft_model
+    rng = np.random.default_rng(11)
+    positions = m.rest_positions @ (np.eye(3) + 0.1 * rng.standard_normal((3, 3))).T
+    positions += 0.004 * rng.standard_normal(positions.shape)  # and non-affine: a real force difference
+    coarse = rng.permutation(_level(m, 0))[:40]
+    kids = m.tree.tet_children[coarse]
+    order = rng.permutation(8 * len(coarse))
+    replaced, replaced_by = kids.reshape(-1)[order], np.repeat(np.arange(len(coarse)), 8)[order]
+    extra = 2e3 * rng.standard_normal((len(replaced), 6))
+    out, misfit = offsets.coarsening_offsets(m, coarse, replaced, replaced_by, positions, extra)
+    want, e, want_misfit = _offsets_numpy(m, coarse, replaced, replaced_by, positions, extra)
+    assert np.abs(want).max() > 1e3  # a real offset, not round-off
+    np.testing.assert_allclose(out[:, :6], want, rtol=0, atol=1e-9 * np.abs(want).max())
+    np.testing.assert_allclose(out[:, 6:], e, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(misfit, want_misfit, rtol=1e-7)  # the random part the 6 stresses cannot carry
+    # a degenerate coarse tet (all corners in one point) keeps no offset
+    flat = positions.copy()
+    flat[m.tets[coarse[0]]] = flat[m.tets[coarse[0], 0]]
+    out, _ = offsets.coarsening_offsets(m, coarse[:1], kids[0], np.zeros(8, dtype=np.int64), flat)
+    assert np.all(out[0, :6] == 0.0) and np.all(np.isfinite(out))
+
+
 def test_prestress_forces_are_the_gradient_of_its_work(soft_model):
     """Forces of an offset are -d(V S_off . e)/dx (finite differences), with no net force or torque."""
     m = soft_model

@@ -26,8 +26,9 @@ front of the pushed bunny, ``bench/local_push.py``, at 4x the cost; refining bel
 strain instead is not conservative: it gained or lost half the energy of a free swing in the
 tests.) An offset is a row of 12: ``S_off`` (6, Pa) then ``e0`` (6).
 
-Everything is vectorised numpy over the tets involved (coarsening events and the front tets that
-hold an offset), nothing loops per tet in Python.
+Everything runs over arrays of the tets involved (coarsening events and the front tets that hold
+an offset): numba passes for the per-frame forces and the offsets taken at a coarsening, numpy
+for the rest; nothing loops per tet in Python.
 """
 
 from __future__ import annotations
@@ -122,38 +123,182 @@ def coarsening_offsets(model: SimModel, coarse, replaced, replaced_by, positions
     ``(offsets (k, 12), misfit (k,))``: each offset row is ``S_off`` (6) and the coarse tet's
     Green strain now (6); misfit is the part of the force difference the 6 stresses cannot
     carry, relative to it (rigid-body torque of straightening the edges; ~0).
+
+    The replaced tets' forces (:func:`elastic_forces`) are carried to the coarse corners by the
+    coarse tet's linear interpolation (the virtual work of the fine forces under the coarse
+    shape functions, what the hanging elimination does); ``S_off`` is the least-squares stress
+    whose corner forces (linear in ``S``: 6 columns, the forces of unit stresses) make up their
+    difference from the coarse tet's own. One numba pass (:func:`_offsets_kernel`).
     """
-    coarse = np.asarray(coarse, dtype=np.int64)
-    replaced = np.asarray(replaced, dtype=np.int64)
-    replaced_by = np.asarray(replaced_by, dtype=np.int64)
+    coarse = np.ascontiguousarray(coarse, dtype=np.int64)
+    replaced = np.ascontiguousarray(replaced, dtype=np.int64)
+    replaced_by = np.ascontiguousarray(replaced_by, dtype=np.int64)
     k = len(coarse)
+    out, misfit = np.zeros((k, 12)), np.zeros(k)
     if k == 0:
-        return np.zeros((0, 12)), np.zeros(0)
-    fine = elastic_forces(model, replaced, positions, replaced_offsets)  # (m, 4, 3)
-    # carried to the coarse corners by the coarse tet's linear interpolation: the virtual work of
-    # the fine forces under the coarse shape functions (what the hanging elimination does)
-    nodes = model.tets[replaced].reshape(-1)
-    owner = np.repeat(replaced_by, 4)
-    bary = rest_barycentric(model, coarse[owner], model.rest_positions[nodes])  # (4m, 4)
-    target = np.zeros((k, 4, 3))
-    carried = (bary[:, :, None] * fine.reshape(-1, 1, 3)).reshape(-1, 12)
-    for c in range(12):  # a bincount per component: np.add.at's order, 10x faster
-        target.reshape(k, 12)[:, c] = np.bincount(owner, weights=carried[:, c], minlength=k)
-    F = deformation_gradients(positions[model.tets[coarse]], model.Dm_inv[coarse])
-    own = np.einsum("kij,kj->ki", model.C_table[model.material_index[coarse]], green_strain(F))
-    Dm_inv, vol = model.Dm_inv[coarse], model.rest_volume[coarse]
-    diff = (target - stress_forces(F, Dm_inv, vol, own)).reshape(k, 12)
-    # the force map is linear in S: its 6 columns are the forces of unit stresses
-    A = np.stack([stress_forces(F, Dm_inv, vol, np.broadcast_to(np.eye(6)[j], (k, 6))).reshape(k, 12)
-                  for j in range(6)], axis=2)  # (k, 12, 6)
-    AtA = np.transpose(A, (0, 2, 1)) @ A
-    Atd = np.einsum("kij,ki->kj", A, diff)
-    offsets = np.linalg.solve(AtA, Atd[:, :, None])[:, :, 0]
-    misfit = (np.linalg.norm(np.einsum("kij,kj->ki", A, offsets) - diff, axis=1)
-              / np.maximum(np.linalg.norm(diff, axis=1), 1e-300))
-    bad = ~np.all(np.isfinite(offsets), axis=1)
-    offsets[bad] = 0.0  # a degenerate tet (cannot happen for a valid state) keeps no offset
-    return np.concatenate([offsets, green_strain(F)], axis=1), misfit
+        return out, misfit
+    extra = np.zeros((0, 6)) if replaced_offsets is None else np.ascontiguousarray(replaced_offsets, dtype=np.float64)
+    _offsets_kernel(model.tets, model.Dm_inv, model.rest_volume, model.C_table, model.material_index,
+                    model.rest_positions, np.ascontiguousarray(positions, dtype=np.float64), coarse, replaced,
+                    replaced_by, extra, out, misfit)
+    return out, misfit
+
+
+@njit(nogil=True, cache=True, inline="always")
+def _deformation(x, tets, Dm_inv, t, F):
+    """F (3, 3) of global tet t over pool positions x (V, 3): the rows of Ds times Dm^-1."""
+    i0, i1, i2, i3 = tets[t, 0], tets[t, 1], tets[t, 2], tets[t, 3]
+    for r in range(3):
+        a1 = x[i1, r] - x[i0, r]
+        a2 = x[i2, r] - x[i0, r]
+        a3 = x[i3, r] - x[i0, r]
+        for c in range(3):
+            F[r, c] = a1 * Dm_inv[t, 0, c] + a2 * Dm_inv[t, 1, c] + a3 * Dm_inv[t, 2, c]
+
+
+@njit(nogil=True, cache=True, inline="always")
+def _green6(F, e):
+    """Voigt Green strain e (6,) with engineering shear of F (3, 3)."""
+    for q in range(6):
+        i, j = _VOIGT_I[q], _VOIGT_J[q]
+        g = F[0, i] * F[0, j] + F[1, i] * F[1, j] + F[2, i] * F[2, j]
+        e[q] = 0.5 * (g - 1.0) if i == j else g  # 2 E_ij = (F^T F)_ij off the diagonal
+
+
+@njit(nogil=True, cache=True, inline="always")
+def _forces12(F, Dm_inv, t, vol, S, f):
+    """Nodal forces f (12,) [N], node-major, of Voigt stress S (6,) [Pa] in tet t (see :func:`stress_forces`)."""
+    s0, s1, s2, s3, s4, s5 = S[0], S[1], S[2], S[3], S[4], S[5]
+    for r in range(3):
+        p0 = F[r, 0] * s0 + F[r, 1] * s5 + F[r, 2] * s4
+        p1 = F[r, 0] * s5 + F[r, 1] * s1 + F[r, 2] * s3
+        p2 = F[r, 0] * s4 + F[r, 1] * s3 + F[r, 2] * s2
+        total = 0.0
+        for j in range(3):
+            h = -vol * (p0 * Dm_inv[t, j, 0] + p1 * Dm_inv[t, j, 1] + p2 * Dm_inv[t, j, 2])
+            f[3 * (j + 1) + r] = h
+            total += h
+        f[r] = -total
+
+
+@njit(nogil=True, cache=True)
+def _offsets_kernel(tets, Dm_inv, volume, C_table, material, X, x, coarse, replaced, replaced_by, extra, out,
+                    misfit):
+    """Fill out (k, 12) and misfit (k,) for :func:`coarsening_offsets`; extra (m, 6) or (0, 6) the replaced offsets."""
+    k = coarse.shape[0]
+    target = np.zeros((k, 12))
+    F = np.empty((3, 3))
+    e = np.empty(6)
+    S = np.empty(6)
+    f = np.empty(12)
+    with_extra = extra.shape[0] > 0
+    for q in range(replaced.shape[0]):
+        t = replaced[q]
+        o = replaced_by[q]
+        c = coarse[o]
+        _deformation(x, tets, Dm_inv, t, F)
+        _green6(F, e)
+        m = material[t]
+        for a in range(6):
+            acc = 0.0
+            for b in range(6):
+                acc += C_table[m, a, b] * e[b]
+            S[a] = acc + extra[q, a] if with_extra else acc
+        _forces12(F, Dm_inv, t, volume[t], S, f)
+        c0 = tets[c, 0]
+        for n in range(4):  # each fine node's force, by the coarse tet's barycentric weights there
+            node = tets[t, n]
+            d0 = X[node, 0] - X[c0, 0]
+            d1 = X[node, 1] - X[c0, 1]
+            d2 = X[node, 2] - X[c0, 2]
+            l1 = Dm_inv[c, 0, 0] * d0 + Dm_inv[c, 0, 1] * d1 + Dm_inv[c, 0, 2] * d2
+            l2 = Dm_inv[c, 1, 0] * d0 + Dm_inv[c, 1, 1] * d1 + Dm_inv[c, 1, 2] * d2
+            l3 = Dm_inv[c, 2, 0] * d0 + Dm_inv[c, 2, 1] * d1 + Dm_inv[c, 2, 2] * d2
+            w0 = 1.0 - (l1 + l2 + l3)
+            for r in range(3):
+                g = f[3 * n + r]
+                target[o, r] += w0 * g
+                target[o, 3 + r] += l1 * g
+                target[o, 6 + r] += l2 * g
+                target[o, 9 + r] += l3 * g
+    A = np.empty((12, 6))
+    diff = np.empty(12)
+    N = np.empty((6, 6))
+    rhs = np.empty(6)
+    for o in range(k):
+        c = coarse[o]
+        _deformation(x, tets, Dm_inv, c, F)
+        _green6(F, e)
+        m = material[c]
+        for a in range(6):
+            acc = 0.0
+            for b in range(6):
+                acc += C_table[m, a, b] * e[b]
+            S[a] = acc
+        _forces12(F, Dm_inv, c, volume[c], S, f)
+        dnorm = 0.0
+        for i in range(12):
+            diff[i] = target[o, i] - f[i]
+            dnorm += diff[i] * diff[i]
+        # the force map is linear in S: its 6 columns are the forces of unit stresses
+        for j in range(6):
+            for a in range(6):
+                S[a] = 1.0 if a == j else 0.0
+            _forces12(F, Dm_inv, c, volume[c], S, f)
+            for i in range(12):
+                A[i, j] = f[i]
+        for a in range(6):  # normal equations, solved by Cholesky (A has full rank for any valid F)
+            acc = 0.0
+            for i in range(12):
+                acc += A[i, a] * diff[i]
+            rhs[a] = acc
+            for b in range(6):
+                acc = 0.0
+                for i in range(12):
+                    acc += A[i, a] * A[i, b]
+                N[a, b] = acc
+        ok = True
+        for a in range(6):
+            for b in range(a + 1):
+                acc = N[a, b]
+                for p in range(b):
+                    acc -= N[a, p] * N[b, p]
+                if a == b:
+                    if not acc > 0.0:  # also NaN
+                        ok = False
+                        break
+                    N[a, a] = np.sqrt(acc)
+                else:
+                    N[a, b] = acc / N[b, b]
+            if not ok:
+                break
+        if ok:
+            for a in range(6):  # L y = rhs, then L^T s = y
+                acc = rhs[a]
+                for p in range(a):
+                    acc -= N[a, p] * rhs[p]
+                rhs[a] = acc / N[a, a]
+            for a in range(5, -1, -1):
+                acc = rhs[a]
+                for p in range(a + 1, 6):
+                    acc -= N[p, a] * rhs[p]
+                rhs[a] = acc / N[a, a]
+            for a in range(6):
+                ok = ok and np.isfinite(rhs[a])
+        if ok:
+            rnorm = 0.0
+            for i in range(12):
+                acc = -diff[i]
+                for j in range(6):
+                    acc += A[i, j] * rhs[j]
+                rnorm += acc * acc
+            misfit[o] = np.sqrt(rnorm) / max(np.sqrt(dnorm), 1e-300)
+            for a in range(6):
+                out[o, a] = rhs[a]
+        else:  # a degenerate tet (cannot happen for a valid state) keeps no offset
+            misfit[o] = 1.0
+        for a in range(6):
+            out[o, 6 + a] = e[a]
 
 
 @njit(nogil=True, cache=True)
