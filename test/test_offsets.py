@@ -64,7 +64,7 @@ def test_affine_homogeneous_gives_no_offset(soft_model):
 
 
 def _offsets_numpy(model, coarse, replaced, replaced_by, positions, replaced_offsets):
-    """The offsets written out in numpy from the module's public pieces: the reference for the kernel."""
+    """Compute the offsets in numpy from the module's public pieces: the reference for the kernel."""
     fine = offsets.elastic_forces(model, replaced, positions, replaced_offsets)  # (m, 4, 3)
     nodes = model.tets[replaced].reshape(-1)
     owner = np.repeat(replaced_by, 4)
