@@ -169,3 +169,36 @@ def test_front_index_and_kernels_give_update_front_its_old_answer(two_material_b
         np.testing.assert_array_equal(res.front_tets, plain.front_tets)
         assert (res.refined, res.coarsened) == (plain.refined, plain.coarsened)
     assert plain.coarsened > 0  # the candidates were judged
+
+
+def test_layout_kernels_give_build_layout_its_old_answer(two_material_bar):
+    """The layout's packed-key order, hanging set and corner sums say what lexsort, flatnonzero and bincount say."""
+    from tet_adaptive_ros.sim.front import _front_arrays, _hanging_vertices, _layout_order, build_layout
+
+    m = two_material_bar
+    rng = np.random.default_rng(6)
+    level0 = np.arange(*m.tree.level_offsets[:2])
+    refined = level0[rng.random(len(level0)) < 0.4]
+    front = np.concatenate([np.setdiff1d(level0, refined), m.tree.tet_children[refined].reshape(-1)])
+    front = rng.permutation(front).astype(np.int64)
+    mat = m.material_index[front].astype(np.int64)
+    rate = rng.integers(0, 4, len(front))
+    want = np.lexsort((front, mat, front // 2048, rate))
+    np.testing.assert_array_equal(_layout_order(front, mat, rate, len(m.tets), len(m.C_table)), want)
+    np.testing.assert_array_equal(_layout_order(front, mat, rate, 2 ** 40, 2 ** 20), want)  # lexsort fallback
+    on_front = np.zeros(len(m.rest_positions), dtype=bool)
+    on_front[m.tets[front].reshape(-1)] = True
+    covered = np.zeros(len(m.rest_positions), dtype=bool)
+    for t in front:
+        covered[m.boundary_vertices[m.boundary_ptr[t]:m.boundary_ptr[t + 1]]] = True
+    hanging = _hanging_vertices(m.boundary_ptr, m.boundary_vertices, front.astype(np.int32), on_front)
+    np.testing.assert_array_equal(hanging, np.flatnonzero(covered & on_front))
+    assert len(hanging) > 0
+    lay = build_layout(m, front, np.zeros(len(m.rest_positions), dtype=bool))
+    local, mass, shape = _front_arrays(m.tets, lay.local_of, m.lumped_mass, m.rest_shape, lay.front_tets,
+                                       len(lay.active))
+    np.testing.assert_array_equal(local, lay.local_of[m.tets[lay.front_tets]])
+    np.testing.assert_array_equal(mass, np.bincount(local.reshape(-1), minlength=len(lay.active),
+                                                    weights=np.repeat(m.lumped_mass[lay.front_tets], 4)))
+    np.testing.assert_array_equal(shape, m.rest_shape[:, lay.front_tets])
+    assert np.isclose(lay.mass.sum(), 4 * m.lumped_mass[front].sum())  # a quarter a corner; the elimination keeps it

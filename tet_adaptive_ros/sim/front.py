@@ -147,15 +147,65 @@ def _by_first_use(ids, n_ids):
     return values[:k], where[:k]
 
 
-def _csr_gather(ptr, data, rows):
-    """Concatenate data[ptr[r]:ptr[r+1]] for every r in rows (vectorised)."""
-    starts, ends = ptr[rows], ptr[rows + 1]
-    lengths = ends - starts
-    total = int(lengths.sum())
-    if total == 0:
-        return data[:0]
-    offs = np.repeat(starts - np.cumsum(lengths) + lengths, lengths)
-    return data[np.arange(total) + offs]
+@njit(nogil=True, cache=True)
+def _hanging_vertices(ptr, data, rows, on_front):
+    """Vertex ids (ascending) on the front (on_front (V,) bool) that lie on the boundary of a tet in rows.
+
+    The CSR ``ptr``, ``data`` lists per tet the finer vertices on its boundary.
+    """
+    covered = np.zeros(on_front.shape[0], dtype=np.bool_)
+    for r in rows:
+        for p in range(ptr[r], ptr[r + 1]):
+            covered[data[p]] = True
+    n = 0
+    for v in range(covered.shape[0]):
+        if covered[v] and on_front[v]:
+            n += 1
+    out = np.empty(n, dtype=np.int64)
+    n = 0
+    for v in range(covered.shape[0]):
+        if covered[v] and on_front[v]:
+            out[n] = v
+            n += 1
+    return out
+
+
+@njit(nogil=True, cache=True)
+def _front_arrays(tets, local_of, lumped_mass, rest_shape, front_tets, n):
+    """Return ``(local_tets (nF, 4) int32, mass (n,) [kg], rest_shape (10, nF) float32)`` of an ordered front.
+
+    mass sums each front tet's lumped mass over its 4 corners in front order (the sums of a
+    ``np.bincount`` over the corners, bit for bit); rest_shape gathers the model's columns.
+    """
+    nF = front_tets.shape[0]
+    local = np.empty((nF, 4), dtype=np.int32)
+    mass = np.zeros(n)
+    for i in range(nF):
+        t = front_tets[i]
+        w = lumped_mass[t]
+        for c in range(4):
+            v = local_of[tets[t, c]]
+            local[i, c] = v
+            mass[v] += w
+    shape = np.empty((rest_shape.shape[0], nF), dtype=rest_shape.dtype)
+    for k in range(rest_shape.shape[0]):
+        for i in range(nF):
+            shape[k, i] = rest_shape[k, front_tets[i]]
+    return local, mass, shape
+
+
+def _layout_order(front_tets, mat, rate, n_tets, n_materials):
+    """Order of the front: by rate class, then window of _WINDOW ids, then material, then id (a lexsort).
+
+    One argsort of a packed int64 key where it fits (the ids are distinct: any sort gives the
+    same order), np.lexsort otherwise.
+    """
+    n_win = n_tets // _WINDOW + 1
+    n_rate = int(rate.max(initial=0)) + 1
+    if float(n_rate) * n_win * max(n_materials, 1) * max(n_tets, 1) < 2.0 ** 62:
+        key = ((rate * n_win + front_tets // _WINDOW) * max(n_materials, 1) + mat) * max(n_tets, 1) + front_tets
+        return np.argsort(key)
+    return np.lexsort((front_tets, mat, front_tets // _WINDOW, rate))
 
 
 def rate_classes(dt, max_ratio):
@@ -213,7 +263,7 @@ def build_layout(model: SimModel, front_tets, fixed_mask, rate=None) -> FrontLay
     # of one material takes the fast path (C loaded once per block, not gathered per tet), and a
     # window (children of neighbouring parents) stays a compact piece of the body
     mat = model.material_index[front_tets]
-    order = np.lexsort((front_tets, mat, front_tets // _WINDOW, rate))
+    order = _layout_order(front_tets.astype(np.int64), mat.astype(np.int64), rate, len(model.tets), len(model.C_table))
     front_tets, rate = front_tets[order], rate[order]
     n_rates = int(rate.max(initial=0)) + 1
     rate_offsets = np.searchsorted(rate, np.arange(n_rates + 1)).astype(np.int64)
@@ -229,9 +279,7 @@ def build_layout(model: SimModel, front_tets, fixed_mask, rate=None) -> FrontLay
     vrate_pool[active] = rate[first // 4]
     on_front = np.zeros(len(model.rest_positions), dtype=bool)
     on_front[active] = True
-    covered = np.zeros(len(model.rest_positions), dtype=bool)
-    covered[_csr_gather(model.boundary_ptr, model.boundary_vertices, front_tets)] = True
-    hanging = np.flatnonzero(covered & on_front)
+    hanging = _hanging_vertices(model.boundary_ptr, model.boundary_vertices, front_tets, on_front)
     hanging = hanging[np.argsort(tree.vertex_level[hanging], kind="stable")]
     edge = tree.vertex_parent_edge[hanging]
     if np.any(~on_front[edge]):  # cannot happen for a valid cut; a broken front must not go unnoticed
@@ -253,12 +301,11 @@ def build_layout(model: SimModel, front_tets, fixed_mask, rate=None) -> FrontLay
     vert_offsets = np.searchsorted(vert_rate, np.arange(n_rates + 1)).astype(np.int64)
     local_of = np.full(len(model.rest_positions), -1, dtype=np.int32)
     local_of[active] = np.arange(len(active), dtype=np.int32)
-    local_tets = local_of[tets]
+    n = len(active)
+    local_tets, mass, rest_shape = _front_arrays(model.tets, local_of, model.lumped_mass, model.rest_shape,
+                                                 front_tets, n)
     ends = local_of[edge]
     hang = local_of[hanging]
-    n = len(active)
-    mass = np.bincount(local_tets.reshape(-1), weights=np.repeat(model.lumped_mass[front_tets], 4),
-                       minlength=n)
     _eliminate_mass(mass, hang, ends[:, 0].copy(), ends[:, 1].copy())
     fixed = fixed_mask[active]
     is_hang = np.zeros(n, dtype=bool)
@@ -269,7 +316,7 @@ def build_layout(model: SimModel, front_tets, fixed_mask, rate=None) -> FrontLay
                        vert_rate=vert_rate.astype(np.int8), active=active, local_of=local_of, local_tets=local_tets,
                        tet_mat=model.material_index[front_tets],
                        rest=np.ascontiguousarray(model.rest_positions[active]),
-                       rest_shape=np.ascontiguousarray(model.rest_shape[:, front_tets]), hang=hang.astype(np.int32),
+                       rest_shape=rest_shape, hang=hang.astype(np.int32),
                        hang_a=ends[:, 0].astype(np.int32), hang_b=ends[:, 1].astype(np.int32),
                        mass=mass, inv_mass=inv_mass,
                        free=free, fixed=fixed)

@@ -135,8 +135,6 @@ def coarsening_offsets(model: SimModel, coarse, replaced, replaced_by, positions
     replaced_by = np.ascontiguousarray(replaced_by, dtype=np.int64)
     k = len(coarse)
     out, misfit = np.zeros((k, 12)), np.zeros(k)
-    if k == 0:
-        return out, misfit
     extra = np.zeros((0, 6)) if replaced_offsets is None else np.ascontiguousarray(replaced_offsets, dtype=np.float64)
     _offsets_kernel(model.tets, model.Dm_inv, model.rest_volume, model.C_table, model.material_index,
                     model.rest_positions, np.ascontiguousarray(positions, dtype=np.float64), coarse, replaced,

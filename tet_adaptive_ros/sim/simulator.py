@@ -795,6 +795,8 @@ class Simulator:
         offsets.add_prestress_forces(np.ascontiguousarray(lay.local_tets[:0]), np.ascontiguousarray(lay.front_tets[:0]),
                                      self._x, self.model.Dm_inv, self.model.rest_volume, np.zeros((0, 12)),
                                      np.zeros_like(self._x))
+        none = np.zeros(0, dtype=np.int64)
+        offsets.coarsening_offsets(self.model, none, none, none, self.positions, np.zeros((0, 6)))
 
     # ------------------------------------------------------------------ snapshot / restore
     def snapshot(self):
