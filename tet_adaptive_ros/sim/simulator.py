@@ -540,9 +540,9 @@ class Simulator:
 
         Class r fires at the multiples of 2^r.
         """
-        counts = np.diff(self.layout.rate_offsets)
-        fires = (n_fine + (1 << np.arange(len(counts))) - 1) >> np.arange(len(counts))
-        return int((counts * fires).sum())
+        offs = self.layout.rate_offsets.tolist()  # a few classes: Python ints, no numpy temporaries per slice
+        n_fine = int(n_fine)
+        return sum((offs[r + 1] - offs[r]) * ((n_fine + (1 << r) - 1) >> r) for r in range(len(offs) - 1))
 
     def _mark_refined(self, new_front):
         """Record this frame as the refinement time of the parents of tets new on the front."""
