@@ -15,8 +15,10 @@ t = 3 s, then released. The simulator starts with ``warm_up()`` as a node does.
 Per scene: ``real_time_factor`` (simulated s / wall s of the frames, front updates included),
 ``front_tets_mean``, ``substeps_per_s`` (fine substeps per simulated second),
 ``ns_per_tet_update`` (step time / tet force evaluations), ``max_strain`` (largest Green strain
-component of any frame), ``guard_events``; with ``--busy`` also ``real_time_factor_busy`` (the
-same run at the default threads with a busy-loop process pinned to one core beside it) and
+component of any frame), ``guard_events``, ``non_kernel_ms_per_frame`` (the frame's time outside the
+substep kernel: switching, layouts, loads) and ``front_changes`` (frames that refined or coarsened);
+with ``--busy`` also ``real_time_factor_busy`` (the same run at the default threads with a
+busy-loop process pinned to one core beside it) and
 ``real_time_factor_busy_1thread`` (the same with one numba thread). Scenes: ``box`` is the
 shipped box scene, the paper's box (98304 leaves, 1 MPa); ``box_1level`` the same box at one
 level (12288 leaves); ``node_default`` the ROS node's default body.
@@ -164,6 +166,8 @@ def run_once(tree, simulation, spec, duration, threads=None, snapshots=()):
             "guard_resets": int(sum(s.guard_resets for s in stats)),
             "wall_seconds": wall,
             "kernel_fraction": step / wall,   # the rest: front updates, loads, Python per frame
+            "non_kernel_ms_per_frame": 1e3 * (wall - step) / n,
+            "front_changes": int(sum(1 for s in stats if s.refinements or s.coarsenings)),
             "worst_frame_ms": 1e3 * float(np.max(walls)),
             "threads": numba.get_num_threads(),
             "integrator": sim.config.integrator,

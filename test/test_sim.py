@@ -493,10 +493,12 @@ def test_warm_up_says_when_it_will_compile(tree_l1, monkeypatch):
 
 def test_warm_up_says_when_nothing_holds_the_body(tree_l1):
     """A bare tree (no fixed region, no ground) is told it falls, and it does: at g, as one rigid body."""
-    said = []
+    said, warned = [], []
     free = Simulator(tree_l1, {"mode": "finest"})
     free.warm_up(log=said.append)
     assert any("falls freely" in m for m in said), said
+    free.warm_up(log=said.append, warn=warned.append)  # a node's warning level
+    assert any("falls freely" in m for m in warned) and sum("falls freely" in m for m in said) == 1
     z0 = free.vertex_positions()[:, 2]
     n = [free.step(1 / 60).substeps for _ in range(6)]
     drop = z0 - free.vertex_positions()[:, 2]

@@ -285,7 +285,8 @@ def cmd_run(args):
                                               progress=not args.no_progress)
     sim = make_simulator(tree, simulation)
     # loads (or compiles) the kernels now, so start-up is measured apart
-    sim.warm_up(log=lambda m: print(f"{PROG}: {m}", file=sys.stderr))
+    sim.warm_up(log=lambda m: print(f"{PROG}: {m}", file=sys.stderr),
+                warn=lambda m: print(f"{PROG}: warning: {m}", file=sys.stderr))
     startup = time.perf_counter() - t0
     print(f"{PROG}: {sim.config.mode} front, {len(sim.front_tets)} tets, start-up {startup:.2f} s", file=sys.stderr)
     if wants_session(args):

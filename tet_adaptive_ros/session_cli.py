@@ -303,7 +303,8 @@ def cmd_demo(args):
     t0 = time.perf_counter()
     body = resolve_body(log=lambda m: print(m, file=sys.stderr))
     sim = Simulator(body.tree, sim_config_from_dict(body.simulation))
-    sim.warm_up(log=lambda m: print(f"{PROG}: {m}", file=sys.stderr))
+    sim.warm_up(log=lambda m: print(f"{PROG}: {m}", file=sys.stderr),
+                warn=lambda m: print(f"{PROG}: warning: {m}", file=sys.stderr))
     print(f"{PROG}: default body ({len(sim.front_tets)} front tets, handles {', '.join(sim.handle_names)}), "
           f"start-up {time.perf_counter() - t0:.2f} s", file=sys.stderr)
     settings = CommandSettings(frame_id=script.frame_id)

@@ -91,7 +91,8 @@ class SimNode(Node):
         if self.params["T3"] >= 0:
             self.sim.set_T3(self.params["T3"])
         t_warm = time.perf_counter()
-        self.sim.warm_up(log=self.get_logger().info)  # the kernels load (or compile) now, not in the first frame
+        # the kernels load (or compile) now, not in the first frame; what the body cannot do is a warning
+        self.sim.warm_up(log=log.info, warn=log.warning)
         warm_s = time.perf_counter() - t_warm
         settings = CommandSettings(frame_id=self.params["frame_id"],
                                    **{k: float(self.params[k]) for k in _SETTINGS_PARAMS})

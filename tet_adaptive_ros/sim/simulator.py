@@ -752,14 +752,15 @@ class Simulator:
                 "max_gap": float(m.tree.C_bounds_gap[untrusted].max(initial=0.0)),
                 "on_front": int(untrusted[self.layout.front_tets].sum())}
 
-    def warm_up(self, log=None):
+    def warm_up(self, log=None, warn=None):
         """Step one frame and take it back.
 
         This loads (or compiles) every kernel of the stepping and switching path before the
         first real frame. The state is unchanged afterwards. ``log(message)``, when given, is
         told first if numba's cache is cold (a fresh install: compiling takes minutes), then
         what the user should know before the body moves: nothing holds it (it falls freely),
-        coarse tets that cannot carry their leaves.
+        coarse tets that cannot carry their leaves; those two go to ``warn(message)`` instead
+        when it is given (a node's warning level).
         """
         cold = kernels.cache_is_warm() is False
         if self.config.integrator == "implicit":  # its kernels are compiled on their first use
@@ -767,22 +768,23 @@ class Simulator:
         if log is not None and cold:
             log("compiling the simulation kernels: the first run after an install or upgrade takes a few "
                 "minutes, later starts load them from numba's cache in seconds")
-        if log is not None:
+        notice = warn if warn is not None else log
+        if notice is not None:
             cfg = self.config
             if not self.fixed.any() and not cfg.ground_enabled and np.any(cfg.gravity != 0.0):
                 # a tree built from a bare mesh has an empty simulation block: say why it drops away
-                log(f"nothing holds the body (no simulation.fixed region, ground plane off): it falls freely "
-                    f"under gravity ({', '.join(f'{g:g}' for g in cfg.gravity)}) m/s^2; set simulation.fixed, or "
-                    f"simulation.ground {{enabled: true}} to rest it on the plane z = {self.ground_z:.4g} m")
+                notice(f"nothing holds the body (no simulation.fixed region, ground plane off): it falls freely "
+                       f"under gravity ({', '.join(f'{g:g}' for g in cfg.gravity)}) m/s^2; set simulation.fixed, or "
+                       f"simulation.ground {{enabled: true}} to rest it on the plane z = {self.ground_z:.4g} m")
             held = self.untrusted_coarse_tets()
             if held["tets"]:
                 where = (f"the {self.config.mode} front keeps them finer" if self.config.mode == "adaptive"
                          else f"the pinned level {self.config.level} holds {held['on_front']} of them: its stiffness "
                               f"there may be off by up to that gap")
-                log(f"{held['tets']} coarse tets ({100 * held['volume_fraction']:.1f} % of the body) cover "
-                    f"material a constant-strain tet cannot carry (layers, inclusions, interfaces: leaves' "
-                    f"Voigt-Reuss gap up to {held['max_gap']:.3g}, above switching.max_bounds_gap "
-                    f"{self.config.max_bounds_gap:g}); {where}")
+                notice(f"{held['tets']} coarse tets ({100 * held['volume_fraction']:.1f} % of the body) cover "
+                       f"material a constant-strain tet cannot carry (layers, inclusions, interfaces: leaves' "
+                       f"Voigt-Reuss gap up to {held['max_gap']:.3g}, above switching.max_bounds_gap "
+                       f"{self.config.max_bounds_gap:g}); {where}")
         snap = self.snapshot()
         last = self.last_stats
         self.step(1.0 / self.config.frame_rate)
