@@ -589,6 +589,36 @@ def test_rate_classes_put_the_bulk_at_its_own_step():
     assert dt_fine == pytest.approx(1.0, rel=1e-8) and rate.tolist() == [0, 2]
 
 
+def _rate_classes_numpy(dt, max_ratio):
+    """Compute rate_classes in numpy (its earlier form): the reference for the kernel."""
+    cap = int(round(np.log2(max_ratio)))
+    dt_min = float(dt.min())
+    ratio = dt / dt_min * (1.0 + 1e-9)
+    below = np.floor(np.log2(ratio)).astype(np.int64)
+    fold = np.ldexp(ratio, -below)
+    weight = np.ldexp(1.0, -np.minimum(below, cap))
+    gain = np.where(below < cap, 0.5 * weight, 0.0)
+    order = np.argsort(-fold, kind="stable")
+    s = np.concatenate([[1.0], fold[order] / 2.0])
+    cost = (weight.sum() - np.concatenate([[0.0], np.cumsum(gain[order])])) / s
+    cost[1:][s[1:] <= 0.5 * (1.0 + 1e-6)] = np.inf
+    best = int(np.argmin(cost))
+    if cost[best] >= cost[0] * (1.0 - 1e-6):
+        best = 0
+    lifted = fold >= 2.0 * s[best] if best else np.zeros(len(dt), dtype=bool)
+    return dt_min * s[best] / (1.0 + 1e-9), np.clip(below + lifted, 0, cap)
+
+
+@given(st_np.arrays(np.float64, st_hyp.integers(1, 300), elements=st_hyp.sampled_from(
+    [1e-4, 1.5e-4, 2e-4, 2.5e-4, 3.1e-4, 4e-4, 8e-4, 1.2e-3, 3e-3])), st_hyp.sampled_from([1, 2, 8, 64]))
+@settings(max_examples=200, deadline=None)
+def test_rate_classes_kernel_gives_the_numpy_answer(dt, max_ratio):
+    """The kernel's classes and fine step are the numpy form's, bit for bit, on fronts with many tied steps."""
+    dt = dt * (1.0 + 1e-3 * np.arange(len(dt)) % 3)  # ties and near ties, as a front of congruent tets has
+    got, want = rate_classes(dt, max_ratio), _rate_classes_numpy(dt, max_ratio)
+    assert got[0] == want[0] and np.array_equal(got[1], want[1])
+
+
 @given(st_np.arrays(np.float64, st_hyp.integers(1, 60), elements=st_hyp.floats(1e-6, 1e-2)),
        st_hyp.sampled_from([1, 2, 8, 64]))
 @settings(max_examples=200, deadline=None)

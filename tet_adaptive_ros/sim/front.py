@@ -9,6 +9,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import math
+
 import numpy as np
 from numba import njit
 
@@ -219,35 +221,57 @@ def rate_classes(dt, max_ratio):
     the level-1 bulk's, so the bulk stepped at 2 fine substeps (2/3 of its own step) where at a
     substep a quarter of its own step it takes 4 (all of it), the leaves a few more.
     """
-    dt = np.asarray(dt, dtype=np.float64)
-    cap = int(round(np.log2(max_ratio)))
+    dt = np.ascontiguousarray(dt, dtype=np.float64)
     if len(dt) == 0:
         return 0.0, np.zeros(0, dtype=np.int64)
-    dt_min = float(dt.min())
-    ratio = dt / dt_min * (1.0 + 1e-9)  # 1e-9: exact ratios (a level-0 tet's 4x) stay exact
-    below = np.floor(np.log2(ratio)).astype(np.int64)  # each tet's class at dt_fine = dt_min
-    fold = np.ldexp(ratio, -below)      # in [1, 2): at dt_fine = s dt_min, s in (1/2, 1], a tet
-    #                                     is one class higher where fold >= 2 s (up to the cap)
-    weight = np.ldexp(1.0, -np.minimum(below, cap))  # exact powers of two
-    gain = np.where(below < cap, 0.5 * weight, 0.0)
-    # any order of equal folds gives the same answer: the gains are powers of two, so their
-    # partial sums are exact, and the result depends only on the chosen s (a fold value), so
-    # the unstable sort (half the stable one's 0.4 ms on a 5k-tet front) will do
+    rate = np.empty(len(dt), dtype=np.int64)
+    return float(_rate_classes(dt, int(round(np.log2(max_ratio))), rate)), rate
+
+
+@njit(nogil=True, cache=True)
+def _rate_classes(dt, cap, rate):
+    """Fill rate (nF,) and return dt_fine [s] for :func:`rate_classes` (dt (nF,) [s], at most class ``cap``).
+
+    Each tet's ratio to the stiffest step is ``2^below * fold``, fold in [1, 2), from frexp
+    (exact). At a fine step ``s dt_min``, s in (1/2, 1], a tet is one class higher where
+    ``fold >= 2 s`` (up to the cap), so the candidates for s are 1 and each fold / 2; the
+    cost of each, ``sum 2^-class / s``, is read off the tets sorted by fold. Any order of equal
+    folds gives the same answer: the weights and gains are powers of two, so their partial
+    sums are exact and the cost depends only on the chosen s.
+    """
+    n = dt.shape[0]
+    dt_min = dt.min()
+    below = np.empty(n, dtype=np.int64)
+    fold = np.empty(n)
+    gain = np.empty(n)
+    total = 0.0
+    for i in range(n):
+        ratio = dt[i] / dt_min * (1.0 + 1e-9)  # 1e-9: exact ratios (a level-0 tet's 4x) stay exact
+        m, e = math.frexp(ratio)  # ratio = m 2^e, m in [1/2, 1)
+        below[i] = e - 1
+        fold[i] = 2.0 * m
+        w = math.ldexp(1.0, -min(e - 1, cap))
+        total += w
+        gain[i] = 0.5 * w if e - 1 < cap else 0.0
     order = np.argsort(-fold)
-    s = np.concatenate([[1.0], fold[order] / 2.0])
-    cost = (weight.sum() - np.concatenate([[0.0], np.cumsum(gain[order])])) / s
-    # s = 1/2 lifts every tet a class (the same updates, twice the substeps, class 0 empty)
-    cost[1:][s[1:] <= 0.5 * (1.0 + 1e-6)] = np.inf
-    best = int(np.argmin(cost))
-    if cost[best] >= cost[0] * (1.0 - 1e-6):  # no real gain: the fewest substeps
-        best = 0
-    # classes from the same comparison as the cost (not from a log of the new ratio, whose
-    # rounding can drop the tet that set dt_fine a class); the 1e-9 back, so that it steps
-    # within its bound, not 1e-9 beyond it
-    lifted = fold >= 2.0 * s[best] if best else np.zeros(len(dt), dtype=bool)
-    dt_fine = dt_min * s[best] / (1.0 + 1e-9)
-    rate = below + lifted
-    return dt_fine, np.clip(rate, 0, cap)
+    best, best_cost, s_best = 0, total, 1.0  # s = 1: the stiffest tet's own step
+    acc = 0.0
+    for j in range(n):
+        acc += gain[order[j]]
+        s = fold[order[j]] / 2.0
+        if s <= 0.5 * (1.0 + 1e-6):  # s = 1/2 lifts every tet a class: twice the substeps, no gain
+            continue
+        cost = (total - acc) / s
+        if cost < best_cost:
+            best, best_cost, s_best = j + 1, cost, s
+    if best_cost >= total * (1.0 - 1e-6):  # no real gain: the fewest substeps
+        best, s_best = 0, 1.0
+    for i in range(n):
+        # classes from the same comparison as the cost (not from a log of the new ratio, whose
+        # rounding can drop the tet that set dt_fine a class)
+        r = below[i] + (1 if best > 0 and fold[i] >= 2.0 * s_best else 0)
+        rate[i] = min(max(r, 0), cap)
+    return dt_min * s_best / (1.0 + 1e-9)  # the 1e-9 back: within its bound, not 1e-9 beyond it
 
 
 def build_layout(model: SimModel, front_tets, fixed_mask, rate=None) -> FrontLayout:
