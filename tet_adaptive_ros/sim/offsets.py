@@ -143,9 +143,9 @@ def coarsening_offsets(model: SimModel, coarse, replaced, replaced_by, positions
 
 
 @njit(nogil=True, cache=True, inline="always")
-def _deformation(x, tets, Dm_inv, t, F):
-    """F (3, 3) of global tet t over pool positions x (V, 3): the rows of Ds times Dm^-1."""
-    i0, i1, i2, i3 = tets[t, 0], tets[t, 1], tets[t, 2], tets[t, 3]
+def _deformation(x, corners, row, Dm_inv, t, F):
+    """F (3, 3) of tet t (its Dm_inv) with corners[row] (4,) vertex ids into x (n, 3): the rows of Ds times Dm^-1."""
+    i0, i1, i2, i3 = corners[row, 0], corners[row, 1], corners[row, 2], corners[row, 3]
     for r in range(3):
         a1 = x[i1, r] - x[i0, r]
         a2 = x[i2, r] - x[i0, r]
@@ -194,7 +194,7 @@ def _offsets_kernel(tets, Dm_inv, volume, C_table, material, X, x, coarse, repla
         t = replaced[q]
         o = replaced_by[q]
         c = coarse[o]
-        _deformation(x, tets, Dm_inv, t, F)
+        _deformation(x, tets, t, Dm_inv, t, F)
         _green6(F, e)
         m = material[t]
         for a in range(6):
@@ -225,7 +225,7 @@ def _offsets_kernel(tets, Dm_inv, volume, C_table, material, X, x, coarse, repla
     rhs = np.empty(6)
     for o in range(k):
         c = coarse[o]
-        _deformation(x, tets, Dm_inv, c, F)
+        _deformation(x, tets, c, Dm_inv, c, F)
         _green6(F, e)
         m = material[c]
         for a in range(6):
@@ -308,30 +308,15 @@ def add_prestress_forces(local, ids, x, Dm_inv, volume, offsets, out):
     frame over the front tets holding an offset (one pass, no temporaries); the first 6 of each
     offset row (12,) are its stress.
     """
+    F = np.empty((3, 3))
+    f = np.empty(12)
     for q in range(local.shape[0]):
         t = ids[q]
-        i0 = local[q, 0]
-        F = np.empty((3, 3))
-        for r in range(3):
-            a1 = x[local[q, 1], r] - x[i0, r]
-            a2 = x[local[q, 2], r] - x[i0, r]
-            a3 = x[local[q, 3], r] - x[i0, r]
-            for c in range(3):
-                F[r, c] = a1 * Dm_inv[t, 0, c] + a2 * Dm_inv[t, 1, c] + a3 * Dm_inv[t, 2, c]
-        s0, s1, s2 = offsets[q, 0], offsets[q, 1], offsets[q, 2]
-        s3, s4, s5 = offsets[q, 3], offsets[q, 4], offsets[q, 5]
-        vol = volume[t]
-        for r in range(3):
-            # row r of P = F S (S symmetric from Voigt: s3 = S12, s4 = S02, s5 = S01)
-            p0 = F[r, 0] * s0 + F[r, 1] * s5 + F[r, 2] * s4
-            p1 = F[r, 0] * s5 + F[r, 1] * s1 + F[r, 2] * s3
-            p2 = F[r, 0] * s4 + F[r, 1] * s3 + F[r, 2] * s2
-            total = 0.0
-            for j in range(3):  # node j + 1: -V (P Dm^-T)[r, j]
-                h = -vol * (p0 * Dm_inv[t, j, 0] + p1 * Dm_inv[t, j, 1] + p2 * Dm_inv[t, j, 2])
-                out[local[q, j + 1], r] += h
-                total += h
-            out[i0, r] -= total
+        _deformation(x, local, q, Dm_inv, t, F)
+        _forces12(F, Dm_inv, t, volume[t], offsets[q], f)
+        for n in range(4):
+            for r in range(3):
+                out[local[q, n], r] += f[3 * n + r]
 
 
 def lookup(ids, values, query):
