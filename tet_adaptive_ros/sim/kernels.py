@@ -880,9 +880,11 @@ def cache_is_warm():
     callee's own index only when it compiles it, so a callee's index can be empty (or of another
     source stamp) while nothing needs compiling.
     """
-    from . import front
+    from . import front, offsets
 
-    return cached_in_index((advance, pack_state, chunk_vertex_ranges, front._tet_strain))
+    # one or more per source file of the stepping path: editing a file voids its own kernels only
+    return cached_in_index((advance, pack_state, chunk_vertex_ranges, front._tet_strain, offsets.add_prestress_forces,
+                            offsets._offsets_kernel))
 
 
 def cached_in_index(dispatchers):
