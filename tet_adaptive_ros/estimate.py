@@ -362,8 +362,8 @@ def _grad_hess(Hp, q, h, V, Cc, R, g, K, want_hess, sig, H, eps, Sv, St, P, Bm, 
 
 
 @njit(cache=True)
-def _cholesky_solve(K, shift, rhs, L, out):
-    """Solve (K + shift I) out = rhs by Cholesky; False if not positive definite."""
+def cholesky_solve(K, shift, rhs, L, out):
+    """Solve (K + shift I) out = rhs (n,) by Cholesky; K (n, n) symmetric, L (n, n) scratch; False if not SPD."""
     n = K.shape[0]
     for j in range(n):
         s = K[j, j] + shift
@@ -425,10 +425,10 @@ def _solve_sample(Hp, h, V, Cc, R, gtol, sig, q, qt, g, K, L, rhs, d, H, eps, Sv
         for a in range(n):
             tr += abs(K[a, a])
         shift = 0.0
-        ok = _cholesky_solve(K, shift, rhs, L, d)
+        ok = cholesky_solve(K, shift, rhs, L, d)
         shift = 1e-10 * tr / n
         while not ok and shift < 1e6 * tr:
-            ok = _cholesky_solve(K, shift, rhs, L, d)
+            ok = cholesky_solve(K, shift, rhs, L, d)
             shift *= 10.0
         if not ok:
             break

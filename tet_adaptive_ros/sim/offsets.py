@@ -36,6 +36,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from ..estimate import cholesky_solve
 from .model import SimModel
 
 # Voigt index pairs with engineering shear (kernels._green): e = (E00, E11, E22, 2E12, 2E02, 2E01)
@@ -179,6 +180,24 @@ def _forces12(F, Dm_inv, t, vol, S, f):
         f[r] = -total
 
 
+@njit(nogil=True, cache=True, inline="always")
+def _elastic_forces12(x, tets, Dm_inv, volume, C_table, material, t, extra, q, F, e, S, f):
+    """St. Venant-Kirchhoff forces f (12,) [N] of global tet t over pool x, plus prestress row q of extra (m, 6).
+
+    extra with no rows: none. F (3, 3), e (6,) and S (6,) are scratch and hold the tet's deformation
+    gradient, Green strain and stress on return (see :func:`elastic_forces`).
+    """
+    _deformation(x, tets, t, Dm_inv, t, F)
+    _green6(F, e)
+    m = material[t]
+    for a in range(6):
+        acc = 0.0
+        for b in range(6):
+            acc += C_table[m, a, b] * e[b]
+        S[a] = acc + extra[q, a] if extra.shape[0] > 0 else acc
+    _forces12(F, Dm_inv, t, volume[t], S, f)
+
+
 @njit(nogil=True, cache=True)
 def _offsets_kernel(tets, Dm_inv, volume, C_table, material, X, x, coarse, replaced, replaced_by, extra, out,
                     misfit):
@@ -189,20 +208,11 @@ def _offsets_kernel(tets, Dm_inv, volume, C_table, material, X, x, coarse, repla
     e = np.empty(6)
     S = np.empty(6)
     f = np.empty(12)
-    with_extra = extra.shape[0] > 0
     for q in range(replaced.shape[0]):
         t = replaced[q]
         o = replaced_by[q]
         c = coarse[o]
-        _deformation(x, tets, t, Dm_inv, t, F)
-        _green6(F, e)
-        m = material[t]
-        for a in range(6):
-            acc = 0.0
-            for b in range(6):
-                acc += C_table[m, a, b] * e[b]
-            S[a] = acc + extra[q, a] if with_extra else acc
-        _forces12(F, Dm_inv, t, volume[t], S, f)
+        _elastic_forces12(x, tets, Dm_inv, volume, C_table, material, t, extra, q, F, e, S, f)
         c0 = tets[c, 0]
         for n in range(4):  # each fine node's force, by the coarse tet's barycentric weights there
             node = tets[t, n]
@@ -222,18 +232,13 @@ def _offsets_kernel(tets, Dm_inv, volume, C_table, material, X, x, coarse, repla
     A = np.empty((12, 6))
     diff = np.empty(12)
     N = np.empty((6, 6))
+    L = np.empty((6, 6))
     rhs = np.empty(6)
+    sol = np.empty(6)
+    no_extra = extra[:0]
     for o in range(k):
         c = coarse[o]
-        _deformation(x, tets, c, Dm_inv, c, F)
-        _green6(F, e)
-        m = material[c]
-        for a in range(6):
-            acc = 0.0
-            for b in range(6):
-                acc += C_table[m, a, b] * e[b]
-            S[a] = acc
-        _forces12(F, Dm_inv, c, volume[c], S, f)
+        _elastic_forces12(x, tets, Dm_inv, volume, C_table, material, c, no_extra, 0, F, e, S, f)
         dnorm = 0.0
         for i in range(12):
             diff[i] = target[o, i] - f[i]
@@ -255,44 +260,19 @@ def _offsets_kernel(tets, Dm_inv, volume, C_table, material, X, x, coarse, repla
                 for i in range(12):
                     acc += A[i, a] * A[i, b]
                 N[a, b] = acc
-        ok = True
+        ok = cholesky_solve(N, 0.0, rhs, L, sol)
         for a in range(6):
-            for b in range(a + 1):
-                acc = N[a, b]
-                for p in range(b):
-                    acc -= N[a, p] * N[b, p]
-                if a == b:
-                    if not acc > 0.0:  # also NaN
-                        ok = False
-                        break
-                    N[a, a] = np.sqrt(acc)
-                else:
-                    N[a, b] = acc / N[b, b]
-            if not ok:
-                break
-        if ok:
-            for a in range(6):  # L y = rhs, then L^T s = y
-                acc = rhs[a]
-                for p in range(a):
-                    acc -= N[a, p] * rhs[p]
-                rhs[a] = acc / N[a, a]
-            for a in range(5, -1, -1):
-                acc = rhs[a]
-                for p in range(a + 1, 6):
-                    acc -= N[p, a] * rhs[p]
-                rhs[a] = acc / N[a, a]
-            for a in range(6):
-                ok = ok and np.isfinite(rhs[a])
+            ok = ok and np.isfinite(sol[a])
         if ok:
             rnorm = 0.0
             for i in range(12):
                 acc = -diff[i]
                 for j in range(6):
-                    acc += A[i, j] * rhs[j]
+                    acc += A[i, j] * sol[j]
                 rnorm += acc * acc
             misfit[o] = np.sqrt(rnorm) / max(np.sqrt(dnorm), 1e-300)
             for a in range(6):
-                out[o, a] = rhs[a]
+                out[o, a] = sol[a]
         else:  # a degenerate tet (cannot happen for a valid state) keeps no offset
             misfit[o] = 1.0
         for a in range(6):
@@ -317,6 +297,20 @@ def add_prestress_forces(local, ids, x, Dm_inv, volume, offsets, out):
         for n in range(4):
             for r in range(3):
                 out[local[q, n], r] += f[3 * n + r]
+
+
+def load_kernels(model: SimModel, x, positions):
+    """Load (or compile) the offset kernels before the first frame that needs them (Simulator.warm_up).
+
+    A front with no offset and no coarsening (a body at rest) would otherwise load them inside a
+    running frame. They are called on no tets, with the argument types of the real calls: x (n, 3)
+    compact positions [m], positions (V, 3) the pool's.
+    """
+    no_tets = np.zeros((0, 4), dtype=np.int32)
+    add_prestress_forces(no_tets, np.zeros(0, dtype=np.int32), x, model.Dm_inv, model.rest_volume, np.zeros((0, 12)),
+                         np.zeros_like(x))
+    none = np.zeros(0, dtype=np.int64)
+    coarsening_offsets(model, none, none, none, positions, np.zeros((0, 6)))
 
 
 def lookup(ids, values, query):
@@ -349,5 +343,5 @@ def prestress_energy(F, volume, offsets):
 
 
 __all__ = ["deformation_gradients", "green_strain", "stress_tensor", "stress_forces", "elastic_forces",
-           "rest_barycentric", "coarsening_offsets", "add_prestress_forces", "prestress_energy", "lookup", "merge",
-           "departed", "DEPARTURE", "DEPARTURE_FLOOR"]
+           "rest_barycentric", "coarsening_offsets", "add_prestress_forces", "load_kernels", "prestress_energy",
+           "lookup", "merge", "departed", "DEPARTURE", "DEPARTURE_FLOOR"]

@@ -793,12 +793,7 @@ class Simulator:
         # what runs only once the front has coarsening candidates or offset tets, which the
         # warm-up frame may not have: loaded now, not compiled inside a running frame
         load_switching_kernels(self.model, self.positions)
-        lay = self.layout
-        offsets.add_prestress_forces(np.ascontiguousarray(lay.local_tets[:0]), np.ascontiguousarray(lay.front_tets[:0]),
-                                     self._x, self.model.Dm_inv, self.model.rest_volume, np.zeros((0, 12)),
-                                     np.zeros_like(self._x))
-        none = np.zeros(0, dtype=np.int64)
-        offsets.coarsening_offsets(self.model, none, none, none, self.positions, np.zeros((0, 6)))
+        offsets.load_kernels(self.model, self._x, self.positions)
 
     # ------------------------------------------------------------------ snapshot / restore
     def snapshot(self):
