@@ -614,7 +614,7 @@ def _rate_classes_numpy(dt, max_ratio):
 @settings(max_examples=200, deadline=None)
 def test_rate_classes_kernel_gives_the_numpy_answer(dt, max_ratio):
     """The kernel's classes and fine step are the numpy form's, bit for bit, on fronts with many tied steps."""
-    dt = dt * (1.0 + 1e-3 * np.arange(len(dt)) % 3)  # ties and near ties, as a front of congruent tets has
+    dt = dt * (1.0 + 1e-3 * (np.arange(len(dt)) % 3))  # ties and near ties, as a front of congruent tets has
     got, want = rate_classes(dt, max_ratio), _rate_classes_numpy(dt, max_ratio)
     assert got[0] == want[0] and np.array_equal(got[1], want[1])
 

@@ -7,9 +7,8 @@ here is vectorised numpy over the front (METHOD.md 3.2-3.3); nothing loops per t
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import math
+from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
@@ -202,11 +201,10 @@ def _layout_order(front_tets, mat, rate, n_tets, n_materials):
     One argsort of a packed int64 key where it fits (the ids are distinct: any sort gives the
     same order), np.lexsort otherwise.
     """
-    n_win = n_tets // _WINDOW + 1
+    n_win, n_mat, n_ids = n_tets // _WINDOW + 1, max(n_materials, 1), max(n_tets, 1)
     n_rate = int(rate.max(initial=0)) + 1
-    if float(n_rate) * n_win * max(n_materials, 1) * max(n_tets, 1) < 2.0 ** 62:
-        key = ((rate * n_win + front_tets // _WINDOW) * max(n_materials, 1) + mat) * max(n_tets, 1) + front_tets
-        return np.argsort(key)
+    if float(n_rate) * n_win * n_mat * n_ids < 2.0 ** 62:
+        return np.argsort(((rate * n_win + front_tets // _WINDOW) * n_mat + mat) * n_ids + front_tets)
     return np.lexsort((front_tets, mat, front_tets // _WINDOW, rate))
 
 
@@ -254,7 +252,7 @@ def _rate_classes(dt, cap, rate):
         total += w
         gain[i] = 0.5 * w if e - 1 < cap else 0.0
     order = np.argsort(-fold)
-    best, best_cost, s_best = 0, total, 1.0  # s = 1: the stiffest tet's own step
+    best_cost, s_best = total, 1.0  # s = 1: the stiffest tet's own step; every other candidate is < 1
     acc = 0.0
     for j in range(n):
         acc += gain[order[j]]
@@ -263,13 +261,14 @@ def _rate_classes(dt, cap, rate):
             continue
         cost = (total - acc) / s
         if cost < best_cost:
-            best, best_cost, s_best = j + 1, cost, s
+            best_cost, s_best = cost, s
     if best_cost >= total * (1.0 - 1e-6):  # no real gain: the fewest substeps
-        best, s_best = 0, 1.0
+        s_best = 1.0
+    lift = s_best < 1.0
     for i in range(n):
         # classes from the same comparison as the cost (not from a log of the new ratio, whose
         # rounding can drop the tet that set dt_fine a class)
-        r = below[i] + (1 if best > 0 and fold[i] >= 2.0 * s_best else 0)
+        r = below[i] + (1 if lift and fold[i] >= 2.0 * s_best else 0)
         rate[i] = min(max(r, 0), cap)
     return dt_min * s_best / (1.0 + 1e-9)  # the 1e-9 back: within its bound, not 1e-9 beyond it
 
