@@ -25,7 +25,7 @@ MAX_LOAD = 1.0e6
 Load = vec3(ge=-MAX_LOAD, le=MAX_LOAD)
 Mode = choice("adaptive", "finest", "level")
 IntegratorType = choice("explicit", "implicit")
-Indicator = choice("strain", "traction")
+Indicator = choice("strain", "traction", "residual")
 
 
 class Damping(Strict):
@@ -116,9 +116,13 @@ class Switching(Strict):
                          "this are never on the front, whatever the strain: a constant-strain tet cannot stand for "
                          "layers or an interface in or beside it (1e6 turns the rule off)")
     indicator: Indicator = Field(
-        "strain", description="what jumps between front neighbours the refinement indicator compares: the "
-                              "strain, or the stress traction on the shared face (continuous across material "
-                              "interfaces, so an inhomogeneous body refines only where it is not resolved)")
+        "strain", description="what the refinement indicator compares: the strain jump to a face neighbour, the "
+                              "stress traction jump on the shared face (continuous across material interfaces, so "
+                              "an inhomogeneous body refines only where it is not resolved), or the residual: how "
+                              "far the next finer level would move the tet's edge midpoints (see residual_tol)")
+    residual_tol: real(ge=0.0, le=1.0) = Field(
+        3e-4, description="with indicator residual: refine a front tet whose edge midpoints the next finer level "
+                          "would move by more than this fraction of the body's longest bounding-box edge")
     stress_offset: Flag = Field(
         True, description="a tet that coarsens keeps the difference between its children's forces and its own as "
                           "a prestress (its stress offset), so that it starts in their equilibrium instead of "

@@ -53,6 +53,7 @@ FLAT_FIELDS = {
     "max_bounds_gap": (S.Switching, "max_bounds_gap", ("switching", "max_bounds_gap")),
     "stress_offset": (S.Switching, "stress_offset", ("switching", "stress_offset")),
     "indicator": (S.Switching, "indicator", ("switching", "indicator")),
+    "residual_tol": (S.Switching, "residual_tol", ("switching", "residual_tol")),
     "update_every": (S.Switching, "update_every", ("switching", "update_every")),
     "min_dwell": (S.Switching, "min_dwell", ("switching", "min_dwell")),
     "size_exponent": (S.Switching, "size_exponent", ("switching", "size_exponent")),
@@ -134,6 +135,7 @@ class SimConfig:
     max_bounds_gap: float = _default("max_bounds_gap")
     stress_offset: bool = _default("stress_offset")
     indicator: str = _default("indicator")
+    residual_tol: float = _default("residual_tol")
     update_every: int = _default("update_every")
     min_dwell: int = _default("min_dwell")
     size_exponent: float = _default("size_exponent")

@@ -564,7 +564,7 @@ class SwitchResult:
 
 
 def update_front(model: SimModel, front_tets, front_strain, positions, cfg, force_refine=None,
-                 may_coarsen=None, owner=None, index=None) -> SwitchResult:
+                 may_coarsen=None, owner=None, index=None, residual=None) -> SwitchResult:
     """Apply METHOD.md 3.2 to a front: refine out-of-range or high-indicator tets, coarsen safe parents.
 
     Tets whose leaves' bounds gap exceeds ``cfg.max_bounds_gap`` (:func:`trusted_tets`) refine
@@ -596,24 +596,34 @@ def update_front(model: SimModel, front_tets, front_strain, positions, cfg, forc
     out_of_range = np.empty(len(front_tets), dtype=np.bool_)
     _out_of_range(eps, tree.valid_range, front_tets, out_of_range)
     kind = cfg.indicator
-    traction = kind == "traction"
-    q = np.ascontiguousarray(jump_measure(model, front_tets, eps, kind))  # rows the kernels read
-    largest = _largest_magnitude(q, front_tets, model.tet_modulus, traction)
-    scale = largest if not cfg.strain_floor > largest else cfg.strain_floor  # max(), NaN kept
-    if owner is None:
-        owner = front_owner(model, front_tets)
-    normals = _face_normals(model, front_tets) if traction else np.empty((0, 4, 3))
-    indicator = np.zeros(len(front_tets))  # front rows
-    _face_jump_indicator(front_tets, q, pos_of, owner, model.face_neighbors, normals,
-                         model.tet_modulus, traction, scale, indicator)
-    # size weight: a strain error over a tet of size h displaces the body by ~ h times it, so
-    # a tet half the size matters 2^-p as much (p = size_exponent; 0 = the plain jump)
-    size_weight = 2.0 ** (-cfg.size_exponent * np.arange(model.n_levels))
+    by_residual = kind == "residual"
+    if by_residual:
+        if residual is None:
+            raise ValueError("switching.indicator 'residual' needs the residual (nF,) of the front "
+                             "(residual.residual_indicator)")
+        indicator = np.array(residual, dtype=np.float64)  # already a length over the body size
+        size_weight = np.ones(model.n_levels)
+        threshold = float(cfg.residual_tol)
+    else:
+        traction = kind == "traction"
+        q = np.ascontiguousarray(jump_measure(model, front_tets, eps, kind))  # rows the kernels read
+        largest = _largest_magnitude(q, front_tets, model.tet_modulus, traction)
+        scale = largest if not cfg.strain_floor > largest else cfg.strain_floor  # max(), NaN kept
+        if owner is None:
+            owner = front_owner(model, front_tets)
+        normals = _face_normals(model, front_tets) if traction else np.empty((0, 4, 3))
+        indicator = np.zeros(len(front_tets))  # front rows
+        _face_jump_indicator(front_tets, q, pos_of, owner, model.face_neighbors, normals,
+                             model.tet_modulus, traction, scale, indicator)
+        # size weight: a strain error over a tet of size h displaces the body by ~ h times it, so
+        # a tet half the size matters 2^-p as much (p = size_exponent; 0 = the plain jump)
+        size_weight = 2.0 ** (-cfg.size_exponent * np.arange(model.n_levels))
+        threshold = float(cfg.T3)
     trusted = trusted_tets(model, cfg.max_bounds_gap)
     refine = np.empty(len(front_tets), dtype=np.bool_)
     force = np.zeros(0, dtype=np.bool_) if force_refine is None else np.ascontiguousarray(force_refine, dtype=np.bool_)
     _refine_flags(front_tets, out_of_range, indicator, index.level, size_weight, index.is_leaf, trusted,
-                  float(cfg.T3), force, refine)
+                  threshold, force, refine)
 
     # fine -> coarse candidates: parents with all 8 children on the front
     cand = index.cand
@@ -627,12 +637,15 @@ def update_front(model: SimModel, front_tets, front_strain, positions, cfg, forc
         # and the children's jumps stand for the jumps it would show
         w_parent = size_weight[tree.tet_level[cand]]
         w_kids = size_weight[tree.tet_level[kids[:, 0]]]
-        q_parent = jump_measure(model, cand, eps_parent, kind)
-        kid_jump = _child_jumps(np.ascontiguousarray(q_parent), cand, q, pos_of, kids,
-                                model.tet_modulus, traction) / scale * w_parent
         kid_rows = pos_of[kids]  # (P, 8): all 8 are on the front
         kid_indicator = indicator[kid_rows].max(axis=1) / w_kids * w_parent
-        limit = cfg.coarsen_indicator * cfg.T3
+        limit = cfg.coarsen_indicator * threshold
+        if by_residual:  # the midpoint test below measures on the children what the residual predicts
+            kid_jump = np.zeros(len(cand))
+        else:
+            q_parent = jump_measure(model, cand, eps_parent, kind)
+            kid_jump = _child_jumps(np.ascontiguousarray(q_parent), cand, q, pos_of, kids,
+                                    model.tet_modulus, traction) / scale * w_parent
         # what coarsening moves at once: the 6 edge midpoints snap onto the parent's straight
         # edges; allowed only while they lie within coarsen_midpoint_tol of the body's size
         bend = np.empty(len(cand))

@@ -19,7 +19,8 @@ import numba
 import numpy as np
 
 from ..errors import InputError
-from . import implicit, kernels, offsets
+from . import implicit, kernels, offsets, residual
+from .residual import ResidualWork, residual_indicator
 from .config import SimConfig, check_wrench, sim_config_from_dict
 from .config import RegionSpec
 from .front import (build_layout, descend_to_trusted, front_index, front_owner, load_switching_kernels,
@@ -110,6 +111,7 @@ class Simulator:
         # from their parent edge's midpoint in the holding tet's rest space (k, 3) [m]
         self._detail_ids = np.zeros(0, dtype=np.int32)
         self._detail_values = np.zeros((0, 3))
+        self._residual_work = None  # the residual indicator's scratch arrays, made on first use
         self._set_front(self._initial_front())
         self.last_stats = None
         self._initial_state = self.snapshot()
@@ -407,7 +409,8 @@ class Simulator:
             if cfg.mode == "adaptive" and bad.any():
                 self._sync_pool()
                 res = update_front(self.model, self.layout.front_tets, self._strain, self.positions, cfg,
-                                   force_refine=bad, owner=self._owner, index=self._index)
+                                   force_refine=bad, owner=self._owner, index=self._index,
+                                   residual=self._front_residual())
                 if res.refined:
                     self.totals["refinements"] += res.refined
                     self._mark_refined(res.front_tets)
@@ -427,7 +430,7 @@ class Simulator:
             res = update_front(self.model, self.layout.front_tets, self._strain, self.positions, cfg,
                                force_refine=departed,
                                may_coarsen=self.frame - self._refined_at >= cfg.min_dwell, owner=self._owner,
-                               index=self._index)
+                               index=self._index, residual=self._front_residual())
             refined, coarsened = res.refined, res.coarsened
             self._mark_refined(res.front_tets)
             if refined or coarsened:
@@ -552,6 +555,38 @@ class Simulator:
         parents = self.model.tree.tet_parent[fresh]
         parents = parents[parents >= 0]
         self._refined_at[parents[was[parents]]] = self.frame  # parent was on the front: refined
+
+    def front_residual(self):
+        """(nF,) each front tet's residual indicator: how far the next finer level would move its edge midpoints.
+
+        In units of the body's longest bounding-box edge, in the front's order (0 on leaves); see
+        :mod:`.residual`. It reads the state at the last frame's end, with gravity and the handles'
+        current loads; ``switching.indicator: residual`` refines the tets above ``residual_tol``.
+        """
+        self._sync_pool()
+        if self._residual_work is None:
+            self._residual_work = ResidualWork(self.model)
+        return residual_indicator(self.model, self.layout.front_tets, self.positions, self.fixed,
+                                  self.config.gravity, self._handle_accelerations(), self._residual_work)
+
+    def _front_residual(self):
+        """front_residual() when the switching reads it, else None."""
+        return self.front_residual() if self.config.indicator == "residual" else None
+
+    def _handle_accelerations(self):
+        """(V, 3) [m/s^2] the handles' current loads per unit mass on the pool vertices, or None without any."""
+        out = None
+        for name, (force, torque) in self.handle_commands.items():
+            if not (np.any(force) or np.any(torque)):
+                continue
+            ids = np.flatnonzero(self.handle_masks[name])
+            weights = self.model.vertex_leaf_mass[ids]
+            f = np.zeros((len(self.positions), 3))
+            handle_forces(self.positions, ids, weights, force, torque, f)
+            if out is None:
+                out = np.zeros((len(self.positions), 3))
+            out[ids] += f[ids] / np.where(weights > 0, weights, np.inf)[:, None]
+        return out
 
     def _external_forces(self):
         f_ext = np.zeros_like(self._x)
@@ -765,6 +800,8 @@ class Simulator:
         cold = kernels.cache_is_warm() is False
         if self.config.integrator == "implicit":  # its kernels are compiled on their first use
             cold = cold or implicit.cache_is_warm() is False
+        if self.config.mode == "adaptive" and self.config.indicator == "residual":
+            cold = cold or residual.cache_is_warm() is False
         if log is not None and cold:
             log("compiling the simulation kernels: the first run after an install or upgrade takes a few "
                 "minutes, later starts load them from numba's cache in seconds")
@@ -794,6 +831,8 @@ class Simulator:
         # warm-up frame may not have: loaded now, not compiled inside a running frame
         load_switching_kernels(self.model, self.positions)
         offsets.load_kernels(self.model, self._x, self.positions)
+        if self.config.mode == "adaptive" and self.config.indicator == "residual":
+            self.front_residual()  # the warm-up frame reads it only when switching.update_every is 1
 
     # ------------------------------------------------------------------ snapshot / restore
     def snapshot(self):
