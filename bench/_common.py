@@ -271,10 +271,31 @@ def plots(outdir, prefix, full, adaptive, cmp, rate, sweep=None):
         plt.close(fig)
 
 
+def body_panels(outdir, filename, results, draw, xlabel):
+    """Save ``outdir/filename``: one log-log panel per body of ``results`` (dicts with a "name").
+
+    ``draw(ax, result)`` plots the body's runs as max error [% of length] against ``xlabel``'s
+    speed-up; each panel gets the 1 % line, its title, axes and legend.
+    """
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(1, len(results), figsize=(3.6 * len(results), 3.4), squeeze=False)
+    for ax, r in zip(axes[0], results):
+        draw(ax, r)
+        ax.axhline(1.0, color="k", lw=0.8, ls=":")
+        ax.set(title=r["name"], xlabel=xlabel, ylabel="max error [% of length]", xscale="log", yscale="log")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    Path(outdir).mkdir(parents=True, exist_ok=True)
+    fig.savefig(Path(outdir) / filename, dpi=120)
+    plt.close(fig)
+
+
 def public(cmp):
     """Return the JSON-able part of compare()'s result."""
     return {k: v for k, v in cmp.items() if not k.endswith("_per_frame")}
 
 
-__all__ = ["cached_tree", "finest_vertices", "run_interleaved", "paired_runs", "compare", "plots", "public",
-           "build_model", "ROOT"]
+__all__ = ["cached_tree", "finest_vertices", "run_interleaved", "paired_runs", "compare", "plots", "body_panels",
+           "public", "build_model", "ROOT"]

@@ -34,8 +34,8 @@ import sys
 
 import numpy as np
 
-from _common import (build_model, cached_tree, compare, finest_vertices, paired_runs, parse_bench_args, public,
-                     write_results)
+from _common import (body_panels, build_model, cached_tree, compare, finest_vertices, paired_runs, parse_bench_args,
+                     public, write_results)
 from tet_adaptive_ros.scene import scene_from_dict
 
 RATE = 60.0
@@ -59,6 +59,15 @@ def bodies(cells, levels):
         "inclusion": {"kind": "regions", "youngs": 1e6, **common,
                       "regions": [{"shape": "sphere", "center": [0.25, 0.05, 0.05], "radius": 0.03, "youngs": 1e7}]},
     }
+
+
+def scene_dict(name, stiffness, cells, levels):
+    """Return the scene of one bench body: the box, its stiffness, gravity, the wall, the damping."""
+    return {"name": name, "levels": levels, "stiffness": stiffness,
+            "body": {"kind": "box", "size": [LENGTH, WIDTH, WIDTH], "cells": list(cells)},
+            "simulation": {"gravity": [0.0, 0.0, -9.81], "frame_rate": RATE,
+                           "damping": {"kelvin_voigt": 1e-4, "mass": 12.0},
+                           "fixed": [{"name": "wall", "box": {"min": [-1, -1, -1], "max": [1e-6, 1, 1]}}]}}
 
 
 def figures(full, res):
@@ -96,12 +105,7 @@ def main(argv=None):
     for name, stiffness in bodies(args.cells, args.levels).items():
         if args.only and name not in args.only:
             continue
-        scene = scene_from_dict({
-            "name": name, "levels": args.levels, "stiffness": stiffness,
-            "body": {"kind": "box", "size": [LENGTH, WIDTH, WIDTH], "cells": list(args.cells)},
-            "simulation": {"gravity": [0.0, 0.0, -9.81], "frame_rate": RATE,
-                           "damping": {"kelvin_voigt": 1e-4, "mass": 12.0},
-                           "fixed": [{"name": "wall", "box": {"min": [-1, -1, -1], "max": [1e-6, 1, 1]}}]}})
+        scene = scene_from_dict(scene_dict(name, stiffness, args.cells, args.levels))
         tree = cached_tree(scene, f"inhom-{name}")
         model = build_model(tree)
         embed = finest_vertices(tree)
@@ -133,13 +137,7 @@ def main(argv=None):
 
 def plot(outdir, results):
     """One panel per body: err_max against speed-up for the adaptive default, without the rule, levels."""
-    from pathlib import Path
-
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    fig, axes = plt.subplots(1, len(results), figsize=(3.6 * len(results), 3.4), squeeze=False)
-    for ax, r in zip(axes[0], results):
+    def draw(ax, r):
         runs = [("adaptive", r, "o")]
         if "without_gap_rule" in r:
             runs.append(("no gap rule", r["without_gap_rule"], "x"))
@@ -148,14 +146,8 @@ def plot(outdir, results):
             # a run on the full front has no error at all: drawn on the floor, so that it shows
             err = max(100 * f["err_max"], ERR_FLOOR_PCT)
             ax.plot(f["speedup_total"], err, marker, label=label + (" (exact)" if err == ERR_FLOOR_PCT else ""), ms=8)
-        ax.axhline(1.0, color="k", lw=0.8, ls=":")
-        ax.set(title=r["name"], xlabel="speed-up vs full", ylabel="max error [% of length]", xscale="log",
-               yscale="log")
-        ax.legend(fontsize=7)
-    fig.tight_layout()
-    Path(outdir).mkdir(parents=True, exist_ok=True)
-    fig.savefig(Path(outdir) / "inhomogeneous.png", dpi=120)
-    plt.close(fig)
+
+    body_panels(outdir, "inhomogeneous.png", results, draw, "speed-up vs full")
 
 
 if __name__ == "__main__":

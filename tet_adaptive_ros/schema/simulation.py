@@ -121,7 +121,7 @@ class Switching(Strict):
                               "an inhomogeneous body refines only where it is not resolved), or the residual: how "
                               "far the next finer level would move the tet's edge midpoints (see residual_tol)")
     residual_tol: real(ge=0.0, le=1.0) = Field(
-        3e-4, description="with indicator residual: refine a front tet whose edge midpoints the next finer level "
+        1e-4, description="with indicator residual: refine a front tet whose edge midpoints the next finer level "
                           "would move by more than this fraction of the body's longest bounding-box edge")
     stress_offset: Flag = Field(
         True, description="a tet that coarsens keeps the difference between its children's forces and its own as "

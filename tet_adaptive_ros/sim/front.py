@@ -584,7 +584,11 @@ def update_front(model: SimModel, front_tets, front_strain, positions, cfg, forc
     bounding-box edge) of the parent's straight edges; ``may_coarsen`` (T,) bool,
     if given, vetoes parents refined too recently (the simulator's minimum dwell); ``owner``
     (T,) is :func:`front_owner` of this front and ``index`` its :func:`front_index` when the
-    caller has them.
+    caller has them. With ``cfg.indicator`` "residual" the indicator is ``residual`` (nF,), each
+    front tet's predicted finer-level midpoint move over the body size
+    (:func:`~tet_adaptive_ros.sim.residual.residual_indicator`, which needs the loads and supports
+    the caller has: ``Simulator.front_residual``), refining above ``cfg.residual_tol``; its
+    children coarsen on the midpoint test alone (it measures on them what the residual predicts).
     """
     tree = model.tree
     T = len(model.tets)

@@ -187,7 +187,13 @@ def _elastic_forces12(x, tets, Dm_inv, volume, C_table, material, t, extra, q, F
     extra with no rows: none. F (3, 3), e (6,) and S (6,) are scratch and hold the tet's deformation
     gradient, Green strain and stress on return (see :func:`elastic_forces`).
     """
-    _deformation(x, tets, t, Dm_inv, t, F)
+    _corner_forces12(x, tets, t, Dm_inv, volume, C_table, material, t, extra, q, F, e, S, f)
+
+
+@njit(nogil=True, cache=True, inline="always")
+def _corner_forces12(x, corners, row, Dm_inv, volume, C_table, material, t, extra, q, F, e, S, f):
+    """:func:`_elastic_forces12` of tet t (its rest data and material) with its corners at x[corners[row]] (4,)."""
+    _deformation(x, corners, row, Dm_inv, t, F)
     _green6(F, e)
     m = material[t]
     for a in range(6):

@@ -42,7 +42,7 @@ import numpy as np
 from numba import njit
 
 from .model import SimModel
-from .offsets import _deformation, _forces12, _green6
+from .offsets import _corner_forces12
 
 _EDGE_A = np.array([0, 0, 0, 1, 1, 2])  # the local edges of the midpoints m4..m9 (tree.py LOCAL_EDGES)
 _EDGE_B = np.array([1, 2, 3, 2, 3, 3])
@@ -167,6 +167,7 @@ def _residual_kernel(front_tets, tets, children, fine_vertices, tet_level, verte
     f = np.empty(12)
     x10 = np.empty((10, 3))
     loc = np.empty((1, 4), dtype=np.int64)
+    no_prestress = np.zeros((0, 6))
     nodes = np.empty(4, dtype=np.int64)
     for i in range(nF):
         t = front_tets[i]
@@ -195,15 +196,7 @@ def _residual_kernel(front_tets, tets, children, fine_vertices, tet_level, verte
                     for q in range(10):
                         if fine_vertices[t, q] == v:
                             loc[0, n] = q
-            _deformation(x10, loc, 0, Dm_inv, c, F)
-            _green6(F, e)
-            m = material[c]
-            for a in range(6):
-                acc = 0.0
-                for b in range(6):
-                    acc += C_table[m, a, b] * e[b]
-                S[a] = acc
-            _forces12(F, Dm_inv, c, volume[c], S, f)
+            _corner_forces12(x10, loc, 0, Dm_inv, volume, C_table, material, c, no_prestress, 0, F, e, S, f)
             _add_tet(f, nodes, c, lumped_mass, node_stiffness, force, mass, stiffness)
     # the refined front's hanging vertices hand their force and mass on to their edge's ends, as the
     # stepping's elimination does (finest first: an end may hang itself), so that the ends see the
