@@ -2,6 +2,7 @@
 """Where do the inhomogeneous cantilevers need their leaves? Hand-made fronts against full resolution (issue 11).
 
     python bench/front_regions.py --json OUT.json [--png DIR] [--only gradient ...] [--cuts 0 0.05 0.1 ...]
+                                  [--reference bench/results/inhomogeneous.json] [--replot IN.json]
 
 The bodies and settings of ``bench/inhomogeneous.py`` (sagging 1 s from rest under gravity,
 fixed at x = 0). Each run is pinned to a hand-made front: the leaves from the wall to ``x = a``
@@ -13,11 +14,14 @@ Errors are METHOD.md 4 against the full run (``_common.paired_runs``, cached wit
 inhomogeneous.py's); the cost is ``speedup_updates``, the full run's tet updates over the run's
 (wall times are not compared: the runs are not interleaved). Prints and writes a list of
 ``{"name", "fronts": [{"leaves", "cut", "front_tets", "speedup_updates", "err_avg", "err_max"}]}``;
-``--png DIR`` draws err_max against speedup_updates per body.
+``--png DIR`` draws err_max against speedup_updates per body, with the adaptive default's point
+from ``--reference`` (an ``inhomogeneous.py`` results file of the same bodies, if it is there).
 """
 
 import argparse
+import json
 import sys
+from pathlib import Path
 
 import numpy as np
 
@@ -54,7 +58,14 @@ def main(argv=None):
     ap.add_argument("--cuts", type=float, nargs="*", default=[0.0, 0.05, 0.1, 0.15, 0.2, 0.3, 0.4])
     ap.add_argument("--cells", type=int, nargs=3, default=[8, 2, 2])
     ap.add_argument("--levels", type=int, default=2)
+    ap.add_argument("--reference", default=str(Path(__file__).parent / "results" / "inhomogeneous.json"),
+                    help="inhomogeneous.py results whose adaptive default the figure marks (skipped if missing)")
+    ap.add_argument("--replot", metavar="IN.json", help="only draw --png from an earlier --json file")
     args = parse_bench_args(ap, argv)
+    reference = json.loads(Path(args.reference).read_text()) if Path(args.reference).is_file() else []
+    if args.replot:
+        plot(args.png or ".", json.loads(Path(args.replot).read_text()), reference)
+        return 0
     rate, duration = inhomogeneous.RATE, 1.0
     frames = int(round(rate * duration))
     results = []
@@ -68,7 +79,7 @@ def main(argv=None):
         base = dict(scene.simulation)
         full, _ = paired_runs(model, base, {}, duration, rate, embed, reuse=True)
         full_updates = sum(s["tet_updates"] for s in full["stats"])
-        out = {"name": name, "fronts": []}
+        out = {"name": name, "leaves_total": int(tree.level_offsets[-1] - tree.level_offsets[-2]), "fronts": []}
         for wall_side in (True, False):
             for cut in args.cuts:
                 front = cut_front(tree, cut, wall_side)
@@ -83,17 +94,20 @@ def main(argv=None):
         results.append(out)
     write_results(results, args.json)
     if args.png and results:
-        plot(args.png, results)
+        plot(args.png, results, reference)
     return 0
 
 
-def plot(outdir, results):
-    """One panel per body: err_max against speedup_updates of the wall-side and free-side cuts."""
+def plot(outdir, results, reference=()):
+    """One panel per body: err_max against speedup_updates of the cuts, and the adaptive default of ``reference``."""
     def draw(ax, r):
         for side, marker in (("wall side", "o-"), ("free side", "s--")):
             rows = [f for f in r["fronts"] if f["leaves"] == side and f["err_max"] > 0]
             ax.plot([f["speedup_updates"] for f in rows], [100 * f["err_max"] for f in rows], marker,
                     label=f"leaves on the {side}")
+        for ref in reference:  # the same body and tree size only
+            if ref.get("name") == r["name"] and ref.get("leaves") == r.get("leaves_total") and ref["err_max"] > 0:
+                ax.plot(ref["speedup_updates"], 100 * ref["err_max"], "k*", ms=10, label="adaptive default")
 
     body_panels(outdir, "front_regions.png", results, draw, "speed-up in tet updates")
 

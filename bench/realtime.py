@@ -4,7 +4,7 @@
     python bench/realtime.py --json OUT.json [--busy] [--scenes box bunny ...] [--duration 5]
                              [--repeats 1] [--liver-mesh PATH]
                              [--integrator explicit|implicit] [--steps-per-frame K] [--cg-tolerance X]
-                             [--newton-iterations N]
+                             [--newton-iterations N] [--switching JSON]
 
 Each scene (its mesh from ``../shared/data/models/``) is built once (cached under
 ``bench/.cache/``) and run unpaced for ``--duration`` s at 60 Hz at its defaults, with a scripted
@@ -214,13 +214,18 @@ def main(argv=None):
     ap.add_argument("--cg-tolerance", type=float, default=None, help="implicit CG tolerance (default: the key's)")
     ap.add_argument("--newton-iterations", type=int, default=None, help="implicit Newton iterations (default: 1)")
     ap.add_argument("--liver-mesh", help="another liver mesh from ../shared/data/models (e.g. liver_sofa_tet596.msh)")
+    ap.add_argument("--switching", default="{}", metavar="JSON",
+                    help='switching settings over the scenes\' own, e.g. \'{"indicator": "residual"}\'')
     args = parse_bench_args(ap, argv)
+    switching = json.loads(args.switching)
 
     out = []
     for name in args.scenes:
         tree, simulation, spec = load(name, args.liver_mesh)
         simulation = with_integrator(simulation, args.integrator, args.steps_per_frame, args.cg_tolerance,
                                      args.newton_iterations)
+        if switching:
+            simulation = dict(simulation, switching={**simulation.get("switching", {}), **switching})
         runs = [run_once(tree, simulation, spec, args.duration) for _ in range(args.repeats)]
         row = {"scene": name, **best_of(runs), "leaves": int(tree.level_offsets[-1] - tree.level_offsets[-2]),
                "min_dihedral_deg": float(_min_dihedral(tree))}

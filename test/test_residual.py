@@ -5,7 +5,7 @@ import pytest
 
 from test_sim import box_tree
 from tet_adaptive_ros.sim import Simulator, sim_config_from_dict
-from tet_adaptive_ros.sim.front import build_layout, update_front
+from tet_adaptive_ros.sim.front import build_layout, tet_strain, update_front
 from tet_adaptive_ros.sim.model import build_model
 from tet_adaptive_ros.sim.offsets import elastic_forces
 from tet_adaptive_ros.sim.residual import ResidualWork, residual_indicator
@@ -226,3 +226,22 @@ def test_vertex_moves_must_be_a_pool_array(homogeneous):
     with pytest.raises(ValueError, match="vertex_moves"):
         residual_indicator(m, front, m.rest_positions, np.zeros(len(m.rest_positions), dtype=bool), G,
                            vertex_moves=np.zeros(3))
+
+
+@pytest.mark.parametrize("indicator, coarsens", [("strain", True), ("residual", False)])
+def test_the_residual_front_keeps_a_hysteresis(homogeneous, indicator, coarsens):
+    """Children whose midpoints lie 1e-4 of the body off their parents' edges: coarsen on strain, not on residual.
+
+    With ``residual_tol`` 1e-4 a coarse tet refines when its midpoints would move 1e-4 of the body
+    size; if its children coarsened again at the strain path's ``coarsen_midpoint_tol`` (2e-4), a
+    tet would refine and coarsen by turns. The residual path coarsens below ``coarsen_indicator *
+    residual_tol`` (3e-5) instead.
+    """
+    m = homogeneous
+    front = np.arange(*m.tree.level_offsets[1:3]).astype(np.int32)
+    x = m.rest_positions.copy()
+    x[m.tree.vertex_level == 1, 2] += 1e-4 * m.body_size
+    cfg = sim_config_from_dict({"switching": {"indicator": indicator, "residual_tol": 1e-4}})
+    res = update_front(m, front, tet_strain(m, front, x), x, cfg, residual=np.zeros(len(front)))
+    assert res.refined == 0
+    assert (res.coarsened > 0) == coarsens, res

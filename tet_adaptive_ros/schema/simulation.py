@@ -122,7 +122,9 @@ class Switching(Strict):
                               "far the next finer level would move the tet's edge midpoints (see residual_tol)")
     residual_tol: real(ge=0.0, le=1.0) = Field(
         1e-4, description="with indicator residual: refine a front tet whose edge midpoints the next finer level "
-                          "would move by more than this fraction of the body's longest bounding-box edge")
+                          "would move by more than this fraction of the body's longest bounding-box edge; its "
+                          "children coarsen once theirs lie within coarsen_indicator times it (or within "
+                          "coarsen_midpoint_tol, if smaller) of its straight edges")
     stress_offset: Flag = Field(
         True, description="a tet that coarsens keeps the difference between its children's forces and its own as "
                           "a prestress (its stress offset), so that it starts in their equilibrium instead of "

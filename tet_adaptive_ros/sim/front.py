@@ -588,7 +588,8 @@ def update_front(model: SimModel, front_tets, front_strain, positions, cfg, forc
     front tet's predicted finer-level midpoint move over the body size
     (:func:`~tet_adaptive_ros.sim.residual.residual_indicator`, which needs the loads and supports
     the caller has: ``Simulator.front_residual``), refining above ``cfg.residual_tol``; its
-    children coarsen on the midpoint test alone (it measures on them what the residual predicts).
+    children coarsen on the midpoint test alone (it measures on them what the residual predicts),
+    with the smaller of ``coarsen_midpoint_tol`` and ``coarsen_indicator * residual_tol``.
     """
     tree = model.tree
     T = len(model.tets)
@@ -654,8 +655,12 @@ def update_front(model: SimModel, front_tets, front_strain, positions, cfg, forc
         # edges; allowed only while they lie within coarsen_midpoint_tol of the body's size
         bend = np.empty(len(cand))
         _midpoint_bend(np.ascontiguousarray(positions, dtype=np.float64), index.fine, bend)
+        # the residual predicts the same move the midpoint test measures: coarsening waits until it
+        # is below coarsen_indicator of the refinement threshold, or a tet would refine and
+        # coarsen by turns whenever residual_tol sits below coarsen_midpoint_tol
+        bend_tol = (min(cfg.coarsen_midpoint_tol, limit) if by_residual else cfg.coarsen_midpoint_tol)
         ok = (in_range & (kid_jump < limit) & (kid_indicator < limit)
-              & (bend <= cfg.coarsen_midpoint_tol * model.body_size)
+              & (bend <= bend_tol * model.body_size)
               & ~refine[kid_rows].any(axis=1) & trusted[cand])
         if may_coarsen is not None:
             ok &= may_coarsen[cand]
