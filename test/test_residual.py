@@ -220,12 +220,19 @@ def test_update_front_asks_for_the_residual(homogeneous):
     assert res.refined == 1 and np.isin(m.tree.tet_children[front[3]], res.front_tets).all()
 
 
-def test_vertex_moves_must_be_a_pool_array(homogeneous):
+def test_arrays_of_another_shape_are_refused(homogeneous):
+    """The kernel reads without bounds checks: a wrong shape is a ValueError, not a read past an array."""
     m = homogeneous
     front = np.arange(*m.tree.level_offsets[:2]).astype(np.int32)
-    with pytest.raises(ValueError, match="vertex_moves"):
-        residual_indicator(m, front, m.rest_positions, np.zeros(len(m.rest_positions), dtype=bool), G,
-                           vertex_moves=np.zeros(3))
+    V = len(m.rest_positions)
+    X, held = m.rest_positions, np.zeros(V, dtype=bool)
+    bad = [dict(positions=X[:-1]), dict(fixed=held[:-1]), dict(external_acceleration=np.zeros((V - 1, 3))),
+           dict(front_tets=np.array([len(m.tets)], dtype=np.int32)), dict(vertex_moves=np.zeros(3))]
+    for case in bad:
+        args = dict(front_tets=front, positions=X, fixed=held, gravity=G)
+        args.update(case)
+        with pytest.raises(ValueError, match="vertex_moves|pool|tet ids"):
+            residual_indicator(m, **args)
 
 
 @pytest.mark.parametrize("indicator, coarsens", [("strain", True), ("residual", False)])

@@ -84,24 +84,32 @@ def residual_indicator(model: SimModel, front_tets, positions, fixed, gravity, e
     of every midpoint judged (the others are left as they are): where the finer level disagrees.
     See the module docstring for what is computed.
     """
+    V, T = len(model.rest_positions), len(model.tets)
+    front_tets = np.ascontiguousarray(front_tets, dtype=np.int32)
+    positions = np.ascontiguousarray(positions, dtype=np.float64)
+    fixed = np.ascontiguousarray(fixed, dtype=np.bool_)
+    ext = (np.zeros((0, 3)) if external_acceleration is None
+           else np.ascontiguousarray(external_acceleration, dtype=np.float64))
+    moves = np.zeros(0) if vertex_moves is None else vertex_moves
+    # the kernel indexes without bounds checks: a wrong shape must stop here
+    if positions.shape != (V, 3) or fixed.shape != (V,) or (len(ext) and ext.shape != (V, 3)):
+        raise ValueError(f"positions (V, 3), fixed (V,) and external_acceleration (V, 3) are over the pool of "
+                         f"V = {V} vertices; got {positions.shape}, {fixed.shape}, {ext.shape}")
+    if len(front_tets) and (front_tets.min() < 0 or front_tets.max() >= T):
+        raise ValueError(f"front_tets must be tet ids in [0, {T})")
+    if vertex_moves is not None and (vertex_moves.shape != (V,) or vertex_moves.dtype != np.float64
+                                     or not vertex_moves.flags.c_contiguous):
+        raise ValueError(f"vertex_moves must be a contiguous float64 array of shape ({V},)")
     if work is None:
         work = ResidualWork(model)
-    ext = np.zeros((0, 3)) if external_acceleration is None else np.ascontiguousarray(external_acceleration,
-                                                                                      dtype=np.float64)
     tree = model.tree
     out = np.zeros(len(front_tets))
-    moves = np.zeros(0) if vertex_moves is None else vertex_moves
-    if vertex_moves is not None and (vertex_moves.shape != (len(model.rest_positions),)
-                                     or vertex_moves.dtype != np.float64 or not vertex_moves.flags.c_contiguous):
-        raise ValueError(f"vertex_moves must be a contiguous float64 array of shape ({len(model.rest_positions)},)")
-    _residual_kernel(np.ascontiguousarray(front_tets, dtype=np.int32), model.tets, tree.tet_children,
-                     tree.tet_fine_vertices, tree.tet_level, tree.vertex_level, tree.vertex_parent_edge,
-                     model.boundary_ptr,
-                     model.boundary_vertices, model.Dm_inv, model.rest_volume, model.C_table, model.material_index,
-                     model.lumped_mass, work.node_stiffness, np.ascontiguousarray(positions, dtype=np.float64),
-                     np.ascontiguousarray(fixed, dtype=np.bool_), np.asarray(gravity, dtype=np.float64), ext,
-                     1.0 / model.body_size, work.force, work.mass, work.stiffness,
-                     work.min_level, work.converted, work.listed, work.hanging, moves, out)
+    _residual_kernel(front_tets, model.tets, tree.tet_children, tree.tet_fine_vertices, tree.tet_level,
+                     tree.vertex_level, tree.vertex_parent_edge, model.boundary_ptr, model.boundary_vertices,
+                     model.Dm_inv, model.rest_volume, model.C_table, model.material_index, model.lumped_mass,
+                     work.node_stiffness, positions, fixed, np.asarray(gravity, dtype=np.float64).reshape(3), ext,
+                     1.0 / model.body_size, work.force, work.mass, work.stiffness, work.min_level, work.converted,
+                     work.listed, work.hanging, moves, out)
     return out
 
 
