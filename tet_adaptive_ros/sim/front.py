@@ -14,6 +14,7 @@ import numpy as np
 from numba import njit
 
 from ..mesh.topology import tet_face_normals
+from ..tree import LOCAL_EDGES
 from .model import SimModel
 
 
@@ -44,8 +45,9 @@ class FrontLayout:
 
 
 _WINDOW = 2048  # tet ids per locality window of the layout order
-_EDGE_A = np.array([0, 0, 0, 1, 1, 2])  # the local edges of the midpoints m4..m9 (tree.py)
-_EDGE_B = np.array([1, 2, 3, 2, 3, 3])
+# the local edges whose midpoints are the local vertices m4..m9 (numba reads them as constants)
+_EDGE_A = np.ascontiguousarray(LOCAL_EDGES[:, 0])
+_EDGE_B = np.ascontiguousarray(LOCAL_EDGES[:, 1])
 
 
 @dataclass

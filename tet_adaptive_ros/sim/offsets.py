@@ -181,18 +181,14 @@ def _forces12(F, Dm_inv, t, vol, S, f):
 
 
 @njit(nogil=True, cache=True, inline="always")
-def _elastic_forces12(x, tets, Dm_inv, volume, C_table, material, t, extra, q, F, e, S, f):
-    """St. Venant-Kirchhoff forces f (12,) [N] of global tet t over pool x, plus prestress row q of extra (m, 6).
+def _elastic_forces12(x, corners, row, Dm_inv, volume, C_table, material, t, extra, q, F, e, S, f):
+    """St. Venant-Kirchhoff forces f (12,) [N] of tet t, corners at x[corners[row]] (4,), plus prestress row q of extra.
 
-    extra with no rows: none. F (3, 3), e (6,) and S (6,) are scratch and hold the tet's deformation
-    gradient, Green strain and stress on return (see :func:`elastic_forces`).
+    t gives the rest data and the material; a pool x passes ``tets, t``, a local one its own
+    corner rows. extra (m, 6) [Pa], with no rows: none. F (3, 3), e (6,) and S (6,) are scratch
+    and hold the tet's deformation gradient, Green strain and stress on return (see
+    :func:`elastic_forces`).
     """
-    _corner_forces12(x, tets, t, Dm_inv, volume, C_table, material, t, extra, q, F, e, S, f)
-
-
-@njit(nogil=True, cache=True, inline="always")
-def _corner_forces12(x, corners, row, Dm_inv, volume, C_table, material, t, extra, q, F, e, S, f):
-    """:func:`_elastic_forces12` of tet t (its rest data and material) with its corners at x[corners[row]] (4,)."""
     _deformation(x, corners, row, Dm_inv, t, F)
     _green6(F, e)
     m = material[t]
@@ -218,7 +214,7 @@ def _offsets_kernel(tets, Dm_inv, volume, C_table, material, X, x, coarse, repla
         t = replaced[q]
         o = replaced_by[q]
         c = coarse[o]
-        _elastic_forces12(x, tets, Dm_inv, volume, C_table, material, t, extra, q, F, e, S, f)
+        _elastic_forces12(x, tets, t, Dm_inv, volume, C_table, material, t, extra, q, F, e, S, f)
         c0 = tets[c, 0]
         for n in range(4):  # each fine node's force, by the coarse tet's barycentric weights there
             node = tets[t, n]
@@ -244,7 +240,7 @@ def _offsets_kernel(tets, Dm_inv, volume, C_table, material, X, x, coarse, repla
     no_extra = extra[:0]
     for o in range(k):
         c = coarse[o]
-        _elastic_forces12(x, tets, Dm_inv, volume, C_table, material, c, no_extra, 0, F, e, S, f)
+        _elastic_forces12(x, tets, c, Dm_inv, volume, C_table, material, c, no_extra, 0, F, e, S, f)
         dnorm = 0.0
         for i in range(12):
             diff[i] = target[o, i] - f[i]

@@ -41,11 +41,9 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from .front import _EDGE_A, _EDGE_B
 from .model import SimModel
-from .offsets import _corner_forces12
-
-_EDGE_A = np.array([0, 0, 0, 1, 1, 2])  # the local edges of the midpoints m4..m9 (tree.py LOCAL_EDGES)
-_EDGE_B = np.array([1, 2, 3, 2, 3, 3])
+from .offsets import _elastic_forces12
 
 
 class ResidualWork:
@@ -204,7 +202,7 @@ def _residual_kernel(front_tets, tets, children, fine_vertices, tet_level, verte
                     for q in range(10):
                         if fine_vertices[t, q] == v:
                             loc[0, n] = q
-            _corner_forces12(x10, loc, 0, Dm_inv, volume, C_table, material, c, no_prestress, 0, F, e, S, f)
+            _elastic_forces12(x10, loc, 0, Dm_inv, volume, C_table, material, c, no_prestress, 0, F, e, S, f)
             _add_tet(f, nodes, c, lumped_mass, node_stiffness, force, mass, stiffness)
     # the refined front's hanging vertices hand their force and mass on to their edge's ends, as the
     # stepping's elimination does (finest first: an end may hang itself), so that the ends see the

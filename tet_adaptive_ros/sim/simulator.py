@@ -20,7 +20,6 @@ import numpy as np
 
 from ..errors import InputError
 from . import implicit, kernels, offsets, residual
-from .residual import ResidualWork, residual_indicator
 from .config import SimConfig, check_wrench, sim_config_from_dict
 from .config import RegionSpec
 from .front import (build_layout, descend_to_trusted, front_index, front_owner, load_switching_kernels,
@@ -564,14 +563,23 @@ class Simulator:
         current loads; ``switching.indicator: residual`` refines the tets above ``residual_tol``.
         """
         self._sync_pool()
+        return self._residual_of_pool()
+
+    def _residual_of_pool(self):
+        """front_residual() of the pool state as it is (the caller has synced it)."""
         if self._residual_work is None:
-            self._residual_work = ResidualWork(self.model)
-        return residual_indicator(self.model, self.layout.front_tets, self.positions, self.fixed,
-                                  self.config.gravity, self._handle_accelerations(), self._residual_work)
+            self._residual_work = residual.ResidualWork(self.model)
+        return residual.residual_indicator(self.model, self.layout.front_tets, self.positions, self.fixed,
+                                           self.config.gravity, self._handle_accelerations(), self._residual_work)
+
+    @property
+    def _switches_on_residual(self):
+        """Whether the front's switching reads the residual indicator (adaptive, ``indicator: residual``)."""
+        return self.config.mode == "adaptive" and self.config.indicator == "residual"
 
     def _front_residual(self):
-        """front_residual() when the switching reads it, else None."""
-        return self.front_residual() if self.config.indicator == "residual" else None
+        """Return the residual of the synced pool when the switching reads it, else None."""
+        return self._residual_of_pool() if self._switches_on_residual else None
 
     def _handle_accelerations(self):
         """(V, 3) [m/s^2] the handles' current loads per unit mass on the pool vertices, or None without any."""
@@ -800,7 +808,7 @@ class Simulator:
         cold = kernels.cache_is_warm() is False
         if self.config.integrator == "implicit":  # its kernels are compiled on their first use
             cold = cold or implicit.cache_is_warm() is False
-        if self.config.mode == "adaptive" and self.config.indicator == "residual":
+        if self._switches_on_residual:
             cold = cold or residual.cache_is_warm() is False
         if log is not None and cold:
             log("compiling the simulation kernels: the first run after an install or upgrade takes a few "
@@ -831,7 +839,7 @@ class Simulator:
         # warm-up frame may not have: loaded now, not compiled inside a running frame
         load_switching_kernels(self.model, self.positions)
         offsets.load_kernels(self.model, self._x, self.positions)
-        if self.config.mode == "adaptive" and self.config.indicator == "residual":
+        if self._switches_on_residual:
             self.front_residual()  # the warm-up frame reads it only when switching.update_every is 1
 
     # ------------------------------------------------------------------ snapshot / restore
