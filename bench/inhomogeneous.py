@@ -2,7 +2,7 @@
 """Inhomogeneous bodies: the adaptive default against full resolution and uniform levels (issue 11).
 
     python bench/inhomogeneous.py --json OUT.json [--png DIR] [--duration 1] [--cells 8 2 2]
-                                  [--levels 2] [--only NAME ...] [--reuse-full]
+                                  [--levels 2] [--only NAME ...] [--reuse-full] [--switching JSON] [--start-level N]
 
 Cantilevers of the paper's box shape (0.4 x 0.1 x 0.1 m, fixed at x = 0, sagging from rest
 under gravity, 60 Hz, Kelvin-Voigt 1e-4 s and mass damping 12 /s as in paper_box.py), each
@@ -91,6 +91,8 @@ def main(argv=None):
                     help="reuse a cached full-resolution run with the same settings (for iterating)")
     ap.add_argument("--switching", default="{}", metavar="JSON",
                     help='more switching settings of the adaptive runs, e.g. \'{"indicator": "traction"}\'')
+    ap.add_argument("--start-level", type=int, default=0,
+                    help="initial front of the adaptive runs (simulation.level, held min_dwell frames); default 0")
     ap.add_argument("--no-gap-rule-run", action="store_true", help="skip the run without the bounds-gap rule")
     ap.add_argument("--no-pinned", action="store_true", help="skip the pinned levels' runs")
     ap.add_argument("--replot", metavar="IN.json", help="only draw --png from an earlier --json file")
@@ -110,16 +112,16 @@ def main(argv=None):
         model = build_model(tree)
         embed = finest_vertices(tree)
         base = dict(scene.simulation)
-        adaptive = dict(base, switching=switching)
+        adaptive = dict(base, switching=switching, level=args.start_level)
         variants = {"adaptive": adaptive}
         if not args.no_gap_rule_run:
-            variants["no gap rule"] = dict(base, switching=dict(switching, max_bounds_gap=1e6))
+            variants["no gap rule"] = dict(adaptive, switching=dict(switching, max_bounds_gap=1e6))
         levels = list(range(0 if args.no_pinned else min(2, tree.n_levels - 1)))
         variants.update({f"level {level}": dict(base, mode="level", level=level) for level in levels})
         full, res = paired_runs(model, base, {f"{name} {k}": v for k, v in variants.items()}, args.duration, RATE,
                                 embed, reuse=args.reuse_full)
         out = {"name": name, "levels": args.levels, "leaves": int(tree.level_offsets[-1] - tree.level_offsets[-2]),
-               "switching": switching, "interleaved": full["interleaved"]}
+               "switching": switching, "start_level": args.start_level, "interleaved": full["interleaved"]}
         out.update(figures(full, res[f"{name} adaptive"]))
         if not args.no_gap_rule_run:
             out["without_gap_rule"] = figures(full, res[f"{name} no gap rule"])

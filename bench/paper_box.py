@@ -2,7 +2,7 @@
 """The paper's box experiment (Figs. 6-8): adaptive vs full resolution, sagging from rest.
 
     python bench/paper_box.py --json OUT.json --png DIR [--duration 2]
-        [--sweep 0.04 0.1 0.15 0.25] [--pinned 0 1] [--reuse-full]
+        [--sweep 0.04 0.1 0.15 0.25] [--pinned 0 1] [--reuse-full] [--switching JSON] [--start-level N]
 
 A 0.4 x 0.1 x 0.1 m box (E 1e6 Pa, nu 0.3, rho 1000), fixed to a wall at x = 0, sags under
 gravity from rest; 16 x 4 x 4 cubes x 6 tets = 1536 base tets, 2 levels = 98304 leaves.
@@ -43,6 +43,8 @@ def main(argv=None):
                     help="reuse a cached full-resolution run with the same settings (for iterating)")
     ap.add_argument("--switching", default="{}", metavar="JSON",
                     help='more switching settings of the adaptive runs, e.g. \'{"indicator": "traction"}\'')
+    ap.add_argument("--start-level", type=int, default=0,
+                    help="initial front of the adaptive runs (simulation.level, held min_dwell frames); default 0")
     args = parse_bench_args(ap, argv)
     extra_switching = json.loads(args.switching)
 
@@ -54,7 +56,8 @@ def main(argv=None):
     length = max(scene.body.size)
 
     def adaptive(T3):
-        return dict(base, mode="adaptive", switching=dict(base.get("switching", {}), **extra_switching, T3=T3))
+        return dict(base, mode="adaptive", level=args.start_level,
+                    switching=dict(base.get("switching", {}), **extra_switching, T3=T3))
 
     T3s = [args.T3] + [T3 for T3 in args.sweep if T3 != args.T3]
     variants = {f"adaptive T3={T3:g}": adaptive(T3) for T3 in T3s}
@@ -77,6 +80,7 @@ def main(argv=None):
     out["final_tip_deflection_m"] = float(
         (full["positions"][-1, :, 2] - tree.rest_positions[embed[0], 2])[at_tip].mean())
     out["switching"] = extra_switching
+    out["start_level"] = args.start_level
     out["sweep"] = [public(c) for c in sweep]
     if pinned:
         out["pinned_levels"] = pinned

@@ -253,6 +253,27 @@ def test_minimum_dwell_holds_refined_tets_for_that_many_frames(tree_l1):
     assert np.array_equal(after, sim.vertex_positions())  # the dwell state is in the snapshot
 
 
+def test_a_finer_initial_front_is_held_min_dwell_frames_then_coarsens_at_rest(tree_l1):
+    """Adaptive from level 1: a body at rest keeps its leaves min_dwell frames, then coarsens; level 0 is as before."""
+    dwell = 4
+    leaves = np.arange(tree_l1.level_offsets[1], tree_l1.level_offsets[2])
+    sim = Simulator(tree_l1, {"mode": "adaptive", "level": 1, "gravity": [0.0, 0.0, 0.0],
+                              "switching": {"min_dwell": dwell}})
+    held = []
+    for _ in range(dwell + 2):
+        sim.step(1 / 60)
+        held.append(np.array_equal(sim.front_tets, leaves))
+    # frames 1..dwell-1 keep every leaf; the update of frame dwell may coarsen, and at rest it does
+    assert held[:dwell - 1] == [True] * (dwell - 1) and not held[-1], held
+    assert sim.front_tets.max() < tree_l1.level_offsets[1]  # back to level 0 everywhere
+    sim.reset()
+    assert np.array_equal(sim.front_tets, leaves)
+    sim.step(1 / 60)
+    assert np.array_equal(sim.front_tets, leaves)  # reset restores the hold too
+    coarse = Simulator(tree_l1, {"mode": "adaptive", "gravity": [0.0, 0.0, 0.0], "switching": {"min_dwell": dwell}})
+    assert coarse.front_tets.max() < tree_l1.level_offsets[1]
+
+
 def _pinned(tree, front, **cfg):
     """Return a simulator pinned (mode=level, no switching) to a given front."""
     sim = Simulator(tree, dict({"mode": "level", "level": 0}, **cfg))

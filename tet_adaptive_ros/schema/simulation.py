@@ -231,7 +231,9 @@ class Simulation(Strict):
     mode: Mode = Field(
         "adaptive", description="adaptive front; finest = all leaves (the paper's existing method); "
                                 "level = pinned to `level`")
-    level: count(ge=0, le=MAX_LEVELS) = Field(0, description="the pinned level (mode level) or the initial front")
+    level: count(ge=0, le=MAX_LEVELS) = Field(
+        0, description="the pinned level (mode level) or the initial front (adaptive: held min_dwell frames before "
+                       "it may coarsen, so that its first coarsening sees the body deformed)")
     frame_rate: real(ge=1.0e-3, le=1.0e4, unit=U.Hz) = Field(60.0, description="frames per second (CLI, node)")
     duration: Optional[real(gt=0.0, le=1.0e7, unit=U.s)] = Field(
         None, description="a run length kept with the scene (not used by the simulator)")
