@@ -72,17 +72,46 @@ class FrontIndex:
 def front_index(model: SimModel, front_tets) -> FrontIndex:
     """Gather a front's :class:`FrontIndex` (front_tets (nF,) global ids)."""
     tree = model.tree
-    T = len(model.tets)
     front_tets = np.asarray(front_tets, dtype=np.int32)
-    pos_of = np.full(T, -1, dtype=np.int32)
-    pos_of[front_tets] = np.arange(len(front_tets), dtype=np.int32)
-    parents = tree.tet_parent[front_tets]
-    counts = np.bincount(parents[parents >= 0], minlength=T)
-    cand = np.flatnonzero(counts == 8).astype(np.int32)
-    return FrontIndex(front_tets=front_tets, pos_of=pos_of,
-                      level=tree.tet_level[front_tets], is_leaf=tree.tet_children[front_tets, 0] < 0,
-                      cand=cand, kids=tree.tet_children[cand], cand_range=tree.valid_range[cand],
-                      fine=np.ascontiguousarray(tree.tet_fine_vertices[cand]))
+    # one pass (a T-sized fill, scatter and bincount each cost 0.05-0.1 ms a front change)
+    pos_of, level, is_leaf, cand = _front_index_arrays(front_tets, tree.tet_parent, tree.tet_level,
+                                                       tree.tet_children, len(model.tets))
+    return FrontIndex(front_tets=front_tets, pos_of=pos_of, level=level, is_leaf=is_leaf, cand=cand,
+                      kids=np.take(tree.tet_children, cand, axis=0),
+                      cand_range=np.take(tree.valid_range, cand, axis=0),
+                      fine=np.take(tree.tet_fine_vertices, cand, axis=0))
+
+
+@njit(nogil=True, cache=True)
+def _front_index_arrays(front_tets, parent, tet_level, children, n_tets):
+    """Return pos_of (T,) int32, level (nF,), is_leaf (nF,) bool and the parents (P,) int32 with 8 kids on the front.
+
+    front_tets (nF,) global ids (distinct); the parents come out ascending, as np.flatnonzero gives them.
+    """
+    nF = front_tets.shape[0]
+    pos_of = np.full(n_tets, -1, dtype=np.int32)
+    level = np.empty(nF, dtype=tet_level.dtype)
+    is_leaf = np.empty(nF, dtype=np.bool_)
+    kids_on = np.zeros(n_tets, dtype=np.int32)
+    for i in range(nF):
+        t = front_tets[i]
+        pos_of[t] = i
+        level[i] = tet_level[t]
+        is_leaf[i] = children[t, 0] < 0
+        p = parent[t]
+        if p >= 0:
+            kids_on[p] += 1
+    cand = np.empty(nF // 8 + 1, dtype=np.int32)
+    k = 0
+    for i in range(nF):  # a front tet's parent is coarser: no full scan of the T counters
+        p = parent[front_tets[i]]
+        if p >= 0 and kids_on[p] == 8:
+            cand[k] = p
+            k += 1
+            kids_on[p] = 0  # each parent once
+    cand = cand[:k].copy()
+    cand.sort()
+    return pos_of, level, is_leaf, cand
 
 
 @njit(nogil=True, cache=True)
@@ -197,14 +226,58 @@ def _front_arrays(tets, local_of, lumped_mass, rest_shape, front_tets, n):
     return local, mass, shape
 
 
+@njit(nogil=True, cache=True)
+def _stable_by_key(keys, n_keys):
+    """Return ``(order (m,) int64, starts (n_keys+1,) int64)``: a stable counting sort of keys (m,) in [0, n_keys).
+
+    ``starts[k]`` is where key k begins in the sorted keys (``np.searchsorted(sorted, k)``).
+    """
+    starts = np.zeros(n_keys + 1, dtype=np.int64)
+    for i in range(keys.shape[0]):
+        starts[keys[i] + 1] += 1
+    for k in range(n_keys):
+        starts[k + 1] += starts[k]
+    at = starts[:n_keys].copy()
+    order = np.empty(keys.shape[0], dtype=np.int64)
+    for i in range(keys.shape[0]):
+        k = keys[i]
+        order[at[k]] = i
+        at[k] += 1
+    return order, starts
+
+
+@njit(nogil=True, cache=True)
+def _bucket_order(front_tets, mat, rate, n_win, n_mat):
+    """Return ``(ok, order (nF,) int64)``: :func:`_layout_order` of ascending ids by a counting sort; ok False else.
+
+    A stable sort by (class, window, material) keeps ascending ids in id order within each key.
+    """
+    n = front_tets.shape[0]
+    for i in range(1, n):
+        if front_tets[i] <= front_tets[i - 1]:
+            return False, np.empty(0, dtype=np.int64)
+    n_rate = 1
+    for i in range(n):
+        n_rate = max(n_rate, rate[i] + 1)
+    keys = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        keys[i] = (rate[i] * n_win + front_tets[i] // _WINDOW) * n_mat + mat[i]
+    return True, _stable_by_key(keys, n_rate * n_win * n_mat)[0]
+
+
 def _layout_order(front_tets, mat, rate, n_tets, n_materials):
     """Order of the front: by rate class, then window of _WINDOW ids, then material, then id (a lexsort).
 
-    One argsort of a packed int64 key where it fits (the ids are distinct: any sort gives the
-    same order), np.lexsort otherwise.
+    A counting sort where the ids come ascending (switching returns the front sorted) and the
+    keys are few (0.7 ms of argsort a front change otherwise); else one argsort of a packed int64
+    key where it fits (the ids are distinct: any sort gives the same order), np.lexsort otherwise.
     """
     n_win, n_mat, n_ids = n_tets // _WINDOW + 1, max(n_materials, 1), max(n_tets, 1)
     n_rate = int(rate.max(initial=0)) + 1
+    if n_rate * n_win * n_mat <= 4 * len(front_tets) + 4096:
+        ok, order = _bucket_order(front_tets, mat, rate, n_win, n_mat)
+        if ok:
+            return order
     if float(n_rate) * n_win * n_mat * n_ids < 2.0 ** 62:
         return np.argsort(((rate * n_win + front_tets // _WINDOW) * n_mat + mat) * n_ids + front_tets)
     return np.lexsort((front_tets, mat, front_tets // _WINDOW, rate))
@@ -222,29 +295,35 @@ def rate_classes(dt, max_ratio):
     substep a quarter of its own step it takes 4 (all of it), the leaves a few more.
     """
     dt = np.ascontiguousarray(dt, dtype=np.float64)
-    if len(dt) == 0:
+    n = len(dt)
+    if n == 0:
         return 0.0, np.zeros(0, dtype=np.int64)
-    rate = np.empty(len(dt), dtype=np.int64)
-    return float(_rate_classes(dt, int(round(np.log2(max_ratio))), rate)), rate
+    cap = int(round(np.log2(max_ratio)))
+    below, fold, gain, keys = np.empty(n, dtype=np.int64), np.empty(n), np.empty(n), np.empty(n, dtype=np.int64)
+    dt_min, total, packed = _rate_folds(dt, cap, below, fold, gain, keys)
+    # numpy's sort of the packed (fold, class) keys: 4-8x faster than numba's argsort of the folds
+    by_fold = np.sort(keys) if packed else np.argsort(-fold)
+    rate = np.empty(n, dtype=np.int64)
+    return float(_rate_pick(dt_min, total, cap, below, fold, gain, by_fold, packed, rate)), rate
+
+
+_FOLD_BITS = 52  # mantissa bits of a float64 fold in [1, 2): their order is the folds' order
+_FOLD_ONE = np.int64(1023 << _FOLD_BITS)  # the biased exponent of 1.0
 
 
 @njit(nogil=True, cache=True)
-def _rate_classes(dt, cap, rate):
-    """Fill rate (nF,) and return dt_fine [s] for :func:`rate_classes` (dt (nF,) [s], at most class ``cap``).
+def _rate_folds(dt, cap, below, fold, gain, keys):
+    """Split each step's ratio to the stiffest (dt (nF,) [s]) for :func:`_rate_pick`; return (dt_min, total, packed).
 
-    Each tet's ratio to the stiffest step is ``2^below * fold``, fold in [1, 2), from frexp
-    (exact). At a fine step ``s dt_min``, s in (1/2, 1], a tet is one class higher where
-    ``fold >= 2 s`` (up to the cap), so the candidates for s are 1 and each fold / 2; the
-    cost of each, ``sum 2^-class / s``, is read off the tets sorted by fold. Any order of equal
-    folds gives the same answer: the weights and gains are powers of two, so their partial
-    sums are exact and the cost depends only on the chosen s.
+    The ratio is ``2^below * fold``, fold in [1, 2), from frexp (exact); gain (nF,) is what a
+    tet's class saves when lifted, total the cost ``sum 2^-class`` at the stiffest tet's step.
+    keys (nF,) packs fold's mantissa over ``min(below, cap)`` (11 bits): sorted, they order the
+    folds, and carry each one's gain; ``packed`` is False where some ratio is not finite.
     """
     n = dt.shape[0]
     dt_min = dt.min()
-    below = np.empty(n, dtype=np.int64)
-    fold = np.empty(n)
-    gain = np.empty(n)
     total = 0.0
+    packed = True
     for i in range(n):
         ratio = dt[i] / dt_min * (1.0 + 1e-9)  # 1e-9: exact ratios (a level-0 tet's 4x) stay exact
         m, e = math.frexp(ratio)  # ratio = m 2^e, m in [1/2, 1)
@@ -253,12 +332,38 @@ def _rate_classes(dt, cap, rate):
         w = math.ldexp(1.0, -min(e - 1, cap))
         total += w
         gain[i] = 0.5 * w if e - 1 < cap else 0.0
-    order = np.argsort(-fold)
+        packed = packed and e >= 1 and 1.0 <= fold[i] < 2.0  # NaN and inf fail
+    packed = packed and cap >= 0
+    if packed:
+        bits = fold.view(np.int64)
+        for i in range(n):
+            keys[i] = ((bits[i] - _FOLD_ONE) << 11) | min(below[i], cap)
+    return dt_min, total, packed
+
+
+@njit(nogil=True, cache=True)
+def _rate_pick(dt_min, total, cap, below, fold, gain, by_fold, packed, rate):
+    """Fill rate (nF,) and return dt_fine [s] for :func:`rate_classes` from :func:`_rate_folds`' arrays.
+
+    ``by_fold`` is the sorted keys when ``packed``, else the tets' order by fold, largest first.
+    At a fine step ``s dt_min``, s in (1/2, 1], a tet is one class higher where ``fold >= 2 s``
+    (up to the cap), so the candidates for s are 1 and each fold / 2; the cost of each,
+    ``sum 2^-class / s``, is read off the tets by fold, largest first. Any order of equal folds
+    gives the same answer: the weights and gains are powers of two, so their partial sums are
+    exact and the cost depends only on the chosen s.
+    """
+    n = below.shape[0]
+    folds = ((by_fold >> 11) + _FOLD_ONE).view(np.float64) if packed else fold
     best_cost, s_best = total, 1.0  # s = 1: the stiffest tet's own step; every other candidate is < 1
     acc = 0.0
     for j in range(n):
-        acc += gain[order[j]]
-        s = fold[order[j]] / 2.0
+        if packed:
+            s = folds[n - 1 - j] / 2.0
+            cls = by_fold[n - 1 - j] & 2047
+            acc += 0.5 * math.ldexp(1.0, -cls) if cls < cap else 0.0
+        else:
+            s = fold[by_fold[j]] / 2.0
+            acc += gain[by_fold[j]]
         if s <= 0.5 * (1.0 + 1e-6):  # s = 1/2 lifts every tet a class: twice the substeps, no gain
             continue
         cost = (total - acc) / s
@@ -287,77 +392,141 @@ def build_layout(model: SimModel, front_tets, fixed_mask, rate=None) -> FrontLay
     # by class, then by material within windows of _WINDOW consecutive tet ids: a kernel block
     # of one material takes the fast path (C loaded once per block, not gathered per tet), and a
     # window (children of neighbouring parents) stays a compact piece of the body
-    mat = model.material_index[front_tets]
-    order = _layout_order(front_tets.astype(np.int64), mat.astype(np.int64), rate, len(model.tets), len(model.C_table))
-    front_tets, rate = front_tets[order], rate[order]
-    n_rates = int(rate.max(initial=0)) + 1
-    rate_offsets = np.searchsorted(rate, np.arange(n_rates + 1)).astype(np.int64)
+    order = _layout_order(front_tets, model.material_index[front_tets], rate, len(model.tets), len(model.C_table))
     tree = model.tree
-    tets = model.tets[front_tets]
+    # one kernel for the rest: each of its former ~40 numpy steps cost 10-300 us a front change
+    (front_tets, rate_offsets, active, vert_offsets, vert_rate, local_of, local_tets, mass, rest_shape, hang, hang_a,
+     hang_b, broken) = _layout_arrays(model.tets, front_tets, rate, order, len(model.rest_positions),
+                                      model.boundary_ptr, model.boundary_vertices, tree.vertex_level,
+                                      tree.vertex_parent_edge, model.lumped_mass, model.rest_shape)
+    if broken:  # cannot happen for a valid cut; a broken front must not go unnoticed
+        raise RuntimeError("hanging vertex whose edge ends are not on the front")
+    fixed, free, inv_mass, rest = _vertex_arrays(active, hang, mass, np.ascontiguousarray(fixed_mask, dtype=np.bool_),
+                                                 model.rest_positions)
+    return FrontLayout(front_tets=front_tets, rate_offsets=rate_offsets, vert_offsets=vert_offsets,
+                       vert_rate=vert_rate, active=active, local_of=local_of, local_tets=local_tets,
+                       tet_mat=np.take(model.material_index, front_tets), rest=rest, rest_shape=rest_shape,
+                       hang=hang, hang_a=hang_a, hang_b=hang_b, mass=mass, inv_mass=inv_mass, free=free, fixed=fixed)
+
+
+@njit(nogil=True, cache=True)
+def _layout_arrays(tets, front_tets, rate, order, n_verts, boundary_ptr, boundary_vertices, vertex_level,
+                   parent_edge, lumped_mass, rest_shape):
+    """Lay out a front (front_tets (nF,), rate (nF,) int64) put in ``order`` (nF,): :func:`build_layout`'s arrays.
+
+    Returns the ordered front, rate_offsets, active, vert_offsets, vert_rate (int8), local_of,
+    local_tets, mass [kg] after hanging elimination, rest_shape, hang, hang_a, hang_b (int32
+    compact ids) and whether a hanging vertex's edge end is off the front (a broken cut).
+    """
+    nF = front_tets.shape[0]
+    ft = np.empty(nF, dtype=np.int32)
+    rt = np.empty(nF, dtype=np.int64)
+    n_rates = 1
+    for i in range(nF):
+        ft[i] = front_tets[order[i]]
+        rt[i] = rate[order[i]]
+        n_rates = max(n_rates, rt[i] + 1)
+    rate_offsets = _stable_by_key(rt, n_rates)[1]
     # compact ids in order of first use along the (ordered) front, not by global id: neighbouring
     # front tets then share nearby compact vertices (cache locality of the kernel's gathers and
     # scatters), and each fixed chunk of front tets touches a narrow vertex range, the only part
     # of its force buffer the kernel zeroes and reduces
-    active, first = _by_first_use(tets.reshape(-1), len(model.rest_positions))
+    corners = np.empty(4 * nF, dtype=np.int32)
+    for i in range(nF):
+        for c in range(4):
+            corners[4 * i + c] = tets[ft[i], c]
+    used, first = _by_first_use(corners, n_verts)
     # a vertex steps with its fastest tet: the first that uses it, the front being by class
-    vrate_pool = np.zeros(len(model.rest_positions), dtype=np.int64)
-    vrate_pool[active] = rate[first // 4]
-    on_front = np.zeros(len(model.rest_positions), dtype=bool)
-    on_front[active] = True
-    hanging = _hanging_vertices(model.boundary_ptr, model.boundary_vertices, front_tets, on_front)
-    hanging = hanging[np.argsort(tree.vertex_level[hanging], kind="stable")]
-    edge = tree.vertex_parent_edge[hanging]
-    if np.any(~on_front[edge]):  # cannot happen for a valid cut; a broken front must not go unnoticed
-        raise RuntimeError("hanging vertex whose edge ends are not on the front")
+    vrate = np.zeros(n_verts, dtype=np.int64)
+    on_front = np.zeros(n_verts, dtype=np.bool_)
+    for k in range(used.shape[0]):
+        vrate[used[k]] = rt[first[k] // 4]
+        on_front[used[k]] = True
+    by_id = _hanging_vertices(boundary_ptr, boundary_vertices, ft, on_front)
+    level = np.empty(by_id.shape[0], dtype=np.int64)
+    n_levels = 1
+    for j in range(by_id.shape[0]):
+        level[j] = vertex_level[by_id[j]]
+        n_levels = max(n_levels, level[j] + 1)
+    hanging = by_id[_stable_by_key(level, n_levels)[0]]  # coarsest first, by id within a level
+    broken = False
+    for j in range(hanging.shape[0]):
+        broken = broken or not (on_front[parent_edge[hanging[j], 0]] and on_front[parent_edge[hanging[j], 1]])
     # a hanging vertex is placed from its edge ends whenever it steps: they must step then too
-    # (finest first, so that an end that itself hangs passes the class on to its own ends)
-    hl = tree.vertex_level[hanging]
-    for lev in np.unique(hl)[::-1]:
-        sel = hl == lev
-        for k in (0, 1):
-            np.minimum.at(vrate_pool, edge[sel, k], vrate_pool[hanging[sel]])
-    # compact ids by class, then in order of first use along the (ordered) front, not by
-    # global id: neighbouring front tets then share nearby compact vertices (cache locality of
-    # the kernel's gathers and scatters), each fixed chunk of front tets touches a narrow
-    # vertex range, the only part of its force buffer the kernel zeroes and reduces, and the
-    # vertices that step at a fine substep are a prefix
-    active = active[np.argsort(vrate_pool[active], kind="stable")]
-    vert_rate = vrate_pool[active]
-    vert_offsets = np.searchsorted(vert_rate, np.arange(n_rates + 1)).astype(np.int64)
-    local_of = np.full(len(model.rest_positions), -1, dtype=np.int32)
-    local_of[active] = np.arange(len(active), dtype=np.int32)
-    n = len(active)
-    local_tets, mass, rest_shape = _front_arrays(model.tets, local_of, model.lumped_mass, model.rest_shape,
-                                                 front_tets, n)
-    ends = local_of[edge]
-    hang = local_of[hanging]
-    _eliminate_mass(mass, hang, ends[:, 0].copy(), ends[:, 1].copy())
-    fixed = fixed_mask[active]
-    is_hang = np.zeros(n, dtype=bool)
-    is_hang[hang] = True
-    free = ~is_hang & ~fixed
-    inv_mass = np.where(free, 1.0 / np.where(mass > 0, mass, 1.0), 0.0)
-    return FrontLayout(front_tets=front_tets, rate_offsets=rate_offsets, vert_offsets=vert_offsets,
-                       vert_rate=vert_rate.astype(np.int8), active=active, local_of=local_of, local_tets=local_tets,
-                       tet_mat=model.material_index[front_tets],
-                       rest=np.ascontiguousarray(model.rest_positions[active]),
-                       rest_shape=rest_shape, hang=hang.astype(np.int32),
-                       hang_a=ends[:, 0].astype(np.int32), hang_b=ends[:, 1].astype(np.int32),
-                       mass=mass, inv_mass=inv_mass,
-                       free=free, fixed=fixed)
+    # (finest first, so that an end that itself hangs passes the class on to its own ends; the
+    # ends are of coarser levels, so one level's vertices never read what that level writes)
+    for j in range(hanging.shape[0] - 1, -1, -1):
+        h = hanging[j]
+        for k in range(2):
+            e = parent_edge[h, k]
+            vrate[e] = min(vrate[e], vrate[h])
+    # compact ids by class, then in order of first use along the (ordered) front: the vertices
+    # that step at a fine substep are a prefix
+    used_rate = np.empty(used.shape[0], dtype=np.int64)
+    for k in range(used.shape[0]):
+        used_rate[k] = vrate[used[k]]
+    by_rate, vert_offsets = _stable_by_key(used_rate, n_rates)
+    n = used.shape[0]
+    active = np.empty(n, dtype=np.int32)
+    vert_rate = np.empty(n, dtype=np.int8)
+    local_of = np.full(n_verts, -1, dtype=np.int32)
+    for j in range(n):
+        active[j] = used[by_rate[j]]
+        vert_rate[j] = used_rate[by_rate[j]]
+        local_of[active[j]] = j
+    local_tets, mass, shape = _front_arrays(tets, local_of, lumped_mass, rest_shape, ft, n)
+    nh = hanging.shape[0]
+    hang = np.empty(nh, dtype=np.int32)
+    hang_a = np.empty(nh, dtype=np.int32)
+    hang_b = np.empty(nh, dtype=np.int32)
+    for j in range(nh):
+        hang[j] = local_of[hanging[j]]
+        hang_a[j] = local_of[parent_edge[hanging[j], 0]]
+        hang_b[j] = local_of[parent_edge[hanging[j], 1]]
+    _eliminate_mass(mass, hang, hang_a, hang_b)
+    return ft, rate_offsets, active, vert_offsets, vert_rate, local_of, local_tets, mass, shape, hang, hang_a, hang_b, \
+        broken
+
+
+@njit(nogil=True, cache=True)
+def _vertex_arrays(active, hang, mass, fixed_mask, rest_positions):
+    """Return fixed (n,) bool, free (n,) bool, inv_mass (n,) [1/kg] and rest (n, 3) [m] of a layout's vertices."""
+    n = active.shape[0]
+    fixed = np.empty(n, dtype=np.bool_)
+    free = np.empty(n, dtype=np.bool_)
+    inv_mass = np.empty(n)
+    rest = np.empty((n, 3))
+    for j in range(n):
+        fixed[j] = fixed_mask[active[j]]
+        free[j] = not fixed[j]
+        for d in range(3):
+            rest[j, d] = rest_positions[active[j], d]
+    for h in hang:
+        free[h] = False
+    for j in range(n):
+        inv_mass[j] = 1.0 / (mass[j] if mass[j] > 0 else 1.0) if free[j] else 0.0
+    return fixed, free, inv_mass, rest
 
 
 def front_owner(model: SimModel, front_tets) -> np.ndarray:
     """(T,) int32: for every tet, the front tet that is it or its ancestor; -1 if it is refined."""
     tree = model.tree
-    owner = np.full(len(model.tets), -1, dtype=np.int32)
-    owner[front_tets] = front_tets
-    offs = tree.level_offsets
-    for lev in range(1, tree.n_levels):
-        lo, hi = offs[lev], offs[lev + 1]
-        sub = owner[lo:hi]
-        inherit = owner[tree.tet_parent[lo:hi]]
-        owner[lo:hi] = np.where(sub >= 0, sub, inherit)
+    return _front_owner(np.asarray(front_tets, dtype=np.int32), tree.tet_parent, int(tree.level_offsets[1]),
+                        len(model.tets))
+
+
+@njit(nogil=True, cache=True)
+def _front_owner(front_tets, parent, first_child, n_tets):
+    """Fill :func:`front_owner` (T,) int32 in one pass over the tets from ``first_child`` (level 1) on.
+
+    The tets are stored level by level, so a parent's owner is final before its children read it.
+    """
+    owner = np.full(n_tets, -1, dtype=np.int32)
+    for i in range(front_tets.shape[0]):
+        owner[front_tets[i]] = front_tets[i]
+    for t in range(first_child, n_tets):
+        if owner[t] < 0:
+            owner[t] = owner[parent[t]]
     return owner
 
 

@@ -1,0 +1,217 @@
+"""The front's layout, index and owner kernels against the numpy expressions they replaced."""
+
+import numpy as np
+import pytest
+
+from test_sim import box_tree
+from tet_adaptive_ros.sim import front as F
+from tet_adaptive_ros.sim.model import build_model
+
+
+@pytest.fixture(scope="module")
+def layered_bar():
+    """Build a three-level bar with two materials (hanging vertices of two levels on a mixed front)."""
+    stiffness = {"kind": "regions", "youngs": 1e5, "poisson": 0.3,
+                 "regions": [{"shape": "box", "min": [-1, -1, -1], "max": [0.2, 1, 1], "youngs": 1e6}]}
+    return build_model(box_tree(cells=(4, 1, 1), levels=2, stiffness=stiffness))
+
+
+def _mixed_front(m, rng, p_refine=0.5):
+    """Return a valid front (sorted int32) with tets of all three levels: random parents refined, twice."""
+    tree = m.tree
+    front = np.arange(*tree.level_offsets[:2])
+    for _ in range(2):
+        refine = front[(rng.random(len(front)) < p_refine) & (tree.tet_children[front, 0] >= 0)]
+        front = np.concatenate([np.setdiff1d(front, refine), tree.tet_children[refine].reshape(-1)])
+    return np.sort(front).astype(np.int32)
+
+
+def _layout_numpy(m, front_tets, fixed_mask, rate):
+    """Build the layout with numpy (build_layout's earlier form): the reference for its kernels."""
+    tree = m.tree
+    V = len(m.rest_positions)
+    mat = m.material_index[front_tets].astype(np.int64)
+    order = np.lexsort((front_tets, mat, front_tets // F._WINDOW, rate))
+    front_tets, rate = front_tets[order], rate[order]
+    n_rates = int(rate.max(initial=0)) + 1
+    rate_offsets = np.searchsorted(rate, np.arange(n_rates + 1)).astype(np.int64)
+    corners = m.tets[front_tets].reshape(-1)
+    active, first = np.unique(corners, return_index=True)
+    by_use = np.argsort(first, kind="stable")
+    active, first = active[by_use].astype(np.int32), first[by_use]
+    vrate = np.zeros(V, dtype=np.int64)
+    vrate[active] = rate[first // 4]
+    on_front = np.zeros(V, dtype=bool)
+    on_front[active] = True
+    covered = np.zeros(V, dtype=bool)
+    for t in front_tets:
+        covered[m.boundary_vertices[m.boundary_ptr[t]:m.boundary_ptr[t + 1]]] = True
+    hanging = np.flatnonzero(covered & on_front)
+    hanging = hanging[np.argsort(tree.vertex_level[hanging], kind="stable")]
+    edge = tree.vertex_parent_edge[hanging]
+    assert on_front[edge].all()
+    hl = tree.vertex_level[hanging]
+    for lev in np.unique(hl)[::-1]:
+        sel = hl == lev
+        for k in (0, 1):
+            np.minimum.at(vrate, edge[sel, k], vrate[hanging[sel]])
+    active = active[np.argsort(vrate[active], kind="stable")]
+    vert_rate = vrate[active]
+    local_of = np.full(V, -1, dtype=np.int32)
+    local_of[active] = np.arange(len(active), dtype=np.int32)
+    local_tets = local_of[m.tets[front_tets]]
+    mass = np.bincount(local_tets.reshape(-1), weights=np.repeat(m.lumped_mass[front_tets], 4),
+                       minlength=len(active)).astype(np.float64)  # float also when empty
+    ends, hang = local_of[edge], local_of[hanging]
+    for k in range(len(hang) - 1, -1, -1):
+        mass[ends[k]] += 0.5 * mass[hang[k]]
+        mass[hang[k]] = 0.0
+    fixed = fixed_mask[active]
+    is_hang = np.zeros(len(active), dtype=bool)
+    is_hang[hang] = True
+    free = ~is_hang & ~fixed
+    return dict(front_tets=front_tets, rate_offsets=rate_offsets,
+                vert_offsets=np.searchsorted(vert_rate, np.arange(n_rates + 1)).astype(np.int64),
+                vert_rate=vert_rate.astype(np.int8), active=active, local_of=local_of, local_tets=local_tets,
+                tet_mat=m.material_index[front_tets], rest=m.rest_positions[active],
+                rest_shape=m.rest_shape[:, front_tets], hang=hang.astype(np.int32),
+                hang_a=ends[:, 0].astype(np.int32), hang_b=ends[:, 1].astype(np.int32), mass=mass,
+                inv_mass=np.where(free, 1.0 / np.where(mass > 0, mass, 1.0), 0.0), free=free, fixed=fixed)
+
+
+def _assert_same(got, want):
+    for name, value in want.items():
+        have = getattr(got, name)
+        assert have.dtype == value.dtype and have.shape == value.shape, name
+        np.testing.assert_array_equal(have, value, err_msg=name)
+
+
+def test_layout_kernel_gives_the_numpy_layout(layered_bar):
+    """Random mixed fronts, rates, fixed sets (sorted and shuffled input), one class and an empty front."""
+    m = layered_bar
+    rng = np.random.default_rng(11)
+    V = len(m.rest_positions)
+    seen_hanging_levels = set()
+    for trial in range(12):
+        front = _mixed_front(m, rng)
+        rate = rng.integers(0, 4, len(front)) if trial % 3 else np.zeros(len(front), dtype=np.int64)
+        fixed = rng.random(V) < (0.0 if trial % 4 == 0 else 0.2)
+        if trial % 2:
+            perm = rng.permutation(len(front))  # restore() hands a front in layout order, not sorted
+            front, rate = front[perm], rate[perm]
+        want = _layout_numpy(m, front, fixed, rate.astype(np.int64))
+        _assert_same(F.build_layout(m, front, fixed, rate), want)
+        seen_hanging_levels |= set(m.tree.vertex_level[want["active"][want["hang"]]].tolist())
+    assert seen_hanging_levels == {1, 2}  # hanging vertices of both finer levels, classes handed down twice
+    empty = np.zeros(0, dtype=np.int32)
+    _assert_same(F.build_layout(m, empty, np.zeros(V, dtype=bool)),
+                 _layout_numpy(m, empty, np.zeros(V, dtype=bool), np.zeros(0, dtype=np.int64)))
+
+
+def test_a_broken_cut_is_flagged(layered_bar):
+    """A hanging vertex whose parent edge ends off the front (an invalid cut) is flagged, a valid cut is not."""
+    m = layered_bar
+    tree = m.tree
+    front = _mixed_front(m, np.random.default_rng(15))
+    lay = F.build_layout(m, front, np.zeros(len(m.rest_positions), dtype=bool))
+    assert len(lay.hang)
+    off = np.flatnonzero(lay.local_of < 0)[0]
+    for edge, broken in ((tree.vertex_parent_edge, False), (tree.vertex_parent_edge.copy(), True)):
+        edge[lay.active[lay.hang[0]], 1] = off if broken else edge[lay.active[lay.hang[0]], 1]
+        out = F._layout_arrays(m.tets, front, np.zeros(len(front), dtype=np.int64), np.arange(len(front)),
+                               len(m.rest_positions), m.boundary_ptr, m.boundary_vertices, tree.vertex_level, edge,
+                               m.lumped_mass, m.rest_shape)
+        assert out[-1] == broken
+
+
+def test_counting_sorts_give_argsort_and_lexsort(layered_bar):
+    """_stable_by_key is a stable argsort with searchsorted starts; _bucket_order a lexsort; unsorted ids refused."""
+    rng = np.random.default_rng(12)
+    for n, n_keys in ((0, 1), (1, 1), (500, 1), (500, 7), (3000, 300)):
+        keys = rng.integers(0, n_keys, n)
+        order, starts = F._stable_by_key(keys, n_keys)
+        np.testing.assert_array_equal(order, np.argsort(keys, kind="stable"))
+        np.testing.assert_array_equal(starts, np.searchsorted(keys[order], np.arange(n_keys + 1)))
+    m = layered_bar
+    front = _mixed_front(m, rng)
+    mat = m.material_index[front]
+    rate = rng.integers(0, 3, len(front))
+    want = np.lexsort((front, mat, front // F._WINDOW, rate))
+    ok, order = F._bucket_order(front, mat, rate, len(m.tets) // F._WINDOW + 1, len(m.C_table))
+    assert ok
+    np.testing.assert_array_equal(order, want)
+    np.testing.assert_array_equal(F._layout_order(front, mat, rate, len(m.tets), len(m.C_table)), want)
+    assert not F._bucket_order(front[::-1].copy(), mat[::-1].copy(), rate, 1, len(m.C_table))[0]
+    # with a window of 1: ids past the window of 2048 order within their class
+    ids = np.sort(rng.choice(10000, 700, replace=False)).astype(np.int32)
+    mat, rate = rng.integers(0, 3, 700).astype(np.int32), rng.integers(0, 2, 700)
+    np.testing.assert_array_equal(F._layout_order(ids, mat, rate, 10000, 3),
+                                  np.lexsort((ids, mat, ids // F._WINDOW, rate)))
+
+
+def _front_index_numpy(m, front_tets):
+    """Return pos_of, level, is_leaf and candidates of front_index, in numpy (its earlier form)."""
+    tree = m.tree
+    T = len(m.tets)
+    pos_of = np.full(T, -1, dtype=np.int32)
+    pos_of[front_tets] = np.arange(len(front_tets), dtype=np.int32)
+    parents = tree.tet_parent[front_tets]
+    cand = np.flatnonzero(np.bincount(parents[parents >= 0], minlength=T) == 8).astype(np.int32)
+    return pos_of, tree.tet_level[front_tets], tree.tet_children[front_tets, 0] < 0, cand
+
+
+def _front_owner_numpy(m, front_tets):
+    tree = m.tree
+    owner = np.full(len(m.tets), -1, dtype=np.int32)
+    owner[front_tets] = front_tets
+    offs = tree.level_offsets
+    for lev in range(1, tree.n_levels):
+        lo, hi = offs[lev], offs[lev + 1]
+        owner[lo:hi] = np.where(owner[lo:hi] >= 0, owner[lo:hi], owner[tree.tet_parent[lo:hi]])
+    return owner
+
+
+def test_front_index_and_owner_kernels_give_the_numpy_answer(layered_bar):
+    """Mixed fronts (shuffled too), the coarsest and the finest level, and an empty front."""
+    m = layered_bar
+    tree = m.tree
+    rng = np.random.default_rng(13)
+    fronts = [_mixed_front(m, rng, p) for p in (0.3, 0.6, 0.9)]
+    fronts += [rng.permutation(fronts[1]), np.arange(*tree.level_offsets[:2]).astype(np.int32),
+               np.arange(*tree.level_offsets[-2:]).astype(np.int32), np.zeros(0, dtype=np.int32)]
+    n_cand = 0
+    for front in fronts:
+        index = F.front_index(m, front)
+        pos_of, level, is_leaf, cand = _front_index_numpy(m, front)
+        for got, want in ((index.pos_of, pos_of), (index.level, level), (index.is_leaf, is_leaf), (index.cand, cand),
+                          (index.kids, tree.tet_children[cand]), (index.cand_range, tree.valid_range[cand]),
+                          (index.fine, tree.tet_fine_vertices[cand])):
+            assert got.dtype == want.dtype and got.shape == want.shape
+            np.testing.assert_array_equal(got, want)
+        n_cand += len(cand)
+        owner = F.front_owner(m, front)
+        assert owner.dtype == np.int32
+        np.testing.assert_array_equal(owner, _front_owner_numpy(m, front))
+    assert n_cand > 0
+
+
+def test_rate_classes_packed_sort_gives_the_argsort_answer():
+    """The packed-key path and the argsort path (non-finite steps take it) pick the same step and classes."""
+    rng = np.random.default_rng(14)
+    for n, cap in ((1, 3), (7, 0), (400, 3), (400, 6), (2000, 2)):
+        dt = rng.choice([1e-4, 1.3e-4, 2.2e-4, 3e-4, 7e-4], n) * (1 + 1e-3 * rng.integers(0, 3, n))
+        out = []
+        for packed in (True, False):
+            below, fold, gain, keys = np.empty(n, dtype=np.int64), np.empty(n), np.empty(n), np.empty(n, dtype=np.int64)
+            dt_min, total, ok = F._rate_folds(dt, cap, below, fold, gain, keys)
+            assert ok
+            rate = np.empty(n, dtype=np.int64)
+            by_fold = np.sort(keys) if packed else np.argsort(-fold)
+            out.append((F._rate_pick(dt_min, total, cap, below, fold, gain, by_fold, packed, rate), rate))
+        assert out[0][0] == out[1][0] and np.array_equal(out[0][1], out[1][1])
+        np.testing.assert_array_equal(((np.sort(keys) >> 11) + F._FOLD_ONE).view(np.float64), np.sort(fold))
+    for bad in (np.inf, np.nan):
+        dt = np.array([1e-4, bad, 3e-4])
+        below, fold, gain, keys = np.empty(3, dtype=np.int64), np.empty(3), np.empty(3), np.empty(3, dtype=np.int64)
+        assert not F._rate_folds(dt, 3, below, fold, gain, keys)[2]
+        F.rate_classes(dt, 8)  # the argsort path: no error
