@@ -215,3 +215,46 @@ def test_rate_classes_packed_sort_gives_the_argsort_answer():
         below, fold, gain, keys = np.empty(3, dtype=np.int64), np.empty(3), np.empty(3), np.empty(3, dtype=np.int64)
         assert not F._rate_folds(dt, 3, below, fold, gain, keys)[2]
         F.rate_classes(dt, 8)  # the argsort path: no error
+
+
+def test_vertex_changes_and_midpoints_give_the_numpy_answer(layered_bar):
+    """Leaving and joining vertices of switches between random fronts, the midpoint placement, the stable steps."""
+    m = layered_bar
+    tree = m.tree
+    rng = np.random.default_rng(16)
+    V = len(m.rest_positions)
+    fronts = [_mixed_front(m, rng, p) for p in (0.2, 0.7, 0.9)] + [np.arange(*tree.level_offsets[:2]).astype(np.int32)]
+    n_join = n_leave = 0
+    for old, new in zip(fronts, fronts[1:] + fronts[:1]):
+        lay = F.build_layout(m, old, np.zeros(V, dtype=bool))
+        leaving, joining = F.vertex_changes(m.tets, new, lay.active, lay.local_of, tree.vertex_level)
+        now = np.zeros(V, dtype=bool)
+        now[m.tets[new]] = True
+        want_join = np.flatnonzero(now & (lay.local_of < 0))
+        want_join = want_join[np.argsort(tree.vertex_level[want_join], kind="stable")]
+        np.testing.assert_array_equal(leaving, lay.active[~now[lay.active]])
+        np.testing.assert_array_equal(joining, want_join)
+        n_join, n_leave = n_join + len(joining), n_leave + len(leaving)
+        # placed in order (coarsest first) = placed level by level with numpy
+        x, v = rng.standard_normal((V, 3)), rng.standard_normal((V, 3))
+        want_x, want_v = x.copy(), v.copy()
+        levels = tree.vertex_level[joining]
+        for lev in np.unique(levels):
+            ids = joining[levels == lev]
+            a, b = tree.vertex_parent_edge[ids, 0], tree.vertex_parent_edge[ids, 1]
+            want_x[ids] = 0.5 * (want_x[a] + want_x[b])
+            want_v[ids] = 0.5 * (want_v[a] + want_v[b])
+        F.place_at_midpoints(x, v, joining, tree.vertex_parent_edge)
+        np.testing.assert_array_equal(x, want_x)
+        np.testing.assert_array_equal(v, want_v)
+    assert n_join > 0 and n_leave > 0 and len(np.unique(tree.vertex_level[joining])) > 1
+    empty = np.zeros(0, dtype=np.int32)
+    leaving, joining = F.vertex_changes(m.tets, empty, empty, np.full(V, -1, dtype=np.int32), tree.vertex_level)
+    assert len(leaving) == len(joining) == 0
+    ids = rng.integers(0, len(m.tets), 300)
+    for beta, cfl in ((0.0, 0.5), (3e-3, 0.9)):
+        omega = 2.0 * m.wave_speed[ids] / m.min_altitude[ids]
+        zeta = 0.5 * beta * omega
+        want = cfl * ((2.0 / omega) * (np.sqrt(1.0 + zeta ** 2) - zeta))
+        np.testing.assert_array_equal(F.stable_steps(m, ids, beta, cfl), want)
+        np.testing.assert_array_equal(F.stable_steps(m, ids.astype(np.int32)[:0], beta, cfl), want[:0])

@@ -847,3 +847,77 @@ def update_front(model: SimModel, front_tets, front_strain, positions, cfg, forc
         keep &= ~gone[front_tets]
     new_front = np.concatenate([front_tets[keep], tree.tet_children[front_tets[refine]].reshape(-1), coarsen])
     return SwitchResult(np.sort(new_front).astype(np.int32), n_ref, int(len(coarsen)))
+
+
+@njit(nogil=True, cache=True)
+def vertex_changes(tets, new_front, active, local_of, vertex_level):
+    """Return ``(leaving, joining)`` int32: the vertices a switch to ``new_front`` (nF,) drops and adds.
+
+    active (n,) and local_of (V,) are the current layout's; ``leaving`` (k,) keeps the order of
+    active, ``joining`` (j,) comes by level, then by id (coarsest first: a new vertex on an edge
+    of new vertices is placed after them). One pass instead of two (V,) masks filled from a
+    (nF, 4) gather each.
+    """
+    on_new = np.zeros(local_of.shape[0], dtype=np.bool_)
+    for i in range(new_front.shape[0]):
+        for c in range(4):
+            on_new[tets[new_front[i], c]] = True
+    n_leave = 0
+    for j in range(active.shape[0]):
+        n_leave += not on_new[active[j]]
+    leaving = np.empty(n_leave, dtype=np.int32)
+    k = 0
+    for j in range(active.shape[0]):
+        if not on_new[active[j]]:
+            leaving[k] = active[j]
+            k += 1
+    n_join = 0
+    n_levels = 1
+    for v in range(on_new.shape[0]):
+        if on_new[v] and local_of[v] < 0:
+            n_join += 1
+            n_levels = max(n_levels, vertex_level[v] + 1)
+    by_id = np.empty(n_join, dtype=np.int32)
+    level = np.empty(n_join, dtype=np.int64)
+    k = 0
+    for v in range(on_new.shape[0]):
+        if on_new[v] and local_of[v] < 0:
+            by_id[k] = v
+            level[k] = vertex_level[v]
+            k += 1
+    return leaving, by_id[_stable_by_key(level, n_levels)[0]]
+
+
+@njit(nogil=True, cache=True)
+def place_at_midpoints(positions, velocities, ids, parent_edge):
+    """Set the positions (V, 3) [m] and velocities (V, 3) [m/s] of vertices ``ids`` (k,) to their parent edges' mean.
+
+    In the order of ids: a vertex whose edge ends are earlier ids reads them placed.
+    """
+    for j in range(ids.shape[0]):
+        v = ids[j]
+        a, b = parent_edge[v, 0], parent_edge[v, 1]
+        for d in range(3):
+            positions[v, d] = 0.5 * (positions[a, d] + positions[b, d])
+            velocities[v, d] = 0.5 * (velocities[a, d] + velocities[b, d])
+
+
+def stable_steps(model: SimModel, tet_ids, kelvin_voigt, cfl):
+    """Largest stable step [s] (k,) of each of tets ``tet_ids`` (k,): ``cfl`` times CFL ``h / c`` with damping.
+
+    ``omega = 2 c / h`` per tet; for strain-rate (Kelvin-Voigt) damping ``zeta = beta omega / 2``
+    the central-difference bound is ``(2 / omega) (sqrt(1 + zeta^2) - zeta)``.
+    """
+    ids = np.asarray(tet_ids).reshape(-1)
+    out = np.empty(len(ids))
+    _stable_steps(model.wave_speed, model.min_altitude, ids, 0.5 * kelvin_voigt, float(cfl), out)
+    return out
+
+
+@njit(nogil=True, cache=True)
+def _stable_steps(wave_speed, min_altitude, ids, half_beta, cfl, out):
+    # the numpy expression's operations in its order, per tet (the same bits, without its 6 temporaries)
+    for q in range(ids.shape[0]):
+        omega = 2.0 * wave_speed[ids[q]] / min_altitude[ids[q]]
+        zeta = half_beta * omega
+        out[q] = cfl * ((2.0 / omega) * (np.sqrt(1.0 + zeta * zeta) - zeta))

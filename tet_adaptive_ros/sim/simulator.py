@@ -23,7 +23,8 @@ from . import implicit, kernels, offsets, residual
 from .config import SimConfig, check_wrench, sim_config_from_dict
 from .config import RegionSpec
 from .front import (build_layout, descend_to_trusted, front_index, front_owner, load_switching_kernels,
-                    rate_classes, tet_strain, trusted_tets, update_front)
+                    place_at_midpoints, rate_classes, stable_steps, tet_strain, trusted_tets, update_front,
+                    vertex_changes)
 from .loads import fixed_mask, handle_forces, handle_node_weights
 from .model import SimModel, build_model
 from .threads import ThreadPolicy
@@ -138,8 +139,8 @@ class Simulator:
             self._dt_max = float(dt.min())
             rate = np.zeros(len(front_tets), dtype=np.int64)
         self.layout = lay = build_layout(self.model, front_tets, self.fixed, rate)
-        self._x = np.ascontiguousarray(self.positions[lay.active])
-        self._v = np.ascontiguousarray(self.velocities[lay.active])
+        self._x = np.take(self.positions, lay.active, axis=0)  # a quarter of positions[active]'s time
+        self._v = np.take(self.velocities, lay.active, axis=0)
         n = len(lay.active)
         self._f = np.zeros((n, 3))
         # the explicit kernel's vertex state, packed at each frame's start (an implicit layout has none)
@@ -174,19 +175,18 @@ class Simulator:
 
     def stable_dt(self, tet_ids=None):
         """Largest stable step [s] (k,) of global tets ``tet_ids`` (default: the front) on their own."""
-        return self._stable_dt(self.layout.front_tets if tet_ids is None else np.asarray(tet_ids))
+        if tet_ids is None:
+            return self._stable_dt(self.layout.front_tets)
+        ids = np.arange(len(self.model.tets))[np.asarray(tet_ids)]  # numpy's indexing rules and errors
+        return self._stable_dt(ids.reshape(-1)).reshape(ids.shape)
 
     def _stable_dt(self, front_tets):
         """Largest stable step [s] (nF,) of each tet: ``cfl`` times CFL ``h / c`` with Kelvin-Voigt damping.
 
         ``omega = 2 c / h`` per tet; for strain-rate damping ``zeta = beta omega / 2`` the
-        central-difference bound is ``(2 / omega) (sqrt(1 + zeta^2) - zeta)``.
+        central-difference bound is ``(2 / omega) (sqrt(1 + zeta^2) - zeta)`` (:func:`front.stable_steps`).
         """
-        m = self.model
-        omega = 2.0 * m.wave_speed[front_tets] / m.min_altitude[front_tets]
-        zeta = 0.5 * self.config.kelvin_voigt * omega
-        dt = (2.0 / omega) * (np.sqrt(1.0 + zeta ** 2) - zeta)
-        return self.config.cfl * dt
+        return stable_steps(self.model, front_tets, self.config.kelvin_voigt, self.config.cfl)
 
     def _sync_pool(self):
         """Write the compact state back into the pool arrays."""
@@ -623,6 +623,8 @@ class Simulator:
         m = self.model
         old = self.layout.front_tets
         new_owner = front_owner(m, new_front)  # the new layout's too
+        leaving, joining = vertex_changes(m.tets, new_front, self.layout.active, self.layout.local_of,
+                                          m.tree.vertex_level)
         keep = new_owner[self._offset_ids] == self._offset_ids  # still on the front
         self._offset_ids, self._offset_values = self._offset_ids[keep], self._offset_values[keep]
         if self.config.stress_offset:
@@ -637,16 +639,13 @@ class Simulator:
                                                            self.positions, had)
                 self._offset_ids, self._offset_values = offsets.merge(self._offset_ids, self._offset_values,
                                                                       coarse.astype(np.int32), new_values)
-                self._keep_details(new_front, new_owner)
-        self._initialise_new_vertices(new_front)
+                self._keep_details(leaving, new_owner)
+        self._initialise_new_vertices(joining)
         self._set_front(new_front, owner=new_owner)
 
-    def _keep_details(self, new_front, new_owner):
-        """Store the rest-space offsets from their edge midpoints (k, 3) of the vertices leaving the front."""
+    def _keep_details(self, leaving, new_owner):
+        """Store the rest-space offsets from their edge midpoints (k, 3) of the vertices ``leaving`` (k,) the front."""
         m, tree = self.model, self.model.tree
-        still = np.zeros(len(self.positions), dtype=bool)
-        still[m.tets[new_front].reshape(-1)] = True
-        leaving = self.layout.active[~still[self.layout.active]]
         if len(leaving) == 0:
             return
         holder = new_owner[m.vertex_leaf_tet[leaving]]
@@ -667,37 +666,33 @@ class Simulator:
         """
         return (self._offset_ids.copy(), self._offset_values[:, :6].copy(), self._offset_values[:, 6:].copy())
 
-    def _initialise_new_vertices(self, new_front):
-        """Give vertices that join the front the position and velocity of their edge midpoint.
+    def _initialise_new_vertices(self, new):
+        """Give the vertices ``new`` (k,) that join the front the position and velocity of their edge midpoint.
 
-        Processed coarsest first so that a new vertex on an edge of new vertices sees them set.
-        Momentum is kept: lumped masses integrate the interpolated (linear) velocity exactly. A
-        vertex that left the front with ``switching.stress_offset`` on gets its kept offset from the
-        midpoint back, mapped by the current ``F`` of the tet that held it (see _switch_front).
+        ``new`` comes coarsest first (:func:`front.vertex_changes`) so that a new vertex on an edge
+        of new vertices sees them set. Momentum is kept: lumped masses integrate the interpolated
+        (linear) velocity exactly. A vertex that left the front with ``switching.stress_offset`` on
+        gets its kept offset from the midpoint back, mapped by the current ``F`` of the tet that
+        held it (see _switch_front).
         """
-        tree = self.model.tree
-        was_active = np.zeros(len(self.positions), dtype=bool)
-        was_active[self.layout.active] = True
-        now = np.zeros(len(self.positions), dtype=bool)
-        now[self.model.tets[new_front]] = True
-        new = np.flatnonzero(now & ~was_active)
         if len(new) == 0:
             return
-        new = new[np.argsort(tree.vertex_level[new], kind="stable")]
-        levels = tree.vertex_level[new]
+        tree = self.model.tree
         detail, kept = offsets.lookup(self._detail_ids, self._detail_values, new)
-        holder = self._owner[self.model.vertex_leaf_tet[new]]  # the front tet that held each one
-        for lev in np.unique(levels):  # a handful of levels, not a loop per vertex
-            sel = levels == lev
-            ids = new[sel]
-            a, b = tree.vertex_parent_edge[ids, 0], tree.vertex_parent_edge[ids, 1]
-            self.positions[ids] = 0.5 * (self.positions[a] + self.positions[b])
-            self.velocities[ids] = 0.5 * (self.velocities[a] + self.velocities[b])
-            back = sel & kept & ~self.fixed[new]
-            if back.any():  # where the body had them when they left (switching.stress_offset)
-                h = holder[back]
-                F = offsets.deformation_gradients(self.positions[self.model.tets[h]], self.model.Dm_inv[h])
-                self.positions[new[back]] += np.einsum("kij,kj->ki", F, detail[back])
+        back = kept & ~self.fixed[new]
+        if not back.any():  # the edge ends are of coarser levels: placing in order is placing level by level
+            place_at_midpoints(self.positions, self.velocities, new, tree.vertex_parent_edge)
+        else:
+            levels = tree.vertex_level[new]
+            holder = self._owner[self.model.vertex_leaf_tet[new]]  # the front tet that held each one
+            for lev in np.unique(levels):  # a handful of levels, not a loop per vertex
+                sel = levels == lev
+                place_at_midpoints(self.positions, self.velocities, new[sel], tree.vertex_parent_edge)
+                here = sel & back
+                if here.any():  # where the body had them when they left (switching.stress_offset)
+                    h = holder[here]
+                    F = offsets.deformation_gradients(self.positions[self.model.tets[h]], self.model.Dm_inv[h])
+                    self.positions[new[here]] += np.einsum("kij,kj->ki", F, detail[here])
         if kept.any():
             gone = np.isin(self._detail_ids, new)
             self._detail_ids, self._detail_values = self._detail_ids[~gone], self._detail_values[~gone]
