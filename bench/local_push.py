@@ -59,6 +59,10 @@ def main(argv=None):
     ap.add_argument("--settle", type=float, default=1.0,
                     help="seconds of full-resolution settling under gravity before the timed runs (not timed)")
     args = parse_bench_args(ap, argv)
+    extra_switching = json.loads(args.switching)
+    flagged = sorted({"T3", "coarsen_indicator"} & set(extra_switching))
+    if flagged:
+        ap.error(f"set {', '.join(flagged)} with their flags (--T3, --coarsen-indicator), not in --switching")
 
     scene = load_scene(ROOT / "config" / "scenes" / "bunny.yaml", variables={"mesh": str(Path(args.mesh).resolve())})
     scene = scene.with_overrides(body=replace(scene.body, cells_along_longest=args.cells), levels=args.levels)
@@ -91,8 +95,9 @@ def main(argv=None):
     inside = winding_numbers(tree.rest_positions[embed[0]], tree.render_positions, tree.render_faces) > 0.5
 
     def adaptive(extra):
-        switching = dict(json.loads(args.switching), T3=args.T3, coarsen_indicator=args.coarsen_indicator,
-                         **extra)
+        # the sweep's coarsen_midpoint_tol overrides one given in --switching (that one is the default run's)
+        switching = dict(extra_switching, T3=args.T3, coarsen_indicator=args.coarsen_indicator)
+        switching.update(extra)
         return dict(base, mode="adaptive", switching=switching)
 
     tols = [None] + list(args.sweep or [])  # None: the default

@@ -47,6 +47,8 @@ def main(argv=None):
                     help="initial front of the adaptive runs (simulation.level, held min_dwell frames); default 0")
     args = parse_bench_args(ap, argv)
     extra_switching = json.loads(args.switching)
+    if "T3" in extra_switching:
+        ap.error("set T3 with --T3 and --sweep, not in --switching")
 
     scene = default_box_scene().with_overrides(body=BoxBody(cells=tuple(args.cells)), levels=args.levels)
     tree = cached_tree(scene, "paper_box")
