@@ -258,3 +258,130 @@ def test_vertex_changes_and_midpoints_give_the_numpy_answer(layered_bar):
         want = cfl * ((2.0 / omega) * (np.sqrt(1.0 + zeta ** 2) - zeta))
         np.testing.assert_array_equal(F.stable_steps(m, ids, beta, cfl), want)
         np.testing.assert_array_equal(F.stable_steps(m, ids.astype(np.int32)[:0], beta, cfl), want[:0])
+
+
+def _update_front_numpy(m, front_tets, front_strain, positions, cfg, force_refine=None, may_coarsen=None,
+                        residual=None):
+    """Return (front, refined, coarsened) of update_front in its earlier form (numpy around the per-piece kernels)."""
+    tree = m.tree
+    T = len(m.tets)
+    pos_of, level, is_leaf, cand = _front_index_numpy(m, front_tets)
+    eps = np.ascontiguousarray(front_strain, dtype=np.float64)
+    vr = tree.valid_range[front_tets]
+    out_of_range = np.any((eps <= vr[:, :, 0]) | (eps >= vr[:, :, 1]), axis=1)
+    by_residual = cfg.indicator == "residual"
+    traction = cfg.indicator == "traction"
+    if by_residual:
+        indicator, size_weight, threshold = np.array(residual, dtype=np.float64), np.ones(m.n_levels), cfg.residual_tol
+    else:
+        q = np.ascontiguousarray(F.jump_measure(m, front_tets, eps, cfg.indicator))
+        size = np.sqrt((q ** 2).sum(axis=1))
+        largest = (size / m.tet_modulus[front_tets] if traction else size).max(initial=0.0)
+        scale = largest if not cfg.strain_floor > largest else cfg.strain_floor
+        normals = F._face_normals(m, front_tets) if traction else np.empty((0, 4, 3))
+        indicator = np.zeros(len(front_tets))
+        F._face_jump_indicator(front_tets, q, pos_of, F.front_owner(m, front_tets), m.face_neighbors, normals,
+                               m.tet_modulus, traction, scale, indicator)
+        size_weight = 2.0 ** (-cfg.size_exponent * np.arange(m.n_levels))
+        threshold = cfg.T3
+    trusted = F.trusted_tets(m, cfg.max_bounds_gap)
+    indicator = indicator * size_weight[level]
+    forced = np.zeros(len(front_tets), dtype=bool) if force_refine is None else force_refine
+    refine = (out_of_range | (indicator > threshold) | ~trusted[front_tets] | forced) & ~is_leaf
+    coarsen = np.zeros(0, dtype=np.int32)
+    if len(cand):
+        kids = tree.tet_children[cand]
+        eps_parent = F.tet_strain(m, cand, positions)
+        pr = tree.valid_range[cand] * cfg.coarsen_hysteresis
+        in_range = np.all((eps_parent > pr[:, :, 0]) & (eps_parent < pr[:, :, 1]), axis=1)
+        w_parent = size_weight[tree.tet_level[cand]]
+        w_kids = size_weight[tree.tet_level[kids[:, 0]]]
+        kid_rows = pos_of[kids]
+        kid_indicator = indicator[kid_rows].max(axis=1) / w_kids * w_parent
+        limit = cfg.coarsen_indicator * threshold
+        if by_residual:
+            kid_jump = np.zeros(len(cand))
+        else:
+            q_parent = F.jump_measure(m, cand, eps_parent, cfg.indicator)
+            kid_jump = F._child_jumps(np.ascontiguousarray(q_parent), cand, q, pos_of, kids, m.tet_modulus,
+                                      traction) / scale * w_parent
+        corners = positions[tree.tet_fine_vertices[cand, :4]]
+        straight = 0.5 * (corners[:, F._EDGE_A] + corners[:, F._EDGE_B])
+        bend = np.sqrt(((positions[tree.tet_fine_vertices[cand, 4:]] - straight) ** 2).sum(axis=2)).max(axis=1)
+        bend_tol = min(cfg.coarsen_midpoint_tol, limit) if by_residual else cfg.coarsen_midpoint_tol
+        ok = (in_range & (kid_jump < limit) & (kid_indicator < limit) & (bend <= bend_tol * m.body_size)
+              & ~refine[kid_rows].any(axis=1) & trusted[cand])
+        if may_coarsen is not None:
+            ok &= may_coarsen[cand]
+        coarsen = cand[ok]
+    if not refine.any() and len(coarsen) == 0:
+        return front_tets, 0, 0
+    keep = ~refine
+    gone = np.zeros(T, dtype=bool)
+    gone[tree.tet_children[coarsen].reshape(-1)] = True
+    keep &= ~gone[front_tets]
+    new_front = np.concatenate([front_tets[keep], tree.tet_children[front_tets[refine]].reshape(-1), coarsen])
+    return np.sort(new_front).astype(np.int32), int(refine.sum()), len(coarsen)
+
+
+@pytest.mark.parametrize("indicator", ["strain", "traction", "residual"])
+def test_update_front_kernels_give_the_numpy_answer(layered_bar, indicator):
+    """Random deformations of mixed fronts, NaN strains and positions, forced refinement and dwell vetoes."""
+    from tet_adaptive_ros.sim.config import sim_config_from_dict
+
+    m = layered_bar
+    tree = m.tree
+    rng = np.random.default_rng(17)
+    n_ref = n_coarse = 0
+    fronts = [_mixed_front(m, rng, p) for p in (0.3, 0.8)]
+    fronts += [rng.permutation(fronts[1]), np.arange(*tree.level_offsets[-2:]).astype(np.int32)]  # all leaves
+    for case in range(24):
+        front = fronts[case % len(fronts)]
+        noise = (0.0, 1e-6, 1e-4, 3e-3)[case % 4]
+        cfg = sim_config_from_dict({"switching": {"indicator": indicator, "T3": (0.02, 0.1, 0.5)[case % 3],
+                                                  "max_bounds_gap": (1e6, 0.05)[case % 2],
+                                                  "strain_floor": (0.0, 1e-3)[(case // 2) % 2],
+                                                  "residual_tol": 1e-3}})
+        pos = m.rest_positions * [1.0 + 1e-3 * (case % 5), 1.0, 1.0]
+        pos = pos + rng.normal(scale=noise, size=pos.shape)
+        strain = F.tet_strain(m, front, pos)
+        if case % 6 == 5:
+            strain[rng.integers(len(front))] = np.nan
+            pos[rng.integers(len(pos))] = np.nan
+        res_ind = rng.random(len(front)) * 2e-3 * (case % 3 == 0) if indicator == "residual" else None
+        force = rng.random(len(front)) < 0.05 if case % 4 == 1 else None
+        refined_at = rng.integers(-20, 11, len(m.tets))
+        may = 10 - refined_at >= 5 if case % 3 == 2 else None
+        want = _update_front_numpy(m, front, strain, pos, cfg, force, may, res_ind)
+        args = dict(force_refine=force, residual=res_ind)
+        for extra in ([dict(may_coarsen=may), dict(may_coarsen=may, index=F.front_index(m, front))]
+                      + ([dict(dwell=(refined_at, 10, 5))] if may is not None else [])):
+            got = F.update_front(m, front, strain, pos, cfg, **args, **extra)
+            assert got.front_tets.dtype == np.int32
+            np.testing.assert_array_equal(got.front_tets, want[0])
+            assert (got.refined, got.coarsened) == want[1:]
+        n_ref, n_coarse = n_ref + want[1], n_coarse + want[2]
+    assert n_ref > 0 and n_coarse > 0
+    empty = np.zeros(0, dtype=np.int32)
+    cfg = sim_config_from_dict({"switching": {"indicator": indicator}})
+    got = F.update_front(m, empty, np.zeros((0, 6)), m.rest_positions, cfg, residual=np.zeros(0))
+    assert len(got.front_tets) == got.refined == got.coarsened == 0
+
+
+def test_mark_refined_gives_the_numpy_answer(layered_bar):
+    """Parents of the tets new on the next front that were on this one get the frame; nothing else changes."""
+    m = layered_bar
+    tree = m.tree
+    rng = np.random.default_rng(18)
+    fronts = [_mixed_front(m, rng, p) for p in (0.2, 0.6, 0.9)] + [np.arange(*tree.level_offsets[:2]).astype(np.int32)]
+    for old, new in zip(fronts, fronts[1:] + fronts[:1]):
+        was = np.zeros(len(m.tets), dtype=bool)
+        was[old] = True
+        fresh = new[~was[new]]
+        parents = tree.tet_parent[fresh]
+        parents = parents[parents >= 0]
+        want = rng.integers(-5, 5, len(m.tets))
+        got = want.copy()
+        want[parents[was[parents]]] = 7
+        F.mark_refined(new, F.front_index(m, old).pos_of, tree.tet_parent, got, 7)
+        np.testing.assert_array_equal(got, want)

@@ -67,6 +67,9 @@ class FrontIndex:
     kids: np.ndarray           # (P, 8) their children
     cand_range: np.ndarray     # (P, 6, 2) their valid strain ranges
     fine: np.ndarray           # (P, 10) their corner and edge-midpoint vertices (tree.tet_fine_vertices)
+    # (nF, 4, 3) unit rest normals of the front's faces: the traction indicator's, filled on its first
+    # frame (they depend on the front alone; 0.2 ms a frame to recompute)
+    normals: np.ndarray | None = None
 
 
 def front_index(model: SimModel, front_tets) -> FrontIndex:
@@ -678,17 +681,135 @@ def _largest_magnitude(q, front_tets, modulus, traction):
 
 
 @njit(nogil=True, cache=True)
-def _refine_flags(front_tets, out_of_range, indicator, level, size_weight, is_leaf, trusted, T3, force, refine):
-    """Weight indicator (nF,) by size_weight[level] in place and set refine (nF,) bool.
+def _refine_flags(front_tets, out_of_range, indicator, level, size_weight, is_leaf, gap, max_gap, T3, force, refine):
+    """Weight indicator (nF,) by size_weight[level] in place and set refine (nF,) bool; return how many refine.
 
     A front tet refines unless it is a leaf when it is out of range, its weighted indicator
-    exceeds T3, it is not trusted (T,) or ``force`` (nF,) bool (empty: none) says so.
+    exceeds T3, it is not trusted (its bounds gap, gap (T,), above max_gap: :func:`trusted_tets`,
+    read in place instead of a (T,) mask a frame) or ``force`` (nF,) bool (empty: none) says so.
     """
     forced = force.shape[0] > 0
+    n = 0
     for i in range(front_tets.shape[0]):
         indicator[i] *= size_weight[level[i]]
-        r = out_of_range[i] or indicator[i] > T3 or not trusted[front_tets[i]] or (forced and force[i])
+        r = out_of_range[i] or indicator[i] > T3 or not gap[front_tets[i]] <= max_gap or (forced and force[i])
         refine[i] = r and not is_leaf[i]
+        n += refine[i]
+    return n
+
+
+@njit(nogil=True, cache=True)
+def _refine_pass(front_tets, eps, valid_range, q, pos_of, owner, face_neighbors, normals, modulus, traction, jumps,
+                 strain_floor, indicator, level, size_weight, is_leaf, gap, max_gap, T3, force, refine):
+    """Set refine (nF,) bool as :func:`update_front` does; return ``(scale, refined count)``.
+
+    eps (nF, 6) the front's strains; with ``jumps`` the face jumps of the measure q (nF, 6) over
+    ``scale`` (the largest measure, floored at strain_floor) are added to indicator (nF,) first
+    (:func:`_face_jump_indicator`), else indicator holds the residual. One call a frame: each
+    of the kernels it runs cost a dispatch and a few numpy steps around it.
+    """
+    out_of_range = np.empty(front_tets.shape[0], dtype=np.bool_)
+    _out_of_range(eps, valid_range, front_tets, out_of_range)
+    scale = 1.0
+    if jumps:
+        largest = _largest_magnitude(q, front_tets, modulus, traction)
+        scale = largest if not strain_floor > largest else strain_floor  # max(), NaN kept
+        _face_jump_indicator(front_tets, q, pos_of, owner, face_neighbors, normals, modulus, traction, scale,
+                             indicator)
+    n = _refine_flags(front_tets, out_of_range, indicator, level, size_weight, is_leaf, gap, max_gap, T3, force,
+                      refine)
+    return scale, n
+
+
+@njit(nogil=True, cache=True)
+def _coarsen_pass(cand, kids, cand_range, fine, tets, Dm_inv, positions, eps_parent, q_parent, hysteresis, tet_level,
+                  size_weight, pos_of, indicator, q, modulus, traction, jumps, scale, limit, bend_limit, refine, gap,
+                  max_gap, may_coarsen, refined_at, frame, min_dwell):
+    """Return the coarsening candidates cand (P,) that coarsen (k,) int32, by :func:`update_front`'s tests.
+
+    eps_parent and q_parent (P, 6) are the parents' strains and measures, or no rows: the
+    strains computed here and the measure the strain. indicator (nF,) is weighted; ``jumps``
+    False (the residual) skips the children's jumps. A parent is vetoed where may_coarsen (T,)
+    bool is False or ``frame - refined_at (T,) < min_dwell`` (either with no entries: no veto).
+    """
+    P = cand.shape[0]
+    if eps_parent.shape[0] != P:
+        eps_parent = np.empty((P, 6))
+        _tet_strain(tets, Dm_inv, positions, cand, eps_parent)
+        q_parent = eps_parent
+    kid_jump = _child_jumps(q_parent, cand, q, pos_of, kids, modulus, traction) if jumps else np.zeros(P)
+    bend = np.empty(P)
+    _midpoint_bend(positions, fine, bend)
+    ok = np.empty(P, dtype=np.bool_)
+    n = 0
+    for p in range(P):
+        c = cand[p]
+        good = True
+        for k in range(6):
+            e = eps_parent[p, k]
+            good = good and e > cand_range[p, k, 0] * hysteresis and e < cand_range[p, k, 1] * hysteresis
+        r = pos_of[kids[p, 0]]
+        largest = indicator[r]
+        refined = refine[r]
+        for k in range(1, kids.shape[1]):
+            r = pos_of[kids[p, k]]
+            v = indicator[r]
+            if v > largest or v != v:  # NaN wins, as in numpy's max
+                largest = v
+            refined = refined or refine[r]
+        w_parent = size_weight[tet_level[c]]
+        kj = kid_jump[p] / scale * w_parent if jumps else 0.0
+        good = (good and kj < limit and largest / size_weight[tet_level[kids[p, 0]]] * w_parent < limit
+                and bend[p] <= bend_limit and not refined and gap[c] <= max_gap)
+        if may_coarsen.shape[0] > 0:
+            good = good and may_coarsen[c]
+        if refined_at.shape[0] > 0:
+            good = good and frame - refined_at[c] >= min_dwell
+        ok[p] = good
+        n += good
+    out = np.empty(n, dtype=np.int32)
+    n = 0
+    for p in range(P):
+        if ok[p]:
+            out[n] = cand[p]
+            n += 1
+    return out
+
+
+@njit(nogil=True, cache=True)
+def _next_front(front_tets, refine, coarsen, children, pos_of):
+    """Return the front (unsorted, int32) after refining front rows ``refine`` (nF,) and coarsening ``coarsen`` (k,).
+
+    The kept tets in front order, the refined tets' children, the coarsened parents (the
+    order of the numpy concatenation); a coarsened parent's children are all front tets.
+    """
+    nF = front_tets.shape[0]
+    keep = np.empty(nF, dtype=np.bool_)
+    for i in range(nF):
+        keep[i] = not refine[i]
+    for c in coarsen:
+        for k in range(children.shape[1]):
+            keep[pos_of[children[c, k]]] = False
+    n_keep = 0
+    n_ref = 0
+    for i in range(nF):
+        n_keep += keep[i]
+        n_ref += refine[i]
+    out = np.empty(n_keep + children.shape[1] * n_ref + coarsen.shape[0], dtype=np.int32)
+    n = 0
+    for i in range(nF):
+        if keep[i]:
+            out[n] = front_tets[i]
+            n += 1
+    for i in range(nF):
+        if refine[i]:
+            for k in range(children.shape[1]):
+                out[n] = children[front_tets[i], k]
+                n += 1
+    for c in coarsen:
+        out[n] = c
+        n += 1
+    return out
 
 
 @njit(nogil=True, cache=True)
@@ -704,8 +825,16 @@ def _child_jumps(q_parent, parents, q, pos_of, kids, modulus, traction):
     return out
 
 
+# empty arguments of the switching kernels (no force, no veto, no rows)
+_NO_TETS = np.zeros(0, dtype=np.int32)
+_NO_FLAGS = np.zeros(0, dtype=np.bool_)
+_NO_FRAMES = np.zeros(0, dtype=np.int64)
+_NO_ROWS = np.zeros((0, 6))
+_NO_NORMALS = np.zeros((0, 4, 3))
+
+
 def load_switching_kernels(model: SimModel, positions):
-    """Load (or compile) the switching kernels that run only once a coarsening candidate exists.
+    """Load (or compile) the switching kernels that run only once a coarsening candidate exists or the front changes.
 
     A front with no parent whose 8 children are all on it (a body that starts at its coarsest
     level) never calls them in the frame ``Simulator.warm_up`` steps, so on a cold numba cache
@@ -717,11 +846,12 @@ def load_switching_kernels(model: SimModel, positions):
     none = np.zeros(0, dtype=np.int32)
     rows = np.zeros((0, 6))
     pos_of = np.full(1, -1, dtype=np.int32)
-    kids = np.ascontiguousarray(tree.tet_children[none])
-    for traction in (False, True):
-        _child_jumps(rows, none, rows, pos_of, kids, model.tet_modulus, traction)
-    _midpoint_bend(np.ascontiguousarray(positions, dtype=np.float64),
-                   np.ascontiguousarray(tree.tet_fine_vertices[none]), np.empty(0))
+    positions = np.ascontiguousarray(positions, dtype=np.float64)
+    _coarsen_pass(none, np.take(tree.tet_children, none, axis=0), np.take(tree.valid_range, none, axis=0),
+                  np.take(tree.tet_fine_vertices, none, axis=0), model.tets, model.Dm_inv, positions, rows, rows, 1.0,
+                  tree.tet_level, np.ones(model.n_levels), pos_of, np.zeros(0), rows, model.tet_modulus, False, True,
+                  1.0, 1.0, 1.0, _NO_FLAGS, tree.C_bounds_gap, 1.0, _NO_FLAGS, _NO_FRAMES, 0, 0)
+    _next_front(none, _NO_FLAGS, none, tree.tet_children, pos_of)
     tet_strain(model, none, positions)
 
 
@@ -735,7 +865,7 @@ class SwitchResult:
 
 
 def update_front(model: SimModel, front_tets, front_strain, positions, cfg, force_refine=None,
-                 may_coarsen=None, owner=None, index=None, residual=None) -> SwitchResult:
+                 may_coarsen=None, owner=None, index=None, residual=None, dwell=None) -> SwitchResult:
     """Apply METHOD.md 3.2 to a front: refine out-of-range or high-indicator tets, coarsen safe parents.
 
     Tets whose leaves' bounds gap exceeds ``cfg.max_bounds_gap`` (:func:`trusted_tets`) refine
@@ -753,7 +883,9 @@ def update_front(model: SimModel, front_tets, front_strain, positions, cfg, forc
     parent and its own indicator below ``coarsen_indicator * T3`` (judged at the parent's size),
     and the 6 edge midpoints within ``coarsen_midpoint_tol`` (a fraction of the body's longest
     bounding-box edge) of the parent's straight edges; ``may_coarsen`` (T,) bool,
-    if given, vetoes parents refined too recently (the simulator's minimum dwell); ``owner``
+    if given, vetoes parents refined too recently (the simulator's minimum dwell), as does ``dwell``
+    ``(refined_at (T,) int64, frame, min_dwell)`` where ``frame - refined_at < min_dwell`` (no (T,)
+    mask a frame); ``owner``
     (T,) is :func:`front_owner` of this front and ``index`` its :func:`front_index` when the
     caller has them. With ``cfg.indicator`` "residual" the indicator is ``residual`` (nF,), each
     front tet's predicted finer-level midpoint move over the body size
@@ -763,16 +895,14 @@ def update_front(model: SimModel, front_tets, front_strain, positions, cfg, forc
     with the smaller of ``coarsen_midpoint_tol`` and ``coarsen_indicator * residual_tol``.
     """
     tree = model.tree
-    T = len(model.tets)
     front_tets = np.asarray(front_tets, dtype=np.int32)
     if index is None or not (index.front_tets is front_tets or np.array_equal(index.front_tets, front_tets)):
         index = front_index(model, front_tets)
     eps = np.ascontiguousarray(front_strain, dtype=np.float64)
-    pos_of = index.pos_of  # front position of each front tet (strain row)
-    out_of_range = np.empty(len(front_tets), dtype=np.bool_)
-    _out_of_range(eps, tree.valid_range, front_tets, out_of_range)
     kind = cfg.indicator
     by_residual = kind == "residual"
+    traction = kind == "traction"
+    normals = _NO_NORMALS
     if by_residual:
         if residual is None:
             raise ValueError("switching.indicator 'residual' needs the residual (nF,) of the front "
@@ -780,73 +910,57 @@ def update_front(model: SimModel, front_tets, front_strain, positions, cfg, forc
         indicator = np.array(residual, dtype=np.float64)  # already a length over the body size
         size_weight = np.ones(model.n_levels)
         threshold = float(cfg.residual_tol)
+        q, owner = eps, _NO_TETS
     else:
-        traction = kind == "traction"
         q = np.ascontiguousarray(jump_measure(model, front_tets, eps, kind))  # rows the kernels read
-        largest = _largest_magnitude(q, front_tets, model.tet_modulus, traction)
-        scale = largest if not cfg.strain_floor > largest else cfg.strain_floor  # max(), NaN kept
         if owner is None:
             owner = front_owner(model, front_tets)
-        normals = _face_normals(model, front_tets) if traction else np.empty((0, 4, 3))
+        if traction:
+            if index.normals is None:
+                index.normals = _face_normals(model, front_tets)
+            normals = index.normals
         indicator = np.zeros(len(front_tets))  # front rows
-        _face_jump_indicator(front_tets, q, pos_of, owner, model.face_neighbors, normals,
-                             model.tet_modulus, traction, scale, indicator)
         # size weight: a strain error over a tet of size h displaces the body by ~ h times it, so
         # a tet half the size matters 2^-p as much (p = size_exponent; 0 = the plain jump)
         size_weight = 2.0 ** (-cfg.size_exponent * np.arange(model.n_levels))
         threshold = float(cfg.T3)
-    trusted = trusted_tets(model, cfg.max_bounds_gap)
     refine = np.empty(len(front_tets), dtype=np.bool_)
-    force = np.zeros(0, dtype=np.bool_) if force_refine is None else np.ascontiguousarray(force_refine, dtype=np.bool_)
-    _refine_flags(front_tets, out_of_range, indicator, index.level, size_weight, index.is_leaf, trusted,
-                  threshold, force, refine)
+    force = _NO_FLAGS if force_refine is None else np.ascontiguousarray(force_refine, dtype=np.bool_)
+    max_gap = float(cfg.max_bounds_gap)
+    scale, n_ref = _refine_pass(front_tets, eps, tree.valid_range, q, index.pos_of, owner, model.face_neighbors,
+                                normals, model.tet_modulus, traction, not by_residual, float(cfg.strain_floor),
+                                indicator, index.level, size_weight, index.is_leaf, tree.C_bounds_gap, max_gap,
+                                threshold, force, refine)
 
-    # fine -> coarse candidates: parents with all 8 children on the front
+    # fine -> coarse candidates: parents with all 8 children on the front, judged at the parent's
+    # size (coarsening puts the parent's discretisation on the front, and the children's jumps
+    # stand for the jumps it would show); the midpoint test bounds what coarsening moves at once,
+    # the 6 edge midpoints snapping onto the parent's straight edges
     cand = index.cand
-    coarsen = np.zeros(0, dtype=np.int32)
+    coarsen = _NO_TETS
     if len(cand):
-        kids = index.kids
-        eps_parent = tet_strain(model, cand, positions)
-        pr = index.cand_range * cfg.coarsen_hysteresis
-        in_range = np.all((eps_parent > pr[:, :, 0]) & (eps_parent < pr[:, :, 1]), axis=1)
-        # judged at the parent's size: coarsening puts the parent's discretisation on the front,
-        # and the children's jumps stand for the jumps it would show
-        w_parent = size_weight[tree.tet_level[cand]]
-        w_kids = size_weight[tree.tet_level[kids[:, 0]]]
-        kid_rows = pos_of[kids]  # (P, 8): all 8 are on the front
-        kid_indicator = indicator[kid_rows].max(axis=1) / w_kids * w_parent
+        positions = np.ascontiguousarray(positions, dtype=np.float64)
         limit = cfg.coarsen_indicator * threshold
-        if by_residual:  # the midpoint test below measures on the children what the residual predicts
-            kid_jump = np.zeros(len(cand))
-        else:
-            q_parent = jump_measure(model, cand, eps_parent, kind)
-            kid_jump = _child_jumps(np.ascontiguousarray(q_parent), cand, q, pos_of, kids,
-                                    model.tet_modulus, traction) / scale * w_parent
-        # what coarsening moves at once: the 6 edge midpoints snap onto the parent's straight
-        # edges; allowed only while they lie within coarsen_midpoint_tol of the body's size
-        bend = np.empty(len(cand))
-        _midpoint_bend(np.ascontiguousarray(positions, dtype=np.float64), index.fine, bend)
         # the residual predicts the same move the midpoint test measures: coarsening waits until it
         # is below coarsen_indicator of the refinement threshold, or a tet would refine and
         # coarsen by turns whenever residual_tol sits below coarsen_midpoint_tol
         bend_tol = (min(cfg.coarsen_midpoint_tol, limit) if by_residual else cfg.coarsen_midpoint_tol)
-        ok = (in_range & (kid_jump < limit) & (kid_indicator < limit)
-              & (bend <= bend_tol * model.body_size)
-              & ~refine[kid_rows].any(axis=1) & trusted[cand])
-        if may_coarsen is not None:
-            ok &= may_coarsen[cand]
-        coarsen = cand[ok]
+        eps_parent = q_parent = _NO_ROWS  # the strain (or the residual): the kernel takes the strains
+        if not by_residual and kind != "strain":  # numpy's einsum for the measure (bit for bit)
+            eps_parent = tet_strain(model, cand, positions)
+            q_parent = np.ascontiguousarray(jump_measure(model, cand, eps_parent, kind))
+        may = _NO_FLAGS if may_coarsen is None else np.ascontiguousarray(may_coarsen, dtype=np.bool_)
+        refined_at, frame, min_dwell = (_NO_FRAMES, 0, 0) if dwell is None else dwell
+        coarsen = _coarsen_pass(cand, index.kids, index.cand_range, index.fine, model.tets, model.Dm_inv, positions,
+                                eps_parent, q_parent, float(cfg.coarsen_hysteresis), tree.tet_level, size_weight,
+                                index.pos_of, indicator, q, model.tet_modulus, traction, not by_residual, scale,
+                                limit, bend_tol * model.body_size, refine, tree.C_bounds_gap, max_gap, may,
+                                np.ascontiguousarray(refined_at, dtype=np.int64), int(frame), int(min_dwell))
 
-    n_ref = int(refine.sum())
     if n_ref == 0 and len(coarsen) == 0:
         return SwitchResult(front_tets, 0, 0)
-    keep = ~refine
-    if len(coarsen):
-        gone = np.zeros(T, dtype=bool)
-        gone[tree.tet_children[coarsen].reshape(-1)] = True
-        keep &= ~gone[front_tets]
-    new_front = np.concatenate([front_tets[keep], tree.tet_children[front_tets[refine]].reshape(-1), coarsen])
-    return SwitchResult(np.sort(new_front).astype(np.int32), n_ref, int(len(coarsen)))
+    new_front = _next_front(front_tets, refine, coarsen, tree.tet_children, index.pos_of)
+    return SwitchResult(np.sort(new_front), int(n_ref), int(len(coarsen)))
 
 
 @njit(nogil=True, cache=True)
@@ -886,6 +1000,21 @@ def vertex_changes(tets, new_front, active, local_of, vertex_level):
             level[k] = vertex_level[v]
             k += 1
     return leaving, by_id[_stable_by_key(level, n_levels)[0]]
+
+
+@njit(nogil=True, cache=True)
+def mark_refined(new_front, pos_of, parent, refined_at, frame):
+    """Set refined_at (T,) to ``frame`` at the parents of tets new on ``new_front`` (nF',) that were on the front.
+
+    pos_of (T,) int32 is the current front's :class:`FrontIndex` row of each tet (-1 off it): a
+    new tet whose parent is on the current front was refined from it. Reads no (T,) mask.
+    """
+    for i in range(new_front.shape[0]):
+        t = new_front[i]
+        if pos_of[t] < 0:
+            p = parent[t]
+            if p >= 0 and pos_of[p] >= 0:
+                refined_at[p] = frame
 
 
 @njit(nogil=True, cache=True)

@@ -22,7 +22,7 @@ from ..errors import InputError
 from . import implicit, kernels, offsets, residual
 from .config import SimConfig, check_wrench, sim_config_from_dict
 from .config import RegionSpec
-from .front import (build_layout, descend_to_trusted, front_index, front_owner, load_switching_kernels,
+from .front import (build_layout, descend_to_trusted, front_index, front_owner, load_switching_kernels, mark_refined,
                     place_at_midpoints, rate_classes, stable_steps, tet_strain, trusted_tets, update_front,
                     vertex_changes)
 from .loads import fixed_mask, handle_forces, handle_node_weights
@@ -446,11 +446,11 @@ class Simulator:
                 departed[self._offset_rows] = offsets.departed(self._strain[self._offset_rows], self._offset_values)
             res = update_front(self.model, self.layout.front_tets, self._strain, self.positions, cfg,
                                force_refine=departed,
-                               may_coarsen=self.frame - self._refined_at >= cfg.min_dwell, owner=self._owner,
+                               dwell=(self._refined_at, self.frame, cfg.min_dwell), owner=self._owner,
                                index=self._index, residual=self._front_residual())
             refined, coarsened = res.refined, res.coarsened
-            self._mark_refined(res.front_tets)
             if refined or coarsened:
+                self._mark_refined(res.front_tets)
                 self._switch_front(res.front_tets)
         self.totals["refinements"] += refined
         self.totals["coarsenings"] += coarsened
@@ -566,12 +566,8 @@ class Simulator:
 
     def _mark_refined(self, new_front):
         """Record this frame as the refinement time of the parents of tets new on the front."""
-        was = np.zeros(len(self.model.tets), dtype=bool)
-        was[self.layout.front_tets] = True
-        fresh = new_front[~was[new_front]]
-        parents = self.model.tree.tet_parent[fresh]
-        parents = parents[parents >= 0]
-        self._refined_at[parents[was[parents]]] = self.frame  # parent was on the front: refined
+        mark_refined(np.asarray(new_front, dtype=np.int32), self._index.pos_of, self.model.tree.tet_parent,
+                     self._refined_at, self.frame)
 
     def front_residual(self):
         """(nF,) each front tet's residual indicator: how far the next finer level would move its edge midpoints.
