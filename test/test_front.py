@@ -385,3 +385,42 @@ def test_mark_refined_gives_the_numpy_answer(layered_bar):
         want[parents[was[parents]]] = 7
         F.mark_refined(new, F.front_index(m, old).pos_of, tree.tet_parent, got, 7)
         np.testing.assert_array_equal(got, want)
+
+
+def _handle_node_weights_numpy(model, front_owner_of, vertex_ids, vertex_weights, local_of):
+    leaf = model.vertex_leaf_tet[vertex_ids]
+    owner = front_owner_of[leaf]
+    X = model.rest_positions
+    corners = model.tets[owner]
+    lam = np.einsum("kij,kj->ki", model.Dm_inv[owner], X[vertex_ids] - X[corners[:, 0]])
+    bary = np.clip(np.concatenate([1.0 - lam.sum(axis=1, keepdims=True), lam], axis=1), 0.0, None)
+    bary /= bary.sum(axis=1, keepdims=True)
+    local = local_of[corners].reshape(-1)
+    w = np.bincount(local, weights=(bary * vertex_weights[:, None]).reshape(-1), minlength=local_of.max() + 1)
+    nodes = np.flatnonzero(w > 0)
+    return nodes, w[nodes]
+
+
+def test_handle_node_weights_kernel_gives_the_numpy_answer(layered_bar):
+    """Handles of random vertex sets on mixed fronts, all leaves and level 0; NaN and zero weights; no vertices."""
+    from tet_adaptive_ros.sim.loads import handle_node_weights
+
+    m = layered_bar
+    tree = m.tree
+    rng = np.random.default_rng(19)
+    V = len(m.rest_positions)
+    fronts = [_mixed_front(m, rng, p) for p in (0.3, 0.8)]
+    fronts += [np.arange(*tree.level_offsets[i:i + 2]).astype(np.int32) for i in (tree.n_levels - 1, 0)]
+    for front in fronts:
+        owner = F.front_owner(m, front)
+        local_of = F.build_layout(m, front, np.zeros(V, dtype=bool)).local_of
+        for k in (0, 1, 30, V):
+            ids = np.sort(rng.choice(V, k, replace=False))
+            weights = m.vertex_leaf_mass[ids] * rng.choice([0.0, 1.0, 3.0], k)
+            if k > 2:
+                weights[1] = np.nan
+            got = handle_node_weights(m, owner, ids, weights, local_of)
+            want = _handle_node_weights_numpy(m, owner, ids, weights, local_of)
+            for a, b in zip(got, want):
+                assert a.dtype == b.dtype or k == 0  # numpy's bincount of no entries is int64: float64 now
+                np.testing.assert_array_equal(a, b)

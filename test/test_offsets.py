@@ -285,3 +285,70 @@ def test_recorded_snapshot_keeps_offsets_and_details(soft_model, sagging):
     sim.set_front(leaves)
     sim.step(1.0 / RATE)
     np.testing.assert_array_equal(sim.vertex_positions(), expected)
+
+
+def _lookup_numpy(ids, values, query):
+    out = np.zeros((len(query),) + values.shape[1:])
+    if len(ids) == 0 or len(query) == 0:
+        return out, np.zeros(len(query), dtype=bool)
+    at = np.minimum(np.searchsorted(ids, query), len(ids) - 1)
+    found = ids[at] == query
+    out[found] = values[at[found]]
+    return out, found
+
+
+def _merge_numpy(ids, values, new_ids, new_values):
+    keep = ~np.isin(ids, new_ids)
+    ids = np.concatenate([ids[keep], np.asarray(new_ids, dtype=ids.dtype)])
+    values = np.concatenate([values[keep], new_values])
+    order = np.argsort(ids, kind="stable")
+    return ids[order], np.ascontiguousarray(values[order])
+
+
+def test_sparse_table_kernels_give_the_numpy_answer():
+    """lookup, merge and unique_holders against isin/searchsorted/unique, empty tables and queries included."""
+    rng = np.random.default_rng(21)
+    for k, q, width in ((0, 5, 12), (7, 0, 3), (1, 4, 3), (40, 30, 12), (300, 120, 3), (50, 20, ())):
+        ids = np.sort(rng.choice(1000, k, replace=False)).astype(np.int32)
+        values = rng.standard_normal((k,) + ((width,) if width != () else ()))
+        query = rng.choice(1000, q).astype(rng.choice([np.int32, np.int64]))
+        query[: q // 2] = rng.choice(ids, q // 2) if k else query[: q // 2]
+        for got, want in zip(offsets.lookup(ids, values, query), _lookup_numpy(ids, values, query)):
+            assert got.dtype == want.dtype and got.shape == want.shape
+            np.testing.assert_array_equal(got, want)
+        new_ids = rng.choice(1000, q, replace=False).astype(np.int32)
+        new_ids[: q // 3] = rng.choice(ids, q // 3, replace=False) if k >= q // 3 else new_ids[: q // 3]
+        new_values = rng.standard_normal((q,) + values.shape[1:])
+        for got, want in zip(offsets.merge(ids, values, new_ids, new_values),
+                             _merge_numpy(ids, values, new_ids, new_values)):
+            assert got.dtype == want.dtype and got.shape == want.shape and got.flags.c_contiguous
+            np.testing.assert_array_equal(got, want)
+    for n_old in (0, 1, 50, 400):
+        old = rng.choice(600, n_old, replace=False).astype(np.int32)
+        new_owner = rng.integers(-1, 600, 600).astype(np.int32)
+        new_owner[old[::3]] = old[::3]  # still on the front
+        holder = new_owner[old]
+        moved = (holder >= 0) & (holder != old)
+        coarse, replaced_by = np.unique(holder[moved], return_inverse=True)
+        got = offsets.unique_holders(old, new_owner)
+        for a, b in zip(got, (old[moved], coarse, replaced_by.reshape(-1))):
+            assert a.dtype == b.dtype
+            np.testing.assert_array_equal(a, b)
+
+
+def test_merge_of_an_unsorted_table_and_drop_give_the_numpy_answer():
+    """An unsorted table takes merge's argsort path; drop is the rows not in the dropped ids (isin)."""
+    rng = np.random.default_rng(22)
+    for k, m in ((0, 0), (0, 6), (30, 0), (30, 12)):
+        ids = rng.choice(200, k, replace=False).astype(np.int32)  # not sorted
+        values = rng.standard_normal((k, 3))
+        new_ids = ids[:m // 2]
+        new_ids = np.concatenate([new_ids, rng.choice(np.arange(200, 300), m - len(new_ids))]).astype(np.int64)
+        new_values = rng.standard_normal((m, 3))
+        for got, want in zip(offsets.merge(ids, values, new_ids, new_values),
+                             _merge_numpy(ids, values, new_ids, new_values)):
+            np.testing.assert_array_equal(got, want)
+        gone = np.isin(ids, new_ids)
+        for got, want in zip(offsets.drop(ids, values, new_ids), (ids[~gone], values[~gone])):
+            assert got.dtype == want.dtype
+            np.testing.assert_array_equal(got, want)

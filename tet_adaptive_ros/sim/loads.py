@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 
 def fixed_mask(rest_positions, fixed_specs):
@@ -23,16 +24,47 @@ def handle_node_weights(model, front_owner_of, vertex_ids, vertex_weights, local
     gets the same load (in the virtual-work sense) however coarse the front is under it.
     Returns ``(nodes (m,) compact ids, weights (m,) kg)``.
     """
-    leaf = model.vertex_leaf_tet[vertex_ids]
-    owner = front_owner_of[leaf]
+    vertex_ids = np.asarray(vertex_ids)
+    owner = np.take(front_owner_of, np.take(model.vertex_leaf_tet, vertex_ids))
     X = model.rest_positions
-    corners = model.tets[owner]
-    lam = np.einsum("kij,kj->ki", model.Dm_inv[owner], X[vertex_ids] - X[corners[:, 0]])
-    bary = np.clip(np.concatenate([1.0 - lam.sum(axis=1, keepdims=True), lam], axis=1), 0.0, None)
-    bary /= bary.sum(axis=1, keepdims=True)
-    local = local_of[corners].reshape(-1)
-    w = np.bincount(local, weights=(bary * vertex_weights[:, None]).reshape(-1), minlength=local_of.max() + 1)
-    nodes = np.flatnonzero(w > 0)
+    corners = np.take(model.tets, owner, axis=0)
+    # numpy's einsum (its summation order); np.take gathers the same rows 4x faster than indexing
+    lam = np.einsum("kij,kj->ki", np.take(model.Dm_inv, owner, axis=0),
+                    np.take(X, vertex_ids, axis=0) - np.take(X, corners[:, 0], axis=0))
+    return _spread_weights(lam, corners, np.ascontiguousarray(vertex_weights, dtype=np.float64), local_of)
+
+
+@njit(nogil=True, cache=True)
+def _spread_weights(lam, corners, vertex_weights, local_of):
+    """Return (nodes, weights) of :func:`handle_node_weights` from the barycentric lam (k, 3) of its vertices.
+
+    The numpy form's operations in its order, per vertex: ``1 - sum(lam)``, clipped at 0 (NaN
+    kept), over their sum (both sums left to right, as numpy's row sums of 3 and 4), the corner
+    sums in input order (np.bincount's); it replaced a dozen numpy steps (0.3 ms a front change).
+    """
+    n = 0
+    for v in range(local_of.shape[0]):
+        n = max(n, local_of[v] + 1)
+    w = np.zeros(n)
+    bary = np.empty(4)
+    for k in range(lam.shape[0]):
+        bary[0] = 1.0 - (lam[k, 0] + lam[k, 1] + lam[k, 2])
+        bary[1], bary[2], bary[3] = lam[k, 0], lam[k, 1], lam[k, 2]
+        for c in range(4):
+            b = bary[c]
+            bary[c] = b if b >= 0.0 or b != b else 0.0  # np.clip(b, 0.0, None)
+        total = bary[0] + bary[1] + bary[2] + bary[3]
+        for c in range(4):
+            w[local_of[corners[k, c]]] += bary[c] / total * vertex_weights[k]
+    count = 0
+    for i in range(n):
+        count += w[i] > 0
+    nodes = np.empty(count, dtype=np.int64)
+    count = 0
+    for i in range(n):
+        if w[i] > 0:
+            nodes[count] = i
+            count += 1
     return nodes, w[nodes]
 
 

@@ -320,23 +320,145 @@ def lookup(ids, values, query):
 
     ``ids`` (k,) sorted unique keys, ``values`` (k, ...) their rows.
     """
-    query = np.asarray(query)
+    query = np.ascontiguousarray(query)
     out = np.zeros((len(query),) + values.shape[1:])
-    if len(ids) == 0 or len(query) == 0:
-        return out, np.zeros(len(query), dtype=bool)
-    at = np.minimum(np.searchsorted(ids, query), len(ids) - 1)
-    found = ids[at] == query
-    out[found] = values[at[found]]
+    found = np.zeros(len(query), dtype=bool)
+    if len(ids) and len(query):
+        width = out[0].size
+        _lookup(np.ascontiguousarray(ids), np.ascontiguousarray(values).reshape(len(ids), width), query,
+                out.reshape(len(query), width), found)
     return out, found
+
+
+@njit(nogil=True, cache=True)
+def _lookup(ids, values, query, out, found):
+    """Copy the rows (k, w) of ``query`` (q,) keys found in the sorted ``ids`` (k,) into out (q, w), flag found (q,).
+
+    The binary search of np.searchsorted (the first id not below the key) per key, without its
+    clipped indices, masks and gathers (each a numpy step of 10-50 us a front change).
+    """
+    for i in range(query.shape[0]):
+        key = query[i]
+        lo, hi = 0, ids.shape[0]
+        while lo < hi:
+            mid = (lo + hi) >> 1
+            if ids[mid] < key:
+                lo = mid + 1
+            else:
+                hi = mid
+        if lo < ids.shape[0] and ids[lo] == key:
+            found[i] = True
+            for c in range(values.shape[1]):
+                out[i, c] = values[lo, c]
 
 
 def merge(ids, values, new_ids, new_values):
     """Sparse table ``(ids, values)`` with the rows ``new_ids`` (m,) set to ``new_values`` (replacing), sorted."""
-    keep = ~np.isin(ids, new_ids)
-    ids = np.concatenate([ids[keep], np.asarray(new_ids, dtype=ids.dtype)])
-    values = np.concatenate([values[keep], new_values])
-    order = np.argsort(ids, kind="stable")
-    return ids[order], np.ascontiguousarray(values[order])
+    new_ids = np.ascontiguousarray(new_ids, dtype=ids.dtype)
+    dtype = np.result_type(values, new_values)
+    tail = values.shape[1:]
+    width = int(np.prod(tail, dtype=np.int64))
+    merged_ids, merged = _merge(np.ascontiguousarray(ids), np.ascontiguousarray(values, dtype).reshape(len(ids), width),
+                                new_ids, np.ascontiguousarray(new_values, dtype).reshape(len(new_ids), width))
+    return merged_ids, merged.reshape((len(merged_ids),) + tail)
+
+
+@njit(nogil=True, cache=True)
+def _not_in(ids, other):
+    """(k,) bool: which of ids (k,) are not among other (m,) (``~np.isin``, by a binary search in a sorted copy)."""
+    sorted_other = np.sort(other)
+    out = np.empty(ids.shape[0], dtype=np.bool_)
+    for i in range(ids.shape[0]):
+        j = np.searchsorted(sorted_other, ids[i])
+        out[i] = not (j < sorted_other.shape[0] and sorted_other[j] == ids[i])
+    return out
+
+
+@njit(nogil=True, cache=True)
+def _merge(ids, values, new_ids, new_values):
+    """Return ids (k,) and values (k, w) kept where not in new_ids (m,), then the new rows, in a stable sort by id.
+
+    The order of a stable argsort of the concatenation (numpy's isin, concatenate, argsort and
+    gathers cost 0.3 ms a call; a front change makes 2-3): the kept ids, sorted already, merged
+    with the new ones in their stable order, kept first on a tie (an argsort where ids are not sorted).
+    """
+    keep = _not_in(ids, new_ids)
+    n_keep = 0
+    ordered = True
+    for i in range(ids.shape[0]):
+        n_keep += keep[i]
+        ordered = ordered and (i == 0 or ids[i - 1] <= ids[i])
+    n = n_keep + new_ids.shape[0]
+    all_ids = np.empty(n, dtype=ids.dtype)
+    rows = np.empty(n, dtype=np.int64)  # > 0: row of values, 1-based; < 0: row of new_values
+    k = 0
+    for i in range(ids.shape[0]):
+        if keep[i]:
+            all_ids[k] = ids[i]
+            rows[k] = i + 1
+            k += 1
+    for i in range(new_ids.shape[0]):
+        all_ids[k] = new_ids[i]
+        rows[k] = -(i + 1)
+        k += 1
+    if ordered:
+        by_new = np.argsort(new_ids, kind="mergesort")
+        order = np.empty(n, dtype=np.int64)
+        a, b = 0, 0
+        for k in range(n):
+            if b == by_new.shape[0] or (a < n_keep and all_ids[a] <= all_ids[n_keep + by_new[b]]):
+                order[k] = a
+                a += 1
+            else:
+                order[k] = n_keep + by_new[b]
+                b += 1
+    else:
+        order = np.argsort(all_ids, kind="mergesort")
+    out_ids = np.empty(n, dtype=ids.dtype)
+    out = np.empty((n, values.shape[1]), dtype=values.dtype)
+    for k in range(n):
+        o = order[k]
+        out_ids[k] = all_ids[o]
+        r = rows[o]
+        for c in range(values.shape[1]):
+            out[k, c] = values[r - 1, c] if r > 0 else new_values[-r - 1, c]
+    return out_ids, out
+
+
+def drop(ids, values, drop_ids):
+    """Sparse table ``(ids, values)`` without the rows of ``drop_ids`` (m,) (copies)."""
+    keep = _not_in(np.ascontiguousarray(ids), np.ascontiguousarray(drop_ids, dtype=ids.dtype))
+    return ids[keep], values[keep]
+
+
+def unique_holders(old, new_owner):
+    """Return the old front tets (k,) that a new, coarser front tet now holds and how they group.
+
+    old (nF,) int32 the front being left, new_owner (T,) int32 :func:`front.front_owner` of the
+    new front. Returns ``(replaced (k,) int32, coarse (c,) int32 sorted distinct holders,
+    replaced_by (k,) int64 each replaced tet's row in coarse)``: what
+    ``np.unique(new_owner[replaced], return_inverse=True)`` gives, in one pass.
+    """
+    return _unique_holders(np.ascontiguousarray(old, dtype=np.int32), new_owner)
+
+
+@njit(nogil=True, cache=True)
+def _unique_holders(old, new_owner):
+    n = 0
+    for i in range(old.shape[0]):
+        h = new_owner[old[i]]
+        n += h >= 0 and h != old[i]
+    replaced = np.empty(n, dtype=np.int32)
+    holder = np.empty(n, dtype=new_owner.dtype)
+    n = 0
+    for i in range(old.shape[0]):
+        h = new_owner[old[i]]
+        if h >= 0 and h != old[i]:
+            replaced[n] = old[i]
+            holder[n] = h
+            n += 1
+    coarse = np.unique(holder)
+    return replaced, coarse, np.searchsorted(coarse, holder).astype(np.int64)
 
 
 def prestress_energy(F, volume, offsets):
@@ -346,4 +468,4 @@ def prestress_energy(F, volume, offsets):
 
 __all__ = ["deformation_gradients", "green_strain", "stress_tensor", "stress_forces", "elastic_forces",
            "rest_barycentric", "coarsening_offsets", "add_prestress_forces", "load_kernels", "prestress_energy",
-           "lookup", "merge", "departed", "DEPARTURE", "DEPARTURE_FLOOR"]
+           "lookup", "merge", "drop", "unique_holders", "departed", "DEPARTURE", "DEPARTURE_FLOOR"]

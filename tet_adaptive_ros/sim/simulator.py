@@ -642,17 +642,13 @@ class Simulator:
         keep = new_owner[self._offset_ids] == self._offset_ids  # still on the front
         self._offset_ids, self._offset_values = self._offset_ids[keep], self._offset_values[keep]
         if self.config.stress_offset:
-            holder = new_owner[old]
-            moved = (holder >= 0) & (holder != old)  # old tets now inside a coarser new one
-            if moved.any():
-                replaced = old[moved]
-                coarse, replaced_by = np.unique(holder[moved], return_inverse=True)
+            replaced, coarse, replaced_by = offsets.unique_holders(old, new_owner)  # now inside a coarser tet
+            if len(replaced):
                 rows, _ = offsets.lookup(self._offset_ids, self._offset_values, replaced)
                 had = rows[:, :6]
-                new_values, _ = offsets.coarsening_offsets(m, coarse, replaced, replaced_by.reshape(-1),
-                                                           self.positions, had)
+                new_values, _ = offsets.coarsening_offsets(m, coarse, replaced, replaced_by, self.positions, had)
                 self._offset_ids, self._offset_values = offsets.merge(self._offset_ids, self._offset_values,
-                                                                      coarse.astype(np.int32), new_values)
+                                                                      coarse, new_values)
                 self._keep_details(leaving, new_owner)
         self._initialise_new_vertices(joining)
         self._set_front(new_front, owner=new_owner)
@@ -708,8 +704,7 @@ class Simulator:
                     F = offsets.deformation_gradients(self.positions[self.model.tets[h]], self.model.Dm_inv[h])
                     self.positions[new[here]] += np.einsum("kij,kj->ki", F, detail[here])
         if kept.any():
-            gone = np.isin(self._detail_ids, new)
-            self._detail_ids, self._detail_values = self._detail_ids[~gone], self._detail_values[~gone]
+            self._detail_ids, self._detail_values = offsets.drop(self._detail_ids, self._detail_values, new)
 
     # ------------------------------------------------------------------ outputs
     def vertex_positions(self):
