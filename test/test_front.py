@@ -424,3 +424,16 @@ def test_handle_node_weights_kernel_gives_the_numpy_answer(layered_bar):
             for a, b in zip(got, want):
                 assert a.dtype == b.dtype or k == 0  # numpy's bincount of no entries is int64: float64 now
                 np.testing.assert_array_equal(a, b)
+
+
+def test_layout_strain_gives_tet_strain(layered_bar):
+    """The strains read through a layout's compact corners are tet_strain's over the pool, bit for bit (NaN too)."""
+    m = layered_bar
+    rng = np.random.default_rng(20)
+    V = len(m.rest_positions)
+    for front in [_mixed_front(m, rng, p) for p in (0.3, 0.8)] + [np.zeros(0, dtype=np.int32)]:
+        lay = F.build_layout(m, front, np.zeros(V, dtype=bool))
+        pos = m.rest_positions + rng.normal(scale=1e-2, size=(V, 3))
+        pos[rng.integers(V)] = np.nan
+        got = F.layout_strain(m, lay, np.take(pos, lay.active, axis=0))
+        np.testing.assert_array_equal(got, F.tet_strain(m, lay.front_tets, pos))

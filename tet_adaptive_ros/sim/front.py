@@ -541,35 +541,58 @@ def tet_strain(model: SimModel, tet_ids, positions):
     return out
 
 
+def layout_strain(model: SimModel, layout: FrontLayout, x):
+    """Voigt Green strain (nF, 6) of a layout's front tets over its compact positions x (n, 3) [m].
+
+    :func:`tet_strain`'s numbers for the pool positions x was gathered from, read through
+    ``local_tets`` (a compact array in front order: fewer cache misses than the pool's rows).
+    """
+    out = np.empty((len(layout.front_tets), 6))
+    _local_strain(layout.local_tets, layout.front_tets, model.Dm_inv, np.ascontiguousarray(x, dtype=np.float64), out)
+    return out
+
+
+@njit(nogil=True, cache=True)
+def _local_strain(local_tets, front_tets, Dm_inv, x, out):
+    for q in range(front_tets.shape[0]):
+        _strain_row(x, local_tets[q, 0], local_tets[q, 1], local_tets[q, 2], local_tets[q, 3], Dm_inv, front_tets[q],
+                    out, q)
+
+
 @njit(nogil=True, cache=True)
 def _tet_strain(tets, Dm_inv, x, ids, out):
     # one pass with scalars, no temporaries (a small np.zeros per tet was a heap allocation
     # each, 0.4 ms of every 5k-tet front change): runs on every front change and update
     for q in range(ids.shape[0]):
         t = ids[q]
-        i0, i1, i2, i3 = tets[t, 0], tets[t, 1], tets[t, 2], tets[t, 3]
-        b00 = Dm_inv[t, 0, 0]; b01 = Dm_inv[t, 0, 1]; b02 = Dm_inv[t, 0, 2]
-        b10 = Dm_inv[t, 1, 0]; b11 = Dm_inv[t, 1, 1]; b12 = Dm_inv[t, 1, 2]
-        b20 = Dm_inv[t, 2, 0]; b21 = Dm_inv[t, 2, 1]; b22 = Dm_inv[t, 2, 2]
-        # row r of F = (x_k - x_0)_r over k, times Dm^-1
-        a1 = x[i1, 0] - x[i0, 0]; a2 = x[i2, 0] - x[i0, 0]; a3 = x[i3, 0] - x[i0, 0]
-        f0 = a1 * b00 + a2 * b10 + a3 * b20
-        f1 = a1 * b01 + a2 * b11 + a3 * b21
-        f2 = a1 * b02 + a2 * b12 + a3 * b22
-        a1 = x[i1, 1] - x[i0, 1]; a2 = x[i2, 1] - x[i0, 1]; a3 = x[i3, 1] - x[i0, 1]
-        f3 = a1 * b00 + a2 * b10 + a3 * b20
-        f4 = a1 * b01 + a2 * b11 + a3 * b21
-        f5 = a1 * b02 + a2 * b12 + a3 * b22
-        a1 = x[i1, 2] - x[i0, 2]; a2 = x[i2, 2] - x[i0, 2]; a3 = x[i3, 2] - x[i0, 2]
-        f6 = a1 * b00 + a2 * b10 + a3 * b20
-        f7 = a1 * b01 + a2 * b11 + a3 * b21
-        f8 = a1 * b02 + a2 * b12 + a3 * b22
-        out[q, 0] = 0.5 * (f0 * f0 + f3 * f3 + f6 * f6 - 1.0)
-        out[q, 1] = 0.5 * (f1 * f1 + f4 * f4 + f7 * f7 - 1.0)
-        out[q, 2] = 0.5 * (f2 * f2 + f5 * f5 + f8 * f8 - 1.0)
-        out[q, 3] = f1 * f2 + f4 * f5 + f7 * f8
-        out[q, 4] = f0 * f2 + f3 * f5 + f6 * f8
-        out[q, 5] = f0 * f1 + f3 * f4 + f6 * f7
+        _strain_row(x, tets[t, 0], tets[t, 1], tets[t, 2], tets[t, 3], Dm_inv, t, out, q)
+
+
+@njit(nogil=True, cache=True, inline="always")
+def _strain_row(x, i0, i1, i2, i3, Dm_inv, t, out, q):
+    """Set out[q] (6,) to the Voigt Green strain of tet t (Dm_inv[t]) with corners x[i0..i3] (rows of x (n, 3))."""
+    b00 = Dm_inv[t, 0, 0]; b01 = Dm_inv[t, 0, 1]; b02 = Dm_inv[t, 0, 2]
+    b10 = Dm_inv[t, 1, 0]; b11 = Dm_inv[t, 1, 1]; b12 = Dm_inv[t, 1, 2]
+    b20 = Dm_inv[t, 2, 0]; b21 = Dm_inv[t, 2, 1]; b22 = Dm_inv[t, 2, 2]
+    # row r of F = (x_k - x_0)_r over k, times Dm^-1
+    a1 = x[i1, 0] - x[i0, 0]; a2 = x[i2, 0] - x[i0, 0]; a3 = x[i3, 0] - x[i0, 0]
+    f0 = a1 * b00 + a2 * b10 + a3 * b20
+    f1 = a1 * b01 + a2 * b11 + a3 * b21
+    f2 = a1 * b02 + a2 * b12 + a3 * b22
+    a1 = x[i1, 1] - x[i0, 1]; a2 = x[i2, 1] - x[i0, 1]; a3 = x[i3, 1] - x[i0, 1]
+    f3 = a1 * b00 + a2 * b10 + a3 * b20
+    f4 = a1 * b01 + a2 * b11 + a3 * b21
+    f5 = a1 * b02 + a2 * b12 + a3 * b22
+    a1 = x[i1, 2] - x[i0, 2]; a2 = x[i2, 2] - x[i0, 2]; a3 = x[i3, 2] - x[i0, 2]
+    f6 = a1 * b00 + a2 * b10 + a3 * b20
+    f7 = a1 * b01 + a2 * b11 + a3 * b21
+    f8 = a1 * b02 + a2 * b12 + a3 * b22
+    out[q, 0] = 0.5 * (f0 * f0 + f3 * f3 + f6 * f6 - 1.0)
+    out[q, 1] = 0.5 * (f1 * f1 + f4 * f4 + f7 * f7 - 1.0)
+    out[q, 2] = 0.5 * (f2 * f2 + f5 * f5 + f8 * f8 - 1.0)
+    out[q, 3] = f1 * f2 + f4 * f5 + f7 * f8
+    out[q, 4] = f0 * f2 + f3 * f5 + f6 * f8
+    out[q, 5] = f0 * f1 + f3 * f4 + f6 * f7
 
 
 def trusted_tets(model: SimModel, max_bounds_gap) -> np.ndarray:

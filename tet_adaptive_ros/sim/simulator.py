@@ -22,9 +22,9 @@ from ..errors import InputError
 from . import implicit, kernels, offsets, residual
 from .config import SimConfig, check_wrench, sim_config_from_dict
 from .config import RegionSpec
-from .front import (build_layout, descend_to_trusted, front_index, front_owner, load_switching_kernels, mark_refined,
-                    place_at_midpoints, rate_classes, stable_steps, tet_strain, trusted_tets, update_front,
-                    vertex_changes)
+from .front import (build_layout, descend_to_trusted, front_index, front_owner, layout_strain, load_switching_kernels,
+                    mark_refined, place_at_midpoints, rate_classes, stable_steps, tet_strain, trusted_tets,
+                    update_front, vertex_changes)
 from .loads import fixed_mask, handle_forces, handle_node_weights
 from .model import SimModel, build_model
 from .threads import ThreadPolicy
@@ -168,7 +168,7 @@ class Simulator:
         self._chunk_vlo, self._chunk_vhi = ranges  # per depth and chunk: the vertices its tets touch
         # the strains of the new front at the current deformation, so that the outputs (and the
         # guard) read the state the body is in, not zeros, until the next substep overwrites them
-        self._strain = np.ascontiguousarray(tet_strain(self.model, lay.front_tets, self.positions))
+        self._strain = layout_strain(self.model, lay, self._x)
         # (T,) front tet holding each tet; the handles and every output below read it
         self._owner = front_owner(self.model, lay.front_tets) if owner is None else owner
         self._index = front_index(self.model, lay.front_tets)  # what switching reads every frame
