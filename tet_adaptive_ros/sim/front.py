@@ -875,6 +875,7 @@ def load_switching_kernels(model: SimModel, positions):
                   tree.tet_level, np.ones(model.n_levels), pos_of, np.zeros(0), rows, model.tet_modulus, False, True,
                   1.0, 1.0, 1.0, _NO_FLAGS, tree.C_bounds_gap, 1.0, _NO_FLAGS, _NO_FRAMES, 0, 0)
     _next_front(none, _NO_FLAGS, none, tree.tet_children, pos_of)
+    mark_refined(none, pos_of, tree.tet_parent, np.zeros(1, dtype=np.int64), 0)
     tet_strain(model, none, positions)
 
 

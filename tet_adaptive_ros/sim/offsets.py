@@ -302,7 +302,7 @@ def add_prestress_forces(local, ids, x, Dm_inv, volume, offsets, out):
 
 
 def load_kernels(model: SimModel, x, positions):
-    """Load (or compile) the offset kernels before the first frame that needs them (Simulator.warm_up).
+    """Load (or compile) the offset and sparse-table kernels before the first frame that needs them (Simulator.warm_up).
 
     A front with no offset and no coarsening (a body at rest) would otherwise load them inside a
     running frame. They are called on no tets, with the argument types of the real calls: x (n, 3)
@@ -313,6 +313,11 @@ def load_kernels(model: SimModel, x, positions):
                          np.zeros_like(x))
     none = np.zeros(0, dtype=np.int64)
     coarsening_offsets(model, none, none, none, positions, np.zeros((0, 6)))
+    one, row = np.zeros(1, dtype=np.int32), np.zeros((1, 12))  # the sparse tables' kernels: one entry each
+    lookup(one, row, one)
+    merge(one, row, one, row)
+    drop(one, row, one)
+    unique_holders(one, one)
 
 
 def lookup(ids, values, query):
