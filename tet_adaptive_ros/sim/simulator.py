@@ -22,9 +22,9 @@ from ..errors import InputError
 from . import implicit, kernels, offsets, residual
 from .config import SimConfig, check_wrench, sim_config_from_dict
 from .config import RegionSpec
-from .front import (build_layout, descend_to_trusted, front_index, front_owner, load_switching_kernels,
-                    place_at_midpoints, rate_classes, stable_steps, tet_strain, trusted_tets, update_front,
-                    vertex_changes)
+from .front import (build_layout, descend_to_trusted, front_index, front_owner, layout_strain, load_switching_kernels,
+                    mark_refined, place_at_midpoints, rate_classes, stable_steps, tet_strain, trusted_tets,
+                    update_front, vertex_changes)
 from .loads import fixed_mask, handle_forces, handle_node_weights
 from .model import SimModel, build_model
 from .threads import ThreadPolicy
@@ -168,7 +168,7 @@ class Simulator:
         self._chunk_vlo, self._chunk_vhi = ranges  # per depth and chunk: the vertices its tets touch
         # the strains of the new front at the current deformation, so that the outputs (and the
         # guard) read the state the body is in, not zeros, until the next substep overwrites them
-        self._strain = np.ascontiguousarray(tet_strain(self.model, lay.front_tets, self.positions))
+        self._strain = layout_strain(self.model, lay, self._x)
         # (T,) front tet holding each tet; the handles and every output below read it
         self._owner = front_owner(self.model, lay.front_tets) if owner is None else owner
         self._index = front_index(self.model, lay.front_tets)  # what switching reads every frame
@@ -446,11 +446,11 @@ class Simulator:
                 departed[self._offset_rows] = offsets.departed(self._strain[self._offset_rows], self._offset_values)
             res = update_front(self.model, self.layout.front_tets, self._strain, self.positions, cfg,
                                force_refine=departed,
-                               may_coarsen=self.frame - self._refined_at >= cfg.min_dwell, owner=self._owner,
+                               dwell=(self._refined_at, self.frame, cfg.min_dwell), owner=self._owner,
                                index=self._index, residual=self._front_residual())
             refined, coarsened = res.refined, res.coarsened
-            self._mark_refined(res.front_tets)
             if refined or coarsened:
+                self._mark_refined(res.front_tets)
                 self._switch_front(res.front_tets)
         self.totals["refinements"] += refined
         self.totals["coarsenings"] += coarsened
@@ -566,12 +566,8 @@ class Simulator:
 
     def _mark_refined(self, new_front):
         """Record this frame as the refinement time of the parents of tets new on the front."""
-        was = np.zeros(len(self.model.tets), dtype=bool)
-        was[self.layout.front_tets] = True
-        fresh = new_front[~was[new_front]]
-        parents = self.model.tree.tet_parent[fresh]
-        parents = parents[parents >= 0]
-        self._refined_at[parents[was[parents]]] = self.frame  # parent was on the front: refined
+        mark_refined(np.asarray(new_front, dtype=np.int32), self._index.pos_of, self.model.tree.tet_parent,
+                     self._refined_at, self.frame)
 
     def front_residual(self):
         """(nF,) each front tet's residual indicator: how far the next finer level would move its edge midpoints.
@@ -646,17 +642,13 @@ class Simulator:
         keep = new_owner[self._offset_ids] == self._offset_ids  # still on the front
         self._offset_ids, self._offset_values = self._offset_ids[keep], self._offset_values[keep]
         if self.config.stress_offset:
-            holder = new_owner[old]
-            moved = (holder >= 0) & (holder != old)  # old tets now inside a coarser new one
-            if moved.any():
-                replaced = old[moved]
-                coarse, replaced_by = np.unique(holder[moved], return_inverse=True)
+            replaced, coarse, replaced_by = offsets.unique_holders(old, new_owner)  # now inside a coarser tet
+            if len(replaced):
                 rows, _ = offsets.lookup(self._offset_ids, self._offset_values, replaced)
                 had = rows[:, :6]
-                new_values, _ = offsets.coarsening_offsets(m, coarse, replaced, replaced_by.reshape(-1),
-                                                           self.positions, had)
+                new_values, _ = offsets.coarsening_offsets(m, coarse, replaced, replaced_by, self.positions, had)
                 self._offset_ids, self._offset_values = offsets.merge(self._offset_ids, self._offset_values,
-                                                                      coarse.astype(np.int32), new_values)
+                                                                      coarse, new_values)
                 self._keep_details(leaving, new_owner)
         self._initialise_new_vertices(joining)
         self._set_front(new_front, owner=new_owner)
@@ -712,8 +704,7 @@ class Simulator:
                     F = offsets.deformation_gradients(self.positions[self.model.tets[h]], self.model.Dm_inv[h])
                     self.positions[new[here]] += np.einsum("kij,kj->ki", F, detail[here])
         if kept.any():
-            gone = np.isin(self._detail_ids, new)
-            self._detail_ids, self._detail_values = self._detail_ids[~gone], self._detail_values[~gone]
+            self._detail_ids, self._detail_values = offsets.drop(self._detail_ids, self._detail_values, new)
 
     # ------------------------------------------------------------------ outputs
     def vertex_positions(self):
