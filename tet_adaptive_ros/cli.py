@@ -227,7 +227,8 @@ def add_run_args(p):
     p.add_argument("--duration", type=float, default=2.0, help="simulated seconds (default 2)")
     p.add_argument("--mesh", metavar="PATH", help="fills ${mesh} in a scene file")
     p.add_argument("--mode", choices=["adaptive", "finest", "level"], help="front selection (default: the scene's)")
-    p.add_argument("--level", type=int, help="the pinned level for --mode level, or the initial front")
+    p.add_argument("--level", type=int, help="the pinned level for --mode level, or the initial front (adaptive: held "
+                                             "min_dwell frames before it may coarsen)")
     p.add_argument("--T3", type=float, help="refinement threshold of the strain-jump indicator")
     p.add_argument("--frame-rate", type=float, help="frames per second (default: the scene's, else 60)")
     p.add_argument("--json", metavar="OUT.json", help="write per-frame and per-second statistics here")
