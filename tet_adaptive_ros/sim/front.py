@@ -603,6 +603,12 @@ def trusted_tets(model: SimModel, max_bounds_gap) -> np.ndarray:
     return model.tree.C_bounds_gap <= max_bounds_gap
 
 
+@njit(nogil=True, cache=True, inline="always")
+def _trusted(gap, t, max_gap):
+    """:func:`trusted_tets` for tet t alone, read from gap (T,) in place (NaN: not trusted), as the kernels ask it."""
+    return gap[t] <= max_gap
+
+
 def descend_to_trusted(model: SimModel, front_tets, trusted) -> np.ndarray:
     """Replace every front tet that is not ``trusted`` (T,) bool by its children, recursively; sorted int32."""
     tree = model.tree
@@ -715,7 +721,7 @@ def _refine_flags(front_tets, out_of_range, indicator, level, size_weight, is_le
     n = 0
     for i in range(front_tets.shape[0]):
         indicator[i] *= size_weight[level[i]]
-        r = out_of_range[i] or indicator[i] > T3 or not gap[front_tets[i]] <= max_gap or (forced and force[i])
+        r = out_of_range[i] or indicator[i] > T3 or not _trusted(gap, front_tets[i], max_gap) or (forced and force[i])
         refine[i] = r and not is_leaf[i]
         n += refine[i]
     return n
@@ -783,7 +789,7 @@ def _coarsen_pass(cand, kids, cand_range, fine, tets, Dm_inv, positions, eps_par
         w_parent = size_weight[tet_level[c]]
         kj = kid_jump[p] / scale * w_parent if jumps else 0.0
         good = (good and kj < limit and largest / size_weight[tet_level[kids[p, 0]]] * w_parent < limit
-                and bend[p] <= bend_limit and not refined and gap[c] <= max_gap)
+                and bend[p] <= bend_limit and not refined and _trusted(gap, c, max_gap))
         if may_coarsen.shape[0] > 0:
             good = good and may_coarsen[c]
         if refined_at.shape[0] > 0:
@@ -866,8 +872,7 @@ def load_switching_kernels(model: SimModel, positions):
     layouts: the same compiled versions). positions (V, 3) [m] the vertex pool.
     """
     tree = model.tree
-    none = np.zeros(0, dtype=np.int32)
-    rows = np.zeros((0, 6))
+    none, rows = _NO_TETS, _NO_ROWS
     pos_of = np.full(1, -1, dtype=np.int32)
     positions = np.ascontiguousarray(positions, dtype=np.float64)
     _coarsen_pass(none, np.take(tree.tet_children, none, axis=0), np.take(tree.valid_range, none, axis=0),

@@ -112,12 +112,12 @@ class Simulator:
         self._detail_ids = np.zeros(0, dtype=np.int32)
         self._detail_values = np.zeros((0, 3))
         self._residual_work = None  # the residual indicator's scratch arrays, made on first use
-        initial = self._initial_front()
         if cfg.mode == "adaptive":
-            # a finer initial front counts as refined at frame 0: held min_dwell frames, so that its
-            # first coarsening is judged on a deformed body (at rest every tet would coarsen at once)
-            self._refined_at[self._ancestors(initial)] = 0
-        self._set_front(initial)
+            # a finer initial front counts as refined at frame 0: every tet coarser than its level is
+            # held min_dwell frames, so that the first coarsening is judged on a deformed body (at rest
+            # every tet would coarsen at once); the tets the trust rule descends through never coarsen
+            self._refined_at[:m.tree.level_offsets[cfg.level]] = 0
+        self._set_front(self._initial_front())
         self.last_stats = None
         self._initial_state = self.snapshot()
 
@@ -129,19 +129,6 @@ class Simulator:
         if self.config.mode == "adaptive":  # what the first update would refine anyway, from the start
             front = descend_to_trusted(self.model, front, trusted_tets(self.model, self.config.max_bounds_gap))
         return front
-
-    def _ancestors(self, tet_ids):
-        """Global ids (k,) of every coarser tet that holds one of ``tet_ids`` (their parents, theirs, ...)."""
-        parent = self.model.tree.tet_parent
-        found = []
-        ids = parent[np.asarray(tet_ids)]
-        while True:
-            ids = np.unique(ids[ids >= 0])
-            if not len(ids):
-                break
-            found.append(ids)
-            ids = parent[ids]
-        return np.concatenate(found) if found else np.zeros(0, dtype=np.int64)
 
     def _set_front(self, front_tets, owner=None):
         """Install a front: rebuild the compact layout and gather the compact state.
