@@ -160,6 +160,40 @@ def test_refine_then_coarsen_at_rest_does_not_move(tree_l1):
     assert np.abs(x[sim.layout.active] - rest[sim.layout.active]).max() < 1e-12
 
 
+def _one_parent_refined(tree):
+    """(model, front with the first level-0 tet's 8 children in its place, a config) at rest."""
+    from tet_adaptive_ros.sim.config import sim_config_from_dict
+    model = Simulator(tree, {}).model
+    coarse = tree.level_tets(0)
+    first = tree.level_offsets[0]
+    front = np.sort(np.concatenate([np.arange(first + 1, first + len(coarse)),
+                                    tree.tet_children[first]]).astype(np.int32))
+    return model, front, sim_config_from_dict
+
+
+def test_a_lone_small_coarsening_waits_for_coarsen_batch(tree_l1):
+    """Coarsening 8 children removes 7 tets: alone it waits until that is coarsen_batch of the front."""
+    model, front, cfg_of = _one_parent_refined(tree_l1)
+    rest, zero = model.rest_positions, np.zeros((len(front), 6))
+    share = 7 / len(front)
+    for batch, expect in ((0.0, 1), (share * 0.99, 1), (share * 1.01, 0), (1.0, 0)):
+        res = update_front(model, front, zero, rest, cfg_of({"switching": {"coarsen_batch": batch}}))
+        assert (res.refined, res.coarsened) == (0, expect), batch
+        if expect == 0:
+            assert np.array_equal(res.front_tets, front)  # nothing lost: the same front, no rebuild
+
+
+def test_waiting_coarsenings_ride_along_with_a_refinement(tree_l1):
+    """A refinement rebuilds the front anyway: the coarsenings that waited are applied with it."""
+    model, front, cfg_of = _one_parent_refined(tree_l1)
+    force = np.zeros(len(front), dtype=bool)
+    force[np.flatnonzero(model.tree.tet_level[front] == 0)[-1]] = True
+    res = update_front(model, front, np.zeros((len(front), 6)), model.rest_positions,
+                       cfg_of({"switching": {"coarsen_batch": 1.0}}), force_refine=force)
+    assert (res.refined, res.coarsened) == (1, 1)
+    assert np.sort(model.tree.tet_level[res.front_tets]).tolist() == [0] * (len(front) - 8) + [1] * 8
+
+
 def test_handle_force_moves_handle_in_force_direction(tree_l1):
     cfg = {"mode": "adaptive", "gravity": [0, 0, 0], "fixed": WALL, "damping": {"mass": 20.0},
            "handles": [{"name": "tip", "shape": "sphere", "center": [0.4, 0.05, 0.05], "radius": 0.03}]}

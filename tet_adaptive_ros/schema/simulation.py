@@ -129,6 +129,10 @@ class Switching(Strict):
         True, description="a tet that coarsens keeps the difference between its children's forces and its own as "
                           "a prestress (its stress offset), so that it starts in their equilibrium instead of "
                           "springing back; dropped when it refines or unloads")
+    coarsen_batch: real(ge=0.0, le=1.0) = Field(
+        0.03, description="a front update that only coarsens waits until its coarsenings would remove this fraction "
+                          "of the front's tets (or a refinement rebuilds the front anyway): a front change costs a "
+                          "rebuild of the layout that a few coarsened tets do not repay")
     update_every: count(ge=1, le=1_000_000, unit=U.frames) = Field(1, description="frames between front updates")
     min_dwell: count(ge=0, le=1_000_000, unit=U.frames) = Field(10, description="frames a refined tet stays refined")
 

@@ -54,6 +54,7 @@ FLAT_FIELDS = {
     "stress_offset": (S.Switching, "stress_offset", ("switching", "stress_offset")),
     "indicator": (S.Switching, "indicator", ("switching", "indicator")),
     "residual_tol": (S.Switching, "residual_tol", ("switching", "residual_tol")),
+    "coarsen_batch": (S.Switching, "coarsen_batch", ("switching", "coarsen_batch")),
     "update_every": (S.Switching, "update_every", ("switching", "update_every")),
     "min_dwell": (S.Switching, "min_dwell", ("switching", "min_dwell")),
     "size_exponent": (S.Switching, "size_exponent", ("switching", "size_exponent")),
@@ -136,6 +137,7 @@ class SimConfig:
     stress_offset: bool = _default("stress_offset")
     indicator: str = _default("indicator")
     residual_tol: float = _default("residual_tol")
+    coarsen_batch: float = _default("coarsen_batch")
     update_every: int = _default("update_every")
     min_dwell: int = _default("min_dwell")
     size_exponent: float = _default("size_exponent")

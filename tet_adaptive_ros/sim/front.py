@@ -922,6 +922,9 @@ def update_front(model: SimModel, front_tets, front_strain, positions, cfg, forc
     the caller has: ``Simulator.front_residual``), refining above ``cfg.residual_tol``; its
     children coarsen on the midpoint test alone (it measures on them what the residual predicts),
     with the smaller of ``coarsen_midpoint_tol`` and ``coarsen_indicator * residual_tol``.
+    An update that refines nothing returns the front unchanged (0, 0) while its coarsenings
+    would remove fewer than ``cfg.coarsen_batch`` of its tets: a front change costs a layout
+    rebuild, and the coarsenings are applied with the next refinement or once they add up.
     """
     tree = model.tree
     front_tets = np.asarray(front_tets, dtype=np.int32)
@@ -986,7 +989,8 @@ def update_front(model: SimModel, front_tets, front_strain, positions, cfg, forc
                                 limit, bend_tol * model.body_size, refine, tree.C_bounds_gap, max_gap, may,
                                 np.ascontiguousarray(refined_at, dtype=np.int64), int(frame), int(min_dwell))
 
-    if n_ref == 0 and len(coarsen) == 0:
+    # 8 children become 1 parent: 7 tets fewer each
+    if n_ref == 0 and (len(coarsen) == 0 or 7 * len(coarsen) < cfg.coarsen_batch * len(front_tets)):
         return SwitchResult(front_tets, 0, 0)
     new_front = _next_front(front_tets, refine, coarsen, tree.tet_children, index.pos_of)
     return SwitchResult(np.sort(new_front), int(n_ref), int(len(coarsen)))
