@@ -480,6 +480,38 @@ def test_node_recording_replays_within_tolerance(tree_file, tmp_path):
     assert result.check.mode.startswith("mesh points within") and result.check.compared > 10
 
 
+def test_node_recording_keeps_the_mesh_after_a_reset(tree_file, tmp_path):
+    # a reset takes simulated time back to 0: the recorded mesh must go on at its rate from there,
+    # not wait until the time reached before the reset comes round again (and replay must agree)
+    from types import SimpleNamespace
+
+    from tet_adaptive_ros.record.node_session import NodeRecording
+    from tet_adaptive_ros.tree import load_tree
+
+    tree = load_tree(tree_file)
+    body = SimpleNamespace(tree=tree, simulation=SIM, tree_path=tree_file)
+    sim = Simulator(tree, sim_config_from_dict(SIM))
+    dt = 1.0 / 60.0
+    runner = SimpleNamespace(frame_dt=dt, mesh_builder=SimpleNamespace(color_by="youngs"),
+                             commands=SimpleNamespace(settings=CommandSettings()))
+    path = tmp_path / "node_reset.mcap"
+    rec = NodeRecording(path, body, sim, runner, {"record_mesh_rate_hz": 10.0, "frame_id": "world"})
+    for i in range(42):          # 0.7 s, then a reset at the boundary, then 0.5 s
+        if i == 30:
+            sim.reset()
+        rec.after_frame(sim.step(dt))
+    assert rec.close().error is None
+    mesh = topics.MESH.resolved(topics.NODE_NAME)
+    with open(path, "rb") as f:
+        times = [m.log_time * 1e-9 for _, _, m in make_reader(f).iter_messages(topics=[mesh])]
+    # 0.5 s of frames before the reset (recording from the first frame) and 0.2 s after it, at 10 Hz
+    assert sum(t > 0.5 + 1e-6 for t in times) >= 2, times
+    source = load_replay_source(path)
+    result = replay(source, check=True)
+    assert result.check.ok, result.check.first_difference
+    assert result.check.compared == 41 + len(times)
+
+
 def test_cli_demo_runs_a_whole_session(tet_adaptive_exe, tmp_path):
     p = run_cli(tet_adaptive_exe, "demo", "--out", tmp_path / "demo", "--duration", "3.5")
     assert p.returncode == 0, p.stderr

@@ -93,6 +93,10 @@ class SessionOutputs:
         stamp_ns = time_to_ns(self.sim.time)
         return [("clock", stamp_ns, encode_clock, (stamp_ns,)), self._mesh_job()]
 
+    def restart(self, time):
+        """Start the mesh schedule again at simulated ``time`` [s]: the body went back there (a reset)."""
+        self._next_mesh = float(time)
+
     def after_frame(self, stats, extra=()):
         """Return the outputs of the frame just stepped (``stats`` its FrameStats)."""
         return [(key, stamp_ns, fn(*args)) for key, stamp_ns, fn, args in self.frame_jobs(stats_dict(stats), extra)]

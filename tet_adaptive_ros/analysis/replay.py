@@ -162,6 +162,8 @@ class _Driver:
             self.log_offset_ns += time_to_ns(self.sim.time)
             self.sim.reset()
             self.proc.reset()
+            if self.outputs is not None:
+                self.outputs.restart(self.sim.time)
             self._poke_handles.clear()
         elif ev.target == "T3":
             self.sim.config.T3 = float(ev.message)

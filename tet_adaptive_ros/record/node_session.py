@@ -96,6 +96,7 @@ class NodeRecording:
 
         if self._last_frame is not None and self.sim.frame <= self._last_frame:
             self._log_offset_ns += self._last_time_ns
+            self.outputs.restart(t_ns * 1e-9)
             ev("reset")
         if self.sim.config.T3 != self._T3:
             self._T3 = self.sim.config.T3
