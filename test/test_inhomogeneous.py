@@ -173,6 +173,27 @@ def test_front_is_graded_around_an_interface_and_stays_coarse_away_from_it():
         assert trusted[sim.front_tets].all()
 
 
+def test_start_notice_names_the_front_that_runs():
+    # finest mode and a pinned level of leaves hold none of the untrusted coarse tets: no
+    # "pinned level 0 ... may be off" for them, only for a pinned level that holds some
+    scene = {"name": "two", "body": {"kind": "box", "size": [SIZE] * 3, "cells": [1, 1, 1]}, "levels": 1,
+             "stiffness": {"kind": "regions", "youngs": SOFT, "regions": [
+                 {"shape": "box", "min": [-1, -1, -1], "max": [1, 1, SIZE / 2], "youngs": 100.0 * SOFT}]}}
+    model = build_model(build_tree(scene_from_dict(scene), progress=False)[0])
+    said = {}
+    for key, simulation in (("finest", {"mode": "finest"}), ("leaves", {"mode": "level", "level": 1}),
+                            ("coarse", {"mode": "level", "level": 0})):
+        sim = Simulator(model, sim_config_from_dict({**LOADED, **simulation}))
+        assert sim.untrusted_coarse_tets()["tets"] > 0
+        said[key] = []
+        sim.warm_up(log=said[key].append)
+        said[key] = [m for m in said[key] if "coarse tets" in m]
+        assert len(said[key]) == 1, said
+    assert "the finest front holds none of them" in said["finest"][0], said
+    assert "the pinned level 1 holds none of them" in said["leaves"][0], said
+    assert "the pinned level 0 holds 6 of them: its stiffness there may be off" in said["coarse"][0], said
+
+
 def test_smooth_gradients_and_one_material_keep_their_coarse_front():
     # the rule must not cost the bodies it is not about: a log gradient of 50x along a cantilever
     scene = {"name": "grad", "body": {"kind": "box", "size": [0.4, 0.1, 0.1], "cells": [16, 4, 4]}, "levels": 1,

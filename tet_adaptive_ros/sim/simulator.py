@@ -814,9 +814,11 @@ class Simulator:
                        f"simulation.ground {{enabled: true}} to rest it on the plane z = {self.ground_z:.4g} m")
             held = self.untrusted_coarse_tets()
             if held["tets"]:
-                where = (f"the {self.config.mode} front keeps them finer" if self.config.mode == "adaptive"
-                         else f"the pinned level {self.config.level} holds {held['on_front']} of them: its stiffness "
-                              f"there may be off by up to that gap")
+                front = "the finest front" if cfg.mode == "finest" else f"the pinned level {cfg.level}"
+                where = (f"the {cfg.mode} front keeps them finer" if cfg.mode == "adaptive"
+                         else f"{front} holds none of them" if not held["on_front"]
+                         else f"{front} holds {held['on_front']} of them: its stiffness there may be off by up "
+                              f"to that gap")
                 notice(f"{held['tets']} coarse tets ({100 * held['volume_fraction']:.1f} % of the body) cover "
                        f"material a constant-strain tet cannot carry (layers, inclusions, interfaces: leaves' "
                        f"Voigt-Reuss gap up to {held['max_gap']:.3g}, above switching.max_bounds_gap "
