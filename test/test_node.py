@@ -521,6 +521,8 @@ def test_signals_shut_down_cleanly(ros_env, sim_node_exe, node, sig, tmp_path):
     (["--ros-args", "-p", "publish_rate_hz:=1000000.0"], "publish_rate_hz"),
     (["--ros-args", "-p", "color_by:=rainbow"], "color_by: must be one of"),
     (["--ros-args", "-p", "sim_rate_hz:=fast"], "sim_rate_hz"),
+    (["--ros-args", "-p", "frame_id:="], "bad ROS arguments: "),   # what `-p frame_id:=""` passes
+    (["--ros-args", "--params-file", "/nonexistent/params.yaml"], "bad ROS arguments: "),
 ])
 def test_bad_start_up_is_one_line_and_exit_2(ros_env, tet_adaptive_exe, args, text):
     r = subprocess.run([tet_adaptive_exe, "node", *args], env=ros_env, capture_output=True, text=True, timeout=120)
