@@ -145,8 +145,10 @@ def test_scene_values_checked():
 def test_scene_mesh_placeholder(tmp_path):
     scene = tmp_path / "s.yaml"
     scene.write_text("body: {kind: mesh, path: '${mesh}', up: y}\nlevels: 1\n")
-    with pytest.raises(InputError, match="--mesh"):
+    with pytest.raises(InputError, match="--mesh") as err:
         load_scene(scene)
+    # the file, then the key, as every other scene error says them
+    assert str(err.value) == f"{scene}: body.path needs a value for ${{mesh}} (pass --mesh PATH)"
     cfg = load_scene(scene, variables={"mesh": "models/m.obj"})
     assert cfg.body.path == tmp_path / "models" / "m.obj"  # relative to the scene's folder
     scene.write_text("body: {kind: mesh, path: '${mesh:-d.obj}'}\n")

@@ -147,12 +147,15 @@ def check_scene_limits(scene, where="scene"):
 _PLACEHOLDER = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?::-([^}]*))?\}")
 
 
-def _substitute(obj, variables, where="scene"):
-    """Replace ``${name}`` / ``${name:-default}`` in every string of a loaded YAML tree."""
+def _substitute(obj, variables, where="scene", key=""):
+    """Replace ``${name}`` / ``${name:-default}`` in every string of a loaded YAML tree.
+
+    ``where`` names the document in errors, ``key`` the path of ``obj`` in it (``body.path``).
+    """
     if isinstance(obj, dict):
-        return {k: _substitute(v, variables, f"{where}.{k}") for k, v in obj.items()}
+        return {k: _substitute(v, variables, where, f"{key}.{k}" if key else str(k)) for k, v in obj.items()}
     if isinstance(obj, list):
-        return [_substitute(v, variables, f"{where}[{i}]") for i, v in enumerate(obj)]
+        return [_substitute(v, variables, where, f"{key}[{i}]") for i, v in enumerate(obj)]
     if isinstance(obj, str):
         def repl(m):
             name, default = m.group(1), m.group(2)
@@ -161,7 +164,7 @@ def _substitute(obj, variables, where="scene"):
             if default is not None:
                 return default
             hint = f" (pass --{name} PATH)" if name in ("mesh", "tetmesh") else ""
-            raise InputError(f"{where} needs a value for ${{{name}}}{hint}")
+            raise InputError(f"{where}: {key or 'the document'} needs a value for ${{{name}}}{hint}")
         return _PLACEHOLDER.sub(repl, obj)
     return obj
 
