@@ -406,9 +406,13 @@ def test_cli_run_record_report_replay_recover(tet_adaptive_exe, tree_file, tmp_p
     cmds.write_text("commands:\n  - at: 0.05\n    wrench: {handle: tip, force: [0, 0, -3]}\n"
                     "  - at: 0.2\n    wrench: {handle: tip, force: [0, 0, 0]}\n")
     out = tmp_path / "push.mcap"
-    p = run_cli(tet_adaptive_exe, "run", tree_file, "--duration", "0.4", "--commands", cmds, "--record", out)
+    p = run_cli(tet_adaptive_exe, "run", tree_file, "--duration", "0.4", "--commands", cmds, "--record", out,
+                "--json", tmp_path / "push.json")
     assert p.returncode == 0, p.stderr
     assert "commands accepted 2, rejected 0" in p.stdout and str(out) in p.stdout
+    # the per-second lines of a plain run (here the one, partial second), on screen and in --json
+    assert re.search(r"^t=\s+0\.40 s\s+tets ", p.stdout, re.M), p.stdout
+    assert [s["frames"] for s in json.loads((tmp_path / "push.json").read_text())["seconds"]] == [24]
     p = run_cli(tet_adaptive_exe, "replay", out, "--check")
     assert p.returncode == 0 and "reproduced (bitwise)" in p.stdout, p.stdout + p.stderr
     p = run_cli(tet_adaptive_exe, "report", out, "--out", tmp_path / "rep")
