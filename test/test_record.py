@@ -401,6 +401,23 @@ def test_cli_session_options_are_checked_before_the_build(tet_adaptive_exe, tmp_
     assert not (tmp_path / "x.mcap").exists()
 
 
+def test_cli_output_folders_that_cannot_be_made_are_one_line_errors(tet_adaptive_exe, session, tmp_path):
+    # report, replay --compare and demo write folders: a file in the way is said before any work
+    path = session[0]
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a folder\n")
+    sub = blocker / "sub"
+    for args, what, target in ((["report", path, "--out", blocker], "figure folder", blocker),
+                               (["replay", path, "--compare", "full", "--out", blocker], "figure folder", blocker),
+                               (["demo", "--out", sub, "--duration", "0.1"], "demo folder", sub)):
+        p = run_cli(tet_adaptive_exe, *args)
+        assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr
+        assert p.stderr.startswith(f"tet-adaptive: error: cannot write the {what} {target}: "), p.stderr
+        assert len(p.stderr.splitlines()) == 1, p.stderr
+        assert "replayed" not in p.stdout, p.stdout
+    assert blocker.read_text() == "not a folder\n"
+
+
 def test_cli_run_record_report_replay_recover(tet_adaptive_exe, tree_file, tmp_path):
     cmds = tmp_path / "push.yaml"
     cmds.write_text("commands:\n  - at: 0.05\n    wrench: {handle: tip, force: [0, 0, -3]}\n"

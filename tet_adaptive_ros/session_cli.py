@@ -154,6 +154,12 @@ def cmd_replay(args):
     from .session import session_metadata
 
     overrides_b = parse_compare(args.compare) if args.compare else None
+    compare_out = None
+    if args.compare:  # an --out that cannot be written: said now, not after both replays
+        from .schema.files import check_output_dir
+
+        compare_out = check_output_dir(Path(args.out) if args.out else Path(args.recording).with_suffix("").parent / (
+            Path(args.recording).stem + f"_compare_{args.compare.replace(':', '_')}"), "figure folder")
     source = load_replay_source(args.recording, tree_path=args.tree)
     if args.compare:  # a level the tree lacks: said now, not after the replay
         parse_compare(args.compare, source.tree)
@@ -196,8 +202,7 @@ def cmd_replay(args):
         from .analysis.report import compare_figures
 
         run_b = replay(source, overrides=overrides_b, keep_positions=True)
-        out = Path(args.out) if args.out else Path(args.recording).with_suffix("").parent / (
-            Path(args.recording).stem + f"_compare_{args.compare.replace(':', '_')}")
+        out = compare_out
         label_a = f"recorded ({source.settings.get('mode', 'adaptive')})"
         commands = [(ev.time_ns * 1e-9, ev.kind, ev.accepted, ev.reason)
                     for evs in source.events.values() for ev in evs]
@@ -238,8 +243,11 @@ def cmd_report(args):
     from .analysis.report import format_summary, report
     from .record.reader import open_recording
 
-    rec = open_recording(args.recording, allow_incomplete=args.allow_incomplete)
+    from .schema.files import check_output_dir
+
     out = Path(args.out) if args.out else Path(args.recording).parent / (Path(args.recording).stem + "_report")
+    check_output_dir(out, "figure folder")
+    rec = open_recording(args.recording, allow_incomplete=args.allow_incomplete)
     summary, paths = report(rec, out)
     if args.json:
         print(json.dumps(summary, indent=2))
@@ -312,7 +320,9 @@ def cmd_demo(args):
 
     if not (args.duration > 0 and math.isfinite(args.duration)):
         raise InputError(f"--duration must be positive, got {args.duration}")
-    out = Path(args.out)
+    from .schema.files import check_output_dir
+
+    out = check_output_dir(args.out, "demo folder")
     out.mkdir(parents=True, exist_ok=True)
     script_path = out / "push.yaml"
     script_path.write_text(DEMO_COMMANDS)

@@ -73,6 +73,25 @@ def check_output_file(path, what="output file", error=InputError):
     return out
 
 
+def check_output_dir(path, what="output folder", error=InputError):
+    """Refuse, before any work, an output folder ``path`` that cannot be made or written; returns a ``Path``.
+
+    It must be a folder or not exist yet, and its nearest existing parent must be a writable
+    folder (one-line ``error`` otherwise); it is not created here.
+    """
+    out = Path(path).expanduser()
+    if out.exists() and not out.is_dir():
+        raise error(f"cannot write the {what} {path}: it exists and is not a folder")
+    parent = out
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        raise error(f"cannot write the {what} {path}: {parent} is not a folder")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise error(f"cannot write the {what} {path}: permission denied")
+    return out
+
+
 def read_limited(path, max_bytes, what="file", error=InputError):
     """Read a regular file of at most ``max_bytes`` (bytes); ``error`` (one line) otherwise."""
     with open_regular(path, what, error) as fh:
