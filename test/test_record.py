@@ -401,14 +401,35 @@ def test_cli_session_options_are_checked_before_the_build(tet_adaptive_exe, tmp_
     assert not (tmp_path / "x.mcap").exists()
 
 
+def test_cli_output_folders_that_cannot_be_made_are_one_line_errors(tet_adaptive_exe, session, tmp_path):
+    # report, replay --compare and demo write folders: a file in the way is said before any work
+    path = session[0]
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a folder\n")
+    sub = blocker / "sub"
+    for args, what, target in ((["report", path, "--out", blocker], "figure folder", blocker),
+                               (["replay", path, "--compare", "full", "--out", blocker], "figure folder", blocker),
+                               (["demo", "--out", sub, "--duration", "0.1"], "demo folder", sub)):
+        p = run_cli(tet_adaptive_exe, *args)
+        assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr
+        assert p.stderr.startswith(f"tet-adaptive: error: cannot write the {what} {target}: "), p.stderr
+        assert len(p.stderr.splitlines()) == 1, p.stderr
+        assert "replayed" not in p.stdout, p.stdout
+    assert blocker.read_text() == "not a folder\n"
+
+
 def test_cli_run_record_report_replay_recover(tet_adaptive_exe, tree_file, tmp_path):
     cmds = tmp_path / "push.yaml"
     cmds.write_text("commands:\n  - at: 0.05\n    wrench: {handle: tip, force: [0, 0, -3]}\n"
                     "  - at: 0.2\n    wrench: {handle: tip, force: [0, 0, 0]}\n")
     out = tmp_path / "push.mcap"
-    p = run_cli(tet_adaptive_exe, "run", tree_file, "--duration", "0.4", "--commands", cmds, "--record", out)
+    p = run_cli(tet_adaptive_exe, "run", tree_file, "--duration", "0.4", "--commands", cmds, "--record", out,
+                "--json", tmp_path / "push.json")
     assert p.returncode == 0, p.stderr
     assert "commands accepted 2, rejected 0" in p.stdout and str(out) in p.stdout
+    # the per-second lines of a plain run (here the one, partial second), on screen and in --json
+    assert re.search(r"^t=\s+0\.40 s\s+tets ", p.stdout, re.M), p.stdout
+    assert [s["frames"] for s in json.loads((tmp_path / "push.json").read_text())["seconds"]] == [24]
     p = run_cli(tet_adaptive_exe, "replay", out, "--check")
     assert p.returncode == 0 and "reproduced (bitwise)" in p.stdout, p.stdout + p.stderr
     p = run_cli(tet_adaptive_exe, "report", out, "--out", tmp_path / "rep")
@@ -478,6 +499,38 @@ def test_node_recording_replays_within_tolerance(tree_file, tmp_path):
     result = replay(source, check=True)
     assert result.check.ok, result.check.first_difference
     assert result.check.mode.startswith("mesh points within") and result.check.compared > 10
+
+
+def test_node_recording_keeps_the_mesh_after_a_reset(tree_file, tmp_path):
+    # a reset takes simulated time back to 0: the recorded mesh must go on at its rate from there,
+    # not wait until the time reached before the reset comes round again (and replay must agree)
+    from types import SimpleNamespace
+
+    from tet_adaptive_ros.record.node_session import NodeRecording
+    from tet_adaptive_ros.tree import load_tree
+
+    tree = load_tree(tree_file)
+    body = SimpleNamespace(tree=tree, simulation=SIM, tree_path=tree_file)
+    sim = Simulator(tree, sim_config_from_dict(SIM))
+    dt = 1.0 / 60.0
+    runner = SimpleNamespace(frame_dt=dt, mesh_builder=SimpleNamespace(color_by="youngs"),
+                             commands=SimpleNamespace(settings=CommandSettings()))
+    path = tmp_path / "node_reset.mcap"
+    rec = NodeRecording(path, body, sim, runner, {"record_mesh_rate_hz": 10.0, "frame_id": "world"})
+    for i in range(42):          # 0.7 s, then a reset at the boundary, then 0.5 s
+        if i == 30:
+            sim.reset()
+        rec.after_frame(sim.step(dt))
+    assert rec.close().error is None
+    mesh = topics.MESH.resolved(topics.NODE_NAME)
+    with open(path, "rb") as f:
+        times = [m.log_time * 1e-9 for _, _, m in make_reader(f).iter_messages(topics=[mesh])]
+    # 0.5 s of frames before the reset (recording from the first frame) and 0.2 s after it, at 10 Hz
+    assert sum(t > 0.5 + 1e-6 for t in times) >= 2, times
+    source = load_replay_source(path)
+    result = replay(source, check=True)
+    assert result.check.ok, result.check.first_difference
+    assert result.check.compared == 41 + len(times)
 
 
 def test_cli_demo_runs_a_whole_session(tet_adaptive_exe, tmp_path):

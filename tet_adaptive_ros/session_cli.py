@@ -91,9 +91,26 @@ def run_session_cli(args, tree, simulation, sim, startup, script=None):
                                    record_tree=not args.no_record_tree, frame_rate=rate, source="headless",
                                    deterministic=True, block_when_full=True,
                                    metadata=session_metadata(settings, args.color_by, args.mesh_rate))
+    from .cli import _format_second
+    from .runner import _aggregate
+
+    seconds, bucket = [], []
+
+    def second_done():   # one line per simulated second, as a run without a session prints
+        seconds.append(_aggregate(bucket))
+        bucket.clear()
+        print(_format_second(seconds[-1]), flush=True)
+
+    def on_frame(frame_stats):
+        bucket.append(frame_stats.as_dict())
+        if len(bucket) == max(1, int(round(rate))):
+            second_done()
+
     try:
         summary = run_session(sim, args.duration, script, recorder, settings, frame_rate=rate,
-                              color_by=args.color_by, mesh_rate_hz=args.mesh_rate)
+                              color_by=args.color_by, mesh_rate_hz=args.mesh_rate, on_frame=on_frame)
+        if bucket:
+            second_done()
     finally:
         stats = recorder.close() if recorder is not None else None
     frames = summary.frames
@@ -112,8 +129,8 @@ def run_session_cli(args, tree, simulation, sim, startup, script=None):
         print(f"recorded {stats.message_count} messages, {stats.bytes / 1e6:.2f} MB: {args.record}")
     if args.json:
         with open(args.json, "w") as fh:
-            json.dump({"startup_seconds": startup, "wall_seconds": summary.wall_seconds, "frames": frames,
-                       "commands": c}, fh, indent=1)
+            json.dump({"startup_seconds": startup, "wall_seconds": summary.wall_seconds, "seconds": seconds,
+                       "frames": frames, "commands": c}, fh, indent=1)
     return 0 if stats is None or not stats.error else 2
 
 
@@ -137,6 +154,12 @@ def cmd_replay(args):
     from .session import session_metadata
 
     overrides_b = parse_compare(args.compare) if args.compare else None
+    compare_out = None
+    if args.compare:  # an --out that cannot be written: said now, not after both replays
+        from .schema.files import check_output_dir
+
+        compare_out = check_output_dir(Path(args.out) if args.out else Path(args.recording).with_suffix("").parent / (
+            Path(args.recording).stem + f"_compare_{args.compare.replace(':', '_')}"), "figure folder")
     source = load_replay_source(args.recording, tree_path=args.tree)
     if args.compare:  # a level the tree lacks: said now, not after the replay
         parse_compare(args.compare, source.tree)
@@ -179,8 +202,7 @@ def cmd_replay(args):
         from .analysis.report import compare_figures
 
         run_b = replay(source, overrides=overrides_b, keep_positions=True)
-        out = Path(args.out) if args.out else Path(args.recording).with_suffix("").parent / (
-            Path(args.recording).stem + f"_compare_{args.compare.replace(':', '_')}")
+        out = compare_out
         label_a = f"recorded ({source.settings.get('mode', 'adaptive')})"
         commands = [(ev.time_ns * 1e-9, ev.kind, ev.accepted, ev.reason)
                     for evs in source.events.values() for ev in evs]
@@ -221,8 +243,11 @@ def cmd_report(args):
     from .analysis.report import format_summary, report
     from .record.reader import open_recording
 
-    rec = open_recording(args.recording, allow_incomplete=args.allow_incomplete)
+    from .schema.files import check_output_dir
+
     out = Path(args.out) if args.out else Path(args.recording).parent / (Path(args.recording).stem + "_report")
+    check_output_dir(out, "figure folder")
+    rec = open_recording(args.recording, allow_incomplete=args.allow_incomplete)
     summary, paths = report(rec, out)
     if args.json:
         print(json.dumps(summary, indent=2))
@@ -295,7 +320,9 @@ def cmd_demo(args):
 
     if not (args.duration > 0 and math.isfinite(args.duration)):
         raise InputError(f"--duration must be positive, got {args.duration}")
-    out = Path(args.out)
+    from .schema.files import check_output_dir
+
+    out = check_output_dir(args.out, "demo folder")
     out.mkdir(parents=True, exist_ok=True)
     script_path = out / "push.yaml"
     script_path.write_text(DEMO_COMMANDS)
