@@ -502,6 +502,23 @@ def test_kernel_forces_match_a_float64_reference(tree_l1, strain, rotated):
         assert rigid < 3e-7 * unit
 
 
+@pytest.mark.parametrize("mode", ["level", "finest"])
+def test_kernel_forces_match_on_blocks_that_are_not_whole_vectors(mode):
+    """84 and 672 tets over 8 chunks: blocks of 10-11 tets, and of 64 then 20, so the compute loop runs
+    lanes past the last tet of a block (on zeros, or on the chunk's previous block). They must never
+    reach a force."""
+    tree = box_tree(cells=(7, 2, 1), size=(0.35, 0.1, 0.05))
+    sim = Simulator(tree, {"mode": mode, "level": 0, "fixed": WALL, "multirate": False})
+    lay = sim.layout
+    n = len(lay.front_tets)
+    assert all((n * (c + 1) // 8 - n * c // 8) % 8 for c in range(8))  # no chunk is whole 8-lane vectors
+    rng = np.random.default_rng(3)
+    x = lay.rest @ (np.eye(3) + 1e-2 * rng.uniform(-1, 1, (3, 3))).T + 1e-5 * rng.uniform(-1, 1, lay.rest.shape)
+    C = sim.model.C_table
+    got, want = _kernel_forces(sim, x, C), _reference_forces(lay, x, C)
+    assert np.abs(got - want).max() < 3e-6 * np.abs(want).max()
+
+
 def test_kernel_state_holds_displacements_in_aligned_rows(tree_l1):
     """The explicit kernel's inputs: displacement rows on cache-line boundaries, and rest_shape (Dm^-1, volume)."""
     from tet_adaptive_ros.sim import kernels

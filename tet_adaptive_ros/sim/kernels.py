@@ -40,6 +40,7 @@ from numba import njit, prange
 
 N_CHUNKS = 8  # fixed so results do not depend on the number of threads
 BLOCK = 64    # tets per gather / compute / scatter block (its scratch rows stay in L1)
+_LANES = 8    # float32 lanes of an AVX2 vector: a block's compute loop runs on a whole number of them
 # below these sizes a substep's pass runs on the calling thread (same chunks, same order, so the
 # same bits). An OpenMP fork/join costs ~1.6 us, a tet 30-70 ns on one core of these VMs: on the
 # realtime box's front (296 fine tets firing alone at 3 of 4 substeps, 7.6k at the fourth) these
@@ -468,6 +469,10 @@ def _chunk_forces(lo, hi, rate_offsets, local_tets, rest_shape, tet_mat, state, 
         w = float(1 << r)
         for start in range(seg_lo, seg_hi, B):
             nb = min(B, seg_hi - start)
+            # the compute loop runs on whole 8-lane vectors: its scalar remainder costs 4-5x a lane per
+            # tet (the fine class of a front, a few tets per chunk, was all remainder). The lanes past
+            # nb hold finite data of earlier blocks (advance zeroes the scratch) and are never read.
+            nv = min(B, (nb + _LANES - 1) // _LANES * _LANES)
             t0 = tet_mat[start]
             if damp:  # velocities only feed the damping
                 uniform = _gather(G, start, nb, local_tets, tet_mat, t0, state, rest_shape, True)
@@ -483,22 +488,22 @@ def _chunk_forces(lo, hi, rate_offsets, local_tets, rest_shape, tet_mat, state, 
                     G[_C * B + j] = Ciso[t, 0]
                     G[(_C + 1) * B + j] = Ciso[t, 1]
             if uniform:
-                _block_uniform(G, nb, C, t0, beta, damp, w)
+                _block_uniform(G, nv, C, t0, beta, damp, w)
             elif all_iso:
-                _block_iso(G, nb, beta, damp, w)
+                _block_iso(G, nv, beta, damp, w)
             elif Cp.shape[0] > 0:
                 for j in range(nb):  # 21 float32 per tet from memory: 84 B instead of 168
                     t = tet_mat[start + j]
                     for k in range(21):
                         G[(_C + k) * B + j] = Cp[t, k]
-                _block_packed(G, nb, beta, damp, w)
+                _block_packed(G, nv, beta, damp, w)
             else:
                 for j in range(nb):
                     t = tet_mat[start + j]
                     for a in range(6):
                         for b in range(6):
                             G[(_C + 6 * a + b) * B + j] = C[t, a, b]
-                _block_mixed(G, nb, beta, damp, w)
+                _block_mixed(G, nv, beta, damp, w)
             for j in range(nb):
                 i = start + j
                 i0 = np.uint32(local_tets[i, 0]); i1 = np.uint32(local_tets[i, 1])
@@ -766,6 +771,9 @@ def advance(n_sub, dt, rate_offsets, vert_offsets, vert_rate, local_tets, rest_s
     # a fork/join each; with one thread every loop of this call runs on the calling thread
     chunk_max = np.empty(n_chunks)
     scratch = np.empty((n_chunks, _ROWS * BLOCK), dtype=np.float32)
+    for c in range(n_chunks):  # finite lanes past a block's last tet (see _chunk_forces); a serial loop
+        for k in range(_ROWS * BLOCK):
+            scratch[c, k] = 0.0
     n_hang = hang.shape[0]
     max_strain = 0.0
     for s in range(n_sub):
