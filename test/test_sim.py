@@ -504,9 +504,11 @@ def test_kernel_forces_match_a_float64_reference(tree_l1, strain, rotated):
 
 @pytest.mark.parametrize("mode", ["level", "finest"])
 def test_kernel_forces_match_on_blocks_that_are_not_whole_vectors(mode):
-    """84 and 672 tets over 8 chunks: blocks of 10-11 tets, and of 64 then 20, so the compute loop runs
-    lanes past the last tet of a block (on zeros, or on the chunk's previous block). They must never
-    reach a force."""
+    """Lanes past a block's last tet never reach a force.
+
+    84 and 672 tets over 8 chunks: blocks of 10-11 tets, and of 64 then 20, so the compute loop
+    runs lanes past the last tet of a block (on zeros, or on the chunk's previous block).
+    """
     tree = box_tree(cells=(7, 2, 1), size=(0.35, 0.1, 0.05))
     sim = Simulator(tree, {"mode": mode, "level": 0, "fixed": WALL, "multirate": False})
     lay = sim.layout

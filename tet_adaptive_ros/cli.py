@@ -239,7 +239,8 @@ def add_run_args(p):
     add_max_leaves_arg(p)
 
 
-def _format_second(s):
+def format_second(s):
+    """One line of a simulated second's aggregate (:func:`runner.aggregate_second`), as ``run`` prints it."""
     levels = "/".join(str(n) for n in s["tets_per_level"])
     return (f"t={s['time']:6.2f} s  tets {levels:>18}  substeps {s['substeps']:6d}  "
             f"frame {s['wall_per_frame_ms']:8.2f} ms  +{s['refinements']}/-{s['coarsenings']}  "
@@ -293,7 +294,7 @@ def cmd_run(args):
     if wants_session(args):
         return run_session_cli(args, tree, simulation, sim, startup, script)
     summary = run_headless(sim, args.duration, frame_rate=args.frame_rate,
-                           on_second=lambda s: print(_format_second(s), flush=True))
+                           on_second=lambda s: print(format_second(s), flush=True))
     rtf = summary.frames[-1]["time"] / summary.wall_seconds if summary.wall_seconds > 0 else float("inf")
     print(f"simulated {summary.frames[-1]['time']:.2f} s in {summary.wall_seconds:.2f} s wall "
           f"({rtf:.2f}x real time); refinements {sim.totals['refinements']}, coarsenings "

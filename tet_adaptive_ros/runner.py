@@ -54,7 +54,8 @@ class RunSummary:
     startup_seconds: float = 0.0
 
 
-def _aggregate(frames):
+def aggregate_second(frames):
+    """Aggregate a simulated second's ``FrameStats.as_dict()`` list (frames, substeps, switches, peaks)."""
     return {
         "time": frames[-1]["time"],
         "frames": len(frames),
@@ -67,6 +68,38 @@ def _aggregate(frames):
         "max_strain": float(np.nanmax([f["max_strain"] for f in frames])) if frames else 0.0,
         "guard_events": int(sum(f["guard_events"] for f in frames)),
     }
+
+
+class PerSecond:
+    """Collect frames (``FrameStats.as_dict()``) into simulated seconds of ``round(frame_rate)`` frames.
+
+    Each full second, and the partial one that :meth:`finish` closes, is aggregated
+    (:func:`aggregate_second`), kept in ``seconds`` and handed to ``on_second(dict)``.
+    """
+
+    def __init__(self, frame_rate, on_second=None):
+        self.frames_per_second = max(1, int(round(frame_rate)))
+        self.on_second = on_second
+        self.seconds = []
+        self._bucket = []
+
+    def add(self, frame):
+        """Add one frame's stats dict; closes a second after every ``frames_per_second`` frames."""
+        self._bucket.append(frame)
+        if len(self._bucket) == self.frames_per_second:
+            self._close()
+
+    def finish(self):
+        """Close the partial second at the end of a run, if any."""
+        if self._bucket:
+            self._close()
+
+    def _close(self):
+        agg = aggregate_second(self._bucket)
+        self._bucket = []
+        self.seconds.append(agg)
+        if self.on_second:
+            self.on_second(agg)
 
 
 def run_headless(sim: Simulator, duration, frame_rate=None, on_second=None, on_frame=None):
@@ -82,21 +115,17 @@ def run_headless(sim: Simulator, duration, frame_rate=None, on_second=None, on_f
         raise InputError(f"duration must be positive, got {duration!r}")
     n_frames = max(1, int(round(duration * rate)))
     summary = RunSummary()
-    bucket = []
+    per_second = PerSecond(rate, on_second)
     t0 = time.perf_counter()
-    for k in range(n_frames):
+    for _ in range(n_frames):
         stats = sim.step(1.0 / rate)
         d = stats.as_dict()
         summary.frames.append(d)
-        bucket.append(d)
         if on_frame:
             on_frame(stats)
-        if (k + 1) % max(1, int(round(rate))) == 0 or k == n_frames - 1:
-            agg = _aggregate(bucket)
-            summary.seconds.append(agg)
-            if on_second:
-                on_second(agg)
-            bucket = []
+        per_second.add(d)
+    per_second.finish()
+    summary.seconds = per_second.seconds
     summary.wall_seconds = time.perf_counter() - t0
     return summary
 

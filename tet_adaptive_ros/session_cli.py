@@ -91,26 +91,17 @@ def run_session_cli(args, tree, simulation, sim, startup, script=None):
                                    record_tree=not args.no_record_tree, frame_rate=rate, source="headless",
                                    deterministic=True, block_when_full=True,
                                    metadata=session_metadata(settings, args.color_by, args.mesh_rate))
-    from .cli import _format_second
-    from .runner import _aggregate
+    from .cli import format_second
+    from .runner import PerSecond
 
-    seconds, bucket = [], []
-
-    def second_done():   # one line per simulated second, as a run without a session prints
-        seconds.append(_aggregate(bucket))
-        bucket.clear()
-        print(_format_second(seconds[-1]), flush=True)
-
-    def on_frame(frame_stats):
-        bucket.append(frame_stats.as_dict())
-        if len(bucket) == max(1, int(round(rate))):
-            second_done()
+    # one line per simulated second, as a run without a session prints
+    per_second = PerSecond(rate, lambda second: print(format_second(second), flush=True))
 
     try:
         summary = run_session(sim, args.duration, script, recorder, settings, frame_rate=rate,
-                              color_by=args.color_by, mesh_rate_hz=args.mesh_rate, on_frame=on_frame)
-        if bucket:
-            second_done()
+                              color_by=args.color_by, mesh_rate_hz=args.mesh_rate,
+                              on_frame=lambda frame_stats: per_second.add(frame_stats.as_dict()))
+        per_second.finish()
     finally:
         stats = recorder.close() if recorder is not None else None
     frames = summary.frames
@@ -129,7 +120,7 @@ def run_session_cli(args, tree, simulation, sim, startup, script=None):
         print(f"recorded {stats.message_count} messages, {stats.bytes / 1e6:.2f} MB: {args.record}")
     if args.json:
         with open(args.json, "w") as fh:
-            json.dump({"startup_seconds": startup, "wall_seconds": summary.wall_seconds, "seconds": seconds,
+            json.dump({"startup_seconds": startup, "wall_seconds": summary.wall_seconds, "seconds": per_second.seconds,
                        "frames": frames, "commands": c}, fh, indent=1)
     return 0 if stats is None or not stats.error else 2
 
