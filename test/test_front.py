@@ -314,7 +314,7 @@ def _update_front_numpy(m, front_tets, front_strain, positions, cfg, force_refin
         if may_coarsen is not None:
             ok &= may_coarsen[cand]
         coarsen = cand[ok]
-    if not refine.any() and len(coarsen) == 0:
+    if not refine.any() and (len(coarsen) == 0 or 7 * len(coarsen) < cfg.coarsen_batch * len(front_tets)):
         return front_tets, 0, 0
     keep = ~refine
     gone = np.zeros(T, dtype=bool)
@@ -341,7 +341,8 @@ def test_update_front_kernels_give_the_numpy_answer(layered_bar, indicator):
         cfg = sim_config_from_dict({"switching": {"indicator": indicator, "T3": (0.02, 0.1, 0.5)[case % 3],
                                                   "max_bounds_gap": (1e6, 0.05)[case % 2],
                                                   "strain_floor": (0.0, 1e-3)[(case // 2) % 2],
-                                                  "residual_tol": 1e-3}})
+                                                  "residual_tol": 1e-3,
+                                                  "coarsen_batch": (0.0, 0.03, 1.0)[(case // 2) % 3]}})
         pos = m.rest_positions * [1.0 + 1e-3 * (case % 5), 1.0, 1.0]
         pos = pos + rng.normal(scale=noise, size=pos.shape)
         strain = F.tet_strain(m, front, pos)
@@ -354,8 +355,8 @@ def test_update_front_kernels_give_the_numpy_answer(layered_bar, indicator):
         may = 10 - refined_at >= 5 if case % 3 == 2 else None
         want = _update_front_numpy(m, front, strain, pos, cfg, force, may, res_ind)
         args = dict(force_refine=force, residual=res_ind)
-        for extra in ([dict(may_coarsen=may), dict(may_coarsen=may, index=F.front_index(m, front))]
-                      + ([dict(dwell=(refined_at, 10, 5))] if may is not None else [])):
+        dwell = (refined_at, 10, 5) if may is not None else None
+        for extra in (dict(dwell=dwell), dict(dwell=dwell, index=F.front_index(m, front))):
             got = F.update_front(m, front, strain, pos, cfg, **args, **extra)
             assert got.front_tets.dtype == np.int32
             np.testing.assert_array_equal(got.front_tets, want[0])

@@ -753,13 +753,13 @@ def _refine_pass(front_tets, eps, valid_range, q, pos_of, owner, face_neighbors,
 @njit(nogil=True, cache=True)
 def _coarsen_pass(cand, kids, cand_range, fine, tets, Dm_inv, positions, eps_parent, q_parent, hysteresis, tet_level,
                   size_weight, pos_of, indicator, q, modulus, traction, jumps, scale, limit, bend_limit, refine, gap,
-                  max_gap, may_coarsen, refined_at, frame, min_dwell):
+                  max_gap, refined_at, frame, min_dwell):
     """Return the coarsening candidates cand (P,) that coarsen (k,) int32, by :func:`update_front`'s tests.
 
     eps_parent and q_parent (P, 6) are the parents' strains and measures, or no rows: the
     strains computed here and the measure the strain. indicator (nF,) is weighted; ``jumps``
-    False (the residual) skips the children's jumps. A parent is vetoed where may_coarsen (T,)
-    bool is False or ``frame - refined_at (T,) < min_dwell`` (either with no entries: no veto).
+    False (the residual) skips the children's jumps. A parent is vetoed where
+    ``frame - refined_at (T,) < min_dwell`` (refined_at with no entries: no veto).
     """
     P = cand.shape[0]
     if eps_parent.shape[0] != P:
@@ -790,8 +790,6 @@ def _coarsen_pass(cand, kids, cand_range, fine, tets, Dm_inv, positions, eps_par
         kj = kid_jump[p] / scale * w_parent if jumps else 0.0
         good = (good and kj < limit and largest / size_weight[tet_level[kids[p, 0]]] * w_parent < limit
                 and bend[p] <= bend_limit and not refined and _trusted(gap, c, max_gap))
-        if may_coarsen.shape[0] > 0:
-            good = good and may_coarsen[c]
         if refined_at.shape[0] > 0:
             good = good and frame - refined_at[c] >= min_dwell
         ok[p] = good
@@ -878,7 +876,7 @@ def load_switching_kernels(model: SimModel, positions):
     _coarsen_pass(none, np.take(tree.tet_children, none, axis=0), np.take(tree.valid_range, none, axis=0),
                   np.take(tree.tet_fine_vertices, none, axis=0), model.tets, model.Dm_inv, positions, rows, rows, 1.0,
                   tree.tet_level, np.ones(model.n_levels), pos_of, np.zeros(0), rows, model.tet_modulus, False, True,
-                  1.0, 1.0, 1.0, _NO_FLAGS, tree.C_bounds_gap, 1.0, _NO_FLAGS, _NO_FRAMES, 0, 0)
+                  1.0, 1.0, 1.0, _NO_FLAGS, tree.C_bounds_gap, 1.0, _NO_FRAMES, 0, 0)
     _next_front(none, _NO_FLAGS, none, tree.tet_children, pos_of)
     mark_refined(none, pos_of, tree.tet_parent, np.zeros(1, dtype=np.int64), 0)
     tet_strain(model, none, positions)
@@ -894,7 +892,7 @@ class SwitchResult:
 
 
 def update_front(model: SimModel, front_tets, front_strain, positions, cfg, force_refine=None,
-                 may_coarsen=None, owner=None, index=None, residual=None, dwell=None) -> SwitchResult:
+                 owner=None, index=None, residual=None, dwell=None) -> SwitchResult:
     """Apply METHOD.md 3.2 to a front: refine out-of-range or high-indicator tets, coarsen safe parents.
 
     Tets whose leaves' bounds gap exceeds ``cfg.max_bounds_gap`` (:func:`trusted_tets`) refine
@@ -911,13 +909,12 @@ def update_front(model: SimModel, front_tets, front_strain, positions, cfg, forc
     ``coarsen_hysteresis``, all 8 children on the front, and every child's strain jump to the
     parent and its own indicator below ``coarsen_indicator * T3`` (judged at the parent's size),
     and the 6 edge midpoints within ``coarsen_midpoint_tol`` (a fraction of the body's longest
-    bounding-box edge) of the parent's straight edges; ``may_coarsen`` (T,) bool,
-    if given, vetoes parents refined too recently (the simulator's minimum dwell), as does ``dwell``
-    ``(refined_at (T,) int64, frame, min_dwell)`` where ``frame - refined_at < min_dwell`` (no (T,)
-    mask a frame); ``owner``
-    (T,) is :func:`front_owner` of this front and ``index`` its :func:`front_index` when the
-    caller has them. With ``cfg.indicator`` "residual" the indicator is ``residual`` (nF,), each
-    front tet's predicted finer-level midpoint move over the body size
+    bounding-box edge) of the parent's straight edges; ``dwell`` ``(refined_at (T,) int64, frame,
+    min_dwell)``, if given, vetoes parents refined too recently (``frame - refined_at < min_dwell``,
+    the simulator's minimum dwell); ``owner`` (T,) is :func:`front_owner` of this front and
+    ``index`` its :func:`front_index` when the caller has them. With ``cfg.indicator`` "residual"
+    the indicator is ``residual`` (nF,), each front tet's predicted finer-level midpoint move over
+    the body size
     (:func:`~tet_adaptive_ros.sim.residual.residual_indicator`, which needs the loads and supports
     the caller has: ``Simulator.front_residual``), refining above ``cfg.residual_tol``; its
     children coarsen on the midpoint test alone (it measures on them what the residual predicts),
@@ -981,12 +978,11 @@ def update_front(model: SimModel, front_tets, front_strain, positions, cfg, forc
         if not by_residual and kind != "strain":  # numpy's einsum for the measure (bit for bit)
             eps_parent = tet_strain(model, cand, positions)
             q_parent = np.ascontiguousarray(jump_measure(model, cand, eps_parent, kind))
-        may = _NO_FLAGS if may_coarsen is None else np.ascontiguousarray(may_coarsen, dtype=np.bool_)
         refined_at, frame, min_dwell = (_NO_FRAMES, 0, 0) if dwell is None else dwell
         coarsen = _coarsen_pass(cand, index.kids, index.cand_range, index.fine, model.tets, model.Dm_inv, positions,
                                 eps_parent, q_parent, float(cfg.coarsen_hysteresis), tree.tet_level, size_weight,
                                 index.pos_of, indicator, q, model.tet_modulus, traction, not by_residual, scale,
-                                limit, bend_tol * model.body_size, refine, tree.C_bounds_gap, max_gap, may,
+                                limit, bend_tol * model.body_size, refine, tree.C_bounds_gap, max_gap,
                                 np.ascontiguousarray(refined_at, dtype=np.int64), int(frame), int(min_dwell))
 
     # 8 children become 1 parent: 7 tets fewer each
