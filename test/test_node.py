@@ -532,6 +532,17 @@ def test_bad_start_up_is_one_line_and_exit_2(ros_env, tet_adaptive_exe, args, te
     assert len(errors) == 1 and text in errors[0], r.stderr
 
 
+def test_sim_node_refuses_arguments_that_are_not_ros_arguments(ros_env, sim_node_exe, tmp_path):
+    """rcl ignores them: `sim_node --record x.mcap` must say so, not run without recording."""
+    r = subprocess.run([sim_node_exe, "--record", str(tmp_path / "x.mcap")], env=ros_env, capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert "Traceback" not in r.stdout + r.stderr
+    errors = [line for line in r.stderr.splitlines() if "error:" in line]
+    assert len(errors) == 1 and "unknown arguments --record" in errors[0] and "record_path:=" in errors[0], r.stderr
+    assert not (tmp_path / "x.mcap").exists()
+
+
 def test_cli_node_with_a_tree_file_and_parameters(ros_env, tet_adaptive_exe, node, tmp_path):
     from tet_adaptive_ros.bodies import resolve_body
 

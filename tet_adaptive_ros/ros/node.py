@@ -30,6 +30,7 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
+from rclpy.utilities import remove_ros_args
 from rosgraph_msgs.msg import Clock
 from std_srvs.srv import SetBool, Trigger
 from visualization_msgs.msg import Marker
@@ -347,6 +348,10 @@ def main(argv: list[str] | None = None) -> int:
             rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
         except _rclpy.RCLError as exc:  # --ros-args rcl cannot parse: a malformed -p, a missing --params-file
             raise InputError(f"bad ROS arguments: {exc_text(exc)}") from None
+        extra = remove_ros_args(args)[1:]  # rcl ignores them: `sim_node --record x` would not record
+        if extra:
+            raise InputError(f"unknown arguments {' '.join(extra)}: the node's settings are ROS parameters, "
+                             f"e.g. --ros-args -p record:=true -p record_path:=FILE")
         node = SimNode()
         executor = SingleThreadedExecutor()
         executor.add_node(node)
