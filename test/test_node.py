@@ -533,7 +533,7 @@ def test_bad_start_up_is_one_line_and_exit_2(ros_env, tet_adaptive_exe, args, te
 
 
 def test_sim_node_refuses_arguments_that_are_not_ros_arguments(ros_env, sim_node_exe, tmp_path):
-    """rcl ignores them: `sim_node --record x.mcap` must say so, not run without recording."""
+    """Arguments rcl ignores: `sim_node --record x.mcap` must say so, not run without recording."""
     r = subprocess.run([sim_node_exe, "--record", str(tmp_path / "x.mcap")], env=ros_env, capture_output=True,
                        text=True, timeout=120)
     assert r.returncode == 2, r.stdout + r.stderr
