@@ -13,11 +13,12 @@ from pathlib import Path
 import numba
 import numpy as np
 import pytest
+from numba import njit, prange
 
 from tet_adaptive_ros.build import MIN_DIHEDRAL_DEG, build_tree
 from tet_adaptive_ros.errors import InputError
 from tet_adaptive_ros.scene import load_scene, scene_from_dict
-from tet_adaptive_ros.sim import Simulator, kernels
+from tet_adaptive_ros.sim import Simulator, atomics, kernels
 from tet_adaptive_ros.sim.threads import ThreadPolicy
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -234,6 +235,8 @@ def test_guard_stops_two_threads_at_the_one_thread_substep_with_its_bits():
     variants = {"two threads": _advance_from(sim, n_sub, 2, 2, limit),
                 # two threads asked for while numba has one: its parallel loops run on the caller
                 "two asked, one there": _advance_from(sim, n_sub, 2, 1, limit),
+                # three workers on two threads: one thread runs two workers' loops, one after the other
+                "three asked, two there": _advance_from(sim, n_sub, 3, 2, limit),
                 "two threads, no guard": _advance_from(sim, n_sub, 2, 2, 1.0)}
     for name, other in variants.items():
         ref = free_run if name.endswith("no guard") else one
@@ -320,3 +323,34 @@ def test_liver_hangs_from_its_top_and_takes_a_probe_push(models_dir):
     dent = (x[probe] - rest[probe]).mean(axis=0)
     assert dent[1] > 2e-3                                                 # pushed in along +y
     assert np.all(x[sim.layout.active, 2] > sim.ground_z - 1e-6)          # nothing through the plane
+
+
+@njit(nogil=True, parallel=True)
+def _count_claims(ctl, owner, n_workers):
+    """Claim ids 0..len(owner)-1 from ``n_workers`` workers through ctl[0]; count each claim in ctl[8]."""
+    for w in prange(n_workers):
+        while True:
+            t = atomics.fetch_add(ctl, 0, 1)
+            if t >= owner.shape[0]:
+                break
+            owner[t] += 1
+            atomics.fetch_add(ctl, 8, 1)
+    return atomics.load_acquire(ctl, 8)
+
+
+@pytest.mark.skipif(numba.config.NUMBA_NUM_THREADS < 2, reason="needs two numba threads")
+def test_atomic_claims_hand_out_every_id_once_between_threads():
+    # the substep loop's schedule rests on these: a plain (non-atomic) add loses increments
+    # and hands ids out twice once two threads race on it
+    before = numba.get_num_threads()
+    numba.set_num_threads(2)
+    try:
+        for n_workers in (1, 2, 3):
+            ctl = np.zeros(24, dtype=np.int64)
+            owner = np.zeros(200_000, dtype=np.int64)
+            assert _count_claims(ctl, owner, n_workers) == len(owner)
+            assert (owner == 1).all() and ctl[0] == len(owner) + n_workers
+    finally:
+        numba.set_num_threads(before)
+    with pytest.raises(numba.core.errors.TypingError):
+        njit(lambda a: atomics.fetch_add(a, 0, 1))(np.zeros(4, dtype=np.float64))

@@ -38,22 +38,26 @@ the Voigt convention of :mod:`tet_adaptive_ros.material`; damping is Kelvin-Voig
 import numpy as np
 from numba import njit, prange
 
+from .atomics import fetch_add, load_acquire, spin_pause, store_release
+
 N_CHUNKS = 8  # fixed so results do not depend on the number of threads
 BLOCK = 64    # tets per gather / compute / scatter block (its scratch rows stay in L1)
 _LANES = 8    # float32 lanes of an AVX2 vector: a block's compute loop runs on a whole number of them
-# below these sizes a substep's pass runs on the calling thread (same chunks, same order, so the
-# same bits). An OpenMP fork/join costs ~1.6 us, a tet 30-70 ns on one core of these VMs: on the
-# realtime box's front (296 fine tets firing alone at 3 of 4 substeps, 7.6k at the fourth) these
-# thresholds ran 2-9 % faster than 512 / 1024 (old and new kernels alternating call by call in
-# one process, two threads); 128 vertices instead of 256 gained nothing
+# below these sizes a substep's pass is one task, run by one thread (same chunks, same order, so
+# the same bits). Chosen when each pass was a parallel region (an OpenMP fork/join costs ~1.6 us,
+# a tet 30-70 ns on one core of these VMs): on the realtime box's front (296 fine tets firing alone
+# at 3 of 4 substeps, 7.6k at the fourth) they ran 2-9 % faster than 512 / 1024 (old and new
+# kernels alternating call by call in one process, two threads); 128 vertices instead of 256
+# gained nothing
 PARALLEL_MIN_TETS = 128
 PARALLEL_MIN_VERTICES = 256
 
 
-# fronts smaller than this step on one thread whatever the thread policy: two fork/joins a
-# substep (~8 us) outweigh what a second thread saves on a few hundred tets (1.3-1.5x on these
-# VMs), and the policy's probes cost frames on a busy core. The node's body (750 tets) never
-# ran a two-thread frame on a quiet machine, and its probes cost 10-15 % on a busy one.
+# fronts smaller than this step on one thread whatever the thread policy: the policy's probes
+# cost frames on a busy core, and on a frame of a few ms its slices and probes eat what a second
+# thread saves. Two threads step the node's body (750 tets) at 0.70 of one thread's cost per
+# tet update, call by call; at a threshold of 512 the policy still kept it on one thread for
+# 246 and 285 of 300 frames, with the same wall time as at 2048
 THREADS_MIN_FRONT_TETS = 2048
 
 
@@ -724,6 +728,152 @@ def _chunk_bounds(count, c, n_chunks):
     return (count * c) // n_chunks, (count * (c + 1)) // n_chunks
 
 
+# kinds of a substep's passes (the phases of advance's schedule)
+_FORCES = 0      # elastic forces of the firing tets into the chunk buffers
+_STEP = 1        # reduce the buffers (and step the vertices when no vertex hangs)
+_HANG_FORCES = 2  # hanging vertices' forces to their edge ends, finest first
+_INTEGRATE = 3   # step the vertices
+_HANG_PLACE = 4  # hanging vertices to their edge midpoints
+# entries of advance's control array, a cache line apart (two threads write them)
+_CLAIMED = 0     # tasks handed out
+_DONE = 8        # tasks finished
+_ABORT = 16      # nonzero once a pass tripped the divergence guard
+_CTL = 24
+
+
+@njit(nogil=True, cache=True)
+def _schedule(n_sub, rate_offsets, vert_offsets, n_hang, n_chunks, threads):
+    """Return the passes of ``n_sub`` substeps in order: (kind (P,), substep (P,), first task (P + 1,)).
+
+    A pass splits into ``n_chunks`` tasks when it is worth a second thread (the firing tets or
+    the stepping vertices reach ``PARALLEL_MIN_TETS`` / ``PARALLEL_MIN_VERTICES``) and runs as one
+    task otherwise; task k of a pass has id ``first[p] + k``.
+    """
+    R = rate_offsets.shape[0] - 2
+    per_sub = 2 if n_hang == 0 else 5
+    kind = np.empty(per_sub * n_sub, dtype=np.int8)
+    sub = np.empty(per_sub * n_sub, dtype=np.int32)
+    first = np.empty(per_sub * n_sub + 1, dtype=np.int64)
+    p = 0
+    t = 0
+    for s in range(n_sub):
+        depth = _due_depth(s, R)
+        split_f = threads > 1 and rate_offsets[depth + 1] >= PARALLEL_MIN_TETS
+        split_v = threads > 1 and vert_offsets[depth + 1] >= PARALLEL_MIN_VERTICES
+        for k in range(per_sub):
+            q = _FORCES if k == 0 else (_STEP if k == 1 else (_HANG_FORCES if k == 2 else
+                                                              (_INTEGRATE if k == 3 else _HANG_PLACE)))
+            kind[p] = q
+            sub[p] = s
+            first[p] = t
+            split = split_f if q == _FORCES else (split_v if q == _STEP or q == _INTEGRATE else False)
+            t += n_chunks if split else 1
+            p += 1
+    first[p] = t
+    return kind, sub, first
+
+
+@njit(nogil=True, cache=True)
+def _work(worker, n_workers, ctl, claims, kind, sub, first, strain_limit, n_sub, dt, rate_offsets, vert_offsets,
+          vert_rate, local_tets, rest_shape, tet_mat, state, C, Cp, Ciso, iso, beta, scratch, fbuf, vlo, vhi, f,
+          f_ext, inv_mass, free, hang, hang_a, hang_b, gravity, mass_damping, ground_z, friction, use_ground,
+          strain_out, chunk_max):
+    """Thread ``worker`` of ``n_workers``' part of :func:`advance`'s schedule, pass after pass.
+
+    At each pass the thread waits until every task of the earlier passes is done and every
+    force pass before it kept below ``strain_limit`` (one that did not sets the abort flag,
+    which ends every thread's loop), then claims tasks of the pass (``claims``: one counter a
+    task, the first to add to it runs it) until none is left: its own share first, the same
+    tasks at every pass (their buffers and vertices stay in its core's cache, as with a static
+    split), then the others'. A wait only ever waits on tasks that a running thread has
+    claimed, so it always ends; a thread that starts late finds the work done, and one that is
+    descheduled between tasks leaves its share to the others.
+    """
+    n_passes = kind.shape[0]
+    n_chunks = fbuf.shape[0]
+    n_hang = hang.shape[0]
+    R = rate_offsets.shape[0] - 2
+    checked = 0  # the passes before this one whose strains this thread has checked
+    for p in range(n_passes):
+        start = first[p]
+        n_tasks = first[p + 1] - start
+        while load_acquire(ctl, _DONE) < start:
+            if load_acquire(ctl, _ABORT) != 0:
+                return
+            spin_pause()
+        for pp in range(checked, p):
+            if kind[pp] == _FORCES and not (_largest(chunk_max[sub[pp]]) <= strain_limit):
+                store_release(ctl, _ABORT, 1)
+                return
+        checked = p
+        q = kind[p]
+        s = sub[p]
+        depth = _due_depth(s, R)
+        count = rate_offsets[depth + 1]  # the firing tets
+        n_step = vert_offsets[depth + 1]  # the vertices that step now
+        # the class whose last firing of this call is now keeps its strains (at most one)
+        wlo = 0
+        whi = 0
+        for r in range(depth + 1):
+            if n_sub - (1 << r) == s:
+                wlo = rate_offsets[r]
+                whi = rate_offsets[r + 1]
+        own = (n_tasks * worker) // n_workers
+        for j in range(n_tasks):
+            task = own + j
+            if task >= n_tasks:
+                task -= n_tasks
+            if fetch_add(claims, start + task, 1) != 0:
+                continue
+            # each pass calls its leaf kernel from here: a middle call taking all of advance's
+            # arrays cost ~2 us a pass (numba passes and reference-counts each array), 8 % of the
+            # node's body on one thread
+            if q == _FORCES:
+                # a pass of one task runs all chunks in the order the chunked tasks would: each
+                # chunk writes only its own buffer, scratch and chunk_max[s, c], so no bit
+                # depends on the split
+                c0 = task if n_tasks > 1 else 0
+                c1 = task + 1 if n_tasks > 1 else n_chunks
+                for c in range(c0, c1):
+                    lo, hi = _chunk_bounds(count, c, n_chunks)
+                    chunk_max[s, c] = _chunk_forces(lo, hi, rate_offsets, local_tets, rest_shape, tet_mat, state,
+                                                    C, Cp, Ciso, iso, beta, scratch[c], fbuf[c], strain_out, wlo,
+                                                    whi)
+            elif q == _STEP or q == _INTEGRATE:
+                lo = 0
+                hi = n_step
+                if n_tasks > 1:
+                    lo, hi = _chunk_bounds(n_step, task, n_chunks)
+                # literal flags at each call: numba prunes the branches they decide
+                if q == _INTEGRATE:
+                    _step_vertices(lo, hi, dt, fbuf, f_ext, vlo[depth], vhi[depth], f, vert_rate, state,
+                                   inv_mass, free, gravity, mass_damping, ground_z, friction, use_ground, False, True)
+                elif n_hang == 0:  # nothing couples the vertices: reduce and integrate in one sweep
+                    _step_vertices(lo, hi, dt, fbuf, f_ext, vlo[depth], vhi[depth], f, vert_rate, state,
+                                   inv_mass, free, gravity, mass_damping, ground_z, friction, use_ground, True, True)
+                else:
+                    _step_vertices(lo, hi, dt, fbuf, f_ext, vlo[depth], vhi[depth], f, vert_rate, state,
+                                   inv_mass, free, gravity, mass_damping, ground_z, friction, use_ground, True, False)
+            elif q == _HANG_FORCES:  # half of a hanging vertex's force to each edge end, finest first
+                for k in range(n_hang - 1, -1, -1):
+                    h = hang[k]
+                    if vert_rate[h] <= depth:
+                        a = hang_a[k]; b = hang_b[k]
+                        for d in range(3):
+                            half = 0.5 * f[h, d]
+                            f[a, d] += half
+                            f[b, d] += half
+                            f[h, d] = 0.0
+            else:  # hanging vertices to their edges' midpoints (their rest positions): so are displacements
+                for k in range(n_hang):
+                    h = hang[k]
+                    if vert_rate[h] <= depth:
+                        a = hang_a[k]; b = hang_b[k]
+                        for qq in range(_SU, _SV + 3):
+                            state[h, qq] = 0.5 * (state[a, qq] + state[b, qq])
+            fetch_add(ctl, _DONE, 1)
+
+
 @njit(nogil=True, parallel=True, cache=True)
 def advance(n_sub, dt, rate_offsets, vert_offsets, vert_rate, local_tets, rest_shape, tet_mat, state, x, v, X,
             C, Cp, Ciso, iso, beta, fbuf, vlo, vhi, f, f_ext, inv_mass, free, hang, hang_a, hang_b, gravity,
@@ -759,8 +909,12 @@ def advance(n_sub, dt, rate_offsets, vert_offsets, vert_rate, local_tets, rest_s
     vlo, vhi the layout's :func:`chunk_vertex_ranges`; inv_mass (n,) [1/kg]; free (n,) bool;
     hang, hang_a, hang_b (h,) compact ids coarsest first;
     strain_out (nF, 6) receives each tet's Voigt strain at its last firing.
-    ``threads``: numba threads of the calling thread; with one, every pass runs on the calling
-    thread (a parallel region costs a fork/join even on one thread).
+    ``threads``: numba threads of the calling thread. With more than one the whole call is one
+    parallel region of that many workers (:func:`_work`): each substep's passes (forces; the
+    vertex sweeps; the hanging vertices) are tasks, a pass of enough tets or vertices split in
+    ``N_CHUNKS``, claimed through atomic counters, each worker taking its own chunks first; a
+    pass starts once the one before it is done. With one, the same schedule runs on the calling
+    thread, outside any parallel region (a region costs a fork/join even on one thread).
     Returns ``(substeps_done, max_strain)``: fewer than ``n_sub`` when a strain component
     exceeded ``strain_limit`` or was NaN (the divergence guard); the state then holds the
     last good substep (finite) and strain_out the strains of the firing that tripped it.
@@ -769,90 +923,54 @@ def advance(n_sub, dt, rate_offsets, vert_offsets, vert_rate, local_tets, rest_s
     R = rate_offsets.shape[0] - 2
     # no numpy fills here: in a parallel=True function np.zeros / np.full are parallel loops,
     # a fork/join each; with one thread every loop of this call runs on the calling thread
-    chunk_max = np.empty(n_chunks)
+    chunk_max = np.empty((max(n_sub, 1), n_chunks))
     scratch = np.empty((n_chunks, _ROWS * BLOCK), dtype=np.float32)
     for c in range(n_chunks):  # finite lanes past a block's last tet (see _chunk_forces); a serial loop
         for k in range(_ROWS * BLOCK):
             scratch[c, k] = 0.0
-    n_hang = hang.shape[0]
+    ctl = np.empty(_CTL, dtype=np.int64)
+    for k in range(_CTL):
+        ctl[k] = 0
+    kind, sub, first = _schedule(n_sub, rate_offsets, vert_offsets, hang.shape[0], n_chunks, threads)
+    claims = np.empty(first[-1], dtype=np.int64)
+    for k in range(claims.shape[0]):
+        claims[k] = 0
+    # the whole call is one parallel region: the threads hand the passes' tasks out among
+    # themselves and wait for a pass on a shared counter, where a region per pass cost a
+    # fork/join each (1.7 us on these VMs, up to three a substep) and waited, at every join, for
+    # a thread descheduled before it started; whole pushed frames, old and new alternating in
+    # one process: 0.85 of the time on the bunny and the liver, 0.94 on the armadillo
+    if threads > 1:
+        for w in prange(threads):
+            _work(w, threads, ctl, claims, kind, sub, first, strain_limit, n_sub, dt, rate_offsets, vert_offsets,
+                  vert_rate, local_tets, rest_shape, tet_mat, state, C, Cp, Ciso, iso, beta, scratch, fbuf, vlo, vhi,
+                  f, f_ext, inv_mass, free, hang, hang_a, hang_b, gravity, mass_damping, ground_z, friction,
+                  use_ground, strain_out, chunk_max)
+    else:
+        _work(0, 1, ctl, claims, kind, sub, first, strain_limit, n_sub, dt, rate_offsets, vert_offsets, vert_rate,
+              local_tets, rest_shape, tet_mat, state, C, Cp, Ciso, iso, beta, scratch, fbuf, vlo, vhi, f, f_ext,
+              inv_mass, free, hang, hang_a, hang_b, gravity, mass_damping, ground_z, friction, use_ground, strain_out,
+              chunk_max)
     max_strain = 0.0
     for s in range(n_sub):
-        depth = _due_depth(s, R)
-        count = rate_offsets[depth + 1]
-        # the class whose last firing of this call is now keeps its strains (at most one)
-        wlo = 0
-        whi = 0
-        for r in range(depth + 1):
-            if n_sub - (1 << r) == s:
-                wlo = rate_offsets[r]
-                whi = rate_offsets[r + 1]
-        lo_d = vlo[depth]
-        hi_d = vhi[depth]
-        if count >= PARALLEL_MIN_TETS and threads > 1:
-            for c in prange(n_chunks):
-                lo, hi = _chunk_bounds(count, c, n_chunks)
-                chunk_max[c] = _chunk_forces(lo, hi, rate_offsets, local_tets, rest_shape, tet_mat, state, C, Cp,
-                                             Ciso, iso, beta, scratch[c], fbuf[c], strain_out, wlo, whi)
-        else:  # the same chunks in the same order on this thread: no fork/join for a few tets
-            for c in range(n_chunks):
-                lo, hi = _chunk_bounds(count, c, n_chunks)
-                chunk_max[c] = _chunk_forces(lo, hi, rate_offsets, local_tets, rest_shape, tet_mat, state, C, Cp,
-                                             Ciso, iso, beta, scratch[c], fbuf[c], strain_out, wlo, whi)
-        peak = _largest(chunk_max)
+        peak = _largest(chunk_max[s])
         max_strain = max(max_strain, peak)
         if not (peak <= strain_limit):
-            # the same pass again, now keeping all the firing tets' strains for the guard
-            for c in prange(n_chunks):
+            # the state holds substep s's start (no pass after its forces ran): the same pass
+            # again, now keeping all the firing tets' strains for the guard
+            depth = _due_depth(s, R)
+            count = rate_offsets[depth + 1]
+            for c in range(n_chunks):
                 lo, hi = _chunk_bounds(count, c, n_chunks)
                 _chunk_forces(lo, hi, rate_offsets, local_tets, rest_shape, tet_mat, state, C, Cp, Ciso, iso, beta,
                               scratch[c], fbuf[c], strain_out, 0, count)
-            # the buffers hold this pass's forces: clear them for the next call
-            for c in prange(n_chunks):
-                for i in range(lo_d[c], hi_d[c] + 1):
+                # the buffers hold this pass's forces: clear them for the next call
+                for i in range(vlo[depth, c], vhi[depth, c] + 1):
                     fbuf[c, i, 0] = 0.0
                     fbuf[c, i, 1] = 0.0
                     fbuf[c, i, 2] = 0.0
             _unpack(state, X, x, v, threads)
             return s, peak
-        n_step = vert_offsets[depth + 1]  # the vertices that step now
-        # nothing couples vertices without hanging ones: reduce and integrate in one sweep
-        fused = n_hang == 0
-        if n_step >= PARALLEL_MIN_VERTICES and threads > 1:
-            for c in prange(n_chunks):
-                lo, hi = _chunk_bounds(n_step, c, n_chunks)
-                _step_vertices(lo, hi, dt, fbuf, f_ext, lo_d, hi_d, f, vert_rate, state, inv_mass, free, gravity,
-                               mass_damping, ground_z, friction, use_ground, True, fused)
-        else:
-            _step_vertices(0, n_step, dt, fbuf, f_ext, lo_d, hi_d, f, vert_rate, state, inv_mass, free, gravity,
-                           mass_damping, ground_z, friction, use_ground, True, fused)
-        if fused:
-            continue
-        for k in range(n_hang - 1, -1, -1):
-            h = hang[k]
-            if vert_rate[h] > depth:
-                continue
-            a = hang_a[k]; b = hang_b[k]
-            for d in range(3):
-                half = 0.5 * f[h, d]
-                f[a, d] += half
-                f[b, d] += half
-                f[h, d] = 0.0
-        if n_step >= PARALLEL_MIN_VERTICES and threads > 1:
-            for c in prange(n_chunks):
-                lo, hi = _chunk_bounds(n_step, c, n_chunks)
-                _step_vertices(lo, hi, dt, fbuf, f_ext, lo_d, hi_d, f, vert_rate, state, inv_mass, free, gravity,
-                               mass_damping, ground_z, friction, use_ground, False, True)
-        else:
-            _step_vertices(0, n_step, dt, fbuf, f_ext, lo_d, hi_d, f, vert_rate, state, inv_mass, free, gravity,
-                           mass_damping, ground_z, friction, use_ground, False, True)
-        for k in range(n_hang):
-            h = hang[k]
-            if vert_rate[h] > depth:
-                continue
-            a = hang_a[k]; b = hang_b[k]
-            # rest positions of hanging vertices are their edges' midpoints: so are displacements
-            for q in range(_SU, _SV + 3):
-                state[h, q] = 0.5 * (state[a, q] + state[b, q])
     _unpack(state, X, x, v, threads)
     return n_sub, max_strain
 

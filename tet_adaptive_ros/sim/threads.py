@@ -1,11 +1,12 @@
 """How many numba threads the substep loop uses: chosen and re-checked at run time by measuring.
 
-Every substep of :func:`~tet_adaptive_ros.sim.kernels.advance` ends in a fork/join over the
-numba threads. On a machine where another process holds a core, the thread that shares it is
-descheduled for a time slice at a time and every join waits for it: two threads then run many
-times slower than one. How much a second thread gains on a quiet machine depends on the front
-too (fronts under ``kernels.THREADS_MIN_FRONT_TETS`` do not pay for the fork/joins and are
-never tried on more threads). So :class:`ThreadPolicy` measures instead
+Every pass of a substep of :func:`~tet_adaptive_ros.sim.kernels.advance` waits for all its
+tasks before the next starts. On a machine where another process holds a core, the thread that
+shares it is descheduled for a time slice at a time, and a pass waits for a task it holds (its
+unclaimed tasks go to the other threads): two threads can then run slower than one. How much a
+second thread gains on a quiet machine depends on the front too (fronts under
+``kernels.THREADS_MIN_FRONT_TETS`` do not pay for the waits and are never tried on more
+threads). So :class:`ThreadPolicy` measures instead
 of guessing. It steps with one thread count (``current``) and, every so often, steps a short
 slice at the end of a frame with the other (about ``probe_fraction`` of the frame, in pieces
 of whole steps of the slowest class): one step that wakes the other count's threads (an idle
