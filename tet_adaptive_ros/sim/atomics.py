@@ -25,8 +25,14 @@ def _entry_pointer(context, builder, ary_type, ary, index):
     return cgutils.get_item_pointer(context, builder, ary_type, array, [index])
 
 
+def _entry_and_value(context, builder, signature, args):
+    """Return the pointer to ``ary[index]`` and ``value`` as int64, from an (ary, index, value) call."""
+    ptr = _entry_pointer(context, builder, signature.args[0], args[0], args[1])
+    return ptr, context.cast(builder, args[2], signature.args[2], types.int64)
+
+
 def _int64_vector(ary):
-    """Whether a numba type is a 1-d int64 array (anything else: no signature, a TypingError at the call)."""
+    """Tell whether a numba type is a 1-d int64 array (anything else: no signature, a TypingError at the call)."""
     return isinstance(ary, types.Array) and ary.dtype == types.int64 and ary.ndim == 1
 
 
@@ -38,9 +44,7 @@ def fetch_add(typingctx, ary, index, value):
     sig = types.int64(ary, index, value)
 
     def codegen(context, builder, signature, args):
-        ptr = _entry_pointer(context, builder, signature.args[0], args[0], args[1])
-        val = context.cast(builder, args[2], signature.args[2], types.int64)
-        return builder.atomic_rmw("add", ptr, val, "seq_cst")
+        return builder.atomic_rmw("add", *_entry_and_value(context, builder, signature, args), "seq_cst")
 
     return sig, codegen
 
@@ -67,8 +71,7 @@ def store_release(typingctx, ary, index, value):
     sig = types.void(ary, index, value)
 
     def codegen(context, builder, signature, args):
-        ptr = _entry_pointer(context, builder, signature.args[0], args[0], args[1])
-        val = context.cast(builder, args[2], signature.args[2], types.int64)
+        ptr, val = _entry_and_value(context, builder, signature, args)
         builder.store_atomic(val, ptr, "release", 8)
         return context.get_dummy_value()
 
