@@ -3,8 +3,8 @@
 numba's CPU target has no atomics; these intrinsics give the few that the substep loop of
 :func:`~tet_adaptive_ros.sim.kernels.advance` needs to hand out work and wait for it inside one
 parallel region (instead of a fork/join per pass): a fetch-and-add that claims a task or
-counts one done (sequentially consistent), an acquire load that sees the writes made before a
-counted task, a release store, and a spin-wait hint. Each takes a 1-d int64 array and an index;
+counts one done or sets a flag (sequentially consistent), an acquire load that sees the writes
+made before a counted task, and a spin-wait hint. Each takes a 1-d int64 array and an index;
 the entry must stay aligned (numpy's own allocation is) and be touched only through these while
 threads share it.
 """
@@ -25,12 +25,6 @@ def _entry_pointer(context, builder, ary_type, ary, index):
     return cgutils.get_item_pointer(context, builder, ary_type, array, [index])
 
 
-def _entry_and_value(context, builder, signature, args):
-    """Return the pointer to ``ary[index]`` and ``value`` as int64, from an (ary, index, value) call."""
-    ptr = _entry_pointer(context, builder, signature.args[0], args[0], args[1])
-    return ptr, context.cast(builder, args[2], signature.args[2], types.int64)
-
-
 def _int64_vector(ary):
     """Tell whether a numba type is a 1-d int64 array (anything else: no signature, a TypingError at the call)."""
     return isinstance(ary, types.Array) and ary.dtype == types.int64 and ary.ndim == 1
@@ -44,7 +38,9 @@ def fetch_add(typingctx, ary, index, value):
     sig = types.int64(ary, index, value)
 
     def codegen(context, builder, signature, args):
-        return builder.atomic_rmw("add", *_entry_and_value(context, builder, signature, args), "seq_cst")
+        ptr = _entry_pointer(context, builder, signature.args[0], args[0], args[1])
+        val = context.cast(builder, args[2], signature.args[2], types.int64)
+        return builder.atomic_rmw("add", ptr, val, "seq_cst")
 
     return sig, codegen
 
@@ -59,21 +55,6 @@ def load_acquire(typingctx, ary, index):
     def codegen(context, builder, signature, args):
         ptr = _entry_pointer(context, builder, signature.args[0], args[0], args[1])
         return builder.load_atomic(ptr, "acquire", 8)
-
-    return sig, codegen
-
-
-@intrinsic
-def store_release(typingctx, ary, index, value):
-    """Write ``value`` to ``ary[index]`` (int64) with release order."""
-    if not _int64_vector(ary):
-        return None
-    sig = types.void(ary, index, value)
-
-    def codegen(context, builder, signature, args):
-        ptr, val = _entry_and_value(context, builder, signature, args)
-        builder.store_atomic(val, ptr, "release", 8)
-        return context.get_dummy_value()
 
     return sig, codegen
 

@@ -38,7 +38,7 @@ the Voigt convention of :mod:`tet_adaptive_ros.material`; damping is Kelvin-Voig
 import numpy as np
 from numba import njit, prange
 
-from .atomics import fetch_add, load_acquire, spin_pause, store_release
+from .atomics import fetch_add, load_acquire, spin_pause
 
 N_CHUNKS = 8  # fixed so results do not depend on the number of threads
 BLOCK = 64    # tets per gather / compute / scatter block (its scratch rows stay in L1)
@@ -728,7 +728,7 @@ def _chunk_bounds(count, c, n_chunks):
     return (count * c) // n_chunks, (count * (c + 1)) // n_chunks
 
 
-# kinds of a substep's passes (the phases of advance's schedule)
+# kinds of a substep's passes (the phases of advance's schedule), numbered in the order they run
 _FORCES = 0      # elastic forces of the firing tets into the chunk buffers
 _STEP = 1        # reduce the buffers (and step the vertices when no vertex hangs)
 _HANG_FORCES = 2  # hanging vertices' forces to their edge ends, finest first
@@ -760,9 +760,7 @@ def _schedule(n_sub, rate_offsets, vert_offsets, n_hang, n_chunks, threads):
         depth = _due_depth(s, R)
         split_f = threads > 1 and rate_offsets[depth + 1] >= PARALLEL_MIN_TETS
         split_v = threads > 1 and vert_offsets[depth + 1] >= PARALLEL_MIN_VERTICES
-        for k in range(per_sub):
-            q = _FORCES if k == 0 else (_STEP if k == 1 else (_HANG_FORCES if k == 2 else
-                                                              (_INTEGRATE if k == 3 else _HANG_PLACE)))
+        for q in range(per_sub):  # without hanging vertices only _FORCES and _STEP
             kind[p] = q
             sub[p] = s
             first[p] = t
@@ -803,7 +801,7 @@ def _work(worker, n_workers, ctl, claims, kind, sub, first, strain_limit, n_sub,
             spin_pause()
         for pp in range(checked, p):
             if kind[pp] == _FORCES and not (_largest(chunk_max[sub[pp]]) <= strain_limit):
-                store_release(ctl, _ABORT, 1)
+                fetch_add(ctl, _ABORT, 1)
                 return
         checked = p
         q = kind[p]
@@ -811,13 +809,13 @@ def _work(worker, n_workers, ctl, claims, kind, sub, first, strain_limit, n_sub,
         depth = _due_depth(s, R)
         count = rate_offsets[depth + 1]  # the firing tets
         n_step = vert_offsets[depth + 1]  # the vertices that step now
-        # the class whose last firing of this call is now keeps its strains (at most one)
         wlo = 0
         whi = 0
-        for r in range(depth + 1):
-            if n_sub - (1 << r) == s:
-                wlo = rate_offsets[r]
-                whi = rate_offsets[r + 1]
+        if q == _FORCES:  # the class whose last firing of this call is now keeps its strains (at most one)
+            for r in range(depth + 1):
+                if n_sub - (1 << r) == s:
+                    wlo = rate_offsets[r]
+                    whi = rate_offsets[r + 1]
         own = (n_tasks * worker) // n_workers
         for j in range(n_tasks):
             task = own + j
@@ -923,7 +921,7 @@ def advance(n_sub, dt, rate_offsets, vert_offsets, vert_rate, local_tets, rest_s
     R = rate_offsets.shape[0] - 2
     # no numpy fills here: in a parallel=True function np.zeros / np.full are parallel loops,
     # a fork/join each; with one thread every loop of this call runs on the calling thread
-    chunk_max = np.empty((max(n_sub, 1), n_chunks))
+    chunk_max = np.empty((n_sub, n_chunks))
     scratch = np.empty((n_chunks, _ROWS * BLOCK), dtype=np.float32)
     for c in range(n_chunks):  # finite lanes past a block's last tet (see _chunk_forces); a serial loop
         for k in range(_ROWS * BLOCK):
