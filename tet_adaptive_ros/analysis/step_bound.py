@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .static import assemble, critical_step, strain_matrix
+
 
 def strain_matrices(Dm_inv):
     """Strain-displacement matrices B (T, 6, 12) [1/m] of linear tets from Dm^-1 (T, 3, 3).
@@ -20,16 +22,7 @@ def strain_matrices(Dm_inv):
     Voigt order and engineering shear of :mod:`tet_adaptive_ros.material`; columns are node k's
     x, y, z at 3 k, 3 k + 1, 3 k + 2.
     """
-    grads = np.concatenate([-Dm_inv.sum(axis=1, keepdims=True), Dm_inv], axis=1)  # (T, 4, 3)
-    B = np.zeros((len(Dm_inv), 6, 12))
-    for k in range(4):
-        gx, gy, gz = grads[:, k, 0], grads[:, k, 1], grads[:, k, 2]
-        c = 3 * k
-        B[:, 0, c], B[:, 1, c + 1], B[:, 2, c + 2] = gx, gy, gz
-        B[:, 3, c + 1], B[:, 3, c + 2] = gz, gy
-        B[:, 4, c], B[:, 4, c + 2] = gz, gx
-        B[:, 5, c], B[:, 5, c + 1] = gy, gx
-    return B
+    return strain_matrix(np.concatenate([-Dm_inv.sum(axis=1, keepdims=True), Dm_inv], axis=1))
 
 
 def element_stiffness(model, tet_ids):
@@ -54,17 +47,8 @@ def front_bound(model, tet_ids):
     ``lambda_max`` (a constrained Rayleigh quotient), so on a front with hanging vertices the
     step returned is at most the front's true bound.
     """
-    import scipy.sparse as sp
-    import scipy.sparse.linalg as sla
-
     ids = np.asarray(tet_ids, dtype=np.int64)
-    K = element_stiffness(model, ids)
-    dofs = (3 * model.tets[ids][:, :, None] + np.arange(3)).reshape(len(ids), 12)
-    n = 3 * len(model.rest_positions)
-    rows, cols = np.repeat(dofs, 12, axis=1).ravel(), np.tile(dofs, (1, 12)).ravel()
-    K_all = sp.csr_matrix((K.ravel(), (rows, cols)), shape=(n, n))
-    mass = np.bincount(dofs.ravel(), weights=np.repeat(model.lumped_mass[ids], 12), minlength=n)
-    used = np.flatnonzero(mass > 0)
-    scale = sp.diags(1.0 / np.sqrt(mass[used]))
-    lam = sla.eigsh(scale @ K_all[used][:, used] @ scale, k=1, which="LA", return_eigenvectors=False)[0]
-    return 2.0 / np.sqrt(lam)
+    n = len(model.rest_positions)
+    K = assemble(model.tets[ids], element_stiffness(model, ids), n)
+    mass = np.bincount(model.tets[ids].ravel(), weights=np.repeat(model.lumped_mass[ids], 4), minlength=n)
+    return critical_step(K, mass)
