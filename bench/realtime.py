@@ -29,7 +29,8 @@ other keys unchanged) and adds the implicit counts per frame (``implicit``: forc
 tangent products, CG iterations, unconverged solves; ``tet_updates_per_frame`` counts them all).
 
 Timings on a shared machine are noisy: ``--repeats N`` runs each case N times and reports
-the best (``*_runs`` hold all). Not a timed test: it only prints figures.
+the best (``*_runs`` hold all); with ``--busy`` the default-thread and one-thread runs alternate.
+Not a timed test: it only prints figures.
 """
 
 from __future__ import annotations
@@ -231,9 +232,13 @@ def main(argv=None):
                "min_dihedral_deg": float(_min_dihedral(tree))}
         row["real_time_factor_busy"] = row["real_time_factor_busy_1thread"] = None
         if args.busy:
+            busy, one = [], []
             with busy_core():
-                busy = [run_once(tree, simulation, spec, args.duration) for _ in range(args.repeats)]
-                one = [run_once(tree, simulation, spec, args.duration, threads=1) for _ in range(args.repeats)]
+                # alternating, so that both see the same stretch of a drifting machine (run in two
+                # blocks, the node's body kept 0.76 of its one-thread factor with one thread in both)
+                for _ in range(args.repeats):
+                    busy.append(run_once(tree, simulation, spec, args.duration))
+                    one.append(run_once(tree, simulation, spec, args.duration, threads=1))
             b, o = best_of(busy), best_of(one)
             row.update(real_time_factor_busy=b["real_time_factor"],
                        real_time_factor_busy_runs=b["real_time_factor_runs"],
