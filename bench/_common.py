@@ -68,7 +68,12 @@ def write_results(results, path, echo=True):
 
 def cached_tree(scene, label):
     """Build ``scene`` (a SceneConfig) once; later calls load the cached tree file."""
-    key = hashlib.sha256(repr((scene.body, scene.levels, scene.stiffness, scene.estimation)).encode()).hexdigest()[:12]
+    from tet_adaptive_ros.mesh.voxel import COVER_REVISION
+
+    # the cover's revision only where the body is voxelised (box trees keep their caches)
+    cover = COVER_REVISION if getattr(scene.body, "kind", "box") != "box" else None
+    parts = (scene.body, scene.levels, scene.stiffness, scene.estimation) + ((cover,) if cover else ())
+    key = hashlib.sha256(repr(parts).encode()).hexdigest()[:12]
     path = CACHE / f"{label}-{key}.tree.npz"
     if path.exists():
         return load_tree(path)

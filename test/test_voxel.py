@@ -29,6 +29,10 @@ def test_bunny_covered(models_dir):
     tid, bary = locate_points(sv, tv, tt)
     assert bary.min() >= -1e-9
     np.testing.assert_allclose(np.einsum("ri,rid->rd", bary, tv[tt[tid]]), sv, atol=1e-12)
+    # the cover rests where the surface does: its lowest vertices at the surface's lowest point
+    # (the default ground plane), with the x, y sides and the top still padded
+    assert tv[:, 2].min() == sv[:, 2].min()
+    assert np.all(tv.min(axis=0)[:2] < sv.min(axis=0)[:2]) and np.all(tv.max(axis=0) > sv.max(axis=0))
 
 
 def test_sphere_five_tets_and_interior():

@@ -1,7 +1,7 @@
 # Inhomogeneous bunny under gravity: stiff at the bottom (feet), soft at the top (ears),
-# standing on the ground (paper, Fig. 8): its surface's lowest point at z = 0 (on_ground), the voxel
-# cover of tets around the surface reaching up to a cell (about 1 cm) below it and resting on the contact
-# plane at the cover's lowest rest point (ground z: auto). Takes the mesh as an argument:
+# standing on the ground (paper, Fig. 8): its surface's lowest point at z = 0 (on_ground), where the
+# voxel cover of tets around the surface has its lowest vertices too, on the contact plane (ground z:
+# auto, the lowest rest point). Takes the mesh as an argument:
 #   tet-adaptive build config/scenes/bunny.yaml --mesh ../shared/data/models/bunny_6.6k.obj --out bunny.tree.npz
 name: bunny
 body:

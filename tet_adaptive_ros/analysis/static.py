@@ -140,14 +140,34 @@ def quadratic_level(tree, level, rule="leaves"):
     nodes = tree.tet_fine_vertices[ids]
     corners = X[nodes[:, :4]]
     grads, vol = barycentric_gradients(corners)
+    if rule not in ("leaves", "gauss4"):
+        raise ValueError(f"rule must be 'leaves' or 'gauss4', got {rule!r}")
     below = leaves_below(tree, level)
-    Xl = X[tree.tets[below]]                                               # (E, k, 4, 3)
+    points = 4 * below.shape[1] if rule == "leaves" else 4
+    Ke = np.empty((len(ids), 30, 30))
+    step = max(1, _CHUNK_POINTS // points)  # elements at a time: B is 1440 doubles a point
+    for lo in range(0, len(ids), step):
+        sl = slice(lo, lo + step)
+        Ke[sl] = _t10_stiffness(X, tree.tets, tree.C, corners[sl], grads[sl], vol[sl], below[sl], rule)
+    mass = np.zeros(len(X))
+    rho_v = tree.density[ids] * vol
+    np.add.at(mass, nodes[:, :4], (HRZ_CORNER * rho_v)[:, None])
+    np.add.at(mass, nodes[:, 4:], (HRZ_MIDPOINT * rho_v)[:, None])
+    return assemble(nodes, Ke, len(X)), mass, nodes, points
+
+
+_CHUNK_POINTS = 1 << 13
+
+
+def _t10_stiffness(X, tets, C, corners, grads, vol, below, rule):
+    """T10 stiffness matrices (E, 30, 30) of tets (corners (E, 4, 3)) over their leaves ``below`` (E, k)."""
+    Xl = X[tets[below]]                                                    # (E, k, 4, 3)
     if rule == "leaves":
         _, vol_l = barycentric_gradients(Xl.reshape(-1, 4, 3))
-        points = np.einsum("qa,ekad->ekqd", GAUSS4, Xl).reshape(len(ids), -1, 3)
+        points = np.einsum("qa,ekad->ekqd", GAUSS4, Xl).reshape(len(corners), -1, 3)
         weights = np.repeat(vol_l.reshape(below.shape) / 4.0, 4, axis=1)   # (E, Q) [m^3]
-        Cq = np.repeat(tree.C[below], 4, axis=1)                           # (E, Q, 6, 6)
-    elif rule == "gauss4":
+        Cq = np.repeat(C[below], 4, axis=1)                                # (E, Q, 6, 6)
+    else:
         points = np.einsum("qa,ead->eqd", GAUSS4, corners)
         weights = np.repeat(vol[:, None] / 4.0, 4, axis=1)
         # the leaf each point lies in: the one where its smallest barycentric coordinate is largest
@@ -156,16 +176,9 @@ def quadratic_level(tree, level, rule="leaves"):
         Lk = np.einsum("ekad,ekqd->ekqa", gl, points[:, None, :, :] - Xl[:, :, None, 0, :])
         Lk[..., 0] += 1.0
         inside = Lk.min(axis=3)                                            # (E, k, Q)
-        Cq = tree.C[np.take_along_axis(below, np.argmax(inside, axis=1), axis=1)]
-    else:
-        raise ValueError(f"rule must be 'leaves' or 'gauss4', got {rule!r}")
+        Cq = C[np.take_along_axis(below, np.argmax(inside, axis=1), axis=1)]
     B = strain_matrix(t10_gradients(barycentric_coordinates(corners, points), grads))  # (E, Q, 6, 30)
-    Ke = np.einsum("eq,eqai,eqab,eqbj->eij", weights, B, Cq, B, optimize=True)
-    mass = np.zeros(len(X))
-    rho_v = tree.density[ids] * vol
-    np.add.at(mass, nodes[:, :4], (HRZ_CORNER * rho_v)[:, None])
-    np.add.at(mass, nodes[:, 4:], (HRZ_MIDPOINT * rho_v)[:, None])
-    return assemble(nodes, Ke, len(X)), mass, nodes, points.shape[1]
+    return np.einsum("eq,eqai,eqab,eqbj->eij", weights, B, Cq, B, optimize=True)
 
 
 def quadratic_body_load(tree, level, accel):

@@ -89,12 +89,18 @@ def _inside_cells(hit, dims, origin, h, v, f, reps=8):
     return out
 
 
+#: changes whenever the same surface and settings give another cover (caches of built trees key on it):
+#: 2 = the grid's bottom at the surface's lowest point
+COVER_REVISION = 2
+
+
 def voxelize_surface(vertices, faces, cells_along_longest=8, tets_per_cell=6):
     """Build base tets covering a watertight surface.
 
     ``vertices`` (N, 3) m and ``faces`` (F, 3) of a closed, outward-wound surface. A grid of
-    cubic cells (edge = longest bbox edge / ``cells_along_longest``, centred on the bbox and
-    padded by at least a quarter cell on every side) is laid over it; a cell is kept when
+    cubic cells (edge = longest bbox edge / ``cells_along_longest``, centred on the bbox in x and
+    y and padded by at least a quarter cell there and above; its bottom at the surface's lowest
+    z, so that the solid rests where the surface does) is laid over it; a cell is kept when
     its centre is inside (generalized winding number > 0.5; evaluated on a few cells of
     each face-connected region of cells that no sample hits) or any surface sample lies in
     it (all vertices, face centroids and points on every face at spacing < cell/4). Kept
@@ -129,6 +135,11 @@ def voxelize_surface(vertices, faces, cells_along_longest=8, tets_per_cell=6):
         raise InputError("surface has zero extent")
     dims = np.ceil(extent / h + 0.5).astype(np.int64)
     origin = (lo + hi) / 2 - dims * h / 2
+    # the bottom of the grid at the surface's lowest point (z up, REP-103): the cover's lowest
+    # vertices, where the ground plane goes by default, are then where the surface touches it,
+    # instead of up to a cell below it (a body "on the ground" hovered 1-2 cm above the plane)
+    dims[2] = int(np.ceil(extent[2] / h + 0.25))
+    origin[2] = lo[2]
 
     samples = _surface_samples(v, f.astype(np.int64), h / 4)
     ijk = np.clip(np.floor((samples - origin) / h).astype(np.int64), 0, dims - 1)
