@@ -19,7 +19,8 @@ far outside the small strains the estimated coarse levels are for.)
 
 For each: the full-resolution run (the reference), the adaptive default, the adaptive default
 without the bounds-gap rule (``switching.max_bounds_gap`` 1e6: how the simulator behaved before
-issue 11), and uniform levels 0 and 1. Errors are METHOD.md 4 (every finest-level vertex against
+issue 11), uniform levels 0 and 1, and level 0 as quadratic tets (``simulation.element:
+quadratic``, its ``pinned`` entry has ``"element": "quadratic"``). Errors are METHOD.md 4 (every finest-level vertex against
 the full run, over the box's longest edge, all frames); speed-ups are wall time of the full run
 over the run's, all runs of a body stepped interleaved, a frame of each in turn
 (``_common.run_interleaved``), so that the ratios are taken at the same moments of the machine.
@@ -95,6 +96,8 @@ def main(argv=None):
                     help="initial front of the adaptive runs (simulation.level, held min_dwell frames); default 0")
     ap.add_argument("--no-gap-rule-run", action="store_true", help="skip the run without the bounds-gap rule")
     ap.add_argument("--no-pinned", action="store_true", help="skip the pinned levels' runs")
+    ap.add_argument("--no-quadratic", action="store_true",
+                    help="skip the pinned quadratic level 0 (simulation.element: quadratic)")
     ap.add_argument("--replot", metavar="IN.json", help="only draw --png from an earlier --json file")
     args = parse_bench_args(ap, argv)
     if args.replot:
@@ -118,6 +121,9 @@ def main(argv=None):
             variants["no gap rule"] = dict(adaptive, switching=dict(switching, max_bounds_gap=1e6))
         levels = list(range(0 if args.no_pinned else min(2, tree.n_levels - 1)))
         variants.update({f"level {level}": dict(base, mode="level", level=level) for level in levels})
+        quadratic = [] if args.no_pinned or args.no_quadratic else list(range(min(1, tree.n_levels - 1)))
+        variants.update({f"level {level} quadratic": dict(base, mode="level", level=level, element="quadratic")
+                         for level in quadratic})
         full, res = paired_runs(model, base, {f"{name} {k}": v for k, v in variants.items()}, args.duration, RATE,
                                 embed, reuse=args.reuse_full)
         out = {"name": name, "levels": args.levels, "leaves": int(tree.level_offsets[-1] - tree.level_offsets[-2]),
@@ -126,9 +132,12 @@ def main(argv=None):
         if not args.no_gap_rule_run:
             out["without_gap_rule"] = figures(full, res[f"{name} no gap rule"])
         out["pinned"] = [dict(level=level, **figures(full, res[f"{name} level {level}"])) for level in levels]
+        out["pinned"] += [dict(level=level, element="quadratic", **figures(full, res[f"{name} level {level} quadratic"]))
+                          for level in quadratic]
         out["full_seconds"] = float(full["wall"].sum())
         out["goals_met"] = bool(out["err_avg"] < 0.0025 and out["err_max"] < 0.01
-                                and all(out["err_max"] < p["err_max"] for p in out["pinned"] if p["level"] == 1))
+                                and all(out["err_max"] < p["err_max"] for p in out["pinned"]
+                                        if p["level"] == 1 and "element" not in p))
         print(json.dumps(out), file=sys.stderr, flush=True)
         results.append(out)
     write_results(results, args.json)
@@ -143,7 +152,8 @@ def plot(outdir, results):
         runs = [("adaptive", r, "o")]
         if "without_gap_rule" in r:
             runs.append(("no gap rule", r["without_gap_rule"], "x"))
-        runs += [(f"level {p['level']}", p, "s") for p in r["pinned"]]
+        runs += [(f"level {p['level']}" + (" quadratic" if "element" in p else ""), p, "^" if "element" in p else "s")
+                 for p in r["pinned"]]
         for label, f, marker in runs:
             # a run on the full front has no error at all: drawn on the floor, so that it shows
             err = max(100 * f["err_max"], ERR_FLOOR_PCT)

@@ -16,58 +16,15 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..tree import LOCAL_EDGES
+from ..sim.quadratic import (GAUSS4, barycentric_coordinates, barycentric_gradients, leaves_below, point_leaves,
+                              strain_matrix, t10_gradients)
 
-#: the symmetric 4-point rule on a tet (exact for quadratics): barycentric points (4, 4), equal weights
-_GA, _GB = 0.5854101966249685, 0.1381966011250105
-GAUSS4 = np.full((4, 4), _GB) + np.eye(4) * (_GA - _GB)
+__all__ = ["assemble", "critical_step", "linear_level", "quadratic_body_load", "quadratic_level", "static_solve",
+           "strain_matrix", "t10_gradients", "barycentric_gradients"]
+
 #: HRZ-lumped T10 masses over rho V: the consistent diagonal (V/70 at corners, 8V/105 at midpoints)
 #: scaled to the element's mass. The row sums would put -rho V / 20 on the corners.
 HRZ_CORNER, HRZ_MIDPOINT = 1.0 / 36.0, 4.0 / 27.0
-
-
-def barycentric_gradients(X):
-    """Barycentric gradients (E, 4, 3) [1/m] and volumes (E,) [m^3] of tets with corners X (E, 4, 3)."""
-    X = np.asarray(X, dtype=np.float64)
-    Dm = np.stack([X[:, 1] - X[:, 0], X[:, 2] - X[:, 0], X[:, 3] - X[:, 0]], axis=2)  # columns: edges
-    inv = np.linalg.inv(Dm)                                                           # rows: grad L1..L3
-    return np.concatenate([-inv.sum(axis=1, keepdims=True), inv], axis=1), np.abs(np.linalg.det(Dm)) / 6.0
-
-
-def barycentric_coordinates(X, points):
-    """Barycentric coordinates (E, Q, 4) of points (E, Q, 3) [m] in tets with corners X (E, 4, 3)."""
-    grads, _ = barycentric_gradients(X)
-    L = np.einsum("ead,eqd->eqa", grads, np.asarray(points) - np.asarray(X)[:, None, 0, :])
-    L[..., 0] += 1.0
-    return L
-
-
-def t10_gradients(L, grads):
-    """Shape-function gradients (E, Q, 10, 3) [1/m] of T10 at barycentric points L (E, Q, 4).
-
-    ``grads`` (E, 4, 3) are the corners' barycentric gradients. Nodes: corners ``L_i (2 L_i - 1)``,
-    then edge midpoints ``4 L_i L_j`` in the order of :data:`~tet_adaptive_ros.tree.LOCAL_EDGES`
-    (the order of ``tree.tet_fine_vertices``).
-    """
-    corner = (4.0 * L - 1.0)[..., None] * grads[:, None, :, :]
-    i, j = LOCAL_EDGES[:, 0], LOCAL_EDGES[:, 1]
-    mid = 4.0 * (L[..., j, None] * grads[:, None, i, :] + L[..., i, None] * grads[:, None, j, :])
-    return np.concatenate([corner, mid], axis=2)
-
-
-def strain_matrix(grads):
-    """Voigt strain-displacement matrices (..., 6, 3n) [1/m] from shape-function gradients (..., n, 3).
-
-    Columns are node k's x, y, z at 3 k, 3 k + 1, 3 k + 2.
-    """
-    grads = np.asarray(grads, dtype=np.float64)
-    B = np.zeros(grads.shape[:-2] + (6, 3 * grads.shape[-2]))
-    for a in range(3):
-        B[..., a, a::3] = grads[..., a]
-    for row, (a, b) in zip((3, 4, 5), ((1, 2), (0, 2), (0, 1))):
-        B[..., row, a::3] = grads[..., b]
-        B[..., row, b::3] = grads[..., a]
-    return B
 
 
 def assemble(nodes, Ke, n_vertices):
@@ -107,21 +64,6 @@ def linear_level(tree, level):
     mass = np.zeros(len(tree.rest_positions))
     np.add.at(mass, nodes, (tree.density[ids] * vol / 4.0)[:, None])
     return assemble(nodes, Ke, len(mass)), mass, nodes
-
-
-def leaves_below(tree, level):
-    """Global leaf ids (E, k) below each tet of ``level``, in leaf order; k = 8^(finest - level)."""
-    finest = tree.n_levels - 1
-    ids = np.arange(tree.level_offsets[level], tree.level_offsets[level + 1], dtype=np.int64)
-    leaves = np.arange(tree.level_offsets[finest], tree.level_offsets[finest + 1], dtype=np.int64)
-    owner = leaves.copy()
-    for _ in range(finest - level):
-        owner = tree.tet_parent[owner]
-    order = np.argsort(owner, kind="stable")
-    per = len(leaves) // max(len(ids), 1)
-    if per * len(ids) != len(leaves) or not np.array_equal(owner[order][::per], ids):
-        raise ValueError(f"level {level}'s tets do not each hold {per} leaves")
-    return leaves[order].reshape(len(ids), per)
 
 
 def quadratic_level(tree, level, rule="leaves"):
@@ -170,13 +112,7 @@ def _t10_stiffness(X, tets, C, corners, grads, vol, below, rule):
     else:
         points = np.einsum("qa,ead->eqd", GAUSS4, corners)
         weights = np.repeat(vol[:, None] / 4.0, 4, axis=1)
-        # the leaf each point lies in: the one where its smallest barycentric coordinate is largest
-        gl, _ = barycentric_gradients(Xl.reshape(-1, 4, 3))
-        gl = gl.reshape(below.shape + (4, 3))
-        Lk = np.einsum("ekad,ekqd->ekqa", gl, points[:, None, :, :] - Xl[:, :, None, 0, :])
-        Lk[..., 0] += 1.0
-        inside = Lk.min(axis=3)                                            # (E, k, Q)
-        Cq = C[np.take_along_axis(below, np.argmax(inside, axis=1), axis=1)]
+        Cq = C[point_leaves(X, tets, below, points)]
     B = strain_matrix(t10_gradients(barycentric_coordinates(corners, points), grads))  # (E, Q, 6, 30)
     return np.einsum("eq,eqai,eqab,eqbj->eij", weights, B, Cq, B, optimize=True)
 

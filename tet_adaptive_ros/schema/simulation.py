@@ -24,6 +24,7 @@ MAX_LOAD = 1.0e6
 
 Load = vec3(ge=-MAX_LOAD, le=MAX_LOAD)
 Mode = choice("adaptive", "finest", "level")
+Element = choice("linear", "quadratic")
 IntegratorType = choice("explicit", "implicit")
 Indicator = choice("strain", "traction", "residual")
 
@@ -238,6 +239,11 @@ class Simulation(Strict):
     level: count(ge=0, le=MAX_LEVELS) = Field(
         0, description="the pinned level (mode level) or the initial front (adaptive: held min_dwell frames before "
                        "it may coarsen, so that its first coarsening sees the body deformed)")
+    element: Element = Field(
+        "linear", description="the tets of mode level: linear (constant strain, the tree's estimated C) or quadratic "
+                              "(10-node tets on the level's corners and edge midpoints, the C of the leaf under each "
+                              "of 4 Gauss points: they bend without the locking of linear tets; explicit integrator, "
+                              "one rate, one thread, not below the finest level)")
     frame_rate: real(ge=1.0e-3, le=1.0e4, unit=U.Hz) = Field(60.0, description="frames per second (CLI, node)")
     duration: Optional[real(gt=0.0, le=1.0e7, unit=U.s)] = Field(
         None, description="a run length kept with the scene (not used by the simulator)")
@@ -264,6 +270,16 @@ class Simulation(Strict):
     @pd.validator("fixed", "handles", pre=True)
     def _null_is_empty(cls, value):
         return () if value is None else value
+
+    @pd.root_validator(skip_on_failure=True)
+    def _quadratic_is_pinned(cls, values):
+        if values.get("element") == "quadratic":
+            if values.get("mode") != "level":
+                fail_at(("element",), f"quadratic elements need mode: level (got mode: {values.get('mode')}; "
+                                      "adaptive fronts of them are not built)")
+            if values["integrator"].type != "explicit":
+                fail_at(("element",), "quadratic elements need the explicit integrator")
+        return values
 
     @pd.root_validator(skip_on_failure=True)
     def _unique_handle_names(cls, values):

@@ -29,6 +29,7 @@ MODES = S.Simulation.__fields__["mode"].type_.values
 FLAT_FIELDS = {
     "mode": (S.Simulation, "mode", ("mode",)),
     "level": (S.Simulation, "level", ("level",)),
+    "element": (S.Simulation, "element", ("element",)),
     "frame_rate": (S.Simulation, "frame_rate", ("frame_rate",)),
     "duration": (S.Simulation, "duration", ("duration",)),
     "gravity": (S.Simulation, "gravity", ("gravity",)),
@@ -111,6 +112,7 @@ class SimConfig:
 
     mode: str = _default("mode")
     level: int = _default("level")
+    element: str = _default("element")
     frame_rate: float = _default("frame_rate")
     gravity: np.ndarray = field(default_factory=lambda: np.array(_default("gravity"), dtype=np.float64))
     kelvin_voigt: float = _default("kelvin_voigt")

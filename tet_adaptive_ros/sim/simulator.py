@@ -19,7 +19,7 @@ import numba
 import numpy as np
 
 from ..errors import InputError
-from . import implicit, kernels, offsets, residual
+from . import implicit, kernels, offsets, quadratic, residual
 from .config import SimConfig, check_wrench, sim_config_from_dict
 from .config import RegionSpec
 from .front import (build_layout, descend_to_trusted, front_index, front_owner, layout_strain, load_switching_kernels,
@@ -79,6 +79,11 @@ class Simulator:
         L = m.n_levels
         if cfg.level >= L:
             raise InputError(f"simulation.level {cfg.level} does not exist: the tree has levels 0..{L - 1}")
+        if cfg.element == "quadratic" and cfg.level >= L - 1:
+            raise InputError(f"simulation.element quadratic: level {cfg.level} has no finer vertices for its edge "
+                             f"midpoints (the tree's levels 0..{L - 2} do)")
+        # quadratic elements (sim/quadratic.py) over their children's layout, None for linear tets
+        self._elements = None
         self.fixed = fixed_mask(m.rest_positions, cfg.fixed)
         self.handle_masks = {h.name: h.select(m.rest_positions) for h in cfg.handles}
         for name, mask in self.handle_masks.items():
@@ -125,6 +130,8 @@ class Simulator:
     def _initial_front(self):
         tree = self.model.tree
         level = {"finest": tree.n_levels - 1}.get(self.config.mode, self.config.level)
+        if self.config.element == "quadratic":  # the layout is the children's: they hold every node
+            level += 1
         front = np.arange(tree.level_offsets[level], tree.level_offsets[level + 1], dtype=np.int32)
         if self.config.mode == "adaptive":  # what the first update would refine anyway, from the start
             front = descend_to_trusted(self.model, front, trusted_tets(self.model, self.config.max_bounds_gap))
@@ -136,14 +143,22 @@ class Simulator:
         ``owner`` is :func:`front_owner` of it when the caller has it already.
         """
         front_tets = np.asarray(front_tets, dtype=np.int32)
-        dt = self._stable_dt(front_tets)
         self._layout_implicit = self.config.integrator == "implicit"
-        if self.config.multirate and not self._layout_implicit:  # implicit: every tet takes every step
-            self._dt_max, rate = rate_classes(dt, self.config.max_rate_ratio)  # the fine substep bound
+        if self.config.element == "quadratic":  # one rate: the elements' own bound
+            self.layout = lay = build_layout(self.model, front_tets, self.fixed, np.zeros(len(front_tets), np.int64))
+            self._elements = el = quadratic.build_elements(self.model, self.config.level, lay)
+            self._dt_max = float(quadratic.stable_steps(el, self.config.kelvin_voigt, self.config.cfl).min())
+            self._element_strain = np.zeros((len(el.element_tets), 6))
+            # the element row of each child on the layout, for the per-tet outputs
+            self._child_element = self.model.tree.tet_parent[lay.front_tets] - el.element_tets[0]
         else:
-            self._dt_max = float(dt.min())
-            rate = np.zeros(len(front_tets), dtype=np.int64)
-        self.layout = lay = build_layout(self.model, front_tets, self.fixed, rate)
+            dt = self._stable_dt(front_tets)
+            if self.config.multirate and not self._layout_implicit:  # implicit: every tet takes every step
+                self._dt_max, rate = rate_classes(dt, self.config.max_rate_ratio)  # the fine substep bound
+            else:
+                self._dt_max = float(dt.min())
+                rate = np.zeros(len(front_tets), dtype=np.int64)
+            self.layout = lay = build_layout(self.model, front_tets, self.fixed, rate)
         self._x = np.take(self.positions, lay.active, axis=0)  # a quarter of positions[active]'s time
         self._v = np.take(self.velocities, lay.active, axis=0)
         n = len(lay.active)
@@ -321,6 +336,8 @@ class Simulator:
         position and velocity of their edge midpoint; in ``mode: adaptive`` switching goes on
         from it at the next frame.
         """
+        if self._elements is not None:
+            raise InputError("simulation.element quadratic steps its pinned level: set_front is for linear tets")
         front_tets = np.unique(np.asarray(front_tets, dtype=np.int32))
         tree = self.model.tree
         if len(front_tets) == 0 or front_tets.min() < 0 or front_tets.max() >= len(self.model.tets):
@@ -373,6 +390,8 @@ class Simulator:
         t_frame = time.perf_counter()
         cfg = self.config
         is_implicit = cfg.integrator == "implicit"
+        if self._elements is not None and (is_implicit or cfg.mode != "level"):
+            raise InputError("simulation.element quadratic needs mode: level and the explicit integrator")
         if is_implicit != self._layout_implicit:  # the integrator was changed: rate classes are rebuilt
             self._sync_pool()
             self._set_front(self.layout.front_tets)
@@ -445,10 +464,13 @@ class Simulator:
         self.totals["guard_resets"] += guard_resets
         self.totals["substeps"] += substeps
         self.implicit_totals += self.implicit_stats
-        levels = np.bincount(self.model.tree.tet_level[self.layout.front_tets], minlength=self.model.n_levels)
+        simulated = self.layout.front_tets if self._elements is None else self._elements.element_tets
+        levels = np.bincount(self.model.tree.tet_level[simulated], minlength=self.model.n_levels)
+        if self._elements is not None:
+            per_rate = [len(simulated)]
         self.last_stats = FrameStats(
             frame=self.frame, time=self.time, tets_per_level=levels.tolist(),
-            front_tets=int(len(self.layout.front_tets)), refinements=refined, coarsenings=coarsened,
+            front_tets=int(len(simulated)), refinements=refined, coarsenings=coarsened,
             hanging=int(len(self.layout.hang)), substeps=int(substeps), dt=frame_dt / max(n_sub, 1),
             tets_per_rate=per_rate, tet_updates=int(tet_updates),
             wall_time=time.perf_counter() - t_frame, step_time=step_time,
@@ -461,6 +483,8 @@ class Simulator:
         Returns ``(substeps done, tet updates, seconds)``. Slices start on steps of the slowest
         class, so the result is bitwise that of one call whatever the slicing.
         """
+        if self._elements is not None:
+            return self._advance_quadratic(n_sub, dt, f_ext)
         lay = self.layout
         cap = numba.get_num_threads()
         policy = self.thread_policy
@@ -495,6 +519,23 @@ class Simulator:
             numba.set_num_threads(cap)
         policy.end_frame()
         return done, updates, seconds
+
+    def _advance_quadratic(self, n_sub, dt, f_ext):
+        """Step ``n_sub`` substeps of ``dt`` seconds with the quadratic elements (:func:`quadratic.advance`).
+
+        Returns ``(substeps done, tet updates, seconds)`` like :meth:`_advance`; an update is one
+        Gauss point's evaluation (four an element and substep). One thread: the thread policy is
+        not asked.
+        """
+        el, lay, cfg = self._elements, self.layout, self.config
+        t0 = time.perf_counter()
+        done, _ = quadratic.advance(n_sub, dt, el.nodes, el.grads, el.weights, el.C, cfg.kelvin_voigt, self._x,
+                                    self._v, f_ext, lay.inv_mass, lay.free, cfg.gravity, cfg.mass_damping,
+                                    self.ground_z, cfg.friction, cfg.ground_enabled, self._f,
+                                    self._element_strain, cfg.strain_limit)
+        seconds = time.perf_counter() - t0
+        self._strain[:] = self._element_strain[self._child_element]
+        return int(done), 4 * len(el.element_tets) * int(done), seconds
 
     def _advance_implicit(self, n_sub, dt, f_ext):
         """Step ``n_sub`` backward-Euler steps of ``dt`` seconds (:mod:`~tet_adaptive_ros.sim.implicit`).
@@ -756,8 +797,12 @@ class Simulator:
         """Return the kinetic, elastic and gravitational potential energy [J] of the front (a dict)."""
         lay = self.layout
         kinetic = 0.5 * float(np.sum(lay.mass * np.sum(self._v ** 2, axis=1)))
-        elastic = float(kernels.elastic_energy(lay.local_tets, lay.front_tets, lay.tet_mat, self._x,
-                                               self.model.Dm_inv, self.model.rest_volume, self.model.C_table))
+        el = self._elements
+        if el is not None:
+            elastic = float(quadratic.elastic_energy(el.nodes, el.grads, el.weights, el.C, self._x))
+        else:
+            elastic = float(kernels.elastic_energy(lay.local_tets, lay.front_tets, lay.tet_mat, self._x,
+                                                   self.model.Dm_inv, self.model.rest_volume, self.model.C_table))
         if len(self._offset_rows):  # the prestress's work V S_off . e
             ids = self._offset_front_ids
             F = offsets.deformation_gradients(self._x[self._offset_local], self.model.Dm_inv[ids])
@@ -801,6 +846,8 @@ class Simulator:
             cold = cold or implicit.cache_is_warm() is False
         if self._switches_on_residual:
             cold = cold or residual.cache_is_warm() is False
+        if self._elements is not None:
+            cold = cold or kernels.cached_in_index((quadratic.advance,)) is False
         if log is not None and cold:
             log("compiling the simulation kernels: the first run after an install or upgrade takes a few "
                 "minutes, later starts load them from numba's cache in seconds")
