@@ -20,9 +20,9 @@ far outside the small strains the estimated coarse levels are for.)
 For each: the full-resolution run (the reference), the adaptive default, the adaptive default
 without the bounds-gap rule (``switching.max_bounds_gap`` 1e6: how the simulator behaved before
 issue 11), uniform levels 0 and 1, and level 0 as quadratic tets (``simulation.element:
-quadratic``, its ``pinned`` entry has ``"element": "quadratic"``). Errors are METHOD.md 4 (every finest-level vertex against
-the full run, over the box's longest edge, all frames); speed-ups are wall time of the full run
-over the run's, all runs of a body stepped interleaved, a frame of each in turn
+quadratic``, its ``pinned`` entry has ``"element": "quadratic"``). Errors are METHOD.md 4 (every
+finest-level vertex against the full run, over the box's longest edge, all frames); speed-ups are
+wall time of the full run over the run's, all runs of a body stepped interleaved, a frame of each in turn
 (``_common.run_interleaved``), so that the ratios are taken at the same moments of the machine.
 Prints and writes a list of ``{"name", "speedup_total", "err_avg", "err_max", "front_tets_mean",
 "pinned": [{"level", "speedup_total", "err_avg", "err_max"}], "without_gap_rule": {...}}``.
@@ -132,8 +132,8 @@ def main(argv=None):
         if not args.no_gap_rule_run:
             out["without_gap_rule"] = figures(full, res[f"{name} no gap rule"])
         out["pinned"] = [dict(level=level, **figures(full, res[f"{name} level {level}"])) for level in levels]
-        out["pinned"] += [dict(level=level, element="quadratic", **figures(full, res[f"{name} level {level} quadratic"]))
-                          for level in quadratic]
+        out["pinned"] += [dict(level=level, element="quadratic",
+                               **figures(full, res[f"{name} level {level} quadratic"])) for level in quadratic]
         out["full_seconds"] = float(full["wall"].sum())
         out["goals_met"] = bool(out["err_avg"] < 0.0025 and out["err_max"] < 0.01
                                 and all(out["err_max"] < p["err_max"] for p in out["pinned"]

@@ -212,12 +212,18 @@ def test_run_scene_in_pinned_mode(tet_adaptive_exe, tmp_path):
     proc = run(tet_adaptive_exe, "run", scene, "--duration", 0.5, "--mode", "finest", "--no-progress")
     assert proc.returncode == 0, proc.stderr
     assert "finest front" in proc.stderr
+    # level 0 as quadratic tets: 24 of them over the leaves' vertices
+    proc = run(tet_adaptive_exe, "run", scene, "--duration", 0.5, "--mode", "level", "--level", 0,
+               "--element", "quadratic", "--no-progress")
+    assert proc.returncode == 0, proc.stderr
+    assert "level front, 24 quadratic tets" in proc.stderr and " 24/0 " in proc.stdout
 
 
 @pytest.mark.parametrize("args, code, fragment", [
     (["run", "/nonexistent/tree.npz"], 3, "no such tree file"),
     (["run", "{tree}", "--duration", "-1"], 2, "duration"),
     (["run", "{tree}", "--mode", "level", "--level", "7"], 2, "simulation.level: must be an integer in [0, 4], got 7"),
+    (["run", "{tree}", "--element", "quadratic"], 2, "simulation.element: quadratic elements need mode: level"),
     # said before any work: out of the schema's range (1e-4 Hz would step one 10000 s frame), shorter than a frame
     (["run", "{tree}", "--frame-rate", "1e-4"], 2, "--frame-rate: simulation.frame_rate: must be a number in "
                                                    "[0.001, 10000] (Hz), got 0.0001"),

@@ -5,7 +5,7 @@ import pytest
 
 from tet_adaptive_ros.analysis.static import quadratic_level, static_solve
 from tet_adaptive_ros.errors import InputError
-from tet_adaptive_ros.sim import Simulator, sim_config_from_dict
+from tet_adaptive_ros.sim import Simulator, quadratic, sim_config_from_dict
 from test_static import LENGTH, bar_tree
 
 WALL = [{"box": {"min": [-1, -1, -1], "max": [1e-9, 1, 1]}}]
@@ -90,3 +90,40 @@ def test_refuses_the_finest_level_and_set_front(cantilever):
     sim = Simulator(cantilever, sim_config_from_dict(PINNED))
     with pytest.raises(InputError, match="set_front"):
         sim.set_front(sim.front_tets)
+
+
+def _element_forces(el, x, isotropic=None, beta=0.0, v=None):
+    """Elastic forces (n, 3) [N] of the elements at positions x (n, 3): one kernel call that moves nothing."""
+    n = len(x)
+    f = np.zeros((n, 3))
+    iso = el.isotropic if isotropic is None else isotropic
+    quadratic.advance(1, 1e-6, el.nodes, el.corner_grads, el.weights, el.C, el.lame, iso, beta, x.copy(),
+                      np.zeros((n, 3)) if v is None else v.copy(), np.zeros((n, 3)), np.zeros(n),
+                      np.zeros(n, dtype=bool), np.zeros(3), 0.0, 0.0, 0.0, False, f, np.zeros((len(el.nodes), 6)),
+                      1e9)
+    return f
+
+
+def test_forces_are_minus_the_energy_gradient_at_large_deformation(cantilever):
+    """The kernel's forces (corner sums) against finite differences of elastic_energy (full shape gradients)."""
+    sim = Simulator(cantilever, sim_config_from_dict(PINNED))
+    el, lay = sim.quadratic_elements, sim.layout
+    rng = np.random.default_rng(7)
+    angle = 0.6
+    R = np.array([[np.cos(angle), -np.sin(angle), 0.0], [np.sin(angle), np.cos(angle), 0.0], [0.0, 0.0, 1.0]])
+    x = lay.rest @ (R @ np.diag([1.1, 0.95, 1.0])).T + 2e-3 * rng.standard_normal(lay.rest.shape)
+    f = _element_forces(el, x)
+    h = 1e-7
+    for k in rng.choice(len(x), size=6, replace=False):
+        for d in range(3):
+            xp, xm = x.copy(), x.copy()
+            xp[k, d] += h
+            xm[k, d] -= h
+            grad = (quadratic.elastic_energy(el.nodes, el.grads, el.weights, el.C, xp)
+                    - quadratic.elastic_energy(el.nodes, el.grads, el.weights, el.C, xm)) / (2 * h)
+            assert f[k, d] == pytest.approx(-grad, rel=1e-5, abs=1e-6 * np.abs(f).max())
+    # the isotropic path streams Lame's two constants: the general path gives the same forces
+    v = 0.1 * rng.standard_normal(x.shape)
+    np.testing.assert_allclose(_element_forces(el, x, np.zeros(len(el.nodes), dtype=bool), beta=1e-3, v=v),
+                               _element_forces(el, x, beta=1e-3, v=v), rtol=1e-9, atol=1e-9 * np.abs(f).max())
+    assert el.isotropic.all()

@@ -229,6 +229,8 @@ def add_run_args(p):
     p.add_argument("--mode", choices=["adaptive", "finest", "level"], help="front selection (default: the scene's)")
     p.add_argument("--level", type=int, help="the pinned level for --mode level, or the initial front (adaptive: held "
                                              "min_dwell frames before it may coarsen)")
+    p.add_argument("--element", choices=["linear", "quadratic"],
+                   help="the tets of --mode level: linear, or quadratic (10-node, bend without locking)")
     p.add_argument("--T3", type=float, help="refinement threshold of the strain-jump indicator")
     p.add_argument("--frame-rate", type=float, help="frames per second (default: the scene's, else 60)")
     p.add_argument("--json", metavar="OUT.json", help="write per-frame and per-second statistics here")
@@ -279,6 +281,8 @@ def cmd_run(args):
         overrides["mode"] = args.mode
     if args.level is not None:
         overrides["level"] = args.level
+    if args.element:
+        overrides["element"] = args.element
     if args.T3 is not None:
         overrides["switching"] = {"T3": args.T3}
     t0 = time.perf_counter()
@@ -290,7 +294,9 @@ def cmd_run(args):
     sim.warm_up(log=lambda m: print(f"{PROG}: {m}", file=sys.stderr),
                 warn=lambda m: print(f"{PROG}: warning: {m}", file=sys.stderr))
     startup = time.perf_counter() - t0
-    print(f"{PROG}: {sim.config.mode} front, {len(sim.front_tets)} tets, start-up {startup:.2f} s", file=sys.stderr)
+    shape = (f"{len(sim.quadratic_elements.element_tets)} quadratic tets" if sim.quadratic_elements is not None
+             else f"{len(sim.front_tets)} tets")
+    print(f"{PROG}: {sim.config.mode} front, {shape}, start-up {startup:.2f} s", file=sys.stderr)
     if wants_session(args):
         return run_session_cli(args, tree, simulation, sim, startup, script)
     summary = run_headless(sim, args.duration, frame_rate=args.frame_rate,

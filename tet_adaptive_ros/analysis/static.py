@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..sim.quadratic import (GAUSS4, barycentric_coordinates, barycentric_gradients, leaves_below, point_leaves,
-                              strain_matrix, t10_gradients)
+                             strain_matrix, t10_gradients)
 
 __all__ = ["assemble", "critical_step", "linear_level", "quadratic_body_load", "quadratic_level", "static_solve",
            "strain_matrix", "t10_gradients", "barycentric_gradients"]

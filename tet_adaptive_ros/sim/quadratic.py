@@ -34,6 +34,10 @@ GAUSS4 = np.full((4, 4), _GB) + np.eye(4) * (_GA - _GB)
 # Voigt component r is the tensor's (VOIGT_I[r], VOIGT_J[r]) (numba reads them as constants)
 VOIGT_I = np.array([0, 1, 2, 1, 0, 0])
 VOIGT_J = np.array([0, 1, 2, 2, 2, 1])
+# MIDPOINT[i, j]: the local node at the midpoint of corners i and j (-1 on the diagonal)
+MIDPOINT = -np.ones((4, 4), dtype=np.int64)
+for _e, (_i, _j) in enumerate(LOCAL_EDGES):
+    MIDPOINT[_i, _j] = MIDPOINT[_j, _i] = 4 + _e
 
 
 def barycentric_gradients(X):
@@ -103,6 +107,9 @@ class QuadraticElements:
     weights: np.ndarray        # (nE, 4) [m^3] Gauss weights (a quarter of the volume each)
     C: np.ndarray              # (nE, 4, 6, 6) [Pa] the C of the leaf holding each point
     node_mass: np.ndarray      # (nE, 10) [kg] the element's own share of its nodes' lumped masses
+    corner_grads: np.ndarray   # (nE, 4, 3) [1/m] the corners' barycentric gradients (what the kernel reads)
+    lame: np.ndarray           # (nE, 4, 2) [Pa] (lambda, mu) of each point's C where it is isotropic
+    isotropic: np.ndarray      # (nE,) bool: all four points isotropic (the kernel streams lame, not C)
 
 
 def build_elements(model, level, layout):
@@ -129,8 +136,17 @@ def build_elements(model, level, layout):
         child_fine = tree.tets[kids[:, k]]                                 # (nE, 4) pool ids
         share = (tree.density[kids[:, k]] * barycentric_gradients(X[child_fine])[1] / 4.0)[:, None]
         node_mass += (fine[:, :, None] == child_fine[:, None, :]).sum(axis=2) * share
+    lam, mu = C[..., 0, 1], C[..., 3, 3]
+    iso_C = np.zeros_like(C)
+    iso_C[..., :3, :3] = lam[..., None, None]
+    for a in range(3):
+        iso_C[..., a, a] += 2.0 * mu
+        iso_C[..., 3 + a, 3 + a] = mu
+    isotropic = np.all(np.abs(C - iso_C) <= 1e-12 * np.abs(C[..., :1, :1]), axis=(1, 2, 3))
     return QuadraticElements(ids, np.ascontiguousarray(nodes, dtype=np.int32), np.ascontiguousarray(G),
-                             np.repeat(vol[:, None] / 4.0, 4, axis=1), np.ascontiguousarray(C), node_mass)
+                             np.repeat(vol[:, None] / 4.0, 4, axis=1), np.ascontiguousarray(C), node_mass,
+                             np.ascontiguousarray(grads), np.ascontiguousarray(np.stack([lam, mu], axis=-1)),
+                             isotropic)
 
 
 def strain_matrix(grads):
@@ -213,23 +229,47 @@ def _largest_abs(E):
     return m
 
 
+@njit(nogil=True, cache=True, fastmath={"contract"}, inline="always")
+def _corner_sums(xa, q, y):
+    """Fill y (4, 3) so that F = sum_i y_i grad L_i^T at Gauss point q, from the nodes' values xa (10, 3).
+
+    With ``L`` the point's barycentric coordinates, ``y_i = (4 L_i - 1) x_i + 4 sum_{j != i} L_j x_m(ij)``
+    (the T10 gradients ``(4 L_i - 1) grad L_i`` and ``4 (L_j grad L_i + L_i grad L_j)`` gathered by corner).
+    """
+    for i in range(4):
+        li = _GA if i == q else _GB
+        for d in range(3):
+            y[i, d] = (4.0 * li - 1.0) * xa[i, d]
+        for j in range(4):
+            if j != i:
+                lj = 4.0 * (_GA if j == q else _GB)
+                m = MIDPOINT[i, j]
+                for d in range(3):
+                    y[i, d] += lj * xa[m, d]
+
+
 @njit(nogil=True, cache=True, fastmath={"contract"})
-def advance(n_sub, dt, nodes, grads, weights, C, beta, x, v, f_ext, inv_mass, free, gravity, mass_damping,
-            ground_z, friction, use_ground, f, strain_out, strain_limit):
+def advance(n_sub, dt, nodes, corner_grads, weights, C, lame, isotropic, beta, x, v, f_ext, inv_mass, free, gravity,
+            mass_damping, ground_z, friction, use_ground, f, strain_out, strain_limit):
     """Step ``n_sub`` substeps of ``dt`` seconds of symplectic Euler with T10 elastic forces, in place.
 
-    x, v (n, 3) [m, m/s] compact positions and velocities; f_ext (n, 3) [N] external forces;
-    inv_mass (n,) [1/kg]; free (n,) bool; gravity (3,) [m/s^2]; mass_damping [1/s]; ground contact
-    as the linear kernel's (a plane at ``ground_z`` [m] with Coulomb ``friction``); f (n, 3) scratch.
-    strain_out (nE, 6) receives each element's Voigt strain at its Gauss point of largest strain
-    magnitude, at the last substep's forces. Returns ``(substeps_done, max_strain)``: fewer than
-    ``n_sub`` when a strain component exceeded ``strain_limit`` or was NaN (the guard), the state
-    then holding the last good substep (the forces that tripped it are not applied).
+    nodes (nE, 10), corner_grads (nE, 4, 3), weights (nE, 4), C (nE, 4, 6, 6), lame (nE, 4, 2) and
+    isotropic (nE,) as in :class:`QuadraticElements`; beta [s] Kelvin-Voigt. x, v (n, 3) [m, m/s]
+    compact positions and velocities; f_ext (n, 3) [N] external forces; inv_mass (n,) [1/kg]; free
+    (n,) bool; gravity (3,) [m/s^2]; mass_damping [1/s]; ground contact as the linear kernel's (a
+    plane at ``ground_z`` [m] with Coulomb ``friction``); f (n, 3) scratch. strain_out (nE, 6)
+    receives each element's Voigt strain at its Gauss point of largest strain magnitude, at the
+    last substep's forces. Returns ``(substeps_done, max_strain)``: fewer than ``n_sub`` when a
+    strain component exceeded ``strain_limit`` or was NaN (the guard), the state then holding the
+    last good substep (the forces that tripped it are not applied).
     """
     n_el = nodes.shape[0]
     n = x.shape[0]
     xa = np.empty((10, 3))
     va = np.empty((10, 3))
+    y = np.empty((4, 3))
+    yd = np.empty((4, 3))
+    z = np.empty((4, 3))
     F = np.empty((3, 3))
     Fd = np.empty((3, 3))
     E = np.empty(6)
@@ -249,29 +289,60 @@ def advance(n_sub, dt, nodes, grads, weights, C, beta, x, v, f_ext, inv_mass, fr
                     va[a, d] = v[k, d]
             best = -1.0
             for q in range(4):
-                _deformation(xa, va, grads, e, q, F, Fd)
+                _corner_sums(xa, q, y)
+                _corner_sums(va, q, yd)
+                for i in range(3):
+                    for j in range(3):
+                        F[i, j] = (y[0, i] * corner_grads[e, 0, j] + y[1, i] * corner_grads[e, 1, j]
+                                   + y[2, i] * corner_grads[e, 2, j] + y[3, i] * corner_grads[e, 3, j])
+                        Fd[i, j] = (yd[0, i] * corner_grads[e, 0, j] + yd[1, i] * corner_grads[e, 1, j]
+                                    + yd[2, i] * corner_grads[e, 2, j] + yd[3, i] * corner_grads[e, 3, j])
                 _green(F, Fd, E, Ed)
                 mag = _largest_abs(E)
                 if mag > best:
                     best = mag
                     for r in range(6):
                         strain_out[e, r] = E[r]
-                # S = C (E + beta dE/dt), symmetric 3x3 from Voigt
-                for r in range(6):
-                    acc = 0.0
-                    for c6 in range(6):
-                        acc += C[e, q, r, c6] * (E[c6] + beta * Ed[c6])
-                    S[VOIGT_I[r], VOIGT_J[r]] = acc
-                    S[VOIGT_J[r], VOIGT_I[r]] = acc
-                # P = F S; force on node a: -w P grad_a
+                # S = C (E + beta dE/dt), symmetric 3x3 from Voigt (engineering shear)
+                if isotropic[e]:
+                    lam = lame[e, q, 0]
+                    mu = lame[e, q, 1]
+                    tr = lam * (E[0] + E[1] + E[2] + beta * (Ed[0] + Ed[1] + Ed[2]))
+                    for r in range(6):
+                        sr = E[r] + beta * Ed[r]
+                        val = tr + 2.0 * mu * sr if r < 3 else mu * sr
+                        S[VOIGT_I[r], VOIGT_J[r]] = val
+                        S[VOIGT_J[r], VOIGT_I[r]] = val
+                else:
+                    for r in range(6):
+                        acc = 0.0
+                        for c6 in range(6):
+                            acc += C[e, q, r, c6] * (E[c6] + beta * Ed[c6])
+                        S[VOIGT_I[r], VOIGT_J[r]] = acc
+                        S[VOIGT_J[r], VOIGT_I[r]] = acc
+                # z_i = P grad L_i with P = F S; a node's force is -w P grad N_a, by the same sums
                 w = weights[e, q]
-                for i in range(3):
-                    p0 = F[i, 0] * S[0, 0] + F[i, 1] * S[1, 0] + F[i, 2] * S[2, 0]
-                    p1 = F[i, 0] * S[0, 1] + F[i, 1] * S[1, 1] + F[i, 2] * S[2, 1]
-                    p2 = F[i, 0] * S[0, 2] + F[i, 1] * S[1, 2] + F[i, 2] * S[2, 2]
-                    for a in range(10):
-                        f[nodes[e, a], i] -= w * (p0 * grads[e, q, a, 0] + p1 * grads[e, q, a, 1]
-                                                  + p2 * grads[e, q, a, 2])
+                for i in range(4):
+                    g0 = corner_grads[e, i, 0]
+                    g1 = corner_grads[e, i, 1]
+                    g2 = corner_grads[e, i, 2]
+                    s0 = S[0, 0] * g0 + S[0, 1] * g1 + S[0, 2] * g2
+                    s1 = S[1, 0] * g0 + S[1, 1] * g1 + S[1, 2] * g2
+                    s2 = S[2, 0] * g0 + S[2, 1] * g1 + S[2, 2] * g2
+                    for d in range(3):
+                        z[i, d] = w * (F[d, 0] * s0 + F[d, 1] * s1 + F[d, 2] * s2)
+                for i in range(4):
+                    ci = 4.0 * (_GA if i == q else _GB) - 1.0
+                    k = nodes[e, i]
+                    for d in range(3):
+                        f[k, d] -= ci * z[i, d]
+                for i in range(4):
+                    for j in range(i + 1, 4):
+                        li = 4.0 * (_GA if i == q else _GB)
+                        lj = 4.0 * (_GA if j == q else _GB)
+                        k = nodes[e, MIDPOINT[i, j]]
+                        for d in range(3):
+                            f[k, d] -= lj * z[i, d] + li * z[j, d]
             if not (best <= peak):
                 peak = best if best == best else np.inf
         if not (peak <= strain_limit):
@@ -283,7 +354,7 @@ def advance(n_sub, dt, nodes, grads, weights, C, beta, x, v, f_ext, inv_mass, fr
             for d in range(3):
                 v[i, d] += dt * (f[i, d] * im + gravity[d] - mass_damping * v[i, d])
             if use_ground and x[i, 2] + dt * v[i, 2] < ground_z:
-                # as the linear kernel: the normal impulse that lands the vertex on the plane, Coulomb friction from it
+                # as the linear kernel: the normal impulse that lands the vertex on the plane, Coulomb friction
                 dvn = (ground_z - x[i, 2]) / dt - v[i, 2]
                 v[i, 2] += dvn
                 vt = np.sqrt(v[i, 0] ** 2 + v[i, 1] ** 2)

@@ -291,6 +291,11 @@ class Simulator:
         return self._x
 
     @property
+    def quadratic_elements(self):
+        """Return the quadratic elements stepped (``element: quadratic``: ``quadratic.QuadraticElements``), or None."""
+        return self._elements
+
+    @property
     def front_velocities(self):
         """(n, 3) [m/s] velocities of the front's vertices, a view like :attr:`front_positions`."""
         return self._v
@@ -529,9 +534,9 @@ class Simulator:
         """
         el, lay, cfg = self._elements, self.layout, self.config
         t0 = time.perf_counter()
-        done, _ = quadratic.advance(n_sub, dt, el.nodes, el.grads, el.weights, el.C, cfg.kelvin_voigt, self._x,
-                                    self._v, f_ext, lay.inv_mass, lay.free, cfg.gravity, cfg.mass_damping,
-                                    self.ground_z, cfg.friction, cfg.ground_enabled, self._f,
+        done, _ = quadratic.advance(n_sub, dt, el.nodes, el.corner_grads, el.weights, el.C, el.lame, el.isotropic,
+                                    cfg.kelvin_voigt, self._x, self._v, f_ext, lay.inv_mass, lay.free, cfg.gravity,
+                                    cfg.mass_damping, self.ground_z, cfg.friction, cfg.ground_enabled, self._f,
                                     self._element_strain, cfg.strain_limit)
         seconds = time.perf_counter() - t0
         self._strain[:] = self._element_strain[self._child_element]
