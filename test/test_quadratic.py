@@ -1,5 +1,7 @@
 """Quadratic (T10) elements on a pinned level (simulation.element: quadratic, sim/quadratic.py)."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -92,18 +94,6 @@ def test_refuses_the_finest_level_and_set_front(cantilever):
         sim.set_front(sim.front_tets)
 
 
-def _element_forces(el, x, isotropic=None, beta=0.0, v=None):
-    """Elastic forces (n, 3) [N] of the elements at positions x (n, 3): one kernel call that moves nothing."""
-    n = len(x)
-    f = np.zeros((n, 3))
-    iso = el.isotropic if isotropic is None else isotropic
-    quadratic.advance(1, 1e-6, el.nodes, el.corner_grads, el.weights, el.C, el.lame, iso, beta, x.copy(),
-                      np.zeros((n, 3)) if v is None else v.copy(), np.zeros((n, 3)), np.zeros(n),
-                      np.zeros(n, dtype=bool), np.zeros(3), 0.0, 0.0, 0.0, False, f, np.zeros((len(el.nodes), 6)),
-                      1e9)
-    return f
-
-
 def test_forces_are_minus_the_energy_gradient_at_large_deformation(cantilever):
     """The kernel's forces (corner sums) against finite differences of elastic_energy (full shape gradients)."""
     sim = Simulator(cantilever, sim_config_from_dict(PINNED))
@@ -112,7 +102,7 @@ def test_forces_are_minus_the_energy_gradient_at_large_deformation(cantilever):
     angle = 0.6
     R = np.array([[np.cos(angle), -np.sin(angle), 0.0], [np.sin(angle), np.cos(angle), 0.0], [0.0, 0.0, 1.0]])
     x = lay.rest @ (R @ np.diag([1.1, 0.95, 1.0])).T + 2e-3 * rng.standard_normal(lay.rest.shape)
-    f = _element_forces(el, x)
+    f = quadratic.elastic_forces(el, x)
     h = 1e-7
     for k in rng.choice(len(x), size=6, replace=False):
         for d in range(3):
@@ -124,6 +114,26 @@ def test_forces_are_minus_the_energy_gradient_at_large_deformation(cantilever):
             assert f[k, d] == pytest.approx(-grad, rel=1e-5, abs=1e-6 * np.abs(f).max())
     # the isotropic path streams Lame's two constants: the general path gives the same forces
     v = 0.1 * rng.standard_normal(x.shape)
-    np.testing.assert_allclose(_element_forces(el, x, np.zeros(len(el.nodes), dtype=bool), beta=1e-3, v=v),
-                               _element_forces(el, x, beta=1e-3, v=v), rtol=1e-9, atol=1e-9 * np.abs(f).max())
+    general = dataclasses.replace(el, isotropic=np.zeros(len(el.nodes), dtype=bool))
+    np.testing.assert_allclose(quadratic.elastic_forces(general, x, v, beta=1e-3),
+                               quadratic.elastic_forces(el, x, v, beta=1e-3), rtol=1e-9, atol=1e-9 * np.abs(f).max())
     assert el.isotropic.all()
+
+
+def test_same_bits_on_one_and_two_threads(cantilever):
+    """Fixed element chunks, each with its own buffer, reduced in chunk order: the thread count changes no bit."""
+    sim = Simulator(cantilever, sim_config_from_dict(dict(PINNED, fixed=WALL)))
+    el, lay = sim.quadratic_elements, sim.layout
+    rng = np.random.default_rng(3)
+    x0 = lay.rest + 1e-3 * rng.standard_normal(lay.rest.shape)
+    v0 = 0.01 * rng.standard_normal(lay.rest.shape)
+    out = []
+    for threads in (1, 2):
+        x, v = x0.copy(), v0.copy()
+        fbuf = np.zeros((8,) + x.shape)
+        done, _ = quadratic.advance(20, 1e-5, el.nodes, el.corner_grads, el.weights, el.C, el.lame, el.isotropic,
+                                    1e-4, x, v, np.zeros_like(x), lay.inv_mass, lay.free, np.array([0.0, 0.0, -9.81]),
+                                    1.0, 0.0, 0.0, False, fbuf, np.zeros((len(el.nodes), 6)), 1.0, threads)
+        assert done == 20 and not fbuf.any()
+        out.append((x, v))
+    assert np.array_equal(out[0][0], out[1][0]) and np.array_equal(out[0][1], out[1][1])

@@ -243,7 +243,7 @@ class Simulation(Strict):
         "linear", description="the tets of mode level: linear (constant strain, the tree's estimated C) or quadratic "
                               "(10-node tets on the level's corners and edge midpoints, the C of the leaf under each "
                               "of 4 Gauss points: they bend without the locking of linear tets; explicit integrator, "
-                              "one rate, one thread, not below the finest level)")
+                              "one rate, not below the finest level)")
     frame_rate: real(ge=1.0e-3, le=1.0e4, unit=U.Hz) = Field(60.0, description="frames per second (CLI, node)")
     duration: Optional[real(gt=0.0, le=1.0e7, unit=U.s)] = Field(
         None, description="a run length kept with the scene (not used by the simulator)")

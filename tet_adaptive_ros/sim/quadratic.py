@@ -24,7 +24,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 from ..tree import LOCAL_EDGES
 
@@ -248,123 +248,234 @@ def _corner_sums(xa, q, y):
                     y[i, d] += lj * xa[m, d]
 
 
+@njit(nogil=True, cache=True, fastmath={"contract"}, inline="always")
+def _ysum(xa, i, q, d):
+    """Component d of y_i at Gauss point q (see :func:`_corner_sums`), from the nodes' values xa (10, 3)."""
+    acc = (4.0 * (_GA if i == q else _GB) - 1.0) * xa[i, d]
+    for j in range(4):
+        if j != i:
+            acc += 4.0 * (_GA if j == q else _GB) * xa[MIDPOINT[i, j], d]
+    return acc
+
+
+@njit(nogil=True, cache=True, fastmath={"contract"}, inline="always")
+def _grad(xa, q, d, g):
+    """Row d of F = sum_i y_i grad L_i^T at Gauss point q: (F[d, 0], F[d, 1], F[d, 2]); g (4, 3) the corner gradients."""
+    y0 = _ysum(xa, 0, q, d)
+    y1 = _ysum(xa, 1, q, d)
+    y2 = _ysum(xa, 2, q, d)
+    y3 = _ysum(xa, 3, q, d)
+    return (y0 * g[0, 0] + y1 * g[1, 0] + y2 * g[2, 0] + y3 * g[3, 0],
+            y0 * g[0, 1] + y1 * g[1, 1] + y2 * g[2, 1] + y3 * g[3, 1],
+            y0 * g[0, 2] + y1 * g[1, 2] + y2 * g[2, 2] + y3 * g[3, 2])
+
+
 @njit(nogil=True, cache=True, fastmath={"contract"})
+def _chunk_forces(lo, hi, nodes, corner_grads, weights, C, lame, isotropic, beta, x, v, buf, strain_out):
+    """Add the elastic forces of elements lo..hi-1 into buf (n, 3) (kept zeroed by the caller); return the peak strain.
+
+    Each element's Voigt strain at its Gauss point of largest strain magnitude goes to strain_out;
+    the peak is the largest magnitude, NaN counted as inf. The point's tensors are scalars (in
+    registers), not scratch arrays, which the stores into buf would otherwise keep in memory.
+    """
+    xa = np.empty((10, 3))
+    va = np.empty((10, 3))
+    g = np.empty((4, 3))
+    peak = 0.0
+    for e in range(lo, hi):
+        for a in range(10):
+            k = nodes[e, a]
+            for d in range(3):
+                xa[a, d] = x[k, d]
+                va[a, d] = v[k, d]
+        for a in range(4):
+            for d in range(3):
+                g[a, d] = corner_grads[e, a, d]
+        best = -1.0
+        for q in range(4):
+            f00, f01, f02 = _grad(xa, q, 0, g)
+            f10, f11, f12 = _grad(xa, q, 1, g)
+            f20, f21, f22 = _grad(xa, q, 2, g)
+            d00, d01, d02 = _grad(va, q, 0, g)
+            d10, d11, d12 = _grad(va, q, 1, g)
+            d20, d21, d22 = _grad(va, q, 2, g)
+            # Green strain (Voigt, engineering shear) and its rate 0.5 (Fd^T F + F^T Fd)
+            e0 = 0.5 * (f00 * f00 + f10 * f10 + f20 * f20 - 1.0)
+            e1 = 0.5 * (f01 * f01 + f11 * f11 + f21 * f21 - 1.0)
+            e2 = 0.5 * (f02 * f02 + f12 * f12 + f22 * f22 - 1.0)
+            e3 = f01 * f02 + f11 * f12 + f21 * f22
+            e4 = f00 * f02 + f10 * f12 + f20 * f22
+            e5 = f00 * f01 + f10 * f11 + f20 * f21
+            r0 = d00 * f00 + d10 * f10 + d20 * f20
+            r1 = d01 * f01 + d11 * f11 + d21 * f21
+            r2 = d02 * f02 + d12 * f12 + d22 * f22
+            r3 = d01 * f02 + d11 * f12 + d21 * f22 + f01 * d02 + f11 * d12 + f21 * d22
+            r4 = d00 * f02 + d10 * f12 + d20 * f22 + f00 * d02 + f10 * d12 + f20 * d22
+            r5 = d00 * f01 + d10 * f11 + d20 * f21 + f00 * d01 + f10 * d11 + f20 * d21
+            mag = max(abs(e0), abs(e1), abs(e2), abs(e3), abs(e4), abs(e5))
+            if not (e0 == e0 and e1 == e1 and e2 == e2 and e3 == e3 and e4 == e4 and e5 == e5):
+                mag = np.inf
+            if mag > best:
+                best = mag
+                strain_out[e, 0] = e0
+                strain_out[e, 1] = e1
+                strain_out[e, 2] = e2
+                strain_out[e, 3] = e3
+                strain_out[e, 4] = e4
+                strain_out[e, 5] = e5
+            s0 = e0 + beta * r0
+            s1 = e1 + beta * r1
+            s2 = e2 + beta * r2
+            s3 = e3 + beta * r3
+            s4 = e4 + beta * r4
+            s5 = e5 + beta * r5
+            # S = C s (Voigt: xx, yy, zz, yz, xz, xy)
+            if isotropic[e]:
+                lam = lame[e, q, 0]
+                mu = lame[e, q, 1]
+                tr = lam * (s0 + s1 + s2)
+                S00 = tr + 2.0 * mu * s0
+                S11 = tr + 2.0 * mu * s1
+                S22 = tr + 2.0 * mu * s2
+                S12 = mu * s3
+                S02 = mu * s4
+                S01 = mu * s5
+            else:
+                c = C[e, q]
+                S00 = c[0, 0] * s0 + c[0, 1] * s1 + c[0, 2] * s2 + c[0, 3] * s3 + c[0, 4] * s4 + c[0, 5] * s5
+                S11 = c[1, 0] * s0 + c[1, 1] * s1 + c[1, 2] * s2 + c[1, 3] * s3 + c[1, 4] * s4 + c[1, 5] * s5
+                S22 = c[2, 0] * s0 + c[2, 1] * s1 + c[2, 2] * s2 + c[2, 3] * s3 + c[2, 4] * s4 + c[2, 5] * s5
+                S12 = c[3, 0] * s0 + c[3, 1] * s1 + c[3, 2] * s2 + c[3, 3] * s3 + c[3, 4] * s4 + c[3, 5] * s5
+                S02 = c[4, 0] * s0 + c[4, 1] * s1 + c[4, 2] * s2 + c[4, 3] * s3 + c[4, 4] * s4 + c[4, 5] * s5
+                S01 = c[5, 0] * s0 + c[5, 1] * s1 + c[5, 2] * s2 + c[5, 3] * s3 + c[5, 4] * s4 + c[5, 5] * s5
+            # P = w F S; z_i = P grad L_i; a node's force is minus its share of the z_i (the corner sums' transpose)
+            w = weights[e, q]
+            p00 = w * (f00 * S00 + f01 * S01 + f02 * S02)
+            p01 = w * (f00 * S01 + f01 * S11 + f02 * S12)
+            p02 = w * (f00 * S02 + f01 * S12 + f02 * S22)
+            p10 = w * (f10 * S00 + f11 * S01 + f12 * S02)
+            p11 = w * (f10 * S01 + f11 * S11 + f12 * S12)
+            p12 = w * (f10 * S02 + f11 * S12 + f12 * S22)
+            p20 = w * (f20 * S00 + f21 * S01 + f22 * S02)
+            p21 = w * (f20 * S01 + f21 * S11 + f22 * S12)
+            p22 = w * (f20 * S02 + f21 * S12 + f22 * S22)
+            for i in range(4):
+                zx = p00 * g[i, 0] + p01 * g[i, 1] + p02 * g[i, 2]
+                zy = p10 * g[i, 0] + p11 * g[i, 1] + p12 * g[i, 2]
+                zz = p20 * g[i, 0] + p21 * g[i, 1] + p22 * g[i, 2]
+                ci = 4.0 * (_GA if i == q else _GB) - 1.0
+                k = nodes[e, i]
+                buf[k, 0] -= ci * zx
+                buf[k, 1] -= ci * zy
+                buf[k, 2] -= ci * zz
+                for j in range(4):
+                    if j != i:
+                        lj = 4.0 * (_GA if j == q else _GB)
+                        k = nodes[e, MIDPOINT[i, j]]
+                        buf[k, 0] -= lj * zx
+                        buf[k, 1] -= lj * zy
+                        buf[k, 2] -= lj * zz
+        if not (best <= peak):
+            peak = best if best == best else np.inf
+    return peak
+
+
+@njit(nogil=True, cache=True)
+def _step_vertices(lo, hi, dt, fbuf, f_ext, x, v, inv_mass, free, gravity, mass_damping, ground_z, friction,
+                   use_ground):
+    """Reduce the chunk buffers of vertices lo..hi-1 in chunk order (zeroing them) and take a symplectic Euler step."""
+    for i in range(lo, hi):
+        f0 = f_ext[i, 0]
+        f1 = f_ext[i, 1]
+        f2 = f_ext[i, 2]
+        for c in range(fbuf.shape[0]):
+            f0 += fbuf[c, i, 0]
+            f1 += fbuf[c, i, 1]
+            f2 += fbuf[c, i, 2]
+            fbuf[c, i, 0] = 0.0
+            fbuf[c, i, 1] = 0.0
+            fbuf[c, i, 2] = 0.0
+        if not free[i]:
+            continue
+        im = inv_mass[i]
+        v[i, 0] += dt * (f0 * im + gravity[0] - mass_damping * v[i, 0])
+        v[i, 1] += dt * (f1 * im + gravity[1] - mass_damping * v[i, 1])
+        v[i, 2] += dt * (f2 * im + gravity[2] - mass_damping * v[i, 2])
+        if use_ground and x[i, 2] + dt * v[i, 2] < ground_z:
+            # as the linear kernel: the normal impulse that lands the vertex on the plane, Coulomb friction
+            dvn = (ground_z - x[i, 2]) / dt - v[i, 2]
+            v[i, 2] += dvn
+            vt = np.sqrt(v[i, 0] ** 2 + v[i, 1] ** 2)
+            if vt > 0.0:
+                scale = max(0.0, 1.0 - friction * abs(dvn) / vt)
+                v[i, 0] *= scale
+                v[i, 1] *= scale
+        for d in range(3):
+            x[i, d] += dt * v[i, d]
+
+
+@njit(nogil=True, parallel=True, cache=True)
 def advance(n_sub, dt, nodes, corner_grads, weights, C, lame, isotropic, beta, x, v, f_ext, inv_mass, free, gravity,
-            mass_damping, ground_z, friction, use_ground, f, strain_out, strain_limit):
+            mass_damping, ground_z, friction, use_ground, fbuf, strain_out, strain_limit, threads):
     """Step ``n_sub`` substeps of ``dt`` seconds of symplectic Euler with T10 elastic forces, in place.
 
     nodes (nE, 10), corner_grads (nE, 4, 3), weights (nE, 4), C (nE, 4, 6, 6), lame (nE, 4, 2) and
     isotropic (nE,) as in :class:`QuadraticElements`; beta [s] Kelvin-Voigt. x, v (n, 3) [m, m/s]
     compact positions and velocities; f_ext (n, 3) [N] external forces; inv_mass (n,) [1/kg]; free
     (n,) bool; gravity (3,) [m/s^2]; mass_damping [1/s]; ground contact as the linear kernel's (a
-    plane at ``ground_z`` [m] with Coulomb ``friction``); f (n, 3) scratch. strain_out (nE, 6)
-    receives each element's Voigt strain at its Gauss point of largest strain magnitude, at the
-    last substep's forces. Returns ``(substeps_done, max_strain)``: fewer than ``n_sub`` when a
-    strain component exceeded ``strain_limit`` or was NaN (the guard), the state then holding the
-    last good substep (the forces that tripped it are not applied).
+    plane at ``ground_z`` [m] with Coulomb ``friction``). fbuf (K, n, 3) zero on entry (and left
+    zero): each of K fixed chunks of elements sums its forces into its own buffer, reduced in
+    chunk order, so the bits do not depend on ``threads`` (numba threads; more than one runs the
+    chunks, then the vertices, in parallel). strain_out (nE, 6) receives each element's Voigt
+    strain at its Gauss point of largest strain magnitude, at the last substep's forces. Returns
+    ``(substeps_done, max_strain)``: fewer than ``n_sub`` when a strain component exceeded
+    ``strain_limit`` or was NaN (the guard), the state then holding the last good substep (the
+    forces that tripped it are not applied, the buffers cleared).
     """
     n_el = nodes.shape[0]
     n = x.shape[0]
-    xa = np.empty((10, 3))
-    va = np.empty((10, 3))
-    y = np.empty((4, 3))
-    yd = np.empty((4, 3))
-    z = np.empty((4, 3))
-    F = np.empty((3, 3))
-    Fd = np.empty((3, 3))
-    E = np.empty(6)
-    Ed = np.empty(6)
-    S = np.empty((3, 3))
+    K = fbuf.shape[0]
+    chunk_peak = np.empty(K)
     peak = 0.0
     for s in range(n_sub):
-        for i in range(n):
-            for d in range(3):
-                f[i, d] = f_ext[i, d]
+        if threads > 1:
+            for c in prange(K):
+                chunk_peak[c] = _chunk_forces((n_el * c) // K, (n_el * (c + 1)) // K, nodes, corner_grads, weights,
+                                              C, lame, isotropic, beta, x, v, fbuf[c], strain_out)
+        else:
+            for c in range(K):
+                chunk_peak[c] = _chunk_forces((n_el * c) // K, (n_el * (c + 1)) // K, nodes, corner_grads, weights,
+                                              C, lame, isotropic, beta, x, v, fbuf[c], strain_out)
         peak = 0.0
-        for e in range(n_el):
-            for a in range(10):
-                k = nodes[e, a]
-                for d in range(3):
-                    xa[a, d] = x[k, d]
-                    va[a, d] = v[k, d]
-            best = -1.0
-            for q in range(4):
-                _corner_sums(xa, q, y)
-                _corner_sums(va, q, yd)
-                for i in range(3):
-                    for j in range(3):
-                        F[i, j] = (y[0, i] * corner_grads[e, 0, j] + y[1, i] * corner_grads[e, 1, j]
-                                   + y[2, i] * corner_grads[e, 2, j] + y[3, i] * corner_grads[e, 3, j])
-                        Fd[i, j] = (yd[0, i] * corner_grads[e, 0, j] + yd[1, i] * corner_grads[e, 1, j]
-                                    + yd[2, i] * corner_grads[e, 2, j] + yd[3, i] * corner_grads[e, 3, j])
-                _green(F, Fd, E, Ed)
-                mag = _largest_abs(E)
-                if mag > best:
-                    best = mag
-                    for r in range(6):
-                        strain_out[e, r] = E[r]
-                # S = C (E + beta dE/dt), symmetric 3x3 from Voigt (engineering shear)
-                if isotropic[e]:
-                    lam = lame[e, q, 0]
-                    mu = lame[e, q, 1]
-                    tr = lam * (E[0] + E[1] + E[2] + beta * (Ed[0] + Ed[1] + Ed[2]))
-                    for r in range(6):
-                        sr = E[r] + beta * Ed[r]
-                        val = tr + 2.0 * mu * sr if r < 3 else mu * sr
-                        S[VOIGT_I[r], VOIGT_J[r]] = val
-                        S[VOIGT_J[r], VOIGT_I[r]] = val
-                else:
-                    for r in range(6):
-                        acc = 0.0
-                        for c6 in range(6):
-                            acc += C[e, q, r, c6] * (E[c6] + beta * Ed[c6])
-                        S[VOIGT_I[r], VOIGT_J[r]] = acc
-                        S[VOIGT_J[r], VOIGT_I[r]] = acc
-                # z_i = P grad L_i with P = F S; a node's force is -w P grad N_a, by the same sums
-                w = weights[e, q]
-                for i in range(4):
-                    g0 = corner_grads[e, i, 0]
-                    g1 = corner_grads[e, i, 1]
-                    g2 = corner_grads[e, i, 2]
-                    s0 = S[0, 0] * g0 + S[0, 1] * g1 + S[0, 2] * g2
-                    s1 = S[1, 0] * g0 + S[1, 1] * g1 + S[1, 2] * g2
-                    s2 = S[2, 0] * g0 + S[2, 1] * g1 + S[2, 2] * g2
-                    for d in range(3):
-                        z[i, d] = w * (F[d, 0] * s0 + F[d, 1] * s1 + F[d, 2] * s2)
-                for i in range(4):
-                    ci = 4.0 * (_GA if i == q else _GB) - 1.0
-                    k = nodes[e, i]
-                    for d in range(3):
-                        f[k, d] -= ci * z[i, d]
-                for i in range(4):
-                    for j in range(i + 1, 4):
-                        li = 4.0 * (_GA if i == q else _GB)
-                        lj = 4.0 * (_GA if j == q else _GB)
-                        k = nodes[e, MIDPOINT[i, j]]
-                        for d in range(3):
-                            f[k, d] -= lj * z[i, d] + li * z[j, d]
-            if not (best <= peak):
-                peak = best if best == best else np.inf
+        for c in range(K):
+            p = chunk_peak[c]
+            if not (p <= peak):
+                peak = p if p == p else np.inf
         if not (peak <= strain_limit):
+            for c in range(K):
+                for i in range(n):
+                    for d in range(3):
+                        fbuf[c, i, d] = 0.0
             return s, peak
-        for i in range(n):
-            if not free[i]:
-                continue
-            im = inv_mass[i]
-            for d in range(3):
-                v[i, d] += dt * (f[i, d] * im + gravity[d] - mass_damping * v[i, d])
-            if use_ground and x[i, 2] + dt * v[i, 2] < ground_z:
-                # as the linear kernel: the normal impulse that lands the vertex on the plane, Coulomb friction
-                dvn = (ground_z - x[i, 2]) / dt - v[i, 2]
-                v[i, 2] += dvn
-                vt = np.sqrt(v[i, 0] ** 2 + v[i, 1] ** 2)
-                if vt > 0.0:
-                    scale = max(0.0, 1.0 - friction * abs(dvn) / vt)
-                    v[i, 0] *= scale
-                    v[i, 1] *= scale
-            for d in range(3):
-                x[i, d] += dt * v[i, d]
+        if threads > 1:
+            for c in prange(K):
+                _step_vertices((n * c) // K, (n * (c + 1)) // K, dt, fbuf, f_ext, x, v, inv_mass, free, gravity,
+                               mass_damping, ground_z, friction, use_ground)
+        else:
+            _step_vertices(0, n, dt, fbuf, f_ext, x, v, inv_mass, free, gravity, mass_damping, ground_z, friction,
+                           use_ground)
     return n_sub, peak
+
+
+def elastic_forces(elements, x, v=None, beta=0.0):
+    """Elastic (and Kelvin-Voigt, ``beta`` [s]) forces (n, 3) [N] of the elements at positions x and velocities v (n, 3)."""
+    x = np.ascontiguousarray(x, dtype=np.float64)
+    v = np.zeros_like(x) if v is None else np.ascontiguousarray(v, dtype=np.float64)
+    out = np.zeros_like(x)
+    el = elements
+    _chunk_forces(0, len(el.nodes), el.nodes, el.corner_grads, el.weights, el.C, el.lame, el.isotropic, float(beta),
+                  x, v, out, np.zeros((len(el.nodes), 6)))
+    return out
 
 
 @njit(nogil=True, cache=True)

@@ -488,19 +488,49 @@ class Simulator:
         Returns ``(substeps done, tet updates, seconds)``. Slices start on steps of the slowest
         class, so the result is bitwise that of one call whatever the slicing.
         """
-        if self._elements is not None:
-            return self._advance_quadratic(n_sub, dt, f_ext)
         lay = self.layout
-        cap = numba.get_num_threads()
-        policy = self.thread_policy
-        period = 1 << (len(lay.rate_offsets) - 2)
-        policy.begin_frame(n_sub, period, cap, kernels.can_use_threads(len(lay.front_tets), len(lay.active)))
-        done = updates = 0
-        seconds = 0.0
+        el = self._elements
+        if el is not None:  # quadratic elements: one rate; an update is one Gauss point's evaluation
+            cfg = self.config
+
+            def call(n, threads):
+                k, _ = quadratic.advance(n, dt, el.nodes, el.corner_grads, el.weights, el.C, el.lame, el.isotropic,
+                                         cfg.kelvin_voigt, self._x, self._v, f_ext, lay.inv_mass, lay.free,
+                                         cfg.gravity, cfg.mass_damping, self.ground_z, cfg.friction,
+                                         cfg.ground_enabled, self._fbuf, self._element_strain, cfg.strain_limit,
+                                         threads)
+                return k, 4 * len(el.element_tets) * int(k)
+
+            try:
+                return self._sliced(n_sub, 1, kernels.can_use_threads(4 * len(el.element_tets), len(lay.active)),
+                                    call)
+            finally:
+                self._strain[:] = self._element_strain[self._child_element]
         # the kernel's vertex state (displacements) lives through the frame's slices: x is
         # written out from it after each, and a slice never re-reads it (that would round)
         args = self.explicit_kernel_arguments(n_sub, dt, f_ext=f_ext, own=True)
         kernels.pack_state(lay.rest, self._x, self._v, args["state"])
+
+        def call(n, threads):
+            args["n_sub"], args["threads"] = n, threads
+            # the kernel's peak strain includes earlier firings; the frame reports each tet's last
+            k, _ = kernels.advance(*args.values())
+            return k, self._tet_updates(k)
+
+        return self._sliced(n_sub, 1 << (len(lay.rate_offsets) - 2),
+                            kernels.can_use_threads(len(lay.front_tets), len(lay.active)), call)
+
+    def _sliced(self, n_sub, period, can_thread, call):
+        """Run ``call(substeps, threads) -> (done, updates)`` over the slices of a frame the thread policy picks.
+
+        ``period``: slices start on multiples of it (the slowest rate class's step); ``can_thread``:
+        whether the front may use more than one thread. Returns ``(done, updates, seconds)``.
+        """
+        cap = numba.get_num_threads()
+        policy = self.thread_policy
+        policy.begin_frame(n_sub, period, cap, can_thread)
+        done = updates = 0
+        seconds = 0.0
         try:
             while True:
                 part = policy.next_slice()
@@ -508,12 +538,9 @@ class Simulator:
                     break
                 n, threads = part
                 numba.set_num_threads(threads)
-                args["n_sub"], args["threads"] = n, threads
                 t0 = time.perf_counter()
-                # the kernel's peak strain includes earlier firings; the frame reports each tet's last
-                k, _ = kernels.advance(*args.values())
+                k, u = call(n, threads)
                 elapsed = time.perf_counter() - t0
-                u = self._tet_updates(k)
                 policy.record(threads, elapsed, u)
                 done += k
                 updates += u
@@ -524,23 +551,6 @@ class Simulator:
             numba.set_num_threads(cap)
         policy.end_frame()
         return done, updates, seconds
-
-    def _advance_quadratic(self, n_sub, dt, f_ext):
-        """Step ``n_sub`` substeps of ``dt`` seconds with the quadratic elements (:func:`quadratic.advance`).
-
-        Returns ``(substeps done, tet updates, seconds)`` like :meth:`_advance`; an update is one
-        Gauss point's evaluation (four an element and substep). One thread: the thread policy is
-        not asked.
-        """
-        el, lay, cfg = self._elements, self.layout, self.config
-        t0 = time.perf_counter()
-        done, _ = quadratic.advance(n_sub, dt, el.nodes, el.corner_grads, el.weights, el.C, el.lame, el.isotropic,
-                                    cfg.kelvin_voigt, self._x, self._v, f_ext, lay.inv_mass, lay.free, cfg.gravity,
-                                    cfg.mass_damping, self.ground_z, cfg.friction, cfg.ground_enabled, self._f,
-                                    self._element_strain, cfg.strain_limit)
-        seconds = time.perf_counter() - t0
-        self._strain[:] = self._element_strain[self._child_element]
-        return int(done), 4 * len(el.element_tets) * int(done), seconds
 
     def _advance_implicit(self, n_sub, dt, f_ext):
         """Step ``n_sub`` backward-Euler steps of ``dt`` seconds (:mod:`~tet_adaptive_ros.sim.implicit`).
