@@ -55,6 +55,7 @@ import numpy as np
 from numba import njit, prange
 
 from .kernels import N_CHUNKS, _chunk_bounds, _nan_inf, cached_in_index, chunk_vertex_ranges
+from .loads import ground_contact
 
 #: a pass over fewer front tets than this runs on the calling thread (the same chunks, so the
 #: same bits): a CG iteration is two fork/joins, and on a machine whose other core is busy a
@@ -589,14 +590,9 @@ def implicit_advance(n_steps, h, local_tets, tet_mat, B, vol, C, Ciso, iso, beta
                 v1[i, d] = v[i, d] + dv[i, d] if free[i] else 0.0
         if use_ground:  # post-solve projection, as on the explicit path
             for i in range(n):
-                if free[i] and x[i, 2] + h * v1[i, 2] < ground_z:
-                    dvn = (ground_z - x[i, 2]) / h - v1[i, 2]
-                    v1[i, 2] += dvn
-                    vt = np.sqrt(v1[i, 0] ** 2 + v1[i, 1] ** 2)
-                    if vt > 0.0:
-                        scale = max(0.0, 1.0 - friction * abs(dvn) / vt)
-                        v1[i, 0] *= scale
-                        v1[i, 1] *= scale
+                if free[i]:
+                    v1[i, 0], v1[i, 1], v1[i, 2] = ground_contact(x[i, 2], v1[i, 0], v1[i, 1], v1[i, 2], h, ground_z,
+                                                                  friction)
         for i in range(n):
             if free[i]:
                 for d in range(3):

@@ -6,6 +6,25 @@ import numpy as np
 from numba import njit
 
 
+@njit(nogil=True, cache=True, inline="always")
+def ground_contact(z, vx, vy, vz, h, ground_z, friction):
+    """Velocity (vx, vy, vz) [m/s] of a vertex at height z [m] after ground contact over a step of h [s].
+
+    Where the step would take it below the plane ``ground_z``, the normal impulse that lands it
+    on the plane, and Coulomb ``friction`` from that impulse on the tangential velocity; else
+    the velocity as it is. Scalars in and out (no arrays: inlined into the integrators' loops).
+    """
+    if z + h * vz < ground_z:
+        dvn = (ground_z - z) / h - vz
+        vz += dvn
+        vt = np.sqrt(vx * vx + vy * vy)
+        if vt > 0.0:
+            scale = max(0.0, 1.0 - friction * abs(dvn) / vt)
+            vx *= scale
+            vy *= scale
+    return vx, vy, vz
+
+
 def fixed_mask(rest_positions, fixed_specs):
     """(V,) bool of the pool vertices held at their rest position by any fixed region."""
     mask = np.zeros(len(rest_positions), dtype=bool)

@@ -27,6 +27,7 @@ import numpy as np
 from numba import njit, prange
 
 from ..tree import LOCAL_EDGES
+from .loads import ground_contact
 
 #: the symmetric 4-point rule on a tet (exact for quadratics): barycentric points (4, 4), equal weights
 _GA, _GB = 0.5854101966249685, 0.1381966011250105
@@ -401,15 +402,8 @@ def _step_vertices(lo, hi, dt, fbuf, f_ext, x, v, inv_mass, free, gravity, mass_
         v[i, 0] += dt * (f0 * im + gravity[0] - mass_damping * v[i, 0])
         v[i, 1] += dt * (f1 * im + gravity[1] - mass_damping * v[i, 1])
         v[i, 2] += dt * (f2 * im + gravity[2] - mass_damping * v[i, 2])
-        if use_ground and x[i, 2] + dt * v[i, 2] < ground_z:
-            # as the linear kernel: the normal impulse that lands the vertex on the plane, Coulomb friction
-            dvn = (ground_z - x[i, 2]) / dt - v[i, 2]
-            v[i, 2] += dvn
-            vt = np.sqrt(v[i, 0] ** 2 + v[i, 1] ** 2)
-            if vt > 0.0:
-                scale = max(0.0, 1.0 - friction * abs(dvn) / vt)
-                v[i, 0] *= scale
-                v[i, 1] *= scale
+        if use_ground:
+            v[i, 0], v[i, 1], v[i, 2] = ground_contact(x[i, 2], v[i, 0], v[i, 1], v[i, 2], dt, ground_z, friction)
         for d in range(3):
             x[i, d] += dt * v[i, d]
 
