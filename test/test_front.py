@@ -4,6 +4,8 @@ import numpy as np
 import pytest
 
 from test_sim import box_tree
+from test_static import bar_tree
+from tet_adaptive_ros.sim import Simulator, sim_config_from_dict
 from tet_adaptive_ros.sim import front as F
 from tet_adaptive_ros.sim.model import build_model
 
@@ -438,3 +440,24 @@ def test_layout_strain_gives_tet_strain(layered_bar):
         pos[rng.integers(V)] = np.nan
         got = F.layout_strain(m, lay, np.take(pos, lay.active, axis=0))
         np.testing.assert_array_equal(got, F.tet_strain(m, lay.front_tets, pos))
+
+
+def test_a_fixed_vertex_never_hangs_and_stays_at_rest():
+    """A front whose fixed region ends inside a coarse tet's edge: the fixed midpoint does not hang, nor move."""
+    tree = bar_tree(0.3)
+    X = tree.rest_positions
+    fixed = [{"box": {"min": [-1, -1, -1], "max": [0.03, 1, 1]}}]   # the wall and the first cell's midpoints
+    sim = Simulator(tree, sim_config_from_dict({"mode": "level", "level": 0, "fixed": fixed,
+                                                "gravity": [0.0, 0.0, -9.81]}))
+    level0 = np.arange(tree.level_offsets[0], tree.level_offsets[1])
+    first = level0[X[tree.tets[level0]][:, :, 0].max(axis=1) < 0.051]           # the tets of the first cell
+    front = np.concatenate([np.setdiff1d(level0, first[:1]), tree.tet_children[first[0]]])
+    sim.set_front(front)
+    lay = sim.layout
+    assert len(lay.hang) and not sim.fixed[lay.active[lay.hang]].any()
+    held = lay.active[lay.fixed]
+    assert (X[held, 0] > 0.02).any()                                              # midpoints beside a free end
+    for _ in range(30):
+        sim.step(1.0 / 60.0)
+    x = sim.vertex_positions()
+    assert np.array_equal(x[held], X[held]) and (np.abs(x - X).max() > 1e-5)

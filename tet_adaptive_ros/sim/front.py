@@ -404,6 +404,12 @@ def build_layout(model: SimModel, front_tets, fixed_mask, rate=None) -> FrontLay
                                       tree.vertex_parent_edge, model.lumped_mass, model.rest_shape)
     if broken:  # cannot happen for a valid cut; a broken front must not go unnoticed
         raise RuntimeError("hanging vertex whose edge ends are not on the front")
+    # a fixed vertex never hangs: it stays at rest, and the coarser tet's edge beside it (a free
+    # end moving) is not bent onto it; else the constraint moves it with that end (the liver's held
+    # top, 0.3 mm) and it stays off rest once it no longer hangs
+    held = np.asarray(fixed_mask, dtype=bool)[active[hang]]
+    if held.any():
+        hang, hang_a, hang_b = hang[~held], hang_a[~held], hang_b[~held]
     fixed, free, inv_mass, rest = _vertex_arrays(active, hang, mass, np.ascontiguousarray(fixed_mask, dtype=np.bool_),
                                                  model.rest_positions)
     return FrontLayout(front_tets=front_tets, rate_offsets=rate_offsets, vert_offsets=vert_offsets,

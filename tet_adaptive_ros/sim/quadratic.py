@@ -218,40 +218,13 @@ def _green(F, Fd, E, Ed):
             Ed[r] = cd
 
 
-@njit(nogil=True, cache=True, inline="always")
-def _largest_abs(E):
-    """Largest |component| of E (6,), NaN counted as inf."""
-    m = 0.0
-    for r in range(6):
-        a = abs(E[r])
-        if a != a:
-            return np.inf
-        m = a if a > m else m
-    return m
-
-
 @njit(nogil=True, cache=True, fastmath={"contract"}, inline="always")
-def _corner_sums(xa, q, y):
-    """Fill y (4, 3) so that F = sum_i y_i grad L_i^T at Gauss point q, from the nodes' values xa (10, 3).
+def _ysum(xa, i, q, d):
+    """Component d of y_i at Gauss point q, from the nodes' values xa (10, 3): F = sum_i y_i grad L_i^T.
 
     With ``L`` the point's barycentric coordinates, ``y_i = (4 L_i - 1) x_i + 4 sum_{j != i} L_j x_m(ij)``
     (the T10 gradients ``(4 L_i - 1) grad L_i`` and ``4 (L_j grad L_i + L_i grad L_j)`` gathered by corner).
     """
-    for i in range(4):
-        li = _GA if i == q else _GB
-        for d in range(3):
-            y[i, d] = (4.0 * li - 1.0) * xa[i, d]
-        for j in range(4):
-            if j != i:
-                lj = 4.0 * (_GA if j == q else _GB)
-                m = MIDPOINT[i, j]
-                for d in range(3):
-                    y[i, d] += lj * xa[m, d]
-
-
-@njit(nogil=True, cache=True, fastmath={"contract"}, inline="always")
-def _ysum(xa, i, q, d):
-    """Component d of y_i at Gauss point q (see :func:`_corner_sums`), from the nodes' values xa (10, 3)."""
     acc = (4.0 * (_GA if i == q else _GB) - 1.0) * xa[i, d]
     for j in range(4):
         if j != i:
@@ -261,7 +234,7 @@ def _ysum(xa, i, q, d):
 
 @njit(nogil=True, cache=True, fastmath={"contract"}, inline="always")
 def _grad(xa, q, d, g):
-    """Row d of F = sum_i y_i grad L_i^T at Gauss point q: (F[d, 0], F[d, 1], F[d, 2]); g (4, 3) the corner gradients."""
+    """Row d of F = sum_i y_i grad L_i^T at Gauss point q, (F[d, 0], F[d, 1], F[d, 2]); g (4, 3) corner gradients."""
     y0 = _ysum(xa, 0, q, d)
     y1 = _ysum(xa, 1, q, d)
     y2 = _ysum(xa, 2, q, d)
@@ -462,7 +435,7 @@ def advance(n_sub, dt, nodes, corner_grads, weights, C, lame, isotropic, beta, x
 
 
 def elastic_forces(elements, x, v=None, beta=0.0):
-    """Elastic (and Kelvin-Voigt, ``beta`` [s]) forces (n, 3) [N] of the elements at positions x and velocities v (n, 3)."""
+    """Elastic and Kelvin-Voigt (``beta`` [s]) forces (n, 3) [N] of the elements at positions x, velocities v (n, 3)."""
     x = np.ascontiguousarray(x, dtype=np.float64)
     v = np.zeros_like(x) if v is None else np.ascontiguousarray(v, dtype=np.float64)
     out = np.zeros_like(x)

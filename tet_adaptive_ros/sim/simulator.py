@@ -748,6 +748,11 @@ class Simulator:
                     self.positions[new[here]] += np.einsum("kij,kj->ki", F, detail[here])
         if kept.any():
             self._detail_ids, self._detail_values = offsets.drop(self._detail_ids, self._detail_values, new)
+        # a fixed vertex is held at rest whatever the front: on an edge with a free end its midpoint
+        # has moved (the liver's held top, where it meets the free body)
+        held = new[self.fixed[new]]
+        self.positions[held] = self.model.rest_positions[held]
+        self.velocities[held] = 0.0
 
     # ------------------------------------------------------------------ outputs
     def vertex_positions(self):
