@@ -69,6 +69,9 @@ def _layout_numpy(m, front_tets, fixed_mask, rate):
         mass[ends[k]] += 0.5 * mass[hang[k]]
         mass[hang[k]] = 0.0
     fixed = fixed_mask[active]
+    # a fixed vertex does not hang (its mass went to the edge ends all the same)
+    keep = ~fixed[hang]
+    hang, ends = hang[keep], ends[keep]
     is_hang = np.zeros(len(active), dtype=bool)
     is_hang[hang] = True
     free = ~is_hang & ~fixed
