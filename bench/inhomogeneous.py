@@ -121,7 +121,7 @@ def main(argv=None):
             variants["no gap rule"] = dict(adaptive, switching=dict(switching, max_bounds_gap=1e6))
         levels = list(range(0 if args.no_pinned else min(2, tree.n_levels - 1)))
         variants.update({f"level {level}": dict(base, mode="level", level=level) for level in levels})
-        quadratic = [] if args.no_pinned or args.no_quadratic else list(range(min(1, tree.n_levels - 1)))
+        quadratic = [0] if tree.n_levels > 1 and not (args.no_pinned or args.no_quadratic) else []
         variants.update({f"level {level} quadratic": dict(base, mode="level", level=level, element="quadratic")
                          for level in quadratic})
         full, res = paired_runs(model, base, {f"{name} {k}": v for k, v in variants.items()}, args.duration, RATE,

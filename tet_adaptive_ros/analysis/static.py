@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..sim.quadratic import (GAUSS4, barycentric_coordinates, barycentric_gradients, leaves_below, point_leaves,
-                             strain_matrix, t10_gradients)
+                             point_stiffness, strain_matrix, t10_gradients)
 
 __all__ = ["assemble", "critical_step", "linear_level", "quadratic_body_load", "quadratic_level", "static_solve",
            "strain_matrix", "t10_gradients", "barycentric_gradients"]
@@ -113,8 +113,7 @@ def _t10_stiffness(X, tets, C, corners, grads, vol, below, rule):
         points = np.einsum("qa,ead->eqd", GAUSS4, corners)
         weights = np.repeat(vol[:, None] / 4.0, 4, axis=1)
         Cq = C[point_leaves(X, tets, below, points)]
-    B = strain_matrix(t10_gradients(barycentric_coordinates(corners, points), grads))  # (E, Q, 6, 30)
-    return np.einsum("eq,eqai,eqab,eqbj->eij", weights, B, Cq, B, optimize=True)
+    return point_stiffness(weights, t10_gradients(barycentric_coordinates(corners, points), grads), Cq)
 
 
 def quadratic_body_load(tree, level, accel):

@@ -407,11 +407,11 @@ def build_layout(model: SimModel, front_tets, fixed_mask, rate=None) -> FrontLay
     # a fixed vertex never hangs: it stays at rest, and the coarser tet's edge beside it (a free
     # end moving) is not bent onto it; else the constraint moves it with that end (the liver's held
     # top, 0.3 mm) and it stays off rest once it no longer hangs
-    held = np.asarray(fixed_mask, dtype=bool)[active[hang]]
+    fixed_mask = np.ascontiguousarray(fixed_mask, dtype=np.bool_)
+    held = fixed_mask[active[hang]]
     if held.any():
         hang, hang_a, hang_b = hang[~held], hang_a[~held], hang_b[~held]
-    fixed, free, inv_mass, rest = _vertex_arrays(active, hang, mass, np.ascontiguousarray(fixed_mask, dtype=np.bool_),
-                                                 model.rest_positions)
+    fixed, free, inv_mass, rest = _vertex_arrays(active, hang, mass, fixed_mask, model.rest_positions)
     return FrontLayout(front_tets=front_tets, rate_offsets=rate_offsets, vert_offsets=vert_offsets,
                        vert_rate=vert_rate, active=active, local_of=local_of, local_tets=local_tets,
                        tet_mat=np.take(model.material_index, front_tets), rest=rest, rest_shape=rest_shape,

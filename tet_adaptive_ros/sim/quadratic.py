@@ -27,6 +27,7 @@ import numpy as np
 from numba import njit, prange
 
 from ..tree import LOCAL_EDGES
+from .kernels import _chunk_bounds
 from .loads import ground_contact
 
 #: the symmetric 4-point rule on a tet (exact for quadratics): barycentric points (4, 4), equal weights
@@ -165,22 +166,37 @@ def strain_matrix(grads):
     return B
 
 
+def point_stiffness(weights, grads, C):
+    """Small-strain stiffness (E, 3n, 3n) [N/m] of elements from their quadrature points.
+
+    weights (E, Q) [m^3], shape-function gradients (E, Q, n, 3) [1/m] and C (E, Q, 6, 6) [Pa] at
+    the points; dofs 3 a + d.
+    """
+    B = strain_matrix(grads)
+    return np.einsum("eq,eqai,eqab,eqbj->eij", weights, B, C, B, optimize=True)
+
+
 def element_stiffness(elements):
     """Small-strain stiffness (nE, 30, 30) [N/m] of each element at rest (dofs 3 a + d)."""
-    B = strain_matrix(elements.grads)
-    return np.einsum("eq,eqai,eqab,eqbj->eij", elements.weights, B, elements.C, B, optimize=True)
+    return point_stiffness(elements.weights, elements.grads, elements.C)
 
 
-def stable_steps(elements, kelvin_voigt, cfl):
-    """Largest stable step [s] (nE,) of each element on its own: ``cfl`` times its exact damped bound.
+def max_frequencies(elements):
+    """Highest angular frequency [rad/s] (nE,) of each element on its own, at rest.
 
     ``omega^2`` the largest eigenvalue of the element's stiffness over its own share of the lumped
-    masses (the element eigenvalue theorem puts the assembled bound at or above the smallest), then
-    the central-difference bound with Kelvin-Voigt damping of :func:`front.stable_steps`.
+    masses (the element eigenvalue theorem puts the assembled system's at or below the largest).
     """
     scale = 1.0 / np.sqrt(np.repeat(elements.node_mass, 3, axis=1))
     K = element_stiffness(elements) * scale[:, :, None] * scale[:, None, :]
-    omega = np.sqrt(np.linalg.eigvalsh(K)[:, -1])
+    return np.sqrt(np.linalg.eigvalsh(K)[:, -1])
+
+
+def stable_steps(omega, kelvin_voigt, cfl):
+    """Largest stable step [s] (nE,) of elements of highest frequencies omega (nE,) [rad/s]: ``cfl`` times the bound.
+
+    The central-difference bound with Kelvin-Voigt damping ``kelvin_voigt`` [s] of :func:`front.stable_steps`.
+    """
     zeta = 0.5 * kelvin_voigt * omega
     return cfl * (2.0 / omega) * (np.sqrt(1.0 + zeta * zeta) - zeta)
 
@@ -407,12 +423,14 @@ def advance(n_sub, dt, nodes, corner_grads, weights, C, lame, isotropic, beta, x
     for s in range(n_sub):
         if threads > 1:
             for c in prange(K):
-                chunk_peak[c] = _chunk_forces((n_el * c) // K, (n_el * (c + 1)) // K, nodes, corner_grads, weights,
-                                              C, lame, isotropic, beta, x, v, fbuf[c], strain_out)
+                lo, hi = _chunk_bounds(n_el, c, K)
+                chunk_peak[c] = _chunk_forces(lo, hi, nodes, corner_grads, weights, C, lame, isotropic, beta, x, v,
+                                              fbuf[c], strain_out)
         else:
             for c in range(K):
-                chunk_peak[c] = _chunk_forces((n_el * c) // K, (n_el * (c + 1)) // K, nodes, corner_grads, weights,
-                                              C, lame, isotropic, beta, x, v, fbuf[c], strain_out)
+                lo, hi = _chunk_bounds(n_el, c, K)
+                chunk_peak[c] = _chunk_forces(lo, hi, nodes, corner_grads, weights, C, lame, isotropic, beta, x, v,
+                                              fbuf[c], strain_out)
         peak = 0.0
         for c in range(K):
             p = chunk_peak[c]
@@ -426,8 +444,9 @@ def advance(n_sub, dt, nodes, corner_grads, weights, C, lame, isotropic, beta, x
             return s, peak
         if threads > 1:
             for c in prange(K):
-                _step_vertices((n * c) // K, (n * (c + 1)) // K, dt, fbuf, f_ext, x, v, inv_mass, free, gravity,
-                               mass_damping, ground_z, friction, use_ground)
+                lo, hi = _chunk_bounds(n, c, K)
+                _step_vertices(lo, hi, dt, fbuf, f_ext, x, v, inv_mass, free, gravity, mass_damping, ground_z,
+                               friction, use_ground)
         else:
             _step_vertices(0, n, dt, fbuf, f_ext, x, v, inv_mass, free, gravity, mass_damping, ground_z, friction,
                            use_ground)

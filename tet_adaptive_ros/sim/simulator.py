@@ -146,8 +146,15 @@ class Simulator:
         self._layout_implicit = self.config.integrator == "implicit"
         if self.config.element == "quadratic":  # one rate: the elements' own bound
             self.layout = lay = build_layout(self.model, front_tets, self.fixed, np.zeros(len(front_tets), np.int64))
-            self._elements = el = quadratic.build_elements(self.model, self.config.level, lay)
-            self._dt_max = float(quadratic.stable_steps(el, self.config.kelvin_voigt, self.config.cfl).min())
+            el = self._elements
+            # the front is pinned: a restore (warm_up's, every snapshot's) gives the same layout, whose
+            # elements and their frequencies (an eigenvalue problem each) need not be built again
+            if el is None or not np.array_equal(lay.local_of[self.model.tree.tet_fine_vertices[el.element_tets]],
+                                                el.nodes):
+                self._elements = el = quadratic.build_elements(self.model, self.config.level, lay)
+                self._element_omega = quadratic.max_frequencies(el)
+            self._dt_max = float(quadratic.stable_steps(self._element_omega, self.config.kelvin_voigt,
+                                                        self.config.cfl).min())
             self._element_strain = np.zeros((len(el.element_tets), 6))
             # the element row of each child on the layout, for the per-tet outputs
             self._child_element = self.model.tree.tet_parent[lay.front_tets] - el.element_tets[0]
