@@ -20,7 +20,9 @@ far outside the small strains the estimated coarse levels are for.)
 For each: the full-resolution run (the reference), the adaptive default, the adaptive default
 without the bounds-gap rule (``switching.max_bounds_gap`` 1e6: how the simulator behaved before
 issue 11), uniform levels 0 and 1, and level 0 as quadratic tets (``simulation.element:
-quadratic``, its ``pinned`` entry has ``"element": "quadratic"``). Errors are METHOD.md 4 (every
+quadratic``, its ``pinned`` entry has ``"element": "quadratic"``), and the adaptive front of
+quadratic elements (``adaptive_quadratic``: the default's switching with ``element: quadratic``).
+Errors are METHOD.md 4 (every
 finest-level vertex against the full run, over the box's longest edge, all frames); speed-ups are
 wall time of the full run over the run's, all runs of a body stepped interleaved, a frame of each in turn
 (``_common.run_interleaved``), so that the ratios are taken at the same moments of the machine.
@@ -97,7 +99,7 @@ def main(argv=None):
     ap.add_argument("--no-gap-rule-run", action="store_true", help="skip the run without the bounds-gap rule")
     ap.add_argument("--no-pinned", action="store_true", help="skip the pinned levels' runs")
     ap.add_argument("--no-quadratic", action="store_true",
-                    help="skip the pinned quadratic level 0 (simulation.element: quadratic)")
+                    help="skip the quadratic runs (pinned level 0 and adaptive, simulation.element: quadratic)")
     ap.add_argument("--replot", metavar="IN.json", help="only draw --png from an earlier --json file")
     args = parse_bench_args(ap, argv)
     if args.replot:
@@ -124,6 +126,8 @@ def main(argv=None):
         quadratic = [0] if tree.n_levels > 1 and not (args.no_pinned or args.no_quadratic) else []
         variants.update({f"level {level} quadratic": dict(base, mode="level", level=level, element="quadratic")
                          for level in quadratic})
+        if tree.n_levels > 1 and not args.no_quadratic:  # an adaptive front of quadratic elements from level 0
+            variants["adaptive quadratic"] = dict(adaptive, element="quadratic")
         full, res = paired_runs(model, base, {f"{name} {k}": v for k, v in variants.items()}, args.duration, RATE,
                                 embed, reuse=args.reuse_full)
         out = {"name": name, "levels": args.levels, "leaves": int(tree.level_offsets[-1] - tree.level_offsets[-2]),
@@ -134,6 +138,8 @@ def main(argv=None):
         out["pinned"] = [dict(level=level, **figures(full, res[f"{name} level {level}"])) for level in levels]
         out["pinned"] += [dict(level=level, element="quadratic",
                                **figures(full, res[f"{name} level {level} quadratic"])) for level in quadratic]
+        if f"{name} adaptive quadratic" in res:
+            out["adaptive_quadratic"] = figures(full, res[f"{name} adaptive quadratic"])
         out["full_seconds"] = float(full["wall"].sum())
         out["goals_met"] = bool(out["err_avg"] < 0.0025 and out["err_max"] < 0.01
                                 and all(out["err_max"] < p["err_max"] for p in out["pinned"]
@@ -152,6 +158,8 @@ def plot(outdir, results):
         runs = [("adaptive", r, "o")]
         if "without_gap_rule" in r:
             runs.append(("no gap rule", r["without_gap_rule"], "x"))
+        if "adaptive_quadratic" in r:
+            runs.append(("adaptive quadratic", r["adaptive_quadratic"], "D"))
         runs += [(f"level {p['level']}" + (" quadratic" if "element" in p else ""), p, "^" if "element" in p else "s")
                  for p in r["pinned"]]
         for label, f, marker in runs:

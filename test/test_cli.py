@@ -223,7 +223,8 @@ def test_run_scene_in_pinned_mode(tet_adaptive_exe, tmp_path):
     (["run", "/nonexistent/tree.npz"], 3, "no such tree file"),
     (["run", "{tree}", "--duration", "-1"], 2, "duration"),
     (["run", "{tree}", "--mode", "level", "--level", "7"], 2, "simulation.level: must be an integer in [0, 4], got 7"),
-    (["run", "{tree}", "--element", "quadratic"], 2, "simulation.element: quadratic elements need mode: level"),
+    (["run", "{tree}", "--mode", "finest", "--element", "quadratic"], 2,
+     "simulation.element: quadratic elements need mode: level or adaptive"),
     # said before any work: out of the schema's range (1e-4 Hz would step one 10000 s frame), shorter than a frame
     (["run", "{tree}", "--frame-rate", "1e-4"], 2, "--frame-rate: simulation.frame_rate: must be a number in "
                                                    "[0.001, 10000] (Hz), got 0.0001"),

@@ -8,6 +8,7 @@ import pytest
 from tet_adaptive_ros.analysis.static import quadratic_level, static_solve
 from tet_adaptive_ros.errors import InputError
 from tet_adaptive_ros.sim import Simulator, quadratic, sim_config_from_dict
+from tet_adaptive_ros.sim.front import front_index, front_owner
 from test_static import LENGTH, bar_tree
 
 WALL = [{"box": {"min": [-1, -1, -1], "max": [1e-9, 1, 1]}}]
@@ -78,7 +79,9 @@ def test_outputs_read_the_children(cantilever):
 
 
 @pytest.mark.parametrize("simulation, match", [
-    ({"mode": "adaptive", "element": "quadratic"}, "element: quadratic elements need mode: level"),
+    ({"mode": "finest", "element": "quadratic"}, "element: quadratic elements need mode: level or adaptive"),
+    ({"element": "quadratic", "switching": {"indicator": "residual"}}, "indicator residual is for linear tets"),
+    ({"element": "quadratic", "switching": {"stress_offset": True}}, "stress offsets are taken for linear"),
     ({"mode": "level", "element": "quadratic", "integrator": "implicit"}, "explicit integrator"),
 ])
 def test_refuses_what_it_does_not_do(simulation, match):
@@ -86,12 +89,77 @@ def test_refuses_what_it_does_not_do(simulation, match):
         sim_config_from_dict(simulation)
 
 
-def test_refuses_the_finest_level_and_set_front(cantilever):
+def test_refuses_the_finest_level_and_leaves_as_elements(cantilever):
     with pytest.raises(InputError, match="no finer vertices"):
         Simulator(cantilever, sim_config_from_dict(dict(PINNED, level=2)))
     sim = Simulator(cantilever, sim_config_from_dict(PINNED))
-    with pytest.raises(InputError, match="set_front"):
-        sim.set_front(sim.front_tets)
+    with pytest.raises(InputError, match="the leaves have none"):
+        sim.set_front(np.arange(cantilever.level_offsets[2], cantilever.level_offsets[3]))
+    with pytest.raises(InputError, match="exactly once"):
+        sim.set_front(sim.quadratic_elements.element_tets[:-1])
+
+
+def mixed_front(tree):
+    """Elements of levels 0 and 1: the first two level-0 tets refined (their children are elements)."""
+    level0 = np.arange(tree.level_offsets[0], tree.level_offsets[1])
+    return np.sort(np.concatenate([level0[2:], tree.tet_children[level0[:2]].ravel()]))
+
+
+def quadratic_field(X):
+    """Return positions (k, 3) of rest points X (k, 3) [m] under a smooth quadratic displacement field."""
+    x, y, z = X[:, 0], X[:, 1], X[:, 2]
+    return X + np.stack([0.3 * x * z + 0.1 * y * y, -0.2 * x * x + 0.4 * y * z, 0.5 * x * x - 0.3 * z * y + 0.01],
+                        axis=1)
+
+
+def test_a_mixed_front_holds_a_quadratic_field_without_gaps(cantilever):
+    """Hanging vertices sit on the coarse elements' quadratic faces: a quadratic field passes every level change.
+
+    Placed from the coarse side's nodes, each hanging vertex takes the field's exact value (the linear
+    layout's edge midpoints would miss it by the field's curvature), the elements' strains agree across
+    every face, and a coarsening candidate's children sit on its own field: all three exactly.
+    """
+    sim = Simulator(cantilever, sim_config_from_dict(dict(PINNED, mode="adaptive")))
+    tree = cantilever
+    sim.set_front(mixed_front(tree))
+    el, lay = sim.quadratic_elements, sim.layout
+    assert sorted(np.unique(tree.tet_level[el.element_tets])) == [0, 1] and len(lay.hang) > 0
+    exact = quadratic_field(lay.rest)
+    x, v = exact.copy(), np.zeros_like(exact)
+    x[lay.hang] = 0.0
+    nodes, weights = quadratic.hanging_weights(sim.model, lay)
+    quadratic.place_hanging(x, v, lay.hang, nodes, weights)
+    np.testing.assert_allclose(x[lay.hang], exact[lay.hang], atol=1e-14)
+    linear = 0.5 * (exact[lay.hang_a] + exact[lay.hang_b])
+    assert np.abs(linear - exact[lay.hang]).max() > 1e-5  # the field is curved there
+    index = front_index(sim.model, el.element_tets)
+    owner = front_owner(sim.model, el.element_tets)
+    assert quadratic.face_jumps(sim.model, el, exact, owner, index.pos_of).max() < 1e-12
+    cubic = exact + 5.0 * lay.rest[:, :1] ** 3
+    assert quadratic.face_jumps(sim.model, el, cubic, owner, index.pos_of).max() > 1e-3
+    pool = quadratic_field(tree.rest_positions)
+    refined = tree.level_offsets[0] + np.arange(2)
+    assert quadratic.quadratic_bend(sim.model, refined, pool).max() < 1e-14
+    pool[:, 0] += 5.0 * tree.rest_positions[:, 0] ** 3
+    assert quadratic.quadratic_bend(sim.model, refined, pool).min() > 1e-6
+
+
+def test_refining_puts_new_vertices_on_the_field_and_keeps_momentum(cantilever):
+    """New nodes take the T10 field that held them (no jolt on refining); a mixed front keeps momentum."""
+    free = dict(PINNED, gravity=[0.0, 0.0, 0.0], damping={"kelvin_voigt": 0.0, "mass": 0.0})  # pinned: no switch
+    sim = Simulator(cantilever, sim_config_from_dict(free))
+    pool = quadratic_field(cantilever.rest_positions)
+    sim.set_state(positions=pool)
+    sim.set_front(mixed_front(cantilever))
+    np.testing.assert_allclose(sim.front_positions, pool[sim.layout.active], atol=1e-14)
+    rng = np.random.default_rng(5)
+    sim.set_state(positions=cantilever.rest_positions,
+                  velocities=0.05 * rng.standard_normal(cantilever.rest_positions.shape))
+    p0 = sim.momentum()
+    for _ in range(20):
+        st = sim.step(1.0 / 60.0)
+    assert st.hanging > 0 and st.tets_per_level == [22, 16, 0] and st.guard_events == 0
+    np.testing.assert_allclose(sim.momentum(), p0, atol=1e-12 * np.abs(p0).max() + 1e-15)
 
 
 def test_forces_are_minus_the_energy_gradient_at_large_deformation(cantilever):
@@ -123,7 +191,10 @@ def test_forces_are_minus_the_energy_gradient_at_large_deformation(cantilever):
 def test_same_bits_on_one_and_two_threads(cantilever):
     """Fixed element chunks, each with its own buffer, reduced in chunk order: the thread count changes no bit."""
     sim = Simulator(cantilever, sim_config_from_dict(dict(PINNED, fixed=WALL)))
+    sim.set_front(mixed_front(cantilever))  # with hanging vertices, whose forces pass to their nodes serially
     el, lay = sim.quadratic_elements, sim.layout
+    hang_nodes, hang_w = quadratic.hanging_weights(sim.model, lay)
+    assert len(lay.hang)
     rng = np.random.default_rng(3)
     x0 = lay.rest + 1e-3 * rng.standard_normal(lay.rest.shape)
     v0 = 0.01 * rng.standard_normal(lay.rest.shape)
@@ -133,7 +204,8 @@ def test_same_bits_on_one_and_two_threads(cantilever):
         fbuf = np.zeros((8,) + x.shape)
         done, _ = quadratic.advance(20, 1e-5, el.nodes, el.corner_grads, el.weights, el.C, el.lame, el.isotropic,
                                     1e-4, x, v, np.zeros_like(x), lay.inv_mass, lay.free, np.array([0.0, 0.0, -9.81]),
-                                    1.0, 0.0, 0.0, False, fbuf, np.zeros((len(el.nodes), 6)), 1.0, threads)
+                                    1.0, 0.0, 0.0, False, lay.hang, hang_nodes, hang_w, fbuf, np.zeros_like(x),
+                                    np.zeros((len(el.nodes), 6)), 1.0, threads)
         assert done == 20 and not fbuf.any()
         out.append((x, v))
     assert np.array_equal(out[0][0], out[1][0]) and np.array_equal(out[0][1], out[1][1])

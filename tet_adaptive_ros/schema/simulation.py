@@ -240,10 +240,10 @@ class Simulation(Strict):
         0, description="the pinned level (mode level) or the initial front (adaptive: held min_dwell frames before "
                        "it may coarsen, so that its first coarsening sees the body deformed)")
     element: Element = Field(
-        "linear", description="the tets of mode level: linear (constant strain, the tree's estimated C) or quadratic "
-                              "(10-node tets on the level's corners and edge midpoints, the C of the leaf under each "
-                              "of 4 Gauss points: they bend without the locking of linear tets; explicit integrator, "
-                              "one rate, not below the finest level)")
+        "linear", description="the front's tets: linear (constant strain, the tree's estimated C) or quadratic "
+                              "(10-node tets on a tet's corners and edge midpoints, the C of the leaf under each "
+                              "of 4 Gauss points: they bend without the locking of linear tets; modes level and "
+                              "adaptive, explicit integrator, one rate, down to the last level with finer vertices)")
     frame_rate: real(ge=1.0e-3, le=1.0e4, unit=U.Hz) = Field(60.0, description="frames per second (CLI, node)")
     duration: Optional[real(gt=0.0, le=1.0e7, unit=U.s)] = Field(
         None, description="a run length kept with the scene (not used by the simulator)")
@@ -274,11 +274,20 @@ class Simulation(Strict):
     @pd.root_validator(skip_on_failure=True)
     def _quadratic_is_pinned(cls, values):
         if values.get("element") == "quadratic":
-            if values.get("mode") != "level":
-                fail_at(("element",), f"quadratic elements need mode: level (got mode: {values.get('mode')}; "
-                                      "adaptive fronts of them are not built)")
+            if values.get("mode") == "finest":
+                fail_at(("element",), "quadratic elements need mode: level or adaptive (the leaves of mode finest "
+                                      "have no finer vertices for their edge midpoints)")
             if values["integrator"].type != "explicit":
                 fail_at(("element",), "quadratic elements need the explicit integrator")
+            switching = values["switching"]
+            if values.get("mode") == "adaptive" and switching.indicator != "strain":
+                fail_at(("switching", "indicator"), f"indicator {switching.indicator} is for linear tets: quadratic "
+                                                    "elements refine on their strain jumps across faces (strain)")
+            # on by default for linear tets, off for quadratic ones: refused only where asked for
+            if values.get("mode") == "adaptive" and switching.stress_offset and "stress_offset" in \
+                    switching.__fields_set__:
+                fail_at(("switching", "stress_offset"), "stress offsets are taken for linear coarse tets: not with "
+                                                        "quadratic elements")
         return values
 
     @pd.root_validator(skip_on_failure=True)

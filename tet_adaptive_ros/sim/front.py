@@ -16,6 +16,7 @@ from numba import njit
 from ..mesh.topology import tet_face_normals
 from ..tree import LOCAL_EDGES
 from .model import SimModel
+from .quadratic import quadratic_bend
 
 
 @dataclass
@@ -735,16 +736,18 @@ def _refine_flags(front_tets, out_of_range, indicator, level, size_weight, is_le
 
 @njit(nogil=True, cache=True)
 def _refine_pass(front_tets, eps, valid_range, q, pos_of, owner, face_neighbors, normals, modulus, traction, jumps,
-                 strain_floor, indicator, level, size_weight, is_leaf, gap, max_gap, T3, force, refine):
+                 strain_floor, indicator, level, size_weight, is_leaf, gap, max_gap, T3, force, refine, use_range):
     """Set refine (nF,) bool as :func:`update_front` does; return ``(scale, refined count)``.
 
     eps (nF, 6) the front's strains; with ``jumps`` the face jumps of the measure q (nF, 6) over
     ``scale`` (the largest measure, floored at strain_floor) are added to indicator (nF,) first
-    (:func:`_face_jump_indicator`), else indicator holds the residual. One call a frame: each
+    (:func:`_face_jump_indicator`), else indicator holds the residual; ``use_range`` False skips
+    the valid-range test (quadratic elements: it bounds the estimated C). One call a frame: each
     of the kernels it runs cost a dispatch and a few numpy steps around it.
     """
-    out_of_range = np.empty(front_tets.shape[0], dtype=np.bool_)
-    _out_of_range(eps, valid_range, front_tets, out_of_range)
+    out_of_range = np.zeros(front_tets.shape[0], dtype=np.bool_)
+    if use_range:
+        _out_of_range(eps, valid_range, front_tets, out_of_range)
     scale = 1.0
     if jumps:
         largest = _largest_magnitude(q, front_tets, modulus, traction)
@@ -758,13 +761,15 @@ def _refine_pass(front_tets, eps, valid_range, q, pos_of, owner, face_neighbors,
 
 @njit(nogil=True, cache=True)
 def _coarsen_pass(cand, kids, cand_range, fine, tets, Dm_inv, positions, eps_parent, q_parent, hysteresis, tet_level,
-                  size_weight, pos_of, indicator, q, modulus, traction, jumps, scale, limit, bend_limit, refine, gap,
-                  max_gap, refined_at, frame, min_dwell):
+                  size_weight, pos_of, indicator, q, modulus, traction, jumps, scale, limit, bend, bend_limit, refine,
+                  gap, max_gap, refined_at, frame, min_dwell):
     """Return the coarsening candidates cand (P,) that coarsen (k,) int32, by :func:`update_front`'s tests.
 
     eps_parent and q_parent (P, 6) are the parents' strains and measures, or no rows: the
     strains computed here and the measure the strain. indicator (nF,) is weighted; ``jumps``
-    False (the residual) skips the children's jumps. A parent is vetoed where
+    False (the residual) skips the children's jumps. ``bend`` (P,) [m] is what coarsening would
+    move each parent's vertices by, or no entries: the farthest of its edge midpoints from its
+    straight edges, computed here (:func:`_midpoint_bend`). A parent is vetoed where
     ``frame - refined_at (T,) < min_dwell`` (refined_at with no entries: no veto).
     """
     P = cand.shape[0]
@@ -773,8 +778,9 @@ def _coarsen_pass(cand, kids, cand_range, fine, tets, Dm_inv, positions, eps_par
         _tet_strain(tets, Dm_inv, positions, cand, eps_parent)
         q_parent = eps_parent
     kid_jump = _child_jumps(q_parent, cand, q, pos_of, kids, modulus, traction) if jumps else np.zeros(P)
-    bend = np.empty(P)
-    _midpoint_bend(positions, fine, bend)
+    if bend.shape[0] != P:
+        bend = np.empty(P)
+        _midpoint_bend(positions, fine, bend)
     ok = np.empty(P, dtype=np.bool_)
     n = 0
     for p in range(P):
@@ -864,6 +870,7 @@ _NO_FLAGS = np.zeros(0, dtype=np.bool_)
 _NO_FRAMES = np.zeros(0, dtype=np.int64)
 _NO_ROWS = np.zeros((0, 6))
 _NO_NORMALS = np.zeros((0, 4, 3))
+_NO_BEND = np.zeros(0)
 
 
 def load_switching_kernels(model: SimModel, positions):
@@ -882,7 +889,7 @@ def load_switching_kernels(model: SimModel, positions):
     _coarsen_pass(none, np.take(tree.tet_children, none, axis=0), np.take(tree.valid_range, none, axis=0),
                   np.take(tree.tet_fine_vertices, none, axis=0), model.tets, model.Dm_inv, positions, rows, rows, 1.0,
                   tree.tet_level, np.ones(model.n_levels), pos_of, np.zeros(0), rows, model.tet_modulus, False, True,
-                  1.0, 1.0, 1.0, _NO_FLAGS, tree.C_bounds_gap, 1.0, _NO_FRAMES, 0, 0)
+                  1.0, 1.0, np.zeros(0), 1.0, _NO_FLAGS, tree.C_bounds_gap, 1.0, _NO_FRAMES, 0, 0)
     _next_front(none, _NO_FLAGS, none, tree.tet_children, pos_of)
     mark_refined(none, pos_of, tree.tet_parent, np.zeros(1, dtype=np.int64), 0)
     tet_strain(model, none, positions)
@@ -898,7 +905,7 @@ class SwitchResult:
 
 
 def update_front(model: SimModel, front_tets, front_strain, positions, cfg, force_refine=None,
-                 owner=None, index=None, residual=None, dwell=None) -> SwitchResult:
+                 owner=None, index=None, residual=None, dwell=None, element_jumps=None) -> SwitchResult:
     """Apply METHOD.md 3.2 to a front: refine out-of-range or high-indicator tets, coarsen safe parents.
 
     Tets whose leaves' bounds gap exceeds ``cfg.max_bounds_gap`` (:func:`trusted_tets`) refine
@@ -928,6 +935,16 @@ def update_front(model: SimModel, front_tets, front_strain, positions, cfg, forc
     An update that refines nothing returns the front unchanged (0, 0) while its coarsenings
     would remove fewer than ``cfg.coarsen_batch`` of its tets: a front change costs a layout
     rebuild, and the coarsenings are applied with the next refinement or once they add up.
+
+    With ``element_jumps`` (nF,) the front is one of T10 elements (:mod:`.quadratic`: each over
+    its children's corners), ``front_strain`` their strains at their Gauss point of largest
+    strain and element_jumps their strain jumps across faces (:func:`.quadratic.face_jumps`),
+    the indicator (over the largest strain, floored, against ``T3``, size-weighted as the
+    tets' jumps): the finest elements are those of the last level with finer vertices, neither the
+    valid strain ranges nor the bounds gap apply (a T10 reads its leaves' ``C`` at its Gauss
+    points, not the tree's estimate: what refines it is the jump indicator and the guard), and
+    the midpoint test measures the children's edge midpoints against the parent's quadratic
+    field (:func:`.quadratic.quadratic_bend`), which carries the bending a straight edge does not.
     """
     tree = model.tree
     front_tets = np.asarray(front_tets, dtype=np.int32)
@@ -938,6 +955,9 @@ def update_front(model: SimModel, front_tets, front_strain, positions, cfg, forc
     by_residual = kind == "residual"
     traction = kind == "traction"
     normals = _NO_NORMALS
+    quadratic = element_jumps is not None
+    if quadratic and kind != "strain":
+        raise ValueError(f"switching.indicator {kind!r} is for linear tets: quadratic elements compare strains")
     if by_residual:
         if residual is None:
             raise ValueError("switching.indicator 'residual' needs the residual (nF,) of the front "
@@ -961,11 +981,19 @@ def update_front(model: SimModel, front_tets, front_strain, positions, cfg, forc
         threshold = float(cfg.T3)
     refine = np.empty(len(front_tets), dtype=np.bool_)
     force = _NO_FLAGS if force_refine is None else np.ascontiguousarray(force_refine, dtype=np.bool_)
-    max_gap = float(cfg.max_bounds_gap)
+    max_gap = math.inf if quadratic else float(cfg.max_bounds_gap)
+    # an element of the last level with finer vertices cannot refine into elements
+    finest = index.level >= model.n_levels - 2 if quadratic else index.is_leaf
+    jumps = not (by_residual or quadratic)
+    if quadratic:  # the face jumps come measured; over the scale the tets' jumps are read at
+        largest = _largest_magnitude(eps, front_tets, model.tet_modulus, False)
+        indicator = np.asarray(element_jumps, dtype=np.float64) / max(largest, float(cfg.strain_floor))
+        if largest != largest:
+            indicator[:] = np.nan
     scale, n_ref = _refine_pass(front_tets, eps, tree.valid_range, q, index.pos_of, owner, model.face_neighbors,
-                                normals, model.tet_modulus, traction, not by_residual, float(cfg.strain_floor),
-                                indicator, index.level, size_weight, index.is_leaf, tree.C_bounds_gap, max_gap,
-                                threshold, force, refine)
+                                normals, model.tet_modulus, traction, jumps, float(cfg.strain_floor),
+                                indicator, index.level, size_weight, finest, tree.C_bounds_gap, max_gap,
+                                threshold, force, refine, not quadratic)
 
     # fine -> coarse candidates: parents with all 8 children on the front, judged at the parent's
     # size (coarsening puts the parent's discretisation on the front, and the children's jumps
@@ -985,10 +1013,13 @@ def update_front(model: SimModel, front_tets, front_strain, positions, cfg, forc
             eps_parent = tet_strain(model, cand, positions)
             q_parent = np.ascontiguousarray(jump_measure(model, cand, eps_parent, kind))
         refined_at, frame, min_dwell = (_NO_FRAMES, 0, 0) if dwell is None else dwell
-        coarsen = _coarsen_pass(cand, index.kids, index.cand_range, index.fine, model.tets, model.Dm_inv, positions,
+        bend = quadratic_bend(model, cand, positions) if quadratic else _NO_BEND
+        # a T10 steps its leaves' own C: the estimate's valid strain range does not bound it
+        cand_range = np.full(index.cand_range.shape, np.inf) * [-1.0, 1.0] if quadratic else index.cand_range
+        coarsen = _coarsen_pass(cand, index.kids, cand_range, index.fine, model.tets, model.Dm_inv, positions,
                                 eps_parent, q_parent, float(cfg.coarsen_hysteresis), tree.tet_level, size_weight,
-                                index.pos_of, indicator, q, model.tet_modulus, traction, not by_residual, scale,
-                                limit, bend_tol * model.body_size, refine, tree.C_bounds_gap, max_gap,
+                                index.pos_of, indicator, q, model.tet_modulus, traction, jumps, scale,
+                                limit, bend, bend_tol * model.body_size, refine, tree.C_bounds_gap, max_gap,
                                 np.ascontiguousarray(refined_at, dtype=np.int64), int(frame), int(min_dwell))
 
     # 8 children become 1 parent: 7 tets fewer each

@@ -40,6 +40,8 @@ VOIGT_J = np.array([0, 1, 2, 2, 2, 1])
 MIDPOINT = -np.ones((4, 4), dtype=np.int64)
 for _e, (_i, _j) in enumerate(LOCAL_EDGES):
     MIDPOINT[_i, _j] = MIDPOINT[_j, _i] = 4 + _e
+_EDGE_I = np.ascontiguousarray(LOCAL_EDGES[:, 0])
+_EDGE_J = np.ascontiguousarray(LOCAL_EDGES[:, 1])
 
 
 def barycentric_gradients(X):
@@ -114,16 +116,35 @@ class QuadraticElements:
     isotropic: np.ndarray      # (nE,) bool: all four points isotropic (the kernel streams lame, not C)
 
 
-def build_elements(model, level, layout):
-    """Build the T10 elements of tree level ``level`` over ``layout`` (the layout of their children)."""
+@dataclass
+class ElementTable:
+    """The T10 data of every tet of one level (row ``t - start`` is tet ``t``): what an element front gathers.
+
+    The arrays of :class:`QuadraticElements` for all nT tets of the level, with ``fine`` (nT, 10)
+    pool vertex ids of their nodes instead of compact ones, and ``omega`` (nT,) [rad/s] each
+    element's highest frequency on its own (:func:`max_frequencies`).
+    """
+
+    level: int
+    start: int                 # global id of the level's first tet
+    fine: np.ndarray           # (nT, 10) int64 pool ids of the nodes (tree.tet_fine_vertices)
+    grads: np.ndarray
+    weights: np.ndarray
+    C: np.ndarray
+    node_mass: np.ndarray
+    corner_grads: np.ndarray
+    lame: np.ndarray
+    isotropic: np.ndarray
+    omega: np.ndarray
+
+
+def level_table(model, level):
+    """Build the :class:`ElementTable` of tree level ``level`` (each of its tets a T10 on its children's corners)."""
     tree = model.tree
     if not 0 <= level < tree.n_levels - 1:
         raise ValueError(f"quadratic elements need a level with finer vertices (0..{tree.n_levels - 2}), got {level}")
     ids = np.arange(tree.level_offsets[level], tree.level_offsets[level + 1], dtype=np.int32)
     fine = tree.tet_fine_vertices[ids]
-    nodes = layout.local_of[fine]
-    if (nodes < 0).any():
-        raise ValueError("the layout does not hold every node of the quadratic elements")
     X = tree.rest_positions
     corners = X[fine[:, :4]]
     grads, vol = barycentric_gradients(corners)
@@ -135,7 +156,7 @@ def build_elements(model, level, layout):
     kids = tree.tet_children[ids]
     node_mass = np.zeros((len(ids), 10))
     for k in range(8):
-        child_fine = tree.tets[kids[:, k]]                                 # (nE, 4) pool ids
+        child_fine = tree.tets[kids[:, k]]                                 # (nT, 4) pool ids
         share = (tree.density[kids[:, k]] * barycentric_gradients(X[child_fine])[1] / 4.0)[:, None]
         node_mass += (fine[:, :, None] == child_fine[:, None, :]).sum(axis=2) * share
     lam, mu = C[..., 0, 1], C[..., 3, 3]
@@ -145,10 +166,242 @@ def build_elements(model, level, layout):
         iso_C[..., a, a] += 2.0 * mu
         iso_C[..., 3 + a, 3 + a] = mu
     isotropic = np.all(np.abs(C - iso_C) <= 1e-12 * np.abs(C[..., :1, :1]), axis=(1, 2, 3))
-    return QuadraticElements(ids, np.ascontiguousarray(nodes, dtype=np.int32), np.ascontiguousarray(G),
-                             np.repeat(vol[:, None] / 4.0, 4, axis=1), np.ascontiguousarray(C), node_mass,
-                             np.ascontiguousarray(grads), np.ascontiguousarray(np.stack([lam, mu], axis=-1)),
-                             isotropic)
+    table = ElementTable(level, int(ids[0]) if len(ids) else int(tree.level_offsets[level]), fine,
+                         np.ascontiguousarray(G), np.repeat(vol[:, None] / 4.0, 4, axis=1), np.ascontiguousarray(C),
+                         node_mass, np.ascontiguousarray(grads), np.ascontiguousarray(np.stack([lam, mu], axis=-1)),
+                         isotropic, np.zeros(len(ids)))
+    table.omega = max_frequencies(table)
+    return table
+
+
+class ElementTables:
+    """The :class:`ElementTable` of each level a front of T10 elements has used, built on first use.
+
+    An adaptive front of quadratic tets changes every few frames; its elements are gathered
+    from these rows (:meth:`gather`), so that a switch costs a gather, not a build (a build
+    samples the leaves under every Gauss point and solves an eigenvalue problem per element).
+    """
+
+    def __init__(self, model):
+        self.model = model
+        self._tables = {}
+
+    def table(self, level):
+        """Return the :class:`ElementTable` of ``level`` (built now if it was not)."""
+        if level not in self._tables:
+            self._tables[level] = level_table(self.model, level)
+        return self._tables[level]
+
+    def gather(self, element_tets, layout):
+        """Return ``(QuadraticElements, omega (nE,) [rad/s])`` of global tets ``element_tets`` (nE,) over ``layout``.
+
+        The layout must hold every node (it is the layout of the elements' children).
+        """
+        tree = self.model.tree
+        element_tets = np.asarray(element_tets, dtype=np.int32)
+        levels = tree.tet_level[element_tets]
+        parts = []
+        for lev in np.unique(levels):
+            sel = np.flatnonzero(levels == lev)
+            t = self.table(int(lev))
+            parts.append((sel, t, element_tets[sel] - t.start))
+
+        def stack(name, shape, dtype=np.float64):
+            out = np.empty((len(element_tets),) + shape, dtype=dtype)
+            for sel, t, r in parts:
+                out[sel] = getattr(t, name)[r]
+            return out
+
+        fine = stack("fine", (10,), np.int64)
+        nodes = layout.local_of[fine]
+        if (nodes < 0).any():
+            raise ValueError("the layout does not hold every node of the quadratic elements")
+        elements = QuadraticElements(element_tets, np.ascontiguousarray(nodes, dtype=np.int32),
+                                     stack("grads", (4, 10, 3)), stack("weights", (4,)), stack("C", (4, 6, 6)),
+                                     stack("node_mass", (10,)), stack("corner_grads", (4, 3)),
+                                     stack("lame", (4, 2)), stack("isotropic", (), np.bool_))
+        return elements, stack("omega", ())
+
+
+def build_elements(model, level, layout):
+    """Build the T10 elements of tree level ``level`` over ``layout`` (the layout of their children)."""
+    tree = model.tree
+    if not 0 <= level < tree.n_levels - 1:
+        raise ValueError(f"quadratic elements need a level with finer vertices (0..{tree.n_levels - 2}), got {level}")
+    ids = np.arange(tree.level_offsets[level], tree.level_offsets[level + 1], dtype=np.int32)
+    return ElementTables(model).gather(ids, layout)[0]
+
+
+@njit(nogil=True, cache=True, fastmath={"contract"})
+def _strain_at(x, nodes, g, e, lam, out):
+    """Green strain (Voigt, engineering shear) of element e at barycentric point lam (4,) into out (6,)."""
+    F = np.zeros((3, 3))
+    for i in range(4):
+        ci = 4.0 * lam[i] - 1.0
+        for d in range(3):
+            xi = x[nodes[e, i], d]
+            for c in range(3):
+                F[d, c] += ci * xi * g[e, i, c]
+    for a in range(6):
+        i = _EDGE_I[a]
+        j = _EDGE_J[a]
+        m = nodes[e, 4 + a]
+        for d in range(3):
+            xm = 4.0 * x[m, d]
+            for c in range(3):
+                F[d, c] += xm * (lam[j] * g[e, i, c] + lam[i] * g[e, j, c])
+    for r in range(6):
+        i = VOIGT_I[r]
+        j = VOIGT_J[r]
+        acc = 0.0
+        for k in range(3):
+            acc += F[k, i] * F[k, j]
+        out[r] = 0.5 * (acc - 1.0) if i == j else acc
+
+
+@njit(nogil=True, cache=True)
+def _face_jumps(element_tets, nodes, corner_grads, x, tets, rest, face_neighbors, owner, pos_of, out):
+    lam = np.empty(4)
+    ea = np.empty(6)
+    eb = np.empty(6)
+    for i in range(element_tets.shape[0]):
+        t = element_tets[i]
+        for f in range(4):
+            nb = face_neighbors[t, f]
+            if nb < 0:
+                continue
+            o = owner[nb]
+            if o < 0:  # finer elements there: they measure this face
+                continue
+            j = pos_of[o]
+            # the centroid of face f (opposite corner f) at rest, as each side's barycentric point
+            p0 = 0.0
+            p1 = 0.0
+            p2 = 0.0
+            for c in range(4):
+                if c != f:
+                    p0 += rest[tets[t, c], 0] / 3.0
+                    p1 += rest[tets[t, c], 1] / 3.0
+                    p2 += rest[tets[t, c], 2] / 3.0
+            for side in range(2):
+                e = i if side == 0 else j
+                X0 = tets[element_tets[e], 0]
+                d0 = p0 - rest[X0, 0]
+                d1 = p1 - rest[X0, 1]
+                d2 = p2 - rest[X0, 2]
+                total = 0.0
+                for c in range(1, 4):
+                    lam[c] = corner_grads[e, c, 0] * d0 + corner_grads[e, c, 1] * d1 + corner_grads[e, c, 2] * d2
+                    total += lam[c]
+                lam[0] = 1.0 - total
+                _strain_at(x, nodes, corner_grads, e, lam, ea if side == 0 else eb)
+            size = 0.0
+            for r in range(6):
+                size += (ea[r] - eb[r]) ** 2
+            size = np.sqrt(size)
+            if size != size:
+                size = np.inf
+            out[i] = max(out[i], size)
+            out[j] = max(out[j], size)
+
+
+def face_jumps(model, elements, x, owner, pos_of):
+    """Largest strain jump (nE,) across each element's faces to the elements beside it (Green strain, Voigt norm).
+
+    A T10's strain is linear inside it and jumps across its faces where the field is not
+    resolved: each element and its neighbour across a face are evaluated at the face's rest
+    centroid (the finer side's face where the levels differ), and both take the jump. x (n, 3)
+    [m] compact positions; owner (T,) the element holding each tet (:func:`front.front_owner`
+    of ``elements.element_tets``), pos_of (T,) each element's row (-1 elsewhere). NaN counts as inf.
+    """
+    out = np.zeros(len(elements.element_tets))
+    _face_jumps(elements.element_tets, elements.nodes, elements.corner_grads, np.ascontiguousarray(x, dtype=np.float64),
+                model.tets, model.rest_positions, model.face_neighbors, owner, pos_of, out)
+    return out
+
+
+#: the weights of a hanging vertex's 5 nodes: its edge's ends, then the parallel edge of the coarse
+#: element (end, midpoint, end): the midpoint of a chord of a quadratic field is the chord's
+#: midpoint less 1/8 of the field's second difference along the parallel edge of the same length
+HANG_WEIGHTS = np.array([0.5, 0.5, -0.125, 0.25, -0.125])
+
+
+def hanging_weights(model, layout):
+    """Nodes (h, 5) int32 (compact) and weights (h, 5) that place a quadratic layout's hanging vertices.
+
+    A vertex that hangs on an edge (p, q) of a child of a coarser T10 element lies on that
+    element's face, where its field is quadratic: the vertex goes to the field's value at the
+    edge's midpoint, ``(p + q) / 2 - (u - 2 m + v) / 8`` with (u, m, v) the element's edge
+    parallel to (p, q) with spacing |pq| (the coarse edge through p and q when one is the
+    other's edge midpoint, else the edge the two midpoints face), so the fine side meets the
+    coarse one without a gap. Where that edge is not on the layout the weights are the plain
+    midpoint's (the linear layout's). Rows follow ``layout.hang`` (coarsest first).
+    """
+    tree = model.tree
+    pe = tree.vertex_parent_edge.astype(np.int64)
+    V = len(pe)
+    has = np.flatnonzero(pe[:, 0] >= 0)
+    keys = np.minimum(pe[has, 0], pe[has, 1]) * V + np.maximum(pe[has, 0], pe[has, 1])
+    order = np.argsort(keys)
+    keys, mids = keys[order], has[order]
+    local_of = layout.local_of
+    p = layout.active[layout.hang_a].astype(np.int64)
+    q = layout.active[layout.hang_b].astype(np.int64)
+    pp, pq = pe[p], pe[q]
+    half_q = (pq == p[:, None]).any(axis=1)          # q is the midpoint of an edge through p
+    half_p = (pp == q[:, None]).any(axis=1)
+    u = np.where(half_q, pq[:, 0], np.where(half_p, pp[:, 0], -1))
+    v = np.where(half_q, pq[:, 1], np.where(half_p, pp[:, 1], -1))
+    m = np.where(half_q, q, np.where(half_p, p, -1))
+    # two midpoints: of edges (a, b) and (a, c) sharing a; the parallel edge is (b, c)
+    inner = ~(half_q | half_p) & (pp[:, 0] >= 0) & (pq[:, 0] >= 0)
+    for i in range(2):
+        for j in range(2):
+            share = inner & (pp[:, i] == pq[:, j])
+            u = np.where(share, pp[:, 1 - i], u)
+            v = np.where(share, pq[:, 1 - j], v)
+    key = np.minimum(u, v) * V + np.maximum(u, v)
+    at = np.clip(np.searchsorted(keys, key), 0, len(keys) - 1)  # a quadratic layout has two levels or more
+    found = (u >= 0) & (v >= 0) & (keys[at] == key)
+    m = np.where(inner, np.where(found, mids[at], -1), m)
+    g = np.stack([p, q, u, m, v], axis=1)
+    ok = (g >= 0).all(axis=1)
+    nodes = np.where(ok[:, None], local_of[np.maximum(g, 0)], -1)
+    ok &= (nodes >= 0).all(axis=1)
+    nodes = np.where(ok[:, None], nodes, np.stack([layout.hang_a, layout.hang_b] + [layout.hang_a] * 3, axis=1))
+    weights = np.where(ok[:, None], HANG_WEIGHTS, [0.5, 0.5, 0.0, 0.0, 0.0])
+    return np.ascontiguousarray(nodes, dtype=np.int32), np.ascontiguousarray(weights, dtype=np.float64)
+
+
+def field_at(model, elements_tets, points, positions):
+    """Values (k, 3) of the T10 fields of tets ``elements_tets`` (k,) at the rest positions of vertices ``points`` (k,).
+
+    positions (V, 3) the nodes' values over the vertex pool (positions or velocities).
+    """
+    tree = model.tree
+    nodes = tree.tet_fine_vertices[np.asarray(elements_tets, dtype=np.int64)]   # (k, 10)
+    X = tree.rest_positions
+    L = barycentric_coordinates(X[nodes[:, :4]], X[np.asarray(points)][:, None, :])[:, 0]   # (k, 4)
+    i, j = LOCAL_EDGES[:, 0], LOCAL_EDGES[:, 1]
+    N = np.concatenate([L * (2.0 * L - 1.0), 4.0 * L[:, i] * L[:, j]], axis=1)              # (k, 10)
+    return np.einsum("ka,kad->kd", N, positions[nodes])
+
+
+def quadratic_bend(model, parents, positions):
+    """Farthest (P,) [m] of each parent's children's edge-midpoint vertices from the parent's T10 field.
+
+    parents (P,) global ids of tets whose 8 children are T10 elements; positions (V, 3) [m] the
+    pool. What coarsening the children into the parent moves at once: the children's midpoint
+    nodes (the vertices two levels below the parent) leave, and the parent's quadratic field,
+    from its 10 nodes, takes their place. NaN where a position is NaN.
+    """
+    tree = model.tree
+    parents = np.asarray(parents, dtype=np.int64)
+    if len(parents) == 0:
+        return np.zeros(0)
+    points = tree.tet_fine_vertices[tree.tet_children[parents]][:, :, 4:].reshape(-1)     # (P * 48,)
+    field = field_at(model, np.repeat(parents, 48), points, positions)
+    return np.sqrt(((positions[points] - field) ** 2).sum(axis=1)).reshape(len(parents), 48).max(axis=1)
 
 
 def strain_matrix(grads):
@@ -371,9 +624,8 @@ def _chunk_forces(lo, hi, nodes, corner_grads, weights, C, lame, isotropic, beta
 
 
 @njit(nogil=True, cache=True)
-def _step_vertices(lo, hi, dt, fbuf, f_ext, x, v, inv_mass, free, gravity, mass_damping, ground_z, friction,
-                   use_ground):
-    """Reduce the chunk buffers of vertices lo..hi-1 in chunk order (zeroing them) and take a symplectic Euler step."""
+def _reduce_forces(lo, hi, fbuf, f_ext, f):
+    """Sum the chunk buffers of vertices lo..hi-1 in chunk order (zeroing them) and f_ext into f (n, 3)."""
     for i in range(lo, hi):
         f0 = f_ext[i, 0]
         f1 = f_ext[i, 1]
@@ -385,39 +637,83 @@ def _step_vertices(lo, hi, dt, fbuf, f_ext, x, v, inv_mass, free, gravity, mass_
             fbuf[c, i, 0] = 0.0
             fbuf[c, i, 1] = 0.0
             fbuf[c, i, 2] = 0.0
+        f[i, 0] = f0
+        f[i, 1] = f1
+        f[i, 2] = f2
+
+
+@njit(nogil=True, cache=True)
+def _integrate(lo, hi, dt, f, x, v, inv_mass, free, gravity, mass_damping, ground_z, friction, use_ground):
+    """One symplectic Euler step of the free vertices among lo..hi-1 under forces f (n, 3) [N]."""
+    for i in range(lo, hi):
         if not free[i]:
             continue
         im = inv_mass[i]
-        v[i, 0] += dt * (f0 * im + gravity[0] - mass_damping * v[i, 0])
-        v[i, 1] += dt * (f1 * im + gravity[1] - mass_damping * v[i, 1])
-        v[i, 2] += dt * (f2 * im + gravity[2] - mass_damping * v[i, 2])
+        v[i, 0] += dt * (f[i, 0] * im + gravity[0] - mass_damping * v[i, 0])
+        v[i, 1] += dt * (f[i, 1] * im + gravity[1] - mass_damping * v[i, 1])
+        v[i, 2] += dt * (f[i, 2] * im + gravity[2] - mass_damping * v[i, 2])
         if use_ground:
             v[i, 0], v[i, 1], v[i, 2] = ground_contact(x[i, 2], v[i, 0], v[i, 1], v[i, 2], dt, ground_z, friction)
         for d in range(3):
             x[i, d] += dt * v[i, d]
 
 
+@njit(nogil=True, cache=True)
+def _pass_hanging_forces(f, hang, hang_nodes, hang_w):
+    """Move each hanging vertex's force onto the nodes that place it (by their weights), finest first."""
+    for k in range(hang.shape[0] - 1, -1, -1):  # hang is coarsest first: a node that hangs passes it on
+        h = hang[k]
+        for d in range(3):
+            fh = f[h, d]
+            for a in range(hang_nodes.shape[1]):
+                f[hang_nodes[k, a], d] += hang_w[k, a] * fh
+            f[h, d] = 0.0
+
+
+@njit(nogil=True, cache=True)
+def place_hanging(x, v, hang, hang_nodes, hang_w):
+    """Put each hanging vertex (h,) where its nodes and weights (h, K) place it and its velocity, coarsest first.
+
+    x, v (n, 3) compact positions and velocities, in place (see :func:`hanging_weights`).
+    """
+    for k in range(hang.shape[0]):
+        h = hang[k]
+        for d in range(3):
+            xs = 0.0
+            vs = 0.0
+            for a in range(hang_nodes.shape[1]):
+                xs += hang_w[k, a] * x[hang_nodes[k, a], d]
+                vs += hang_w[k, a] * v[hang_nodes[k, a], d]
+            x[h, d] = xs
+            v[h, d] = vs
+
+
 @njit(nogil=True, parallel=True, cache=True)
 def advance(n_sub, dt, nodes, corner_grads, weights, C, lame, isotropic, beta, x, v, f_ext, inv_mass, free, gravity,
-            mass_damping, ground_z, friction, use_ground, fbuf, strain_out, strain_limit, threads):
+            mass_damping, ground_z, friction, use_ground, hang, hang_nodes, hang_w, fbuf, f, strain_out, strain_limit,
+            threads):
     """Step ``n_sub`` substeps of ``dt`` seconds of symplectic Euler with T10 elastic forces, in place.
 
     nodes (nE, 10), corner_grads (nE, 4, 3), weights (nE, 4), C (nE, 4, 6, 6), lame (nE, 4, 2) and
     isotropic (nE,) as in :class:`QuadraticElements`; beta [s] Kelvin-Voigt. x, v (n, 3) [m, m/s]
     compact positions and velocities; f_ext (n, 3) [N] external forces; inv_mass (n,) [1/kg]; free
     (n,) bool; gravity (3,) [m/s^2]; mass_damping [1/s]; ground contact as the linear kernel's (a
-    plane at ``ground_z`` [m] with Coulomb ``friction``). fbuf (K, n, 3) zero on entry (and left
-    zero): each of K fixed chunks of elements sums its forces into its own buffer, reduced in
-    chunk order, so the bits do not depend on ``threads`` (numba threads; more than one runs the
-    chunks, then the vertices, in parallel). strain_out (nE, 6) receives each element's Voigt
-    strain at its Gauss point of largest strain magnitude, at the last substep's forces. Returns
-    ``(substeps_done, max_strain)``: fewer than ``n_sub`` when a strain component exceeded
-    ``strain_limit`` or was NaN (the guard), the state then holding the last good substep (the
-    forces that tripped it are not applied, the buffers cleared).
+    plane at ``ground_z`` [m] with Coulomb ``friction``). hang (h,) the layout's hanging vertices
+    (coarsest first), hang_nodes (h, K) and hang_w (h, K) the nodes and weights that place each
+    (:func:`hanging_weights`): its force goes to them by the weights, and it is placed from them
+    after each step. fbuf (K, n, 3) zero on entry (and left zero): each of K fixed chunks of elements
+    sums its forces into its own buffer, reduced in chunk order into f (n, 3) (scratch), so the
+    bits do not depend on ``threads`` (numba threads; more than one runs the chunks, then the
+    vertices, in parallel). strain_out (nE, 6) receives each element's Voigt strain at its Gauss
+    point of largest strain magnitude, at the last substep's forces. Returns ``(substeps_done,
+    max_strain)``: fewer than ``n_sub`` when a strain component exceeded ``strain_limit`` or was
+    NaN (the guard), the state then holding the last good substep (the forces that tripped it
+    are not applied, the buffers cleared).
     """
     n_el = nodes.shape[0]
     n = x.shape[0]
     K = fbuf.shape[0]
+    hangs = hang.shape[0] > 0
     chunk_peak = np.empty(K)
     peak = 0.0
     for s in range(n_sub):
@@ -442,14 +738,26 @@ def advance(n_sub, dt, nodes, corner_grads, weights, C, lame, isotropic, beta, x
                     for d in range(3):
                         fbuf[c, i, d] = 0.0
             return s, peak
-        if threads > 1:
+        if threads > 1 and not hangs:  # each chunk of vertices reduced and stepped at once
             for c in prange(K):
                 lo, hi = _chunk_bounds(n, c, K)
-                _step_vertices(lo, hi, dt, fbuf, f_ext, x, v, inv_mass, free, gravity, mass_damping, ground_z,
-                               friction, use_ground)
-        else:
-            _step_vertices(0, n, dt, fbuf, f_ext, x, v, inv_mass, free, gravity, mass_damping, ground_z, friction,
+                _reduce_forces(lo, hi, fbuf, f_ext, f)
+                _integrate(lo, hi, dt, f, x, v, inv_mass, free, gravity, mass_damping, ground_z, friction,
                            use_ground)
+        elif threads > 1:  # the hanging forces reach their ends before any end steps
+            for c in prange(K):
+                lo, hi = _chunk_bounds(n, c, K)
+                _reduce_forces(lo, hi, fbuf, f_ext, f)
+            _pass_hanging_forces(f, hang, hang_nodes, hang_w)
+            for c in prange(K):
+                lo, hi = _chunk_bounds(n, c, K)
+                _integrate(lo, hi, dt, f, x, v, inv_mass, free, gravity, mass_damping, ground_z, friction,
+                           use_ground)
+        else:
+            _reduce_forces(0, n, fbuf, f_ext, f)
+            _pass_hanging_forces(f, hang, hang_nodes, hang_w)
+            _integrate(0, n, dt, f, x, v, inv_mass, free, gravity, mass_damping, ground_z, friction, use_ground)
+        place_hanging(x, v, hang, hang_nodes, hang_w)
     return n_sub, peak
 
 

@@ -22,9 +22,9 @@ from ..errors import InputError
 from . import implicit, kernels, offsets, quadratic, residual
 from .config import SimConfig, check_wrench, sim_config_from_dict
 from .config import RegionSpec
-from .front import (build_layout, descend_to_trusted, front_index, front_owner, layout_strain, load_switching_kernels,
-                    mark_refined, place_at_midpoints, rate_classes, stable_steps, tet_strain, trusted_tets,
-                    update_front, vertex_changes)
+from .front import (SwitchResult, build_layout, descend_to_trusted, front_index, front_owner, layout_strain,
+                    load_switching_kernels, mark_refined, place_at_midpoints, rate_classes, stable_steps, tet_strain,
+                    trusted_tets, update_front, vertex_changes)
 from .loads import fixed_mask, handle_forces, handle_node_weights
 from .model import SimModel, build_model
 from .threads import ThreadPolicy
@@ -79,11 +79,16 @@ class Simulator:
         L = m.n_levels
         if cfg.level >= L:
             raise InputError(f"simulation.level {cfg.level} does not exist: the tree has levels 0..{L - 1}")
+        if cfg.element == "quadratic" and cfg.mode == "finest":
+            raise InputError("simulation.element quadratic: the leaves have no finer vertices for edge midpoints; "
+                             "use mode level or adaptive")
         if cfg.element == "quadratic" and cfg.level >= L - 1:
             raise InputError(f"simulation.element quadratic: level {cfg.level} has no finer vertices for its edge "
                              f"midpoints (the tree's levels 0..{L - 2} do)")
-        # quadratic elements (sim/quadratic.py) over their children's layout, None for linear tets
+        # quadratic elements (sim/quadratic.py) over their children's layout, None for linear tets,
+        # gathered from per-level rows built on first use
         self._elements = None
+        self._element_tables = quadratic.ElementTables(self.model) if cfg.element == "quadratic" else None
         self.fixed = fixed_mask(m.rest_positions, cfg.fixed)
         self.handle_masks = {h.name: h.select(m.rest_positions) for h in cfg.handles}
         for name, mask in self.handle_masks.items():
@@ -133,7 +138,8 @@ class Simulator:
         if self.config.element == "quadratic":  # the layout is the children's: they hold every node
             level += 1
         front = np.arange(tree.level_offsets[level], tree.level_offsets[level + 1], dtype=np.int32)
-        if self.config.mode == "adaptive":  # what the first update would refine anyway, from the start
+        if self.config.mode == "adaptive" and self.config.element == "linear":
+            # what the first update would refine anyway, from the start (a T10 reads its leaves' C)
             front = descend_to_trusted(self.model, front, trusted_tets(self.model, self.config.max_bounds_gap))
         return front
 
@@ -145,19 +151,22 @@ class Simulator:
         front_tets = np.asarray(front_tets, dtype=np.int32)
         self._layout_implicit = self.config.integrator == "implicit"
         if self.config.element == "quadratic":  # one rate: the elements' own bound
+            tree = self.model.tree
             self.layout = lay = build_layout(self.model, front_tets, self.fixed, np.zeros(len(front_tets), np.int64))
-            el = self._elements
-            # the front is pinned: a restore (warm_up's, every snapshot's) gives the same layout, whose
-            # elements and their frequencies (an eigenvalue problem each) need not be built again
-            if el is None or not np.array_equal(lay.local_of[self.model.tree.tet_fine_vertices[el.element_tets]],
-                                                el.nodes):
-                self._elements = el = quadratic.build_elements(self.model, self.config.level, lay)
-                self._element_omega = quadratic.max_frequencies(el)
+            # the elements are the layout's parents, gathered from rows built once per level
+            element_tets = np.unique(tree.tet_parent[lay.front_tets]).astype(np.int32)
+            self._elements, self._element_omega = el, _ = self._element_tables.gather(element_tets, lay)
             self._dt_max = float(quadratic.stable_steps(self._element_omega, self.config.kelvin_voigt,
                                                         self.config.cfl).min())
             self._element_strain = np.zeros((len(el.element_tets), 6))
             # the element row of each child on the layout, for the per-tet outputs
-            self._child_element = self.model.tree.tet_parent[lay.front_tets] - el.element_tets[0]
+            self._child_element = np.searchsorted(el.element_tets, tree.tet_parent[lay.front_tets])
+            # hanging vertices sit on the coarse elements' quadratic faces (the linear layout's midpoints
+            # would leave a gap there, and a strain jump the indicator refines on)
+            self._hang_nodes, self._hang_w = quadratic.hanging_weights(self.model, lay)
+            # switching reads the elements as its front, and new vertices the element that held them
+            self._element_index = front_index(self.model, el.element_tets)
+            self._element_owner = front_owner(self.model, el.element_tets)
         else:
             dt = self._stable_dt(front_tets)
             if self.config.multirate and not self._layout_implicit:  # implicit: every tet takes every step
@@ -201,7 +210,13 @@ class Simulator:
                                    self.layout.local_of)
 
     def stable_dt(self, tet_ids=None):
-        """Largest stable step [s] (k,) of global tets ``tet_ids`` (default: the front) on their own."""
+        """Largest stable step [s] (k,) of global tets ``tet_ids`` (default: the front) on their own.
+
+        As linear tets; with quadratic elements the default is each element's own bound (nE,),
+        in the order of ``quadratic_elements.element_tets``.
+        """
+        if tet_ids is None and self._elements is not None:
+            return quadratic.stable_steps(self._element_omega, self.config.kelvin_voigt, self.config.cfl)
         if tet_ids is None:
             return self._stable_dt(self.layout.front_tets)
         ids = np.arange(len(self.model.tets))[np.asarray(tet_ids)]  # numpy's indexing rules and errors
@@ -346,10 +361,10 @@ class Simulator:
 
         Covers once: no tet and its ancestor together. Vertices that join the front take the
         position and velocity of their edge midpoint; in ``mode: adaptive`` switching goes on
-        from it at the next frame.
+        from it at the next frame. With ``element: quadratic`` the ids are the elements' (tets
+        with finer vertices: the layout's ``front_tets`` are their children), and joining vertices
+        take the value of the T10 field that held them.
         """
-        if self._elements is not None:
-            raise InputError("simulation.element quadratic steps its pinned level: set_front is for linear tets")
         front_tets = np.unique(np.asarray(front_tets, dtype=np.int32))
         tree = self.model.tree
         if len(front_tets) == 0 or front_tets.min() < 0 or front_tets.max() >= len(self.model.tets):
@@ -363,6 +378,11 @@ class Simulator:
         leaves = cover[tree.level_offsets[-2]:tree.level_offsets[-1]]
         if not np.all(leaves == 1):
             raise InputError("the front must cover every leaf exactly once (a tet and its ancestor, or a gap)")
+        if self._elements is not None:
+            if tree.tet_level[front_tets].max() >= tree.n_levels - 1:
+                raise InputError(f"quadratic elements need tets with finer vertices (levels 0..{tree.n_levels - 2}); "
+                                 "the leaves have none")
+            front_tets = np.sort(tree.tet_children[front_tets].ravel())
         self._sync_pool()
         self._switch_front(front_tets)
 
@@ -380,7 +400,9 @@ class Simulator:
             if new.shape != self.positions.shape or not np.all(np.isfinite(new)):
                 raise InputError(f"{name} must be a finite array of shape {self.positions.shape}")
             buf[lay.free] = new[lay.active[lay.free]]
-            for k in range(len(lay.hang)):  # coarsest first: an end may itself hang (few, not a hot path)
+            if self._elements is not None:
+                quadratic.place_hanging(buf, buf, lay.hang, self._hang_nodes, self._hang_w)
+            for k in range(len(lay.hang) if self._elements is None else 0):  # coarsest first: an end may hang
                 buf[lay.hang[k]] = 0.5 * (buf[lay.hang_a[k]] + buf[lay.hang_b[k]])
         self._sync_pool()
         self._strain = np.ascontiguousarray(tet_strain(self.model, lay.front_tets, self.positions))
@@ -402,8 +424,8 @@ class Simulator:
         t_frame = time.perf_counter()
         cfg = self.config
         is_implicit = cfg.integrator == "implicit"
-        if self._elements is not None and (is_implicit or cfg.mode != "level"):
-            raise InputError("simulation.element quadratic needs mode: level and the explicit integrator")
+        if self._elements is not None and is_implicit:
+            raise InputError("simulation.element quadratic needs the explicit integrator")
         if is_implicit != self._layout_implicit:  # the integrator was changed: rate classes are rebuilt
             self._sync_pool()
             self._set_front(self.layout.front_tets)
@@ -432,7 +454,9 @@ class Simulator:
             if ok:
                 break
             guard_events += 1
-            bad = ~np.all(np.abs(self._strain) <= cfg.strain_limit, axis=1)
+            # the switching front's rows that tripped the guard (the elements', for quadratic tets)
+            tripped = self._strain if self._elements is None else self._element_strain
+            bad = ~np.all(np.abs(tripped) <= cfg.strain_limit, axis=1)
             self._x[:], self._v[:] = x0, v0
             self._dv[:] = 0.0  # a retry's warm start must not carry the failed attempt
             if attempt >= cfg.max_retries:
@@ -443,12 +467,9 @@ class Simulator:
             attempt += 1
             if cfg.mode == "adaptive" and bad.any():
                 self._sync_pool()
-                res = update_front(self.model, self.layout.front_tets, self._strain, self.positions, cfg,
-                                   force_refine=bad, owner=self._owner, index=self._index,
-                                   residual=self._front_residual())
+                res = self._update_front(force_refine=bad)
                 if res.refined:
                     self.totals["refinements"] += res.refined
-                    self._mark_refined(res.front_tets)
                     self._switch_front(res.front_tets)
                     x0, v0 = self._x.copy(), self._v.copy()
         max_strain = float(np.abs(self._strain).max(initial=0.0)) if guard_resets == 0 else float("nan")
@@ -462,13 +483,9 @@ class Simulator:
             if len(self._offset_rows):  # offsets hold near the state they were taken in
                 departed = np.zeros(len(self.layout.front_tets), dtype=bool)
                 departed[self._offset_rows] = offsets.departed(self._strain[self._offset_rows], self._offset_values)
-            res = update_front(self.model, self.layout.front_tets, self._strain, self.positions, cfg,
-                               force_refine=departed,
-                               dwell=(self._refined_at, self.frame, cfg.min_dwell), owner=self._owner,
-                               index=self._index, residual=self._front_residual())
+            res = self._update_front(force_refine=departed, dwell=(self._refined_at, self.frame, cfg.min_dwell))
             refined, coarsened = res.refined, res.coarsened
             if refined or coarsened:
-                self._mark_refined(res.front_tets)
                 self._switch_front(res.front_tets)
         self.totals["refinements"] += refined
         self.totals["coarsenings"] += coarsened
@@ -504,8 +521,8 @@ class Simulator:
                 k, _ = quadratic.advance(n, dt, el.nodes, el.corner_grads, el.weights, el.C, el.lame, el.isotropic,
                                          cfg.kelvin_voigt, self._x, self._v, f_ext, lay.inv_mass, lay.free,
                                          cfg.gravity, cfg.mass_damping, self.ground_z, cfg.friction,
-                                         cfg.ground_enabled, self._fbuf, self._element_strain, cfg.strain_limit,
-                                         threads)
+                                         cfg.ground_enabled, lay.hang, self._hang_nodes, self._hang_w, self._fbuf,
+                                         self._f, self._element_strain, cfg.strain_limit, threads)
                 return k, 4 * len(el.element_tets) * int(k)
 
             try:
@@ -614,10 +631,32 @@ class Simulator:
         n_fine = int(n_fine)
         return sum((offs[r + 1] - offs[r]) * ((n_fine + (1 << r) - 1) >> r) for r in range(len(offs) - 1))
 
-    def _mark_refined(self, new_front):
-        """Record this frame as the refinement time of the parents of tets new on the front."""
-        mark_refined(np.asarray(new_front, dtype=np.int32), self._index.pos_of, self.model.tree.tet_parent,
-                     self._refined_at, self.frame)
+    def _update_front(self, force_refine=None, dwell=None):
+        """One switching decision on the synced pool (:func:`front.update_front`); a :class:`SwitchResult`.
+
+        Its ``front_tets`` is the layout's next front; on a change, this frame is recorded as the
+        refinement time of the parents of what was refined. Quadratic elements switch as a front
+        of their own (force_refine in its rows), each element's children being the layout's tets.
+        """
+        cfg, tree = self.config, self.model.tree
+        if self._elements is None:
+            res = update_front(self.model, self.layout.front_tets, self._strain, self.positions, cfg,
+                               force_refine=force_refine, dwell=dwell, owner=self._owner, index=self._index,
+                               residual=self._front_residual())
+            index = self._index
+        else:
+            el, index = self._elements, self._element_index
+            jumps = quadratic.face_jumps(self.model, el, self._x, self._element_owner, index.pos_of)
+            res = update_front(self.model, el.element_tets, self._element_strain, self.positions, cfg,
+                               force_refine=force_refine, dwell=dwell, owner=self._element_owner, index=index,
+                               element_jumps=jumps)
+            index = self._element_index
+        if not (res.refined or res.coarsened):
+            return SwitchResult(self.layout.front_tets, 0, 0)
+        mark_refined(res.front_tets, index.pos_of, tree.tet_parent, self._refined_at, self.frame)
+        if self._elements is not None:
+            res = SwitchResult(np.sort(tree.tet_children[res.front_tets].ravel()), res.refined, res.coarsened)
+        return res
 
     def front_residual(self):
         """(nF,) each front tet's residual indicator: how far the next finer level would move its edge midpoints.
@@ -691,7 +730,7 @@ class Simulator:
                                           m.tree.vertex_level)
         keep = new_owner[self._offset_ids] == self._offset_ids  # still on the front
         self._offset_ids, self._offset_values = self._offset_ids[keep], self._offset_values[keep]
-        if self.config.stress_offset:
+        if self.config.stress_offset and self._elements is None:  # offsets are for linear coarse tets
             replaced, coarse, replaced_by = offsets.unique_holders(old, new_owner)  # now inside a coarser tet
             if len(replaced):
                 rows, _ = offsets.lookup(self._offset_ids, self._offset_values, replaced)
@@ -729,6 +768,7 @@ class Simulator:
     def _initialise_new_vertices(self, new):
         """Give the vertices ``new`` (k,) that join the front the position and velocity of their edge midpoint.
 
+        With quadratic elements, the value of the T10 field of the element that held each instead.
         ``new`` comes coarsest first (:func:`front.vertex_changes`) so that a new vertex on an edge
         of new vertices sees them set. Momentum is kept: lumped masses integrate the interpolated
         (linear) velocity exactly. A vertex that left the front with ``switching.stress_offset`` on
@@ -737,6 +777,20 @@ class Simulator:
         """
         if len(new) == 0:
             return
+        if self._elements is not None:  # by the T10 field of the element that held each: no jolt
+            holder = self._element_owner[self.model.vertex_leaf_tet[new]]
+            self.positions[new] = quadratic.field_at(self.model, holder, new, self.positions)
+            self.velocities[new] = quadratic.field_at(self.model, holder, new, self.velocities)
+        else:
+            self._place_on_edges(new)
+        # a fixed vertex is held at rest whatever the front: on an edge with a free end its midpoint
+        # has moved (the liver's held top, where it meets the free body)
+        held = new[self.fixed[new]]
+        self.positions[held] = self.model.rest_positions[held]
+        self.velocities[held] = 0.0
+
+    def _place_on_edges(self, new):
+        """Place the linear front's new vertices (k,) at their edge midpoints, or where they left (stress offsets)."""
         tree = self.model.tree
         detail, kept = offsets.lookup(self._detail_ids, self._detail_values, new)
         back = kept & ~self.fixed[new]
@@ -755,11 +809,6 @@ class Simulator:
                     self.positions[new[here]] += np.einsum("kij,kj->ki", F, detail[here])
         if kept.any():
             self._detail_ids, self._detail_values = offsets.drop(self._detail_ids, self._detail_values, new)
-        # a fixed vertex is held at rest whatever the front: on an edge with a free end its midpoint
-        # has moved (the liver's held top, where it meets the free body)
-        held = new[self.fixed[new]]
-        self.positions[held] = self.model.rest_positions[held]
-        self.velocities[held] = 0.0
 
     # ------------------------------------------------------------------ outputs
     def vertex_positions(self):
@@ -886,7 +935,8 @@ class Simulator:
                 notice(f"nothing holds the body (no simulation.fixed region, ground plane off): it falls freely "
                        f"under gravity ({', '.join(f'{g:g}' for g in cfg.gravity)}) m/s^2; set simulation.fixed, or "
                        f"simulation.ground {{enabled: true}} to rest it on the plane z = {self.ground_z:.4g} m")
-            held = self.untrusted_coarse_tets()
+            # quadratic elements read their leaves' C at their Gauss points, not the estimate
+            held = self.untrusted_coarse_tets() if self._elements is None else {"tets": 0}
             if held["tets"]:
                 front = "the finest front" if cfg.mode == "finest" else f"the pinned level {cfg.level}"
                 where = (f"the {cfg.mode} front keeps them finer" if cfg.mode == "adaptive"
