@@ -2,7 +2,7 @@
 """A local push on the inhomogeneous bunny: where adaptivity should shine.
 
     python bench/local_push.py --json OUT.json --png DIR [--mesh PATH] [--duration 2]
-                               [--sweep 1e-4 2e-4 3e-4] [--switching JSON] [--reuse-full]
+                               [--sweep 1e-4 2e-4 3e-4] [--switching JSON] [--reuse-full] [--quadratic]
 
 The bunny (``../shared/data/models/bunny_6.6k.obj``, 15 cm, stiff bottom 2e5 Pa to soft top
 1e4 Pa, log gradient) rests on the ground under gravity; a handle on its back (a 2 cm sphere)
@@ -15,7 +15,8 @@ mass 8 /s to settle the drop onto the ground). ``sweep`` repeats the adaptive ru
 of ``switching.coarsen_midpoint_tol``, the setting that trades speed for accuracy here (how far
 coarsening may move the settled, sagging body at once). The full run and every adaptive one step
 interleaved, a frame of each in turn (``_common.run_interleaved``): their wall-time ratios are
-taken at the same moments of the machine.
+taken at the same moments of the machine. ``--quadratic`` adds the adaptive front of quadratic
+elements (``adaptive_quadratic``: the default's switching with ``element: quadratic``).
 """
 
 import argparse
@@ -58,6 +59,8 @@ def main(argv=None):
                     help="reuse the cached settled state and full-resolution run (for iterating)")
     ap.add_argument("--settle", type=float, default=1.0,
                     help="seconds of full-resolution settling under gravity before the timed runs (not timed)")
+    ap.add_argument("--quadratic", action="store_true",
+                    help="also run the adaptive front of quadratic elements (simulation.element: quadratic)")
     args = parse_bench_args(ap, argv)
     extra_switching = json.loads(args.switching)
     flagged = sorted({"T3", "coarsen_indicator"} & set(extra_switching))
@@ -104,6 +107,8 @@ def main(argv=None):
     labels = ["adaptive" if tol is None else f"adaptive coarsen_midpoint_tol={tol:g}" for tol in tols]
     variants = {label: adaptive({} if tol is None else {"coarsen_midpoint_tol": tol})
                 for label, tol in zip(labels, tols)}
+    if args.quadratic:  # T10 elements on the adaptive front, from the settled leaves' parents
+        variants["adaptive quadratic"] = dict(adaptive({}), element="quadratic")
     full, results = paired_runs(model, base, variants, args.duration, RATE, embed, schedule=schedule, start=start,
                                 schedule_key=f"push {args.force} N for {args.push} s, settled {args.settle} s",
                                 reuse=args.reuse_full)
@@ -132,6 +137,8 @@ def main(argv=None):
                 "leaves": int(tree.level_offsets[-1] - tree.level_offsets[-2])})
     if args.sweep:  # the accuracy / speed trade-off of coarsening
         out["sweep"] = [figures(label)[2] for label in labels[1:]]
+    if args.quadratic:
+        out["adaptive_quadratic"] = figures("adaptive quadratic")[2]
     write_results(out, args.json)
     if args.png:
         plots(args.png, "local_push", full, res, cmp, RATE)

@@ -523,6 +523,7 @@ def _chunk_forces(lo, hi, nodes, corner_grads, weights, C, lame, isotropic, beta
     """
     xa = np.empty((10, 3))
     va = np.empty((10, 3))
+    fa = np.empty((10, 3))  # the element's node forces, summed over its points
     g = np.empty((4, 3))
     peak = 0.0
     for e in range(lo, hi):
@@ -534,6 +535,7 @@ def _chunk_forces(lo, hi, nodes, corner_grads, weights, C, lame, isotropic, beta
         for a in range(4):
             for d in range(3):
                 g[a, d] = corner_grads[e, a, d]
+        fa[:] = 0.0
         best = -1.0
         for q in range(4):
             f00, f01, f02 = _grad(xa, q, 0, g)
@@ -607,17 +609,21 @@ def _chunk_forces(lo, hi, nodes, corner_grads, weights, C, lame, isotropic, beta
                 zy = p10 * g[i, 0] + p11 * g[i, 1] + p12 * g[i, 2]
                 zz = p20 * g[i, 0] + p21 * g[i, 1] + p22 * g[i, 2]
                 ci = 4.0 * (_GA if i == q else _GB) - 1.0
-                k = nodes[e, i]
-                buf[k, 0] -= ci * zx
-                buf[k, 1] -= ci * zy
-                buf[k, 2] -= ci * zz
+                fa[i, 0] -= ci * zx
+                fa[i, 1] -= ci * zy
+                fa[i, 2] -= ci * zz
                 for j in range(4):
                     if j != i:
                         lj = 4.0 * (_GA if j == q else _GB)
-                        k = nodes[e, MIDPOINT[i, j]]
-                        buf[k, 0] -= lj * zx
-                        buf[k, 1] -= lj * zy
-                        buf[k, 2] -= lj * zz
+                        m = MIDPOINT[i, j]
+                        fa[m, 0] -= lj * zx
+                        fa[m, 1] -= lj * zy
+                        fa[m, 2] -= lj * zz
+        # one scatter an element, not one a point: the stores into buf are what a point costs most
+        for a in range(10):
+            k = nodes[e, a]
+            for d in range(3):
+                buf[k, d] += fa[a, d]
         if not (best <= peak):
             peak = best if best == best else np.inf
     return peak
