@@ -2,7 +2,7 @@
 """A local push on the inhomogeneous bunny: where adaptivity should shine.
 
     python bench/local_push.py --json OUT.json --png DIR [--mesh PATH] [--duration 2]
-                               [--sweep 1e-4 2e-4 3e-4] [--switching JSON] [--reuse-full] [--quadratic]
+                               [--sweep 1e-4 2e-4 4e-4] [--switching JSON] [--reuse-full] [--quadratic]
 
 The bunny (``../shared/data/models/bunny_6.6k.obj``, 15 cm, stiff bottom 2e5 Pa to soft top
 1e4 Pa, log gradient) rests on the ground under gravity; a handle on its back (a 2 cm sphere)
@@ -53,7 +53,7 @@ def main(argv=None):
                     help="children coarsen when their jumps stay below this fraction of T3")
     ap.add_argument("--switching", default="{}", metavar="JSON",
                     help='more switching settings, e.g. \'{"coarsen_midpoint_tol": 3e-4}\'')
-    ap.add_argument("--sweep", type=float, nargs="*", default=[1e-4, 1.5e-4, 3e-4],
+    ap.add_argument("--sweep", type=float, nargs="*", default=[1e-4, 2e-4, 4e-4],
                     help="also run these switching.coarsen_midpoint_tol values")
     ap.add_argument("--reuse-full", action="store_true",
                     help="reuse the cached settled state and full-resolution run (for iterating)")

@@ -202,10 +202,27 @@ def test_same_bits_on_one_and_two_threads(cantilever):
     for threads in (1, 2):
         x, v = x0.copy(), v0.copy()
         fbuf = np.zeros((8,) + x.shape)
-        done, _ = quadratic.advance(20, 1e-5, el.nodes, el.corner_grads, el.weights, el.C, el.lame, el.isotropic,
+        done, _ = quadratic.advance(20, 1e-5, np.array([0, len(el.nodes)]), el.nodes, el.corner_grads, el.weights, el.C, el.lame, el.isotropic,
                                     1e-4, x, v, np.zeros_like(x), lay.inv_mass, lay.free, np.array([0.0, 0.0, -9.81]),
                                     1.0, 0.0, 0.0, False, lay.hang, hang_nodes, hang_w, fbuf, np.zeros_like(x),
                                     np.zeros((len(el.nodes), 6)), 1.0, threads)
         assert done == 20 and not fbuf.any()
         out.append((x, v))
     assert np.array_equal(out[0][0], out[1][0]) and np.array_equal(out[0][1], out[1][1])
+
+
+def test_multirate_elements_step_like_one_rate(cantilever):
+    """On a mixed front the coarse elements step twice the fine step (rate classes): the sag as with one rate."""
+    g = dict(PINNED, gravity=[0.0, 0.0, -9.81], damping={"mass": 30.0}, fixed=WALL)
+    runs = {}
+    for multirate in (True, False):
+        sim = Simulator(cantilever, sim_config_from_dict(dict(g, multirate=multirate)))
+        sim.set_front(mixed_front(cantilever))
+        for _ in range(40):
+            st = sim.step(1.0 / 60.0)
+        runs[multirate] = (sim.vertex_positions() - cantilever.rest_positions, st)
+    (u_multi, st_multi), (u_one, st_one) = runs[True], runs[False]
+    assert st_multi.tets_per_rate == [16, 22] and st_one.tets_per_rate == [38]
+    assert st_multi.tet_updates < 0.75 * st_one.tet_updates and st_multi.substeps == st_one.substeps
+    sag = np.abs(u_one[:, 2]).max()
+    assert sag > 1e-3 and np.abs(u_multi - u_one).max() < 0.01 * sag

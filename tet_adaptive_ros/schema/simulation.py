@@ -110,8 +110,9 @@ class Switching(Strict):
     coarsen_indicator: real(ge=0.0, le=1.0) = Field(
         0.3, description="children coarsen below coarsen_indicator * T3")
     coarsen_midpoint_tol: real(ge=0.0, le=1.0) = Field(
-        2e-4, description="how far (fraction of the body's longest bounding-box edge) the children's edge "
-                          "midpoints may lie off the parent's straight edges when it coarsens")
+        3e-4, description="how far (fraction of the body's longest bounding-box edge) the children's edge "
+                          "midpoints may lie off the parent's straight edges when it coarsens (the parent's "
+                          "quadratic field, for quadratic elements)")
     max_bounds_gap: real(ge=0.0, le=1.0e6) = Field(
         0.1, description="in adaptive mode, tets whose leaves' Voigt-Reuss gap (the tree's C_bounds_gap) exceeds "
                          "this are never on the front, whatever the strain: a constant-strain tet cannot stand for "

@@ -192,6 +192,18 @@ class ElementTables:
             self._tables[level] = level_table(self.model, level)
         return self._tables[level]
 
+    def gather_omega(self, element_tets):
+        """Highest frequency (nE,) [rad/s] of each of the elements ``element_tets`` (nE,) on its own."""
+        tree = self.model.tree
+        element_tets = np.asarray(element_tets, dtype=np.int64)
+        levels = tree.tet_level[element_tets]
+        out = np.empty(len(element_tets))
+        for lev in np.unique(levels):
+            sel = levels == lev
+            t = self.table(int(lev))
+            out[sel] = t.omega[element_tets[sel] - t.start]
+        return out
+
     def gather(self, element_tets, layout):
         """Return ``(QuadraticElements, omega (nE,) [rad/s])`` of global tets ``element_tets`` (nE,) over ``layout``.
 
@@ -513,18 +525,47 @@ def _grad(xa, q, d, g):
             y0 * g[0, 2] + y1 * g[1, 2] + y2 * g[2, 2] + y3 * g[3, 2])
 
 
-@njit(nogil=True, cache=True, fastmath={"contract"})
-def _chunk_forces(lo, hi, nodes, corner_grads, weights, C, lame, isotropic, beta, x, v, buf, strain_out):
-    """Add the elastic forces of elements lo..hi-1 into buf (n, 3) (kept zeroed by the caller); return the peak strain.
+@njit(nogil=True, cache=True, fastmath={"contract", "reassoc", "nsz"}, inline="always")
+def _corner_sums(xa, g, B):
+    """B (4, 3, 3): the corner matrices of F = sum_k L_k B_k from node values xa (10, 3), corner gradients g (4, 3).
+
+    ``B_k = 4 x_k g_k^T - sum_i x_i g_i^T + 4 sum_{i != k} x_m(ik) g_i^T``: the T10 gradient
+    ``F = sum_a x_a grad N_a^T`` is linear in the barycentric coordinates L.
+    """
+    for d in range(3):
+        for c in range(3):
+            s = xa[0, d] * g[0, c] + xa[1, d] * g[1, c] + xa[2, d] * g[2, c] + xa[3, d] * g[3, c]
+            for k in range(4):
+                acc = 4.0 * xa[k, d] * g[k, c] - s
+                for i in range(4):
+                    if i != k:
+                        acc += 4.0 * xa[MIDPOINT[i, k], d] * g[i, c]
+                B[k, d, c] = acc
+
+
+@njit(nogil=True, cache=True, fastmath={"contract", "reassoc", "nsz"})
+def _chunk_forces(lo, hi, nodes, corner_grads, weights, C, lame, isotropic, beta, x, v, buf, strain_out, scale):
+    """Add ``scale`` times the elastic forces of elements lo..hi-1 into buf (n, 3); return the peak strain.
+
+    buf is kept zeroed by the caller; scale is 2^r for elements of rate class r (their impulse).
 
     Each element's Voigt strain at its Gauss point of largest strain magnitude goes to strain_out;
-    the peak is the largest magnitude, NaN counted as inf. The point's tensors are scalars (in
-    registers), not scratch arrays, which the stores into buf would otherwise keep in memory.
+    the peak is the largest magnitude, NaN counted as inf. F is linear in the barycentric
+    coordinates, so an element's corner matrices (:func:`_corner_sums`) give F and its rate at
+    each point as ``GB sum_k B_k + (GA - GB) B_q``, and its node forces come from the points'
+    ``P = F S`` in the same way (``Q_k = sum_q L_k(q) P_q``: a corner takes ``-(4 Q_i - sum_q
+    P_q) g_i``, a midpoint ``-4 (Q_j g_i + Q_i g_j)``), summed before one scatter an element.
     """
     xa = np.empty((10, 3))
     va = np.empty((10, 3))
-    fa = np.empty((10, 3))  # the element's node forces, summed over its points
     g = np.empty((4, 3))
+    B = np.empty((4, 3, 3))
+    Bd = np.empty((4, 3, 3))
+    Pq = np.empty((4, 3, 3))  # w P at each point
+    Q = np.empty((4, 3, 3))
+    fa = np.empty((10, 3))
+    a_s = _GB            # weight of sum_k B_k at a point
+    a_q = _GA - _GB      # and of the point's own B_q
     peak = 0.0
     for e in range(lo, hi):
         for a in range(10):
@@ -535,15 +576,28 @@ def _chunk_forces(lo, hi, nodes, corner_grads, weights, C, lame, isotropic, beta
         for a in range(4):
             for d in range(3):
                 g[a, d] = corner_grads[e, a, d]
-        fa[:] = 0.0
+        _corner_sums(xa, g, B)
+        _corner_sums(va, g, Bd)
         best = -1.0
         for q in range(4):
-            f00, f01, f02 = _grad(xa, q, 0, g)
-            f10, f11, f12 = _grad(xa, q, 1, g)
-            f20, f21, f22 = _grad(xa, q, 2, g)
-            d00, d01, d02 = _grad(va, q, 0, g)
-            d10, d11, d12 = _grad(va, q, 1, g)
-            d20, d21, d22 = _grad(va, q, 2, g)
+            f00 = a_s * (B[0, 0, 0] + B[1, 0, 0] + B[2, 0, 0] + B[3, 0, 0]) + a_q * B[q, 0, 0]
+            f01 = a_s * (B[0, 0, 1] + B[1, 0, 1] + B[2, 0, 1] + B[3, 0, 1]) + a_q * B[q, 0, 1]
+            f02 = a_s * (B[0, 0, 2] + B[1, 0, 2] + B[2, 0, 2] + B[3, 0, 2]) + a_q * B[q, 0, 2]
+            f10 = a_s * (B[0, 1, 0] + B[1, 1, 0] + B[2, 1, 0] + B[3, 1, 0]) + a_q * B[q, 1, 0]
+            f11 = a_s * (B[0, 1, 1] + B[1, 1, 1] + B[2, 1, 1] + B[3, 1, 1]) + a_q * B[q, 1, 1]
+            f12 = a_s * (B[0, 1, 2] + B[1, 1, 2] + B[2, 1, 2] + B[3, 1, 2]) + a_q * B[q, 1, 2]
+            f20 = a_s * (B[0, 2, 0] + B[1, 2, 0] + B[2, 2, 0] + B[3, 2, 0]) + a_q * B[q, 2, 0]
+            f21 = a_s * (B[0, 2, 1] + B[1, 2, 1] + B[2, 2, 1] + B[3, 2, 1]) + a_q * B[q, 2, 1]
+            f22 = a_s * (B[0, 2, 2] + B[1, 2, 2] + B[2, 2, 2] + B[3, 2, 2]) + a_q * B[q, 2, 2]
+            d00 = a_s * (Bd[0, 0, 0] + Bd[1, 0, 0] + Bd[2, 0, 0] + Bd[3, 0, 0]) + a_q * Bd[q, 0, 0]
+            d01 = a_s * (Bd[0, 0, 1] + Bd[1, 0, 1] + Bd[2, 0, 1] + Bd[3, 0, 1]) + a_q * Bd[q, 0, 1]
+            d02 = a_s * (Bd[0, 0, 2] + Bd[1, 0, 2] + Bd[2, 0, 2] + Bd[3, 0, 2]) + a_q * Bd[q, 0, 2]
+            d10 = a_s * (Bd[0, 1, 0] + Bd[1, 1, 0] + Bd[2, 1, 0] + Bd[3, 1, 0]) + a_q * Bd[q, 1, 0]
+            d11 = a_s * (Bd[0, 1, 1] + Bd[1, 1, 1] + Bd[2, 1, 1] + Bd[3, 1, 1]) + a_q * Bd[q, 1, 1]
+            d12 = a_s * (Bd[0, 1, 2] + Bd[1, 1, 2] + Bd[2, 1, 2] + Bd[3, 1, 2]) + a_q * Bd[q, 1, 2]
+            d20 = a_s * (Bd[0, 2, 0] + Bd[1, 2, 0] + Bd[2, 2, 0] + Bd[3, 2, 0]) + a_q * Bd[q, 2, 0]
+            d21 = a_s * (Bd[0, 2, 1] + Bd[1, 2, 1] + Bd[2, 2, 1] + Bd[3, 2, 1]) + a_q * Bd[q, 2, 1]
+            d22 = a_s * (Bd[0, 2, 2] + Bd[1, 2, 2] + Bd[2, 2, 2] + Bd[3, 2, 2]) + a_q * Bd[q, 2, 2]
             # Green strain (Voigt, engineering shear) and its rate 0.5 (Fd^T F + F^T Fd)
             e0 = 0.5 * (f00 * f00 + f10 * f10 + f20 * f20 - 1.0)
             e1 = 0.5 * (f01 * f01 + f11 * f11 + f21 * f21 - 1.0)
@@ -604,26 +658,34 @@ def _chunk_forces(lo, hi, nodes, corner_grads, weights, C, lame, isotropic, beta
             p20 = w * (f20 * S00 + f21 * S01 + f22 * S02)
             p21 = w * (f20 * S01 + f21 * S11 + f22 * S12)
             p22 = w * (f20 * S02 + f21 * S12 + f22 * S22)
+            Pq[q, 0, 0] = p00
+            Pq[q, 0, 1] = p01
+            Pq[q, 0, 2] = p02
+            Pq[q, 1, 0] = p10
+            Pq[q, 1, 1] = p11
+            Pq[q, 1, 2] = p12
+            Pq[q, 2, 0] = p20
+            Pq[q, 2, 1] = p21
+            Pq[q, 2, 2] = p22
+        # Q_k = sum_q L_k(q) P_q = GB sum_q P_q + (GA - GB) P_k; the nodes' forces from the Q_k
+        for d in range(3):
+            for c in range(3):
+                ps = Pq[0, d, c] + Pq[1, d, c] + Pq[2, d, c] + Pq[3, d, c]
+                for k in range(4):
+                    Q[k, d, c] = a_s * ps + a_q * Pq[k, d, c]
+                    Pq[k, d, c] = 4.0 * Q[k, d, c] - ps  # now the corner's matrix
+        for d in range(3):
             for i in range(4):
-                zx = p00 * g[i, 0] + p01 * g[i, 1] + p02 * g[i, 2]
-                zy = p10 * g[i, 0] + p11 * g[i, 1] + p12 * g[i, 2]
-                zz = p20 * g[i, 0] + p21 * g[i, 1] + p22 * g[i, 2]
-                ci = 4.0 * (_GA if i == q else _GB) - 1.0
-                fa[i, 0] -= ci * zx
-                fa[i, 1] -= ci * zy
-                fa[i, 2] -= ci * zz
-                for j in range(4):
-                    if j != i:
-                        lj = 4.0 * (_GA if j == q else _GB)
-                        m = MIDPOINT[i, j]
-                        fa[m, 0] -= lj * zx
-                        fa[m, 1] -= lj * zy
-                        fa[m, 2] -= lj * zz
-        # one scatter an element, not one a point: the stores into buf are what a point costs most
+                fa[i, d] = -(Pq[i, d, 0] * g[i, 0] + Pq[i, d, 1] * g[i, 1] + Pq[i, d, 2] * g[i, 2])
+            for m in range(6):
+                i = _EDGE_I[m]
+                j = _EDGE_J[m]
+                fa[4 + m, d] = -4.0 * (Q[j, d, 0] * g[i, 0] + Q[j, d, 1] * g[i, 1] + Q[j, d, 2] * g[i, 2]
+                                       + Q[i, d, 0] * g[j, 0] + Q[i, d, 1] * g[j, 1] + Q[i, d, 2] * g[j, 2])
         for a in range(10):
             k = nodes[e, a]
             for d in range(3):
-                buf[k, d] += fa[a, d]
+                buf[k, d] += scale * fa[a, d]
         if not (best <= peak):
             peak = best if best == best else np.inf
     return peak
@@ -695,49 +757,62 @@ def place_hanging(x, v, hang, hang_nodes, hang_w):
 
 
 @njit(nogil=True, parallel=True, cache=True)
-def advance(n_sub, dt, nodes, corner_grads, weights, C, lame, isotropic, beta, x, v, f_ext, inv_mass, free, gravity,
-            mass_damping, ground_z, friction, use_ground, hang, hang_nodes, hang_w, fbuf, f, strain_out, strain_limit,
-            threads):
-    """Step ``n_sub`` substeps of ``dt`` seconds of symplectic Euler with T10 elastic forces, in place.
+def advance(n_sub, dt, rate_offsets, nodes, corner_grads, weights, C, lame, isotropic, beta, x, v, f_ext, inv_mass,
+            free, gravity, mass_damping, ground_z, friction, use_ground, hang, hang_nodes, hang_w, fbuf, f, strain_out,
+            strain_limit, threads):
+    """Step ``n_sub`` fine substeps of ``dt`` seconds of multi-rate symplectic Euler with T10 elastic forces, in place.
 
-    nodes (nE, 10), corner_grads (nE, 4, 3), weights (nE, 4), C (nE, 4, 6, 6), lame (nE, 4, 2) and
-    isotropic (nE,) as in :class:`QuadraticElements`; beta [s] Kelvin-Voigt. x, v (n, 3) [m, m/s]
-    compact positions and velocities; f_ext (n, 3) [N] external forces; inv_mass (n,) [1/kg]; free
-    (n,) bool; gravity (3,) [m/s^2]; mass_damping [1/s]; ground contact as the linear kernel's (a
-    plane at ``ground_z`` [m] with Coulomb ``friction``). hang (h,) the layout's hanging vertices
-    (coarsest first), hang_nodes (h, K) and hang_w (h, K) the nodes and weights that place each
-    (:func:`hanging_weights`): its force goes to them by the weights, and it is placed from them
-    after each step. fbuf (K, n, 3) zero on entry (and left zero): each of K fixed chunks of elements
-    sums its forces into its own buffer, reduced in chunk order into f (n, 3) (scratch), so the
-    bits do not depend on ``threads`` (numba threads; more than one runs the chunks, then the
-    vertices, in parallel). strain_out (nE, 6) receives each element's Voigt strain at its Gauss
-    point of largest strain magnitude, at the last substep's forces. Returns ``(substeps_done,
-    max_strain)``: fewer than ``n_sub`` when a strain component exceeded ``strain_limit`` or was
-    NaN (the guard), the state then holding the last good substep (the forces that tripped it
-    are not applied, the buffers cleared).
+    Elements are ordered by rate class: class r (rows ``rate_offsets[r]`` to ``rate_offsets[r+1]
+    - 1``, R + 1 classes) steps ``2^r dt``: it fires at the fine substeps that are multiples of
+    ``2^r`` and gives its nodes the impulse of that whole step (forces times ``2^r``), the
+    asynchronous scheme of the linear kernel (``kernels.advance``, Lew et al. 2003); every vertex
+    kicks and drifts each fine substep, so gravity, contact and the external forces see the fine
+    step, and the internal impulses cancel per element (momentum kept). ``n_sub`` must be a
+    multiple of ``2^R``. nodes (nE, 10), corner_grads (nE, 4, 3), weights (nE, 4), C (nE, 4, 6,
+    6), lame (nE, 4, 2) and isotropic (nE,) as in :class:`QuadraticElements`; beta [s]
+    Kelvin-Voigt. x, v (n, 3) [m, m/s] compact positions and velocities; f_ext (n, 3) [N]
+    external forces; inv_mass (n,) [1/kg]; free (n,) bool; gravity (3,) [m/s^2]; mass_damping
+    [1/s]; ground contact as the linear kernel's (a plane at ``ground_z`` [m] with Coulomb
+    ``friction``). hang (h,) the layout's hanging vertices (coarsest first), hang_nodes (h, K)
+    and hang_w (h, K) the nodes and weights that place each (:func:`hanging_weights`): its force
+    goes to them by the weights, and it is placed from them after each step. fbuf (K, n, 3) zero
+    on entry (and left zero): each firing class's elements are split in K fixed chunks, each
+    summing into its own buffer, reduced in chunk order into f (n, 3) (scratch), so the bits do
+    not depend on ``threads`` (numba threads; more than one runs the chunks, then the vertices,
+    in parallel). strain_out (nE, 6) receives each element's Voigt strain at its Gauss point of
+    largest strain magnitude, at its last firing. Returns ``(substeps_done, max_strain)``: fewer
+    than ``n_sub`` when a strain component exceeded ``strain_limit`` or was NaN (the guard), the
+    state then holding the last good substep (the forces that tripped it are not applied, the
+    buffers cleared).
     """
-    n_el = nodes.shape[0]
     n = x.shape[0]
     K = fbuf.shape[0]
+    n_rates = rate_offsets.shape[0] - 1
     hangs = hang.shape[0] > 0
     chunk_peak = np.empty(K)
     peak = 0.0
     for s in range(n_sub):
-        if threads > 1:
-            for c in prange(K):
-                lo, hi = _chunk_bounds(n_el, c, K)
-                chunk_peak[c] = _chunk_forces(lo, hi, nodes, corner_grads, weights, C, lame, isotropic, beta, x, v,
-                                              fbuf[c], strain_out)
-        else:
-            for c in range(K):
-                lo, hi = _chunk_bounds(n_el, c, K)
-                chunk_peak[c] = _chunk_forces(lo, hi, nodes, corner_grads, weights, C, lame, isotropic, beta, x, v,
-                                              fbuf[c], strain_out)
         peak = 0.0
-        for c in range(K):
-            p = chunk_peak[c]
-            if not (p <= peak):
-                peak = p if p == p else np.inf
+        for r in range(n_rates):
+            if s % (1 << r) != 0:
+                continue
+            first = rate_offsets[r]
+            count = rate_offsets[r + 1] - first
+            scale = float(1 << r)
+            if threads > 1:
+                for c in prange(K):
+                    lo, hi = _chunk_bounds(count, c, K)
+                    chunk_peak[c] = _chunk_forces(first + lo, first + hi, nodes, corner_grads, weights, C, lame,
+                                                  isotropic, beta, x, v, fbuf[c], strain_out, scale)
+            else:
+                for c in range(K):
+                    lo, hi = _chunk_bounds(count, c, K)
+                    chunk_peak[c] = _chunk_forces(first + lo, first + hi, nodes, corner_grads, weights, C, lame,
+                                                  isotropic, beta, x, v, fbuf[c], strain_out, scale)
+            for c in range(K):
+                p = chunk_peak[c]
+                if not (p <= peak):
+                    peak = p if p == p else np.inf
         if not (peak <= strain_limit):
             for c in range(K):
                 for i in range(n):
@@ -750,7 +825,7 @@ def advance(n_sub, dt, nodes, corner_grads, weights, C, lame, isotropic, beta, x
                 _reduce_forces(lo, hi, fbuf, f_ext, f)
                 _integrate(lo, hi, dt, f, x, v, inv_mass, free, gravity, mass_damping, ground_z, friction,
                            use_ground)
-        elif threads > 1:  # the hanging forces reach their ends before any end steps
+        elif threads > 1:  # the hanging forces reach their nodes before any node steps
             for c in prange(K):
                 lo, hi = _chunk_bounds(n, c, K)
                 _reduce_forces(lo, hi, fbuf, f_ext, f)
@@ -774,7 +849,7 @@ def elastic_forces(elements, x, v=None, beta=0.0):
     out = np.zeros_like(x)
     el = elements
     _chunk_forces(0, len(el.nodes), el.nodes, el.corner_grads, el.weights, el.C, el.lame, el.isotropic, float(beta),
-                  x, v, out, np.zeros((len(el.nodes), 6)))
+                  x, v, out, np.zeros((len(el.nodes), 6)), 1.0)
     return out
 
 

@@ -153,14 +153,23 @@ class Simulator:
         if self.config.element == "quadratic":  # one rate: the elements' own bound
             tree = self.model.tree
             self.layout = lay = build_layout(self.model, front_tets, self.fixed, np.zeros(len(front_tets), np.int64))
-            # the elements are the layout's parents, gathered from rows built once per level
+            # the elements are the layout's parents, gathered from rows built once per level, by rate
+            # class (multi-rate: an element steps 2^r fine substeps at once, r from its own bound)
             element_tets = np.unique(tree.tet_parent[lay.front_tets]).astype(np.int32)
-            self._elements, self._element_omega = el, _ = self._element_tables.gather(element_tets, lay)
-            self._dt_max = float(quadratic.stable_steps(self._element_omega, self.config.kelvin_voigt,
-                                                        self.config.cfl).min())
+            omega = self._element_tables.gather_omega(element_tets)
+            dt = quadratic.stable_steps(omega, self.config.kelvin_voigt, self.config.cfl)
+            if self.config.multirate:
+                self._dt_max, rate = rate_classes(dt, self.config.max_rate_ratio)
+            else:
+                self._dt_max, rate = float(dt.min()), np.zeros(len(dt), dtype=np.int64)
+            order = np.lexsort((element_tets, rate))
+            self._elements, self._element_omega = el, _ = self._element_tables.gather(element_tets[order], lay)
+            self._element_rate_offsets = np.searchsorted(rate[order], np.arange(rate.max() + 2)).astype(np.int64)
             self._element_strain = np.zeros((len(el.element_tets), 6))
             # the element row of each child on the layout, for the per-tet outputs
-            self._child_element = np.searchsorted(el.element_tets, tree.tet_parent[lay.front_tets])
+            row_of = np.empty(len(element_tets), dtype=np.int64)
+            row_of[order] = np.arange(len(order))
+            self._child_element = row_of[np.searchsorted(element_tets, tree.tet_parent[lay.front_tets])]
             # hanging vertices sit on the coarse elements' quadratic faces (the linear layout's midpoints
             # would leave a gap there, and a strain jump the indicator refines on)
             self._hang_nodes, self._hang_w = quadratic.hanging_weights(self.model, lay)
@@ -496,7 +505,7 @@ class Simulator:
         simulated = self.layout.front_tets if self._elements is None else self._elements.element_tets
         levels = np.bincount(self.model.tree.tet_level[simulated], minlength=self.model.n_levels)
         if self._elements is not None:
-            per_rate = [len(simulated)]
+            per_rate = np.diff(self._element_rate_offsets).tolist()
         self.last_stats = FrameStats(
             frame=self.frame, time=self.time, tets_per_level=levels.tolist(),
             front_tets=int(len(simulated)), refinements=refined, coarsenings=coarsened,
@@ -518,16 +527,16 @@ class Simulator:
             cfg = self.config
 
             def call(n, threads):
-                k, _ = quadratic.advance(n, dt, el.nodes, el.corner_grads, el.weights, el.C, el.lame, el.isotropic,
-                                         cfg.kelvin_voigt, self._x, self._v, f_ext, lay.inv_mass, lay.free,
-                                         cfg.gravity, cfg.mass_damping, self.ground_z, cfg.friction,
-                                         cfg.ground_enabled, lay.hang, self._hang_nodes, self._hang_w, self._fbuf,
-                                         self._f, self._element_strain, cfg.strain_limit, threads)
-                return k, 4 * len(el.element_tets) * int(k)
+                k, _ = quadratic.advance(n, dt, self._element_rate_offsets, el.nodes, el.corner_grads, el.weights,
+                                         el.C, el.lame, el.isotropic, cfg.kelvin_voigt, self._x, self._v, f_ext,
+                                         lay.inv_mass, lay.free, cfg.gravity, cfg.mass_damping, self.ground_z,
+                                         cfg.friction, cfg.ground_enabled, lay.hang, self._hang_nodes, self._hang_w,
+                                         self._fbuf, self._f, self._element_strain, cfg.strain_limit, threads)
+                return k, 4 * self._tet_updates(k)
 
             try:
-                return self._sliced(n_sub, 1, kernels.can_use_threads(4 * len(el.element_tets), len(lay.active)),
-                                    call)
+                return self._sliced(n_sub, self._period(),
+                                    kernels.can_use_threads(4 * len(el.element_tets), len(lay.active)), call)
             finally:
                 self._strain[:] = self._element_strain[self._child_element]
         # the kernel's vertex state (displacements) lives through the frame's slices: x is
@@ -541,8 +550,8 @@ class Simulator:
             k, _ = kernels.advance(*args.values())
             return k, self._tet_updates(k)
 
-        return self._sliced(n_sub, 1 << (len(lay.rate_offsets) - 2),
-                            kernels.can_use_threads(len(lay.front_tets), len(lay.active)), call)
+        return self._sliced(n_sub, self._period(), kernels.can_use_threads(len(lay.front_tets), len(lay.active)),
+                            call)
 
     def _sliced(self, n_sub, period, can_thread, call):
         """Run ``call(substeps, threads) -> (done, updates)`` over the slices of a frame the thread policy picks.
@@ -619,15 +628,23 @@ class Simulator:
         A multiple of 2^R (R the slowest rate class) whose step stays under the front's bound;
         a guard retry takes twice as many.
         """
-        period = 1 << (len(self.layout.rate_offsets) - 2)
+        period = self._period()
         return period * max(1, math.ceil(frame_dt / (period * self._dt_max) - 1e-9))
+
+    def _rate_offsets(self):
+        """(R+2,) int64 rows of each rate class among the stepped tets (the quadratic elements, or the front)."""
+        return self.layout.rate_offsets if self._elements is None else self._element_rate_offsets
+
+    def _period(self):
+        """Fine substeps of the slowest rate class's step: frames and slices start on its multiples."""
+        return 1 << (len(self._rate_offsets()) - 2)
 
     def _tet_updates(self, n_fine):
         """Count the tet force evaluations in ``n_fine`` fine substeps from a frame start.
 
         Class r fires at the multiples of 2^r.
         """
-        offs = self.layout.rate_offsets.tolist()  # a few classes: Python ints, no numpy temporaries per slice
+        offs = self._rate_offsets().tolist()  # a few classes: Python ints, no numpy temporaries per slice
         n_fine = int(n_fine)
         return sum((offs[r + 1] - offs[r]) * ((n_fine + (1 << r) - 1) >> r) for r in range(len(offs) - 1))
 
