@@ -202,8 +202,9 @@ def test_same_bits_on_one_and_two_threads(cantilever):
     for threads in (1, 2):
         x, v = x0.copy(), v0.copy()
         fbuf = np.zeros((8,) + x.shape)
-        done, _ = quadratic.advance(20, 1e-5, np.array([0, len(el.nodes)]), el.nodes, el.corner_grads, el.weights, el.C, el.lame, el.isotropic,
-                                    1e-4, x, v, np.zeros_like(x), lay.inv_mass, lay.free, np.array([0.0, 0.0, -9.81]),
+        one_rate = np.array([0, len(el.nodes)])
+        done, _ = quadratic.advance(20, 1e-5, one_rate, el.nodes, el.corner_grads, el.weights, el.C, el.lame,
+                                    el.isotropic, 1e-4, x, v, np.zeros_like(x), lay.inv_mass, lay.free, np.array([0.0, 0.0, -9.81]),
                                     1.0, 0.0, 0.0, False, lay.hang, hang_nodes, hang_w, fbuf, np.zeros_like(x),
                                     np.zeros((len(el.nodes), 6)), 1.0, threads)
         assert done == 20 and not fbuf.any()
@@ -212,7 +213,7 @@ def test_same_bits_on_one_and_two_threads(cantilever):
 
 
 def test_multirate_elements_step_like_one_rate(cantilever):
-    """On a mixed front the coarse elements step twice the fine step (rate classes): the sag as with one rate."""
+    """On a mixed front the coarse elements step twice the fine step (rate classes), and sag as with one rate."""
     g = dict(PINNED, gravity=[0.0, 0.0, -9.81], damping={"mass": 30.0}, fixed=WALL)
     runs = {}
     for multirate in (True, False):
