@@ -205,8 +205,8 @@ def test_same_bits_on_one_and_two_threads(cantilever):
         one_rate = np.array([0, len(el.nodes)])
         done, _ = quadratic.advance(20, 1e-5, one_rate, el.nodes, el.corner_grads, el.weights, el.C, el.lame,
                                     el.isotropic, 1e-4, x, v, np.zeros_like(x), lay.inv_mass, lay.free,
-                                    np.array([0.0, 0.0, -9.81]), 1.0, 0.0, 0.0, False, lay.hang, hang_nodes, hang_w, fbuf, np.zeros_like(x),
-                                    np.zeros((len(el.nodes), 6)), 1.0, threads)
+                                    np.array([0.0, 0.0, -9.81]), 1.0, 0.0, 0.0, False, lay.hang, hang_nodes, hang_w,
+                                    fbuf, np.zeros_like(x), np.zeros((len(el.nodes), 6)), 1.0, threads)
         assert done == 20 and not fbuf.any()
         out.append((x, v))
     assert np.array_equal(out[0][0], out[1][0]) and np.array_equal(out[0][1], out[1][1])
