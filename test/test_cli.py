@@ -217,6 +217,10 @@ def test_run_scene_in_pinned_mode(tet_adaptive_exe, tmp_path):
                "--element", "quadratic", "--no-progress")
     assert proc.returncode == 0, proc.stderr
     assert "level front, 24 quadratic tets" in proc.stderr and " 24/0 " in proc.stdout
+    # and as an adaptive front of them (a one-level tree: level 0 is the last with finer vertices)
+    proc = run(tet_adaptive_exe, "run", scene, "--duration", 0.2, "--element", "quadratic", "--no-progress")
+    assert proc.returncode == 0, proc.stderr
+    assert "adaptive front, 24 quadratic tets" in proc.stderr
 
 
 @pytest.mark.parametrize("args, code, fragment", [
