@@ -150,7 +150,7 @@ class Simulator:
         """
         front_tets = np.asarray(front_tets, dtype=np.int32)
         self._layout_implicit = self.config.integrator == "implicit"
-        if self.config.element == "quadratic":  # one rate: the elements' own bound
+        if self.config.element == "quadratic":  # the layout has one class; the elements carry the rates
             tree = self.model.tree
             self.layout = lay = build_layout(self.model, front_tets, self.fixed, np.zeros(len(front_tets), np.int64))
             # the elements are the layout's parents, gathered from rows built once per level, by rate
@@ -409,10 +409,11 @@ class Simulator:
             if new.shape != self.positions.shape or not np.all(np.isfinite(new)):
                 raise InputError(f"{name} must be a finite array of shape {self.positions.shape}")
             buf[lay.free] = new[lay.active[lay.free]]
-            if self._elements is not None:
+            if self._elements is not None:  # on the coarse elements' quadratic faces (buf in both slots)
                 quadratic.place_hanging(buf, buf, lay.hang, self._hang_nodes, self._hang_w)
-            for k in range(len(lay.hang) if self._elements is None else 0):  # coarsest first: an end may hang
-                buf[lay.hang[k]] = 0.5 * (buf[lay.hang_a[k]] + buf[lay.hang_b[k]])
+            else:
+                for k in range(len(lay.hang)):  # coarsest first: an end may itself hang (few, not a hot path)
+                    buf[lay.hang[k]] = 0.5 * (buf[lay.hang_a[k]] + buf[lay.hang_b[k]])
         self._sync_pool()
         self._strain = np.ascontiguousarray(tet_strain(self.model, lay.front_tets, self.positions))
 
