@@ -3,6 +3,7 @@
 
     python bench/paper_box.py --json OUT.json --png DIR [--duration 2]
         [--sweep 0.04 0.1 0.15 0.25] [--pinned 0 1] [--reuse-full] [--switching JSON] [--start-level N]
+        [--quadratic]
 
 A 0.4 x 0.1 x 0.1 m box (E 1e6 Pa, nu 0.3, rho 1000), fixed to a wall at x = 0, sags under
 gravity from rest; 16 x 4 x 4 cubes x 6 tets = 1536 base tets, 2 levels = 98304 leaves.
@@ -12,7 +13,8 @@ mass-proportional 12 /s that only serves to bring the sag to equilibrium within 
 vertex, placed by the front tet that holds it, against the full-resolution run, over the
 box's longest edge. All runs (full, the T3 sweep, the pinned levels) step interleaved, a
 frame of each in turn, so that their wall-time ratios are taken at the same moments of the
-machine (``_common.run_interleaved``).
+machine (``_common.run_interleaved``). ``--quadratic`` adds the adaptive front of quadratic
+elements (``adaptive_quadratic``: the default's switching with ``element: quadratic``).
 """
 
 import argparse
@@ -45,6 +47,8 @@ def main(argv=None):
                     help='more switching settings of the adaptive runs, e.g. \'{"indicator": "traction"}\'')
     ap.add_argument("--start-level", type=int, default=0,
                     help="initial front of the adaptive runs (simulation.level, held min_dwell frames); default 0")
+    ap.add_argument("--quadratic", action="store_true",
+                    help="also run the adaptive front of quadratic elements (simulation.element: quadratic)")
     args = parse_bench_args(ap, argv)
     extra_switching = json.loads(args.switching)
     if "T3" in extra_switching:
@@ -64,6 +68,8 @@ def main(argv=None):
     T3s = [args.T3] + [T3 for T3 in args.sweep if T3 != args.T3]
     variants = {f"adaptive T3={T3:g}": adaptive(T3) for T3 in T3s}
     variants.update({f"level {level}": dict(base, mode="level", level=level) for level in args.pinned})
+    if args.quadratic:  # T10 elements on the adaptive front (the default's switching)
+        variants["adaptive quadratic"] = dict(adaptive(args.T3), element="quadratic")
     full, results = paired_runs(model, base, variants, args.duration, RATE, embed, reuse=args.reuse_full)
     sweep = []
     for T3 in T3s:
@@ -86,6 +92,8 @@ def main(argv=None):
     out["sweep"] = [public(c) for c in sweep]
     if pinned:
         out["pinned_levels"] = pinned
+    if args.quadratic:
+        out["adaptive_quadratic"] = public(compare(full, results["adaptive quadratic"], length=length))
     write_results(out, args.json)
     if args.png:
         plots(args.png, "paper_box", full, main_res, main_cmp, RATE, sweep=sweep)
