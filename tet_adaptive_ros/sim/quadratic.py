@@ -1,15 +1,18 @@
-"""Quadratic (10-node, T10) tets on a pinned level: coarse tets that bend without locking.
+"""Quadratic (10-node, T10) tets, pinned or on an adaptive front: coarse tets that bend without locking.
 
 A constant-strain tet is too stiff in bending (``bench/quadratic_coarse.py``: linear level 1 of
 the inhomogeneous cantilevers sags 0.85 of the finest level, level 0 0.56-0.82). Every non-leaf tet
 of the tree stores 10 local vertices (``tree.tet_fine_vertices``: its corners, then its edge
 midpoints in the order of :data:`~tet_adaptive_ros.tree.LOCAL_EDGES`), the corners of its 8
 children; a T10 on them has linear strain and carries bending. ``simulation.element: quadratic``
-(with ``mode: level``) steps the pinned level as T10 elements over the vertices of the level
-below: the simulator's layout is the children's (their lumped masses, 1/32 of the element's mass
-on a corner and 7/48 on a midpoint, close to HRZ's 1/36 and 4/27; handles, ground, render and
-outputs interpolate on the children, piecewise linear between the nodes), and
-:func:`advance` computes the elements' forces.
+steps a front of elements (a pinned level, or an adaptive front of several levels) as T10s over
+the vertices of their children: the simulator's layout is the children's (their lumped masses,
+1/32 of the element's mass on a corner and 7/48 on a midpoint, close to HRZ's 1/36 and 4/27;
+handles, ground, render and outputs interpolate on the children, piecewise linear between the
+nodes), and :func:`advance` computes the elements' forces in rate classes. Where elements of two
+levels meet, the fine side's extra vertices hang on the coarse element's quadratic face
+(:func:`hanging_weights`); the switching reads :func:`face_jumps` and :func:`quadratic_bend`
+(``front.update_front``), and per-level rows (:class:`ElementTables`) make a switch a gather.
 
 Each element integrates St. Venant-Kirchhoff (Green strain, ``S = C (E + beta dE/dt)``, the
 kernels' Kelvin-Voigt damping) at the 4 points of the symmetric degree-2 rule, each with the
