@@ -294,8 +294,7 @@ def cmd_run(args):
     sim.warm_up(log=lambda m: print(f"{PROG}: {m}", file=sys.stderr),
                 warn=lambda m: print(f"{PROG}: warning: {m}", file=sys.stderr))
     startup = time.perf_counter() - t0
-    shape = (f"{len(sim.quadratic_elements.element_tets)} quadratic tets" if sim.quadratic_elements is not None
-             else f"{len(sim.front_tets)} tets")
+    shape = f"{len(sim.stepped_tets)} {'quadratic ' if sim.quadratic_elements is not None else ''}tets"
     print(f"{PROG}: {sim.config.mode} front, {shape}, start-up {startup:.2f} s", file=sys.stderr)
     if wants_session(args):
         return run_session_cli(args, tree, simulation, sim, startup, script)

@@ -129,7 +129,8 @@ class SimNode(Node):
         if self.params["record"]:
             self._start_recording()
         self.startup_s = time.perf_counter() - t_start
-        log.info(f"tet_adaptive_ros {__version__}: {len(self.sim.front_tets)} front tets, handles "
+        kind = "quadratic " if self.sim.quadratic_elements is not None else ""
+        log.info(f"tet_adaptive_ros {__version__}: {len(self.sim.stepped_tets)} {kind}front tets, handles "
                  f"[{', '.join(self.sim.handle_names)}], {self.params['sim_rate_hz']:g} Hz frames, "
                  f"{self.params['publish_rate_hz']:g} Hz markers in frame '{frame_id}'; start-up "
                  f"{self.startup_s:.2f} s (kernels {warm_s:.2f} s)")

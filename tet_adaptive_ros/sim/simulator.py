@@ -322,6 +322,11 @@ class Simulator:
         return self._x
 
     @property
+    def stepped_tets(self):
+        """(k,) int32 global ids of the tets stepped: the quadratic elements (``element: quadratic``), or the front."""
+        return self.layout.front_tets if self._elements is None else self._elements.element_tets
+
+    @property
     def quadratic_elements(self):
         """Return the quadratic elements stepped (``element: quadratic``: ``quadratic.QuadraticElements``), or None."""
         return self._elements
@@ -503,7 +508,7 @@ class Simulator:
         self.totals["guard_resets"] += guard_resets
         self.totals["substeps"] += substeps
         self.implicit_totals += self.implicit_stats
-        simulated = self.layout.front_tets if self._elements is None else self._elements.element_tets
+        simulated = self.stepped_tets
         levels = np.bincount(self.model.tree.tet_level[simulated], minlength=self.model.n_levels)
         if self._elements is not None:
             per_rate = np.diff(self._element_rate_offsets).tolist()
