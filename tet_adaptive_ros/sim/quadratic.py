@@ -106,9 +106,9 @@ def leaves_below(tree, level):
 
 @dataclass
 class QuadraticElements:
-    """The T10 elements of a pinned level, over a children's layout (see the module docstring)."""
+    """T10 elements of a front (one level or several), over their children's layout (see the module docstring)."""
 
-    element_tets: np.ndarray   # (nE,) int32 global ids of the level's tets
+    element_tets: np.ndarray   # (nE,) int32 global ids of the elements' tets
     nodes: np.ndarray          # (nE, 10) int32 compact vertex ids of the layout
     grads: np.ndarray          # (nE, 4, 10, 3) [1/m] shape-function gradients at the Gauss points, at rest
     weights: np.ndarray        # (nE, 4) [m^3] Gauss weights (a quarter of the volume each)
@@ -169,7 +169,7 @@ def level_table(model, level):
         iso_C[..., a, a] += 2.0 * mu
         iso_C[..., 3 + a, 3 + a] = mu
     isotropic = np.all(np.abs(C - iso_C) <= 1e-12 * np.abs(C[..., :1, :1]), axis=(1, 2, 3))
-    table = ElementTable(level, int(ids[0]) if len(ids) else int(tree.level_offsets[level]), fine,
+    table = ElementTable(level, int(tree.level_offsets[level]), fine,
                          np.ascontiguousarray(G), np.repeat(vol[:, None] / 4.0, 4, axis=1), np.ascontiguousarray(C),
                          node_mass, np.ascontiguousarray(grads), np.ascontiguousarray(np.stack([lam, mu], axis=-1)),
                          isotropic, np.zeros(len(ids)))
@@ -195,83 +195,68 @@ class ElementTables:
             self._tables[level] = level_table(self.model, level)
         return self._tables[level]
 
-    def gather_omega(self, element_tets):
-        """Highest frequency (nE,) [rad/s] of each of the elements ``element_tets`` (nE,) on its own."""
-        tree = self.model.tree
-        element_tets = np.asarray(element_tets, dtype=np.int64)
-        levels = tree.tet_level[element_tets]
-        out = np.empty(len(element_tets))
-        for lev in np.unique(levels):
-            sel = levels == lev
-            t = self.table(int(lev))
-            out[sel] = t.omega[element_tets[sel] - t.start]
-        return out
-
-    def gather(self, element_tets, layout):
-        """Return ``(QuadraticElements, omega (nE,) [rad/s])`` of global tets ``element_tets`` (nE,) over ``layout``.
-
-        The layout must hold every node (it is the layout of the elements' children).
-        """
-        tree = self.model.tree
-        element_tets = np.asarray(element_tets, dtype=np.int32)
-        levels = tree.tet_level[element_tets]
+    def _rows(self, element_tets):
+        """Split global tets (nE,) by level: ``[(positions (k,), ElementTable, its rows (k,)), ...]``."""
+        levels = self.model.tree.tet_level[element_tets]
         parts = []
         for lev in np.unique(levels):
             sel = np.flatnonzero(levels == lev)
             t = self.table(int(lev))
             parts.append((sel, t, element_tets[sel] - t.start))
+        return parts
 
-        def stack(name, shape, dtype=np.float64):
-            out = np.empty((len(element_tets),) + shape, dtype=dtype)
-            for sel, t, r in parts:
-                out[sel] = getattr(t, name)[r]
-            return out
+    def _stack(self, parts, n, name, shape, dtype=np.float64):
+        """Gather field ``name`` (rows of ``shape``) of the tables' rows in ``parts`` into an (n,) + shape array."""
+        out = np.empty((n,) + shape, dtype=dtype)
+        for sel, t, rows in parts:
+            out[sel] = getattr(t, name)[rows]
+        return out
 
-        fine = stack("fine", (10,), np.int64)
-        nodes = layout.local_of[fine]
+    def gather_omega(self, element_tets):
+        """Highest frequency (nE,) [rad/s] of each of the elements ``element_tets`` (nE,) on its own."""
+        element_tets = np.asarray(element_tets, dtype=np.int64)
+        return self._stack(self._rows(element_tets), len(element_tets), "omega", ())
+
+    def gather(self, element_tets, layout):
+        """Return the :class:`QuadraticElements` of global tets ``element_tets`` (nE,) over ``layout``.
+
+        The layout must hold every node (it is the layout of the elements' children).
+        """
+        element_tets = np.asarray(element_tets, dtype=np.int32)
+        parts = self._rows(element_tets)
+        n = len(element_tets)
+        nodes = layout.local_of[self._stack(parts, n, "fine", (10,), np.int64)]
         if (nodes < 0).any():
             raise ValueError("the layout does not hold every node of the quadratic elements")
-        elements = QuadraticElements(element_tets, np.ascontiguousarray(nodes, dtype=np.int32),
-                                     stack("grads", (4, 10, 3)), stack("weights", (4,)), stack("C", (4, 6, 6)),
-                                     stack("node_mass", (10,)), stack("corner_grads", (4, 3)),
-                                     stack("lame", (4, 2)), stack("isotropic", (), np.bool_))
-        return elements, stack("omega", ())
 
+        def take(name, shape, dtype=np.float64):
+            return self._stack(parts, n, name, shape, dtype)
 
-def build_elements(model, level, layout):
-    """Build the T10 elements of tree level ``level`` over ``layout`` (the layout of their children)."""
-    tree = model.tree
-    if not 0 <= level < tree.n_levels - 1:
-        raise ValueError(f"quadratic elements need a level with finer vertices (0..{tree.n_levels - 2}), got {level}")
-    ids = np.arange(tree.level_offsets[level], tree.level_offsets[level + 1], dtype=np.int32)
-    return ElementTables(model).gather(ids, layout)[0]
+        return QuadraticElements(element_tets=element_tets, nodes=np.ascontiguousarray(nodes, dtype=np.int32),
+                                 grads=take("grads", (4, 10, 3)), weights=take("weights", (4,)),
+                                 C=take("C", (4, 6, 6)), node_mass=take("node_mass", (10,)),
+                                 corner_grads=take("corner_grads", (4, 3)), lame=take("lame", (4, 2)),
+                                 isotropic=take("isotropic", (), np.bool_))
 
 
 @njit(nogil=True, cache=True, fastmath={"contract"})
-def _strain_at(x, nodes, g, e, lam, out):
-    """Green strain (Voigt, engineering shear) of element e at barycentric point lam (4,) into out (6,)."""
-    F = np.zeros((3, 3))
+def _strain_at(x, nodes, corner_grads, e, lam, xa, g, B, F, rate, out):
+    """Green strain (Voigt, engineering shear) of element e at barycentric point lam (4,) into out (6,).
+
+    F = sum_k lam_k B_k from the element's corner matrices (:func:`_corner_sums`); xa (10, 3),
+    g (4, 3), B (4, 3, 3), F (3, 3) and rate (6,) are scratch.
+    """
+    for a in range(10):
+        for d in range(3):
+            xa[a, d] = x[nodes[e, a], d]
     for i in range(4):
-        ci = 4.0 * lam[i] - 1.0
-        for d in range(3):
-            xi = x[nodes[e, i], d]
-            for c in range(3):
-                F[d, c] += ci * xi * g[e, i, c]
-    for a in range(6):
-        i = _EDGE_I[a]
-        j = _EDGE_J[a]
-        m = nodes[e, 4 + a]
-        for d in range(3):
-            xm = 4.0 * x[m, d]
-            for c in range(3):
-                F[d, c] += xm * (lam[j] * g[e, i, c] + lam[i] * g[e, j, c])
-    for r in range(6):
-        i = VOIGT_I[r]
-        j = VOIGT_J[r]
-        acc = 0.0
-        for k in range(3):
-            acc += F[k, i] * F[k, j]
-        out[r] = 0.5 * (acc - 1.0) if i == j else acc
+        for c in range(3):
+            g[i, c] = corner_grads[e, i, c]
+    _corner_sums(xa, g, B)
+    for d in range(3):
+        for c in range(3):
+            F[d, c] = lam[0] * B[0, d, c] + lam[1] * B[1, d, c] + lam[2] * B[2, d, c] + lam[3] * B[3, d, c]
+    _green(F, F, out, rate)
 
 
 @njit(nogil=True, cache=True)
@@ -279,6 +264,11 @@ def _face_jumps(element_tets, nodes, corner_grads, x, tets, rest, face_neighbors
     lam = np.empty(4)
     ea = np.empty(6)
     eb = np.empty(6)
+    xa = np.empty((10, 3))
+    g = np.empty((4, 3))
+    B = np.empty((4, 3, 3))
+    F = np.empty((3, 3))
+    rate = np.empty(6)
     for i in range(element_tets.shape[0]):
         t = element_tets[i]
         for f in range(4):
@@ -309,7 +299,7 @@ def _face_jumps(element_tets, nodes, corner_grads, x, tets, rest, face_neighbors
                     lam[c] = corner_grads[e, c, 0] * d0 + corner_grads[e, c, 1] * d1 + corner_grads[e, c, 2] * d2
                     total += lam[c]
                 lam[0] = 1.0 - total
-                _strain_at(x, nodes, corner_grads, e, lam, ea if side == 0 else eb)
+                _strain_at(x, nodes, corner_grads, e, lam, xa, g, B, F, rate, ea if side == 0 else eb)
             size = 0.0
             for r in range(6):
                 size += (ea[r] - eb[r]) ** 2
@@ -500,32 +490,6 @@ def _green(F, Fd, E, Ed):
         else:
             E[r] = c
             Ed[r] = cd
-
-
-@njit(nogil=True, cache=True, fastmath={"contract"}, inline="always")
-def _ysum(xa, i, q, d):
-    """Component d of y_i at Gauss point q, from the nodes' values xa (10, 3): F = sum_i y_i grad L_i^T.
-
-    With ``L`` the point's barycentric coordinates, ``y_i = (4 L_i - 1) x_i + 4 sum_{j != i} L_j x_m(ij)``
-    (the T10 gradients ``(4 L_i - 1) grad L_i`` and ``4 (L_j grad L_i + L_i grad L_j)`` gathered by corner).
-    """
-    acc = (4.0 * (_GA if i == q else _GB) - 1.0) * xa[i, d]
-    for j in range(4):
-        if j != i:
-            acc += 4.0 * (_GA if j == q else _GB) * xa[MIDPOINT[i, j], d]
-    return acc
-
-
-@njit(nogil=True, cache=True, fastmath={"contract"}, inline="always")
-def _grad(xa, q, d, g):
-    """Row d of F = sum_i y_i grad L_i^T at Gauss point q, (F[d, 0], F[d, 1], F[d, 2]); g (4, 3) corner gradients."""
-    y0 = _ysum(xa, 0, q, d)
-    y1 = _ysum(xa, 1, q, d)
-    y2 = _ysum(xa, 2, q, d)
-    y3 = _ysum(xa, 3, q, d)
-    return (y0 * g[0, 0] + y1 * g[1, 0] + y2 * g[2, 0] + y3 * g[3, 0],
-            y0 * g[0, 1] + y1 * g[1, 1] + y2 * g[2, 1] + y3 * g[3, 1],
-            y0 * g[0, 2] + y1 * g[1, 2] + y2 * g[2, 2] + y3 * g[3, 2])
 
 
 @njit(nogil=True, cache=True, fastmath={"contract", "reassoc", "nsz"}, inline="always")

@@ -163,7 +163,8 @@ class Simulator:
             else:
                 self._dt_max, rate = float(dt.min()), np.zeros(len(dt), dtype=np.int64)
             order = np.lexsort((element_tets, rate))
-            self._elements, self._element_omega = el, _ = self._element_tables.gather(element_tets[order], lay)
+            self._elements = el = self._element_tables.gather(element_tets[order], lay)
+            self._element_omega = omega[order]
             self._element_rate_offsets = np.searchsorted(rate[order], np.arange(rate.max() + 2)).astype(np.int64)
             self._element_strain = np.zeros((len(el.element_tets), 6))
             # the element row of each child on the layout, for the per-tet outputs
