@@ -492,7 +492,7 @@ def _green(F, Fd, E, Ed):
             Ed[r] = cd
 
 
-@njit(nogil=True, cache=True, fastmath={"contract", "reassoc", "nsz"}, inline="always")
+@njit(nogil=True, cache=True, fastmath={"contract"}, inline="always")
 def _corner_sums(xa, g, B):
     """B (4, 3, 3): the corner matrices of F = sum_k L_k B_k from node values xa (10, 3), corner gradients g (4, 3).
 
@@ -510,7 +510,7 @@ def _corner_sums(xa, g, B):
                 B[k, d, c] = acc
 
 
-@njit(nogil=True, cache=True, fastmath={"contract", "reassoc", "nsz"})
+@njit(nogil=True, cache=True, fastmath={"contract"})
 def _chunk_forces(lo, hi, nodes, corner_grads, weights, C, lame, isotropic, beta, x, v, buf, strain_out, scale):
     """Add ``scale`` times the elastic forces of elements lo..hi-1 into buf (n, 3); return the peak strain.
 
