@@ -39,6 +39,7 @@ import numpy as np
 from numba import njit, prange
 
 from .atomics import fetch_add, load_acquire, spin_pause
+from .loads import ground_contact
 
 N_CHUNKS = 8  # fixed so results do not depend on the number of threads
 BLOCK = 64    # tets per gather / compute / scatter block (its scratch rows stay in L1)
@@ -607,17 +608,10 @@ def _step_vertices(lo, hi, dt, fbuf, f_ext, vlo, vhi, f, vert_rate, state, inv_m
         h = w * dt
         for d in range(3):
             state[i, _SV + d] += dt * (f[i, d] * im) + h * (gravity[d] - mass_damping * state[i, _SV + d])
-        if use_ground:
-            z = state[i, _SZ] + state[i, _SU + 2]
-            if z + h * state[i, _SV + 2] < ground_z:
-                # normal impulse that lands the vertex on the plane; Coulomb friction from it
-                dvn = (ground_z - z) / h - state[i, _SV + 2]
-                state[i, _SV + 2] += dvn
-                vt = np.sqrt(state[i, _SV] ** 2 + state[i, _SV + 1] ** 2)
-                if vt > 0.0:
-                    scale = max(0.0, 1.0 - friction * abs(dvn) / vt)
-                    state[i, _SV] *= scale
-                    state[i, _SV + 1] *= scale
+        if use_ground:  # the vertex's height from its rest z and displacement (the state holds both)
+            state[i, _SV], state[i, _SV + 1], state[i, _SV + 2] = ground_contact(
+                state[i, _SZ] + state[i, _SU + 2], state[i, _SV], state[i, _SV + 1], state[i, _SV + 2], h, ground_z,
+                friction)
         for d in range(3):
             state[i, _SU + d] += h * state[i, _SV + d]
 
