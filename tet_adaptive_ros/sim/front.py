@@ -15,7 +15,7 @@ from numba import njit
 
 from ..mesh.topology import tet_face_normals
 from ..tree import LOCAL_EDGES
-from .model import SimModel
+from .model import SimModel, front_row_across
 from .quadratic import quadratic_bend
 
 
@@ -687,14 +687,10 @@ def _face_jump_indicator(front_tets, q, pos_of, owner, face_neighbors, normals, 
     for i in range(front_tets.shape[0]):
         t = front_tets[i]
         for f in range(4):
-            nb = face_neighbors[t, f]
-            if nb < 0:
+            j = front_row_across(t, f, face_neighbors, owner, pos_of)
+            if j < 0:
                 continue
-            o = owner[nb]
-            if o < 0:  # refined beyond: its own finer tets see this one as their coarser neighbour
-                continue
-            j = pos_of[o]
-            size = _jump_size(q, i, q, j, normals, i, f, modulus, t, o, traction) / scale
+            size = _jump_size(q, i, q, j, normals, i, f, modulus, t, front_tets[j], traction) / scale
             indicator[i] = max(indicator[i], size)
             indicator[j] = max(indicator[j], size)
 

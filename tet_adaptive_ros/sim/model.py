@@ -10,6 +10,7 @@ from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
+from numba import njit
 
 from ..mesh.topology import tet_face_neighbors, tet_face_normals
 from ..tree import TetTree
@@ -64,6 +65,22 @@ def _face_neighbors(tets, level_offsets):
         local = tet_face_neighbors(tets[lo:hi])
         nbr[lo:hi] = np.where(local >= 0, local + lo, -1)
     return nbr
+
+
+@njit(nogil=True, cache=True, inline="always")
+def front_row_across(t, f, face_neighbors, owner, pos_of):
+    """Front row of the front tet across face f of tet t, or -1: a boundary face, or finer front tets there.
+
+    face_neighbors (T, 4) as in :class:`SimModel`; owner (T,) the front tet holding each tet (-1
+    above the front: ``front.front_owner``); pos_of (T,) each front tet's row. Finer front tets
+    across the face see t as their coarser neighbour, so each face between two front tets is
+    found from its finer side (or from both, at one level).
+    """
+    nb = face_neighbors[t, f]
+    if nb < 0:
+        return -1
+    o = owner[nb]
+    return -1 if o < 0 else pos_of[o]
 
 
 def _boundary_vertices(tree: TetTree):

@@ -32,6 +32,7 @@ from numba import njit, prange
 from ..tree import LOCAL_EDGES
 from .kernels import _chunk_bounds
 from .loads import ground_contact
+from .model import front_row_across
 
 #: the symmetric 4-point rule on a tet (exact for quadratics): barycentric points (4, 4), equal weights
 _GA, _GB = 0.5854101966249685, 0.1381966011250105
@@ -272,13 +273,9 @@ def _face_jumps(element_tets, nodes, corner_grads, x, tets, rest, face_neighbors
     for i in range(element_tets.shape[0]):
         t = element_tets[i]
         for f in range(4):
-            nb = face_neighbors[t, f]
-            if nb < 0:
+            j = front_row_across(t, f, face_neighbors, owner, pos_of)
+            if j < 0:
                 continue
-            o = owner[nb]
-            if o < 0:  # finer elements there: they measure this face
-                continue
-            j = pos_of[o]
             # the centroid of face f (opposite corner f) at rest, as each side's barycentric point
             p0 = 0.0
             p1 = 0.0
