@@ -981,11 +981,10 @@ def update_front(model: SimModel, front_tets, front_strain, positions, cfg, forc
     # an element of the last level with finer vertices cannot refine into elements
     finest = index.level >= model.n_levels - 2 if quadratic else index.is_leaf
     jumps = not (by_residual or quadratic)
-    if quadratic:  # the face jumps come measured; over the scale the tets' jumps are read at
+    if quadratic:  # the face jumps come measured; over the scale the tets' jumps are read at (NaN kept)
         largest = _largest_magnitude(eps, front_tets, model.tet_modulus, False)
-        indicator = np.asarray(element_jumps, dtype=np.float64) / max(largest, float(cfg.strain_floor))
-        if largest != largest:
-            indicator[:] = np.nan
+        floor = float(cfg.strain_floor)
+        indicator = np.asarray(element_jumps, dtype=np.float64) / (largest if not floor > largest else floor)
     scale, n_ref = _refine_pass(front_tets, eps, tree.valid_range, q, index.pos_of, owner, model.face_neighbors,
                                 normals, model.tet_modulus, traction, jumps, float(cfg.strain_floor),
                                 indicator, index.level, size_weight, finest, tree.C_bounds_gap, max_gap,
