@@ -674,7 +674,6 @@ class Simulator:
             res = update_front(self.model, el.element_tets, self._element_strain, self.positions, cfg,
                                force_refine=force_refine, dwell=dwell, owner=self._element_owner, index=index,
                                element_jumps=jumps)
-            index = self._element_index
         if not (res.refined or res.coarsened):
             return SwitchResult(self.layout.front_tets, 0, 0)
         mark_refined(res.front_tets, index.pos_of, tree.tet_parent, self._refined_at, self.frame)
