@@ -170,7 +170,7 @@ def test_forces_are_minus_the_energy_gradient_at_large_deformation(cantilever):
     angle = 0.6
     R = np.array([[np.cos(angle), -np.sin(angle), 0.0], [np.sin(angle), np.cos(angle), 0.0], [0.0, 0.0, 1.0]])
     x = lay.rest @ (R @ np.diag([1.1, 0.95, 1.0])).T + 2e-3 * rng.standard_normal(lay.rest.shape)
-    f = quadratic.elastic_forces(el, x)
+    f = quadratic.elastic_forces(el, x, lay.rest)
     h = 1e-7
     for k in rng.choice(len(x), size=6, replace=False):
         for d in range(3):
@@ -180,12 +180,56 @@ def test_forces_are_minus_the_energy_gradient_at_large_deformation(cantilever):
             grad = (quadratic.elastic_energy(el.nodes, el.grads, el.weights, el.C, xp)
                     - quadratic.elastic_energy(el.nodes, el.grads, el.weights, el.C, xm)) / (2 * h)
             assert f[k, d] == pytest.approx(-grad, rel=1e-5, abs=1e-6 * np.abs(f).max())
-    # the isotropic path streams Lame's two constants: the general path gives the same forces
+    # the isotropic path (vectorized, float32) streams Lame's two constants: the general (scalar) path agrees
     v = 0.1 * rng.standard_normal(x.shape)
     general = dataclasses.replace(el, isotropic=np.zeros(len(el.nodes), dtype=bool))
-    np.testing.assert_allclose(quadratic.elastic_forces(general, x, v, beta=1e-3),
-                               quadratic.elastic_forces(el, x, v, beta=1e-3), rtol=1e-9, atol=1e-9 * np.abs(f).max())
+    np.testing.assert_allclose(quadratic.elastic_forces(general, x, lay.rest, v, beta=1e-3),
+                               quadratic.elastic_forces(el, x, lay.rest, v, beta=1e-3),
+                               rtol=0, atol=2e-6 * np.abs(f).max())
     assert el.isotropic.all()
+
+
+def test_blocked_force_pass_matches_the_scalar_loop(cantilever):
+    """The vectorized blocks (and their remainders, and a block falling back to the scalar loop) give its forces."""
+    sim = Simulator(cantilever, sim_config_from_dict(PINNED))
+    sim.set_front(mixed_front(cantilever))
+    el, lay = sim.quadratic_elements, sim.layout
+    nE = len(el.nodes)
+    assert nE > quadratic.QB  # a full block and a remainder
+    rng = np.random.default_rng(11)
+    x = quadratic_field(lay.rest) + 1e-3 * rng.standard_normal(lay.rest.shape)
+    v = 0.1 * rng.standard_normal(x.shape)
+    iso = el.isotropic.copy()
+    iso[nE - 3] = False  # the last block runs the scalar loop (the general C path)
+
+    def run(lo, hi, beta, blocked):
+        buf, strain = np.zeros_like(x), np.full((nE, 6), 7.0)
+        head = (lo, hi, el.nodes, el.corner_grads, el.weights, el.C, el.lame, iso, beta, x)
+        if blocked:
+            scratch = np.zeros(quadratic.QROWS * quadratic.QB, dtype=np.float32)
+            peak = quadratic._chunk_forces_blocked(*head, lay.rest, v, buf, strain, 2.0, scratch)
+        else:
+            peak = quadratic._chunk_forces(*head, v, buf, strain, 2.0)
+        return buf, strain, peak
+
+    for lo, hi in ((0, nE), (3, nE - 1), (1, 6)):
+        for beta in (0.0, 1e-3):
+            ref = run(lo, hi, beta, False)
+            got = run(lo, hi, beta, True)
+            scale = np.abs(ref[0]).max()
+            assert scale > 0
+            # float32 arithmetic on float64 displacement differences: float32's rounding of the largest
+            np.testing.assert_allclose(got[0], ref[0], rtol=0, atol=2e-6 * scale)
+            np.testing.assert_allclose(got[1], ref[1], rtol=0, atol=2e-6 * np.abs(ref[1]).max())
+            assert got[2] == pytest.approx(ref[2], rel=1e-6) and ref[2] > 0.01
+            # the block holding the anisotropic element runs the scalar loop: its strains are the same bits
+            last = lo + (hi - 1 - lo) // quadratic.QB * quadratic.QB
+            if last <= nE - 3 < hi:
+                np.testing.assert_array_equal(got[1][last:hi], ref[1][last:hi])
+    # a NaN position: the peak is inf on both paths (the guard's signal)
+    x[el.nodes[4, 7]] = np.nan
+    assert run(0, nE, 0.0, True)[2] == np.inf
+    assert run(0, nE, 0.0, False)[2] == np.inf
 
 
 def test_same_bits_on_one_and_two_threads(cantilever):
@@ -204,7 +248,7 @@ def test_same_bits_on_one_and_two_threads(cantilever):
         fbuf = np.zeros((8,) + x.shape)
         one_rate = np.array([0, len(el.nodes)])
         done, _ = quadratic.advance(20, 1e-5, one_rate, el.nodes, el.corner_grads, el.weights, el.C, el.lame,
-                                    el.isotropic, 1e-4, x, v, np.zeros_like(x), lay.inv_mass, lay.free,
+                                    el.isotropic, 1e-4, x, lay.rest, v, np.zeros_like(x), lay.inv_mass, lay.free,
                                     np.array([0.0, 0.0, -9.81]), 1.0, 0.0, 0.0, False, lay.hang, hang_nodes, hang_w,
                                     fbuf, np.zeros_like(x), np.zeros((len(el.nodes), 6)), 1.0, threads)
         assert done == 20 and not fbuf.any()

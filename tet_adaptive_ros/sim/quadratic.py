@@ -9,7 +9,8 @@ steps a front of elements (a pinned level, or an adaptive front of several level
 the vertices of their children: the simulator's layout is the children's (their lumped masses,
 1/32 of the element's mass on a corner and 7/48 on a midpoint, close to HRZ's 1/36 and 4/27;
 handles, ground, render and outputs interpolate on the children, piecewise linear between the
-nodes), and :func:`advance` computes the elements' forces in rate classes. Where elements of two
+nodes), and :func:`advance` computes the elements' forces in rate classes (in vectorized float32 blocks
+of 32 elements, :func:`_chunk_forces_blocked`). Where elements of two
 levels meet, the fine side's extra vertices hang on the coarse element's quadratic face
 (:func:`hanging_weights`); the switching reads :func:`face_jumps` and :func:`quadratic_bend`
 (``front.update_front``), and per-level rows (:class:`ElementTables`) make a switch a gather.
@@ -37,6 +38,9 @@ from .model import front_row_across
 #: the symmetric 4-point rule on a tet (exact for quadratics): barycentric points (4, 4), equal weights
 _GA, _GB = 0.5854101966249685, 0.1381966011250105
 GAUSS4 = np.full((4, 4), _GB) + np.eye(4) * (_GA - _GB)
+_AS = _GB        # L_k at a point is _AS, or _AS + _AQ at the point's own corner
+_AQ = _GA - _GB
+_FM = {"contract"}  # FMA contraction only: no reassociation, so a cached kernel gives the bits of a fresh one
 # Voigt component r is the tensor's (VOIGT_I[r], VOIGT_J[r]) (numba reads them as constants)
 VOIGT_I = np.array([0, 1, 2, 1, 0, 0])
 VOIGT_J = np.array([0, 1, 2, 2, 2, 1])
@@ -511,7 +515,8 @@ def _corner_sums(xa, g, B):
 def _chunk_forces(lo, hi, nodes, corner_grads, weights, C, lame, isotropic, beta, x, v, buf, strain_out, scale):
     """Add ``scale`` times the elastic forces of elements lo..hi-1 into buf (n, 3); return the peak strain.
 
-    buf is kept zeroed by the caller; scale is 2^r for elements of rate class r (their impulse).
+    The scalar float64 loop, for any C: :func:`_chunk_forces_blocked` runs it on blocks holding an
+    anisotropic element, and the tests check the blocked pass against it. buf is kept zeroed by the caller; scale is 2^r for elements of rate class r (their impulse).
 
     Each element's Voigt strain at its Gauss point of largest strain magnitude goes to strain_out;
     the peak is the largest magnitude, NaN counted as inf. F is linear in the barycentric
@@ -655,6 +660,312 @@ def _chunk_forces(lo, hi, nodes, corner_grads, weights, C, lame, isotropic, beta
     return peak
 
 
+# The blocked force pass (:func:`_chunk_forces_blocked`): QB elements a block, gathered into a flat
+# float32 scratch of rows (a row holds one value of every element of the block) at compile-time
+# offsets, so that LLVM vectorizes each stage's loop over the block (8 float32 lanes on AVX2)
+# without runtime alias checks. Like the linear kernel, it computes in float32 from float64
+# state: the gather forms the nodes' displacements relative to node 0 in float64, so the float32
+# displacement gradient H keeps a relative 1e-7 at any strain, Green's strain is taken as
+# H + H^T + H^T H (not F^T F - I, which would cancel), and node 0's force is minus the sum of the
+# others in float64 (the element's forces sum to zero: momentum). On one core of the 2-core VM a
+# block's compute ran 48 ns a point in float32 against 77 in float64; 32 lanes ran 1.2x faster
+# than 16 and as fast as 64.
+QB = 32
+_QG = 0     # 12 rows: corner gradients g[i, c] at 3 i + c
+_QX = 12    # 27 rows: displacement of node a relative to node 0, component d at 3 (a - 1) + d
+_QV = 39    # 27 rows: velocity relative to node 0
+_QL = 66    # 8 rows: (lambda, mu) of point q at 2 q, 2 q + 1
+_QW = 74    # 4 rows: Gauss weights
+_QF = 78    # 36 rows: H = F - I at point q, (d, c) at 9 q + 3 d + c
+_QD = 114   # 36 rows: dF/dt at point q
+_QP = 150   # 36 rows: w P = w F S at point q
+_QA = 186   # 27 rows: force on node a >= 1, component d at 3 (a - 1) + d
+_QE = 213   # 6 rows: Voigt strain at the point of largest magnitude
+_QM = 219   # 1 row: that magnitude, NaN as inf
+QROWS = 220
+_F32 = np.float32
+_AS32 = _F32(_AS)
+_AQ32 = _F32(_AQ)
+_HALF = _F32(0.5)
+_ONE = _F32(1.0)
+_TWO = _F32(2.0)
+_FOUR = _F32(4.0)
+_ZERO = _F32(0.0)
+_INF32 = _F32(np.inf)
+
+
+@njit(nogil=True, cache=True, fastmath=_FM, error_model="numpy", inline="always")
+def _point_gradient(G, j, src, dst, d, c):
+    """Component (d, c) of the node rows' gradient (H, or dF/dt) at the 4 points, into rows dst + 9 q + 3 d + c.
+
+    The node rows src hold values relative to node 0 (node 0's is zero): the corner matrices of
+    :func:`_corner_sums` with ``x_0 = 0``.
+    """
+    B = QB
+    g0 = G[(_QG + c) * B + j]
+    g1 = G[(_QG + 3 + c) * B + j]
+    g2 = G[(_QG + 6 + c) * B + j]
+    g3 = G[(_QG + 9 + c) * B + j]
+    x1 = G[(src + d) * B + j]
+    x2 = G[(src + 3 + d) * B + j]
+    x3 = G[(src + 6 + d) * B + j]
+    x4 = G[(src + 9 + d) * B + j]
+    x5 = G[(src + 12 + d) * B + j]
+    x6 = G[(src + 15 + d) * B + j]
+    x7 = G[(src + 18 + d) * B + j]
+    x8 = G[(src + 21 + d) * B + j]
+    x9 = G[(src + 24 + d) * B + j]
+    s = x1 * g1 + x2 * g2 + x3 * g3
+    # B_k = 4 x_k g_k - sum_i x_i g_i + 4 sum_{i != k} x_m(ik) g_i (midpoints 4..9: 01 02 03 12 13 23)
+    b0 = _FOUR * (x4 * g1 + x5 * g2 + x6 * g3) - s
+    b1 = _FOUR * (x1 * g1 + x4 * g0 + x7 * g2 + x8 * g3) - s
+    b2 = _FOUR * (x2 * g2 + x5 * g0 + x7 * g1 + x9 * g3) - s
+    b3 = _FOUR * (x3 * g3 + x6 * g0 + x8 * g1 + x9 * g2) - s
+    sb = _AS32 * (b0 + b1 + b2 + b3)
+    o = (dst + 3 * d + c) * B + j
+    G[o] = sb + _AQ32 * b0
+    G[o + 9 * B] = sb + _AQ32 * b1
+    G[o + 18 * B] = sb + _AQ32 * b2
+    G[o + 27 * B] = sb + _AQ32 * b3
+
+
+@njit(nogil=True, cache=True, inline="always")
+def _nan_inf32(a):
+    return a if a == a else _INF32
+
+
+@njit(nogil=True, cache=True, inline="always")
+def _max(a, b):
+    return b if b > a else a
+
+
+@njit(nogil=True, cache=True, fastmath=_FM, error_model="numpy", inline="always")
+def _point_stress(G, j, q, beta, damp, best, b0, b1, b2, b3, b4, b5):
+    """Strain, stress and w P = w F S at point q of column j; returns the running best (magnitude, strain (6)).
+
+    ``q`` and ``damp`` are literals at every call site; beta [s] is float32.
+    """
+    B = QB
+    o = (_QF + 9 * q) * B + j
+    h00 = G[o]; h01 = G[o + B]; h02 = G[o + 2 * B]
+    h10 = G[o + 3 * B]; h11 = G[o + 4 * B]; h12 = G[o + 5 * B]
+    h20 = G[o + 6 * B]; h21 = G[o + 7 * B]; h22 = G[o + 8 * B]
+    e0 = h00 + _HALF * (h00 * h00 + h10 * h10 + h20 * h20)
+    e1 = h11 + _HALF * (h01 * h01 + h11 * h11 + h21 * h21)
+    e2 = h22 + _HALF * (h02 * h02 + h12 * h12 + h22 * h22)
+    e3 = h12 + h21 + (h01 * h02 + h11 * h12 + h21 * h22)
+    e4 = h02 + h20 + (h00 * h02 + h10 * h12 + h20 * h22)
+    e5 = h01 + h10 + (h00 * h01 + h10 * h11 + h20 * h21)
+    f00 = _ONE + h00; f01 = h01; f02 = h02
+    f10 = h10; f11 = _ONE + h11; f12 = h12
+    f20 = h20; f21 = h21; f22 = _ONE + h22
+    s0 = e0; s1 = e1; s2 = e2; s3 = e3; s4 = e4; s5 = e5
+    if damp:
+        o = (_QD + 9 * q) * B + j
+        d00 = G[o]; d01 = G[o + B]; d02 = G[o + 2 * B]
+        d10 = G[o + 3 * B]; d11 = G[o + 4 * B]; d12 = G[o + 5 * B]
+        d20 = G[o + 6 * B]; d21 = G[o + 7 * B]; d22 = G[o + 8 * B]
+        s0 += beta * (d00 * f00 + d10 * f10 + d20 * f20)
+        s1 += beta * (d01 * f01 + d11 * f11 + d21 * f21)
+        s2 += beta * (d02 * f02 + d12 * f12 + d22 * f22)
+        s3 += beta * (d01 * f02 + d11 * f12 + d21 * f22 + f01 * d02 + f11 * d12 + f21 * d22)
+        s4 += beta * (d00 * f02 + d10 * f12 + d20 * f22 + f00 * d02 + f10 * d12 + f20 * d22)
+        s5 += beta * (d00 * f01 + d10 * f11 + d20 * f21 + f00 * d01 + f10 * d11 + f20 * d21)
+    # largest magnitude, NaN counted as inf (selects, so the loop stays branch-free)
+    m = _nan_inf32(abs(e0))
+    m = _max(m, _nan_inf32(abs(e1)))
+    m = _max(m, _nan_inf32(abs(e2)))
+    m = _max(m, _nan_inf32(abs(e3)))
+    m = _max(m, _nan_inf32(abs(e4)))
+    m = _max(m, _nan_inf32(abs(e5)))
+    take = m > best
+    lam = G[(_QL + 2 * q) * B + j]
+    mu = G[(_QL + 2 * q + 1) * B + j]
+    tr = lam * (s0 + s1 + s2)
+    S00 = tr + _TWO * mu * s0
+    S11 = tr + _TWO * mu * s1
+    S22 = tr + _TWO * mu * s2
+    S12 = mu * s3
+    S02 = mu * s4
+    S01 = mu * s5
+    w = G[(_QW + q) * B + j]
+    o = (_QP + 9 * q) * B + j
+    G[o] = w * (f00 * S00 + f01 * S01 + f02 * S02)
+    G[o + B] = w * (f00 * S01 + f01 * S11 + f02 * S12)
+    G[o + 2 * B] = w * (f00 * S02 + f01 * S12 + f02 * S22)
+    G[o + 3 * B] = w * (f10 * S00 + f11 * S01 + f12 * S02)
+    G[o + 4 * B] = w * (f10 * S01 + f11 * S11 + f12 * S12)
+    G[o + 5 * B] = w * (f10 * S02 + f11 * S12 + f12 * S22)
+    G[o + 6 * B] = w * (f20 * S00 + f21 * S01 + f22 * S02)
+    G[o + 7 * B] = w * (f20 * S01 + f21 * S11 + f22 * S12)
+    G[o + 8 * B] = w * (f20 * S02 + f21 * S12 + f22 * S22)
+    return (m if take else best, e0 if take else b0, e1 if take else b1, e2 if take else b2,
+            e3 if take else b3, e4 if take else b4, e5 if take else b5)
+
+
+@njit(nogil=True, cache=True, fastmath=_FM, error_model="numpy", inline="always")
+def _node_forces(G, j, d):
+    """Component d of the forces on nodes 1..9 of column j from the points' w P rows, into the _QA rows.
+
+    ``Q_k = sum_q L_k(q) P_q``: a corner takes ``-(4 Q_i - sum_q P_q) g_i``, a midpoint (i, j)
+    ``-4 (Q_j g_i + Q_i g_j)``; node 0's is minus their sum, formed by the scatter.
+    """
+    B = QB
+    g00 = G[(_QG + 0) * B + j]; g01 = G[(_QG + 1) * B + j]; g02 = G[(_QG + 2) * B + j]
+    g10 = G[(_QG + 3) * B + j]; g11 = G[(_QG + 4) * B + j]; g12 = G[(_QG + 5) * B + j]
+    g20 = G[(_QG + 6) * B + j]; g21 = G[(_QG + 7) * B + j]; g22 = G[(_QG + 8) * B + j]
+    g30 = G[(_QG + 9) * B + j]; g31 = G[(_QG + 10) * B + j]; g32 = G[(_QG + 11) * B + j]
+    o = (_QP + 3 * d) * B + j
+    p00 = G[o]; p01 = G[o + B]; p02 = G[o + 2 * B]
+    p10 = G[o + 9 * B]; p11 = G[o + 10 * B]; p12 = G[o + 11 * B]
+    p20 = G[o + 18 * B]; p21 = G[o + 19 * B]; p22 = G[o + 20 * B]
+    p30 = G[o + 27 * B]; p31 = G[o + 28 * B]; p32 = G[o + 29 * B]
+    ps0 = p00 + p10 + p20 + p30
+    ps1 = p01 + p11 + p21 + p31
+    ps2 = p02 + p12 + p22 + p32
+    q00 = _AS32 * ps0 + _AQ32 * p00; q01 = _AS32 * ps1 + _AQ32 * p01; q02 = _AS32 * ps2 + _AQ32 * p02
+    q10 = _AS32 * ps0 + _AQ32 * p10; q11 = _AS32 * ps1 + _AQ32 * p11; q12 = _AS32 * ps2 + _AQ32 * p12
+    q20 = _AS32 * ps0 + _AQ32 * p20; q21 = _AS32 * ps1 + _AQ32 * p21; q22 = _AS32 * ps2 + _AQ32 * p22
+    q30 = _AS32 * ps0 + _AQ32 * p30; q31 = _AS32 * ps1 + _AQ32 * p31; q32 = _AS32 * ps2 + _AQ32 * p32
+    o = (_QA + d) * B + j
+    G[o] = -((_FOUR * q10 - ps0) * g10 + (_FOUR * q11 - ps1) * g11 + (_FOUR * q12 - ps2) * g12)
+    G[o + 3 * B] = -((_FOUR * q20 - ps0) * g20 + (_FOUR * q21 - ps1) * g21 + (_FOUR * q22 - ps2) * g22)
+    G[o + 6 * B] = -((_FOUR * q30 - ps0) * g30 + (_FOUR * q31 - ps1) * g31 + (_FOUR * q32 - ps2) * g32)
+    G[o + 9 * B] = -_FOUR * (q10 * g00 + q11 * g01 + q12 * g02 + q00 * g10 + q01 * g11 + q02 * g12)    # (0, 1)
+    G[o + 12 * B] = -_FOUR * (q20 * g00 + q21 * g01 + q22 * g02 + q00 * g20 + q01 * g21 + q02 * g22)   # (0, 2)
+    G[o + 15 * B] = -_FOUR * (q30 * g00 + q31 * g01 + q32 * g02 + q00 * g30 + q01 * g31 + q02 * g32)   # (0, 3)
+    G[o + 18 * B] = -_FOUR * (q20 * g10 + q21 * g11 + q22 * g12 + q10 * g20 + q11 * g21 + q12 * g22)   # (1, 2)
+    G[o + 21 * B] = -_FOUR * (q30 * g10 + q31 * g11 + q32 * g12 + q10 * g30 + q11 * g31 + q12 * g32)   # (1, 3)
+    G[o + 24 * B] = -_FOUR * (q30 * g20 + q31 * g21 + q32 * g22 + q20 * g30 + q21 * g31 + q22 * g32)   # (2, 3)
+
+
+@njit(nogil=True, cache=True, inline="always")
+def _store_best(G, j, r):
+    """Store the running best of :func:`_point_stress` (magnitude, strain) in the _QM, _QE rows of column j."""
+    B = QB
+    G[_QM * B + j] = r[0]
+    G[_QE * B + j] = r[1]
+    G[(_QE + 1) * B + j] = r[2]
+    G[(_QE + 2) * B + j] = r[3]
+    G[(_QE + 3) * B + j] = r[4]
+    G[(_QE + 4) * B + j] = r[5]
+    G[(_QE + 5) * B + j] = r[6]
+
+
+@njit(nogil=True, cache=True, fastmath=_FM, error_model="numpy", inline="always")
+def _block_points(G, nb, beta, damp):
+    """Run :func:`_point_stress` at the 4 points of the nb columns (``damp`` a literal)."""
+    for j in range(nb):
+        r = _point_stress(G, j, 0, beta, damp, -_ONE, _ZERO, _ZERO, _ZERO, _ZERO, _ZERO, _ZERO)
+        r = _point_stress(G, j, 1, beta, damp, r[0], r[1], r[2], r[3], r[4], r[5], r[6])
+        r = _point_stress(G, j, 2, beta, damp, r[0], r[1], r[2], r[3], r[4], r[5], r[6])
+        r = _point_stress(G, j, 3, beta, damp, r[0], r[1], r[2], r[3], r[4], r[5], r[6])
+        _store_best(G, j, r)
+
+
+@njit(nogil=True, cache=True, fastmath=_FM, error_model="numpy")
+def _block_compute(G, nb, beta, damp):
+    """Compute the node forces and strains of the nb gathered columns of a block into the _QA, _QE, _QM rows.
+
+    Three vectorized loops over the block: the gradients at the points (and their rates when
+    ``damp``), the points' stresses, the node forces. beta [s] is float32.
+    """
+    for j in range(nb):
+        _point_gradient(G, j, _QX, _QF, 0, 0); _point_gradient(G, j, _QX, _QF, 0, 1)
+        _point_gradient(G, j, _QX, _QF, 0, 2); _point_gradient(G, j, _QX, _QF, 1, 0)
+        _point_gradient(G, j, _QX, _QF, 1, 1); _point_gradient(G, j, _QX, _QF, 1, 2)
+        _point_gradient(G, j, _QX, _QF, 2, 0); _point_gradient(G, j, _QX, _QF, 2, 1)
+        _point_gradient(G, j, _QX, _QF, 2, 2)
+    if damp:
+        for j in range(nb):
+            _point_gradient(G, j, _QV, _QD, 0, 0); _point_gradient(G, j, _QV, _QD, 0, 1)
+            _point_gradient(G, j, _QV, _QD, 0, 2); _point_gradient(G, j, _QV, _QD, 1, 0)
+            _point_gradient(G, j, _QV, _QD, 1, 1); _point_gradient(G, j, _QV, _QD, 1, 2)
+            _point_gradient(G, j, _QV, _QD, 2, 0); _point_gradient(G, j, _QV, _QD, 2, 1)
+            _point_gradient(G, j, _QV, _QD, 2, 2)
+        _block_points(G, nb, beta, True)
+    else:
+        _block_points(G, nb, beta, False)
+    for j in range(nb):
+        _node_forces(G, j, 0)
+        _node_forces(G, j, 1)
+        _node_forces(G, j, 2)
+
+
+@njit(nogil=True, cache=True)
+def _chunk_forces_blocked(lo, hi, nodes, corner_grads, weights, C, lame, isotropic, beta, x, rest, v, buf, strain_out,
+                          scale, G):
+    """:func:`_chunk_forces` in vectorized blocks of QB elements: the same forces, strains and peak to float32.
+
+    rest (n, 3) [m] the compact rest positions (the displacements are x - rest). A block of
+    isotropic elements is gathered into the float32 scratch G (QROWS * QB,) (corner gradients,
+    its points' Lame constants and weights, its nodes' displacements and velocities relative to
+    node 0, formed in float64), computed by :func:`_block_compute` and scattered in float64 in
+    element order, so every vertex sums its contributions in the order of the scalar loop. The
+    forces and strains differ from the scalar loop's by float32's rounding (a relative 1e-6 of
+    the largest). A block holding an anisotropic element runs the scalar :func:`_chunk_forces`.
+    """
+    B = QB
+    damp = beta > 0.0
+    beta32 = _F32(beta)
+    peak = 0.0
+    for start in range(lo, hi, B):
+        nb = min(B, hi - start)
+        iso = True
+        for j in range(nb):
+            iso = iso and isotropic[start + j]
+        if not iso:
+            m = _chunk_forces(start, start + nb, nodes, corner_grads, weights, C, lame, isotropic, beta, x, v, buf,
+                              strain_out, scale)
+            if not (m <= peak):
+                peak = m if m == m else np.inf
+            continue
+        for j in range(nb):
+            e = start + j
+            for a in range(4):
+                for c in range(3):
+                    G[(_QG + 3 * a + c) * B + j] = corner_grads[e, a, c]
+            for q in range(4):
+                G[(_QL + 2 * q) * B + j] = lame[e, q, 0]
+                G[(_QL + 2 * q + 1) * B + j] = lame[e, q, 1]
+                G[(_QW + q) * B + j] = weights[e, q]
+            k0 = np.uint32(nodes[e, 0])  # valid compact ids: no negative-index wraparound
+            u0 = x[k0, 0] - rest[k0, 0]
+            u1 = x[k0, 1] - rest[k0, 1]
+            u2 = x[k0, 2] - rest[k0, 2]
+            for a in range(1, 10):
+                k = np.uint32(nodes[e, a])
+                G[(_QX + 3 * a - 3) * B + j] = (x[k, 0] - rest[k, 0]) - u0
+                G[(_QX + 3 * a - 2) * B + j] = (x[k, 1] - rest[k, 1]) - u1
+                G[(_QX + 3 * a - 1) * B + j] = (x[k, 2] - rest[k, 2]) - u2
+            if damp:
+                for a in range(1, 10):
+                    k = np.uint32(nodes[e, a])
+                    for d in range(3):
+                        G[(_QV + 3 * a - 3 + d) * B + j] = v[k, d] - v[k0, d]
+        # whole 8-lane vectors (the lanes past nb hold finite data of earlier blocks and are not read)
+        nv = min(B, (nb + 7) // 8 * 8)
+        if damp:
+            _block_compute(G, nv, beta32, True)
+        else:
+            _block_compute(G, nv, beta32, False)
+        for j in range(nb):
+            e = start + j
+            for d in range(3):
+                f0 = 0.0
+                for a in range(1, 10):
+                    fa = np.float64(G[(_QA + 3 * a - 3 + d) * B + j])
+                    f0 -= fa
+                    buf[np.uint32(nodes[e, a]), d] += scale * fa
+                buf[np.uint32(nodes[e, 0]), d] += scale * f0
+            for k in range(6):
+                strain_out[e, k] = G[(_QE + k) * B + j]
+            m = np.float64(G[_QM * B + j])
+            if not (m <= peak):
+                peak = m if m == m else np.inf
+    return peak
+
+
 @njit(nogil=True, cache=True)
 def _reduce_forces(lo, hi, fbuf, f_ext, f):
     """Sum the chunk buffers of vertices lo..hi-1 in chunk order (zeroing them) and f_ext into f (n, 3)."""
@@ -721,9 +1032,9 @@ def place_hanging(x, v, hang, hang_nodes, hang_w):
 
 
 @njit(nogil=True, parallel=True, cache=True)
-def advance(n_sub, dt, rate_offsets, nodes, corner_grads, weights, C, lame, isotropic, beta, x, v, f_ext, inv_mass,
-            free, gravity, mass_damping, ground_z, friction, use_ground, hang, hang_nodes, hang_w, fbuf, f, strain_out,
-            strain_limit, threads):
+def advance(n_sub, dt, rate_offsets, nodes, corner_grads, weights, C, lame, isotropic, beta, x, rest, v, f_ext,
+            inv_mass, free, gravity, mass_damping, ground_z, friction, use_ground, hang, hang_nodes, hang_w, fbuf, f,
+            strain_out, strain_limit, threads):
     """Step ``n_sub`` fine substeps of ``dt`` seconds of multi-rate symplectic Euler with T10 elastic forces, in place.
 
     Elements are ordered by rate class: class r (rows ``rate_offsets[r]`` to ``rate_offsets[r+1]
@@ -734,12 +1045,13 @@ def advance(n_sub, dt, rate_offsets, nodes, corner_grads, weights, C, lame, isot
     step, and the internal impulses cancel per element (momentum kept). ``n_sub`` must be a
     multiple of ``2^R``. nodes (nE, 10), corner_grads (nE, 4, 3), weights (nE, 4), C (nE, 4, 6,
     6), lame (nE, 4, 2) and isotropic (nE,) as in :class:`QuadraticElements`; beta [s]
-    Kelvin-Voigt. x, v (n, 3) [m, m/s] compact positions and velocities; f_ext (n, 3) [N]
-    external forces; inv_mass (n,) [1/kg]; free (n,) bool; gravity (3,) [m/s^2]; mass_damping
-    [1/s]; ground contact as the linear kernel's (a plane at ``ground_z`` [m] with Coulomb
-    ``friction``). hang (h,) the layout's hanging vertices (coarsest first), hang_nodes (h, K)
-    and hang_w (h, K) the nodes and weights that place each (:func:`hanging_weights`): its force
-    goes to them by the weights, and it is placed from them after each step. fbuf (K, n, 3) zero
+    Kelvin-Voigt. x, v (n, 3) [m, m/s] compact positions and velocities, rest (n, 3) [m] their
+    rest positions (the force pass reads displacements); f_ext (n, 3) [N] external forces;
+    inv_mass (n,) [1/kg]; free (n,) bool; gravity (3,) [m/s^2]; mass_damping [1/s]; ground
+    contact as the linear kernel's (a plane at ``ground_z`` [m] with Coulomb ``friction``). hang
+    (h,) the layout's hanging vertices (coarsest first), hang_nodes (h, K) and hang_w (h, K) the
+    nodes and weights that place each (:func:`hanging_weights`): its force goes to them by the
+    weights, and it is placed from them after each step. fbuf (K, n, 3) zero
     on entry (and left zero): each firing class's elements are split in K fixed chunks, each
     summing into its own buffer, reduced in chunk order into f (n, 3) (scratch), so the bits do
     not depend on ``threads`` (numba threads; more than one runs the chunks, then the vertices,
@@ -754,6 +1066,7 @@ def advance(n_sub, dt, rate_offsets, nodes, corner_grads, weights, C, lame, isot
     n_rates = rate_offsets.shape[0] - 1
     hangs = hang.shape[0] > 0
     chunk_peak = np.empty(K)
+    G = np.zeros((K, QROWS * QB), dtype=np.float32)  # each chunk's scratch of the blocked force pass
     peak = 0.0
     for s in range(n_sub):
         peak = 0.0
@@ -766,13 +1079,15 @@ def advance(n_sub, dt, rate_offsets, nodes, corner_grads, weights, C, lame, isot
             if threads > 1:
                 for c in prange(K):
                     lo, hi = _chunk_bounds(count, c, K)
-                    chunk_peak[c] = _chunk_forces(first + lo, first + hi, nodes, corner_grads, weights, C, lame,
-                                                  isotropic, beta, x, v, fbuf[c], strain_out, scale)
+                    chunk_peak[c] = _chunk_forces_blocked(first + lo, first + hi, nodes, corner_grads, weights, C,
+                                                          lame, isotropic, beta, x, rest, v, fbuf[c], strain_out,
+                                                          scale, G[c])
             else:
                 for c in range(K):
                     lo, hi = _chunk_bounds(count, c, K)
-                    chunk_peak[c] = _chunk_forces(first + lo, first + hi, nodes, corner_grads, weights, C, lame,
-                                                  isotropic, beta, x, v, fbuf[c], strain_out, scale)
+                    chunk_peak[c] = _chunk_forces_blocked(first + lo, first + hi, nodes, corner_grads, weights, C,
+                                                          lame, isotropic, beta, x, rest, v, fbuf[c], strain_out,
+                                                          scale, G[c])
             for c in range(K):
                 p = chunk_peak[c]
                 if not (p <= peak):
@@ -806,14 +1121,19 @@ def advance(n_sub, dt, rate_offsets, nodes, corner_grads, weights, C, lame, isot
     return n_sub, peak
 
 
-def elastic_forces(elements, x, v=None, beta=0.0):
-    """Elastic and Kelvin-Voigt (``beta`` [s]) forces (n, 3) [N] of the elements at positions x, velocities v (n, 3)."""
+def elastic_forces(elements, x, rest, v=None, beta=0.0):
+    """Elastic and Kelvin-Voigt (``beta`` [s]) forces (n, 3) [N] of the elements at positions x, velocities v (n, 3).
+
+    rest (n, 3) [m]: the rest positions of the same vertices (the kernel computes from displacements).
+    """
     x = np.ascontiguousarray(x, dtype=np.float64)
+    rest = np.ascontiguousarray(rest, dtype=np.float64)
     v = np.zeros_like(x) if v is None else np.ascontiguousarray(v, dtype=np.float64)
     out = np.zeros_like(x)
     el = elements
-    _chunk_forces(0, len(el.nodes), el.nodes, el.corner_grads, el.weights, el.C, el.lame, el.isotropic, float(beta),
-                  x, v, out, np.zeros((len(el.nodes), 6)), 1.0)
+    _chunk_forces_blocked(0, len(el.nodes), el.nodes, el.corner_grads, el.weights, el.C, el.lame, el.isotropic,
+                          float(beta), x, rest, v, out, np.zeros((len(el.nodes), 6)), 1.0,
+                          np.zeros(QROWS * QB, dtype=np.float32))
     return out
 
 

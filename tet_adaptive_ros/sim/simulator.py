@@ -535,8 +535,8 @@ class Simulator:
 
             def call(n, threads):
                 k, _ = quadratic.advance(n, dt, self._element_rate_offsets, el.nodes, el.corner_grads, el.weights,
-                                         el.C, el.lame, el.isotropic, cfg.kelvin_voigt, self._x, self._v, f_ext,
-                                         lay.inv_mass, lay.free, cfg.gravity, cfg.mass_damping, self.ground_z,
+                                         el.C, el.lame, el.isotropic, cfg.kelvin_voigt, self._x, lay.rest, self._v,
+                                         f_ext, lay.inv_mass, lay.free, cfg.gravity, cfg.mass_damping, self.ground_z,
                                          cfg.friction, cfg.ground_enabled, lay.hang, self._hang_nodes, self._hang_w,
                                          self._fbuf, self._f, self._element_strain, cfg.strain_limit, threads)
                 return k, 4 * self._tet_updates(k)
