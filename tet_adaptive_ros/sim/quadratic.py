@@ -516,7 +516,8 @@ def _chunk_forces(lo, hi, nodes, corner_grads, weights, C, lame, isotropic, beta
     """Add ``scale`` times the elastic forces of elements lo..hi-1 into buf (n, 3); return the peak strain.
 
     The scalar float64 loop, for any C: :func:`_chunk_forces_blocked` runs it on blocks holding an
-    anisotropic element, and the tests check the blocked pass against it. buf is kept zeroed by the caller; scale is 2^r for elements of rate class r (their impulse).
+    anisotropic element, and the tests check the blocked pass against it. buf is kept zeroed by
+    the caller; scale is 2^r for elements of rate class r (their impulse).
 
     Each element's Voigt strain at its Gauss point of largest strain magnitude goes to strain_out;
     the peak is the largest magnitude, NaN counted as inf. F is linear in the barycentric
