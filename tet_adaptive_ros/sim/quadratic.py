@@ -968,45 +968,129 @@ def _chunk_forces_blocked(lo, hi, nodes, corner_grads, weights, C, lame, isotrop
 
 
 @njit(nogil=True, cache=True)
-def _reduce_forces(lo, hi, fbuf, f_ext, f):
-    """Sum the chunk buffers of vertices lo..hi-1 in chunk order (zeroing them) and f_ext into f (n, 3)."""
-    for i in range(lo, hi):
-        f0 = f_ext[i, 0]
-        f1 = f_ext[i, 1]
-        f2 = f_ext[i, 2]
+def _chunk_node_ranges(rate_offsets, nodes, n, n_chunks):
+    """Return ``(vlo, vhi)`` (R + 1, n_chunks) int64: the compact node range each chunk buffer can hold forces in.
+
+    Row d is for the substeps at which classes 0..d fire (:func:`advance` splits each firing
+    class in ``n_chunks`` chunks, chunk c of every class summing into buffer c); an empty range
+    has vlo n, vhi -1.
+    """
+    n_rates = rate_offsets.shape[0] - 1
+    vlo = np.full((n_rates, n_chunks), n, dtype=np.int64)
+    vhi = np.full((n_rates, n_chunks), -1, dtype=np.int64)
+    for r in range(n_rates):
+        first = rate_offsets[r]
+        for c in range(n_chunks):
+            lo, hi = _chunk_bounds(rate_offsets[r + 1] - first, c, n_chunks)
+            a = n if r == 0 else vlo[r - 1, c]
+            b = -1 if r == 0 else vhi[r - 1, c]
+            for e in range(first + lo, first + hi):
+                for k in range(10):
+                    a = min(a, nodes[e, k])
+                    b = max(b, nodes[e, k])
+            vlo[r, c] = a
+            vhi[r, c] = b
+    return vlo, vhi
+
+
+@njit(nogil=True, cache=True)
+def _vertex_classes(rate_offsets, nodes, n, hang, hang_nodes):
+    """Return the vertices' rate classes (n,) int64 and the compact ids sorted by class, with offsets (R + 2,).
+
+    A vertex steps with its fastest element (the lowest class among the elements it is a node
+    of; class 0 if none), and no slower than a hanging vertex it helps place (finest hanging
+    vertices first, so that a node that itself hangs passes the class on). The vertices that
+    step at a substep where classes 0..d fire are then ``order[:offsets[d + 1]]``.
+    """
+    n_rates = rate_offsets.shape[0] - 1
+    vclass = np.full(n, n_rates - 1, dtype=np.int64)
+    used = np.zeros(n, dtype=np.bool_)
+    for r in range(n_rates - 1, -1, -1):
+        for e in range(rate_offsets[r], rate_offsets[r + 1]):
+            for a in range(10):
+                vclass[nodes[e, a]] = r
+                used[nodes[e, a]] = True
+    for i in range(n):
+        if not used[i]:
+            vclass[i] = 0
+    for k in range(hang.shape[0] - 1, -1, -1):  # hang is coarsest first
+        for a in range(hang_nodes.shape[1]):
+            m = hang_nodes[k, a]
+            vclass[m] = min(vclass[m], vclass[hang[k]])
+    counts = np.zeros(n_rates + 1, dtype=np.int64)
+    for i in range(n):
+        counts[vclass[i] + 1] += 1
+    offsets = np.cumsum(counts)
+    order = np.empty(n, dtype=np.int64)
+    fill = offsets[:-1].copy()
+    for i in range(n):
+        order[fill[vclass[i]]] = i
+        fill[vclass[i]] += 1
+    return vclass, order, offsets
+
+
+@njit(nogil=True, cache=True)
+def _reduce_forces(lo, hi, order, vclass, fbuf, f_ext, f, vlo, vhi):
+    """Sum the chunk buffers of vertices order[lo..hi-1] in chunk order (zeroing them) and their f_ext into f (n, 3).
+
+    f then holds impulse / dt: f_ext is weighted by 2^class, the vertex's step over the fine
+    step, as the elements' forces are by theirs. Buffer c holds forces only in vlo[c]..vhi[c]
+    (:func:`_chunk_node_ranges`): elsewhere it is zero and skipped (adding its zeros changes no
+    sum).
+    """
+    for j in range(lo, hi):
+        i = order[j]
+        w = float(1 << vclass[i])
+        f0 = w * f_ext[i, 0]
+        f1 = w * f_ext[i, 1]
+        f2 = w * f_ext[i, 2]
         for c in range(fbuf.shape[0]):
-            f0 += fbuf[c, i, 0]
-            f1 += fbuf[c, i, 1]
-            f2 += fbuf[c, i, 2]
-            fbuf[c, i, 0] = 0.0
-            fbuf[c, i, 1] = 0.0
-            fbuf[c, i, 2] = 0.0
+            if vlo[c] <= i and i <= vhi[c]:
+                f0 += fbuf[c, i, 0]
+                f1 += fbuf[c, i, 1]
+                f2 += fbuf[c, i, 2]
+                fbuf[c, i, 0] = 0.0
+                fbuf[c, i, 1] = 0.0
+                fbuf[c, i, 2] = 0.0
         f[i, 0] = f0
         f[i, 1] = f1
         f[i, 2] = f2
 
 
 @njit(nogil=True, cache=True)
-def _integrate(lo, hi, dt, f, x, v, inv_mass, free, gravity, mass_damping, ground_z, friction, use_ground):
-    """One symplectic Euler step of the free vertices among lo..hi-1 under forces f (n, 3) [N]."""
-    for i in range(lo, hi):
+def _integrate(lo, hi, order, vclass, dt, f, x, v, inv_mass, free, gravity, mass_damping, ground_z, friction,
+               use_ground):
+    """Step the free vertices among order[lo..hi-1] by symplectic Euler over their own step, 2^class dt [s].
+
+    f (n, 3) holds impulse / dt (:func:`_reduce_forces`), so the kick is dt f / m; gravity, mass
+    damping and ground contact act over the vertex's step.
+    """
+    for j in range(lo, hi):
+        i = order[j]
         if not free[i]:
             continue
         im = inv_mass[i]
-        v[i, 0] += dt * (f[i, 0] * im + gravity[0] - mass_damping * v[i, 0])
-        v[i, 1] += dt * (f[i, 1] * im + gravity[1] - mass_damping * v[i, 1])
-        v[i, 2] += dt * (f[i, 2] * im + gravity[2] - mass_damping * v[i, 2])
+        h = float(1 << vclass[i]) * dt
+        v[i, 0] += dt * (f[i, 0] * im) + h * (gravity[0] - mass_damping * v[i, 0])
+        v[i, 1] += dt * (f[i, 1] * im) + h * (gravity[1] - mass_damping * v[i, 1])
+        v[i, 2] += dt * (f[i, 2] * im) + h * (gravity[2] - mass_damping * v[i, 2])
         if use_ground:
-            v[i, 0], v[i, 1], v[i, 2] = ground_contact(x[i, 2], v[i, 0], v[i, 1], v[i, 2], dt, ground_z, friction)
-        for d in range(3):
-            x[i, d] += dt * v[i, d]
+            v[i, 0], v[i, 1], v[i, 2] = ground_contact(x[i, 2], v[i, 0], v[i, 1], v[i, 2], h, ground_z, friction)
+        x[i, 0] += h * v[i, 0]
+        x[i, 1] += h * v[i, 1]
+        x[i, 2] += h * v[i, 2]
 
 
 @njit(nogil=True, cache=True)
-def _pass_hanging_forces(f, hang, hang_nodes, hang_w):
-    """Move each hanging vertex's force onto the nodes that place it (by their weights), finest first."""
-    for k in range(hang.shape[0] - 1, -1, -1):  # hang is coarsest first: a node that hangs passes it on
+def _pass_hanging_forces(f, hang, hang_nodes, hang_w, vclass, depth):
+    """Move the force of each hanging vertex of class <= depth onto the nodes that place it (by their weights).
+
+    Finest first: hang is coarsest first, and a node that itself hangs passes it on.
+    """
+    for k in range(hang.shape[0] - 1, -1, -1):
         h = hang[k]
+        if vclass[h] > depth:  # it does not step now: its f is not this substep's
+            continue
         for d in range(3):
             fh = f[h, d]
             for a in range(hang_nodes.shape[1]):
@@ -1020,8 +1104,16 @@ def place_hanging(x, v, hang, hang_nodes, hang_w):
 
     x, v (n, 3) compact positions and velocities, in place (see :func:`hanging_weights`).
     """
+    _place_hanging(x, v, hang, hang_nodes, hang_w, np.zeros(x.shape[0], dtype=np.int64), 0)
+
+
+@njit(nogil=True, cache=True)
+def _place_hanging(x, v, hang, hang_nodes, hang_w, vclass, depth):
+    """:func:`place_hanging` for the hanging vertices of class <= depth (those that stepped)."""
     for k in range(hang.shape[0]):
         h = hang[k]
+        if vclass[h] > depth:
+            continue
         for d in range(3):
             xs = 0.0
             vs = 0.0
@@ -1032,35 +1124,51 @@ def place_hanging(x, v, hang, hang_nodes, hang_w):
             v[h, d] = vs
 
 
+@njit(nogil=True, cache=True)
+def _fire(c, K, depth, rate_offsets, nodes, corner_grads, weights, C, lame, isotropic, beta, x, rest, v, buf,
+          strain_out, G):
+    """Chunk c of each firing class 0..depth (its forces into buf, its impulse 2^r); return the peak strain."""
+    peak = 0.0
+    for r in range(depth + 1):
+        first = rate_offsets[r]
+        lo, hi = _chunk_bounds(rate_offsets[r + 1] - first, c, K)
+        p = _chunk_forces_blocked(first + lo, first + hi, nodes, corner_grads, weights, C, lame, isotropic, beta, x,
+                                  rest, v, buf, strain_out, float(1 << r), G)
+        if not (p <= peak):
+            peak = p if p == p else np.inf
+    return peak
+
+
 @njit(nogil=True, parallel=True, cache=True)
 def advance(n_sub, dt, rate_offsets, nodes, corner_grads, weights, C, lame, isotropic, beta, x, rest, v, f_ext,
             inv_mass, free, gravity, mass_damping, ground_z, friction, use_ground, hang, hang_nodes, hang_w, fbuf, f,
             strain_out, strain_limit, threads):
     """Step ``n_sub`` fine substeps of ``dt`` seconds of multi-rate symplectic Euler with T10 elastic forces, in place.
 
-    Elements are ordered by rate class: class r (rows ``rate_offsets[r]`` to ``rate_offsets[r+1]
-    - 1``, R + 1 classes) steps ``2^r dt``: it fires at the fine substeps that are multiples of
+    Elements are ordered by rate class: class r (rows ``rate_offsets[r]`` to ``rate_offsets[r+1] -
+    1``, R + 1 classes) steps ``2^r dt``: it fires at the fine substeps that are multiples of
     ``2^r`` and gives its nodes the impulse of that whole step (forces times ``2^r``), the
-    asynchronous scheme of the linear kernel (``kernels.advance``, Lew et al. 2003); every vertex
-    kicks and drifts each fine substep, so gravity, contact and the external forces see the fine
-    step, and the internal impulses cancel per element (momentum kept). ``n_sub`` must be a
-    multiple of ``2^R``. nodes (nE, 10), corner_grads (nE, 4, 3), weights (nE, 4), C (nE, 4, 6,
-    6), lame (nE, 4, 2) and isotropic (nE,) as in :class:`QuadraticElements`; beta [s]
-    Kelvin-Voigt. x, v (n, 3) [m, m/s] compact positions and velocities, rest (n, 3) [m] their
-    rest positions (the force pass reads displacements); f_ext (n, 3) [N] external forces;
-    inv_mass (n,) [1/kg]; free (n,) bool; gravity (3,) [m/s^2]; mass_damping [1/s]; ground
-    contact as the linear kernel's (a plane at ``ground_z`` [m] with Coulomb ``friction``). hang
-    (h,) the layout's hanging vertices (coarsest first), hang_nodes (h, K) and hang_w (h, K) the
-    nodes and weights that place each (:func:`hanging_weights`): its force goes to them by the
-    weights, and it is placed from them after each step. fbuf (K, n, 3) zero
-    on entry (and left zero): each firing class's elements are split in K fixed chunks, each
-    summing into its own buffer, reduced in chunk order into f (n, 3) (scratch), so the bits do
-    not depend on ``threads`` (numba threads; more than one runs the chunks, then the vertices,
-    in parallel). strain_out (nE, 6) receives each element's Voigt strain at its Gauss point of
-    largest strain magnitude, at its last firing. Returns ``(substeps_done, max_strain)``: fewer
-    than ``n_sub`` when a strain component exceeded ``strain_limit`` or was NaN (the guard), the
-    state then holding the last good substep (the forces that tripped it are not applied, the
-    buffers cleared).
+    asynchronous scheme of the linear kernel (``kernels.advance``, Lew et al. 2003); the internal
+    impulses cancel per element (momentum kept). Vertices step in classes too, as the linear
+    kernel's: a vertex steps with its fastest element (:func:`_vertex_classes`), kicking and
+    drifting ``2^r dt`` at the multiples of ``2^r``, so that a fine substep touches only the fine
+    part of the front; gravity, contact and the external forces act on each vertex over its own
+    step. ``n_sub`` must be a multiple of ``2^R``. nodes (nE, 10), corner_grads (nE, 4, 3), weights
+    (nE, 4), C (nE, 4, 6, 6), lame (nE, 4, 2) and isotropic (nE,) as in :class:`QuadraticElements`;
+    beta [s] Kelvin-Voigt. x, v (n, 3) [m, m/s] compact positions and velocities, rest (n, 3) [m]
+    their rest positions (the force pass reads displacements); f_ext (n, 3) [N] external forces;
+    inv_mass (n,) [1/kg]; free (n,) bool; gravity (3,) [m/s^2]; mass_damping [1/s]; ground contact
+    as the linear kernel's (a plane at ``ground_z`` [m] with Coulomb ``friction``). hang (h,) the
+    layout's hanging vertices (coarsest first), hang_nodes (h, K) and hang_w (h, K) the nodes and
+    weights that place each (:func:`hanging_weights`): its force goes to them by the weights, and it
+    is placed from them after each of its steps. fbuf (K, n, 3) zero on entry (and left zero): each firing
+    class's elements are split in K fixed chunks, each summing into its own buffer, reduced in chunk
+    order into f (n, 3) (scratch), so the bits do not depend on ``threads`` (numba threads; more
+    than one runs the chunks, then the vertices, in parallel). strain_out (nE, 6) receives each
+    element's Voigt strain at its Gauss point of largest strain magnitude, at its last firing.
+    Returns ``(substeps_done, max_strain)``: fewer than ``n_sub`` when a strain component exceeded
+    ``strain_limit`` or was NaN (the guard), the state then holding the last good substep (the
+    forces that tripped it are not applied, the buffers cleared).
     """
     n = x.shape[0]
     K = fbuf.shape[0]
@@ -1068,57 +1176,56 @@ def advance(n_sub, dt, rate_offsets, nodes, corner_grads, weights, C, lame, isot
     hangs = hang.shape[0] > 0
     chunk_peak = np.empty(K)
     G = np.zeros((K, QROWS * QB), dtype=np.float32)  # each chunk's scratch of the blocked force pass
+    vlo, vhi = _chunk_node_ranges(rate_offsets, nodes, n, K)
+    vclass, order, voff = _vertex_classes(rate_offsets, nodes, n, hang, hang_nodes)
     peak = 0.0
     for s in range(n_sub):
-        peak = 0.0
-        for r in range(n_rates):
-            if s % (1 << r) != 0:
-                continue
-            first = rate_offsets[r]
-            count = rate_offsets[r + 1] - first
-            scale = float(1 << r)
-            if threads > 1:
-                for c in prange(K):
-                    lo, hi = _chunk_bounds(count, c, K)
-                    chunk_peak[c] = _chunk_forces_blocked(first + lo, first + hi, nodes, corner_grads, weights, C,
-                                                          lame, isotropic, beta, x, rest, v, fbuf[c], strain_out,
-                                                          scale, G[c])
-            else:
-                for c in range(K):
-                    lo, hi = _chunk_bounds(count, c, K)
-                    chunk_peak[c] = _chunk_forces_blocked(first + lo, first + hi, nodes, corner_grads, weights, C,
-                                                          lame, isotropic, beta, x, rest, v, fbuf[c], strain_out,
-                                                          scale, G[c])
+        depth = 0  # classes 0..depth fire at this substep
+        while depth + 1 < n_rates and s % (1 << (depth + 1)) == 0:
+            depth += 1
+        if threads > 1:  # one region for all the firing classes: chunk c of each sums into buffer c
+            for c in prange(K):
+                chunk_peak[c] = _fire(c, K, depth, rate_offsets, nodes, corner_grads, weights, C, lame, isotropic,
+                                      beta, x, rest, v, fbuf[c], strain_out, G[c])
+        else:
             for c in range(K):
-                p = chunk_peak[c]
-                if not (p <= peak):
-                    peak = p if p == p else np.inf
+                chunk_peak[c] = _fire(c, K, depth, rate_offsets, nodes, corner_grads, weights, C, lame, isotropic,
+                                      beta, x, rest, v, fbuf[c], strain_out, G[c])
+        peak = 0.0
+        for c in range(K):
+            p = chunk_peak[c]
+            if not (p <= peak):
+                peak = p if p == p else np.inf
         if not (peak <= strain_limit):
             for c in range(K):
                 for i in range(n):
                     for d in range(3):
                         fbuf[c, i, d] = 0.0
             return s, peak
+        n_step = voff[depth + 1]  # the vertices that step now: order[:n_step]
+        lv = vlo[depth]
+        hv = vhi[depth]
         if threads > 1 and not hangs:  # each chunk of vertices reduced and stepped at once
             for c in prange(K):
-                lo, hi = _chunk_bounds(n, c, K)
-                _reduce_forces(lo, hi, fbuf, f_ext, f)
-                _integrate(lo, hi, dt, f, x, v, inv_mass, free, gravity, mass_damping, ground_z, friction,
-                           use_ground)
+                lo, hi = _chunk_bounds(n_step, c, K)
+                _reduce_forces(lo, hi, order, vclass, fbuf, f_ext, f, lv, hv)
+                _integrate(lo, hi, order, vclass, dt, f, x, v, inv_mass, free, gravity, mass_damping, ground_z,
+                           friction, use_ground)
         elif threads > 1:  # the hanging forces reach their nodes before any node steps
             for c in prange(K):
-                lo, hi = _chunk_bounds(n, c, K)
-                _reduce_forces(lo, hi, fbuf, f_ext, f)
-            _pass_hanging_forces(f, hang, hang_nodes, hang_w)
+                lo, hi = _chunk_bounds(n_step, c, K)
+                _reduce_forces(lo, hi, order, vclass, fbuf, f_ext, f, lv, hv)
+            _pass_hanging_forces(f, hang, hang_nodes, hang_w, vclass, depth)
             for c in prange(K):
-                lo, hi = _chunk_bounds(n, c, K)
-                _integrate(lo, hi, dt, f, x, v, inv_mass, free, gravity, mass_damping, ground_z, friction,
-                           use_ground)
+                lo, hi = _chunk_bounds(n_step, c, K)
+                _integrate(lo, hi, order, vclass, dt, f, x, v, inv_mass, free, gravity, mass_damping, ground_z,
+                           friction, use_ground)
         else:
-            _reduce_forces(0, n, fbuf, f_ext, f)
-            _pass_hanging_forces(f, hang, hang_nodes, hang_w)
-            _integrate(0, n, dt, f, x, v, inv_mass, free, gravity, mass_damping, ground_z, friction, use_ground)
-        place_hanging(x, v, hang, hang_nodes, hang_w)
+            _reduce_forces(0, n_step, order, vclass, fbuf, f_ext, f, lv, hv)
+            _pass_hanging_forces(f, hang, hang_nodes, hang_w, vclass, depth)
+            _integrate(0, n_step, order, vclass, dt, f, x, v, inv_mass, free, gravity, mass_damping, ground_z,
+                       friction, use_ground)
+        _place_hanging(x, v, hang, hang_nodes, hang_w, vclass, depth)
     return n_sub, peak
 
 
