@@ -271,3 +271,18 @@ def test_multirate_elements_step_like_one_rate(cantilever):
     assert st_multi.tet_updates < 0.75 * st_one.tet_updates and st_multi.substeps == st_one.substeps
     sag = np.abs(u_one[:, 2]).max()
     assert sag > 1e-3 and np.abs(u_multi - u_one).max() < 0.01 * sag
+
+
+def test_warm_up_builds_every_level_an_adaptive_front_can_reach(cantilever, monkeypatch):
+    """After warm_up, a switch into a level the front has not used yet builds nothing inside the frame."""
+    sim = Simulator(cantilever, sim_config_from_dict(dict(PINNED, mode="adaptive", fixed=WALL)))
+    x0 = sim.vertex_positions().copy()
+    sim.warm_up()
+    np.testing.assert_array_equal(sim.vertex_positions(), x0)
+
+    def no_build(model, level):
+        raise AssertionError(f"level {level}'s element table built after warm_up")
+
+    monkeypatch.setattr(quadratic, "level_table", no_build)
+    sim.set_front(mixed_front(cantilever))  # level-1 elements: their table was built by warm_up
+    assert sim.step(1.0 / 60.0).tets_per_level[1] == 16

@@ -384,13 +384,21 @@ def field_at(model, elements_tets, points, positions):
 
     positions (V, 3) the nodes' values over the vertex pool (positions or velocities).
     """
+    return _fields_at(model, np.asarray(elements_tets, dtype=np.int64), np.asarray(points)[:, None], positions)[:, 0]
+
+
+def _fields_at(model, tets, points, positions):
+    """Values (k, Q, 3) of the T10 fields of tets (k,) at the rest positions of vertices points (k, Q).
+
+    Each tet's barycentric gradients are taken once for its Q points.
+    """
     tree = model.tree
-    nodes = tree.tet_fine_vertices[np.asarray(elements_tets, dtype=np.int64)]   # (k, 10)
+    nodes = tree.tet_fine_vertices[tets]                                                    # (k, 10)
     X = tree.rest_positions
-    L = barycentric_coordinates(X[nodes[:, :4]], X[np.asarray(points)][:, None, :])[:, 0]   # (k, 4)
+    L = barycentric_coordinates(X[nodes[:, :4]], X[points])                                 # (k, Q, 4)
     i, j = LOCAL_EDGES[:, 0], LOCAL_EDGES[:, 1]
-    N = np.concatenate([L * (2.0 * L - 1.0), 4.0 * L[:, i] * L[:, j]], axis=1)              # (k, 10)
-    return np.einsum("ka,kad->kd", N, positions[nodes])
+    N = np.concatenate([L * (2.0 * L - 1.0), 4.0 * L[..., i] * L[..., j]], axis=2)          # (k, Q, 10)
+    return np.einsum("kqa,kad->kqd", N, positions[nodes])
 
 
 def quadratic_bend(model, parents, positions):
@@ -405,9 +413,9 @@ def quadratic_bend(model, parents, positions):
     parents = np.asarray(parents, dtype=np.int64)
     if len(parents) == 0:
         return np.zeros(0)
-    points = tree.tet_fine_vertices[tree.tet_children[parents]][:, :, 4:].reshape(-1)     # (P * 48,)
-    field = field_at(model, np.repeat(parents, 48), points, positions)
-    return np.sqrt(((positions[points] - field) ** 2).sum(axis=1)).reshape(len(parents), 48).max(axis=1)
+    points = tree.tet_fine_vertices[tree.tet_children[parents]][:, :, 4:].reshape(len(parents), 48)   # (P, 48)
+    field = _fields_at(model, parents, points, positions)
+    return np.sqrt(((positions[points] - field) ** 2).sum(axis=2)).max(axis=1)
 
 
 def strain_matrix(grads):

@@ -970,6 +970,12 @@ class Simulator:
                        f"material a constant-strain tet cannot carry (layers, inclusions, interfaces: leaves' "
                        f"Voigt-Reuss gap up to {held['max_gap']:.3g}, above switching.max_bounds_gap "
                        f"{self.config.max_bounds_gap:g}); {where}")
+        if self._elements is not None and self.config.mode == "adaptive":
+            # every level an element front can reach, built now: a level's table is an eigenvalue
+            # problem per element (3 s for the 12288 of the 98k-leaf box's level 1), which its first
+            # refinement into that level would otherwise spend inside a frame
+            for level in range(self.model.n_levels - 1):
+                self._element_tables.table(level)
         snap = self.snapshot()
         last = self.last_stats
         self.step(1.0 / self.config.frame_rate)
