@@ -244,7 +244,8 @@ class Simulation(Strict):
         "linear", description="the front's tets: linear (constant strain, the tree's estimated C) or quadratic "
                               "(10-node tets on a tet's corners and edge midpoints, the C of the leaf under each "
                               "of 4 Gauss points: they bend without the locking of linear tets; modes level and "
-                              "adaptive, explicit integrator, in rate classes, down to the last level with finer vertices)")
+                              "adaptive, explicit integrator, in rate classes, down to the last level with finer "
+                              "vertices)")
     frame_rate: real(ge=1.0e-3, le=1.0e4, unit=U.Hz) = Field(60.0, description="frames per second (CLI, node)")
     duration: Optional[real(gt=0.0, le=1.0e7, unit=U.s)] = Field(
         None, description="a run length kept with the scene (not used by the simulator)")

@@ -31,7 +31,7 @@ import numpy as np
 from numba import njit, prange
 
 from ..tree import LOCAL_EDGES
-from .kernels import _chunk_bounds
+from .kernels import _chunk_bounds, _max, _nan_inf32
 from .loads import ground_contact
 from .model import front_row_across
 
@@ -700,7 +700,6 @@ _ONE = _F32(1.0)
 _TWO = _F32(2.0)
 _FOUR = _F32(4.0)
 _ZERO = _F32(0.0)
-_INF32 = _F32(np.inf)
 
 
 @njit(nogil=True, cache=True, fastmath=_FM, error_model="numpy", inline="always")
@@ -738,14 +737,12 @@ def _point_gradient(G, j, src, dst, d, c):
     G[o + 27 * B] = sb + _AQ32 * b3
 
 
-@njit(nogil=True, cache=True, inline="always")
-def _nan_inf32(a):
-    return a if a == a else _INF32
-
-
-@njit(nogil=True, cache=True, inline="always")
-def _max(a, b):
-    return b if b > a else a
+@njit(nogil=True, cache=True, fastmath=_FM, error_model="numpy", inline="always")
+def _point_gradients(G, j, src, dst):
+    """All 9 components of :func:`_point_gradient` (``src``, ``dst`` literals at every call site)."""
+    _point_gradient(G, j, src, dst, 0, 0); _point_gradient(G, j, src, dst, 0, 1); _point_gradient(G, j, src, dst, 0, 2)
+    _point_gradient(G, j, src, dst, 1, 0); _point_gradient(G, j, src, dst, 1, 1); _point_gradient(G, j, src, dst, 1, 2)
+    _point_gradient(G, j, src, dst, 2, 0); _point_gradient(G, j, src, dst, 2, 1); _point_gradient(G, j, src, dst, 2, 2)
 
 
 @njit(nogil=True, cache=True, fastmath=_FM, error_model="numpy", inline="always")
@@ -880,18 +877,10 @@ def _block_compute(G, nb, beta, damp):
     ``damp``), the points' stresses, the node forces. beta [s] is float32.
     """
     for j in range(nb):
-        _point_gradient(G, j, _QX, _QF, 0, 0); _point_gradient(G, j, _QX, _QF, 0, 1)
-        _point_gradient(G, j, _QX, _QF, 0, 2); _point_gradient(G, j, _QX, _QF, 1, 0)
-        _point_gradient(G, j, _QX, _QF, 1, 1); _point_gradient(G, j, _QX, _QF, 1, 2)
-        _point_gradient(G, j, _QX, _QF, 2, 0); _point_gradient(G, j, _QX, _QF, 2, 1)
-        _point_gradient(G, j, _QX, _QF, 2, 2)
+        _point_gradients(G, j, _QX, _QF)
     if damp:
         for j in range(nb):
-            _point_gradient(G, j, _QV, _QD, 0, 0); _point_gradient(G, j, _QV, _QD, 0, 1)
-            _point_gradient(G, j, _QV, _QD, 0, 2); _point_gradient(G, j, _QV, _QD, 1, 0)
-            _point_gradient(G, j, _QV, _QD, 1, 1); _point_gradient(G, j, _QV, _QD, 1, 2)
-            _point_gradient(G, j, _QV, _QD, 2, 0); _point_gradient(G, j, _QV, _QD, 2, 1)
-            _point_gradient(G, j, _QV, _QD, 2, 2)
+            _point_gradients(G, j, _QV, _QD)
         _block_points(G, nb, beta, True)
     else:
         _block_points(G, nb, beta, False)
