@@ -273,6 +273,26 @@ def test_multirate_elements_step_like_one_rate(cantilever):
     assert sag > 1e-3 and np.abs(u_multi - u_one).max() < 0.01 * sag
 
 
+def test_vertices_step_with_their_fastest_element(cantilever):
+    """Vertex classes: no slower than any element they are a node of, nor than a hanging vertex they place."""
+    sim = Simulator(cantilever, sim_config_from_dict(dict(PINNED, fixed=WALL)))
+    sim.set_front(mixed_front(cantilever))
+    st = sim.step(1.0 / 60.0)
+    el, lay = sim.quadratic_elements, sim.layout
+    offsets = np.concatenate([[0], np.cumsum(st.tets_per_rate)])  # the elements are ordered by class
+    assert st.tets_per_rate == [16, 22]
+    n = len(lay.active)
+    hang_nodes, _ = quadratic.hanging_weights(sim.model, lay)
+    vclass, order, voff = quadratic._vertex_classes(offsets, el.nodes, n, lay.hang, hang_nodes)
+    for r in range(len(offsets) - 1):
+        assert (vclass[el.nodes[offsets[r]:offsets[r + 1]]] <= r).all()
+    assert (vclass[hang_nodes] <= vclass[lay.hang][:, None]).all()
+    # the coarse elements' own vertices step at their rate: a fine substep skips them
+    assert 0 < voff[1] < n and voff[-1] == n
+    assert np.array_equal(np.sort(order), np.arange(n))
+    assert (np.diff(vclass[order]) >= 0).all() and (vclass[order[voff[1]:]] == 1).all()
+
+
 def test_warm_up_builds_every_level_an_adaptive_front_can_reach(cantilever, monkeypatch):
     """After warm_up, a switch into a level the front has not used yet builds nothing inside the frame."""
     sim = Simulator(cantilever, sim_config_from_dict(dict(PINNED, mode="adaptive", fixed=WALL)))
