@@ -264,14 +264,7 @@ def _store(G, j, b, vol, f, e, S00, S11, S22, S12, S02, S01):
     G[(_E + 3) * B + j] = e3
     G[(_E + 4) * B + j] = e4
     G[(_E + 5) * B + j] = e5
-    # largest magnitude, NaN counted as inf (selects, so the loop stays branch-free)
-    m = _nan_inf32(abs(e0))
-    m = _max(m, _nan_inf32(abs(e1)))
-    m = _max(m, _nan_inf32(abs(e2)))
-    m = _max(m, _nan_inf32(abs(e3)))
-    m = _max(m, _nan_inf32(abs(e4)))
-    m = _max(m, _nan_inf32(abs(e5)))
-    G[_M * B + j] = m
+    G[_M * B + j] = _abs_max6(e0, e1, e2, e3, e4, e5)
 
 
 @njit(nogil=True, cache=True, inline="always")
@@ -287,6 +280,17 @@ def _nan_inf32(a):
 @njit(nogil=True, cache=True, inline="always")
 def _max(a, b):
     return b if b > a else a
+
+
+@njit(nogil=True, cache=True, inline="always")
+def _abs_max6(e0, e1, e2, e3, e4, e5):
+    """Largest magnitude of six strain components, NaN counted as inf (selects: a vectorized loop stays branch-free)."""
+    m = _nan_inf32(abs(e0))
+    m = _max(m, _nan_inf32(abs(e1)))
+    m = _max(m, _nan_inf32(abs(e2)))
+    m = _max(m, _nan_inf32(abs(e3)))
+    m = _max(m, _nan_inf32(abs(e4)))
+    return _max(m, _nan_inf32(abs(e5)))
 
 
 @njit(nogil=True, cache=True, fastmath=_FM, error_model="numpy")

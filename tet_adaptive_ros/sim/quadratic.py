@@ -31,7 +31,7 @@ import numpy as np
 from numba import njit, prange
 
 from ..tree import LOCAL_EDGES
-from .kernels import _chunk_bounds, _max, _nan_inf32
+from .kernels import _abs_max6, _chunk_bounds, _largest, _max, _nan_inf
 from .loads import ground_contact
 from .model import front_row_across
 
@@ -244,7 +244,7 @@ class ElementTables:
                                  isotropic=take("isotropic", (), np.bool_))
 
 
-@njit(nogil=True, cache=True, fastmath={"contract"})
+@njit(nogil=True, cache=True, fastmath=_FM)
 def _strain_at(x, nodes, corner_grads, e, lam, xa, g, B, F, rate, out):
     """Green strain (Voigt, engineering shear) of element e at barycentric point lam (4,) into out (6,).
 
@@ -468,7 +468,7 @@ def stable_steps(omega, kelvin_voigt, cfl):
     return cfl * (2.0 / omega) * (np.sqrt(1.0 + zeta * zeta) - zeta)
 
 
-@njit(nogil=True, cache=True, fastmath={"contract"}, inline="always")
+@njit(nogil=True, cache=True, fastmath=_FM, inline="always")
 def _deformation(xa, va, grads, e, q, F, Fd):
     """F = sum_a x_a grad_a^T and its rate from the velocities, at Gauss point q of element e, into F, Fd (3, 3)."""
     for i in range(3):
@@ -482,7 +482,7 @@ def _deformation(xa, va, grads, e, q, F, Fd):
                 Fd[i, j] += va[a, i] * grads[e, q, a, j]
 
 
-@njit(nogil=True, cache=True, fastmath={"contract"}, inline="always")
+@njit(nogil=True, cache=True, fastmath=_FM, inline="always")
 def _green(F, Fd, E, Ed):
     """Green strain 0.5 (F^T F - I) and its rate 0.5 (Fd^T F + F^T Fd) into E, Ed (6,), Voigt, engineering shear."""
     for r in range(6):
@@ -501,7 +501,7 @@ def _green(F, Fd, E, Ed):
             Ed[r] = cd
 
 
-@njit(nogil=True, cache=True, fastmath={"contract"}, inline="always")
+@njit(nogil=True, cache=True, fastmath=_FM, inline="always")
 def _corner_sums(xa, g, B):
     """B (4, 3, 3): the corner matrices of F = sum_k L_k B_k from node values xa (10, 3), corner gradients g (4, 3).
 
@@ -519,7 +519,7 @@ def _corner_sums(xa, g, B):
                 B[k, d, c] = acc
 
 
-@njit(nogil=True, cache=True, fastmath={"contract"})
+@njit(nogil=True, cache=True, fastmath=_FM)
 def _chunk_forces(lo, hi, nodes, corner_grads, weights, C, lame, isotropic, beta, x, v, buf, strain_out, scale):
     """Add ``scale`` times the elastic forces of elements lo..hi-1 into buf (n, 3); return the peak strain.
 
@@ -542,8 +542,8 @@ def _chunk_forces(lo, hi, nodes, corner_grads, weights, C, lame, isotropic, beta
     Pq = np.empty((4, 3, 3))  # w P at each point
     Q = np.empty((4, 3, 3))
     fa = np.empty((10, 3))
-    a_s = _GB            # weight of sum_k B_k at a point
-    a_q = _GA - _GB      # and of the point's own B_q
+    a_s = _AS            # weight of sum_k B_k at a point
+    a_q = _AQ            # and of the point's own B_q
     peak = 0.0
     for e in range(lo, hi):
         for a in range(10):
@@ -664,8 +664,7 @@ def _chunk_forces(lo, hi, nodes, corner_grads, weights, C, lame, isotropic, beta
             k = nodes[e, a]
             for d in range(3):
                 buf[k, d] += scale * fa[a, d]
-        if not (best <= peak):
-            peak = best if best == best else np.inf
+        peak = _max(peak, _nan_inf(best))
     return peak
 
 
@@ -677,8 +676,8 @@ def _chunk_forces(lo, hi, nodes, corner_grads, weights, C, lame, isotropic, beta
 # displacement gradient H keeps a relative 1e-7 at any strain, Green's strain is taken as
 # H + H^T + H^T H (not F^T F - I, which would cancel), and node 0's force is minus the sum of the
 # others in float64 (the element's forces sum to zero: momentum). On one core of the 2-core VM a
-# block's compute ran 48 ns a point in float32 against 77 in float64; 32 lanes ran 1.2x faster
-# than 16 and as fast as 64.
+# block's compute ran 39 / 52 ns a point (undamped / damped) in float32 against 68-77 / 100-112
+# in float64; 32 lanes ran 1.2x faster than 16 and as fast as 64.
 QB = 32
 _QG = 0     # 12 rows: corner gradients g[i, c] at 3 i + c
 _QX = 12    # 27 rows: displacement of node a relative to node 0, component d at 3 (a - 1) + d
@@ -777,13 +776,7 @@ def _point_stress(G, j, q, beta, damp, best, b0, b1, b2, b3, b4, b5):
         s3 += beta * (d01 * f02 + d11 * f12 + d21 * f22 + f01 * d02 + f11 * d12 + f21 * d22)
         s4 += beta * (d00 * f02 + d10 * f12 + d20 * f22 + f00 * d02 + f10 * d12 + f20 * d22)
         s5 += beta * (d00 * f01 + d10 * f11 + d20 * f21 + f00 * d01 + f10 * d11 + f20 * d21)
-    # largest magnitude, NaN counted as inf (selects, so the loop stays branch-free)
-    m = _nan_inf32(abs(e0))
-    m = _max(m, _nan_inf32(abs(e1)))
-    m = _max(m, _nan_inf32(abs(e2)))
-    m = _max(m, _nan_inf32(abs(e3)))
-    m = _max(m, _nan_inf32(abs(e4)))
-    m = _max(m, _nan_inf32(abs(e5)))
+    m = _abs_max6(e0, e1, e2, e3, e4, e5)
     take = m > best
     lam = G[(_QL + 2 * q) * B + j]
     mu = G[(_QL + 2 * q + 1) * B + j]
@@ -915,8 +908,7 @@ def _chunk_forces_blocked(lo, hi, nodes, corner_grads, weights, C, lame, isotrop
         if not iso:
             m = _chunk_forces(start, start + nb, nodes, corner_grads, weights, C, lame, isotropic, beta, x, v, buf,
                               strain_out, scale)
-            if not (m <= peak):
-                peak = m if m == m else np.inf
+            peak = _max(peak, _nan_inf(m))
             continue
         for j in range(nb):
             e = start + j
@@ -959,8 +951,7 @@ def _chunk_forces_blocked(lo, hi, nodes, corner_grads, weights, C, lame, isotrop
             for k in range(6):
                 strain_out[e, k] = G[(_QE + k) * B + j]
             m = np.float64(G[_QM * B + j])
-            if not (m <= peak):
-                peak = m if m == m else np.inf
+            peak = _max(peak, _nan_inf(m))
     return peak
 
 
@@ -1131,8 +1122,7 @@ def _fire(c, K, depth, rate_offsets, nodes, corner_grads, weights, C, lame, isot
         lo, hi = _chunk_bounds(rate_offsets[r + 1] - first, c, K)
         p = _chunk_forces_blocked(first + lo, first + hi, nodes, corner_grads, weights, C, lame, isotropic, beta, x,
                                   rest, v, buf, strain_out, float(1 << r), G)
-        if not (p <= peak):
-            peak = p if p == p else np.inf
+        peak = _max(peak, _nan_inf(p))
     return peak
 
 
@@ -1188,11 +1178,7 @@ def advance(n_sub, dt, rate_offsets, nodes, corner_grads, weights, C, lame, isot
             for c in range(K):
                 chunk_peak[c] = _fire(c, K, depth, rate_offsets, nodes, corner_grads, weights, C, lame, isotropic,
                                       beta, x, rest, v, fbuf[c], strain_out, G[c])
-        peak = 0.0
-        for c in range(K):
-            p = chunk_peak[c]
-            if not (p <= peak):
-                peak = p if p == p else np.inf
+        peak = _largest(chunk_peak)
         if not (peak <= strain_limit):
             for c in range(K):
                 for i in range(n):
