@@ -4,6 +4,7 @@
     python bench/realtime.py --json OUT.json [--busy] [--scenes box bunny ...] [--duration 5]
                              [--repeats 1] [--liver-mesh PATH]
                              [--integrator explicit|implicit] [--steps-per-frame K] [--cg-tolerance X]
+                             [--element linear|quadratic]
                              [--newton-iterations N] [--switching JSON]
 
 Each scene (its mesh from ``../shared/data/models/``) is built once (cached under
@@ -27,6 +28,8 @@ level (12288 leaves); ``node_default`` the ROS node's default body.
 (``simulation.integrator``, with ``--steps-per-frame``, ``--cg-tolerance``, ``--newton-iterations``; the scene's
 other keys unchanged) and adds the implicit counts per frame (``implicit``: force passes,
 tangent products, CG iterations, unconverged solves; ``tet_updates_per_frame`` counts them all).
+``--element quadratic`` runs the scenes' fronts as 10-node elements (``simulation.element``;
+``box_1level`` has no finer vertices for them and fails); a tet update is then one Gauss point's.
 
 Timings on a shared machine are noisy: ``--repeats N`` runs each case N times and reports
 the best (``*_runs`` hold all); with ``--busy`` the default-thread and one-thread runs alternate.
@@ -211,6 +214,8 @@ def main(argv=None):
                     help="also run each scene beside a busy-loop process pinned to one core (default and 1 thread)")
     ap.add_argument("--integrator", choices=("explicit", "implicit"), default=None,
                     help="override the scenes' simulation.integrator.type")
+    ap.add_argument("--element", choices=("linear", "quadratic"), default=None,
+                    help="override the scenes' simulation.element (quadratic: the adaptive front of T10 elements)")
     ap.add_argument("--steps-per-frame", type=int, default=None, help="implicit steps per frame (default: the key's)")
     ap.add_argument("--cg-tolerance", type=float, default=None, help="implicit CG tolerance (default: the key's)")
     ap.add_argument("--newton-iterations", type=int, default=None, help="implicit Newton iterations (default: 1)")
@@ -225,6 +230,8 @@ def main(argv=None):
         tree, simulation, spec = load(name, args.liver_mesh)
         simulation = with_integrator(simulation, args.integrator, args.steps_per_frame, args.cg_tolerance,
                                      args.newton_iterations)
+        if args.element:
+            simulation = dict(simulation, element=args.element)
         if switching:
             simulation = dict(simulation, switching={**simulation.get("switching", {}), **switching})
         runs = [run_once(tree, simulation, spec, args.duration) for _ in range(args.repeats)]

@@ -232,28 +232,65 @@ def test_blocked_force_pass_matches_the_scalar_loop(cantilever):
     assert run(0, nE, 0.0, False)[2] == np.inf
 
 
-def test_same_bits_on_one_and_two_threads(cantilever):
-    """Fixed element chunks, each with its own buffer, reduced in chunk order: the thread count changes no bit."""
+def _mixed_advance(cantilever):
+    """Return a mixed front's layout, a call ``run(n_sub, x, v, limit, threads, offsets)`` of advance, its rates."""
     sim = Simulator(cantilever, sim_config_from_dict(dict(PINNED, fixed=WALL)))
     sim.set_front(mixed_front(cantilever))  # with hanging vertices, whose forces pass to their nodes serially
+    st = sim.step(1.0 / 60.0)
     el, lay = sim.quadratic_elements, sim.layout
     hang_nodes, hang_w = quadratic.hanging_weights(sim.model, lay)
-    assert len(lay.hang)
+    assert len(lay.hang) and st.tets_per_rate == [16, 22]
+    classes = np.concatenate([[0], np.cumsum(st.tets_per_rate)])  # the elements are ordered by class
+
+    def run(n_sub, x, v, limit, threads, offsets):
+        fbuf = np.zeros((8,) + x.shape)
+        done, peak = quadratic.advance(n_sub, 1e-5, offsets, el.nodes, el.corner_grads, el.weights, el.C, el.lame,
+                                       el.isotropic, 1e-4, x, lay.rest, v, np.zeros_like(x), lay.inv_mass, lay.free,
+                                       np.array([0.0, 0.0, -9.81]), 1.0, 0.0, 0.0, False, lay.hang, hang_nodes,
+                                       hang_w, fbuf, np.zeros_like(x), np.zeros((len(el.nodes), 6)), limit, threads)
+        assert not fbuf.any()  # left zero, whether the call ended or the guard stopped it
+        return done, peak
+
+    return lay, run, {"one rate": np.array([0, len(el.nodes)]), "two classes": classes}
+
+
+@pytest.mark.parametrize("rates", ["one rate", "two classes"])
+def test_same_bits_on_one_and_two_threads(cantilever, rates):
+    """Fixed element chunks, each with its own buffer, reduced in chunk order: the thread count changes no bit.
+
+    Two threads run the call as one parallel region whose passes are claimed tasks (the force pass
+    of the 38 elements split in 8 chunks), one thread the same schedule on the caller.
+    """
+    lay, run, offsets = _mixed_advance(cantilever)
     rng = np.random.default_rng(3)
     x0 = lay.rest + 1e-3 * rng.standard_normal(lay.rest.shape)
     v0 = 0.01 * rng.standard_normal(lay.rest.shape)
     out = []
     for threads in (1, 2):
         x, v = x0.copy(), v0.copy()
-        fbuf = np.zeros((8,) + x.shape)
-        one_rate = np.array([0, len(el.nodes)])
-        done, _ = quadratic.advance(20, 1e-5, one_rate, el.nodes, el.corner_grads, el.weights, el.C, el.lame,
-                                    el.isotropic, 1e-4, x, lay.rest, v, np.zeros_like(x), lay.inv_mass, lay.free,
-                                    np.array([0.0, 0.0, -9.81]), 1.0, 0.0, 0.0, False, lay.hang, hang_nodes, hang_w,
-                                    fbuf, np.zeros_like(x), np.zeros((len(el.nodes), 6)), 1.0, threads)
-        assert done == 20 and not fbuf.any()
+        assert run(20, x, v, 1.0, threads, offsets[rates])[0] == 20
         out.append((x, v))
     assert np.array_equal(out[0][0], out[1][0]) and np.array_equal(out[0][1], out[1][1])
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_the_guard_stops_at_the_substep_that_trips_it(cantilever, threads):
+    """A strain over the limit ends the call at that substep: the state is the last good one, its forces unapplied.
+
+    The bar is stretched at a steady rate, so its strain grows every substep: a limit at the
+    largest strain of the first 10 substeps trips at the 11th force pass, and the call returns
+    the state of a 10-substep call, bit for bit, with its buffers cleared.
+    """
+    lay, run, offsets = _mixed_advance(cantilever)
+    stretch = np.zeros_like(lay.rest)
+    stretch[:, 0] = 5.0 * (lay.rest[:, 0] - lay.rest[:, 0].min())  # 5 /s along the bar
+    x10, v10 = lay.rest.copy(), stretch.copy()
+    done, peak10 = run(10, x10, v10, np.inf, threads, offsets["two classes"])
+    assert done == 10 and peak10 > 0
+    x, v = lay.rest.copy(), stretch.copy()
+    done, peak = run(40, x, v, peak10, threads, offsets["two classes"])
+    assert done == 10 and peak > peak10
+    assert np.array_equal(x, x10) and np.array_equal(v, v10)
 
 
 def test_multirate_elements_step_like_one_rate(cantilever):

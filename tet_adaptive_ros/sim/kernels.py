@@ -740,12 +740,14 @@ _CTL = 24
 
 
 @njit(nogil=True, cache=True)
-def _schedule(n_sub, rate_offsets, vert_offsets, n_hang, n_chunks, threads):
+def _schedule(n_sub, rate_offsets, vert_offsets, n_hang, n_chunks, threads, min_tets, min_vertices):
     """Return the passes of ``n_sub`` substeps in order: (kind (P,), substep (P,), first task (P + 1,)).
 
     A pass splits into ``n_chunks`` tasks when it is worth a second thread (the firing tets or
-    the stepping vertices reach ``PARALLEL_MIN_TETS`` / ``PARALLEL_MIN_VERTICES``) and runs as one
-    task otherwise; task k of a pass has id ``first[p] + k``.
+    elements reach ``min_tets``, the stepping vertices ``min_vertices``) and runs as one task
+    otherwise; task k of a pass has id ``first[p] + k``. Without hanging vertices a substep
+    is two passes (forces; reduce and step), with them five (forces; reduce; the hanging
+    vertices' forces; step; place the hanging vertices).
     """
     R = rate_offsets.shape[0] - 2
     per_sub = 2 if n_hang == 0 else 5
@@ -756,8 +758,8 @@ def _schedule(n_sub, rate_offsets, vert_offsets, n_hang, n_chunks, threads):
     t = 0
     for s in range(n_sub):
         depth = _due_depth(s, R)
-        split_f = threads > 1 and rate_offsets[depth + 1] >= PARALLEL_MIN_TETS
-        split_v = threads > 1 and vert_offsets[depth + 1] >= PARALLEL_MIN_VERTICES
+        split_f = threads > 1 and rate_offsets[depth + 1] >= min_tets
+        split_v = threads > 1 and vert_offsets[depth + 1] >= min_vertices
         for q in range(per_sub):  # without hanging vertices only _FORCES and _STEP
             kind[p] = q
             sub[p] = s
@@ -767,6 +769,35 @@ def _schedule(n_sub, rate_offsets, vert_offsets, n_hang, n_chunks, threads):
             p += 1
     first[p] = t
     return kind, sub, first
+
+
+@njit(nogil=True, cache=True, inline="always")
+def _await_pass(ctl, start):
+    """Spin until the tasks before id ``start`` are done; return False once a thread has aborted the call."""
+    while load_acquire(ctl, _DONE) < start:
+        if load_acquire(ctl, _ABORT) != 0:
+            return False
+        spin_pause()
+    return True
+
+
+@njit(nogil=True, cache=True, inline="always")
+def _strains_ok(ctl, kind, sub, chunk_max, checked, p, strain_limit):
+    """Whether the force passes among passes checked..p-1 kept below ``strain_limit`` (else set the abort flag)."""
+    for pp in range(checked, p):
+        if kind[pp] == _FORCES and not (_largest(chunk_max[sub[pp]]) <= strain_limit):
+            fetch_add(ctl, _ABORT, 1)
+            return False
+    return True
+
+
+@njit(nogil=True, cache=True, inline="always")
+def _claim(claims, start, n_tasks, own, j):
+    """Return the ``j``-th task a worker tries (its own share ``own`` first, then the others'), or -1 if taken."""
+    task = own + j
+    if task >= n_tasks:
+        task -= n_tasks
+    return task if fetch_add(claims, start + task, 1) == 0 else -1
 
 
 @njit(nogil=True, cache=True)
@@ -793,14 +824,8 @@ def _work(worker, n_workers, ctl, claims, kind, sub, first, strain_limit, n_sub,
     for p in range(n_passes):
         start = first[p]
         n_tasks = first[p + 1] - start
-        while load_acquire(ctl, _DONE) < start:
-            if load_acquire(ctl, _ABORT) != 0:
-                return
-            spin_pause()
-        for pp in range(checked, p):
-            if kind[pp] == _FORCES and not (_largest(chunk_max[sub[pp]]) <= strain_limit):
-                fetch_add(ctl, _ABORT, 1)
-                return
+        if not _await_pass(ctl, start) or not _strains_ok(ctl, kind, sub, chunk_max, checked, p, strain_limit):
+            return
         checked = p
         q = kind[p]
         s = sub[p]
@@ -816,10 +841,8 @@ def _work(worker, n_workers, ctl, claims, kind, sub, first, strain_limit, n_sub,
                     whi = rate_offsets[r + 1]
         own = (n_tasks * worker) // n_workers
         for j in range(n_tasks):
-            task = own + j
-            if task >= n_tasks:
-                task -= n_tasks
-            if fetch_add(claims, start + task, 1) != 0:
+            task = _claim(claims, start, n_tasks, own, j)
+            if task < 0:
                 continue
             # each pass calls its leaf kernel from here: a middle call taking all of advance's
             # arrays cost ~2 us a pass (numba passes and reference-counts each array), 8 % of the
@@ -927,7 +950,8 @@ def advance(n_sub, dt, rate_offsets, vert_offsets, vert_rate, local_tets, rest_s
     ctl = np.empty(_CTL, dtype=np.int64)
     for k in range(_CTL):
         ctl[k] = 0
-    kind, sub, first = _schedule(n_sub, rate_offsets, vert_offsets, hang.shape[0], n_chunks, threads)
+    kind, sub, first = _schedule(n_sub, rate_offsets, vert_offsets, hang.shape[0], n_chunks, threads,
+                                 PARALLEL_MIN_TETS, PARALLEL_MIN_VERTICES)
     claims = np.empty(first[-1], dtype=np.int64)
     for k in range(claims.shape[0]):
         claims[k] = 0

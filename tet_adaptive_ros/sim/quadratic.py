@@ -31,13 +31,19 @@ import numpy as np
 from numba import njit, prange
 
 from ..tree import LOCAL_EDGES
-from .kernels import _abs_max6, _chunk_bounds, _largest, _max, _nan_inf
+from .atomics import fetch_add
+from .kernels import (_CTL, _DONE, _FORCES, _HANG_FORCES, _HANG_PLACE, _INTEGRATE, _STEP, PARALLEL_MIN_VERTICES,
+                      _abs_max6, _await_pass, _chunk_bounds, _claim, _due_depth, _largest, _max, _nan_inf, _schedule,
+                      _strains_ok)
 from .loads import ground_contact
 from .model import front_row_across
 
 #: the symmetric 4-point rule on a tet (exact for quadratics): barycentric points (4, 4), equal weights
 _GA, _GB = 0.5854101966249685, 0.1381966011250105
 GAUSS4 = np.full((4, 4), _GB) + np.eye(4) * (_GA - _GB)
+# a force pass of fewer firing elements is one task (one thread): 32 elements' 128 points cost about
+# what the linear kernel's PARALLEL_MIN_TETS tets do (a few us), where a second thread starts to pay
+PARALLEL_MIN_ELEMENTS = 32
 _AS = _GB        # L_k at a point is _AS, or _AS + _AQ at the point's own corner
 _AQ = _GA - _GB
 _FM = {"contract"}  # FMA contraction only: no reassociation, so a cached kernel gives the bits of a fresh one
@@ -1126,6 +1132,61 @@ def _fire(c, K, depth, rate_offsets, nodes, corner_grads, weights, C, lame, isot
     return peak
 
 
+@njit(nogil=True, cache=True)
+def _work(worker, n_workers, ctl, claims, kind, sub, first, strain_limit, dt, rate_offsets, nodes, corner_grads,
+          weights, C, lame, isotropic, beta, x, rest, v, f_ext, inv_mass, free, gravity, mass_damping, ground_z,
+          friction, use_ground, hang, hang_nodes, hang_w, fbuf, f, strain_out, G, vlo, vhi, vclass, order, voff,
+          chunk_peak):
+    """Thread ``worker`` of ``n_workers``' part of :func:`advance`'s schedule, pass after pass.
+
+    The linear kernel's protocol (``kernels._work``): wait until the tasks of the earlier passes
+    are done and their force passes kept below ``strain_limit``, then claim this pass's tasks,
+    its own share first. A force task is chunk c of every firing class (its peak strain into
+    ``chunk_peak[s, c]``); a one-task force pass runs the chunks in order, so no bit depends on
+    the split.
+    """
+    K = fbuf.shape[0]
+    R = rate_offsets.shape[0] - 2
+    hangs = hang.shape[0] > 0
+    checked = 0
+    for p in range(kind.shape[0]):
+        start = first[p]
+        n_tasks = first[p + 1] - start
+        if not _await_pass(ctl, start) or not _strains_ok(ctl, kind, sub, chunk_peak, checked, p, strain_limit):
+            return
+        checked = p
+        q = kind[p]
+        s = sub[p]
+        depth = _due_depth(s, R)
+        n_step = voff[depth + 1]  # the vertices that step now: order[:n_step]
+        own = (n_tasks * worker) // n_workers
+        for j in range(n_tasks):
+            task = _claim(claims, start, n_tasks, own, j)
+            if task < 0:
+                continue
+            if q == _FORCES:
+                c0 = task if n_tasks > 1 else 0
+                c1 = task + 1 if n_tasks > 1 else K
+                for c in range(c0, c1):
+                    chunk_peak[s, c] = _fire(c, K, depth, rate_offsets, nodes, corner_grads, weights, C, lame,
+                                             isotropic, beta, x, rest, v, fbuf[c], strain_out, G[c])
+            elif q == _HANG_FORCES:
+                _pass_hanging_forces(f, hang, hang_nodes, hang_w, vclass, depth)
+            elif q == _HANG_PLACE:
+                _place_hanging(x, v, hang, hang_nodes, hang_w, vclass, depth)
+            else:
+                lo = 0
+                hi = n_step
+                if n_tasks > 1:
+                    lo, hi = _chunk_bounds(n_step, task, K)
+                if q == _STEP:  # without hanging vertices the reduced vertices step at once
+                    _reduce_forces(lo, hi, order, vclass, fbuf, f_ext, f, vlo[depth], vhi[depth])
+                if q == _INTEGRATE or not hangs:
+                    _integrate(lo, hi, order, vclass, dt, f, x, v, inv_mass, free, gravity, mass_damping, ground_z,
+                               friction, use_ground)
+            fetch_add(ctl, _DONE, 1)
+
+
 @njit(nogil=True, parallel=True, cache=True)
 def advance(n_sub, dt, rate_offsets, nodes, corner_grads, weights, C, lame, isotropic, beta, x, rest, v, f_ext,
             inv_mass, free, gravity, mass_damping, ground_z, friction, use_ground, hang, hang_nodes, hang_w, fbuf, f,
@@ -1150,66 +1211,58 @@ def advance(n_sub, dt, rate_offsets, nodes, corner_grads, weights, C, lame, isot
     weights that place each (:func:`hanging_weights`): its force goes to them by the weights, and it
     is placed from them after each of its steps. fbuf (K, n, 3) zero on entry (and left zero): each firing
     class's elements are split in K fixed chunks, each summing into its own buffer, reduced in chunk
-    order into f (n, 3) (scratch), so the bits do not depend on ``threads`` (numba threads; more
-    than one runs the chunks, then the vertices, in parallel). strain_out (nE, 6) receives each
+    order into f (n, 3) (scratch), so the bits do not depend on ``threads`` (numba threads). With
+    more than one, the whole call is one parallel region, the linear kernel's schedule
+    (``kernels._schedule``): each substep's passes (forces; the vertices' reduction and step; the
+    hanging vertices) are tasks, a pass of enough elements or vertices split in K chunks, claimed
+    through atomic counters, each worker taking its own chunks first, a pass starting once the
+    one before it is done; no fork/join per pass, and a thread descheduled by a busy core leaves
+    its share to the others. strain_out (nE, 6) receives each
     element's Voigt strain at its Gauss point of largest strain magnitude, at its last firing.
-    Returns ``(substeps_done, max_strain)``: fewer than ``n_sub`` when a strain component exceeded
-    ``strain_limit`` or was NaN (the guard), the state then holding the last good substep (the
-    forces that tripped it are not applied, the buffers cleared).
+    Returns ``(substeps_done, max_strain)`` (the largest over the substeps done, or the one that
+    tripped): fewer than ``n_sub`` when a strain component exceeded ``strain_limit`` or was NaN
+    (the guard), the state then holding the last good substep (the forces that tripped it are not
+    applied, the buffers cleared).
     """
     n = x.shape[0]
     K = fbuf.shape[0]
-    n_rates = rate_offsets.shape[0] - 1
-    hangs = hang.shape[0] > 0
-    chunk_peak = np.empty(K)
-    G = np.zeros((K, QROWS * QB), dtype=np.float32)  # each chunk's scratch of the blocked force pass
+    # no numpy fills: in a parallel=True function they are parallel loops, a fork/join each
+    chunk_peak = np.empty((n_sub, K))
+    G = np.empty((K, QROWS * QB), dtype=np.float32)  # each chunk's scratch of the blocked force pass
+    for c in range(K):  # finite lanes past a block's last element
+        for k in range(QROWS * QB):
+            G[c, k] = 0.0
+    ctl = np.empty(_CTL, dtype=np.int64)
+    for k in range(_CTL):
+        ctl[k] = 0
     vlo, vhi = _chunk_node_ranges(rate_offsets, nodes, n, K)
     vclass, order, voff = _vertex_classes(rate_offsets, nodes, n, hang, hang_nodes)
-    peak = 0.0
+    kind, sub, first = _schedule(n_sub, rate_offsets, voff, hang.shape[0], K, threads, PARALLEL_MIN_ELEMENTS,
+                                 PARALLEL_MIN_VERTICES)
+    claims = np.empty(first[-1], dtype=np.int64)
+    for k in range(claims.shape[0]):
+        claims[k] = 0
+    if threads > 1:
+        for w in prange(threads):
+            _work(w, threads, ctl, claims, kind, sub, first, strain_limit, dt, rate_offsets, nodes, corner_grads,
+                  weights, C, lame, isotropic, beta, x, rest, v, f_ext, inv_mass, free, gravity, mass_damping,
+                  ground_z, friction, use_ground, hang, hang_nodes, hang_w, fbuf, f, strain_out, G, vlo, vhi, vclass,
+                  order, voff, chunk_peak)
+    else:
+        _work(0, 1, ctl, claims, kind, sub, first, strain_limit, dt, rate_offsets, nodes, corner_grads, weights, C,
+              lame, isotropic, beta, x, rest, v, f_ext, inv_mass, free, gravity, mass_damping, ground_z, friction,
+              use_ground, hang, hang_nodes, hang_w, fbuf, f, strain_out, G, vlo, vhi, vclass, order, voff, chunk_peak)
+    max_strain = 0.0
     for s in range(n_sub):
-        depth = 0  # classes 0..depth fire at this substep
-        while depth + 1 < n_rates and s % (1 << (depth + 1)) == 0:
-            depth += 1
-        if threads > 1:  # one region for all the firing classes: chunk c of each sums into buffer c
-            for c in prange(K):
-                chunk_peak[c] = _fire(c, K, depth, rate_offsets, nodes, corner_grads, weights, C, lame, isotropic,
-                                      beta, x, rest, v, fbuf[c], strain_out, G[c])
-        else:
-            for c in range(K):
-                chunk_peak[c] = _fire(c, K, depth, rate_offsets, nodes, corner_grads, weights, C, lame, isotropic,
-                                      beta, x, rest, v, fbuf[c], strain_out, G[c])
-        peak = _largest(chunk_peak)
-        if not (peak <= strain_limit):
+        peak = _largest(chunk_peak[s])
+        max_strain = max(max_strain, peak)
+        if not (peak <= strain_limit):  # substep s's forces are in the buffers, never applied
             for c in range(K):
                 for i in range(n):
                     for d in range(3):
                         fbuf[c, i, d] = 0.0
             return s, peak
-        n_step = voff[depth + 1]  # the vertices that step now: order[:n_step]
-        lv = vlo[depth]
-        hv = vhi[depth]
-        if threads > 1 and not hangs:  # each chunk of vertices reduced and stepped at once
-            for c in prange(K):
-                lo, hi = _chunk_bounds(n_step, c, K)
-                _reduce_forces(lo, hi, order, vclass, fbuf, f_ext, f, lv, hv)
-                _integrate(lo, hi, order, vclass, dt, f, x, v, inv_mass, free, gravity, mass_damping, ground_z,
-                           friction, use_ground)
-        elif threads > 1:  # the hanging forces reach their nodes before any node steps
-            for c in prange(K):
-                lo, hi = _chunk_bounds(n_step, c, K)
-                _reduce_forces(lo, hi, order, vclass, fbuf, f_ext, f, lv, hv)
-            _pass_hanging_forces(f, hang, hang_nodes, hang_w, vclass, depth)
-            for c in prange(K):
-                lo, hi = _chunk_bounds(n_step, c, K)
-                _integrate(lo, hi, order, vclass, dt, f, x, v, inv_mass, free, gravity, mass_damping, ground_z,
-                           friction, use_ground)
-        else:
-            _reduce_forces(0, n_step, order, vclass, fbuf, f_ext, f, lv, hv)
-            _pass_hanging_forces(f, hang, hang_nodes, hang_w, vclass, depth)
-            _integrate(0, n_step, order, vclass, dt, f, x, v, inv_mass, free, gravity, mass_damping, ground_z,
-                       friction, use_ground)
-        _place_hanging(x, v, hang, hang_nodes, hang_w, vclass, depth)
-    return n_sub, peak
+    return n_sub, max_strain
 
 
 def elastic_forces(elements, x, rest, v=None, beta=0.0):
