@@ -99,6 +99,45 @@ def test_policy_decides_in_the_first_frames_of_a_new_simulator():
     assert walls[2:].mean() < 1.1 * 64 * 1000 * 10e-9
 
 
+def test_policy_first_slice_of_two_threads_decides_nothing():
+    """The first two-thread slice starts numba's thread pool (6x dearer on the paper's box): the next frame probes.
+
+    Taken as a busy core, it kept two threads off for 4 s; here two threads run from the third frame.
+    """
+    p = ThreadPolicy()
+    started = []
+
+    def cost(f, k):
+        if k == 2 and not started:
+            started.append(f)
+            return 110e-9  # the pool's start: 6x a one-thread update
+        return 10e-9 if k == 2 else 18e-9
+
+    walls = drive(p, 60, cost)
+    assert p.current == 2 and p.aborted_probes == 1
+    assert walls[5:].mean() < 1.1 * 64 * 1000 * 10e-9
+
+
+def test_policy_probes_through_the_warming_step_of_idle_threads():
+    """Waking idle threads makes a probe's first step 2-4x dearer than a quiet thread's: not a busy core.
+
+    The warming step stops a probe only beyond ``warm_abort_factor`` (a busy core costs 5-200x);
+    at ``abort_factor`` (2x) every probe stopped there and two threads, 1.8x cheaper, never ran.
+    """
+    p = ThreadPolicy()
+    warmed = set()
+
+    def cost(f, k):
+        if k == 2 and p.current == 1 and f not in warmed:  # a probe's first step
+            warmed.add(f)
+            return 40e-9
+        return 10e-9 if k == 2 else 18e-9
+
+    walls = drive(p, 120, cost)
+    assert p.current == 2 and p.aborted_probes == 0
+    assert walls[10:].mean() < 1.1 * 64 * 1000 * 10e-9
+
+
 def test_policy_falls_back_within_the_frame_a_core_is_taken_and_comes_back():
     p = ThreadPolicy()
 

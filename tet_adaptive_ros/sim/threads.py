@@ -15,7 +15,12 @@ piece of the same size with the other, and compares the cost per tet update of t
 pieces of equal size carry the same per-call cost (numba's argument unboxing, packing the
 state: 15-90 us), which a comparison with the frame's long slices counted against the probe
 (it kept the liver and the bunny on one thread, at 0.78x and 0.80x of their two-thread speed).
-A probe whose first step is clearly losing (a busy core) stops there. The policy switches
+A probe whose warming step is clearly losing (``warm_abort_factor``: a busy core makes it
+5-200x dearer, where waking idle threads costs a quiet one 1.5-3x) or whose measured piece is
+(``abort_factor``) stops there; the very first slice of a count (which starts numba's thread
+pool: 6x on the paper's box) stops a probe too, but decides nothing, and the next frame probes
+again (taken as a loss, it kept two threads off the box's adaptive front for 4 s, at 1.7x the
+cost per update). The policy switches
 when the other count is clearly cheaper (more threads must win by ``margin``, in two probes in
 a row) and probes less often while the answer holds: the interval doubles up to
 ``max_interval_narrow_s`` after a probe that lost narrowly (it may have met noise), and
@@ -62,6 +67,7 @@ class ThreadPolicy:
     # one was enough to send the quiet liver and bunny back to one thread about once a second
     stall_slices: int = 2
     abort_factor: float = 2.0          # a probe piece this much dearer than the current: stop it
+    warm_abort_factor: float = 4.0     # the same for the warming step, which also wakes the idle threads
     probe_fraction: float = 0.25       # of a frame's steps, its warming step included (and a reference piece)
     slices_when_parallel: int = 4      # a multi-thread frame in this many slices (stall checks)
     current: int = 1
@@ -81,6 +87,7 @@ class ThreadPolicy:
     _probe_started: bool = False
     _dear: int = 0                                    # main slices in a row above stall_factor
     _confirmed: bool = False                          # the last probe found more threads cheaper
+    _undecided: bool = False                          # this frame's probe stopped at a count's first slice
 
     def __post_init__(self):
         self.threads = int(self.threads)
@@ -103,6 +110,7 @@ class ThreadPolicy:
         self._pair_cost = {}
         self._probe = 0
         self._probe_started = False
+        self._undecided = False
         if self.threads or cap == 1 or not parallel_possible:
             self._plan = [(n_sub, min(self.threads, cap) if self.threads else 1, MAIN)]
             return
@@ -158,8 +166,9 @@ class ThreadPolicy:
             # thread pool): not a measurement, but a probe that dear still stops (a busy core
             # made the node body's first probe, unstopped, cost 36 frames)
             self._seen.add(threads)
-            if kind == PROBE and more_probe and self._too_dear(c):
+            if kind == PROBE and more_probe and self._too_dear(c, self.warm_abort_factor):
                 self._abort_probe(seconds, tet_updates)
+                self._undecided = True
             return
         # the first probe piece wakes the other count's threads (an idle vCPU, cold caches: on
         # the liver 1.4x the cost of the pieces after it), so it is not measured when others follow
@@ -176,7 +185,7 @@ class ThreadPolicy:
         if kind == REF:
             return
         if kind == PROBE:
-            if more_probe and self._too_dear(c):
+            if more_probe and self._too_dear(c, self.warm_abort_factor if warming else self.abort_factor):
                 self._abort_probe(seconds, tet_updates)
             return
         ref = self.cost.get(threads)
@@ -192,11 +201,11 @@ class ThreadPolicy:
             self._since_probe = 0
             self._interval = self._frames(self.probe_interval_s)
 
-    def _too_dear(self, c):
-        """Tell whether a probe piece at ``c`` s per update is clearly losing (abort_factor over the reference)."""
+    def _too_dear(self, c, factor):
+        """Tell whether a probe piece at ``c`` s per update is clearly losing (``factor`` over the reference)."""
         rs, ru = self._pair_cost.get(REF, (0.0, 0))
         ref = rs / ru if ru else self.cost.get(self.current)
-        return ref is not None and c > self.abort_factor * ref
+        return ref is not None and c > factor * ref
 
     def _abort_probe(self, seconds, tet_updates):
         """Step the rest of the probe with the current count; this piece is its measurement (a busy core)."""
@@ -218,7 +227,7 @@ class ThreadPolicy:
         alt, cur = self._probe, self.current
         if not alt or alt == cur:
             return
-        if PROBE not in self._pair_cost:
+        if PROBE not in self._pair_cost or self._undecided:
             # the probe could not decide: its pieces were the count's first slices (not a
             # measurement). Probe again next frame, not one interval later: a new simulator's
             # first probe is such a frame, and it kept two threads off the first 0.25 s of
