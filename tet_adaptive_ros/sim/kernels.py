@@ -792,12 +792,33 @@ def _strains_ok(ctl, kind, sub, chunk_max, checked, p, strain_limit):
 
 
 @njit(nogil=True, cache=True, inline="always")
+def _enter_pass(ctl, kind, sub, first, peaks, checked, p, strain_limit):
+    """Wait for pass ``p`` of a schedule; return its first task id and task count, or (-1, 0) once the call ends.
+
+    Its earlier passes must be done, and the force passes among ``checked..p-1`` must have kept
+    their peak strains (``peaks[substep]``, per chunk) below ``strain_limit`` (else the abort flag).
+    """
+    start = first[p]
+    if not _await_pass(ctl, start) or not _strains_ok(ctl, kind, sub, peaks, checked, p, strain_limit):
+        return -1, 0
+    return start, first[p + 1] - start
+
+
+@njit(nogil=True, cache=True, inline="always")
 def _claim(claims, start, n_tasks, own, j):
     """Return the ``j``-th task a worker tries (its own share ``own`` first, then the others'), or -1 if taken."""
     task = own + j
     if task >= n_tasks:
         task -= n_tasks
     return task if fetch_add(claims, start + task, 1) == 0 else -1
+
+
+@njit(nogil=True, cache=True, inline="always")
+def _task_chunks(task, n_tasks, n_chunks):
+    """Return the chunks ``(c0, c1)`` a force task runs: its own, or all in order for a pass of one task."""
+    if n_tasks > 1:
+        return task, task + 1
+    return 0, n_chunks
 
 
 @njit(nogil=True, cache=True)
@@ -822,9 +843,8 @@ def _work(worker, n_workers, ctl, claims, kind, sub, first, strain_limit, n_sub,
     R = rate_offsets.shape[0] - 2
     checked = 0  # the passes before this one whose strains this thread has checked
     for p in range(n_passes):
-        start = first[p]
-        n_tasks = first[p + 1] - start
-        if not _await_pass(ctl, start) or not _strains_ok(ctl, kind, sub, chunk_max, checked, p, strain_limit):
+        start, n_tasks = _enter_pass(ctl, kind, sub, first, chunk_max, checked, p, strain_limit)
+        if start < 0:
             return
         checked = p
         q = kind[p]
@@ -851,8 +871,7 @@ def _work(worker, n_workers, ctl, claims, kind, sub, first, strain_limit, n_sub,
                 # a pass of one task runs all chunks in the order the chunked tasks would: each
                 # chunk writes only its own buffer, scratch and chunk_max[s, c], so no bit
                 # depends on the split
-                c0 = task if n_tasks > 1 else 0
-                c1 = task + 1 if n_tasks > 1 else n_chunks
+                c0, c1 = _task_chunks(task, n_tasks, n_chunks)
                 for c in range(c0, c1):
                     lo, hi = _chunk_bounds(count, c, n_chunks)
                     chunk_max[s, c] = _chunk_forces(lo, hi, rate_offsets, local_tets, rest_shape, tet_mat, state,

@@ -33,8 +33,8 @@ from numba import njit, prange
 from ..tree import LOCAL_EDGES
 from .atomics import fetch_add
 from .kernels import (_CTL, _DONE, _FORCES, _HANG_FORCES, _HANG_PLACE, _INTEGRATE, _STEP, PARALLEL_MIN_VERTICES,
-                      _abs_max6, _await_pass, _chunk_bounds, _claim, _due_depth, _largest, _max, _nan_inf, _schedule,
-                      _strains_ok)
+                      _abs_max6, _chunk_bounds, _claim, _due_depth, _enter_pass, _largest, _max, _nan_inf, _schedule,
+                      _task_chunks)
 from .loads import ground_contact
 from .model import front_row_across
 
@@ -1150,9 +1150,8 @@ def _work(worker, n_workers, ctl, claims, kind, sub, first, strain_limit, dt, ra
     hangs = hang.shape[0] > 0
     checked = 0
     for p in range(kind.shape[0]):
-        start = first[p]
-        n_tasks = first[p + 1] - start
-        if not _await_pass(ctl, start) or not _strains_ok(ctl, kind, sub, chunk_peak, checked, p, strain_limit):
+        start, n_tasks = _enter_pass(ctl, kind, sub, first, chunk_peak, checked, p, strain_limit)
+        if start < 0:
             return
         checked = p
         q = kind[p]
@@ -1165,8 +1164,7 @@ def _work(worker, n_workers, ctl, claims, kind, sub, first, strain_limit, dt, ra
             if task < 0:
                 continue
             if q == _FORCES:
-                c0 = task if n_tasks > 1 else 0
-                c1 = task + 1 if n_tasks > 1 else K
+                c0, c1 = _task_chunks(task, n_tasks, K)
                 for c in range(c0, c1):
                     chunk_peak[s, c] = _fire(c, K, depth, rate_offsets, nodes, corner_grads, weights, C, lame,
                                              isotropic, beta, x, rest, v, fbuf[c], strain_out, G[c])
