@@ -41,5 +41,7 @@ tet_adaptive_sim:
     record: false
     # recording file; empty: tet_adaptive_<date>_<time>.mcap in the working directory
     record_path: ""
+    # replace an existing record_path; false refuses it (as ros2 bag record does), so a recording is never lost (r)
+    record_overwrite: false
     # rate of ~/mesh in a recording (simulated time) [0, 240] Hz
     record_mesh_rate_hz: 10.0

@@ -543,6 +543,19 @@ def test_sim_node_refuses_arguments_that_are_not_ros_arguments(ros_env, sim_node
     assert not (tmp_path / "x.mcap").exists()
 
 
+def test_node_refuses_to_replace_an_existing_recording(ros_env, sim_node_exe, tmp_path):
+    """record_path naming an existing file: one error line (record_overwrite says how), the file untouched."""
+    path = tmp_path / "earlier.mcap"
+    path.write_bytes(b"an earlier session")
+    r = subprocess.run([sim_node_exe, "--ros-args", "-p", "record:=true", "-p", f"record_path:={path}"],
+                       env=ros_env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert "Traceback" not in r.stdout + r.stderr
+    errors = [line for line in r.stderr.splitlines() if "error:" in line]
+    assert len(errors) == 1 and "exists" in errors[0] and "record_overwrite" in errors[0], r.stderr
+    assert path.read_bytes() == b"an earlier session"
+
+
 def test_cli_node_with_a_tree_file_and_parameters(ros_env, tet_adaptive_exe, node, tmp_path):
     from tet_adaptive_ros.bodies import resolve_body
 

@@ -499,6 +499,28 @@ def test_node_recording_replays_within_tolerance(tree_file, tmp_path):
     result = replay(source, check=True)
     assert result.check.ok, result.check.first_difference
     assert result.check.mode.startswith("mesh points within") and result.check.compared > 10
+    # the node never replaces a recording unless told to (~/record on again, one record_path)
+    kept = path.read_bytes()
+    with pytest.raises(RecordingError, match="exists.*record_overwrite"):
+        NodeRecording(path, body, sim, runner, {"record_mesh_rate_hz": 10.0, "frame_id": "world"})
+    assert path.read_bytes() == kept
+    NodeRecording(path, body, sim, runner, {"record_mesh_rate_hz": 10.0, "frame_id": "world",
+                                            "record_overwrite": True}).close()
+    assert path.read_bytes() != kept and open_recording(path) is not None
+
+
+def test_a_recording_that_must_not_be_replaced_is_created_exclusively(tmp_path):
+    """overwrite=False refuses an existing file and a file another recorder is writing: nothing is lost or mixed."""
+    path = tmp_path / "one.mcap"
+    first = SessionRecorder(path, overwrite=False, fsync=False)
+    with pytest.raises(RecordingError, match="exists"):
+        SessionRecorder(path, overwrite=False, fsync=False)  # a second node given the same record_path
+    first.close()
+    kept = path.read_bytes()
+    with pytest.raises(RecordingError, match="exists"):
+        SessionRecorder(path, overwrite=False)
+    assert path.read_bytes() == kept and open_recording(path) is not None
+    SessionRecorder(path, fsync=False).close()  # the default (headless runs): replaced
 
 
 def test_node_recording_keeps_the_mesh_after_a_reset(tree_file, tmp_path):

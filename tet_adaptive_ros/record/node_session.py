@@ -39,9 +39,10 @@ class NodeRecording:
 
     ``body``: the node's resolved body (``tree``, ``simulation``, ``tree_path``); ``sim`` its
     Simulator; ``runner`` its RealTimeRunner (frame period, command settings, mesh colouring);
-    ``params``: the node parameters (``record_mesh_rate_hz``, ``frame_id``, optional
-    ``record_tree``); ``on_error(message)`` is called once if writing fails (the simulation goes
-    on). Raises :class:`~tet_adaptive_ros.errors.RecordingError` for an unwritable path.
+    ``params``: the node parameters (``record_mesh_rate_hz``, ``frame_id``, ``record_overwrite``
+    (False: an existing file at ``path`` is refused, not replaced), optional ``record_tree``);
+    ``on_error(message)`` is called once if writing fails (the simulation goes on). Raises
+    :class:`~tet_adaptive_ros.errors.RecordingError` for an unwritable or a refused path.
     """
 
     def __init__(self, path, body, sim, runner, params, node_name=topics.NODE_NAME, namespace="/", on_error=None):
@@ -69,6 +70,7 @@ class NodeRecording:
             tree_hash=tree.content_hash or tree.compute_hash(), record_tree=record_tree,
             node_name=node_name, namespace=namespace, frame_rate=1.0 / runner.frame_dt, source="node",
             deterministic=False, block_when_full=False, on_error=self._failed_cb,
+            overwrite=bool(params.get("record_overwrite", False)),
             metadata=session_metadata(self._settings, self._color_by, self.mesh_rate_hz))
         self.path = self.recorder.path
         self.outputs = None

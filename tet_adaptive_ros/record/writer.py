@@ -108,8 +108,11 @@ class SessionRecorder:
 
     Constructor arguments:
 
-    - ``path``: the .mcap file to write (replaced if it exists). An unwritable path raises
+    - ``path``: the .mcap file to write. An unwritable path raises
       :class:`~tet_adaptive_ros.errors.RecordingError` here, before anything runs.
+    - ``overwrite``: True replaces a file at ``path``; False refuses one (RecordingError), as
+      ``ros2 bag record`` refuses an existing output, and creates the file exclusively, so two
+      processes given one path cannot write into each other's recording.
     - ``tree``: the tree file's path or its bytes (attached as ``tree.npz``), or None.
     - ``settings``: the effective ``simulation:`` dict the Simulator was made from (JSON-able).
     - ``tree_hash``: the tree's content hash (``TetTree.content_hash``); recorded always.
@@ -138,7 +141,7 @@ class SessionRecorder:
                  node_name=NODE_NAME, namespace="/", frame_rate=60.0, source="headless",
                  deterministic=True, metadata=None, topics=RECORDED, queue_size=2048,
                  block_when_full=False, chunk_interval_s=1.0, chunk_size=4 * 1024 * 1024,
-                 fsync=True, on_error=None):
+                 fsync=True, on_error=None, overwrite=True):
         self.path = Path(path)
         self.stats = RecorderStats(path=str(self.path))
         self._on_error = on_error
@@ -160,7 +163,10 @@ class SessionRecorder:
         try:
             if self.path.parent and not self.path.parent.exists():
                 raise FileNotFoundError(f"no such directory: {self.path.parent}")
-            self._fh = open(self.path, "wb")
+            self._fh = open(self.path, "wb" if overwrite else "xb")
+        except FileExistsError:
+            raise RecordingError(f"the recording {self.path} exists: choose another path, or allow replacing "
+                                 f"it (the node's record_overwrite)") from None
         except OSError as exc:
             raise RecordingError(f"cannot write the recording {self.path}: "
                                  f"{exc.strerror or exc}") from None

@@ -68,6 +68,8 @@ class NodeParams(Strict):
                          runtime=True)
     record_path: Path = Field("", description="recording file; empty: tet_adaptive_<date>_<time>.mcap in the "
                                               "working directory")
+    record_overwrite: Flag = Field(False, description="replace an existing record_path; false refuses it (as ros2 bag "
+                                                      "record does), so a recording is never lost", runtime=True)
     record_mesh_rate_hz: _rate(0.0, 240.0) = Field(10.0, description="rate of ~/mesh in a recording (simulated "
                                                                      "time)")
 
