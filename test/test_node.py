@@ -556,6 +556,22 @@ def test_node_refuses_to_replace_an_existing_recording(ros_env, sim_node_exe, tm
     assert path.read_bytes() == b"an earlier session"
 
 
+def test_default_recording_names_never_collide(tmp_path, monkeypatch):
+    """~/record on twice within a second (no record_path): the second file gets a suffix, not a refusal."""
+    from datetime import datetime
+
+    from tet_adaptive_ros.ros.node import _fresh_recording_name
+
+    monkeypatch.chdir(tmp_path)
+    now = datetime(2026, 12, 21, 18, 0, 5)
+    names = []
+    for _ in range(3):
+        names.append(_fresh_recording_name(now))
+        Path(names[-1]).write_bytes(b"x")
+    assert names == ["tet_adaptive_20261221_180005.mcap", "tet_adaptive_20261221_180005_1.mcap",
+                     "tet_adaptive_20261221_180005_2.mcap"]
+
+
 def test_cli_node_with_a_tree_file_and_parameters(ros_env, tet_adaptive_exe, node, tmp_path):
     from tet_adaptive_ros.bodies import resolve_body
 

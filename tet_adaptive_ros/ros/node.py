@@ -20,6 +20,7 @@ import signal
 import sys
 import time
 from datetime import datetime
+from pathlib import Path
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
@@ -68,6 +69,19 @@ def _descriptor(p):
     if p.choices:
         d.additional_constraints = "one of: " + ", ".join(p.choices)
     return d
+
+
+def _fresh_recording_name(now):
+    """Return ``tet_adaptive_<date>_<time>.mcap`` in the working directory, suffixed ``_1``, ... if it is taken.
+
+    The default path of a recording: ``~/record`` turned on twice within a second must not be
+    refused for a name the node chose itself.
+    """
+    stem = now.strftime("tet_adaptive_%Y%m%d_%H%M%S")
+    path, k = Path(f"{stem}.mcap"), 1
+    while path.exists():
+        path, k = Path(f"{stem}_{k}.mcap"), k + 1
+    return str(path)
 
 
 class SimNode(Node):
@@ -264,7 +278,7 @@ class SimNode(Node):
 
         if self.recorder is not None:
             return self.recorder.path
-        path = self.params["record_path"] or datetime.now().strftime("tet_adaptive_%Y%m%d_%H%M%S.mcap")
+        path = self.params["record_path"] or _fresh_recording_name(datetime.now())
         self.recorder = NodeRecording(path, self.body, self.sim, self.runner, self.params, self.get_name(),
                                       self.get_namespace(), on_error=self._recording_failed)
         self.get_logger().info(f"recording to {self.recorder.path}")
