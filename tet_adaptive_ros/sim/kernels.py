@@ -771,6 +771,38 @@ def _schedule(n_sub, rate_offsets, vert_offsets, n_hang, n_chunks, threads, min_
     return kind, sub, first
 
 
+@njit(nogil=True, cache=True)
+def _zeroed_scratch(n_chunks, size):
+    """Return a zeroed float32 scratch (n_chunks, size), filled by a serial loop.
+
+    In a parallel=True function np.zeros is a parallel loop, a fork/join of its own; the
+    schedules' callers allocate their per-chunk scratch here instead.
+    """
+    out = np.empty((n_chunks, size), dtype=np.float32)
+    for c in range(n_chunks):
+        for k in range(size):
+            out[c, k] = 0.0
+    return out
+
+
+@njit(nogil=True, cache=True)
+def _start_schedule(n_sub, rate_offsets, vert_offsets, n_hang, n_chunks, threads, min_tets, min_vertices):
+    """Return :func:`_schedule`'s passes and their zeroed counters: ``(kind, sub, first, claims, ctl)``.
+
+    ``claims`` (tasks,) one counter a task, ``ctl`` (_CTL,) the done count and the abort flag
+    (serial fills, as in :func:`_zeroed_scratch`).
+    """
+    kind, sub, first = _schedule(n_sub, rate_offsets, vert_offsets, n_hang, n_chunks, threads, min_tets,
+                                 min_vertices)
+    claims = np.empty(first[-1], dtype=np.int64)
+    for k in range(claims.shape[0]):
+        claims[k] = 0
+    ctl = np.empty(_CTL, dtype=np.int64)
+    for k in range(_CTL):
+        ctl[k] = 0
+    return kind, sub, first, claims, ctl
+
+
 @njit(nogil=True, cache=True, inline="always")
 def _await_pass(ctl, start):
     """Spin until the tasks before id ``start`` are done; return False once a thread has aborted the call."""
@@ -962,18 +994,9 @@ def advance(n_sub, dt, rate_offsets, vert_offsets, vert_rate, local_tets, rest_s
     # no numpy fills here: in a parallel=True function np.zeros / np.full are parallel loops,
     # a fork/join each; with one thread every loop of this call runs on the calling thread
     chunk_max = np.empty((n_sub, n_chunks))
-    scratch = np.empty((n_chunks, _ROWS * BLOCK), dtype=np.float32)
-    for c in range(n_chunks):  # finite lanes past a block's last tet (see _chunk_forces); a serial loop
-        for k in range(_ROWS * BLOCK):
-            scratch[c, k] = 0.0
-    ctl = np.empty(_CTL, dtype=np.int64)
-    for k in range(_CTL):
-        ctl[k] = 0
-    kind, sub, first = _schedule(n_sub, rate_offsets, vert_offsets, hang.shape[0], n_chunks, threads,
-                                 PARALLEL_MIN_TETS, PARALLEL_MIN_VERTICES)
-    claims = np.empty(first[-1], dtype=np.int64)
-    for k in range(claims.shape[0]):
-        claims[k] = 0
+    scratch = _zeroed_scratch(n_chunks, _ROWS * BLOCK)  # finite lanes past a block's last tet (see _chunk_forces)
+    kind, sub, first, claims, ctl = _start_schedule(n_sub, rate_offsets, vert_offsets, hang.shape[0], n_chunks,
+                                                    threads, PARALLEL_MIN_TETS, PARALLEL_MIN_VERTICES)
     # the whole call is one parallel region: the threads hand the passes' tasks out among
     # themselves and wait for a pass on a shared counter, where a region per pass cost a
     # fork/join each (1.7 us on these VMs, up to three a substep) and waited, at every join, for

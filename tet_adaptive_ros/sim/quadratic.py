@@ -32,9 +32,9 @@ from numba import njit, prange
 
 from ..tree import LOCAL_EDGES
 from .atomics import fetch_add
-from .kernels import (_CTL, _DONE, _FORCES, _HANG_FORCES, _HANG_PLACE, _INTEGRATE, _STEP, PARALLEL_MIN_VERTICES,
-                      _abs_max6, _chunk_bounds, _claim, _due_depth, _enter_pass, _largest, _max, _nan_inf, _schedule,
-                      _task_chunks)
+from .kernels import (_DONE, _FORCES, _HANG_FORCES, _HANG_PLACE, _INTEGRATE, _STEP, PARALLEL_MIN_VERTICES, _abs_max6,
+                      _chunk_bounds, _claim, _due_depth, _enter_pass, _largest, _max, _nan_inf, _start_schedule,
+                      _task_chunks, _zeroed_scratch)
 from .loads import ground_contact
 from .model import front_row_across
 
@@ -1224,22 +1224,12 @@ def advance(n_sub, dt, rate_offsets, nodes, corner_grads, weights, C, lame, isot
     """
     n = x.shape[0]
     K = fbuf.shape[0]
-    # no numpy fills: in a parallel=True function they are parallel loops, a fork/join each
     chunk_peak = np.empty((n_sub, K))
-    G = np.empty((K, QROWS * QB), dtype=np.float32)  # each chunk's scratch of the blocked force pass
-    for c in range(K):  # finite lanes past a block's last element
-        for k in range(QROWS * QB):
-            G[c, k] = 0.0
-    ctl = np.empty(_CTL, dtype=np.int64)
-    for k in range(_CTL):
-        ctl[k] = 0
+    G = _zeroed_scratch(K, QROWS * QB)  # each chunk's scratch of the blocked force pass (finite past a block)
     vlo, vhi = _chunk_node_ranges(rate_offsets, nodes, n, K)
     vclass, order, voff = _vertex_classes(rate_offsets, nodes, n, hang, hang_nodes)
-    kind, sub, first = _schedule(n_sub, rate_offsets, voff, hang.shape[0], K, threads, PARALLEL_MIN_ELEMENTS,
-                                 PARALLEL_MIN_VERTICES)
-    claims = np.empty(first[-1], dtype=np.int64)
-    for k in range(claims.shape[0]):
-        claims[k] = 0
+    kind, sub, first, claims, ctl = _start_schedule(n_sub, rate_offsets, voff, hang.shape[0], K, threads,
+                                                    PARALLEL_MIN_ELEMENTS, PARALLEL_MIN_VERTICES)
     if threads > 1:
         for w in prange(threads):
             _work(w, threads, ctl, claims, kind, sub, first, strain_limit, dt, rate_offsets, nodes, corner_grads,

@@ -16,7 +16,7 @@ pieces of equal size carry the same per-call cost (numba's argument unboxing, pa
 state: 15-90 us), which a comparison with the frame's long slices counted against the probe
 (it kept the liver and the bunny on one thread, at 0.78x and 0.80x of their two-thread speed).
 A probe whose warming step is clearly losing (``warm_abort_factor``: a busy core makes it
-5-200x dearer, where waking idle threads costs a quiet one 1.5-3x) or whose measured piece is
+5-200x dearer, where waking idle threads costs a quiet one 1.5-4x) or whose measured piece is
 (``abort_factor``) stops there; the very first slice of a count (which starts numba's thread
 pool: 6x on the paper's box) stops a probe too, but decides nothing, and the next frame probes
 again (taken as a loss, it kept two threads off the box's adaptive front for 4 s, at 1.7x the
@@ -87,7 +87,6 @@ class ThreadPolicy:
     _probe_started: bool = False
     _dear: int = 0                                    # main slices in a row above stall_factor
     _confirmed: bool = False                          # the last probe found more threads cheaper
-    _undecided: bool = False                          # this frame's probe stopped at a count's first slice
 
     def __post_init__(self):
         self.threads = int(self.threads)
@@ -110,7 +109,6 @@ class ThreadPolicy:
         self._pair_cost = {}
         self._probe = 0
         self._probe_started = False
-        self._undecided = False
         if self.threads or cap == 1 or not parallel_possible:
             self._plan = [(n_sub, min(self.threads, cap) if self.threads else 1, MAIN)]
             return
@@ -167,8 +165,7 @@ class ThreadPolicy:
             # made the node body's first probe, unstopped, cost 36 frames)
             self._seen.add(threads)
             if kind == PROBE and more_probe and self._too_dear(c, self.warm_abort_factor):
-                self._abort_probe(seconds, tet_updates)
-                self._undecided = True
+                self._stop_probe()  # unmeasured: the frame's end probes again next frame
             return
         # the first probe piece wakes the other count's threads (an idle vCPU, cold caches: on
         # the liver 1.4x the cost of the pieces after it), so it is not measured when others follow
@@ -210,6 +207,10 @@ class ThreadPolicy:
     def _abort_probe(self, seconds, tet_updates):
         """Step the rest of the probe with the current count; this piece is its measurement (a busy core)."""
         self._pair_cost[PROBE] = (seconds, tet_updates)
+        self._stop_probe()
+
+    def _stop_probe(self):
+        """Step the rest of the probe with the current count (counted as an aborted probe)."""
         self.aborted_probes += 1
         self._plan = [(m, self.current, MAIN) for m, _, _ in self._plan]
 
@@ -227,7 +228,7 @@ class ThreadPolicy:
         alt, cur = self._probe, self.current
         if not alt or alt == cur:
             return
-        if PROBE not in self._pair_cost or self._undecided:
+        if PROBE not in self._pair_cost:
             # the probe could not decide: its pieces were the count's first slices (not a
             # measurement). Probe again next frame, not one interval later: a new simulator's
             # first probe is such a frame, and it kept two threads off the first 0.25 s of
