@@ -56,6 +56,20 @@ def pinned_box(tree):
     return sim, rng
 
 
+def anisotropic_table(sim, rng, scale=None):
+    """Return a C table (nF, 6, 6) [Pa]: each front tet its own anisotropic row, row i for front tet i.
+
+    The tet's C times ``scale`` (nF,) (default: 1 + 1e-3 uniform draws), plus a small symmetric
+    perturbation, as estimated coarse tets of an inhomogeneous body have: the general 21-entry path.
+    """
+    lay, m = sim.layout, sim.model
+    n = len(lay.front_tets)
+    scale = 1.0 + 1e-3 * rng.random(n) if scale is None else scale
+    C = m.C_table[lay.tet_mat] * scale[:, None, None]
+    P = 1e-3 * rng.standard_normal((n, 6, 6))
+    return np.ascontiguousarray(C + C[:, :1, :1] * (P + np.swapaxes(P, 1, 2)) * 0.5)
+
+
 def time_advance(sim, C_table, tet_mat, substeps, repeats):
     """Best wall time [s] of ``repeats`` calls of ``advance`` for ``substeps`` substeps.
 
@@ -191,10 +205,7 @@ def main():
     C_distinct = np.ascontiguousarray(m.C_table[lay.tet_mat] * scale[:, None, None])
     mat_distinct = np.arange(n_front, dtype=np.int32)
     t_dist = time_advance(sim, C_distinct, mat_distinct, args.substeps, args.repeats)
-    # every tet its own anisotropic row (a small symmetric perturbation), as estimated coarse
-    # tets of an inhomogeneous body have: the general 21-entry path
-    P = 1e-3 * rng.standard_normal((n_front, 6, 6))
-    C_aniso = np.ascontiguousarray(C_distinct + C_distinct[:, :1, :1] * (P + np.swapaxes(P, 1, 2)) * 0.5)
+    C_aniso = anisotropic_table(sim, rng, scale)
     t_aniso = time_advance(sim, C_aniso, mat_distinct, args.substeps, args.repeats)
 
     t_call = time_advance(sim, m.C_table, lay.tet_mat, 0, 20 * args.repeats)

@@ -11,18 +11,24 @@ best and median ns per tet update), and whether both stepped the same bits (``sa
 the largest position difference).
 
 ``--other`` is a ``kernels.py`` file, or a checkout whose ``tet_adaptive_ros/sim/kernels.py``
-is meant. It is imported as a top-level module ``kernels`` (numba caches it beside its file).
+is meant (a ``git worktree add /tmp/old REV`` makes one). A checkout's package is imported whole
+under another name, a lone file as a top-level module ``kernels`` (numba caches it beside its
+file).
 It may take this checkout's ``advance`` arguments, or those before the displacement state
 (``x, v, X`` without ``rest_shape`` and ``state``, before 122a6b9); both are detected.
 
 Fronts: ``big``, the paper box's 98304 leaves pinned (40 substeps, a small random velocity
-field); ``realtime_box``, the front of ``bench/realtime.py``'s box scene at t = 1.83 s of its
-push (mixed levels, several rate classes, hanging vertices), one frame of substeps. Not a
+field); ``big_anisotropic``, the same with every tet its own anisotropic C (``kernel.py``'s
+third case); ``realtime_box``, ``realtime_bunny``, ``realtime_armadillo``, the front of that
+``bench/realtime.py`` scene at t = 1.83 s of its push (mixed levels, several rate classes,
+hanging vertices; the bunny's and armadillo's coarse tets have their own estimated C), one
+frame of substeps. Not a
 timed test: it prints figures.
 """
 
 import argparse
 import importlib
+import importlib.util
 import os
 import subprocess
 import sys
@@ -37,12 +43,25 @@ from tet_adaptive_ros.sim import Simulator, kernels
 
 
 def load_other(path):
-    """Import the other ``kernels.py`` (a file, or a checkout root) as a top-level module."""
-    path = Path(path)
+    """Import the other ``kernels.py`` (a file, or a checkout root).
+
+    Inside a package (a checkout's ``tet_adaptive_ros/sim/``, whose kernels import their
+    siblings relatively) the other package is imported whole under the name ``other_tet_adaptive_ros``;
+    a lone file as a top-level module ``kernels``.
+    """
+    path = Path(path).resolve()
     if path.is_dir():
         path = path / "tet_adaptive_ros" / "sim" / "kernels.py"
     if not path.is_file():
         raise SystemExit(f"kernel_ab: no kernels.py at {path}")
+    root = path.parent.parent
+    if (path.parent / "__init__.py").is_file() and (root / "__init__.py").is_file():
+        spec = importlib.util.spec_from_file_location("other_tet_adaptive_ros", root / "__init__.py",
+                                                      submodule_search_locations=[str(root)])
+        package = importlib.util.module_from_spec(spec)
+        sys.modules[spec.name] = package
+        spec.loader.exec_module(package)
+        return importlib.import_module(f"{spec.name}.sim.kernels")
     if "kernels" in sys.modules:
         raise SystemExit("kernel_ab: a module named 'kernels' is already imported")
     sys.path.insert(0, str(path.parent))
@@ -63,16 +82,23 @@ def commit_of(folder):
 
 
 def big_front():
-    """Return ``(simulator, n_sub, dt)``: the paper box's leaves pinned, a small random velocity field."""
+    """Return ``(simulator, n_sub, dt, None)``: the paper box's leaves pinned, a small random velocity field."""
     from kernel import box_tree, pinned_box
-    return pinned_box(box_tree((16, 4, 4), 2))[0], 40, 1e-5
+    return pinned_box(box_tree((16, 4, 4), 2))[0], 40, 1e-5, None
 
 
-def realtime_box_front(frames=110):
-    """Return ``(simulator, n_sub, dt)`` at frame ``frames`` of ``bench/realtime.py``'s box scene and push."""
+def big_anisotropic_front():
+    """The big front with every tet its own anisotropic C (``bench/kernel.py``'s third case): its C table last."""
+    from kernel import anisotropic_table
+    sim, n_sub, dt, _ = big_front()
+    return sim, n_sub, dt, anisotropic_table(sim, np.random.default_rng(0))
+
+
+def realtime_front(scene="box", frames=110):
+    """Return ``(simulator, n_sub, dt, None)`` at frame ``frames`` of a ``bench/realtime.py`` scene and its push."""
     import realtime as rt
     from tet_adaptive_ros.sim import sim_config_from_dict
-    tree, simulation, spec = rt.load("box")
+    tree, simulation, spec = rt.load(scene)
     sim = Simulator(tree, sim_config_from_dict(simulation))
     handle = rt.add_probe(sim, spec)
     sim.warm_up()
@@ -80,14 +106,21 @@ def realtime_box_front(frames=110):
         sim.set_handle_force(handle, force=rt.push_force(spec, k / rt.RATE))
         sim.step(1.0 / rt.RATE)
     n_sub = sim.fine_substeps(1.0 / rt.RATE)
-    return sim, n_sub, 1.0 / rt.RATE / n_sub
+    return sim, n_sub, 1.0 / rt.RATE / n_sub, None
 
 
-def compare(other, sim, n_sub, dt, threads, pairs):
-    """Time ``pairs`` alternating calls of the other and this ``advance`` from the same state; return figures."""
+def compare(other, sim, n_sub, dt, threads, pairs, C_table=None):
+    """Time ``pairs`` alternating calls of the other and this ``advance`` from the same state; return figures.
+
+    ``C_table`` (nF, 6, 6) [Pa], if given, replaces the materials: one row per front tet.
+    """
     lay = sim.layout
     args = sim.explicit_kernel_arguments(n_sub, dt, threads)  # copies: each run starts from x0, v0
     args["strain_limit"] = 10.0
+    tet_mat = lay.tet_mat
+    if C_table is not None:
+        tet_mat = np.arange(len(lay.front_tets), dtype=np.int32)
+        args.update(zip(("Cp", "Ciso", "iso"), kernels.pack_materials(C_table)), C=C_table, tet_mat=tet_mat)
     x0, v0 = args["x"].copy(), args["v"].copy()
     tail = list(args.values())[list(args).index("C"):]
     other_state = other.make_state(lay.rest, x0, v0) if hasattr(other, "make_state") else None
@@ -96,12 +129,12 @@ def compare(other, sim, n_sub, dt, threads, pairs):
         x, v = x0.copy(), v0.copy()
         t0 = time.perf_counter()
         if st is None:  # the arguments before the displacement state
-            mod.advance(n_sub, dt, lay.rate_offsets, lay.vert_offsets, lay.vert_rate, lay.local_tets, lay.tet_mat,
+            mod.advance(n_sub, dt, lay.rate_offsets, lay.vert_offsets, lay.vert_rate, lay.local_tets, tet_mat,
                         x, v, lay.rest, *tail)
         else:  # packing the state once a frame is part of the cost, as in Simulator._advance
             mod.pack_state(lay.rest, x, v, st)
             mod.advance(n_sub, dt, lay.rate_offsets, lay.vert_offsets, lay.vert_rate, lay.local_tets,
-                        lay.rest_shape, lay.tet_mat, st, x, v, lay.rest, *tail)
+                        lay.rest_shape, tet_mat, st, x, v, lay.rest, *tail)
         return time.perf_counter() - t0, x, v
 
     R = len(lay.rate_offsets) - 2
@@ -123,7 +156,8 @@ def compare(other, sim, n_sub, dt, threads, pairs):
             "max_position_difference_m": float(np.abs(x_this - x_other).max())}
 
 
-FRONTS = {"big": big_front, "realtime_box": realtime_box_front}
+FRONTS = {"big": big_front, "big_anisotropic": big_anisotropic_front, "realtime_box": realtime_front,
+          "realtime_bunny": lambda: realtime_front("bunny"), "realtime_armadillo": lambda: realtime_front("armadillo")}
 
 
 def main(argv=None):
@@ -140,9 +174,9 @@ def main(argv=None):
     out = {"other": os.path.abspath(other.__file__), "other_commit": commit_of(Path(other.__file__).parent),
            "this_commit": commit_of(Path(__file__).parent), "threads": args.threads, "pairs": args.pairs}
     for name in args.fronts:
-        sim, n_sub, dt = FRONTS[name]()
+        sim, n_sub, dt, C_table = FRONTS[name]()
         numba.set_num_threads(args.threads)
-        out[name] = compare(other, sim, n_sub, dt, args.threads, args.pairs)
+        out[name] = compare(other, sim, n_sub, dt, args.threads, args.pairs, C_table)
         print(f"{name}: this / other {out[name]['this_over_other_median']:.3f}", file=sys.stderr, flush=True)
     write_results(out, args.json)
 
