@@ -71,6 +71,19 @@ def load_other(path):
         sys.path.pop(0)
 
 
+def other_rest_shape(other, sim):
+    """Return the front's rest data as the other checkout's kernel reads it: its ``model.rest_shape`` of the front tets.
+
+    (10, nF) before the layout's (nF, 10); a lone kernels file is given this checkout's layout.
+    """
+    package = other.__name__.rpartition(".sim.kernels")[0]
+    if not package:
+        return sim.layout.rest_shape
+    model = importlib.import_module(f"{package}.sim.model")
+    ft = sim.layout.front_tets
+    return model.rest_shape(sim.model.Dm_inv[ft], sim.model.rest_volume[ft])
+
+
 def commit_of(folder):
     """Return the short commit of the git checkout holding ``folder`` (None if it is not one)."""
     try:
@@ -88,7 +101,7 @@ def big_front():
 
 
 def big_anisotropic_front():
-    """The big front with every tet its own anisotropic C (``bench/kernel.py``'s third case): its C table last."""
+    """Return the big front with every tet its own anisotropic C (kernel.py's third case), its C table last."""
     from kernel import anisotropic_table
     sim, n_sub, dt, _ = big_front()
     return sim, n_sub, dt, anisotropic_table(sim, np.random.default_rng(0))
@@ -123,6 +136,7 @@ def compare(other, sim, n_sub, dt, threads, pairs, C_table=None):
         args.update(zip(("Cp", "Ciso", "iso"), kernels.pack_materials(C_table)), C=C_table, tet_mat=tet_mat)
     x0, v0 = args["x"].copy(), args["v"].copy()
     tail = list(args.values())[list(args).index("C"):]
+    other_rest = other_rest_shape(other, sim)
     other_state = other.make_state(lay.rest, x0, v0) if hasattr(other, "make_state") else None
 
     def run(mod, st):
@@ -134,7 +148,7 @@ def compare(other, sim, n_sub, dt, threads, pairs, C_table=None):
         else:  # packing the state once a frame is part of the cost, as in Simulator._advance
             mod.pack_state(lay.rest, x, v, st)
             mod.advance(n_sub, dt, lay.rate_offsets, lay.vert_offsets, lay.vert_rate, lay.local_tets,
-                        lay.rest_shape, tet_mat, st, x, v, lay.rest, *tail)
+                        other_rest if mod is other else lay.rest_shape, tet_mat, st, x, v, lay.rest, *tail)
         return time.perf_counter() - t0, x, v
 
     R = len(lay.rate_offsets) - 2

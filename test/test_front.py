@@ -79,7 +79,7 @@ def _layout_numpy(m, front_tets, fixed_mask, rate):
                 vert_offsets=np.searchsorted(vert_rate, np.arange(n_rates + 1)).astype(np.int64),
                 vert_rate=vert_rate.astype(np.int8), active=active, local_of=local_of, local_tets=local_tets,
                 tet_mat=m.material_index[front_tets], rest=m.rest_positions[active],
-                rest_shape=m.rest_shape[:, front_tets], hang=hang.astype(np.int32),
+                rest_shape=m.rest_shape[front_tets], hang=hang.astype(np.int32),
                 hang_a=ends[:, 0].astype(np.int32), hang_b=ends[:, 1].astype(np.int32), mass=mass,
                 inv_mass=np.where(free, 1.0 / np.where(mass > 0, mass, 1.0), 0.0), free=free, fixed=fixed)
 

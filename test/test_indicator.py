@@ -200,5 +200,5 @@ def test_layout_kernels_give_build_layout_its_old_answer(two_material_bar):
     np.testing.assert_array_equal(local, lay.local_of[m.tets[lay.front_tets]])
     np.testing.assert_array_equal(mass, np.bincount(local.reshape(-1), minlength=len(lay.active),
                                                     weights=np.repeat(m.lumped_mass[lay.front_tets], 4)))
-    np.testing.assert_array_equal(shape, m.rest_shape[:, lay.front_tets])
+    np.testing.assert_array_equal(shape, m.rest_shape[lay.front_tets])
     assert np.isclose(lay.mass.sum(), 4 * m.lumped_mass[front].sum())  # a quarter a corner; the elimination keeps it

@@ -538,13 +538,14 @@ def test_kernel_state_holds_displacements_in_aligned_rows(tree_l1):
     assert not state[:, :6].any()
     # the layout's rest_shape: the model's float64 Dm^-1 and volumes, rounded once to float32
     ft = lay.front_tets
-    assert lay.rest_shape.dtype == np.float32 and lay.rest_shape.shape == (10, len(ft))
-    assert np.array_equal(lay.rest_shape[:9].T, m.Dm_inv[ft].reshape(-1, 9).astype(np.float32))
-    assert np.array_equal(lay.rest_shape[9], m.rest_volume[ft].astype(np.float32))
+    assert lay.rest_shape.dtype == np.float32 and lay.rest_shape.shape == (len(ft), 10)
+    assert lay.rest_shape.flags.c_contiguous  # one row a tet: a block reads one stream
+    assert np.array_equal(lay.rest_shape[:, :9], m.Dm_inv[ft].reshape(-1, 9).astype(np.float32))
+    assert np.array_equal(lay.rest_shape[:, 9], m.rest_volume[ft].astype(np.float32))
     # Dm^-1 maps the rest edges to the identity
     X = lay.rest[lay.local_tets]
     Dm = np.swapaxes(X[:, 1:] - X[:, :1], 1, 2)
-    ident = Dm @ lay.rest_shape[:9].T.reshape(-1, 3, 3).astype(np.float64)
+    ident = Dm @ lay.rest_shape[:, :9].reshape(-1, 3, 3).astype(np.float64)
     assert np.abs(ident - np.eye(3)).max() < 1e-6
 
 

@@ -35,7 +35,7 @@ class FrontLayout:
     local_tets: np.ndarray     # (nF, 4) int32 compact vertex ids
     tet_mat: np.ndarray        # (nF,) int32 material rows (model.C_table) of the front tets
     rest: np.ndarray           # (n, 3) compact rest positions, m
-    rest_shape: np.ndarray     # (10, nF) float32 the front tets' model.rest_shape columns (Dm^-1, volume)
+    rest_shape: np.ndarray     # (nF, 10) float32 the front tets' model.rest_shape rows (Dm^-1, volume)
     hang: np.ndarray           # (h,) int32 compact ids of hanging vertices, coarsest first
     hang_a: np.ndarray         # (h,) int32 compact ids of the ends of their parent edges
     hang_b: np.ndarray         # (h,)
@@ -208,10 +208,10 @@ def _hanging_vertices(ptr, data, rows, on_front):
 
 @njit(nogil=True, cache=True)
 def _front_arrays(tets, local_of, lumped_mass, rest_shape, front_tets, n):
-    """Return ``(local_tets (nF, 4) int32, mass (n,) [kg], rest_shape (10, nF) float32)`` of an ordered front.
+    """Return ``(local_tets (nF, 4) int32, mass (n,) [kg], rest_shape (nF, 10) float32)`` of an ordered front.
 
     mass sums each front tet's lumped mass over its 4 corners in front order (the sums of a
-    ``np.bincount`` over the corners, bit for bit); rest_shape gathers the model's columns.
+    ``np.bincount`` over the corners, bit for bit); rest_shape gathers the model's rows.
     """
     nF = front_tets.shape[0]
     local = np.empty((nF, 4), dtype=np.int32)
@@ -223,10 +223,10 @@ def _front_arrays(tets, local_of, lumped_mass, rest_shape, front_tets, n):
             v = local_of[tets[t, c]]
             local[i, c] = v
             mass[v] += w
-    shape = np.empty((rest_shape.shape[0], nF), dtype=rest_shape.dtype)
-    for k in range(rest_shape.shape[0]):
-        for i in range(nF):
-            shape[k, i] = rest_shape[k, front_tets[i]]
+    shape = np.empty((nF, rest_shape.shape[1]), dtype=rest_shape.dtype)
+    for i in range(nF):
+        for k in range(rest_shape.shape[1]):
+            shape[i, k] = rest_shape[front_tets[i], k]
     return local, mass, shape
 
 

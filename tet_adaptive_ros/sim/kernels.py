@@ -71,7 +71,7 @@ def can_use_threads(n_front_tets, n_vertices):
 # Rows of the per-chunk scratch, each BLOCK doubles with one column per tet of the block. One
 # flat array with compile-time row offsets: LLVM then sees constant distances between all rows
 # and vectorizes the compute loop without runtime alias checks.
-_R = 0        # 10 rows: the layout's rest_shape (Dm^-1 row-major, then the rest volume)
+_R = 0        # 10 rows: the layout's rest_shape rows (Dm^-1 row-major, then the rest volume), transposed
 _D = 10       # 9 rows: displacement differences (Ds - Dm, formed in float64)
 _W = 19       # 9 rows: velocity differences (d Ds / dt)
 _C = 28       # 36 rows: the tet's C row-major (only filled for blocks of mixed materials)
@@ -421,16 +421,16 @@ def _store_iso(G, j, b, vol, f, e, s):
 def _gather(G, start, nb, local_tets, tet_mat, t0, state, rest_shape, damp):
     """Rest data and vertex differences of tets start..start+nb-1 into the _R, _D (and _W) rows of G (float32).
 
-    _R: the tets' rest_shape columns (10, nF). Row 3 d + k of the other groups is component d
+    _R: the tets' rest_shape rows (nF, 10), transposed. Row 3 d + k of the other groups is component d
     of edge k (vertex k+1 minus vertex 0): displacement differences (_D: u_k - u_0 of the
     state's float64 displacements, so that small strains keep their digits), velocity
     differences (_W, only when ``damp``, a literal). Returns whether all these tets use
     material row t0.
     """
     B = BLOCK
-    for k in range(10):  # contiguous rows: vector copies
-        for j in range(nb):
-            G[(_R + k) * B + j] = rest_shape[k, start + j]
+    for j in range(nb):  # one sequential stream of 40 B a tet (10 row streams of (10, nF) cost ~3 ns a tet more)
+        for k in range(10):
+            G[(_R + k) * B + j] = rest_shape[start + j, k]
     uniform = True
     for j in range(nb):
         i = start + j
@@ -460,7 +460,7 @@ def _chunk_forces(lo, hi, rate_offsets, local_tets, rest_shape, tet_mat, state, 
     Tets of rate class r (positions rate_offsets[r]..rate_offsets[r+1]-1) step 2^r fine
     substeps at once: their forces are weighted by 2^r (the impulse of that longer step).
     state (n, STATE_COLS) is the vertex state of :func:`make_state` (one cache line a vertex),
-    rest_shape (10, nF) the layout's Dm^-1 and volumes. Blocks of BLOCK tets, never straddling a class
+    rest_shape (nF, 10) the layout's Dm^-1 and volumes. Blocks of BLOCK tets, never straddling a class
     boundary: a gather of vertex differences (and of the materials when they differ: Lame's
     (lambda, mu) from Ciso (M, 2) when all are isotropic (iso (M,) bool), else the C rows from
     Cp (M, 21), the packed upper triangles, when it has rows, else from C) into the scratch G
@@ -970,7 +970,7 @@ def advance(n_sub, dt, rate_offsets, vert_offsets, vert_rate, local_tets, rest_s
     (3,) [m/s^2], mass damping [1/s] and ground contact, then hanging vertices placed at their
     edge midpoints.
 
-    local_tets (nF, 4) compact ids; rest_shape (10, nF) float32 the layout's Dm^-1 and volumes;
+    local_tets (nF, 4) compact ids; rest_shape (nF, 10) float32 the layout's Dm^-1 and volumes;
     tet_mat (nF,) int32 material ids into the table C (M, 6, 6) [Pa], with Cp, Ciso, iso its
     :func:`pack_materials` views; state the :func:`make_state` of X (n, 3) compact rest
     positions [m] and of the positions and velocities, stepped in place; x, v (n, 3) receive

@@ -29,7 +29,7 @@ class SimModel:
     tets: np.ndarray             # (T, 4) int32
     Dm_inv: np.ndarray           # (T, 3, 3) inverse rest edge matrix, 1/m
     rest_volume: np.ndarray      # (T,) m^3
-    rest_shape: np.ndarray       # (10, T) float32: Dm^-1 row-major (1/m), then the rest volume (m^3)
+    rest_shape: np.ndarray       # (T, 10) float32: Dm^-1 row-major (1/m), then the rest volume (m^3)
     C: np.ndarray                # (T, 6, 6) Pa
     material_index: np.ndarray   # (T,) int32 row of each tet in C_table
     C_table: np.ndarray          # (M, 6, 6) Pa, the distinct elasticity matrices
@@ -123,15 +123,17 @@ def _boundary_vertices(tree: TetTree):
 
 
 def rest_shape(Dm_inv, volume):
-    """Return the explicit kernel's per-tet rest data (10, T) float32 from Dm^-1 (T, 3, 3) [1/m] and volumes (T,) [m^3].
+    """Return the explicit kernel's per-tet rest data (T, 10) float32 from Dm^-1 (T, 3, 3) [1/m] and volumes (T,) [m^3].
 
-    Rows 0..8: Dm^-1 row-major, row 9: the volume. Struct-of-arrays, so that a kernel block
-    copies each row of its tets with contiguous vector loads; float32 like the force pass that
-    reads it (rounded from the float64 inverse, not inverted in float32).
+    Columns 0..8: Dm^-1 row-major, column 9: the volume. One 40-byte row a tet, so that a
+    kernel block reads its tets' rest data as one sequential stream: as 10 rows of (10, T) it
+    was 10 streams a block, and the gather of the paper box's 98k leaves cost ~3 ns a tet more
+    (11.6-14.1 against 8.5-9.1 on one thread, alternating in one process). float32 like the
+    force pass that reads it (rounded from the float64 inverse, not inverted in float32).
     """
-    out = np.empty((10, len(volume)), dtype=np.float32)
-    out[:9] = np.asarray(Dm_inv).reshape(len(volume), 9).T
-    out[9] = volume
+    out = np.empty((len(volume), 10), dtype=np.float32)
+    out[:, :9] = np.asarray(Dm_inv).reshape(len(volume), 9)
+    out[:, 9] = volume
     return out
 
 
