@@ -73,7 +73,7 @@ class _Lazy:
 class Client:
     """An rclpy node in this process: records ~/mesh, ~/front_stats, ~/front and /diagnostics."""
 
-    def __init__(self):
+    def __init__(self, domain_id=None):
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
         from geometry_msgs.msg import PointStamped, WrenchStamped
@@ -83,7 +83,7 @@ class Client:
         from visualization_msgs.msg import Marker
 
         self.context = rclpy.Context()
-        rclpy.init(context=self.context)
+        rclpy.init(context=self.context, domain_id=domain_id)  # None: ROS_DOMAIN_ID
         self.node = rclpy.create_node("test_client", context=self.context)
         # deep queues: a client slowed by a busy machine must not drop what the node published
         latched = QoSProfile(depth=100, durability=DurabilityPolicy.TRANSIENT_LOCAL,
@@ -514,6 +514,40 @@ def test_signals_shut_down_cleanly(ros_env, sim_node_exe, node, sig, tmp_path):
     assert code == 0, out
     assert seconds < 5.0  # prompt, with room for a busy machine
     assert "Traceback" not in out
+
+
+def test_use_sim_time_leaves_the_node_publishing_and_stoppable(ros_env, sim_node_exe, node, tmp_path):
+    """use_sim_time, as launch files set it stack-wide, with no /clock: the node still publishes and stops.
+
+    Its timers run on the steady clock (on the ROS clock they never fired: nothing was published
+    and SIGINT was never handled). An override of a parameter it does not have is named in a warning.
+    """
+    domain = str(int(DOMAIN) + 2)
+    proc = start_node(sim_node_exe, dict(ros_env, ROS_DOMAIN_ID=domain), tmp_path / "node.log",
+                      "use_sim_time:=true", "no_such_parameter:=1")
+    client = Client(domain_id=int(domain))
+    try:
+        t0 = time.monotonic()
+        while "start-up" not in proc.log.read_text() and proc.poll() is None and time.monotonic() - t0 < 60:
+            time.sleep(0.05)
+        assert "start-up" in proc.log.read_text(), proc.log.read_text()
+        client.wait_for("front_stats", n=10, timeout=30)
+        client.wait_for("mesh", n=1, timeout=30)
+        client.wait_for("diagnostics", n=1, timeout=30)
+    finally:
+        client.close()
+        code, seconds, out = stop_node(proc)
+    assert code == 0 and seconds < 5.0, out
+    assert "ignoring unknown parameter(s) no_such_parameter" in out, out
+    assert "Traceback" not in out
+
+
+def test_an_integer_for_a_double_parameter_says_how_to_write_it(ros_env, sim_node_exe, tmp_path):
+    r = subprocess.run([sim_node_exe, "--ros-args", "-p", "publish_rate_hz:=10"], env=ros_env, capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 2, r.stdout + r.stderr
+    errors = [line for line in r.stderr.splitlines() if "error:" in line]
+    assert len(errors) == 1 and "publish_rate_hz" in errors[0] and "10.0, not 10" in errors[0], r.stderr
 
 
 @pytest.mark.parametrize("args, text", [

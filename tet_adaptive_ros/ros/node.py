@@ -7,6 +7,11 @@ reliable, transient local, depth 1), ``~/front_stats`` (DiagnosticArray); ``~/fr
 (Marker LINE_LIST) at ``front_wireframe_rate_hz``; ``/diagnostics`` at 1 Hz; ``/clock`` when
 ``publish_clock``. Services: ``~/reset``, ``~/pause``, ``~/step`` and ``~/record``.
 
+The node paces itself in wall time (its simulation thread steps frames at ``sim_rate_hz`` of
+real time), so its timers run on the steady clock, not on the ROS clock: with ``use_sim_time``
+set stack-wide and no ``/clock`` yet (or its own, ``publish_clock``), timers on the ROS clock
+would never fire, and the node would publish nothing and miss SIGINT.
+
 The simulation runs in :class:`~tet_adaptive_ros.realtime.RealTimeRunner`'s thread; this
 module only converts messages, parameters and services to its calls, and its outputs to CDR
 bytes (``tet_adaptive_ros.msgs``) that are published as they are: a typed Marker of 30k
@@ -29,6 +34,8 @@ from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescri
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+from rclpy.clock import Clock as RclClock
+from rclpy.clock import ClockType
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
@@ -55,6 +62,8 @@ _MSG_TYPES = {"visualization_msgs/msg/Marker": Marker, "diagnostic_msgs/msg/Diag
               "geometry_msgs/msg/PointStamped": PointStamped}
 _SETTINGS_PARAMS = ("command_timeout_s", "max_force_n", "poke_radius", "poke_force_n", "poke_duration_s",
                     "poke_max_distance")
+# parameters every rclpy node has (or reads from overrides) besides the node's own
+_ROS_PARAMETERS = {"use_sim_time", "start_type_description_service"}
 # node-side rejections counted next to the command processor's reasons
 _NODE_REASONS = ("queue_full", "parameter_rejected")
 
@@ -90,9 +99,15 @@ class SimNode(Node):
     def __init__(self, node_name=topics.NODE_NAME, **kwargs):
         super().__init__(node_name, **kwargs)
         t_start = time.perf_counter()
+        self.wall_clock = RclClock(clock_type=ClockType.STEADY_TIME)  # what every timer of the node runs on
         for p in PARAMETERS:
             self.declare_parameter(p.name, p.default, _descriptor(p))
         self.params = {p.name: self.get_parameter(p.name).value for p in PARAMETERS}
+        unknown = sorted(name for name in set(_parameter_overrides(self)) - set(BY_NAME) - _ROS_PARAMETERS
+                         if not name.startswith("qos_overrides."))
+        if unknown:  # rcl drops overrides of undeclared parameters without a word: a typo would go unnoticed
+            self.get_logger().warning(f"ignoring unknown parameter(s) {', '.join(unknown)} (the node's parameters: "
+                                      f"{', '.join(p.name for p in PARAMETERS)})")
         try:
             check_parameters(self.params)
         except InputError as exc:
@@ -137,7 +152,7 @@ class SimNode(Node):
         self._last_wire_seq = -1
         self._rate_timers = {}
         self._make_timers()
-        self.create_timer(1.0, self._publish_diagnostics)
+        self.create_timer(1.0, self._publish_diagnostics, clock=self.wall_clock)
         self.recorder = None
         self.runner.start()
         if self.params["record"]:
@@ -158,10 +173,11 @@ class SimNode(Node):
         # dropped, as an rcl timer drops the periods it missed
         self._publish_period = 1.0 / self.params["publish_rate_hz"]
         self._publish_due = time.monotonic()
-        self._rate_timers = {"publish": self.create_timer(0.5 * self._publish_period, self._publish_tick)}
+        self._rate_timers = {"publish": self.create_timer(0.5 * self._publish_period, self._publish_tick,
+                                                          clock=self.wall_clock)}
         if self.params["front_wireframe_rate_hz"] > 0:
             self._rate_timers["front"] = self.create_timer(1.0 / self.params["front_wireframe_rate_hz"],
-                                                           self._publish_front)
+                                                           self._publish_front, clock=self.wall_clock)
 
     def _publish_tick(self):
         now = time.monotonic()
@@ -224,6 +240,11 @@ class SimNode(Node):
         rec = self.recorder
         if rec is not None:
             rec.after_frame(stats, events)
+        if stats.guard_resets:  # the body stopped: say so where people look first, not only on /diagnostics
+            self.get_logger().error(
+                f"guard reset at t = {stats.time:.3f} s: the body could not be stepped within strain_limit "
+                f"{self.sim.config.strain_limit:g} and was stopped (its last good state, at rest); call ~/reset",
+                throttle_duration_sec=5.0)
 
     def _on_events(self, events):
         log = self.get_logger()
@@ -345,6 +366,16 @@ def _raise_shutdown(signum, _frame):
     raise ExternalShutdownException(f"signal {signum}")
 
 
+def _parameter_overrides(node):
+    """Return the names of the parameter overrides given to ``node`` (``-p``, ``--params-file``)."""
+    return list(getattr(node, "_parameter_overrides", {}) or {})  # rclpy keeps them here; no public accessor
+
+
+# the executor's wait returns at least this often [s], so that a signal is handled even if no
+# callback is due (Python runs its signal handlers between bytecodes, not inside rcl_wait)
+_SPIN_TIMEOUT_S = 0.25
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the node until SIGINT/SIGTERM (exit 0); bad parameters or body: one line, exit 2-4.
 
@@ -370,14 +401,18 @@ def main(argv: list[str] | None = None) -> int:
         node = SimNode()
         executor = SingleThreadedExecutor()
         executor.add_node(node)
-        executor.spin()
+        while rclpy.ok():
+            executor.spin_once(timeout_sec=_SPIN_TIMEOUT_S)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except TetAdaptiveError as exc:
         print(f"sim_node: error: {exc}", file=sys.stderr)
         return exc.exit_code
     except ParameterException as exc:  # a value in a params file or on --ros-args of the wrong type or range
-        print(f"sim_node: error: bad parameter: {exc_text(exc)}", file=sys.stderr)
+        text = exc_text(exc)
+        if "of type 'INTEGER', expecting type 'DOUBLE'" in text:
+            text += " (write a decimal point: 10.0, not 10)"
+        print(f"sim_node: error: bad parameter: {text}", file=sys.stderr)
         return 2
     finally:
         for sig in previous:  # a second Ctrl-C during the clean-up must not interrupt it
