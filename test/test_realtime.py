@@ -163,6 +163,21 @@ def test_node_status_levels(args, level, words):
     assert got_level == level and words in message
 
 
+def test_real_time_factor_stays_positive_across_a_reset(body):
+    """~/reset sends simulated time back to 0: the factor must not be taken across the jump (it read -32)."""
+    runner = RealTimeRunner(_sim(body), frame_rate=60.0)
+    runner.start()
+    try:
+        time.sleep(2.6)  # longer than the factor's window: its oldest point is then past t = 0
+        assert runner.latest().time > 1.0
+        assert runner.request("reset").wait()[0]
+        for _ in range(10):  # within the factor's window of the jump
+            assert runner.real_time_factor() >= 0.0
+            time.sleep(0.05)
+    finally:
+        runner.stop()
+
+
 def test_guard_resets_reach_the_frame_output(body):
     sim = _sim(body)
     step = sim.step

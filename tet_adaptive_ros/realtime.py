@@ -255,6 +255,7 @@ class RealTimeRunner:
             self._guard_resets = 0
             with self._lock:
                 self._want_mesh = True
+                self._sim_time_at.clear()  # simulated time jumps back to 0: no rate across the jump
             self._publish(self._output(_rest_stats(sim)))
             return True, "reset to the initial state"
         if kind == "pause":
