@@ -11,6 +11,7 @@ from tet_adaptive_ros.errors import InputError
 from tet_adaptive_ros.material import isotropic_C
 from tet_adaptive_ros.scene import (BoxBody, MeshBody, default_box_scene, load_scene,
                                     scene_from_dict)
+from tet_adaptive_ros.schema.geometry import DENSITY_MAX, YOUNGS_MAX_PA
 from tet_adaptive_ros.tree import load_tree
 
 SCENES = Path(__file__).resolve().parents[1] / "config" / "scenes"
@@ -78,6 +79,21 @@ def test_gradient_defaults_to_bounds_and_averages(tmp_path):
     np.testing.assert_allclose(tree.density, 1200.0, rtol=1e-14)
     assert summary["file_bytes"] > 0 and summary["bytes_per_leaf"] < 1024
     load_tree(tmp_path / "g.npz")  # validates
+
+
+@pytest.mark.parametrize("youngs, density", [(YOUNGS_MAX_PA, 1000.0), (1e6, DENSITY_MAX)])
+def test_materials_at_the_schemas_bounds_build_a_tree_that_loads(tmp_path, youngs, density):
+    """The coarse levels' volume averages stay within their children's values: at a bound, one ulp past it.
+
+    A mean of equal values can round above them; the loader checks the bounds exactly and refused the
+    tree that build had just written (1000000000000.0001 is outside [1, 1e+12] Pa).
+    """
+    cfg = default_box_scene().with_overrides(
+        body=BoxBody(size=(0.3, 0.07, 0.05), cells=(3, 1, 1)), levels=2,
+        stiffness={"kind": "constant", "youngs": youngs, "density": density, "poisson": 0.3})
+    tree, _ = build_and_save(cfg, tmp_path / "bound.npz", progress=False)
+    assert tree.youngs.max() <= youngs and tree.density.max() <= density
+    load_tree(tmp_path / "bound.npz")  # validates
 
 
 MESHES = {"box": None, "bunny": "bunny_6.6k.obj", "armadillo": "armadillo_7k.obj",

@@ -203,8 +203,10 @@ def estimate_all(tree_fields, C, volumes, density, youngs, estimation, progress=
                 stats["max_fit_residual"] = max(stats["max_fit_residual"],
                                                 float(np.max(res.fit_residual)))
             w = volumes[kids]                                              # (P, 8)
-            density[lo:hi] = np.sum(w * density[kids], axis=1) / np.sum(w, axis=1)
-            youngs[lo:hi] = np.sum(w * youngs[kids], axis=1) / np.sum(w, axis=1)
+            for a in (density, youngs):  # volume averages, clipped to their children's span: rounding can
+                # put the mean of 8 equal values 1 ulp above them, past a bound the tree file's loader checks
+                a[lo:hi] = np.clip(np.sum(w * a[kids], axis=1) / np.sum(w, axis=1), a[kids].min(axis=1),
+                                   a[kids].max(axis=1))
     finally:
         bar.close()
     return valid, stats
