@@ -25,7 +25,7 @@ tet_adaptive_sim:
     color_by: "youngs"
     # a wrench is zeroed after this long without a newer one (simulated time); 0 = never [0, 3600] s (r)
     command_timeout_s: 0.5
-    # largest accepted force (N) and torque (N m) magnitude [0, 1e+06] N (r)
+    # largest accepted force (N) and torque (N m) magnitude; also the largest sum of the active pokes' forces [0, 1e+06] N (r)
     max_force_n: 100.0
     # rest-space radius of the patch a /clicked_point pushes [1e-05, 10] m (r)
     poke_radius: 0.01

@@ -47,7 +47,7 @@ class CommandSettings:
     """How commands are judged and applied (the node's parameters of the same names)."""
 
     frame_id: str = "world"
-    max_force_n: float = 100.0          # N, largest force magnitude accepted (and torque, N m)
+    max_force_n: float = 100.0          # N, largest force magnitude accepted (and torque, N m; and active pokes' sum)
     command_timeout_s: float = 0.0      # s of simulated time; 0 = a wrench holds until the next
     poke_radius: float = 0.01           # m, rest-space radius of the poked patch
     poke_force_n: float = 2.0           # N, total force of a poke
@@ -216,6 +216,12 @@ class CommandProcessor:
         if dist[k] > s.poke_max_distance:
             return self._reject(POKE, "far_from_body", f"point is {dist[k]:.3g} m from the surface "
                                 f"(poke_max_distance {s.poke_max_distance:g} m)", **kw)
+        # pokes add up: their total, like one wrench, stays within max_force_n (a flood of clicks
+        # stacked 1000 pokes, each a run-time handle: the body was torn and ran at 0.09x real time)
+        if (len(self._pokes) + 1) * s.poke_force_n > s.max_force_n:
+            return self._reject(POKE, "force_limit", f"{len(self._pokes)} pokes active: one more of "
+                                f"{s.poke_force_n:g} N would take their total above max_force_n = {s.max_force_n:g}",
+                                **kw)
         normal = self._vertex_normal(pos, k)
         rest = self.sim.model.rest_positions
         d_rest = np.linalg.norm(rest - self._render_rest[k], axis=1)

@@ -52,7 +52,8 @@ class NodeParams(Strict):
         0.5, description="a wrench is zeroed after this long without a newer one (simulated time); 0 = never",
         runtime=True)
     max_force_n: real(ge=0.0, le=1.0e6, unit=U.N) = Field(
-        100.0, description="largest accepted force (N) and torque (N m) magnitude", runtime=True)
+        100.0, description="largest accepted force (N) and torque (N m) magnitude; also the largest sum of the "
+        "active pokes' forces", runtime=True)
     poke_radius: real(ge=1.0e-5, le=10.0, unit=U.m) = Field(
         0.01, description="rest-space radius of the patch a /clicked_point pushes", runtime=True)
     poke_force_n: real(ge=0.0, le=1.0e6, unit=U.N) = Field(
