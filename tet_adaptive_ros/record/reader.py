@@ -19,7 +19,7 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, IndexType, Writer
 
 from ..errors import RecordingError
-from .writer import META_NAME, TREE_ATTACHMENT, rosbag2_metadata_yaml
+from .writer import META_NAME, TREE_ATTACHMENT, rosbag2_metadata
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 
@@ -258,7 +258,6 @@ def recover(in_path, out_path):
                 footer = True
         if header is None:
             raise RecordingError(f"{in_path}: not a readable MCAP file")
-        w.add_metadata("rosbag2", {"serialized_metadata": rosbag2_metadata_yaml(
-            out_path, ch_list, counts, start or 0, end, {})})
+        w.add_metadata("rosbag2", rosbag2_metadata(out_path, ch_list, counts, start or 0, end, {}))
         w.finish()
     return kept, footer

@@ -71,6 +71,16 @@ class RecorderStats:
         return sum(self.messages.values())
 
 
+def rosbag2_metadata(path, channels, counts, start_ns, end_ns, custom_data):
+    """Return the ``rosbag2`` metadata record's map: ``ROS_DISTRO`` and :func:`rosbag2_metadata_yaml`'s text.
+
+    rosbag2's MCAP storage reads ``ROS_DISTRO`` from the first ``rosbag2`` record (an ERROR in
+    ``ros2 bag info`` without it) and the counts and times from the file's statistics.
+    """
+    return {"ROS_DISTRO": ROS_DISTRO,
+            "serialized_metadata": rosbag2_metadata_yaml(path, channels, counts, start_ns, end_ns, custom_data)}
+
+
 def rosbag2_metadata_yaml(path, channels, counts, start_ns, end_ns, custom_data):
     """rosbag2's ``serialized_metadata`` (BagMetadata, version 9) for the ``rosbag2`` record.
 
@@ -203,8 +213,8 @@ class SessionRecorder:
                 self._by_key[spec.key] = name
                 self._channel_list.append((name, spec.type, qos))
             self._writer.add_metadata(META_NAME, self._meta)
-            self._writer.add_metadata("rosbag2", {"serialized_metadata": rosbag2_metadata_yaml(
-                self.path, self._channel_list, {}, 0, 0, self._custom_data())})
+            self._writer.add_metadata("rosbag2", rosbag2_metadata(self.path, self._channel_list, {}, 0, 0,
+                                                                  self._custom_data()))
             if tree_bytes is not None:
                 self._writer.add_attachment(0, 0, TREE_ATTACHMENT, TREE_MEDIA_TYPE, tree_bytes)
             self._writer.flush()
@@ -368,9 +378,9 @@ class SessionRecorder:
         self.stats.messages = {names[c]: n for c, n in counts.items()}
         try:
             if not self._failed.is_set():
-                self._writer.add_metadata("rosbag2", {"serialized_metadata": rosbag2_metadata_yaml(
+                self._writer.add_metadata("rosbag2", rosbag2_metadata(
                     self.path, self._channel_list, self.stats.messages, self._start_ns or 0, self._end_ns,
-                    self._custom_data())})
+                    self._custom_data()))
                 if pending:
                     self.stats.chunks += 1
                 self._writer.finish()
