@@ -48,3 +48,15 @@ def test_tree_file_and_errors(tmp_path):
         resolve_body(scene_file=str(tmp_path))
     with pytest.raises(InputError, match="not both"):
         resolve_body(tree_file="a", scene_file="b")
+
+
+def test_a_scene_given_as_tree_file_is_built_as_a_scene(tmp_path):
+    """tree_file naming a scene YAML: built and cached as scene_file, and said so (the log read 'loaded tree file')."""
+    scene = tmp_path / "s.yaml"
+    scene.write_text(DEFAULT_SCENE.read_text())
+    lines = []
+    body = resolve_body(tree_file=str(scene), cache=tmp_path / "c", log=lines.append)
+    assert body.source == scene and body.tree_path.parent == tmp_path / "c"
+    assert "is a scene file" in lines[0] and not any("loaded tree file" in line for line in lines)
+    again = resolve_body(tree_file=str(scene), cache=tmp_path / "c")
+    assert not again.built and again.tree.content_hash == body.tree.content_hash

@@ -69,16 +69,21 @@ def resolve_body(tree_file="", scene_file="", mesh="", cache=None, log=None, pro
     """Load or build the body the parameters name; returns a :class:`Body`.
 
     ``tree_file`` (a tree .npz) wins; else ``scene_file`` (a scene YAML; ``mesh`` fills its
-    ``${mesh}``); else the default scene. ``cache`` overrides :func:`cache_dir`; ``log(str)``
+    ``${mesh}``; a scene given as ``tree_file`` is taken as ``scene_file``); else the default
+    scene. ``cache`` overrides :func:`cache_dir`; ``log(str)``
     receives one line saying what was built or loaded and how long it took.
     """
-    from .runner import load_simulation_source
+    from .runner import SCENE_SUFFIXES, load_simulation_source
     from .tree import load_tree
 
     log = log or (lambda msg: None)
     if tree_file and scene_file:
         raise InputError("give tree_file or scene_file, not both")
     t0 = time.perf_counter()
+    if tree_file and Path(tree_file).suffix.lower() in SCENE_SUFFIXES:
+        # a scene given as the tree: built (and cached) as scene_file would be, and said so
+        log(f"tree_file {tree_file} is a scene file: building it as scene_file")
+        tree_file, scene_file = "", tree_file
     if tree_file:
         path = _regular_file(tree_file, "tree_file")
         tree, simulation = load_simulation_source(path)
