@@ -1,7 +1,12 @@
 """End-to-end tests of the installed ``tet-adaptive`` command: builds, info and bad inputs."""
 
+import io
 import json
+import os
+import shutil
+import signal
 import subprocess
+import threading
 
 import numpy as np
 import pytest
@@ -249,3 +254,162 @@ def test_bad_simulation_block_fails_at_build(tet_adaptive_exe, tmp_path):
     scene = tmp_path / "bad.yaml"
     scene.write_text("body: {kind: box, cells: [2, 1, 1]}\nlevels: 1\nsimulation: {mode: fastest}\n")
     assert_clean_error(run(tet_adaptive_exe, "build", scene, "--out", tmp_path / "x.npz"), 2, "simulation.mode")
+
+
+# ------------------------------------------------------------- outputs never replace inputs
+
+@pytest.fixture(scope="module")
+def recording(tet_adaptive_exe, box_tree, tmp_path_factory):
+    out = tmp_path_factory.mktemp("rec") / "s6.mcap"
+    proc = run(tet_adaptive_exe, "run", box_tree[0], "--duration", 0.1, "--frame-rate", 30, "--record", out)
+    assert proc.returncode == 0, proc.stderr
+    return out
+
+
+def _inputs(tmp_path, box_tree, recording):
+    """Copy every input a case reads into tmp_path; return {name: path}."""
+    shutil.copy(box_tree[0], tmp_path / "small.npz")
+    shutil.copy(recording, tmp_path / "s6.mcap")
+    (tmp_path / "victim.yaml").write_text("body: {kind: box, size: [0.1, 0.05, 0.05], cells: [2, 1, 1]}\nlevels: 1\n")
+    verts, tets = box_tets((0.1, 0.05, 0.05), (2, 1, 1))
+    write_msh(tmp_path / "body.msh", verts, tets)
+    (tmp_path / "meshed.yaml").write_text("body: {kind: tetmesh, path: body.msh}\nlevels: 0\n")
+    (tmp_path / "stiff.yaml").write_text("kind: constant\nyoungs: 2.0e+5\n")
+    (tmp_path / "push.yaml").write_text("commands:\n  - at: 0.05\n    wrench: {handle: tip, force: [0, 0, -3]}\n")
+    (tmp_path / "cmp").mkdir()
+    shutil.copy(recording, tmp_path / "cmp" / "compare.json")
+    (tmp_path / "rep").mkdir()
+    shutil.copy(recording, tmp_path / "rep" / "summary.json")
+    (tmp_path / "link.yaml").symlink_to("victim.yaml")
+    os.link(tmp_path / "small.npz", tmp_path / "hard.npz")
+    return {p.name: p for p in tmp_path.rglob("*") if p.is_file()}
+
+
+@pytest.mark.parametrize("args, what", [
+    (["build", "victim.yaml", "--out", "victim.yaml"], "--out needs a new output file, not the scene file itself"),
+    (["build", "victim.yaml", "--out", "../{tmp}/victim.yaml"], "not the scene file itself"),  # another spelling
+    (["build", "victim.yaml", "--out", "link.yaml"], "not the scene file itself"),  # a symlink to it
+    (["build", "meshed.yaml", "--out", "body.msh"], "--out needs a new output file, not the mesh file itself"),
+    (["build", "--tetmesh", "body.msh", "--out", "body.msh"], "not the tet mesh file itself"),
+    (["build", "--box", "--stiffness", "stiff.yaml", "--out", "stiff.yaml"], "not the stiffness file itself"),
+    (["run", "small.npz", "--record", "small.npz"], "--record needs a new output file, not the tree file itself"),
+    (["run", "small.npz", "--json", "small.npz"], "--json needs a new output file, not the tree file itself"),
+    (["run", "small.npz", "--json", "hard.npz"], "not the tree file itself"),  # a hard link to it
+    (["run", "victim.yaml", "--json", "./victim.yaml"], "not the scene file itself"),
+    (["run", "meshed.yaml", "--record", "body.msh"], "not the mesh file itself"),
+    (["run", "small.npz", "--commands", "push.yaml", "--record", "push.yaml"], "not the commands file itself"),
+    (["run", "small.npz", "--json", "both.out", "--record", "both.out"], "is also the --json output"),
+    (["replay", "s6.mcap", "--record", "s6.mcap"], "--record needs a new output file, not the input recording"),
+    (["replay", "s6.mcap", "--tree", "small.npz", "--record", "small.npz"], "not the tree file itself"),
+    (["replay", "cmp/compare.json", "--compare", "full", "--out", "cmp"], "--out needs a new output file"),
+    (["report", "rep/summary.json", "--out", "rep"], "--out needs a new output file, not the input recording"),
+    (["recover", "s6.mcap", "./s6.mcap"], "recover needs a new output file, not the input recording itself"),
+    (["node", "--tree", "small.npz", "--record", "small.npz"], "not the tree file itself"),
+])
+def test_outputs_never_replace_inputs(tet_adaptive_exe, box_tree, recording, tmp_path, args, what):
+    files = _inputs(tmp_path, box_tree, recording)
+    before = {name: p.read_bytes() for name, p in files.items()}
+    args = [a.replace("{tmp}", tmp_path.name) for a in args]
+    proc = run(tet_adaptive_exe, *args, cwd=tmp_path)
+    assert_clean_error(proc, 2, what)
+    assert len(proc.stderr.splitlines()) == 1, proc.stderr
+    after = {p.name: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()}
+    assert after == before  # nothing new, nothing changed
+
+
+# ------------------------------------------------------------------- Ctrl-C during run
+
+@pytest.mark.parametrize("record", [False, True])
+def test_run_interrupted_writes_the_frames_so_far(tet_adaptive_exe, box_tree, tmp_path, record):
+    out_json, mcap = tmp_path / "int.json", tmp_path / "int.mcap"
+    args = [tet_adaptive_exe, "run", str(box_tree[0]), "--duration", "600", "--frame-rate", "30",
+            "--json", str(out_json)] + (["--record", str(mcap)] if record else [])
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    watchdog = threading.Timer(240, proc.kill)
+    watchdog.start()
+    try:
+        for line in proc.stdout:  # the first simulated second's line: the run has started
+            if line.startswith("t="):
+                break
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        watchdog.cancel()
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err and err.rstrip().endswith("tet-adaptive: interrupted"), err
+    data = json.loads(out_json.read_text())
+    assert data["interrupted"] is True and data["duration"] == 600
+    frames = data["frames"]
+    assert len(frames) >= 30
+    assert data["simulated_seconds"] == frames[-1]["time"] < 600
+    assert frames[29]["time"] == pytest.approx(1.0)
+    assert data["seconds"][0]["frames"] == 30 and sum(s["frames"] for s in data["seconds"]) == len(frames)
+    assert data["wall_seconds"] > 0 and "startup_seconds" in data
+    assert f"interrupted at t={data['simulated_seconds']:.3f} of 600 s" in err
+    if record:
+        from tet_adaptive_ros.record.reader import open_recording
+        rec = open_recording(mcap)  # closed whole: no --allow-incomplete needed
+        assert rec.complete and rec.message_count > 0
+
+
+def test_run_json_says_not_interrupted(tet_adaptive_exe, box_tree, tmp_path):
+    out_json = tmp_path / "run.json"
+    proc = run(tet_adaptive_exe, "run", box_tree[0], "--duration", 0.2, "--frame-rate", 30, "--json", out_json)
+    assert proc.returncode == 0, proc.stderr
+    data = json.loads(out_json.read_text())
+    assert data["interrupted"] is False and data["simulated_seconds"] == pytest.approx(0.2)
+
+
+# --------------------------------------------------------------- progress on a slow run
+
+def _frame(t, wall=0.5):
+    return {"time": t, "tets_per_level": [24, 0], "substeps": 10, "wall_time": wall, "refinements": 0,
+            "coarsenings": 0, "hanging": 0, "max_strain": 0.01, "guard_events": 0}
+
+
+def test_run_progress_lines_on_wall_time():
+    from tet_adaptive_ros.cli import RunProgress
+
+    now = [100.0]
+    out, seconds = io.StringIO(), []
+    progress = RunProgress(1.0, 10, on_second=seconds.append, interval=5.0, clock=lambda: now[0], out=out)
+    lines = []
+    for i in range(1, 13):  # 2 s of wall time a frame: 0.05x real time
+        now[0] += 2.0
+        progress.frame(_frame(i / 10))
+        lines.append(out.getvalue().splitlines())
+    # a line once 5 s passed without one (frames 3, 6, 9), none right after a second's own line (10)
+    assert [len(x) for x in lines] == [0, 0, 1, 1, 1, 2, 2, 2, 3, 3, 3, 3]
+    first = lines[2][0]
+    assert first.startswith("tet-adaptive: progress: t=0.300 of 1 s simulated (30 %)"), first
+    assert "0.05x real time" in first and "6.0 s wall" in first and "about 14 s left" in first, first
+    assert "about 2 min left" not in first and len(seconds) == 1
+    assert [s["frames"] for s in progress.finish()] == [10, 2] and len(seconds) == 2
+
+    quiet, now[0] = io.StringIO(), 0.0  # asked to be quiet: no line, however slow
+    progress = RunProgress(1.0, 10, interval=5.0, progress=False, clock=lambda: now[0], out=quiet)
+    for i in range(1, 6):
+        now[0] += 100.0
+        progress.frame(_frame(i / 10))
+    assert quiet.getvalue() == ""
+
+    fast, now[0] = io.StringIO(), 0.0  # a fast run prints nothing but its seconds
+    progress = RunProgress(1.0, 10, interval=5.0, clock=lambda: now[0], out=fast)
+    for i in range(1, 11):
+        now[0] += 0.01
+        progress.frame(_frame(i / 10))
+    assert fast.getvalue() == ""
+
+
+def test_run_prints_progress_on_stderr(box_tree, monkeypatch, capsys):
+    from tet_adaptive_ros import cli
+
+    monkeypatch.setattr(cli, "PROGRESS_INTERVAL_S", 0.0)  # a line after every frame, whatever the machine's speed
+    assert cli.main(["run", str(box_tree[0]), "--duration", "0.1", "--frame-rate", "30"]) == 0
+    captured = capsys.readouterr()
+    lines = [ln for ln in captured.err.splitlines() if ln.startswith("tet-adaptive: progress: ")]
+    assert len(lines) == 3, captured.err  # one a frame
+    assert "of 0.1 s simulated" in lines[0] and "x real time" in lines[0] and "left" in lines[0]
+    assert "progress" not in captured.out
+    assert cli.main(["run", str(box_tree[0]), "--duration", "0.1", "--frame-rate", "30", "--no-progress"]) == 0
+    assert "progress" not in capsys.readouterr().err

@@ -19,13 +19,75 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
+import os
 import sys
+import time
 from pathlib import Path
 
 from . import __version__
 from .errors import InputError, TetAdaptiveError
 
 PROG = "tet-adaptive"
+
+
+# ------------------------------------------------------------------ inputs and outputs
+
+def same_file(a, b):
+    """Return True when paths ``a`` and ``b`` name one file.
+
+    Compared resolved (symlinks followed, relative paths made absolute), and with
+    :func:`os.path.samefile` when both exist (hard links, bind mounts).
+    """
+    pa, pb = Path(a).expanduser(), Path(b).expanduser()
+    try:
+        if pa.resolve() == pb.resolve():
+            return True
+    except (OSError, RuntimeError):  # a symlink loop: the samefile test below still applies
+        pass
+    try:
+        return os.path.samefile(pa, pb)
+    except (OSError, ValueError):
+        return False
+
+
+def check_outputs(outputs, inputs=()):
+    """Refuse, before any work, an output that names an input file or another output.
+
+    ``outputs``: ``(option, path)`` pairs (``path`` None or empty for an option not given);
+    ``inputs``: ``(what, path)`` pairs, the files the command reads. Raises
+    :class:`~tet_adaptive_ros.errors.InputError` (one line, exit 2), so that an output option
+    given the input's name never replaces the input.
+    """
+    outs = [(flag, p) for flag, p in outputs if p]
+    ins = [(what, p) for what, p in inputs if p]
+    for i, (flag, out) in enumerate(outs):
+        for what, inp in ins:
+            if same_file(out, inp):
+                raise InputError(f"{flag} needs a new output file, not the {what} itself ({out})")
+        for flag_b, out_b in outs[:i]:
+            if same_file(out, out_b):
+                raise InputError(f"{flag} {out} is also the {flag_b} output: give each output its own file")
+
+
+def scene_input_files(cfg):
+    """Return ``(what, path)`` pairs of the files a loaded scene reads: itself, its mesh, its voxel grid."""
+    files = []
+    if cfg.source is not None:
+        files.append(("scene file", cfg.source))
+    path = getattr(cfg.body, "path", None)
+    if path:
+        files.append(("mesh file", path))
+    stiffness = cfg.stiffness if isinstance(cfg.stiffness, dict) else {}
+    if stiffness.get("kind") == "voxel" and stiffness.get("file"):
+        grid = Path(str(stiffness["file"])).expanduser()
+        files.append(("voxel stiffness file", grid if grid.is_absolute() else Path(cfg.base_dir) / grid))
+    return files
+
+
+def dir_outputs(flag, folder, names):
+    """Return ``(option, path)`` pairs of the files ``names`` a command writes into ``folder``."""
+    return [(flag, Path(folder) / name) for name in names] if folder else []
 
 
 # ------------------------------------------------------------------------------- build
@@ -183,7 +245,12 @@ def format_summary(s):
 def cmd_build(args):
     from .build import build_and_save
 
+    stiffness_file = args.stiffness if args.stiffness and Path(args.stiffness).is_file() else None
+    inputs = [("scene file", args.scene), ("mesh file", args.mesh), ("tet mesh file", args.tetmesh),
+              ("stiffness file", stiffness_file)]
+    check_outputs([("--out", args.out)], inputs)  # before the scene is even read
     cfg = scene_from_args(args)
+    check_outputs([("--out", args.out)], scene_input_files(cfg))
     if args.min_dihedral is not None and not (0.0 <= args.min_dihedral < 90.0):
         raise InputError(f"--min-dihedral must lie in [0, 90) degrees, got {args.min_dihedral}")
     _tree, summary = build_and_save(cfg, args.out, progress=not args.no_progress, min_dihedral=args.min_dihedral,
@@ -234,7 +301,9 @@ def add_run_args(p):
     p.add_argument("--T3", type=float, help="refinement threshold of the strain-jump indicator")
     p.add_argument("--frame-rate", type=float, help="frames per second (default: the scene's, else 60)")
     p.add_argument("--json", metavar="OUT.json", help="write per-frame and per-second statistics here")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar while building a scene")
+    p.add_argument("--no-progress", action="store_true",
+                   help="no progress output on stderr: the bar while building a scene, the progress line "
+                        f"printed after {PROGRESS_INTERVAL_S:g} s of wall time without output")
     from .session_cli import add_session_run_args
     add_session_run_args(p)
     from .schema.command import add_max_leaves_arg
@@ -249,12 +318,123 @@ def format_second(s):
             f"hanging {s['hanging']:5d}  max strain {s['max_strain']:.3g}  guard {s['guard_events']}")
 
 
+#: wall seconds without a line from ``run`` after which it prints a progress line on stderr
+PROGRESS_INTERVAL_S = 5.0
+
+
+def _fmt_wall(seconds):
+    if not math.isfinite(seconds):
+        return "?"
+    if seconds < 10:
+        return f"{seconds:.1f} s"
+    if seconds < 90:
+        return f"{seconds:.0f} s"
+    if seconds < 5400:
+        return f"{seconds / 60:.0f} min"
+    return f"{seconds / 3600:.1f} h"
+
+
+class RunProgress:
+    """Follow a ``run``: keep its frames, close its simulated seconds, say how far it got.
+
+    :meth:`frame` takes each frame's ``FrameStats`` (or its dict): it is kept in ``frames``,
+    each simulated second goes to ``on_second(aggregate)`` (``run``'s stdout line), and when
+    ``interval`` wall seconds (default :data:`PROGRESS_INTERVAL_S`) passed without a line, a
+    progress line goes to ``out`` (default stderr): simulated time, real-time factor, the wall
+    time left. A slow body (a second of simulated time taking minutes) is not silent.
+    ``progress=False`` prints no progress line; ``clock`` is the wall clock (tests give a fake).
+    """
+
+    def __init__(self, duration, frame_rate, on_second=None, progress=True, interval=None, clock=None, out=None):
+        from .runner import PerSecond
+
+        self.duration = float(duration)
+        self.on_second = on_second
+        self.progress = progress
+        self.interval = PROGRESS_INTERVAL_S if interval is None else float(interval)
+        self.clock = clock or time.perf_counter
+        self.out = out
+        self.frames = []
+        self._per_second = PerSecond(frame_rate, self._second)
+        self.start()
+
+    def start(self):
+        """Start the wall clock (the run's first frame comes next)."""
+        self.t0 = self.last_line = self.clock()
+
+    @property
+    def sim_time(self):
+        """Return the simulated time reached, s (0 before the first frame)."""
+        return float(self.frames[-1]["time"]) if self.frames else 0.0
+
+    def wall_seconds(self):
+        """Return the wall seconds since :meth:`start`."""
+        return self.clock() - self.t0
+
+    def frame(self, stats):
+        """Take one frame's stats; print a progress line when the output has been quiet too long."""
+        d = stats if isinstance(stats, dict) else stats.as_dict()
+        self.frames.append(d)
+        self._per_second.add(d)
+        if self.progress:
+            now = self.clock()
+            if now - self.last_line >= self.interval:
+                self.last_line = now
+                print(self.progress_line(now), file=self.out or sys.stderr, flush=True)
+
+    def progress_line(self, now=None):
+        """Return the progress line: simulated time, real-time factor, estimated wall time left."""
+        now = self.clock() if now is None else now
+        t, wall = self.sim_time, now - self.t0
+        rtf = t / wall if wall > 0 else math.inf
+        left = max(0.0, self.duration - t) / rtf if rtf > 0 else math.inf
+        return (f"{PROG}: progress: t={t:.3f} of {self.duration:g} s simulated ({100 * t / self.duration:.0f} %), "
+                f"{rtf:.3g}x real time, {_fmt_wall(wall)} wall, about {_fmt_wall(left)} left")
+
+    def _second(self, aggregate):
+        if self.on_second:
+            self.on_second(aggregate)
+        self.last_line = self.clock()
+
+    def finish(self, quiet=False):
+        """Close the partial last second (printed unless ``quiet``); return every second's aggregate."""
+        if quiet:
+            self._per_second.on_second = None
+        self._per_second.finish()
+        return self._per_second.seconds
+
+
+def write_json(path, data):
+    """Write ``data`` as JSON to ``path``; a Ctrl-C during the write waits until the file is whole."""
+    import signal
+    import threading
+
+    text = json.dumps(data, indent=1)
+    caught = []
+    main = threading.current_thread() is threading.main_thread()
+    old = signal.signal(signal.SIGINT, lambda *_: caught.append(1)) if main else None
+    try:
+        with open(path, "w") as fh:
+            fh.write(text)
+    finally:
+        if main:
+            signal.signal(signal.SIGINT, old)
+    if caught:
+        raise KeyboardInterrupt
+
+
+def write_interrupted_json(path, progress, startup, **extra):
+    """Write ``run``'s JSON after a Ctrl-C: the frames and seconds simulated so far, marked interrupted."""
+    t = progress.sim_time
+    write_json(path, {"interrupted": True, "simulated_seconds": t, "duration": progress.duration,
+                      "startup_seconds": startup, "wall_seconds": progress.wall_seconds(),
+                      "seconds": progress.finish(quiet=True), "frames": progress.frames, **extra})
+    print(f"{PROG}: interrupted at t={t:.3f} of {progress.duration:g} s simulated; wrote the "
+          f"{len(progress.frames)} frames so far to {path}", file=sys.stderr)
+
+
 def cmd_run(args):
-    import time
-
     from .runner import load_simulation_source, make_simulator, run_headless
-
-    import math
 
     if not (args.duration > 0 and math.isfinite(args.duration)):
         raise InputError(f"--duration must be positive, got {args.duration}")
@@ -271,6 +451,11 @@ def cmd_run(args):
                              f"{args.frame_rate:g} Hz ({1.0 / args.frame_rate:g} s)")
         overrides["frame_rate"] = args.frame_rate
     from .schema.files import check_output_file
+    outputs = [("--json", args.json), ("--record", getattr(args, "record", None))]
+    is_scene = Path(args.source).suffix.lower() in (".yaml", ".yml")
+    source_what = "scene file" if is_scene else "tree file"
+    check_outputs(outputs, [(source_what, args.source), ("mesh file", args.mesh),
+                            ("commands file", getattr(args, "commands", None))])
     if args.json:
         check_output_file(args.json, "JSON file")
     if getattr(args, "record", None):
@@ -287,6 +472,9 @@ def cmd_run(args):
         overrides["switching"] = {"T3": args.T3}
     t0 = time.perf_counter()
     variables = {"mesh": str(Path(args.mesh).expanduser().resolve())} if args.mesh else None
+    if is_scene and any(p for _, p in outputs):  # the scene's mesh and voxel grid are inputs too
+        from .scene import load_scene
+        check_outputs(outputs, scene_input_files(load_scene(args.source, variables=variables)))
     tree, simulation = load_simulation_source(args.source, variables=variables, sim_overrides=overrides,
                                               progress=not args.no_progress)
     sim = make_simulator(tree, simulation)
@@ -298,16 +486,25 @@ def cmd_run(args):
     print(f"{PROG}: {sim.config.mode} front, {shape}, start-up {startup:.2f} s", file=sys.stderr)
     if wants_session(args):
         return run_session_cli(args, tree, simulation, sim, startup, script)
-    summary = run_headless(sim, args.duration, frame_rate=args.frame_rate,
-                           on_second=lambda s: print(format_second(s), flush=True))
-    rtf = summary.frames[-1]["time"] / summary.wall_seconds if summary.wall_seconds > 0 else float("inf")
-    print(f"simulated {summary.frames[-1]['time']:.2f} s in {summary.wall_seconds:.2f} s wall "
+    rate = float(args.frame_rate or sim.config.frame_rate)
+    progress = RunProgress(args.duration, rate, on_second=lambda s: print(format_second(s), flush=True),
+                           progress=not args.no_progress)
+    try:
+        summary = run_headless(sim, args.duration, frame_rate=rate, on_frame=progress.frame)
+    except KeyboardInterrupt:
+        if args.json:
+            write_interrupted_json(args.json, progress, startup, totals=sim.totals)
+        raise
+    seconds = progress.finish()
+    sim_s = summary.frames[-1]["time"]
+    rtf = sim_s / summary.wall_seconds if summary.wall_seconds > 0 else float("inf")
+    print(f"simulated {sim_s:.2f} s in {summary.wall_seconds:.2f} s wall "
           f"({rtf:.2f}x real time); refinements {sim.totals['refinements']}, coarsenings "
           f"{sim.totals['coarsenings']}, guard events {sim.totals['guard_events']}")
     if args.json:
-        with open(args.json, "w") as fh:
-            json.dump({"startup_seconds": startup, "wall_seconds": summary.wall_seconds,
-                       "seconds": summary.seconds, "frames": summary.frames, "totals": sim.totals}, fh, indent=1)
+        write_json(args.json, {"interrupted": False, "simulated_seconds": sim_s, "duration": args.duration,
+                               "startup_seconds": startup, "wall_seconds": summary.wall_seconds,
+                               "seconds": seconds, "frames": summary.frames, "totals": sim.totals})
     return 0
 
 
@@ -327,6 +524,8 @@ def cmd_node(args):
     """Run the ROS 2 node (same as ``ros2 run tet_adaptive_ros sim_node``); needs rclpy."""
     import importlib.util
 
+    check_outputs([("--record", args.record)], [("tree file", args.tree), ("scene file", args.scene),
+                                                ("mesh file", args.mesh)])
     if importlib.util.find_spec("rclpy") is None:
         raise InputError("the node needs rclpy: source /opt/ros/jazzy/setup.bash, or pip install "
                          "'tet_adaptive_ros[ros]' on a machine without ROS 2")

@@ -91,19 +91,25 @@ def run_session_cli(args, tree, simulation, sim, startup, script=None):
                                    record_tree=not args.no_record_tree, frame_rate=rate, source="headless",
                                    deterministic=True, block_when_full=True,
                                    metadata=session_metadata(settings, args.color_by, args.mesh_rate))
-    from .cli import format_second
-    from .runner import PerSecond
+    from .cli import RunProgress, format_second, write_interrupted_json
 
-    # one line per simulated second, as a run without a session prints
-    per_second = PerSecond(rate, lambda second: print(format_second(second), flush=True))
-
+    # one line per simulated second, as a run without a session prints; progress on a slow run
+    progress = RunProgress(args.duration, rate, on_second=lambda second: print(format_second(second), flush=True),
+                           progress=not getattr(args, "no_progress", False))
+    stats = None
     try:
-        summary = run_session(sim, args.duration, script, recorder, settings, frame_rate=rate,
-                              color_by=args.color_by, mesh_rate_hz=args.mesh_rate,
-                              on_frame=lambda frame_stats: per_second.add(frame_stats.as_dict()))
-        per_second.finish()
-    finally:
-        stats = recorder.close() if recorder is not None else None
+        try:
+            summary = run_session(sim, args.duration, script, recorder, settings, frame_rate=rate,
+                                  color_by=args.color_by, mesh_rate_hz=args.mesh_rate, on_frame=progress.frame)
+            seconds = progress.finish()
+        finally:
+            stats = recorder.close() if recorder is not None else None
+    except KeyboardInterrupt:  # the recording is closed (readable); the JSON holds the frames so far
+        if stats is not None:
+            print(f"{PROG}: recording closed: {stats.message_count} messages: {args.record}", file=sys.stderr)
+        if args.json:
+            write_interrupted_json(args.json, progress, startup)
+        raise
     frames = summary.frames
     sim_s = frames[-1]["time"] if frames else 0.0
     rtf = sim_s / summary.wall_seconds if summary.wall_seconds > 0 else float("inf")
@@ -119,9 +125,10 @@ def run_session_cli(args, tree, simulation, sim, startup, script=None):
             print(f"{PROG}: warning: recording stopped: {stats.error}", file=sys.stderr)
         print(f"recorded {stats.message_count} messages, {stats.bytes / 1e6:.2f} MB: {args.record}")
     if args.json:
-        with open(args.json, "w") as fh:
-            json.dump({"startup_seconds": startup, "wall_seconds": summary.wall_seconds, "seconds": per_second.seconds,
-                       "frames": frames, "commands": c}, fh, indent=1)
+        from .cli import write_json
+        write_json(args.json, {"interrupted": False, "simulated_seconds": sim_s, "duration": args.duration,
+                               "startup_seconds": startup, "wall_seconds": summary.wall_seconds, "seconds": seconds,
+                               "frames": frames, "commands": c})
     return 0 if stats is None or not stats.error else 2
 
 
@@ -144,6 +151,8 @@ def cmd_replay(args):
     from .record.writer import SessionRecorder
     from .session import session_metadata
 
+    from .cli import check_outputs, dir_outputs
+
     overrides_b = parse_compare(args.compare) if args.compare else None
     compare_out = None
     if args.compare:  # an --out that cannot be written: said now, not after both replays
@@ -151,6 +160,12 @@ def cmd_replay(args):
 
         compare_out = check_output_dir(Path(args.out) if args.out else Path(args.recording).with_suffix("").parent / (
             Path(args.recording).stem + f"_compare_{args.compare.replace(':', '_')}"), "figure folder")
+    figures = dir_outputs("--out" if args.out else "--compare", compare_out, COMPARE_FILES)
+    check_outputs([("--record", args.record)] + figures,
+                  [("input recording", args.recording), ("tree file", args.tree)])
+    if args.record:
+        from .schema.files import check_output_file
+        check_output_file(args.record, "recording")
     source = load_replay_source(args.recording, tree_path=args.tree)
     if args.compare:  # a level the tree lacks: said now, not after the replay
         parse_compare(args.compare, source.tree)
@@ -206,6 +221,12 @@ def cmd_replay(args):
     return status
 
 
+#: the files ``replay --compare`` writes into its folder (analysis.report.compare_figures)
+COMPARE_FILES = ("tets_per_level.png", "frame_time.png", "error.png", "compare.json")
+#: the files ``report`` writes into its folder (analysis.report.report)
+REPORT_FILES = ("report.png", "summary.json")
+
+
 def _tree_bytes_of(tree):
     import os
     import tempfile
@@ -236,8 +257,11 @@ def cmd_report(args):
 
     from .schema.files import check_output_dir
 
+    from .cli import check_outputs, dir_outputs
+
     out = Path(args.out) if args.out else Path(args.recording).parent / (Path(args.recording).stem + "_report")
     check_output_dir(out, "figure folder")
+    check_outputs(dir_outputs("--out", out, REPORT_FILES), [("input recording", args.recording)])
     rec = open_recording(args.recording, allow_incomplete=args.allow_incomplete)
     summary, paths = report(rec, out)
     if args.json:
@@ -256,8 +280,10 @@ def add_recover_args(p):
 
 
 def cmd_recover(args):
+    from .cli import check_outputs
     from .record.reader import recover
 
+    check_outputs([("recover", args.output)], [("input recording", args.input)])
     kept, whole = recover(args.input, args.output)
     if kept == 0 and not whole:  # an empty output would read as a success
         print(f"{PROG}: warning: no message of {args.input} could be recovered: it was cut before its first "
