@@ -29,7 +29,7 @@ from tet_adaptive_ros.build import build_tree
 from tet_adaptive_ros.commands import CommandSettings, event_from_status, parse_commands
 from tet_adaptive_ros.errors import InputError, RecordingError
 from tet_adaptive_ros.msgs import (
-    decode_diagnostic_array, encode_clock, encode_wrench_stamped, schema_text)
+    decode_diagnostic_array, decode_front_stats, encode_clock, encode_wrench_stamped, schema_text)
 from tet_adaptive_ros.record.reader import open_recording, recover
 from tet_adaptive_ros.record.writer import SessionRecorder
 from tet_adaptive_ros.scene import scene_from_dict
@@ -81,7 +81,7 @@ class Tee:
         return self.recorder.write(key, stamp_ns, data)
 
 
-def record_session(tree_file, path, duration=0.5, **kw):
+def record_session(tree_file, path, duration=0.5, script=None, **kw):
     from tet_adaptive_ros.tree import load_tree
     tree = load_tree(tree_file)
     sim = Simulator(tree, sim_config_from_dict(SIM))
@@ -89,7 +89,7 @@ def record_session(tree_file, path, duration=0.5, **kw):
     rec = SessionRecorder(path, tree=tree_file, settings=dict(SIM, frame_rate=60.0), tree_hash=tree.content_hash,
                           frame_rate=60.0, block_when_full=True, metadata=session_metadata(settings), **kw)
     tee = Tee(rec)
-    summary = run_session(sim, duration, script_for(tree_file), tee, settings)
+    summary = run_session(sim, duration, script_for(tree_file) if script is None else script, tee, settings)
     stats = rec.close()
     return tee.sent, summary, stats
 
@@ -136,6 +136,8 @@ def test_layout_as_rosbag2_writes_it(session):
                               .metadata["offered_qos_profiles"])[0]["durability"] == "transient_local"
         meta = {m.name: m.metadata for m in r.iter_metadata()}
         assert json.loads(meta["tet_adaptive_ros"]["settings"])["handles"][0]["name"] == "tip"
+        # rosbag2's MCAP storage reads ROS_DISTRO from the first 'rosbag2' record (the one written at open)
+        assert [m.metadata.get("ROS_DISTRO") for m in r.iter_metadata() if m.name == "rosbag2"] == ["jazzy", "jazzy"]
         bag = yaml.safe_load(meta["rosbag2"]["serialized_metadata"])
         assert bag["version"] == 9 and bag["message_count"] == s.statistics.message_count
         attachments = list(r.iter_attachments())
@@ -214,6 +216,82 @@ def test_replay_check_says_where_it_first_differs(session):
     result = replay(source, check=True)
     assert not result.check.ok
     assert "t = 0.066667 s" in result.check.first_difference   # the first frame after frame 3
+
+
+# a force the tiny body cannot take: the guard resets it, and that frame's max_strain is NaN
+BIG_PUSH = {"commands": [{"at": 0.05, "wrench": {"handle": "tip", "force": [-100, 0, 0]}}]}
+
+
+def recorded_stats(path):
+    typed = topics.FRONT_STATS_TYPED.resolved()
+    return [decode_front_stats(m.data)[2] for m in open_recording(path).messages([typed])]
+
+
+def test_replay_check_passes_with_a_guard_reset(tree_file, tmp_path):
+    path = tmp_path / "big.mcap"
+    record_session(tree_file, path, duration=0.3, script=parse_commands(BIG_PUSH))
+    stats = recorded_stats(path)
+    assert any(f["guard_resets"] for f in stats) and any(np.isnan(f["max_strain"]) for f in stats)
+    result = replay(load_replay_source(path), check=True)
+    assert result.check.ok, result.check.first_difference
+    assert result.check.compared == 18 + 4 and result.check.mode == "bitwise"
+    # a genuinely different session still fails
+    source = load_replay_source(path)
+    source.events[3][0].force = (-90.0, 0.0, 0.0)
+    result = replay(source, check=True)
+    assert not result.check.ok and "t = 0.066667 s" in result.check.first_difference
+
+
+def test_node_recording_with_a_guard_reset_replays(tree_file, tmp_path):
+    from types import SimpleNamespace
+
+    from tet_adaptive_ros.commands import CommandProcessor
+    from tet_adaptive_ros.record.node_session import NodeRecording
+    from tet_adaptive_ros.tree import load_tree
+
+    tree = load_tree(tree_file)
+    body = SimpleNamespace(tree=tree, simulation=SIM, tree_path=tree_file)
+    sim = Simulator(tree, sim_config_from_dict(SIM))
+    dt = 1.0 / 60.0
+    proc = CommandProcessor(sim, CommandSettings())
+    runner = SimpleNamespace(frame_dt=dt, mesh_builder=SimpleNamespace(color_by="youngs"), commands=proc)
+    path = tmp_path / "node_big.mcap"
+    rec = NodeRecording(path, body, sim, runner, {"record_mesh_rate_hz": 10.0, "frame_id": "world"})
+    for i in range(18):
+        events = proc.before_frame()
+        if i == 3:
+            events.append(proc.wrench("tip", (-100.0, 0.0, 0.0)))
+        rec.after_frame(sim.step(dt), events)
+    assert rec.close().error is None
+    stats = recorded_stats(path)
+    assert any(np.isnan(f["max_strain"]) for f in stats)
+    source = load_replay_source(path)
+    assert not source.deterministic
+    result = replay(source, check=True)
+    assert result.check.ok, result.check.first_difference
+    assert result.check.mode.startswith("mesh points within")
+
+
+def test_check_compares_nan_as_equal_and_numbers_as_numbers():
+    from tet_adaptive_ros.analysis.replay import first_stats_difference, point_differences
+    nan = float("nan")
+    base = {"frame": 3, "time": 0.05, "tets_per_level": [4, 0], "max_strain": nan, "wall_time": 0.1}
+    for bitwise in (True, False):
+        assert first_stats_difference(base, dict(base, wall_time=nan), bitwise) is None
+        assert first_stats_difference(base, dict(base, max_strain=0.5), bitwise) == "max_strain"
+        assert first_stats_difference(dict(base, max_strain=0.5), base, bitwise) == "max_strain"
+        assert first_stats_difference(base, dict(base, tets_per_level=[4, 1]), bitwise) == "tets_per_level"
+        assert first_stats_difference(base, dict(base, frame=4), bitwise) == "frame"
+        assert first_stats_difference(dict(base, dt=[nan, 1.0]), dict(base, dt=[nan, 1.0]), bitwise) is None
+        assert first_stats_difference(dict(base, dt=[nan, 1.0]), dict(base, dt=[1.0, 1.0]), bitwise) == "dt"
+    near = dict(base, time=0.05 * (1 + 1e-9))
+    assert first_stats_difference(base, near, True) == "time"
+    assert first_stats_difference(base, near, False) is None
+    p = np.array([[0.0, 0.0, 0.0], [1.0, nan, 2.0]])
+    assert point_differences(p, p.copy()).tolist() == [0.0, 0.0]
+    q = p.copy()
+    q[1, 1] = 3.0
+    assert point_differences(p, q).tolist() == [0.0, np.inf]   # NaN against a number: beyond any tolerance
 
 
 def test_compare_full_writes_the_figures(session, tmp_path):
@@ -553,6 +631,110 @@ def test_node_recording_keeps_the_mesh_after_a_reset(tree_file, tmp_path):
     result = replay(source, check=True)
     assert result.check.ok, result.check.first_difference
     assert result.check.compared == 41 + len(times)
+
+
+# --- report: simulated time and plots across a reset or from a mid-session start -----------------
+
+def synthetic_series(times, commands=()):
+    """Return a recording_series-like dict of frames at ``times``, logged on a continuous clock (as a node logs)."""
+    t = np.asarray(times, dtype=float)
+    n = len(t)
+    log_s = np.cumsum(np.full(n, 1 / 60)) + 100.0
+    return {"time": t, "tets_per_level": np.tile([5, 3], (n, 1)), "front_tets": np.full(n, 8),
+            "substeps": np.full(n, 4), "wall_time": np.full(n, 0.004), "dt": np.full(n, 1 / 240),
+            "tet_updates": np.full(n, 100), "guard_events": np.zeros(n, dtype=np.int64),
+            "log_time_ns": np.round(log_s * 1e9).astype(np.int64),
+            "commands": [c[1:] for c in commands],
+            "command_log_time_ns": np.array([round(c[0] * 1e9) for c in commands], dtype=np.int64),
+            "command_stock": np.zeros(len(commands), dtype=bool)}
+
+
+def fake_recording(path="x.mcap"):
+    from types import SimpleNamespace
+    return SimpleNamespace(path=path, metadata={"source": "node"}, complete=True, message_count=0, channels={},
+                           frame_rate=60.0)
+
+
+def data_lines(ax):
+    return [ln for ln in ax.get_lines() if len(ln.get_xdata()) > 2]   # not the axhline/axvline markers
+
+
+def test_report_simulated_time_sums_the_segments_of_a_reset():
+    from tet_adaptive_ros.analysis.report import format_summary, report_figure, summarize
+    dt = 1 / 60
+    before = dt * np.arange(1, 3946)            # 65.75 s, then a reset
+    after = dt * np.arange(1, 38)               # 0.617 s
+    # a wrench 0.25 s after the reset, logged on the continuous clock (it acts before frame 3945 + 15)
+    series = synthetic_series(np.concatenate([before, after]),
+                              commands=[(100.0 + (3945 + 14.5) * dt, 0.25, "wrench", True, "")])
+    s = summarize(fake_recording(), series)
+    assert s["frames"] == 3982 and s["resets"] == 1 and s["segments"] == 2
+    assert s["simulated_s"] == pytest.approx(3982 * dt)
+    assert s["segment_spans_s"] == [pytest.approx([0.0, 65.75]), pytest.approx([0.0, 37 * dt])]
+    assert "66.37 s simulated in 2 segments (1 reset)" in format_summary(s)
+    fig = report_figure(series, dt, "x.mcap")
+    try:
+        lines = [ln for ax in fig.axes for ln in data_lines(ax)]
+        assert len(lines) == 6   # levels 0 and 1, front, substeps, wall time, real-time factor
+        for ln in lines:
+            x, y = np.asarray(ln.get_xdata(), dtype=float), np.asarray(ln.get_ydata(), dtype=float)
+            assert len(x) == 3982 + 1 and np.isnan(y[3945]) and np.isnan(y).sum() == 1   # broken at the reset
+            xs = x[~np.isnan(x)]
+            assert np.all(np.diff(xs) > 0)                     # never back to t = 0
+            assert xs[-1] == pytest.approx(3982 * dt)
+        for ax in fig.axes:
+            vertical = {round(float(ln.get_xdata()[0]), 6) for ln in ax.get_lines() if len(ln.get_xdata()) == 2
+                        and ln.get_xdata()[0] == ln.get_xdata()[1]}
+            assert {65.75, 66.0} <= vertical, vertical   # the reset, and the command after it
+    finally:
+        fig.clf()
+
+
+def test_report_simulated_time_of_a_recording_started_mid_session():
+    from tet_adaptive_ros.analysis.report import format_summary, summarize
+    dt = 1 / 60
+    series = synthetic_series(6.0 + dt * np.arange(1, 72))
+    s = summarize(fake_recording(), series)
+    assert s["frames"] == 71 and s["resets"] == 0 and s["segments"] == 1
+    assert s["simulated_s"] == pytest.approx(71 * dt) and s["start_s"] == pytest.approx(6.0)
+    assert "71 frames, 1.18 s simulated, from t = 6.00 s" in format_summary(s)
+    empty = summarize(fake_recording(), synthetic_series([]))
+    assert empty["simulated_s"] == 0.0 and empty["segments"] == 0 and empty["resets"] == 0
+
+
+def test_report_of_a_node_recording_started_mid_session_with_a_reset(tree_file, tmp_path):
+    from types import SimpleNamespace
+
+    from tet_adaptive_ros.analysis.report import compare_figures, report
+    from tet_adaptive_ros.record.node_session import NodeRecording
+    from tet_adaptive_ros.tree import load_tree
+
+    tree = load_tree(tree_file)
+    body = SimpleNamespace(tree=tree, simulation=SIM, tree_path=tree_file)
+    sim = Simulator(tree, sim_config_from_dict(SIM))
+    dt = 1.0 / 60.0
+    for _ in range(30):          # 0.5 s before the recording starts
+        sim.step(dt)
+    runner = SimpleNamespace(frame_dt=dt, mesh_builder=SimpleNamespace(color_by="youngs"),
+                             commands=SimpleNamespace(settings=CommandSettings()))
+    path = tmp_path / "mid_reset.mcap"
+    rec = NodeRecording(path, body, sim, runner, {"record_mesh_rate_hz": 10.0, "frame_id": "world"})
+    for i in range(40):          # the first frame starts the recording; a reset before the 25th
+        if i == 24:
+            sim.reset()
+        rec.after_frame(sim.step(dt))
+    assert rec.close().error is None
+    summary, _ = report(open_recording(path), tmp_path / "rep")
+    assert summary["frames"] == 39 and summary["resets"] == 1 and summary["segments"] == 2
+    assert summary["simulated_s"] == pytest.approx(39 * dt)
+    assert summary["start_s"] == pytest.approx(31 * dt)   # the state after the first frame recorded
+    assert json.loads((tmp_path / "rep" / "summary.json").read_text())["simulated_s"] == pytest.approx(39 * dt)
+    source = load_replay_source(path)
+    a = replay(source, keep_positions=True)
+    assert a.simulated_s == pytest.approx(39 * dt) and a.timeline.resets == 1
+    commands = [(ev.time_ns * 1e-9, ev.kind, ev.accepted, ev.reason) for evs in source.events.values() for ev in evs]
+    comp, _ = compare_figures("a", a, "b", a, dt, tmp_path / "cmp", commands)
+    assert comp["simulated_s"] == pytest.approx(39 * dt) and comp["resets"] == 1
 
 
 def test_cli_demo_runs_a_whole_session(tet_adaptive_exe, tmp_path):

@@ -189,7 +189,7 @@ def cmd_replay(args):
     finally:
         rstats = recorder.close() if recorder is not None else None
     n = len(result.frames)
-    sim_s = result.frames[-1]["time"] if n else 0.0
+    sim_s = result.simulated_s  # summed over the segments a ~/reset splits it in
     kind = "stock ros2 bag" if source.stock else rec.metadata.get("source", "session")
     print(f"replayed {n} frames ({sim_s:.2f} s simulated) of a {kind} recording in {result.wall_seconds:.2f} s "
           f"({sim_s / result.wall_seconds if result.wall_seconds > 0 else float('inf'):.2f}x real time)")

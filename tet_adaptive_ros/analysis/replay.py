@@ -16,7 +16,8 @@ command events per frame boundary:
 (:class:`~tet_adaptive_ros.session.SessionOutputs`); with ``check`` it compares them with the
 recorded ones message by message: bitwise (Marker bytes; every FrontStats field but the wall
 times) for a deterministic (headless) recording, within ``tolerance`` m on mesh points for a node
-recording, and reports the first difference.
+recording, and reports the first difference. A NaN equals a NaN there (``max_strain`` is NaN in a
+frame with a guard reset), in scalars and arrays alike; a NaN against a number is a difference.
 """
 
 from __future__ import annotations
@@ -244,6 +245,19 @@ class ReplayResult:
     check: CheckResult | None = None
     recorded: object = None
     positions: list = field(default_factory=list)   # render positions per frame (compare runs only)
+    frame_period: float = 1.0 / 60.0                 # s, the recording's frame period
+
+    @property
+    def timeline(self):
+        """Return the :class:`~tet_adaptive_ros.analysis.timeline.Timeline` of the frames (segments, resets)."""
+        from .timeline import Timeline
+
+        return Timeline.of([f["time"] for f in self.frames], self.frame_period)
+
+    @property
+    def simulated_s(self):
+        """Return the simulated time replayed [s]: the sum of the segments' spans (not the last frame's time)."""
+        return self.timeline.simulated_s
 
 
 class _Checker:
@@ -274,29 +288,79 @@ class _Checker:
             if s0 != s1 or p0.shape != p1.shape:
                 self.result.first_difference = (f"{where}: stamp {s0} vs {s1} ns or {len(p0)} vs {len(p1)} points")
                 return
-            err = float(np.abs(p0 - p1).max()) if len(p0) else 0.0
+            dist = point_differences(p0, p1)
+            err = float(dist.max()) if len(dist) else 0.0
             self.result.max_point_error_m = max(self.result.max_point_error_m, err)
             if self.bitwise or err > self.tolerance:
-                k = int(np.argmax(np.abs(p0 - p1).max(axis=1))) if len(p0) else 0
+                k = int(np.argmax(dist)) if len(dist) else 0
                 self.result.first_difference = (f"{where}: mesh point {k} differs by {err:.3g} m"
                                                 + ("" if self.bitwise else f" (tolerance {self.tolerance:g} m)")
                                                 if err else f"{where}: marker bytes differ (colours or fields)")
         else:
             _, _, a = decode_front_stats(rec.data)
             _, _, b = decode_front_stats(data)
-            for name in a:
-                if name in NONDETERMINISTIC_FIELDS:
-                    continue
-                if a[name] != b[name] and (self.bitwise or not _close(a[name], b[name])):
-                    self.result.first_difference = (f"{where}: FrontStats.{name} recorded {a[name]!r}, "
-                                                    f"replayed {b[name]!r}")
-                    return
+            name = first_stats_difference(a, b, self.bitwise)
+            if name is not None:
+                self.result.first_difference = (f"{where}: FrontStats.{name} recorded {a.get(name)!r}, "
+                                                f"replayed {b.get(name)!r}")
 
 
-def _close(a, b):
-    if isinstance(a, list):
-        return a == b
-    return math.isclose(float(a), float(b), rel_tol=1e-6, abs_tol=1e-12)
+def point_differences(p0, p1):
+    """Return the distance per point (n,) of two (n, 3) arrays: 0 where both are NaN alike, inf where one is.
+
+    A coordinate that is NaN in one array and a number in the other is a difference, not a
+    NaN that every comparison with the tolerance would let through.
+    """
+    p0, p1 = np.asarray(p0, dtype=float), np.asarray(p1, dtype=float)
+    if not p0.size:
+        return np.zeros(len(p0))
+    same = (p0 == p1) | (np.isnan(p0) & np.isnan(p1))
+    with np.errstate(invalid="ignore"):
+        d = np.where(same, 0.0, np.abs(p0 - p1))
+    d = np.where(np.isnan(d), np.inf, d)
+    return d.max(axis=1)
+
+
+def same_value(a, b):
+    """Return whether two FrontStats values are equal, a NaN equal to a NaN (lists element by element)."""
+    if isinstance(a, (list, tuple, np.ndarray)) or isinstance(b, (list, tuple, np.ndarray)):
+        a, b = np.asarray(a), np.asarray(b)
+        if a.shape != b.shape:
+            return False
+        nan_ok = a.dtype.kind in "fc" or b.dtype.kind in "fc"
+        return bool(np.array_equal(a, b, equal_nan=nan_ok))
+    if isinstance(a, float) or isinstance(b, float):
+        return a == b or (math.isnan(a) and math.isnan(b))
+    return a == b
+
+
+def close_value(a, b, rel_tol=1e-6, abs_tol=1e-12):
+    """Return whether two FrontStats values agree within a tolerance, a NaN agreeing only with a NaN.
+
+    Sequences (front sizes) must be equal.
+    """
+    if isinstance(a, (list, tuple, np.ndarray)) or isinstance(b, (list, tuple, np.ndarray)):
+        return same_value(a, b)
+    a, b = float(a), float(b)
+    if math.isnan(a) or math.isnan(b):
+        return math.isnan(a) and math.isnan(b)
+    return math.isclose(a, b, rel_tol=rel_tol, abs_tol=abs_tol)
+
+
+def first_stats_difference(a, b, bitwise=True):
+    """Return the first FrontStats field (but the wall times) in which ``a`` and ``b`` differ, or None.
+
+    ``bitwise``: values must be equal (:func:`same_value`: NaN equals NaN); else floats may
+    differ within :func:`close_value`'s tolerance. A field only one of them has differs.
+    """
+    for name in list(a) + [k for k in b if k not in a]:
+        if name in NONDETERMINISTIC_FIELDS:
+            continue
+        if name not in a or name not in b:
+            return name
+        if not same_value(a[name], b[name]) and (bitwise or not close_value(a[name], b[name])):
+            return name
+    return None
 
 
 def replay(source: ReplaySource, overrides=None, check=False, recorder=None, tolerance=NODE_TOLERANCE_M,
@@ -315,7 +379,7 @@ def replay(source: ReplaySource, overrides=None, check=False, recorder=None, tol
                              color_by=source.color_by, mesh_rate_hz=source.mesh_rate_hz)
     driver = _Driver(sim, source, outputs)
     checker = _Checker(source, tolerance) if check else None
-    result = ReplayResult()
+    result = ReplayResult(frame_period=1.0 / source.frame_rate)
 
     def emit(messages):
         for key, stamp_ns, data in messages:

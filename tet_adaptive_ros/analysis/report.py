@@ -5,6 +5,12 @@ every frame, or the ``~/front_stats`` DiagnosticArray values when the typed chan
 absent, and the command log); :func:`report` plots them and returns a summary;
 :func:`compare_figures` plots two replayed runs of the same commands against each other (the
 paper's figures: tets per level over time, time per frame, average and maximum error).
+
+A recording (or a replay) that spans a reset, or starts mid-session, has frame times that
+restart at 0 or do not start at 0: the simulated time and the plots' time axis come from a
+:class:`~tet_adaptive_ros.analysis.timeline.Timeline` of its segments, so ``simulated_s`` is
+the sum of the segments' spans and the plots run along a continuous session time, the lines broken
+(and a vertical line drawn) at each reset.
 """
 
 from __future__ import annotations
@@ -17,6 +23,7 @@ import numpy as np
 from .. import topics
 from ..commands import event_from_status
 from ..msgs import decode_diagnostic_array, decode_front_stats
+from .timeline import Timeline
 
 
 def _plt():
@@ -32,8 +39,10 @@ def recording_series(rec):
     """Return the per-frame arrays of a recording.
 
     A dict with ``time`` (s), ``tets_per_level`` (n, L), ``front_tets``, ``substeps``,
-    ``wall_time`` (s), ``dt`` (s), ``tet_updates``, ``guard_events`` (n,) and ``commands``:
-    list of (time s, kind, accepted, reason).
+    ``wall_time`` (s), ``dt`` (s), ``tet_updates``, ``guard_events``, ``log_time_ns`` (the
+    messages' log times) (n,), ``commands``: list of (time s, kind, accepted, reason) in recorded
+    order, and ``command_log_time_ns`` (their messages' log times) and ``command_stock`` (True: a
+    stock command topic, its time the receive time after the recording's start) beside them.
     """
     meta = rec.metadata
     node = meta.get("node_name", topics.NODE_NAME)
@@ -41,10 +50,14 @@ def recording_series(rec):
     typed = rec.topic(topics.FRONT_STATS_TYPED.resolved(node, ns)) or rec.topic("front_stats_typed")
     diag = rec.topic(topics.FRONT_STATS.resolved(node, ns)) or rec.topic("front_stats")
     rows = []
+    log_times = []
     if typed:
-        rows = [decode_front_stats(m.data)[2] for m in rec.messages([typed])]
+        for m in rec.messages([typed]):
+            rows.append(decode_front_stats(m.data)[2])
+            log_times.append(m.log_time)
     elif diag:
         for m in rec.messages([diag]):
+            log_times.append(m.log_time)
             vals = dict(decode_diagnostic_array(m.data)[2][0]["values"]) if m.data else {}
             rows.append({k: ([int(x) for x in v.split()] if k in ("tets_per_level", "tets_per_rate") else
                              _num(v)) for k, v in vals.items()})
@@ -54,12 +67,14 @@ def recording_series(rec):
         for m in rec.messages([log]):
             for st in decode_diagnostic_array(m.data)[2]:
                 ev = event_from_status(st)
-                commands.append((ev.time_ns * 1e-9, ev.kind, ev.accepted, ev.reason))
+                commands.append((m.log_time, False, (ev.time_ns * 1e-9, ev.kind, ev.accepted, ev.reason)))
     else:
         for t in (rec.topic("wrench"), rec.topic("clicked_point")):
             if t:
                 kind = "wrench" if t.endswith("wrench") else "poke"
-                commands += [((m.log_time - rec.start_ns) * 1e-9, kind, True, "") for m in rec.messages([t])]
+                commands += [(m.log_time, True, ((m.log_time - rec.start_ns) * 1e-9, kind, True, ""))
+                             for m in rec.messages([t])]
+    commands.sort(key=lambda c: c[0])   # recorded order (a command log's times restart at a reset)
     n_levels = max((len(r.get("tets_per_level", [])) for r in rows), default=0)
     tpl = np.zeros((len(rows), n_levels), dtype=np.int64)
     for i, r in enumerate(rows):
@@ -72,7 +87,9 @@ def recording_series(rec):
     return {"time": col("time"), "tets_per_level": tpl, "front_tets": col("front_tets", np.int64),
             "substeps": col("substeps", np.int64), "wall_time": col("wall_time"), "dt": col("dt"),
             "tet_updates": col("tet_updates", np.int64), "guard_events": col("guard_events", np.int64),
-            "commands": sorted(commands)}
+            "log_time_ns": np.array(log_times, dtype=np.int64), "commands": [c[2] for c in commands],
+            "command_log_time_ns": np.array([c[0] for c in commands], dtype=np.int64),
+            "command_stock": np.array([c[1] for c in commands], dtype=bool)}
 
 
 def _num(text):
@@ -90,13 +107,27 @@ def _frame_period(series, rec):
     if rate:
         return 1.0 / rate
     t = series["time"]
-    return float(np.median(np.diff(t))) if len(t) > 1 else 1.0 / 60.0
+    d = np.diff(t)
+    d = d[d > 0]   # not across a reset
+    return float(np.median(d)) if len(d) else 1.0 / 60.0
+
+
+def timeline_summary(timeline):
+    """Return the summary fields of a :class:`Timeline`: simulated time, resets, segments and their spans."""
+    return {"simulated_s": timeline.simulated_s, "start_s": timeline.start_s, "resets": timeline.resets,
+            "segments": timeline.n_segments, "segment_spans_s": [list(span) for span in timeline.spans]}
 
 
 def summarize(rec, series):
-    """Return the summary dict of a recording (what ``report`` prints and writes as JSON)."""
+    """Return the summary dict of a recording (what ``report`` prints and writes as JSON).
+
+    ``simulated_s`` is the sum of the segments' spans (:mod:`~tet_adaptive_ros.analysis.timeline`),
+    with ``resets``, ``segments``, ``segment_spans_s`` (each segment's own times) and ``start_s``
+    (the simulated time the recording started at).
+    """
     n = len(series["time"])
     period = _frame_period(series, rec)
+    timeline = Timeline.of(series["time"], period)
     wall = series["wall_time"]
     rtf = period / wall[wall > 0] if n else np.zeros(0)
     cmds = series["commands"]
@@ -104,7 +135,7 @@ def summarize(rec, series):
         "file": str(rec.path), "source": rec.metadata.get("source", "ros2 bag"),
         "complete": rec.complete, "messages": rec.message_count,
         "topics": {t: c["count"] for t, c in sorted(rec.channels.items())},
-        "frames": n, "simulated_s": float(series["time"][-1]) if n else 0.0,
+        "frames": n, **timeline_summary(timeline),
         "front_tets_mean": float(series["front_tets"].mean()) if n else 0.0,
         "front_tets_max": int(series["front_tets"].max()) if n else 0,
         "tets_per_level_last": series["tets_per_level"][-1].tolist() if n else [],
@@ -122,7 +153,8 @@ def summarize(rec, series):
 def format_summary(s):
     """Return the summary table as text."""
     lines = [f"{s['file']}: {s['source']} recording{'' if s['complete'] else ' (cut short)'}, "
-             f"{s['messages']} messages, {s['frames']} frames, {s['simulated_s']:.2f} s simulated"]
+             f"{s['messages']} messages, {s['frames']} frames, {s['simulated_s']:.2f} s simulated"
+             + _segments_text(s)]
     rows = [("front tets (mean / max)", f"{s['front_tets_mean']:.0f} / {s['front_tets_max']}"),
             ("tets per level (last frame)", "/".join(map(str, s["tets_per_level_last"]))),
             ("substeps per frame (mean)", f"{s['substeps_mean']:.1f}"),
@@ -137,6 +169,52 @@ def format_summary(s):
     return "\n".join(lines)
 
 
+def _segments_text(s):
+    resets = s.get("resets", 0)
+    text = f" in {s['segments']} segments ({resets} reset{'s' if resets > 1 else ''})" if resets else ""
+    if abs(s.get("start_s", 0.0)) > 1e-6:
+        text += f", from t = {s['start_s']:.2f} s"
+    return text
+
+
+def _reset_lines(ax, timeline):
+    for t in timeline.reset_times:
+        ax.axvline(t, color="tab:red", lw=1.0, ls="-", alpha=0.6)
+
+
+def command_session_times(series, timeline):
+    """Return the commands of ``series`` with their times on the session axis of ``timeline``.
+
+    A command goes to the segment of the first frame logged after it (the frame it acted
+    before); a command-log time is then continued as that segment's, a stock command (its time
+    the receive time) is put one frame period before that frame.
+    """
+    commands = series.get("commands", [])
+    n = len(timeline.time)
+    log_ns, cmd_ns = series.get("log_time_ns", ()), series.get("command_log_time_ns", ())
+    if not n or not commands or len(log_ns) != n or len(cmd_ns) != len(commands):
+        return sequential_command_times(commands, timeline)
+    j = np.minimum(np.searchsorted(log_ns, cmd_ns, side="right"), n - 1)
+    own = np.array([c[0] for c in commands], dtype=float)
+    placed = timeline.place(own, timeline.segment[j])
+    stock = np.asarray(series.get("command_stock", np.zeros(len(commands), dtype=bool)), dtype=bool)
+    placed = np.where(stock, timeline.session[j] - timeline.period, placed)
+    return [(float(t), *c[1:]) for t, c in zip(placed, commands)]
+
+
+def sequential_command_times(commands, timeline):
+    """Return ``commands`` (in recorded order, resets among them) with their times on the session axis.
+
+    Each ``reset`` command starts the next segment of ``timeline``.
+    """
+    seg, out = 0, []
+    for c in commands:
+        if c[1] == "reset":
+            seg += 1
+        out.append((float(timeline.place(c[0], seg)), *c[1:]))
+    return out
+
+
 def _command_lines(ax, commands):
     for t, kind, accepted, _ in commands:
         if kind in ("wrench", "poke"):
@@ -147,42 +225,15 @@ def _command_lines(ax, commands):
 def report(rec, out_dir):
     """Plot a recording's statistics into ``out_dir`` (``report.png``, ``summary.json``).
 
-    Returns ``(summary dict, [paths written])``.
+    The figure is :func:`report_figure`'s, the summary :func:`summarize`'s. Returns ``(summary
+    dict, [paths written])``.
     """
     plt = _plt()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     s = recording_series(rec)
     summary = summarize(rec, s)
-    period = _frame_period(s, rec)
-    t = s["time"]
-    fig, axes = plt.subplots(4, 1, figsize=(9, 10), sharex=True)
-    ax = axes[0]
-    if len(t):
-        for lev in range(s["tets_per_level"].shape[1]):
-            ax.plot(t, s["tets_per_level"][:, lev], label=f"level {lev}")
-        ax.plot(t, s["front_tets"], "k-", lw=1, label="front")
-    ax.set_ylabel("front tets")
-    ax.set_title(f"{Path(rec.path).name}: front size per level (dashed/dotted lines: commands)")
-    if len(t):
-        ax.legend(fontsize=8, ncol=4)
-    axes[1].plot(t, s["substeps"], color="tab:purple")
-    axes[1].set_ylabel("substeps per frame")
-    axes[2].plot(t, 1e3 * s["wall_time"], color="tab:orange", label="frame wall time")
-    axes[2].axhline(1e3 * period, color="k", lw=0.8, ls="--", label="frame period (real time)")
-    axes[2].set_ylabel("ms")
-    if len(t):
-        axes[2].legend(fontsize=8)
-    with np.errstate(divide="ignore"):
-        rtf = np.where(s["wall_time"] > 0, period / np.maximum(s["wall_time"], 1e-12), np.nan)
-    axes[3].semilogy(t, rtf, color="tab:blue")
-    axes[3].axhline(1.0, color="k", lw=0.8, ls="--")
-    axes[3].set_ylabel("real-time factor")
-    axes[3].set_xlabel("simulated time [s]")
-    for ax in axes:
-        _command_lines(ax, s["commands"])
-        ax.grid(alpha=0.3)
-    fig.tight_layout()
+    fig = report_figure(s, _frame_period(s, rec), Path(rec.path).name)
     png = out_dir / "report.png"
     fig.savefig(png, dpi=100)
     plt.close(fig)
@@ -191,18 +242,67 @@ def report(rec, out_dir):
     return summary, [png, js]
 
 
+def report_figure(s, period, name):
+    """Return the figure of :func:`report` for a :func:`recording_series` ``s`` (frame ``period`` s).
+
+    Four panels on one session-time axis (simulated time, continued across resets, each reset a
+    solid red vertical line where the plotted lines break): front tets per level, substeps per
+    frame, frame wall time, real-time factor; commands as dashed (pokes) or dotted (wrenches) lines.
+    """
+    plt = _plt()
+    timeline = Timeline.of(s["time"], period)
+    t = timeline.session
+    lines = timeline.lines
+    fig, axes = plt.subplots(4, 1, figsize=(9, 10), sharex=True)
+    ax = axes[0]
+    if len(t):
+        for lev in range(s["tets_per_level"].shape[1]):
+            ax.plot(*lines(s["tets_per_level"][:, lev]), label=f"level {lev}")
+        ax.plot(*lines(s["front_tets"]), "k-", lw=1, label="front")
+    ax.set_ylabel("front tets")
+    ax.set_title(f"{name}: front size per level (dashed/dotted lines: commands"
+                 + ("; solid red: resets" if timeline.resets else "") + ")")
+    if len(t):
+        ax.legend(fontsize=8, ncol=4)
+    axes[1].plot(*lines(s["substeps"]), color="tab:purple")
+    axes[1].set_ylabel("substeps per frame")
+    axes[2].plot(*lines(1e3 * s["wall_time"]), color="tab:orange", label="frame wall time")
+    axes[2].axhline(1e3 * period, color="k", lw=0.8, ls="--", label="frame period (real time)")
+    axes[2].set_ylabel("ms")
+    if len(t):
+        axes[2].legend(fontsize=8)
+    with np.errstate(divide="ignore"):
+        rtf = np.where(s["wall_time"] > 0, period / np.maximum(s["wall_time"], 1e-12), np.nan)
+    axes[3].semilogy(*lines(rtf), color="tab:blue")
+    axes[3].axhline(1.0, color="k", lw=0.8, ls="--")
+    axes[3].set_ylabel("real-time factor")
+    axes[3].set_xlabel("simulated time [s]" + (", continued across resets" if timeline.resets else ""))
+    commands = command_session_times(s, timeline)
+    for ax in axes:
+        _command_lines(ax, commands)
+        _reset_lines(ax, timeline)
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return fig
+
+
 def compare_figures(label_a, run_a, label_b, run_b, frame_dt, out_dir, commands=()):
     """Write the paper's comparison figures of two runs of the same commands into ``out_dir``.
 
     ``tets_per_level.png``, ``frame_time.png``, ``error.png`` (mean and max distance of the
     render vertices of run A from run B, the reference) and ``compare.json``. ``run_a``/``run_b``
-    are ReplayResults with positions. Returns ``(summary dict, [paths])``.
+    are ReplayResults with positions; ``commands``: (time s, kind, accepted, reason) in recorded
+    order, each ``reset`` among them starting the next segment. Plotted against session time,
+    as :func:`report`. Returns ``(summary dict, [paths])``.
     """
     plt = _plt()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     n = min(len(run_a.frames), len(run_b.frames))
-    t = np.array([f["time"] for f in run_a.frames[:n]])
+    timeline = Timeline.of([f["time"] for f in run_a.frames[:n]], frame_dt)
+    lines = timeline.lines
+    xlabel = "simulated time [s]" + (", continued across resets" if timeline.resets else "")
+    commands = sequential_command_times(commands, timeline)
     paths = []
 
     fig, ax = plt.subplots(figsize=(8, 4.5))
@@ -212,12 +312,13 @@ def compare_figures(label_a, run_a, label_b, run_b, frame_dt, out_dir, commands=
         arr = np.array([x + [0] * (L - len(x)) for x in tpl])
         for lev in range(L):
             if arr[:, lev].any():
-                ax.plot(t, arr[:, lev], style, label=f"{label}: level {lev}")
-    ax.set_xlabel("simulated time [s]")
+                ax.plot(*lines(arr[:, lev]), style, label=f"{label}: level {lev}")
+    ax.set_xlabel(xlabel)
     ax.set_ylabel("front tets")
     ax.set_title("tets per level over time")
     ax.legend(fontsize=7, ncol=2)
     _command_lines(ax, commands)
+    _reset_lines(ax, timeline)
     fig.tight_layout()
     paths.append(out_dir / "tets_per_level.png")
     fig.savefig(paths[-1], dpi=100)
@@ -228,9 +329,10 @@ def compare_figures(label_a, run_a, label_b, run_b, frame_dt, out_dir, commands=
     for label, run in ((label_a, run_a), (label_b, run_b)):
         w = np.array([f["wall_time"] for f in run.frames[:n]])
         wall[label] = w
-        ax.plot(t, 1e3 * w, label=f"{label} (mean {1e3 * w.mean():.2f} ms)")
+        ax.plot(*lines(1e3 * w), label=f"{label} (mean {1e3 * w.mean():.2f} ms)")
     ax.axhline(1e3 * frame_dt, color="k", lw=0.8, ls="--", label="frame period")
-    ax.set_xlabel("simulated time [s]")
+    _reset_lines(ax, timeline)
+    ax.set_xlabel(xlabel)
     ax.set_ylabel("wall time per frame [ms]")
     ax.set_title("time per frame")
     ax.legend(fontsize=8)
@@ -243,20 +345,21 @@ def compare_figures(label_a, run_a, label_b, run_b, frame_dt, out_dir, commands=
     mean_err = np.array([x.mean() for x in d])
     max_err = np.array([x.max() for x in d])
     fig, ax = plt.subplots(figsize=(8, 4.5))
-    ax.plot(t, 1e3 * mean_err, label="average error")
-    ax.plot(t, 1e3 * max_err, label="maximum error")
-    ax.set_xlabel("simulated time [s]")
+    ax.plot(*lines(1e3 * mean_err), label="average error")
+    ax.plot(*lines(1e3 * max_err), label="maximum error")
+    ax.set_xlabel(xlabel)
     ax.set_ylabel(f"distance from {label_b} [mm]")
     ax.set_title(f"render-surface error of {label_a} against {label_b}")
     ax.legend(fontsize=8)
     _command_lines(ax, commands)
+    _reset_lines(ax, timeline)
     fig.tight_layout()
     paths.append(out_dir / "error.png")
     fig.savefig(paths[-1], dpi=100)
     plt.close(fig)
 
     summary = {
-        "frames": n, "simulated_s": float(t[-1]) if n else 0.0, "a": label_a, "b": label_b,
+        "frames": n, **timeline_summary(timeline), "a": label_a, "b": label_b,
         "frame_wall_ms_mean": {k: 1e3 * float(v.mean()) for k, v in wall.items()},
         "speedup_a_over_b": float(wall[label_b].sum() / wall[label_a].sum()) if wall[label_a].sum() > 0 else None,
         "front_tets_mean": {label_a: float(np.mean([f["front_tets"] for f in run_a.frames[:n]])),
