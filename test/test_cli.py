@@ -324,7 +324,10 @@ def test_run_interrupted_writes_the_frames_so_far(tet_adaptive_exe, box_tree, tm
     out_json, mcap = tmp_path / "int.json", tmp_path / "int.mcap"
     args = [tet_adaptive_exe, "run", str(box_tree[0]), "--duration", "600", "--frame-rate", "30",
             "--json", str(out_json)] + (["--record", str(mcap)] if record else [])
-    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # SIGINT at its default in the child: a suite started in the background of a non-interactive
+    # shell ignores SIGINT, the child inherits that, and Python then installs no KeyboardInterrupt
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     watchdog = threading.Timer(240, proc.kill)
     watchdog.start()
     try:
