@@ -542,6 +542,34 @@ def test_use_sim_time_leaves_the_node_publishing_and_stoppable(ros_env, sim_node
     assert "Traceback" not in out
 
 
+def test_record_parameter_on_an_existing_recording_is_refused_not_fatal(ros_env, sim_node_exe, node, tmp_path):
+    """record:=true again on a fixed record_path (the file exists now): a refused change, the node goes on.
+
+    The change was applied, then the recorder refused the file from inside the parameter callback,
+    and the node exited 2 without answering.
+    """
+    domain = str(int(DOMAIN) + 3)
+    path = tmp_path / "fixed.mcap"
+    proc = start_node(sim_node_exe, dict(ros_env, ROS_DOMAIN_ID=domain), tmp_path / "node.log",
+                      f"record_path:={path}")
+    client = Client(domain_id=int(domain))
+    try:
+        client.wait_for("front_stats", n=1, timeout=60)
+        assert client.set_parameter("record", True).successful
+        client.wait_for("front_stats", n=5, after=time.monotonic(), timeout=30)
+        assert client.set_parameter("record", False).successful and path.exists()
+        size = path.stat().st_size
+        res = client.set_parameter("record", True)
+        assert not res.successful and "exists" in res.reason and "record_overwrite" in res.reason, res.reason
+        client.wait_for("front_stats", n=5, after=time.monotonic(), timeout=30)  # still running
+        assert proc.poll() is None and path.stat().st_size == size
+        assert not client.call("record", True).success  # the service says the same
+    finally:
+        client.close()
+        code, seconds, out = stop_node(proc)
+    assert code == 0, out
+
+
 def test_an_integer_for_a_double_parameter_says_how_to_write_it(ros_env, sim_node_exe, tmp_path):
     r = subprocess.run([sim_node_exe, "--ros-args", "-p", "publish_rate_hz:=10"], env=ros_env, capture_output=True,
                        text=True, timeout=120)

@@ -321,7 +321,16 @@ class SimNode(Node):
     def _refusal(self, parameters):
         """Return the reason a set_parameters request is refused, or None (the schema's validation)."""
         changes = {p.name: p.value for p in parameters if p.name in BY_NAME}
-        return check_change(self.params, changes) if changes else None
+        if not changes:
+            return None
+        reason = check_change(self.params, changes)
+        path = self.params["record_path"]
+        if (reason is None and changes.get("record") and self.recorder is None and path and Path(path).exists()
+                and not changes.get("record_overwrite", self.params["record_overwrite"])):
+            # refused here, as ~/record refuses it: raised after the change it stopped the node
+            reason = (f"record: the recording {path} exists: choose another record_path, or allow replacing it "
+                      f"(record_overwrite)")
+        return reason
 
     def _count_rejected_parameters(self, parameters):
         # runs before rclpy's own range check, so every refusal is counted here, once
@@ -353,7 +362,10 @@ class SimNode(Node):
         if "publish_rate_hz" in changed or "front_wireframe_rate_hz" in changed:
             self._make_timers()
         if "record" in changed:
-            (self._start_recording if changed["record"] else self._stop_recording)()
+            try:
+                (self._start_recording if changed["record"] else self._stop_recording)()
+            except TetAdaptiveError as exc:  # the file appeared since the check, or cannot be written
+                self.get_logger().error(f"record: {exc}; not recording")
 
     # ------------------------------------------------------------------ shutdown
     def shutdown(self):
