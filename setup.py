@@ -59,7 +59,7 @@ setup(
         "console_scripts": [
             "tet-adaptive = tet_adaptive_ros.cli:main",
             # `ros2 run tet_adaptive_ros sim_node` (setup.cfg puts it in lib/tet_adaptive_ros/)
-            "sim_node = tet_adaptive_ros.ros.node:run",
+            "sim_node = tet_adaptive_ros.ros:run",
         ],
     },
 )

@@ -45,3 +45,5 @@ tet_adaptive_sim:
     record_overwrite: false
     # rate of ~/mesh in a recording (simulated time) [0, 240] Hz
     record_mesh_rate_hz: 10.0
+    # attach the tree file to a recording (replay needs no other file); false records only its content hash (r)
+    record_tree: true

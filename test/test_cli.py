@@ -416,3 +416,23 @@ def test_run_prints_progress_on_stderr(box_tree, monkeypatch, capsys):
     assert "progress" not in captured.out
     assert cli.main(["run", str(box_tree[0]), "--duration", "0.1", "--frame-rate", "30", "--no-progress"]) == 0
     assert "progress" not in capsys.readouterr().err
+
+
+def test_sim_node_without_rclpy_is_one_line_and_exit_2(monkeypatch, capsys):
+    """The sim_node entry point on a machine without ROS 2: one line, not the ModuleNotFoundError traceback."""
+    import importlib.util
+
+    from tet_adaptive_ros import ros
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "rclpy" else real(name, *a))
+    with pytest.raises(SystemExit) as exc:
+        ros.run()
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and err.startswith("sim_node: error: the node needs rclpy") and err.count("\n") == 1
+
+
+def test_demo_into_a_folder_the_system_refuses_is_one_line(tet_adaptive_exe):
+    r = subprocess.run([tet_adaptive_exe, "demo", "--out", "/proc/tet_adaptive_demo"], capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    assert r.stderr.strip().splitlines()[-1].startswith("tet-adaptive: error: cannot create the demo folder")

@@ -272,6 +272,33 @@ def test_node_recording_with_a_guard_reset_replays(tree_file, tmp_path):
     assert result.check.mode.startswith("mesh points within")
 
 
+@pytest.mark.parametrize("record_tree", [True, False])
+def test_node_recording_attaches_the_tree_unless_record_tree_is_false(tree_file, tmp_path, record_tree):
+    """The node's record_tree parameter (documented, read by NodeRecording, and now declared by the node)."""
+    from types import SimpleNamespace
+
+    from tet_adaptive_ros.commands import CommandProcessor
+    from tet_adaptive_ros.node_params import BY_NAME
+    from tet_adaptive_ros.record.node_session import NodeRecording
+    from tet_adaptive_ros.tree import load_tree
+
+    assert BY_NAME["record_tree"].default is True and BY_NAME["record_tree"].runtime
+    tree = load_tree(tree_file)
+    body = SimpleNamespace(tree=tree, simulation=SIM, tree_path=tree_file)
+    sim = Simulator(tree, sim_config_from_dict(SIM))
+    runner = SimpleNamespace(frame_dt=1 / 60, mesh_builder=SimpleNamespace(color_by="youngs"),
+                             commands=CommandProcessor(sim, CommandSettings()))
+    path = tmp_path / "node.mcap"
+    rec = NodeRecording(path, body, sim, runner, {"record_mesh_rate_hz": 10.0, "frame_id": "world",
+                                                  "record_tree": record_tree})
+    for _ in range(3):
+        rec.after_frame(sim.step(1 / 60), [])
+    assert rec.close().error is None
+    recording = open_recording(path)
+    assert (recording.tree_bytes is not None) == record_tree
+    assert recording.metadata["tree_content_hash"] == tree.content_hash  # replay's check of a --tree it is given
+
+
 def test_check_compares_nan_as_equal_and_numbers_as_numbers():
     from tet_adaptive_ros.analysis.replay import first_stats_difference, point_differences
     nan = float("nan")
@@ -385,6 +412,17 @@ def test_sigkill_keeps_complete_chunks_and_recover_makes_it_whole(tmp_path):
         assert [a.name for a in r.iter_attachments()] == ["tree.npz"]
     with AnyReader([fixed]) as reader:
         assert sum(1 for _ in reader.messages()) == kept
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["fixed.mcap", "killed.mcap"]  # no partial file left
+
+
+def test_recover_that_fails_leaves_no_output(tmp_path):
+    """An input that is only MCAP's magic: refused, and no (empty) output left behind (one was, 0 bytes)."""
+    cut = tmp_path / "magic.mcap"
+    cut.write_bytes(b"\x89MCAP0\r\n")  # MCAP's 8-byte magic, nothing after it
+    out = tmp_path / "out.mcap"
+    with pytest.raises(RecordingError, match="not a readable MCAP file"):
+        recover(cut, out)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["magic.mcap"]
 
 
 def test_bad_files_give_one_clear_error(tmp_path, tree_file):

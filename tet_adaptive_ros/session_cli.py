@@ -340,7 +340,10 @@ def cmd_demo(args):
     from .schema.files import check_output_dir
 
     out = check_output_dir(args.out, "demo folder")
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:  # a folder check_output_dir allowed but the system refuses (/proc, /sys)
+        raise InputError(f"cannot create the demo folder {out}: {exc.strerror or exc}") from None
     script_path = out / "push.yaml"
     script_path.write_text(DEMO_COMMANDS)
     script = parse_commands(yaml.safe_load(DEMO_COMMANDS), where=str(script_path))

@@ -9,6 +9,7 @@ short (with the number of messages :func:`recover` would keep). Stock ``ros2 bag
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -222,10 +223,24 @@ def recover(in_path, out_path):
     out_path = Path(out_path)
     if out_path.resolve() == in_path.resolve():
         raise RecordingError("recover needs a new output file, not the input itself")
+    # written beside the output and renamed when whole: a failure leaves no half (or empty) output
+    part = out_path.with_name(f".{out_path.name}.part")
     try:
-        fh = open(out_path, "wb")
+        fh = open(part, "wb")
     except OSError as exc:
         raise RecordingError(f"cannot write {out_path}: {exc.strerror or exc}") from None
+    try:
+        kept, footer = _recover_into(fh, in_path, out_path)
+    except BaseException:
+        fh.close()
+        part.unlink(missing_ok=True)
+        raise
+    os.replace(part, out_path)
+    return kept, footer
+
+
+def _recover_into(fh, in_path, out_path):
+    """Write :func:`recover`'s output into the open file ``fh`` (closed on return); ``(kept, complete)``."""
     kept, footer, header = 0, False, None
     counts, ch_list, start, end = {}, [], None, 0
     with fh:

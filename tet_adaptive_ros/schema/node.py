@@ -73,6 +73,8 @@ class NodeParams(Strict):
                                                       "record does), so a recording is never lost", runtime=True)
     record_mesh_rate_hz: _rate(0.0, 240.0) = Field(10.0, description="rate of ~/mesh in a recording (simulated "
                                                                      "time)")
+    record_tree: Flag = Field(True, description="attach the tree file to a recording (replay needs no other file); "
+                                                "false records only its content hash", runtime=True)
 
 
 def parameter_table(model=NodeParams):
