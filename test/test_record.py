@@ -299,6 +299,28 @@ def test_node_recording_attaches_the_tree_unless_record_tree_is_false(tree_file,
     assert recording.metadata["tree_content_hash"] == tree.content_hash  # replay's check of a --tree it is given
 
 
+def test_replay_of_a_recording_without_frames_says_so(tree_file, tmp_path, capsys):
+    """~/record on and off at once: no frame. replay said 'outputs differ ... no more messages', now what it is."""
+    from types import SimpleNamespace
+
+    from tet_adaptive_ros.commands import CommandProcessor
+    from tet_adaptive_ros.record.node_session import NodeRecording
+    from tet_adaptive_ros.tree import load_tree
+
+    tree = load_tree(tree_file)
+    sim = Simulator(tree, sim_config_from_dict(SIM))
+    runner = SimpleNamespace(frame_dt=1 / 60, mesh_builder=SimpleNamespace(color_by="youngs"),
+                             commands=CommandProcessor(sim, CommandSettings()))
+    path = tmp_path / "empty.mcap"
+    rec = NodeRecording(path, SimpleNamespace(tree=tree, simulation=SIM, tree_path=tree_file), sim, runner,
+                        {"record_mesh_rate_hz": 10.0, "frame_id": "world"})
+    assert rec.close().error is None
+    from tet_adaptive_ros.cli import main
+    assert main(["replay", str(path), "--check"]) == 1
+    err = capsys.readouterr().err
+    assert "holds no frame: nothing to replay or check" in err and "differ" not in err
+
+
 def test_check_compares_nan_as_equal_and_numbers_as_numbers():
     from tet_adaptive_ros.analysis.replay import first_stats_difference, point_differences
     nan = float("nan")

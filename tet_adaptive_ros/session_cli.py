@@ -167,6 +167,9 @@ def cmd_replay(args):
         from .schema.files import check_output_file
         check_output_file(args.record, "recording")
     source = load_replay_source(args.recording, tree_path=args.tree)
+    if source.n_frames == 0 and not source.stock:  # ~/record on and off at once, or recovered before a frame
+        print(f"{PROG}: warning: {args.recording} holds no frame: nothing to replay or check", file=sys.stderr)
+        return 1
     if args.compare:  # a level the tree lacks: said now, not after the replay
         parse_compare(args.compare, source.tree)
     rec = source.recording
