@@ -60,3 +60,14 @@ def test_a_scene_given_as_tree_file_is_built_as_a_scene(tmp_path):
     assert "is a scene file" in lines[0] and not any("loaded tree file" in line for line in lines)
     again = resolve_body(tree_file=str(scene), cache=tmp_path / "c")
     assert not again.built and again.tree.content_hash == body.tree.content_hash
+
+
+def test_a_mesh_the_scene_does_not_use_is_named_and_not_hashed(tmp_path):
+    """mesh given with a scene that has no ${mesh} (the default body): a warning, and the cached body reused."""
+    first = resolve_body(cache=tmp_path)
+    mesh = tmp_path / "unused.obj"
+    mesh.write_text("v 0 0 0\n")
+    lines = []
+    body = resolve_body(mesh=str(mesh), cache=tmp_path, log=lines.append)
+    assert any(line.startswith("warning: mesh") and "not used" in line for line in lines), lines
+    assert not body.built and body.tree_path == first.tree_path

@@ -92,6 +92,11 @@ def resolve_body(tree_file="", scene_file="", mesh="", cache=None, log=None, pro
         return Body(tree, simulation, path, path, False, seconds)
     scene = _regular_file(scene_file, "scene_file") if scene_file else DEFAULT_SCENE
     mesh_path = _regular_file(mesh, "mesh") if mesh else None
+    if mesh_path is not None and not any(f"${{{v}}}" in scene.read_text(errors="replace") for v in ("mesh", "tetmesh")):
+        # said, and kept out of the cache key: an unused mesh would only rebuild the same body
+        log(f"warning: mesh {mesh_path} is not used: the scene {scene} has no ${{mesh}} (give scene_file a scene "
+            f"whose body.path is ${{mesh}})")
+        mesh_path = None
     variables = {"mesh": str(mesh_path.resolve()), "tetmesh": str(mesh_path.resolve())} if mesh_path else None
     folder = Path(cache) if cache else cache_dir()
     key = _digest([scene, mesh_path])[:20]
