@@ -63,7 +63,7 @@ def test_a_scene_given_as_tree_file_is_built_as_a_scene(tmp_path):
 
 
 def test_a_mesh_the_scene_does_not_use_is_named_and_not_hashed(tmp_path):
-    """mesh given with a scene that has no ${mesh} (the default body): a warning, and the cached body reused."""
+    """A mesh given with a scene that has no ${mesh} (the default body): a warning, the cached body reused."""
     first = resolve_body(cache=tmp_path)
     mesh = tmp_path / "unused.obj"
     mesh.write_text("v 0 0 0\n")
