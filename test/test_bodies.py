@@ -1,11 +1,15 @@
 """The node's body: the default scene built on first use, cached by content, rebuilt on change."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 from tet_adaptive_ros.bodies import DEFAULT_SCENE, resolve_body
 from tet_adaptive_ros.errors import InputError
 from tet_adaptive_ros.sim import Simulator, sim_config_from_dict
+
+SCENES = Path(__file__).resolve().parents[1] / "config" / "scenes"
 
 
 def test_default_body_is_built_once_then_loaded(tmp_path):
@@ -71,3 +75,15 @@ def test_a_mesh_the_scene_does_not_use_is_named_and_not_hashed(tmp_path):
     body = resolve_body(mesh=str(mesh), cache=tmp_path, log=lines.append)
     assert any(line.startswith("warning: mesh") and "not used" in line for line in lines), lines
     assert not body.built and body.tree_path == first.tree_path
+
+
+def test_a_mesh_placeholder_with_a_default_still_takes_the_mesh(tmp_path):
+    """``${mesh:-default}`` is a placeholder too: the given mesh is used (here: read, and refused as garbage)."""
+    scene = tmp_path / "bunny.yaml"
+    scene.write_text((SCENES / "bunny.yaml").read_text().replace("${mesh}", "${mesh:-missing.obj}"))
+    mesh = tmp_path / "garbage.obj"
+    mesh.write_text("not a mesh\n")
+    lines = []
+    with pytest.raises(InputError, match="garbage.obj"):
+        resolve_body(scene_file=str(scene), mesh=str(mesh), cache=tmp_path / "c", log=lines.append)
+    assert not any("not used" in line for line in lines), lines

@@ -147,6 +147,11 @@ def check_scene_limits(scene, where="scene"):
 _PLACEHOLDER = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?::-([^}]*))?\}")
 
 
+def placeholder_names(text):
+    """Return the names of the ``${name}`` / ``${name:-default}`` placeholders in ``text`` (a scene's YAML)."""
+    return {m.group(1) for m in _PLACEHOLDER.finditer(text)}
+
+
 def _substitute(obj, variables, where="scene", key=""):
     """Replace ``${name}`` / ``${name:-default}`` in every string of a loaded YAML tree.
 
