@@ -445,6 +445,11 @@ def test_recover_that_fails_leaves_no_output(tmp_path):
     with pytest.raises(RecordingError, match="not a readable MCAP file"):
         recover(cut, out)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["magic.mcap"]
+    import os
+    os.link(cut, tmp_path / "link.mcap")  # the input under another name: refused, as the CLI refuses it
+    with pytest.raises(RecordingError, match="not the input itself"):
+        recover(cut, tmp_path / "link.mcap")
+    assert cut.read_bytes() == b"\x89MCAP0\r\n"
 
 
 def test_bad_files_give_one_clear_error(tmp_path, tree_file):

@@ -20,6 +20,7 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, IndexType, Writer
 
 from ..errors import RecordingError
+from ..schema.files import same_file
 from .writer import META_NAME, TREE_ATTACHMENT, rosbag2_metadata
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
@@ -221,7 +222,7 @@ def recover(in_path, out_path):
     """
     in_path = _check_magic(in_path)
     out_path = Path(out_path)
-    if out_path.resolve() == in_path.resolve():
+    if same_file(out_path, in_path):  # as the CLI's output check: symlinks and hard links too
         raise RecordingError("recover needs a new output file, not the input itself")
     # written beside the output and renamed when whole: a failure leaves no half (or empty) output
     part = out_path.with_name(f".{out_path.name}.part")

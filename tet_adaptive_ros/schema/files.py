@@ -56,6 +56,24 @@ def open_regular(path, what="file", error=InputError):
     return os.fdopen(fd, "rb")
 
 
+def same_file(a, b):
+    """Return True when paths ``a`` and ``b`` name one file.
+
+    Compared resolved (symlinks followed, relative paths made absolute), and with
+    :func:`os.path.samefile` when both exist (hard links, bind mounts).
+    """
+    pa, pb = Path(a).expanduser(), Path(b).expanduser()
+    try:
+        if pa.resolve() == pb.resolve():
+            return True
+    except (OSError, RuntimeError):  # a symlink loop: the samefile test below still applies
+        pass
+    try:
+        return os.path.samefile(pa, pb)
+    except (OSError, ValueError):
+        return False
+
+
 def check_output_file(path, what="output file", error=InputError):
     """Refuse, before any work, an output ``path`` that cannot be written; returns it as a ``Path``.
 
