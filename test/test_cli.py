@@ -7,11 +7,14 @@ import shutil
 import signal
 import subprocess
 import threading
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from tet_adaptive_ros.mesh.box import box_tets
+
+SCENES = Path(__file__).resolve().parents[1] / "config" / "scenes"
 
 
 def run(exe, *args, cwd=None):
@@ -70,6 +73,45 @@ def test_info(tet_adaptive_exe, box_tree):
     assert "content hash " + summary["content_hash"] in proc.stdout
     proc = run(tet_adaptive_exe, "info", out, "--json")
     assert json.loads(proc.stdout)["tets_per_level"] == [24, 192]
+
+
+def test_info_of_a_scene_or_a_recording_says_what_it_got(tet_adaptive_exe, tmp_path):
+    """A scene given to info: 'not a readable tree file (corrupt or truncated: File is not a zip file)', exit 3."""
+    scene = tmp_path / "x.yaml"
+    scene.write_text("body: {kind: box, cells: [1, 1, 1]}\nlevels: 0\n")
+    proc = run(tet_adaptive_exe, "info", scene)
+    assert_clean_error(proc, 2, f"{scene} is a scene, not a tree file",
+                       f"tet-adaptive build {scene} --out x.tree.npz")
+    assert len(proc.stderr.splitlines()) == 1 and "corrupt" not in proc.stderr
+    from tet_adaptive_ros.record.writer import SessionRecorder
+    rec = tmp_path / "session.bin"   # known by its content, whatever its name
+    SessionRecorder(rec, fsync=False).close()
+    proc = run(tet_adaptive_exe, "info", rec)
+    assert_clean_error(proc, 2, f"{rec} is an MCAP recording, not a tree file", f"tet-adaptive report {rec}")
+    assert len(proc.stderr.splitlines()) == 1
+
+
+def test_a_mesh_the_scene_does_not_use_is_warned_about(tet_adaptive_exe, box_tree, tmp_path):
+    """Warn in run and schema --check about a --mesh their scene has no ${mesh} for (they passed it silently)."""
+    from tet_adaptive_ros.scene import unused_mesh
+
+    scene = tmp_path / "small.yaml"
+    scene.write_text("body: {kind: box, size: [0.2, 0.05, 0.05], cells: [2, 1, 1]}\nlevels: 0\n"
+                     "simulation: {fixed: [{box: {min: [-1, -1, -1], max: [1.0e-6, 1, 1]}}]}\n")
+    mesh = tmp_path / "unused.obj"
+    mesh.write_text("v 0 0 0\n")
+    warning = "tet-adaptive: warning: " + unused_mesh(scene, mesh)   # the node's helper, the same words
+    for args in (("schema", "--check", scene, "--mesh", mesh),
+                 ("run", scene, "--mesh", mesh, "--duration", 0.05, "--no-progress")):
+        proc = run(tet_adaptive_exe, *args)
+        assert proc.returncode == 0, proc.stderr
+        assert warning in proc.stderr and "build --mesh replaces" in proc.stderr, proc.stderr
+    proc = run(tet_adaptive_exe, "run", box_tree[0], "--mesh", mesh, "--duration", 0.05, "--no-progress")
+    assert proc.returncode == 0 and f"mesh {mesh} is not used: {box_tree[0]} is a tree file" in proc.stderr
+    bunny = tmp_path / "bunny.yaml"   # a scene with ${mesh}: no warning
+    bunny.write_text((SCENES / "bunny.yaml").read_text())
+    proc = run(tet_adaptive_exe, "schema", "--check", bunny, "--mesh", mesh)
+    assert proc.returncode == 0 and "not used" not in proc.stderr, proc.stderr
 
 
 def test_bunny_scene_with_mesh_argument(tet_adaptive_exe, models_dir, tmp_path):
@@ -231,6 +273,10 @@ def test_run_scene_in_pinned_mode(tet_adaptive_exe, tmp_path):
 @pytest.mark.parametrize("args, code, fragment", [
     (["run", "/nonexistent/tree.npz"], 3, "no such tree file"),
     (["run", "{tree}", "--duration", "-1"], 2, "duration"),
+    # inf read 'must be positive, got inf': the range, from the schema's simulation.duration
+    (["run", "{tree}", "--duration", "inf"], 2, "--duration: must be a number in (0, 1e7] (s), got inf"),
+    (["run", "{tree}", "--duration", "nan"], 2, "--duration: must be a number in (0, 1e7] (s), got nan"),
+    (["demo", "--duration", "inf", "--out", "{dir}/demo"], 2, "--duration: must be a number in (0, 1e7] (s), got inf"),
     (["run", "{tree}", "--mode", "level", "--level", "7"], 2, "simulation.level: must be an integer in [0, 4], got 7"),
     (["run", "{tree}", "--mode", "finest", "--element", "quadratic"], 2,
      "simulation.element: quadratic elements need mode: level or adaptive"),

@@ -560,10 +560,12 @@ def test_record_parameter_on_an_existing_recording_is_refused_not_fatal(ros_env,
         assert client.set_parameter("record", False).successful and path.exists()
         size = path.stat().st_size
         res = client.set_parameter("record", True)
-        assert not res.successful and "exists" in res.reason and "record_overwrite" in res.reason, res.reason
+        from tet_adaptive_ros.ros.node import existing_recording_refusal
+        assert not res.successful and res.reason == f"record: {existing_recording_refusal(path)}", res.reason
         client.wait_for("front_stats", n=5, after=time.monotonic(), timeout=30)  # still running
         assert proc.poll() is None and path.stat().st_size == size
-        assert not client.call("record", True).success  # the service says the same
+        answer = client.call("record", True)  # the service says the same
+        assert not answer.success and answer.message == existing_recording_refusal(path), answer.message
     finally:
         client.close()
         code, seconds, out = stop_node(proc)
@@ -614,7 +616,9 @@ def test_node_refuses_to_replace_an_existing_recording(ros_env, sim_node_exe, tm
     assert r.returncode == 2, r.stdout + r.stderr
     assert "Traceback" not in r.stdout + r.stderr
     errors = [line for line in r.stderr.splitlines() if "error:" in line]
-    assert len(errors) == 1 and "exists" in errors[0] and "record_overwrite" in errors[0], r.stderr
+    from tet_adaptive_ros.ros.node import existing_recording_refusal
+    # one message for the start-up refusal and a refused record:=true (it read "the node's record_overwrite")
+    assert len(errors) == 1 and errors[0].endswith(existing_recording_refusal(path)), r.stderr
     assert path.read_bytes() == b"an earlier session"
 
 

@@ -27,11 +27,11 @@ from tet_adaptive_ros import topics
 from tet_adaptive_ros.analysis.replay import load_replay_source, parse_compare, replay
 from tet_adaptive_ros.build import build_tree
 from tet_adaptive_ros.commands import CommandSettings, event_from_status, parse_commands
-from tet_adaptive_ros.errors import InputError, RecordingError
+from tet_adaptive_ros.errors import InputError, RecordingError, RecordingExistsError
 from tet_adaptive_ros.msgs import (
     decode_diagnostic_array, decode_front_stats, encode_clock, encode_wrench_stamped, schema_text)
 from tet_adaptive_ros.record.reader import open_recording, recover
-from tet_adaptive_ros.record.writer import SessionRecorder
+from tet_adaptive_ros.record.writer import SessionRecorder, recording_exists
 from tet_adaptive_ros.scene import scene_from_dict
 from tet_adaptive_ros.session import run_session, session_metadata
 from tet_adaptive_ros.sim import Simulator, sim_config_from_dict
@@ -393,7 +393,7 @@ def test_stock_ros2_bag_replays_with_tree(tree_file, tmp_path):
 KILLED_RECORDER = r"""
 import sys, time
 import numpy as np
-from tet_adaptive_ros.record.writer import SessionRecorder
+from tet_adaptive_ros.record.writer import SessionRecorder, recording_exists
 from tet_adaptive_ros.msgs import MarkerEncoder, encode_clock
 rec = SessionRecorder(sys.argv[1], tree=b"not really a tree", settings={}, chunk_interval_s=0.2)
 enc = MarkerEncoder()
@@ -450,6 +450,63 @@ def test_recover_that_fails_leaves_no_output(tmp_path):
     with pytest.raises(RecordingError, match="not the input itself"):
         recover(cut, tmp_path / "link.mcap")
     assert cut.read_bytes() == b"\x89MCAP0\r\n"
+
+
+def small_recording(path, n=50):
+    """Write a whole recording of ``n`` clock messages (a few kB, in chunks before the summary)."""
+    rec = SessionRecorder(path, tree=b"not really a tree", settings={}, fsync=False)
+    for k in range(n):
+        rec.write("clock", k * 16_666_667, encode_clock(k * 16_666_667))
+    rec.close()
+    return path.read_bytes()
+
+
+def read_back(path):
+    """Return the messages mcap's own reader reads from ``path`` through its summary (indexed), and its count."""
+    with open(path, "rb") as f:
+        r = make_reader(f)
+        count = r.get_summary().statistics.message_count
+        return [m.data for _, _, m in r.iter_messages(log_time_order=True)], count
+
+
+def test_report_and_recover_agree_on_every_cut_at_the_end(tmp_path, capsys):
+    """A file cut within its last 64 bytes (trailing magic 8, footer 29, summary offsets) is damaged for both.
+
+    Cut 1 to 8 bytes (into the magic after the footer), report called it damaged with an empty
+    cause, '()', and recover said 'the input was already whole'.
+    """
+    whole = small_recording(tmp_path / "whole.mcap")
+    messages, _ = read_back(tmp_path / "whole.mcap")
+    assert len(messages) == 50
+    footer = len(whole) - 8 - 29
+    assert whole[-8:] == b"\x89MCAP0\r\n" and whole[footer] == 0x02   # the footer record's opcode
+    from tet_adaptive_ros.cli import main
+    for cut in range(0, 65):
+        path = tmp_path / f"cut{cut}.mcap"
+        path.write_bytes(whole[:len(whole) - cut])
+        try:
+            open_recording(path)
+            reported_whole, error = True, ""
+        except RecordingError as exc:
+            reported_whole, error = False, str(exc)
+        out = tmp_path / f"fixed{cut}.mcap"
+        kept, recovered_whole = recover(path, out)
+        assert recovered_whole == reported_whole == (cut == 0), (cut, error)
+        assert "()" not in error and (cut == 0 or re.search("cut short|damaged", error)), (cut, error)
+        assert kept == 50 and read_back(out) == (messages, 50), cut  # an independent reader reads it all
+        assert main(["recover", str(path), str(tmp_path / f"cli{cut}.mcap")]) == 0
+        said = capsys.readouterr().out
+        assert ("already whole" in said) == (cut == 0), (cut, said)
+    # every record there, to the trailing magic, but the footer points at no summary: damaged for both
+    broken = bytearray(whole)
+    broken[footer + 9:footer + 17] = (1).to_bytes(8, "little")   # the footer's summary_start
+    path = tmp_path / "summary.mcap"
+    path.write_bytes(bytes(broken))
+    with pytest.raises(RecordingError, match=r"damaged MCAP summary \([^)]") as err:
+        open_recording(path)
+    assert "recover" in str(err.value)
+    kept, whole_now = recover(path, tmp_path / "summary_fixed.mcap")
+    assert not whole_now and kept == 50 and read_back(tmp_path / "summary_fixed.mcap") == (messages, 50)
 
 
 def test_bad_files_give_one_clear_error(tmp_path, tree_file):
@@ -644,8 +701,9 @@ def test_node_recording_replays_within_tolerance(tree_file, tmp_path):
     assert result.check.mode.startswith("mesh points within") and result.check.compared > 10
     # the node never replaces a recording unless told to (~/record on again, one record_path)
     kept = path.read_bytes()
-    with pytest.raises(RecordingError, match="exists.*record_overwrite"):
+    with pytest.raises(RecordingExistsError, match="exists") as refused:
         NodeRecording(path, body, sim, runner, {"record_mesh_rate_hz": 10.0, "frame_id": "world"})
+    assert refused.value.path == path   # the node says it in its parameters (ros.node.existing_recording_refusal)
     assert path.read_bytes() == kept
     NodeRecording(path, body, sim, runner, {"record_mesh_rate_hz": 10.0, "frame_id": "world",
                                             "record_overwrite": True}).close()
@@ -656,9 +714,12 @@ def test_a_recording_that_must_not_be_replaced_is_created_exclusively(tmp_path):
     """overwrite=False refuses an existing file and a file another recorder is writing: nothing is lost or mixed."""
     path = tmp_path / "one.mcap"
     first = SessionRecorder(path, overwrite=False, fsync=False)
-    with pytest.raises(RecordingError, match="exists"):
+    with pytest.raises(RecordingExistsError, match="exists") as refused:
         SessionRecorder(path, overwrite=False, fsync=False)  # a second node given the same record_path
     first.close()
+    # the ROS-free writer says it in its own arguments (it named "the node's record_overwrite")
+    assert str(refused.value) == recording_exists(path) and refused.value.path == path
+    assert "node" not in str(refused.value) and "overwrite=True" in str(refused.value)
     kept = path.read_bytes()
     with pytest.raises(RecordingError, match="exists"):
         SessionRecorder(path, overwrite=False)
@@ -740,7 +801,7 @@ def test_report_simulated_time_sums_the_segments_of_a_reset():
     fig = report_figure(series, dt, "x.mcap")
     try:
         lines = [ln for ax in fig.axes for ln in data_lines(ax)]
-        assert len(lines) == 6   # levels 0 and 1, front, substeps, wall time, real-time factor
+        assert len(lines) == 6   # levels 0 and 1, front, substeps, wall time, headroom
         for ln in lines:
             x, y = np.asarray(ln.get_xdata(), dtype=float), np.asarray(ln.get_ydata(), dtype=float)
             assert len(x) == 3982 + 1 and np.isnan(y[3945]) and np.isnan(y).sum() == 1   # broken at the reset
@@ -765,6 +826,47 @@ def test_report_simulated_time_of_a_recording_started_mid_session():
     assert "71 frames, 1.18 s simulated, from t = 6.00 s" in format_summary(s)
     empty = summarize(fake_recording(), synthetic_series([]))
     assert empty["simulated_s"] == 0.0 and empty["segments"] == 0 and empty["resets"] == 0
+
+
+def test_report_names_its_speed_figure_headroom_computed_once(monkeypatch):
+    """Frame period over compute time is headroom, not the achieved rate (a recording's log times are simulated).
+
+    The summary called it ``real_time_factor_*`` and the plot 'real-time factor'; summarize and
+    report_figure each computed it their own way.
+    """
+    from tet_adaptive_ros.analysis import report as rp
+    dt = 1 / 60
+    series = synthetic_series(dt * np.arange(1, 61))
+    series["wall_time"] = np.full(60, dt / 4)
+    series["wall_time"][10], series["wall_time"][11] = 2 * dt, 0.0     # a slow frame, one unmeasured
+    calls = []
+    real = rp.headroom
+    monkeypatch.setattr(rp, "headroom", lambda *a: calls.append(1) or real(*a))
+    s = rp.summarize(fake_recording(), series)
+    assert not [k for k in s if "real_time" in k]
+    assert s["headroom_min"] == pytest.approx(0.5)
+    assert s["headroom_mean"] == pytest.approx(60 * dt / series["wall_time"].sum())
+    text = rp.format_summary(s)
+    assert "headroom (period / compute, mean / worst)" in text and "real-time" not in text
+    fig = rp.report_figure(series, dt, "x.mcap")
+    try:
+        ax = fig.axes[3]
+        assert "headroom" in ax.get_ylabel() and "real-time" not in ax.get_ylabel()
+        y = np.asarray(data_lines(ax)[0].get_ydata(), dtype=float)
+        assert np.isnan(y[11]) and np.nanmin(y) == pytest.approx(s["headroom_min"])
+    finally:
+        fig.clf()
+    assert len(calls) == 2   # once for the summary, once for the figure: one helper
+
+
+def test_timeline_computes_segments_and_session_time_once():
+    """``segment`` and ``session`` were properties recomputed (a Python loop over segments) on every access."""
+    from tet_adaptive_ros.analysis.timeline import Timeline
+    dt = 1 / 60
+    tl = Timeline.of(np.concatenate([dt * np.arange(1, 5), dt * np.arange(1, 4)]), dt)
+    assert tl.segment is tl.segment and tl.session is tl.session
+    assert tl.segment.tolist() == [0, 0, 0, 0, 1, 1, 1]
+    assert tl.session[4:] == pytest.approx(4 * dt + dt * np.arange(1, 4))
 
 
 def test_report_of_a_node_recording_started_mid_session_with_a_reset(tree_file, tmp_path):

@@ -608,6 +608,26 @@ def test_schema_command_formats(tmp_path):
     assert math.isfinite(len(out))
 
 
+def test_schema_refuses_options_its_output_does_not_take(tmp_path):
+    """``--readme --format json`` printed the markdown tables; every option the chosen output ignores is refused."""
+    code, out, err = cli("schema", "--readme", "--format", "json")
+    assert_one_line_error(code, err, 2, "--readme prints the README's markdown tables", "--format json",
+                          "tet-adaptive schema --format json")
+    assert out == ""
+    code, out, _ = cli("schema", "--readme", "--format", "markdown")   # what it prints anyway: fine
+    assert code == 0 and out.strip() == readme_section().strip()
+    scene = tmp_path / "s.yaml"
+    scene.write_text("body: {kind: box, cells: [1, 1, 1]}\nlevels: 0\n")
+    for args, text in ((("--readme", "scene"), "it takes no SECTION (got scene)"),
+                       (("--check", scene, "--format", "json"), "--check prints one line: it takes no --format json"),
+                       (("--check", scene, "simulation"), "it takes no SECTION"),
+                       (("--check", scene, "--readme"), "not both"),
+                       (("--mesh", scene), "--mesh fills ${mesh} in a scene given to --check")):
+        code, out, err = cli("schema", *args)
+        assert_one_line_error(code, err, 2, text)
+        assert out == ""
+
+
 def test_damaged_voxel_stiffness_files_are_one_line_errors(tmp_path):
     from tet_adaptive_ros.material import stiffness_from_dict
     np.save(tmp_path / "v.npy", np.full((3, 3, 3), 1e5))

@@ -74,7 +74,7 @@ def resolve_body(tree_file="", scene_file="", mesh="", cache=None, log=None, pro
     receives one line saying what was built or loaded and how long it took.
     """
     from .runner import SCENE_SUFFIXES, load_simulation_source
-    from .scene import placeholder_names
+    from .scene import unused_mesh
     from .tree import load_tree
 
     log = log or (lambda msg: None)
@@ -93,10 +93,10 @@ def resolve_body(tree_file="", scene_file="", mesh="", cache=None, log=None, pro
         return Body(tree, simulation, path, path, False, seconds)
     scene = _regular_file(scene_file, "scene_file") if scene_file else DEFAULT_SCENE
     mesh_path = _regular_file(mesh, "mesh") if mesh else None
-    if mesh_path is not None and not placeholder_names(scene.read_text(errors="replace")) & {"mesh", "tetmesh"}:
+    unused = unused_mesh(scene, mesh_path) if mesh_path is not None else None
+    if unused:
         # said, and kept out of the cache key: an unused mesh would only rebuild the same body
-        log(f"warning: mesh {mesh_path} is not used: the scene {scene} has no ${{mesh}} (give scene_file a scene "
-            f"whose body.path is ${{mesh}})")
+        log(f"warning: {unused} (give scene_file a scene whose body.path is ${{mesh}})")
         mesh_path = None
     variables = {"mesh": str(mesh_path.resolve()), "tetmesh": str(mesh_path.resolve())} if mesh_path else None
     folder = Path(cache) if cache else cache_dir()

@@ -67,6 +67,25 @@ def scene_input_files(cfg):
     return files
 
 
+#: how ``run`` and ``schema --check`` say that a --mesh their scene does not use goes elsewhere
+MESH_HINT = "a scene takes --mesh through ${mesh} in its body.path; build --mesh replaces a scene's body instead"
+
+
+def warn_unused_mesh(source, mesh):
+    """Warn on stderr when ``--mesh`` is given with a scene (or a tree file) that does not use it."""
+    from .runner import SCENE_SUFFIXES
+    from .scene import unused_mesh
+
+    if not mesh:
+        return
+    if Path(source).suffix.lower() not in SCENE_SUFFIXES:
+        unused = f"mesh {mesh} is not used: {source} is a tree file, which holds its body"
+    else:
+        unused = unused_mesh(source, mesh)
+    if unused:
+        print(f"{PROG}: warning: {unused} ({MESH_HINT})", file=sys.stderr)
+
+
 def dir_outputs(flag, folder, names):
     """Return ``(option, path)`` pairs of the files ``names`` a command writes into ``folder``."""
     return [(flag, Path(folder) / name) for name in names] if folder else []
@@ -247,16 +266,42 @@ def cmd_build(args):
 # -------------------------------------------------------------------------------- info
 
 def add_info_args(p):
-    p.add_argument("file", help="tree file (.npz) written by tet-adaptive build")
+    p.add_argument("file", help="tree file (.npz) written by tet-adaptive build (a scene: build it first)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     from .schema.command import add_max_leaves_arg
     add_max_leaves_arg(p)
+
+
+def _not_a_tree(path):
+    """Say what ``path`` is when it is a scene or a recording (not a tree file ``info`` reads), else None."""
+    from .record.reader import MCAP_MAGIC
+    from .runner import SCENE_SUFFIXES
+
+    path = Path(path)
+    if path.suffix.lower() in SCENE_SUFFIXES:
+        tree = path.name[:-len(path.suffix)] + ".tree.npz"
+        return (f"{path} is a scene, not a tree file: build it first with `{PROG} build {path} --out {tree}` "
+                f"and give info the tree file")
+    head = b""
+    try:
+        if path.is_file():  # only a regular file is opened: a FIFO would block
+            with open(path, "rb") as fh:
+                head = fh.read(len(MCAP_MAGIC))
+    except OSError:  # unreadable: load_tree says so
+        pass
+    if head == MCAP_MAGIC:
+        return (f"{path} is an MCAP recording, not a tree file: summarise it with `{PROG} report {path}`; "
+                f"info takes a tree file (.npz from {PROG} build)")
+    return None
 
 
 def cmd_info(args):
     from .build import tree_summary
     from .tree import load_tree
 
+    what = _not_a_tree(args.file)
+    if what:
+        raise InputError(what)
     tree = load_tree(args.file)
     summary = tree_summary(tree, path=args.file)
     summary["stiffness"] = tree.stiffness_description()
@@ -273,7 +318,7 @@ def cmd_info(args):
 
 def add_run_args(p):
     p.add_argument("source", help="scene YAML (built first) or tree file (.npz) from tet-adaptive build")
-    p.add_argument("--duration", type=float, default=2.0, help="simulated seconds (default 2)")
+    p.add_argument("--duration", type=float, default=2.0, help="simulated seconds, in (0, 1e7] (default 2)")
     p.add_argument("--mesh", metavar="PATH", help="fills ${mesh} in a scene file")
     p.add_argument("--mode", choices=["adaptive", "finest", "level"], help="front selection (default: the scene's)")
     p.add_argument("--level", type=int, help="the pinned level for --mode level, or the initial front (adaptive: held "
@@ -416,10 +461,9 @@ def write_interrupted_json(path, progress, startup, **extra):
 
 
 def cmd_run(args):
-    from .runner import SCENE_SUFFIXES, load_simulation_source, make_simulator, run_headless
+    from .runner import SCENE_SUFFIXES, check_duration, load_simulation_source, make_simulator, run_headless
 
-    if not (args.duration > 0 and math.isfinite(args.duration)):
-        raise InputError(f"--duration must be positive, got {args.duration}")
+    check_duration(args.duration, "--duration")
     overrides = {}
     if args.frame_rate is not None:
         from .sim import sim_config_from_dict
@@ -457,6 +501,7 @@ def cmd_run(args):
     if is_scene and any(p for _, p in outputs):  # the scene's mesh and voxel grid are inputs too
         from .scene import load_scene
         check_outputs(outputs, scene_input_files(load_scene(args.source, variables=variables)))
+    warn_unused_mesh(args.source, args.mesh)
     tree, simulation = load_simulation_source(args.source, variables=variables, sim_overrides=overrides,
                                               progress=not args.no_progress)
     sim = make_simulator(tree, simulation)

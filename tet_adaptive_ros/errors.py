@@ -38,6 +38,19 @@ class RecordingError(InputError):
     exit_code = 2
 
 
+class RecordingExistsError(RecordingError):
+    """A recording refused because its file exists and may not be replaced; ``path`` is that file.
+
+    Its text is :func:`tet_adaptive_ros.record.writer.recording_exists`' in the writer's terms: a
+    caller with options of its own (the node's ``record_path``, ``record_overwrite``) says it again
+    in those, from ``path``.
+    """
+
+    def __init__(self, message, path):
+        super().__init__(message)
+        self.path = path
+
+
 def exc_text(exc, limit=None):
     """Return ``str(exc)`` on one line (whitespace runs collapsed), cut to ``limit`` characters.
 

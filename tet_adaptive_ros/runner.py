@@ -20,6 +20,22 @@ from .tree import load_tree
 SCENE_SUFFIXES = (".yaml", ".yml")
 
 
+def check_duration(duration, what="duration"):
+    """Return a run's ``duration`` [s] if it lies in the schema's ``simulation.duration`` range, (0, 1e7].
+
+    Else an InputError naming ``what`` (the CLI's ``--duration``) and the range. ``inf`` is refused
+    rather than read as 'until interrupted': a run's per-second lines, progress and JSON are of a
+    known length, and Ctrl-C already stops any run keeping what it simulated.
+    """
+    from .schema.simulation import Simulation
+    from .schema.types import check_field
+
+    try:
+        return float(check_field(Simulation, "duration", duration))
+    except InputError as exc:  # 'duration: must be ...': name what the caller calls it
+        raise InputError(f"{what}: {str(exc).split(': ', 1)[-1]}") from None
+
+
 def load_simulation_source(path, variables=None, sim_overrides=None, progress=True):
     """``(tree, simulation dict)`` from a scene YAML (built now) or a tree file (.npz).
 
@@ -111,8 +127,7 @@ def run_headless(sim: Simulator, duration, frame_rate=None, on_second=None, on_f
     rate = float(frame_rate or sim.config.frame_rate)
     if not (rate > 0 and np.isfinite(rate)):
         raise InputError(f"frame rate must be positive, got {frame_rate!r}")
-    if not (duration > 0 and np.isfinite(duration)):
-        raise InputError(f"duration must be positive, got {duration!r}")
+    duration = check_duration(duration)
     n_frames = max(1, int(round(duration * rate)))
     summary = RunSummary()
     per_second = PerSecond(rate, on_second)

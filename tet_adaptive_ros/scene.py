@@ -152,6 +152,22 @@ def placeholder_names(text):
     return {m.group(1) for m in _PLACEHOLDER.finditer(text)}
 
 
+#: the placeholders a mesh given with a scene fills (the node's ``mesh``, ``run``'s and ``schema --check``'s ``--mesh``)
+MESH_PLACEHOLDERS = frozenset({"mesh", "tetmesh"})
+
+
+def unused_mesh(scene_path, mesh):
+    """Return the warning for a ``mesh`` given with the scene file ``scene_path`` that has no ``${mesh}``, or None.
+
+    Such a mesh fills nothing, so it would be ignored without a word. Callers add how to fix it
+    in their own terms. The scene is read as :func:`load_scene` reads it (a regular file, bounded).
+    """
+    text = _files.read_limited(scene_path, _files.MAX_YAML_BYTES, "scene file").decode("utf-8", errors="replace")
+    if placeholder_names(text) & MESH_PLACEHOLDERS:
+        return None
+    return f"mesh {mesh} is not used: the scene {scene_path} has no ${{mesh}}"
+
+
 def _substitute(obj, variables, where="scene", key=""):
     """Replace ``${name}`` / ``${name:-default}`` in every string of a loaded YAML tree.
 

@@ -166,9 +166,11 @@ def run_session(sim, duration, script=None, recorder=None, settings: CommandSett
     A scripted command with time ``at`` acts from the first frame boundary at or after ``at``;
     its header stamp is ``at``. Returns a :class:`SessionSummary`.
     """
+    from .runner import check_duration
+
     settings = settings or CommandSettings(frame_id=getattr(script, "frame_id", "world"))
     rate = float(frame_rate or sim.config.frame_rate)
-    n_frames = max(1, int(round(duration * rate)))
+    n_frames = max(1, int(round(check_duration(duration) * rate)))
     proc = CommandProcessor(sim, settings)
     outputs = SessionOutputs(sim, frame_id=settings.frame_id, node_name=node_name, color_by=color_by,
                              mesh_rate_hz=mesh_rate_hz)

@@ -293,7 +293,8 @@ def cmd_recover(args):
               f"complete chunk; {args.output} holds no message", file=sys.stderr)
         return 1
     print(f"recovered {kept} messages into {args.output}"
-          + (" (the input was already whole)" if whole else " (the input was cut short; kept every complete chunk)"))
+          + (" (the input was already whole)" if whole else
+             " (the input was cut short or damaged; kept every complete chunk)"))
     return 0
 
 
@@ -320,12 +321,11 @@ commands:
 def add_demo_args(p):
     p.add_argument("--out", default="tet_adaptive_demo", metavar="DIR", help="where the session goes "
                    "(default ./tet_adaptive_demo)")
-    p.add_argument("--duration", type=float, default=6.0, help="simulated seconds (default 6)")
+    p.add_argument("--duration", type=float, default=6.0, help="simulated seconds, in (0, 1e7] (default 6)")
 
 
 def cmd_demo(args):
     """Run a whole session on the node's default body: a scripted push, recorded, then reported."""
-    import math
     import time
 
     from .analysis.report import format_summary, report
@@ -333,13 +333,13 @@ def cmd_demo(args):
     from .commands import CommandSettings, parse_commands
     from .record.reader import open_recording
     from .record.writer import SessionRecorder
+    from .runner import check_duration
     from .session import run_session, session_metadata
     from .sim import Simulator, sim_config_from_dict
 
     import yaml
 
-    if not (args.duration > 0 and math.isfinite(args.duration)):
-        raise InputError(f"--duration must be positive, got {args.duration}")
+    check_duration(args.duration, "--duration")
     from .schema.files import check_output_dir
 
     out = check_output_dir(args.out, "demo folder")

@@ -112,6 +112,23 @@ def _frame_period(series, rec):
     return float(np.median(d)) if len(d) else 1.0 / 60.0
 
 
+def headroom(wall_time, period):
+    """Return ``(per frame, overall)``: the frame ``period`` over the frames' compute ``wall_time`` [s].
+
+    This is headroom, how many times faster than real time the frames were computed (below 1: a
+    frame took longer than its period), not the rate achieved: a recording's log times are
+    simulated time (headless and node alike), so it holds no wall clock to set the simulated time
+    against, and a node paced to real time runs at 1x whatever its headroom. Per frame NaN where
+    no time was measured; overall the period over the mean compute time (0 without frames).
+    """
+    wall = np.asarray(wall_time, dtype=float)
+    measured = wall > 0
+    per_frame = np.full(len(wall), np.nan)
+    per_frame[measured] = period / wall[measured]
+    total = float(wall.sum())
+    return per_frame, (float(period * len(wall) / total) if total > 0 else 0.0)
+
+
 def timeline_summary(timeline):
     """Return the summary fields of a :class:`Timeline`: simulated time, resets, segments and their spans."""
     return {"simulated_s": timeline.simulated_s, "start_s": timeline.start_s, "resets": timeline.resets,
@@ -129,7 +146,8 @@ def summarize(rec, series):
     period = _frame_period(series, rec)
     timeline = Timeline.of(series["time"], period)
     wall = series["wall_time"]
-    rtf = period / wall[wall > 0] if n else np.zeros(0)
+    per_frame, overall = headroom(wall, period)
+    measured = per_frame[~np.isnan(per_frame)]
     cmds = series["commands"]
     return {
         "file": str(rec.path), "source": rec.metadata.get("source", "ros2 bag"),
@@ -142,8 +160,8 @@ def summarize(rec, series):
         "substeps_mean": float(series["substeps"].mean()) if n else 0.0,
         "frame_wall_ms_mean": 1e3 * float(wall.mean()) if n else 0.0,
         "frame_wall_ms_max": 1e3 * float(wall.max()) if n else 0.0,
-        "real_time_factor_mean": float(period * n / wall.sum()) if n and wall.sum() > 0 else 0.0,
-        "real_time_factor_min": float(rtf.min()) if len(rtf) else 0.0,
+        "headroom_mean": overall,
+        "headroom_min": float(measured.min()) if len(measured) else 0.0,
         "guard_events": int(series["guard_events"].sum()) if n else 0,
         "commands_accepted": sum(1 for c in cmds if c[2] and c[1] in ("wrench", "poke")),
         "commands_rejected": sum(1 for c in cmds if not c[2]),
@@ -159,8 +177,8 @@ def format_summary(s):
             ("tets per level (last frame)", "/".join(map(str, s["tets_per_level_last"]))),
             ("substeps per frame (mean)", f"{s['substeps_mean']:.1f}"),
             ("frame wall time (mean / max)", f"{s['frame_wall_ms_mean']:.2f} / {s['frame_wall_ms_max']:.2f} ms"),
-            ("real-time factor (mean / worst frame)",
-             f"{s['real_time_factor_mean']:.2f} / {s['real_time_factor_min']:.2f}"),
+            ("headroom (period / compute, mean / worst)",
+             f"{s['headroom_mean']:.2f}x / {s['headroom_min']:.2f}x"),
             ("guard events", str(s["guard_events"])),
             ("commands (accepted / rejected)", f"{s['commands_accepted']} / {s['commands_rejected']}")]
     width = max(len(k) for k, _ in rows)
@@ -247,7 +265,7 @@ def report_figure(s, period, name):
 
     Four panels on one session-time axis (simulated time, continued across resets, each reset a
     solid red vertical line where the plotted lines break): front tets per level, substeps per
-    frame, frame wall time, real-time factor; commands as dashed (pokes) or dotted (wrenches) lines.
+    frame, frame wall time, headroom (:func:`headroom`); commands as dashed (pokes) or dotted (wrenches) lines.
     """
     plt = _plt()
     timeline = Timeline.of(s["time"], period)
@@ -271,11 +289,9 @@ def report_figure(s, period, name):
     axes[2].set_ylabel("ms")
     if len(t):
         axes[2].legend(fontsize=8)
-    with np.errstate(divide="ignore"):
-        rtf = np.where(s["wall_time"] > 0, period / np.maximum(s["wall_time"], 1e-12), np.nan)
-    axes[3].semilogy(*lines(rtf), color="tab:blue")
+    axes[3].semilogy(*lines(headroom(s["wall_time"], period)[0]), color="tab:blue")
     axes[3].axhline(1.0, color="k", lw=0.8, ls="--")
-    axes[3].set_ylabel("real-time factor")
+    axes[3].set_ylabel("headroom\n(frame period / compute time)")
     axes[3].set_xlabel("simulated time [s]" + (", continued across resets" if timeline.resets else ""))
     commands = command_session_times(s, timeline)
     for ax in axes:

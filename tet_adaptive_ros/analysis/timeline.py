@@ -18,6 +18,7 @@ between segments), so no line joins the end of one segment to the start of the n
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -61,7 +62,8 @@ class Timeline:
         """Return the number of resets: the splits between segments."""
         return max(self.n_segments - 1, 0)
 
-    @property
+    # segment and session are computed once, on first use: plotting reads them for every line
+    @cached_property
     def segment(self):
         """Return the segment index of every frame, (n,)."""
         seg = np.zeros(len(self.time), dtype=np.int64)
@@ -69,7 +71,7 @@ class Timeline:
             seg[i:] = k
         return seg
 
-    @property
+    @cached_property
     def session(self):
         """Return every frame's session time [s], (n,): its own time continued across resets."""
         return self.time + self.shifts[self.segment] if len(self.time) else self.time.copy()

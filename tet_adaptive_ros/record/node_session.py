@@ -42,7 +42,9 @@ class NodeRecording:
     ``params``: the node parameters (``record_mesh_rate_hz``, ``frame_id``, ``record_overwrite``
     (False: an existing file at ``path`` is refused, not replaced), optional ``record_tree``);
     ``on_error(message)`` is called once if writing fails (the simulation goes on). Raises
-    :class:`~tet_adaptive_ros.errors.RecordingError` for an unwritable or a refused path.
+    :class:`~tet_adaptive_ros.errors.RecordingError` for an unwritable path,
+    :class:`~tet_adaptive_ros.errors.RecordingExistsError` for a refused one (the node says it in
+    its parameters' names).
     """
 
     def __init__(self, path, body, sim, runner, params, node_name=topics.NODE_NAME, namespace="/", on_error=None):

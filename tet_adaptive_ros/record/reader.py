@@ -13,13 +13,13 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from mcap.exceptions import McapError
+from mcap.exceptions import EndOfFile, McapError
 from mcap.reader import make_reader
 from mcap.records import Attachment, Channel, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, IndexType, Writer
 
-from ..errors import RecordingError
+from ..errors import RecordingError, exc_text
 from ..schema.files import same_file
 from .writer import META_NAME, TREE_ATTACHMENT, rosbag2_metadata
 
@@ -94,7 +94,8 @@ class Recording:
                         yield RecordedMessage(channel.topic, schema.name if schema else "", msg.log_time,
                                               msg.publish_time, msg.data)
                 except Exception as exc:  # noqa: BLE001 (struct, zstd and mcap errors of a damaged file)
-                    raise RecordingError(f"{self.path}: damaged recording ({exc}); try tet-adaptive recover") from None
+                    raise RecordingError(f"{self.path}: damaged recording ({_cause(exc)}); "
+                                         f"try tet-adaptive recover") from None
             return
         for rec, schemas, channels in _scan(self.path):
             if isinstance(rec, Message):
@@ -105,8 +106,15 @@ class Recording:
                 yield RecordedMessage(ch.topic, sc.name if sc else "", rec.log_time, rec.publish_time, rec.data)
 
 
-def _scan(path):
-    """Yield ``(record, schemas, channels)`` in file order up to the first incomplete record."""
+def _scan(path, end=None):
+    """Yield ``(record, schemas, channels)`` in file order up to the first incomplete record.
+
+    ``end`` (a dict), when given, says how the scan ended: ``end["whole"]`` is True once the
+    footer and the MCAP magic after it were read (the file is cut nowhere), else False with
+    ``end["error"]`` what stopped it. A footer alone is not the end: the magic after it may be cut.
+    """
+    end = {} if end is None else end
+    end.update(whole=False, error=None)
     schemas, channels = {}, {}
     with open(path, "rb") as fh:
         reader = StreamReader(fh, skip_magic=False, emit_chunks=False)
@@ -117,10 +125,20 @@ def _scan(path):
                 elif isinstance(rec, Channel):
                     channels[rec.id] = rec
                 yield rec, schemas, channels
-        except (McapError, EOFError, ValueError, OSError):
+        except Exception as exc:  # noqa: BLE001 (mcap, EOF, struct and zstd errors inside a damaged tail)
+            end["error"] = exc
             return
-        except Exception:  # noqa: BLE001 (zstd/struct errors inside a damaged tail)
-            return
+        end["whole"] = True   # the reader stops only after the footer's trailing magic
+
+
+def _cause(exc):
+    """Say in words what stopped reading a damaged file (some of mcap's errors have no text: EndOfFile)."""
+    text = exc_text(exc)
+    if text:
+        return text
+    if isinstance(exc, (EndOfFile, EOFError)):
+        return "the file ends inside a record"
+    return type(exc).__name__
 
 
 def _check_magic(path):
@@ -142,17 +160,7 @@ def open_recording(path, allow_incomplete=False):
     """
     path = _check_magic(path)
     try:
-        with open(path, "rb") as fh:
-            reader = make_reader(fh)
-            header = reader.get_header()
-            summary = reader.get_summary()
-            if summary is None:
-                raise McapError("no summary section")
-            meta = {}
-            for m in reader.iter_metadata():
-                if m.name == META_NAME:
-                    meta = dict(m.metadata)
-            attachments = {a.name: bytes(a.data) for a in reader.iter_attachments()}
+        header, summary, meta, attachments = _read_indexed(path)
     except Exception as exc:  # noqa: BLE001 (mcap raises struct, zstd and its own errors on damaged files)
         return _open_incomplete(path, allow_incomplete, exc)
     _check_profile(path, header.profile)
@@ -170,6 +178,27 @@ def open_recording(path, allow_incomplete=False):
                      end_ns=stats.message_end_time if stats else 0)
 
 
+def _read_indexed(path):
+    """Read a whole file's header, summary, metadata and attachments through its summary section.
+
+    Returns ``(header, summary, tet_adaptive_ros metadata dict, attachments by name)``; raises
+    mcap's (or struct's, zstd's) error where the file is not whole: this is what makes a
+    recording complete, for :func:`open_recording` and :func:`recover` alike.
+    """
+    with open(path, "rb") as fh:
+        reader = make_reader(fh)
+        header = reader.get_header()
+        summary = reader.get_summary()
+        if summary is None:
+            raise McapError("no summary section")
+        meta = {}
+        for m in reader.iter_metadata():
+            if m.name == META_NAME:
+                meta = dict(m.metadata)
+        attachments = {a.name: bytes(a.data) for a in reader.iter_attachments()}
+    return header, summary, meta, attachments
+
+
 def _check_profile(path, profile):
     if profile != "ros2":
         raise RecordingError(f"{path}: an MCAP of profile {profile or '(none)'!r}, not a ROS 2 recording "
@@ -180,7 +209,8 @@ def _open_incomplete(path, allow_incomplete, cause):
     header = None
     meta, attachments, channels = {}, {}, {}
     n, start, end, footer = 0, None, 0, False
-    for rec, schemas, chans in _scan(path):
+    scan = {}
+    for rec, schemas, chans in _scan(path, scan):
         if header is None:
             header = rec
             _check_profile(path, getattr(rec, "profile", ""))
@@ -203,12 +233,15 @@ def _open_incomplete(path, allow_incomplete, cause):
         elif isinstance(rec, Footer):
             footer = True
     if header is None:
-        raise RecordingError(f"{path}: not a readable MCAP file ({cause})")
-    if footer:
-        raise RecordingError(f"{path}: damaged MCAP summary ({cause}); tet-adaptive recover rewrites it")
+        raise RecordingError(f"{path}: not a readable MCAP file ({_cause(cause)})")
+    if scan["whole"]:  # every record there, up to the trailing magic: the summary section is what is wrong
+        raise RecordingError(f"{path}: damaged MCAP summary ({_cause(cause)}); run 'tet-adaptive recover {path} "
+                             f"FIXED.mcap' to rewrite it")
     if not allow_incomplete:
-        raise RecordingError(f"{path}: the recording is cut short (no summary or footer; {n} messages in "
-                             f"complete chunks): run 'tet-adaptive recover {path} FIXED.mcap'")
+        # a footer without the magic after it is cut short too (1 to 8 bytes lost): recover rewrites it
+        where = "in the MCAP magic after its footer" if footer else "before its MCAP footer"
+        raise RecordingError(f"{path}: the recording is cut short ({where}; {n} messages in complete chunks): "
+                             f"run 'tet-adaptive recover {path} FIXED.mcap'")
     return Recording(path=path, profile=header.profile, channels=channels, metadata=meta,
                      attachments=attachments, message_count=n, start_ns=start or 0, end_ns=end, complete=False)
 
@@ -218,7 +251,8 @@ def recover(in_path, out_path):
 
     Every record up to its last complete chunk, then chunk/message indexes, statistics, summary
     and footer. Returns ``(messages kept, complete)`` where ``complete`` says the input already
-    was whole.
+    was whole: read to its trailing magic, and complete for :func:`open_recording` (so ``report``
+    and ``recover`` never disagree on a file).
     """
     in_path = _check_magic(in_path)
     out_path = Path(out_path)
@@ -242,12 +276,12 @@ def recover(in_path, out_path):
 
 def _recover_into(fh, in_path, out_path):
     """Write :func:`recover`'s output into the open file ``fh`` (closed on return); ``(kept, complete)``."""
-    kept, footer, header = 0, False, None
+    kept, header, scan = 0, None, {}
     counts, ch_list, start, end = {}, [], None, 0
     with fh:
         w = Writer(fh, compression=CompressionType.ZSTD, index_types=IndexType.ALL)
         schema_ids, channel_ids = {}, {}
-        for rec, schemas, channels in _scan(in_path):
+        for rec, schemas, channels in _scan(in_path, scan):
             if header is None:
                 header = rec
                 _check_profile(in_path, getattr(rec, "profile", ""))
@@ -270,10 +304,18 @@ def _recover_into(fh, in_path, out_path):
                 w.add_attachment(rec.create_time, rec.log_time, rec.name, rec.media_type, rec.data)
             elif isinstance(rec, Metadata) and rec.name != "rosbag2":
                 w.add_metadata(rec.name, dict(rec.metadata))
-            elif isinstance(rec, Footer):
-                footer = True
         if header is None:
-            raise RecordingError(f"{in_path}: not a readable MCAP file")
+            raise RecordingError(f"{in_path}: not a readable MCAP file"
+                                 + (f" ({_cause(scan['error'])})" if scan["error"] is not None else ""))
         w.add_metadata("rosbag2", rosbag2_metadata(out_path, ch_list, counts, start or 0, end, {}))
         w.finish()
-    return kept, footer
+    return kept, scan["whole"] and _is_whole(in_path)
+
+
+def _is_whole(path):
+    """Return True when :func:`open_recording` reads ``path`` as complete (its summary section reads)."""
+    try:
+        _read_indexed(path)
+    except Exception:  # noqa: BLE001 (any error of a damaged summary: not whole)
+        return False
+    return True

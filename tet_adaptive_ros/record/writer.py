@@ -38,7 +38,7 @@ import yaml
 from mcap.writer import CompressionType, IndexType, Writer
 
 from .. import __version__
-from ..errors import RecordingError
+from ..errors import RecordingError, RecordingExistsError
 from ..msgs import schema_data
 from ..msgs.schema import type_hash
 from ..topics import NODE_NAME, RECORDED, TopicSpec, offered_qos_profiles_yaml
@@ -113,6 +113,15 @@ def rosbag2_metadata_yaml(path, channels, counts, start_ns, end_ns, custom_data)
     return yaml.safe_dump(meta, sort_keys=False, default_flow_style=False)
 
 
+def recording_exists(path, path_name="path", overwrite_name="overwrite=True"):
+    """Return the one line refusing to replace the existing recording ``path``.
+
+    It names how to go on: another ``path_name``, or allowing the replacement (``overwrite_name``);
+    the defaults are :class:`SessionRecorder`'s own arguments, a caller passes the names of its options.
+    """
+    return f"the recording {path} exists: choose another {path_name}, or allow replacing it ({overwrite_name})"
+
+
 class SessionRecorder:
     """Records one session (node or headless) into an MCAP file, off the caller's thread.
 
@@ -120,7 +129,7 @@ class SessionRecorder:
 
     - ``path``: the .mcap file to write. An unwritable path raises
       :class:`~tet_adaptive_ros.errors.RecordingError` here, before anything runs.
-    - ``overwrite``: True replaces a file at ``path``; False refuses one (RecordingError), as
+    - ``overwrite``: True replaces a file at ``path``; False refuses one (RecordingExistsError), as
       ``ros2 bag record`` refuses an existing output, and creates the file exclusively, so two
       processes given one path cannot write into each other's recording.
     - ``tree``: the tree file's path or its bytes (attached as ``tree.npz``), or None.
@@ -175,8 +184,7 @@ class SessionRecorder:
                 raise FileNotFoundError(f"no such directory: {self.path.parent}")
             self._fh = open(self.path, "wb" if overwrite else "xb")
         except FileExistsError:
-            raise RecordingError(f"the recording {self.path} exists: choose another path, or allow replacing "
-                                 f"it (the node's record_overwrite)") from None
+            raise RecordingExistsError(recording_exists(self.path), self.path) from None
         except OSError as exc:
             raise RecordingError(f"cannot write the recording {self.path}: "
                                  f"{exc.strerror or exc}") from None

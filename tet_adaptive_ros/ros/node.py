@@ -46,7 +46,7 @@ from visualization_msgs.msg import Marker
 from .. import __version__, topics
 from ..bodies import resolve_body
 from ..commands import REJECT_REASONS, CommandSettings
-from ..errors import InputError, TetAdaptiveError, exc_text
+from ..errors import InputError, RecordingError, RecordingExistsError, TetAdaptiveError, exc_text
 from ..msgs import MarkerEncoder, encode_clock, encode_diagnostic_array, time_to_ns
 from ..msgs.cdr import LINE_LIST, TRIANGLE_LIST, format_value
 from ..node_params import BY_NAME, PARAMETERS, check_change
@@ -78,6 +78,13 @@ def _descriptor(p):
     if p.choices:
         d.additional_constraints = "one of: " + ", ".join(p.choices)
     return d
+
+
+def existing_recording_refusal(path):
+    """Return the node's refusal of a ``record_path`` that exists: the recorder's message in the node's parameters."""
+    from ..record.writer import recording_exists
+
+    return recording_exists(path, path_name="record_path", overwrite_name="record_overwrite")
 
 
 def _fresh_recording_name(now):
@@ -300,8 +307,11 @@ class SimNode(Node):
         if self.recorder is not None:
             return self.recorder.path
         path = self.params["record_path"] or _fresh_recording_name(datetime.now())
-        self.recorder = NodeRecording(path, self.body, self.sim, self.runner, self.params, self.get_name(),
-                                      self.get_namespace(), on_error=self._recording_failed)
+        try:
+            self.recorder = NodeRecording(path, self.body, self.sim, self.runner, self.params, self.get_name(),
+                                          self.get_namespace(), on_error=self._recording_failed)
+        except RecordingExistsError as exc:  # said in the node's parameters, as _refusal says it
+            raise RecordingError(existing_recording_refusal(exc.path)) from None
         self.get_logger().info(f"recording to {self.recorder.path}")
         return self.recorder.path
 
@@ -328,8 +338,7 @@ class SimNode(Node):
         if (reason is None and changes.get("record") and self.recorder is None and path and Path(path).exists()
                 and not changes.get("record_overwrite", self.params["record_overwrite"])):
             # refused here, as ~/record refuses it: raised after the change it stopped the node
-            reason = (f"record: the recording {path} exists: choose another record_path, or allow replacing it "
-                      f"(record_overwrite)")
+            reason = f"record: {existing_recording_refusal(path)}"
         return reason
 
     def _count_rejected_parameters(self, parameters):

@@ -36,8 +36,9 @@ def apply_max_leaves(args):
 def add_schema_args(p):
     p.add_argument("sections", nargs="*", metavar="SECTION",
                    help=f"which schemas to print: {', '.join(SECTION_TITLES)} (default: all)")
-    p.add_argument("--format", choices=("text", "markdown", "json"), default="text", help="output format")
-    p.add_argument("--readme", action="store_true", help="print the README's generated schema tables")
+    # no default here: --format given with --readme or --check is refused (_check_combination), not ignored
+    p.add_argument("--format", choices=("text", "markdown", "json"), help="output format (default text)")
+    p.add_argument("--readme", action="store_true", help="print the README's generated schema tables (markdown)")
     p.add_argument("--check", metavar="FILE", help="validate a scene YAML or a tree file (.npz) and exit")
     p.add_argument("--mesh", metavar="PATH", help="fills ${mesh} in a scene given to --check")
     add_max_leaves_arg(p)
@@ -53,7 +54,12 @@ def readme_section():
 
 
 def check_file(path, mesh=None):
-    """Validate a scene or tree file; returns a one-line summary (raises the package's errors)."""
+    """Validate a scene or tree file; returns a one-line summary (raises the package's errors).
+
+    A ``mesh`` the file does not use is warned about on stderr (``cli.warn_unused_mesh``).
+    """
+    from ..cli import warn_unused_mesh
+
     path = Path(path)
     if path.suffix.lower() in (".yaml", ".yml"):
         from ..scene import BoxBody, load_scene
@@ -61,6 +67,7 @@ def check_file(path, mesh=None):
         from ..sim.config import sim_config_from_dict
         variables = {"mesh": str(Path(mesh).expanduser().resolve())} if mesh else None
         scene = load_scene(path, variables=variables)
+        warn_unused_mesh(path, mesh)
         sim_config_from_dict(scene.simulation)
         if isinstance(scene.body, BoxBody):
             c = scene.body.cells
@@ -71,13 +78,37 @@ def check_file(path, mesh=None):
         return f"{path}: valid scene '{scene.name}' ({size})"
     from ..tree import load_tree
     tree = load_tree(path)
+    warn_unused_mesh(path, mesh)
     plural = "s" if tree.n_levels != 1 else ""
     return (f"{path}: valid tree file ({tree.n_levels} level{plural}, {len(tree.tets)} tets, "
             f"{len(tree.rest_positions)} vertices, render mesh {len(tree.render_positions)} vertices)")
 
 
+def _check_combination(args):
+    """Refuse options the chosen output does not take (one line, exit 2), as build refuses --box with a mesh."""
+    from ..errors import InputError
+
+    if args.check and args.readme:
+        raise InputError("schema: give --check FILE or --readme, not both")
+    if args.mesh and not args.check:
+        raise InputError("schema: --mesh fills ${mesh} in a scene given to --check; give --check SCENE too")
+    what = None
+    if args.check:
+        what = "--check prints one line"
+    elif args.readme:
+        what = "--readme prints the README's markdown tables"
+    if what and args.sections:
+        raise InputError(f"schema: {what}: it takes no SECTION (got {' '.join(args.sections)})")
+    if what and args.format and not (args.readme and args.format == "markdown"):
+        raise InputError(f"schema: {what}: it takes no --format {args.format}"
+                         + (f" (every table as {args.format}: tet-adaptive schema --format {args.format})"
+                            if args.readme else ""))
+
+
 def cmd_schema(args):
     apply_max_leaves(args)
+    _check_combination(args)
+    args.format = args.format or "text"
     if args.check:
         print(check_file(args.check, args.mesh))
         return 0
