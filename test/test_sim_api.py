@@ -208,3 +208,55 @@ def test_explicit_kernel_arguments_step_a_frame_as_step_does(tree_l1):
     assert not args["fbuf"].any()  # the kernel leaves its buffers zero
     # the front state is the simulator's own (a view): a velocity written there is stepped
     assert sim.front_positions is sim.front_positions and not np.shares_memory(args["x"], sim.front_positions)
+
+
+@pytest.mark.parametrize("mode", ["level", "finest", "adaptive"])
+def test_positions_and_velocities_are_current_and_read_only(tree_l1, mode):
+    # in level and finest modes no front change syncs the pool: sim.positions stayed at rest
+    sim = _sim(tree_l1, mode=mode, level=0, gravity=[0, 0, -9.81])
+    for _ in range(10):
+        sim.step(1 / 60)
+    active = sim.layout.active
+    assert np.abs(sim.positions[active] - tree_l1.rest_positions[active]).max() > 1e-5
+    assert np.array_equal(sim.positions[active], sim.vertex_positions()[active])
+    assert np.array_equal(sim.velocities[active], sim.vertex_velocities()[active])
+    assert np.array_equal(sim.positions[active], sim.front_positions)
+    with pytest.raises(ValueError):  # writing into it would not reach the stepped state: set_state does
+        sim.positions[0, 0] = 1.0
+    with pytest.raises(ValueError):
+        sim.velocities[0, 0] = 1.0
+
+
+def _stepped_twin(tree, frames):
+    sim = _sim(tree, gravity=[0, 0, -9.81])
+    for _ in range(frames):
+        sim.step(1 / 60)
+    return sim
+
+
+def test_restore_refuses_another_bodys_snapshot_and_keeps_its_own_state(tree_l1):
+    from tet_adaptive_ros.record.state import snapshot_from_bytes, snapshot_to_bytes
+
+    other = Simulator(box_tree(cells=(2, 1, 1), levels=1), {"mode": "adaptive", "fixed": WALL})
+    other.step(1 / 60)
+    foreign = other.snapshot()
+    sim, twin = _stepped_twin(tree_l1, 3), _stepped_twin(tree_l1, 3)
+    with pytest.raises(InputError, match="another body"):
+        sim.restore(foreign)
+    with pytest.raises(InputError, match="another body"):  # through a recording's state attachment too
+        sim.restore(snapshot_from_bytes(snapshot_to_bytes(foreign)))
+    anonymous = {k: v for k, v in foreign.items() if k != "body"}  # a snapshot without its body's hash
+    with pytest.raises(InputError, match="a snapshot of another body"):
+        sim.restore(anonymous)
+    with pytest.raises(InputError, match="not a Simulator.snapshot"):
+        sim.restore({"positions": sim.positions})
+    own = sim.snapshot()
+    bad_front = dict(own, front_tets=own["front_tets"][:-1])
+    with pytest.raises(InputError, match="cover every leaf"):
+        sim.restore(bad_front)
+    # nothing was changed by the refused restores: it steps on bitwise as its twin
+    for _ in range(3):
+        sim.step(1 / 60)
+        twin.step(1 / 60)
+    assert np.array_equal(sim.vertex_positions(), twin.vertex_positions())
+    sim.restore(snapshot_from_bytes(snapshot_to_bytes(own)))  # its own state still restores

@@ -38,6 +38,7 @@ def snapshot_to_bytes(snap):
     meta["runtime_handles"] = names
     for i, name in enumerate(names):
         arrays[f"runtime_handles_{i}"] = np.asarray(snap["runtime_handles"][name], dtype=np.int64)
+    meta["body"] = str(snap.get("body", ""))  # the tree's content hash: restore refuses another body's state
     meta["time"] = repr(float(snap["time"]))
     meta["frame"] = int(snap["frame"])
     meta["totals"] = {k: (v.item() if hasattr(v, "item") else v) for k, v in snap["totals"].items()}
@@ -64,6 +65,8 @@ def snapshot_from_bytes(data):
                 snap[group][name] = (ft[0].copy(), ft[1].copy())
         snap["runtime_handles"] = {name: z[f"runtime_handles_{i}"].copy()
                                    for i, name in enumerate(meta["runtime_handles"])}
+    if meta.get("body"):  # older recordings have none
+        snap["body"] = meta["body"]
     snap["time"] = float(meta["time"])
     snap["frame"] = int(meta["frame"])
     snap["totals"] = dict(meta["totals"])

@@ -62,6 +62,13 @@ class _Pending:
     handle_forces: dict = field(default_factory=dict)  # name -> (force (3,), torque (3,))
 
 
+def _read_only(a):
+    """Return a read-only view of ``a``: what a property hands out of state the simulator owns."""
+    view = a.view()
+    view.flags.writeable = False
+    return view
+
+
 class Simulator:
     """Adaptive explicit FEM on a :class:`TetTree` (ROS-free; arrays in, arrays out).
 
@@ -97,8 +104,8 @@ class Simulator:
                                  f"against the body's bounds {m.rest_positions.min(0).round(4).tolist()} .. "
                                  f"{m.rest_positions.max(0).round(4).tolist()})")
         self.ground_z = (float(m.rest_positions[:, 2].min()) if cfg.ground_z is None else cfg.ground_z)
-        self.positions = m.rest_positions.copy()
-        self.velocities = np.zeros_like(self.positions)
+        self._pool_x = m.rest_positions.copy()
+        self._pool_v = np.zeros_like(self._pool_x)
         self.time = 0.0
         self.frame = 0
         self.handle_commands = {h.name: (h.force.copy(), h.torque.copy()) for h in cfg.handles}
@@ -185,8 +192,8 @@ class Simulator:
                 self._dt_max = float(dt.min())
                 rate = np.zeros(len(front_tets), dtype=np.int64)
             self.layout = lay = build_layout(self.model, front_tets, self.fixed, rate)
-        self._x = np.take(self.positions, lay.active, axis=0)  # a quarter of positions[active]'s time
-        self._v = np.take(self.velocities, lay.active, axis=0)
+        self._x = np.take(self._pool_x, lay.active, axis=0)  # a quarter of positions[active]'s time
+        self._v = np.take(self._pool_v, lay.active, axis=0)
         n = len(lay.active)
         self._f = np.zeros((n, 3))
         # the explicit kernel's vertex state, packed at each frame's start (an implicit layout has none)
@@ -242,8 +249,8 @@ class Simulator:
 
     def _sync_pool(self):
         """Write the compact state back into the pool arrays."""
-        self.positions[self.layout.active] = self._x
-        self.velocities[self.layout.active] = self._v
+        self._pool_x[self.layout.active] = self._x
+        self._pool_v[self.layout.active] = self._v
 
     # ------------------------------------------------------------------ commands
     def set_handle_force(self, name, force=(0.0, 0.0, 0.0), torque=(0.0, 0.0, 0.0)):
@@ -338,6 +345,22 @@ class Simulator:
         return self._v
 
     @property
+    def positions(self):
+        """(V, 3) [m] positions of the whole vertex pool, read-only: the front's vertices as stepped.
+
+        A vertex off the front keeps the value it had when it left it (:meth:`vertex_positions`
+        places every vertex by the front tet that holds it); :meth:`set_state` changes them.
+        """
+        self._sync_pool()
+        return _read_only(self._pool_x)
+
+    @property
+    def velocities(self):
+        """(V, 3) [m/s] velocities of the whole vertex pool, read-only, as :attr:`positions`."""
+        self._sync_pool()
+        return _read_only(self._pool_v)
+
+    @property
     def implicit_warm_start(self):
         """(n, 3) [m/s] the last implicit step's velocity change (its CG's warm start; zero on a new front), a copy."""
         return self._dv.copy()
@@ -380,19 +403,8 @@ class Simulator:
         with finer vertices: the layout's ``front_tets`` are their children), and joining vertices
         take the value of the T10 field that held them.
         """
-        front_tets = np.unique(np.asarray(front_tets, dtype=np.int32))
+        front_tets = self._checked_front(front_tets)
         tree = self.model.tree
-        if len(front_tets) == 0 or front_tets.min() < 0 or front_tets.max() >= len(self.model.tets):
-            raise InputError(f"front tet ids must lie in [0, {len(self.model.tets)})")
-        # every leaf must have exactly one front tet among itself and its ancestors
-        cover = np.zeros(len(self.model.tets), dtype=np.int32)
-        cover[front_tets] = 1
-        for lev in range(1, tree.n_levels):
-            lo, hi = tree.level_offsets[lev], tree.level_offsets[lev + 1]
-            cover[lo:hi] += cover[tree.tet_parent[lo:hi]]
-        leaves = cover[tree.level_offsets[-2]:tree.level_offsets[-1]]
-        if not np.all(leaves == 1):
-            raise InputError("the front must cover every leaf exactly once (a tet and its ancestor, or a gap)")
         if self._elements is not None:
             if tree.tet_level[front_tets].max() >= tree.n_levels - 1:
                 raise InputError(f"quadratic elements need tets with finer vertices (levels 0..{tree.n_levels - 2}); "
@@ -400,6 +412,28 @@ class Simulator:
             front_tets = np.sort(tree.tet_children[front_tets].ravel())
         self._sync_pool()
         self._switch_front(front_tets)
+
+    def _checked_front(self, front_tets):
+        """Return ``front_tets`` as sorted unique int32 ids, or an InputError unless they cover the body once."""
+        front_tets = np.asarray(front_tets)
+        if front_tets.ndim != 1 or not (np.issubdtype(front_tets.dtype, np.integer) or len(front_tets) == 0):
+            raise InputError(f"front tet ids must be a 1-d array of integers, got shape {front_tets.shape} "
+                             f"of {front_tets.dtype}")
+        n_tets = len(self.model.tets)
+        if len(front_tets) == 0 or front_tets.min() < 0 or front_tets.max() >= n_tets:
+            raise InputError(f"front tet ids must lie in [0, {n_tets})")
+        front_tets = np.unique(front_tets.astype(np.int32))
+        tree = self.model.tree
+        # every leaf must have exactly one front tet among itself and its ancestors
+        cover = np.zeros(n_tets, dtype=np.int32)
+        cover[front_tets] = 1
+        for lev in range(1, tree.n_levels):
+            lo, hi = tree.level_offsets[lev], tree.level_offsets[lev + 1]
+            cover[lo:hi] += cover[tree.tet_parent[lo:hi]]
+        leaves = cover[tree.level_offsets[-2]:tree.level_offsets[-1]]
+        if not np.all(leaves == 1):
+            raise InputError("the front must cover every leaf exactly once (a tet and its ancestor, or a gap)")
+        return front_tets
 
     def set_state(self, positions=None, velocities=None):
         """Overwrite the pool positions and/or velocities (V, 3) [m, m/s] of the front's vertices.
@@ -412,8 +446,8 @@ class Simulator:
             if new is None:
                 continue
             new = np.asarray(new, dtype=np.float64)
-            if new.shape != self.positions.shape or not np.all(np.isfinite(new)):
-                raise InputError(f"{name} must be a finite array of shape {self.positions.shape}")
+            if new.shape != self._pool_x.shape or not np.all(np.isfinite(new)):
+                raise InputError(f"{name} must be a finite array of shape {self._pool_x.shape}")
             buf[lay.free] = new[lay.active[lay.free]]
             if self._elements is not None:  # on the coarse elements' quadratic faces (buf in both slots)
                 quadratic.place_hanging(buf, buf, lay.hang, self._hang_nodes, self._hang_w)
@@ -421,7 +455,7 @@ class Simulator:
                 for k in range(len(lay.hang)):  # coarsest first: an end may itself hang (few, not a hot path)
                     buf[lay.hang[k]] = 0.5 * (buf[lay.hang_a[k]] + buf[lay.hang_b[k]])
         self._sync_pool()
-        self._strain = np.ascontiguousarray(tet_strain(self.model, lay.front_tets, self.positions))
+        self._strain = np.ascontiguousarray(tet_strain(self.model, lay.front_tets, self._pool_x))
 
     def reset(self):
         """Go back to the state the simulator was created in; handles added at run time are removed.
@@ -664,14 +698,14 @@ class Simulator:
         """
         cfg, tree = self.config, self.model.tree
         if self._elements is None:
-            res = update_front(self.model, self.layout.front_tets, self._strain, self.positions, cfg,
+            res = update_front(self.model, self.layout.front_tets, self._strain, self._pool_x, cfg,
                                force_refine=force_refine, dwell=dwell, owner=self._owner, index=self._index,
                                residual=self._front_residual())
             index = self._index
         else:
             el, index = self._elements, self._element_index
             jumps = quadratic.face_jumps(self.model, el, self._x, self._element_owner, index.pos_of)
-            res = update_front(self.model, el.element_tets, self._element_strain, self.positions, cfg,
+            res = update_front(self.model, el.element_tets, self._element_strain, self._pool_x, cfg,
                                force_refine=force_refine, dwell=dwell, owner=self._element_owner, index=index,
                                element_jumps=jumps)
         if not (res.refined or res.coarsened):
@@ -695,7 +729,7 @@ class Simulator:
         """front_residual() of the pool state as it is (the caller has synced it)."""
         if self._residual_work is None:
             self._residual_work = residual.ResidualWork(self.model)
-        return residual.residual_indicator(self.model, self.layout.front_tets, self.positions, self.fixed,
+        return residual.residual_indicator(self.model, self.layout.front_tets, self._pool_x, self.fixed,
                                            self.config.gravity, self._handle_accelerations(), self._residual_work)
 
     @property
@@ -715,10 +749,10 @@ class Simulator:
                 continue
             ids = np.flatnonzero(self.handle_masks[name])
             weights = self.model.vertex_leaf_mass[ids]
-            f = np.zeros((len(self.positions), 3))
-            handle_forces(self.positions, ids, weights, force, torque, f)
+            f = np.zeros((len(self._pool_x), 3))
+            handle_forces(self._pool_x, ids, weights, force, torque, f)
             if out is None:
-                out = np.zeros((len(self.positions), 3))
+                out = np.zeros((len(self._pool_x), 3))
             out[ids] += f[ids] / np.where(weights > 0, weights, np.inf)[:, None]
         return out
 
@@ -758,7 +792,7 @@ class Simulator:
             if len(replaced):
                 rows, _ = offsets.lookup(self._offset_ids, self._offset_values, replaced)
                 had = rows[:, :6]
-                new_values, _ = offsets.coarsening_offsets(m, coarse, replaced, replaced_by, self.positions, had)
+                new_values, _ = offsets.coarsening_offsets(m, coarse, replaced, replaced_by, self._pool_x, had)
                 self._offset_ids, self._offset_values = offsets.merge(self._offset_ids, self._offset_values,
                                                                       coarse, new_values)
                 self._keep_details(leaving, new_owner)
@@ -772,8 +806,8 @@ class Simulator:
             return
         holder = new_owner[m.vertex_leaf_tet[leaving]]
         ends = tree.vertex_parent_edge[leaving]
-        detail = self.positions[leaving] - 0.5 * (self.positions[ends[:, 0]] + self.positions[ends[:, 1]])
-        F = offsets.deformation_gradients(self.positions[m.tets[holder]], m.Dm_inv[holder])
+        detail = self._pool_x[leaving] - 0.5 * (self._pool_x[ends[:, 0]] + self._pool_x[ends[:, 1]])
+        F = offsets.deformation_gradients(self._pool_x[m.tets[holder]], m.Dm_inv[holder])
         rest_detail = np.linalg.solve(F, detail[:, :, None])[:, :, 0]
         rest_detail[~np.all(np.isfinite(rest_detail), axis=1)] = 0.0
         self._detail_ids, self._detail_values = offsets.merge(self._detail_ids, self._detail_values,
@@ -802,15 +836,15 @@ class Simulator:
             return
         if self._elements is not None:  # by the T10 field of the element that held each: no jolt
             holder = self._element_owner[self.model.vertex_leaf_tet[new]]
-            self.positions[new] = quadratic.field_at(self.model, holder, new, self.positions)
-            self.velocities[new] = quadratic.field_at(self.model, holder, new, self.velocities)
+            self._pool_x[new] = quadratic.field_at(self.model, holder, new, self._pool_x)
+            self._pool_v[new] = quadratic.field_at(self.model, holder, new, self._pool_v)
         else:
             self._place_on_edges(new)
         # a fixed vertex is held at rest whatever the front: on an edge with a free end its midpoint
         # has moved (the liver's held top, where it meets the free body)
         held = new[self.fixed[new]]
-        self.positions[held] = self.model.rest_positions[held]
-        self.velocities[held] = 0.0
+        self._pool_x[held] = self.model.rest_positions[held]
+        self._pool_v[held] = 0.0
 
     def _place_on_edges(self, new):
         """Place the linear front's new vertices (k,) at their edge midpoints, or where they left (stress offsets)."""
@@ -818,18 +852,18 @@ class Simulator:
         detail, kept = offsets.lookup(self._detail_ids, self._detail_values, new)
         back = kept & ~self.fixed[new]
         if not back.any():  # the edge ends are of coarser levels: placing in order is placing level by level
-            place_at_midpoints(self.positions, self.velocities, new, tree.vertex_parent_edge)
+            place_at_midpoints(self._pool_x, self._pool_v, new, tree.vertex_parent_edge)
         else:
             levels = tree.vertex_level[new]
             holder = self._owner[self.model.vertex_leaf_tet[new]]  # the front tet that held each one
             for lev in np.unique(levels):  # a handful of levels, not a loop per vertex
                 sel = levels == lev
-                place_at_midpoints(self.positions, self.velocities, new[sel], tree.vertex_parent_edge)
+                place_at_midpoints(self._pool_x, self._pool_v, new[sel], tree.vertex_parent_edge)
                 here = sel & back
                 if here.any():  # where the body had them when they left (switching.stress_offset)
                     h = holder[here]
-                    F = offsets.deformation_gradients(self.positions[self.model.tets[h]], self.model.Dm_inv[h])
-                    self.positions[new[here]] += np.einsum("kij,kj->ki", F, detail[here])
+                    F = offsets.deformation_gradients(self._pool_x[self.model.tets[h]], self.model.Dm_inv[h])
+                    self._pool_x[new[here]] += np.einsum("kij,kj->ki", F, detail[here])
         if kept.any():
             self._detail_ids, self._detail_values = offsets.drop(self._detail_ids, self._detail_values, new)
 
@@ -842,7 +876,7 @@ class Simulator:
         """
         self._sync_pool()
         m = self.model
-        out = self.positions.copy()
+        out = self._pool_x.copy()
         inactive = np.flatnonzero(self.layout.local_of < 0)
         if len(inactive):
             owner = self._owner[m.vertex_leaf_tet[inactive]]
@@ -850,14 +884,14 @@ class Simulator:
             X = m.rest_positions
             lam = np.einsum("kij,kj->ki", m.Dm_inv[owner], X[inactive] - X[corners[:, 0]])
             bary = np.concatenate([1.0 - lam.sum(axis=1, keepdims=True), lam], axis=1)
-            out[inactive] = np.einsum("kc,kcd->kd", bary, self.positions[corners])
+            out[inactive] = np.einsum("kc,kcd->kd", bary, self._pool_x[corners])
         return out
 
     def vertex_velocities(self):
         """Velocities (V, 3) [m/s] of the vertex pool, a copy (zero off the front)."""
         self._sync_pool()
-        out = np.zeros_like(self.velocities)
-        out[self.layout.active] = self.velocities[self.layout.active]
+        out = np.zeros_like(self._pool_v)
+        out[self.layout.active] = self._pool_v[self.layout.active]
         return out
 
     def interpolated_positions(self, tet_per_level, bary_per_level):
@@ -869,7 +903,7 @@ class Simulator:
         owner = self._owner[tet_per_level[:, -1]]
         lev = self.model.tree.tet_level[owner]
         bary = bary_per_level[np.arange(len(owner)), lev]
-        corners = self.positions[self.model.tets[owner]]
+        corners = self._pool_x[self.model.tets[owner]]
         return np.einsum("rk,rkd->rd", bary, corners)
 
     def render_positions(self):
@@ -881,7 +915,7 @@ class Simulator:
             self._render_embedding = (self.model.tets[owner], np.ascontiguousarray(bary))
         self._sync_pool()
         corners, bary = self._render_embedding
-        return np.einsum("rk,rkd->rd", bary, self.positions[corners])
+        return np.einsum("rk,rkd->rd", bary, self._pool_x[corners])
 
     def render_fields(self):
         """Per render vertex scalars for colouring: dict of (R,) arrays: youngs [Pa], level, strain."""
@@ -983,8 +1017,8 @@ class Simulator:
         self.last_stats = last
         # what runs only once the front has coarsening candidates or offset tets, which the
         # warm-up frame may not have: loaded now, not compiled inside a running frame
-        load_switching_kernels(self.model, self.positions)
-        offsets.load_kernels(self.model, self._x, self.positions)
+        load_switching_kernels(self.model, self._pool_x)
+        offsets.load_kernels(self.model, self._x, self._pool_x)
         if self._switches_on_residual:
             self.front_residual()  # the warm-up frame reads it only when switching.update_every is 1
 
@@ -992,7 +1026,8 @@ class Simulator:
     def snapshot(self):
         """Return a deep copy of the whole dynamic state (dict of arrays and scalars)."""
         self._sync_pool()
-        return {"positions": self.positions.copy(), "velocities": self.velocities.copy(),
+        return {"body": self.model.tree.content_hash, "positions": self._pool_x.copy(),
+                "velocities": self._pool_v.copy(),
                 "front_tets": self.layout.front_tets.copy(), "time": self.time, "frame": self.frame,
                 "handle_commands": {k: (f.copy(), t.copy()) for k, (f, t) in self.handle_commands.items()},
                 "pending": {k: (f.copy(), t.copy()) for k, (f, t) in self._pending.handle_forces.items()},
@@ -1003,16 +1038,51 @@ class Simulator:
                 "stress_offsets": (self._offset_ids.copy(), self._offset_values.copy()),
                 "vertex_details": (self._detail_ids.copy(), self._detail_values.copy())}
 
+    def _check_snapshot(self, snap):
+        """Raise an InputError unless ``snap`` is a :meth:`snapshot` this simulator's body can take."""
+        missing = [k for k in ("positions", "velocities", "front_tets", "time", "frame", "handle_commands",
+                               "pending", "totals", "refined_at") if not isinstance(snap, dict) or k not in snap]
+        if missing:
+            raise InputError(f"not a Simulator.snapshot() (it lacks {', '.join(missing)})")
+        body = snap.get("body")
+        if body and self.model.tree.content_hash and body != self.model.tree.content_hash:
+            raise InputError(f"the snapshot was taken on another body (tree {str(body)[:12]}, this simulator's "
+                             f"{self.model.tree.content_hash[:12]})")
+        V, T = len(self._pool_x), len(self.model.tets)
+        for key in ("positions", "velocities", "implicit_dv"):
+            if key in snap:
+                a = np.asarray(snap[key])
+                if a.shape != (V, 3) or not np.all(np.isfinite(a)):
+                    raise InputError(f"snapshot {key}: a finite ({V}, 3) array is what this body takes, got "
+                                     f"shape {a.shape}: a snapshot of another body")
+        if np.shape(snap["refined_at"]) != (T,):
+            raise InputError(f"snapshot refined_at: ({T},) for this body's {T} tets, "
+                             f"got {np.shape(snap['refined_at'])}")
+        for name, ids in snap.get("runtime_handles", {}).items():
+            ids = np.asarray(ids)
+            if len(ids) and (ids.min() < 0 or ids.max() >= V):
+                raise InputError(f"snapshot handle '{name}': vertex ids outside this body's [0, {V})")
+        known = set(self._scene_handles) | set(snap.get("runtime_handles", {}))
+        unknown = sorted(set(snap["handle_commands"]) - known)
+        if unknown:
+            raise InputError(f"snapshot commands handles this body does not have: {', '.join(unknown)}")
+        self._checked_front(snap["front_tets"])
+
     def _pool_dv(self):
         """Return the implicit warm start (V, 3) [m/s] over the pool (zero off the front)."""
-        out = np.zeros_like(self.positions)
+        out = np.zeros_like(self._pool_x)
         out[self.layout.active] = self._dv
         return out
 
     def restore(self, snap):
-        """Reinstate a state taken by :meth:`snapshot`; stepping on gives the same results."""
-        self.positions = snap["positions"].copy()
-        self.velocities = snap["velocities"].copy()
+        """Reinstate a state taken by :meth:`snapshot`; stepping on gives the same results.
+
+        A snapshot of another body, or not a snapshot at all, is an InputError that leaves this
+        simulator as it was.
+        """
+        self._check_snapshot(snap)
+        self._pool_x = snap["positions"].copy()
+        self._pool_v = snap["velocities"].copy()
         self.time = float(snap["time"])
         self.frame = int(snap["frame"])
         self.handle_commands = {k: (f.copy(), t.copy()) for k, (f, t) in snap["handle_commands"].items()}
@@ -1021,7 +1091,7 @@ class Simulator:
         self._refined_at = snap["refined_at"].copy()
         self.handle_masks = {k: m for k, m in self.handle_masks.items() if k in self._scene_handles}
         for name, ids in snap.get("runtime_handles", {}).items():
-            mask = np.zeros(len(self.positions), dtype=bool)
+            mask = np.zeros(len(self._pool_x), dtype=bool)
             mask[ids] = True
             self.handle_masks[name] = mask
         ids, values = snap.get("stress_offsets", (np.zeros(0, dtype=np.int32), np.zeros((0, 12))))
