@@ -260,3 +260,62 @@ def test_restore_refuses_another_bodys_snapshot_and_keeps_its_own_state(tree_l1)
         twin.step(1 / 60)
     assert np.array_equal(sim.vertex_positions(), twin.vertex_positions())
     sim.restore(snapshot_from_bytes(snapshot_to_bytes(own)))  # its own state still restores
+
+
+def test_a_frame_in_calls_of_bounded_length_gives_the_same_bits(tree_l1, monkeypatch):
+    from tet_adaptive_ros.sim import simulator
+
+    def run():
+        sim = _sim(tree_l1, gravity=[0, 0, -9.81])
+        sim.set_handle_force("tip", force=[0, 0, -3.0])
+        for _ in range(6):
+            st = sim.step(1 / 60)
+        return sim, st
+
+    ref, st_ref = run()
+    assert len(st_ref.tets_per_rate) > 1 and st_ref.substeps > 16  # multi-rate, many periods a frame
+    monkeypatch.setattr(simulator, "MAX_CALL_SUBSTEPS", 8)  # every frame in calls of a period or two
+    sliced, st = run()
+    assert np.array_equal(sliced.vertex_positions(), ref.vertex_positions())
+    assert st.substeps == st_ref.substeps and st.tet_updates == st_ref.tet_updates
+
+
+def test_a_stiff_body_is_named_before_it_moves_and_warms_up_in_a_short_frame():
+    # steel-like: E 2e11 Pa with the default Kelvin-Voigt damping takes ~1e8 substeps a frame
+    stiff = box_tree(cells=(2, 1, 1), levels=0, youngs=2e11, size=(0.1, 0.02, 0.02))
+    sim = Simulator(stiff, {"mode": "adaptive", "fixed": WALL})
+    n_frame = sim.fine_substeps(1 / 60)
+    assert n_frame > 1e6
+    frames = []
+    step = sim.step
+    sim.step = lambda dt: frames.append(dt) or step(dt)
+    said = []
+    sim.warm_up(log=said.append)
+    assert any(f"takes {n_frame} substeps" in m and "Kelvin-Voigt" in m and "implicit" in m for m in said)
+    assert len(frames) == 1 and sim.fine_substeps(frames[0]) <= 1 << 16
+    assert sim.time == 0.0 and np.array_equal(sim.vertex_positions(), stiff.rest_positions)
+    quiet = []
+    Simulator(box_tree(cells=(2, 1, 1), levels=0), {"fixed": WALL}).warm_up(log=quiet.append)  # soft: nothing said
+    assert not any("substeps" in m for m in quiet)
+
+
+@pytest.mark.parametrize("cfg, message", [
+    ({"fixed": [{"name": "wall", "shape": "box", "min": [2, 2, 2], "max": [3, 3, 3]}]},
+     "simulation.fixed region 'wall' holds no vertex"),
+    ({"fixed": WALL + [{"shape": "sphere", "center": [5, 5, 5], "radius": 0.1}]},
+     "simulation.fixed region 'fixed1' holds no vertex"),
+    ({"fixed": WALL, "ground": {"z": 0.05}}, "above the body's lowest rest point"),
+])
+def test_scene_settings_that_cannot_act_are_refused(tree_l1, cfg, message):
+    # an empty fixed region was accepted (a warning then said there was none); a plane above the
+    # body started it inside the ground: a guard event every frame
+    with pytest.raises(InputError, match=message):
+        Simulator(tree_l1, cfg)
+    Simulator(tree_l1, {"fixed": WALL, "ground": {"z": 0.0}})  # the plane at the lowest point is fine
+
+
+def test_add_handle_refuses_fractional_vertex_ids(tree_l1):
+    sim = _sim(tree_l1)
+    with pytest.raises(InputError, match="vertex ids must be integers"):  # 1.7 became vertex 1
+        sim.add_handle("poke", vertices=[1.7])
+    sim.add_handle("poke", vertices=np.array([1, 2], dtype=np.int32))

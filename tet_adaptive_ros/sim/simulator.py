@@ -62,6 +62,15 @@ class _Pending:
     handle_forces: dict = field(default_factory=dict)  # name -> (force (3,), torque (3,))
 
 
+#: most fine substeps in one kernel call: a call's schedule and peak-strain rows take ~100 B a
+#: substep, and a stiff body's frame can take 10^8 substeps (steel with the default Kelvin-Voigt
+#: damping: 238M), which as one call grew the process by gigabytes and held off Ctrl-C until it
+#: ended. Slices start on steps of the slowest class, so the bits are those of one call.
+MAX_CALL_SUBSTEPS = 1 << 16
+#: a frame taking more fine substeps than this is named, with why and what helps, before the body moves
+STIFF_FRAME_SUBSTEPS = 20000
+
+
 def _read_only(a):
     """Return a read-only view of ``a``: what a property hands out of state the simulator owns."""
     view = a.view()
@@ -97,6 +106,12 @@ class Simulator:
         self._elements = None
         self._element_tables = quadratic.ElementTables(self.model) if cfg.element == "quadratic" else None
         self.fixed = fixed_mask(m.rest_positions, cfg.fixed)
+        lo, hi = m.rest_positions.min(0), m.rest_positions.max(0)
+        bounds = f"the body's bounds {lo.round(4).tolist()} .. {hi.round(4).tolist()}"
+        for spec in cfg.fixed:  # as for handles: an empty one is a mistake, not a choice
+            if not spec.select(m.rest_positions).any():
+                raise InputError(f"simulation.fixed region '{spec.name}' holds no vertex of the body (check it "
+                                 f"against {bounds})")
         self.handle_masks = {h.name: h.select(m.rest_positions) for h in cfg.handles}
         for name, mask in self.handle_masks.items():
             if not mask.any():
@@ -104,6 +119,11 @@ class Simulator:
                                  f"against the body's bounds {m.rest_positions.min(0).round(4).tolist()} .. "
                                  f"{m.rest_positions.max(0).round(4).tolist()})")
         self.ground_z = (float(m.rest_positions[:, 2].min()) if cfg.ground_z is None else cfg.ground_z)
+        if cfg.ground_enabled and self.ground_z > lo[2] + 0.01 * max(hi[2] - lo[2], 1e-9):
+            # the body would start inside the plane: every frame's contact then tore it (a guard event each)
+            raise InputError(f"simulation.ground.z {self.ground_z:g} m is above the body's lowest rest point "
+                             f"{lo[2]:.4g} m ({bounds}): the body would start inside the ground; lower it, or "
+                             f"z: auto puts the plane at the body's lowest point")
         self._pool_x = m.rest_positions.copy()
         self._pool_v = np.zeros_like(self._pool_x)
         self.time = 0.0
@@ -293,7 +313,10 @@ class Simulator:
         if (vertices is None) == (region is None):
             raise InputError(f"handle {name!r}: give vertices or a region, not both or neither")
         if vertices is not None:
-            vertices = np.asarray(vertices, dtype=np.int64).reshape(-1)
+            given = np.asarray(vertices).reshape(-1)
+            if len(given) and not np.issubdtype(given.dtype, np.integer):  # 1.7 was taken as vertex 1
+                raise InputError(f"handle {name!r}: vertex ids must be integers, got {given.dtype}")
+            vertices = given.astype(np.int64)
         mask = RegionSpec(name=name, region=region, vertices=vertices).select(self.model.rest_positions)
         if not mask.any():
             raise InputError(f"handle {name!r} holds no vertex of the body")
@@ -613,7 +636,15 @@ class Simulator:
                 n, threads = part
                 numba.set_num_threads(threads)
                 t0 = time.perf_counter()
-                k, u = call(n, threads)
+                k = u = 0
+                longest = max(period, MAX_CALL_SUBSTEPS // period * period)
+                while k < n:  # a long slice in calls of bounded memory, signals handled between them
+                    want = min(longest, n - k)
+                    kk, uu = call(want, threads)
+                    k += kk
+                    u += uu
+                    if kk < want:
+                        break
                 elapsed = time.perf_counter() - t0
                 policy.record(threads, elapsed, u)
                 done += k
@@ -1010,9 +1041,15 @@ class Simulator:
             # refinement into that level would otherwise spend inside a frame
             for level in range(self.model.n_levels - 1):
                 self._element_tables.table(level)
+        frame_dt = 1.0 / self.config.frame_rate
+        n_frame = self.fine_substeps(frame_dt) if self.config.integrator == "explicit" else 0
+        if notice is not None and n_frame > STIFF_FRAME_SUBSTEPS:
+            notice(self._stiff_step_notice(frame_dt, n_frame))
         snap = self.snapshot()
         last = self.last_stats
-        self.step(1.0 / self.config.frame_rate)
+        # a few of its slowest steps load every kernel as well as a whole frame: a stiff body's
+        # frame can take minutes
+        self.step(min(frame_dt, frame_dt * MAX_CALL_SUBSTEPS / max(n_frame, 1)))
         self.restore(snap)
         self.last_stats = last
         # what runs only once the front has coarsening candidates or offset tets, which the
@@ -1021,6 +1058,23 @@ class Simulator:
         offsets.load_kernels(self.model, self._x, self._pool_x)
         if self._switches_on_residual:
             self.front_residual()  # the warm-up frame reads it only when switching.update_every is 1
+
+    def _stiff_step_notice(self, frame_dt, n_frame):
+        """Say why a frame of ``frame_dt`` s takes ``n_frame`` fine substeps, what it costs and what helps."""
+        cfg = self.config
+        if self._elements is not None:
+            damped, undamped = (float(np.min(quadratic.stable_steps(self._element_omega, beta, cfg.cfl)))
+                                for beta in (cfg.kelvin_voigt, 0.0))
+        else:
+            damped, undamped = (float(np.min(stable_steps(self.model, self.layout.front_tets, beta, cfg.cfl)))
+                                for beta in (cfg.kelvin_voigt, 0.0))
+        cost = n_frame / frame_dt * len(self.stepped_tets) * 20e-9  # ~20 ns a tet update on one core
+        why = (f"Kelvin-Voigt damping of {cfg.kelvin_voigt:g} s shortens the stiffest tet's stable step "
+               f"{undamped / damped:.3g}x, to {damped:.3g} s (simulation.damping.kelvin_voigt: less lengthens it)"
+               if undamped > 1.5 * damped else f"the stiffest tet's stable step is {damped:.3g} s")
+        return (f"a frame of {1e3 * frame_dt:.4g} ms takes {n_frame} substeps: {why}; a simulated second costs "
+                f"roughly {cost:.3g} s of computing; a stiff body steps at any step length with the implicit "
+                f"integrator (simulation.integrator: implicit)")
 
     # ------------------------------------------------------------------ snapshot / restore
     def snapshot(self):
