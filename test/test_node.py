@@ -180,6 +180,18 @@ class Client:
             time.sleep(0.01)
         return fut.result().results[0]
 
+    def get_parameter(self, name, timeout=10.0):
+        from rcl_interfaces.srv import GetParameters
+        from rclpy.parameter import parameter_value_to_python
+
+        cli = self.node.create_client(GetParameters, NODE + "/get_parameters")
+        assert cli.wait_for_service(timeout_sec=timeout)
+        fut = cli.call_async(GetParameters.Request(names=[name]))
+        t0 = time.monotonic()
+        while not fut.done() and time.monotonic() - t0 < timeout:
+            time.sleep(0.01)
+        return parameter_value_to_python(fut.result().values[0])
+
     def close(self):
         self.executor.shutdown()
         self.node.destroy_node()
@@ -677,12 +689,14 @@ def test_record_service_writes_a_recording_rosbags_reads(node):
     proc, client = node
     res = client.call("record", True)
     assert res.success, res.message
+    assert client.get_parameter("record") is True  # the parameter says what the node does
     path = Path(res.message.split("recording to ", 1)[1])
     assert not path.is_absolute() or path.parent.exists()
     client.wrench("tip", force=(0.0, 2.0, 0.0))
     _wait_sim(client, 1.5)
     res = client.call("record", False)
     assert res.success and "stopped" in res.message
+    assert client.get_parameter("record") is False  # it read True after ~/record false
     if not path.is_absolute():
         path = proc.log.parent / path
     counts, mesh = _read_with_rosbags(path)
@@ -722,6 +736,11 @@ def test_node_recording_replays_within_tolerance(ros_env, sim_node_exe, tet_adap
     assert code == 0, log
     counts, _ = _read_with_rosbags(out)
     assert counts[NODE + "/wrench"] >= 10 and counts[NODE + "/command_log"] >= 10
+    from mcap.reader import make_reader
+
+    with open(out, "rb") as f:  # a recording made with the node holds every frame from its first
+        first = min(m.log_time for _, _, m in make_reader(f).iter_messages(topics=[NODE + "/front_stats"]))
+    assert first <= 1e9 / 60 + 1e3, first  # frame 1's statistics, at t = 1/60 s (it began at frame 5-7)
     r = subprocess.run([tet_adaptive_exe, "replay", str(out), "--check"], capture_output=True, text=True,
                        timeout=600)
     assert r.returncode == 0, r.stdout + r.stderr

@@ -131,12 +131,22 @@ class NodeRecording:
             self._failed_cb(f"recording stopped: {type(exc).__name__}: {exc}")
             self.recorder.close()
 
-    def _after_frame(self, stats, events):
+    def start(self):
+        """Take the simulator's state now as the recording's starting point (idempotent).
+
+        Call it while the simulation thread is not stepping: a recording made with the node
+        starts so before its first frame, at t = 0, and holds every frame. Otherwise the first
+        frame boundary after the recording was made starts it (:meth:`after_frame`).
+        """
         if self.outputs is None:
-            # start here: the state now is what replay restores; this frame's events are in it
+            # the state now is what replay restores; the events of a boundary that starts it are in it
             self._start()
             self._last_frame = self.sim.frame
             self._last_time_ns = time_to_ns(self.sim.time)
+
+    def _after_frame(self, stats, events):
+        if self.outputs is None:
+            self.start()
             return
         frame = int(stats.frame) - 1
         control = self._control_events(frame)

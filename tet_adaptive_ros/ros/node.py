@@ -37,6 +37,7 @@ from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.clock import Clock as RclClock
 from rclpy.clock import ClockType
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
 from rosgraph_msgs.msg import Clock
@@ -161,9 +162,12 @@ class SimNode(Node):
         self._make_timers()
         self.create_timer(1.0, self._publish_diagnostics, clock=self.wall_clock)
         self.recorder = None
-        self.runner.start()
         if self.params["record"]:
+            # before the simulation thread starts: the recording holds every frame from t = 0 (made
+            # after it, it started at whichever of frames 5-7 the thread had reached)
             self._start_recording()
+            self.recorder.start()
+        self.runner.start()
         self.startup_s = time.perf_counter() - t_start
         kind = "quadratic " if self.sim.quadratic_elements is not None else ""
         log.info(f"tet_adaptive_ros {__version__}: {len(self.sim.stepped_tets)} {kind}front tets, handles "
@@ -294,11 +298,17 @@ class SimNode(Node):
         try:
             if request.data:
                 path = self._start_recording()
-                return self._answer(response, (True, f"recording to {path}"))
-            path = self._stop_recording()
-            return self._answer(response, (True, f"recording stopped: {path}" if path else "was not recording"))
+                answer = (True, f"recording to {path}")
+            else:
+                path = self._stop_recording()
+                answer = (True, f"recording stopped: {path}" if path else "was not recording")
         except TetAdaptiveError as exc:
             return self._answer(response, (False, str(exc)))
+        if self.params["record"] != bool(request.data):
+            # the parameter says what the node does (it read True after ~/record false); applying it
+            # again finds the recording already as asked
+            self.set_parameters([Parameter("record", Parameter.Type.BOOL, bool(request.data))])
+        return self._answer(response, answer)
 
     # ------------------------------------------------------------------ recording
     def _start_recording(self):
