@@ -448,6 +448,31 @@ def test_bad_commands_are_rejected_and_counted(node, send, reason):
     client.wait_for("mesh", after=time.monotonic())
 
 
+def test_rejections_are_logged_once_a_second_for_each_kind(node):
+    # throttled per call site, a flood of one kind of mistake hid every other kind in the log
+    proc, client = node
+    kinds = {"unknown_handle": lambda: client.wrench("no_such_handle_2", force=(0, 0, 1)),
+             "not_finite": lambda: client.wrench("tip", force=(float("nan"), 0, 0)),
+             "force_limit": lambda: client.wrench("tip", force=(0, 0, 2e6))}
+    client.wait_for("front_stats")
+    time.sleep(1.1)  # the throttle of rejections an earlier test caused has run out
+    before = {k: _rejected(client, k) for k in kinds}
+    start = len(proc.log.read_text())
+    for _ in range(4):
+        for send in kinds.values():
+            send()
+        time.sleep(0.02)
+    t0 = time.monotonic()
+    while any(_rejected(client, k) < before[k] + 4 for k in kinds) and time.monotonic() - t0 < 5.0:
+        time.sleep(0.05)
+    time.sleep(0.3)  # the log line of the last frame
+    log = proc.log.read_text()[start:]
+    for k in kinds:
+        assert _rejected(client, k) == before[k] + 4
+        lines = [ln for ln in log.splitlines() if f"({k})" in ln]
+        assert 1 <= len(lines) <= 2, (k, lines)  # one a second for each kind, however many came
+
+
 def test_parameters_out_of_range_or_fixed_are_rejected_and_runtime_ones_apply(node):
     proc, client = node
     res = client.set_parameter("publish_rate_hz", 1e6)

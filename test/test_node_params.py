@@ -42,6 +42,8 @@ def test_check_rejects_with_reasons():
     assert "integer" in BY_NAME["numba_threads"].check(True)
     defaults = {p.name: p.default for p in PARAMETERS}
     assert check_change(defaults, {"T3": 0.2}) is None
+    assert check_change(defaults, {"T3": -1.0}) is None
+    assert "must be -1 (the body's own)" in check_change(defaults, {"T3": -0.5})  # it read as the body's own
     assert "restart the node" in check_change(defaults, {"tree_file": "other.npz"})
     assert check_change(defaults, {"tree_file": ""}) is None  # unchanged is fine
 

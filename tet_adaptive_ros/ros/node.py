@@ -20,6 +20,7 @@ points costs ~80 ms to build in Python, the bytes ~1 ms.
 
 from __future__ import annotations
 
+import math
 import os
 import signal
 import sys
@@ -121,6 +122,7 @@ class SimNode(Node):
         except InputError as exc:
             raise InputError(f"parameter {exc}") from None
         self.node_counts = {r: 0 for r in _NODE_REASONS}
+        self._rejection_log = {}  # (kind, reason) -> (monotonic s of its last log line, rejections held since)
         log = self.get_logger()
         body = resolve_body(self.params["tree_file"], self.params["scene_file"], self.params["mesh"],
                             log=log.info)
@@ -259,9 +261,20 @@ class SimNode(Node):
 
     def _on_events(self, events):
         log = self.get_logger()
+        now = time.monotonic()
         for ev in events:
-            if not ev.accepted:
-                log.warning(f"rejected {ev.kind} ({ev.reason}): {ev.message}", throttle_duration_sec=1.0)
+            if ev.accepted:
+                continue
+            # throttled per kind and reason, not per call site: a flood of one kind of mistake hid
+            # every other kind (ten rejections of five kinds in a second gave one line)
+            key = (ev.kind, ev.reason)
+            last, held = self._rejection_log.get(key, (-math.inf, 0))
+            if now - last < _REJECTION_LOG_PERIOD_S:
+                self._rejection_log[key] = (last, held + 1)
+                continue
+            more = f" (and {held} more like it since the last such line)" if held else ""
+            log.warning(f"rejected {ev.kind} ({ev.reason}): {ev.message}{more}")
+            self._rejection_log[key] = (now, 0)
 
     # ------------------------------------------------------------------ inputs
     def _submit(self, kind, *args):
@@ -401,6 +414,9 @@ def _parameter_overrides(node):
     """Return the names of the parameter overrides given to ``node`` (``-p``, ``--params-file``)."""
     return list(getattr(node, "_parameter_overrides", {}) or {})  # rclpy keeps them here; no public accessor
 
+
+# a kind of rejected command is logged at most once per this many seconds [s] (each kind on its own)
+_REJECTION_LOG_PERIOD_S = 1.0
 
 # the executor's wait returns at least this often [s], so that a signal is handled even if no
 # callback is due (Python runs its signal handlers between bytecodes, not inside rcl_wait)

@@ -76,6 +76,13 @@ class NodeParams(Strict):
     record_tree: Flag = Field(True, description="attach the tree file to a recording (replay needs no other file); "
                                                 "false records only its content hash", runtime=True)
 
+    @pd.validator("T3")
+    def _own_or_threshold(cls, value):  # noqa: N805 (pydantic passes the class)
+        # the range [-1, 100] is what a ROS descriptor can say; between -1 and 0 is neither meaning
+        if value < 0.0 and value != -1.0:
+            raise ValueError("must be -1 (the body's own) or a threshold in [0, 100]")
+        return value
+
 
 def parameter_table(model=NodeParams):
     """List the parameters for ROS parameter descriptors, in declaration order.
