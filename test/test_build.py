@@ -185,3 +185,39 @@ def test_box_scene_is_the_paper_cantilever():
     assert cfg.body == BoxBody(size=(0.4, 0.1, 0.1), cells=(16, 4, 4), origin=(0.0, 0.0, 0.0))
     assert cfg.levels == 2 and cfg.stiffness["youngs"] == 1e6
     assert cfg.simulation["gravity"] == [0.0, 0.0, -9.81]
+
+
+def _box_obj(path, size):
+    """Write a closed, outward-wound box surface of ``size`` (m) as OBJ."""
+    from tet_adaptive_ros.mesh.box import box_tets
+    from tet_adaptive_ros.mesh.topology import surface_from_tets
+    from tet_adaptive_ros.mesh.transform import orient_tets
+
+    v, t = orient_tets(*box_tets(size=size, cells=(1, 1, 1)))
+    sv, sf, _ = surface_from_tets(v, t)
+    path.write_text("".join(f"v {x:.17g} {y:.17g} {z:.17g}\n" for x, y, z in sv) + "".join(
+        f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in sf))
+    return path
+
+
+def test_a_thin_mesh_voxelised_far_bigger_than_itself_is_warned_about(tmp_path):
+    """A 4 mm plate at 8 cells is a body 8x its volume: say so, with both volumes and the --cells that fixes it."""
+    from tet_adaptive_ros.mesh.voxel import COVER_WARN_RATIO
+
+    plate = _box_obj(tmp_path / "plate.obj", (0.2, 0.2, 0.004))
+    said = []
+    _, summary = build_tree(scene_from_dict({"body": {"kind": "mesh", "path": str(plate)}, "levels": 0}),
+                            progress=False, warn=said.append)
+    assert summary["cover_ratio"] > COVER_WARN_RATIO and summary["surface_volume_m3"] == pytest.approx(1.6e-4)
+    assert len(said) == 1 and summary["warnings"] == said
+    assert f"is {summary['cover_ratio']:.1f}x the mesh's volume" in said[0]
+    assert "0.00016 m^3 enclosed" in said[0] and "thinnest extent 0.004 m" in said[0]
+    assert "use --cells 150" in said[0], said[0]
+    from tet_adaptive_ros.cli import format_summary
+    assert f"({summary['cover_ratio']:.2f}x the render surface's 0.00016)" in format_summary(summary)
+    # the same mesh thick enough: no warning, a ratio near 1
+    cube = _box_obj(tmp_path / "cube.obj", (0.2, 0.2, 0.2))
+    said.clear()
+    _, summary = build_tree(scene_from_dict({"body": {"kind": "mesh", "path": str(cube)}, "levels": 0}),
+                            progress=False, warn=said.append)
+    assert said == [] and summary["warnings"] == [] and 1.0 <= summary["cover_ratio"] < 1.6

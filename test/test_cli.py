@@ -482,3 +482,124 @@ def test_demo_into_a_folder_the_system_refuses_is_one_line(tet_adaptive_exe):
                        timeout=120)
     assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
     assert r.stderr.strip().splitlines()[-1].startswith("tet-adaptive: error: cannot create the demo folder")
+
+
+# ------------------------------------------------- outputs that are not regular files
+
+def _special_outputs(tmp_path):
+    """Return {kind: path}: a FIFO, and a device node (a copy of /dev/null's) where mknod is allowed."""
+    made = {"FIFO (named pipe)": tmp_path / "fifo"}
+    os.mkfifo(made["FIFO (named pipe)"])
+    try:
+        os.mknod(tmp_path / "nulldev", 0o666 | __import__("stat").S_IFCHR, os.makedev(1, 3))
+        made["character device"] = tmp_path / "nulldev"
+    except (OSError, AttributeError):  # not root, or no mknod: the FIFO case still runs
+        pass
+    return made
+
+
+@pytest.mark.parametrize("args", [
+    ["build", "--box", "--box-cells", 2, 1, 1, "--levels", 0, "--no-progress", "--out", "{out}"],
+    ["recover", "{rec}", "{out}"],
+    ["run", "{tree}", "--duration", 0.1, "--json", "{out}"],
+    ["run", "{tree}", "--duration", 0.1, "--record", "{out}"],
+    ["report", "{rec}", "--out", "{dir}"],
+])
+def test_an_output_that_is_a_fifo_or_a_device_is_refused(tet_adaptive_exe, box_tree, recording, tmp_path, args):
+    """An existing device node or FIFO is never replaced by a regular file (as root: /dev/null)."""
+    for kind, special in _special_outputs(tmp_path).items():
+        folder = tmp_path / f"rep_{special.name}"
+        folder.mkdir()
+        if "{dir}" in args:  # report writes report.png into its folder: that one is the FIFO or device
+            os.rename(special, folder / "report.png")
+            special = folder / "report.png"
+        subs = {"{out}": special, "{rec}": recording, "{tree}": box_tree[0], "{dir}": folder}
+        proc = subprocess.run([tet_adaptive_exe, *(str(subs.get(a, a)) for a in args)], capture_output=True,
+                              text=True, timeout=60)
+        assert_clean_error(proc, 2, f"{special}: it is a {kind}, not a regular file")
+        assert len(proc.stderr.splitlines()) == 1, proc.stderr
+        mode = os.stat(special).st_mode
+        assert not __import__("stat").S_ISREG(mode)  # still the FIFO or the device node
+        assert not list(special.parent.glob("*.part")) and not list(special.parent.glob(".*.part"))
+
+
+# ------------------------------------------------------------------- a full disk
+
+#: run the CLI with a file size limit: a write past it fails as on a full disk (EFBIG, not ENOSPC)
+SIZE_LIMITED = r"""
+import resource, signal, sys
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+limit = int(sys.argv.pop(1))
+resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+from tet_adaptive_ros.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def _size_limited(limit, *args, **kw):
+    import sys
+    return subprocess.run([sys.executable, "-c", SIZE_LIMITED, str(limit), *map(str, args)], capture_output=True,
+                          text=True, timeout=300, **kw)
+
+
+def test_run_json_onto_a_full_disk_is_one_line_and_leaves_nothing(box_tree, tmp_path):
+    out = tmp_path / "run.json"
+    proc = _size_limited(2000, "run", box_tree[0], "--duration", 0.5, "--json", out, "--no-progress")
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
+    assert proc.stderr.splitlines()[-1] == f"tet-adaptive: error: cannot write {out}: File too large", proc.stderr
+    assert list(tmp_path.iterdir()) == []  # no half-written JSON, no .part
+
+
+def test_report_figures_onto_a_full_disk_are_one_line(recording, tmp_path):
+    proc = _size_limited(5000, "report", recording, "--out", tmp_path / "rep")
+    assert_clean_error(proc, 1, f"cannot write {tmp_path / 'rep' / 'report.png'}: File too large")
+    assert list((tmp_path / "rep").iterdir()) == []  # no truncated PNG
+
+
+def test_recover_onto_a_full_disk_is_one_line(recording, tmp_path):
+    out = tmp_path / "fixed.mcap"
+    proc = _size_limited(2000, "recover", recording, out)
+    assert_clean_error(proc, 2, f"cannot write {out}: File too large")
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.skipif(not os.path.exists("/dev/full"), reason="no /dev/full")
+@pytest.mark.parametrize("args", [["info", "{tree}", "--json"], ["info", "{tree}"], ["report", "{rec}", "--json"]])
+def test_stdout_onto_a_full_disk_is_one_line(tet_adaptive_exe, box_tree, recording, tmp_path, args):
+    """Redirected to /dev/full (only opened for writing, never replaced), stdout fails on one line, exit 1."""
+    subs = {"{tree}": box_tree[0], "{rec}": recording}
+    args = [str(subs.get(a, a)) for a in args] + (["--out", str(tmp_path / "rep")] if args[0] == "report" else [])
+    with open("/dev/full", "w") as full:
+        proc = subprocess.run([tet_adaptive_exe, *args], stdout=full, stderr=subprocess.PIPE, text=True, timeout=120)
+    assert proc.returncode == 1, proc.stderr
+    assert proc.stderr == "tet-adaptive: error: cannot write the standard output: No space left on device\n"
+
+
+# ------------------------------------------------------------------ strict JSON
+
+def test_json_written_is_strict_with_nan_and_inf(tmp_path):
+    """NaN/inf (a guard event's max strain) are written as null: JSON.parse and jq accept the file."""
+    from tet_adaptive_ros.cli import write_json
+    from tet_adaptive_ros.schema.files import json_text
+
+    data = {"max_strain": float("nan"), "peak": [np.float64("inf"), 1.5], "arr": np.array([np.nan, 2.0])}
+    write_json(tmp_path / "x.json", data)
+
+    def refuse(c):
+        raise ValueError(c)
+    for text in ((tmp_path / "x.json").read_text(), json_text(data)):
+        assert json.loads(text, parse_constant=refuse) == {"max_strain": None, "peak": [None, 1.5],
+                                                           "arr": [None, 2.0]}
+
+
+def test_an_all_nan_second_aggregates_without_a_numpy_warning():
+    import warnings
+
+    from tet_adaptive_ros.runner import aggregate_second
+
+    frames = [dict(_frame(t / 30), max_strain=float("nan")) for t in range(1, 4)]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        agg = aggregate_second(frames)
+    assert np.isnan(agg["max_strain"])
+    assert aggregate_second([_frame(0.1), dict(_frame(0.2), max_strain=float("nan"))])["max_strain"] == 0.01

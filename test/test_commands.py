@@ -34,3 +34,41 @@ def test_active_pokes_sum_to_at_most_max_force_n(body):
     proc.before_frame()
     assert not any(name.startswith("poke/") for name in sim.handle_names)
     assert proc.poke("world", point).accepted
+
+
+@pytest.mark.parametrize("entry, fragment", [
+    ({"at": True, "poke": {"point": [0, 0, 0]}}, "commands[0].at must be a number >= 0 (s), got True"),
+    ({"at": "1", "poke": {"point": [0, 0, 0]}}, "commands[0].at must be a number >= 0 (s), got '1'"),
+    ({"at": 0.1, "wrench": {"handle": "tip", "force": [True, False, True]}},
+     "commands[0].wrench.force must be three numbers, got [True, False, True]"),
+    ({"at": 0.1, "wrench": {"handle": "tip", "force": ["1", "2", "3"]}},
+     "commands[0].wrench.force must be three numbers, got ['1', '2', '3']"),
+    ({"at": 0.1, "poke": {"point": "000"}}, "commands[0].poke.point must be three numbers, got '000'"),
+])
+def test_commands_file_refuses_bools_and_text_as_numbers(entry, fragment):
+    """As the scene schema does: YAML true is no number, nor "1" (they were read as 1)."""
+    from tet_adaptive_ros.commands import parse_commands
+    from tet_adaptive_ros.errors import InputError
+
+    with pytest.raises(InputError) as err:
+        parse_commands({"commands": [entry]}, where="c.yaml")
+    assert str(err.value) == f"c.yaml: {fragment}"
+    # a NaN force still parses: the command is rejected when it acts (not_finite), as the node does
+    assert parse_commands([{"at": 0, "wrench": {"handle": "tip", "force": [float("nan"), 0, 0]}}]).commands
+
+
+def test_commands_after_the_run_end_are_warned_about(body, capsys):
+    """A command past --duration was dropped without a word ('accepted 3, rejected 3' of 7)."""
+    from tet_adaptive_ros.commands import parse_commands
+    from tet_adaptive_ros.session import run_session
+    from tet_adaptive_ros.session_cli import warn_not_applied
+
+    script = parse_commands([{"at": 0.0, "wrench": {"handle": "tip", "force": [0, 0, -1]}},
+                             {"at": 0.5, "wrench": {"handle": "tip", "force": [0, 0, 0]}},
+                             {"at": 99, "poke": {"point": [0, 0, 0]}}])
+    sim = Simulator(body.tree, sim_config_from_dict(body.simulation))
+    summary = run_session(sim, 0.2, script, frame_rate=30)
+    assert summary.commands.get("accepted") == 1 and [c.time for c in summary.not_applied] == [0.5, 99]
+    warn_not_applied(summary, 0.2)
+    assert capsys.readouterr().err == ("tet-adaptive: warning: 2 scripted commands (from t=0.5 s) come after the "
+                                       "run's end at 0.2 s and were not applied: a longer --duration runs them\n")

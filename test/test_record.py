@@ -549,6 +549,32 @@ def test_disk_full_stops_recording_but_not_the_simulation(tree_file, tmp_path):
                        env=ENV, timeout=300)
     assert "recording stopped" in p.stderr and "Traceback" not in p.stderr, p.stderr
     assert "simulated 3.00 s" in p.stdout and p.returncode == 2
+    # not a count of messages handed to a writer that could not write them: what to do instead
+    assert "recorded " not in p.stdout, p.stdout
+    assert (f"tet-adaptive: error: cannot write the recording {out}: File too large; recording stopped, {out} is "
+            f"incomplete: run `tet-adaptive recover {out} FIXED.mcap`") in p.stderr, p.stderr
+
+
+def test_a_recording_path_that_is_a_fifo_is_refused(session, tmp_path):
+    """Opening a FIFO for writing would block until a reader came; recover's rename would replace it."""
+    import threading
+
+    os.mkfifo(tmp_path / "fifo")
+    said = []
+
+    def open_it():  # in a thread: opening the FIFO for writing (as it was) blocks until a reader comes
+        try:
+            SessionRecorder(tmp_path / "fifo")
+        except RecordingError as exc:
+            said.append(str(exc))
+    opener = threading.Thread(target=open_it, daemon=True)
+    opener.start()
+    opener.join(30)
+    assert not opener.is_alive(), "SessionRecorder blocked on the FIFO"
+    assert len(said) == 1 and "it is a FIFO" in said[0]
+    with pytest.raises(RecordingError, match="it is a FIFO"):
+        recover(session[0], tmp_path / "fifo")
+    assert [p.name for p in tmp_path.iterdir()] == ["fifo"] and not (tmp_path / "fifo").is_file()
 
 
 def test_memory_stays_bounded_while_recording(tmp_path):

@@ -651,3 +651,14 @@ def test_damaged_voxel_stiffness_files_are_one_line_errors(tmp_path):
         np.lib.format.write_array_header_1_0(fh, {"descr": "<f8", "fortran_order": False, "shape": (512, 512, 512)})
     with pytest.raises(InputError, match="has 134217728 cells; 1..16777216 are read"):
         stiffness_from_dict({"kind": "voxel", "file": str(big), "bounds": [[0, 0, 0], [1, 1, 1]]})
+
+
+def test_check_of_a_scene_whose_mesh_does_not_exist_is_an_error_as_build_gives(tmp_path):
+    """A scene with a missing mesh was a 'valid scene' to schema --check (exit 0); build refused it."""
+    scenes = Path(__file__).resolve().parents[1] / "config" / "scenes"
+    missing = tmp_path / "nonexistent.obj"
+    for args in (("schema", "--check", scenes / "bunny.yaml", "--mesh", missing),
+                 ("build", scenes / "bunny.yaml", "--mesh", missing, "--out", tmp_path / "x.npz", "--no-progress")):
+        code, out, err = cli(*args)
+        assert_one_line_error(code, err, 2, f"{missing}: no such mesh file")
+        assert out == ""

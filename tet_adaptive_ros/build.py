@@ -49,6 +49,18 @@ MIN_DIHEDRAL_DEG = 10.0
 
 # ----------------------------------------------------------------------------- base tets
 
+def mesh_path(body):
+    """Return a mesh body's file as a Path; InputError (one line) when there is no such file.
+
+    ``build`` and ``schema --check`` both ask here, so a scene is never 'valid' with a mesh that
+    build would then refuse.
+    """
+    path = Path(body.path)
+    if not path.exists():
+        raise InputError(f"{path}: no such mesh file")
+    return path
+
+
 def base_mesh(body):
     """Build the base tets and render surface of a body, in the ROS frame (z up, metres).
 
@@ -64,9 +76,7 @@ def base_mesh(body):
         rv, rf, _ = surface_from_tets(verts, tets)
         return verts, tets, rv, rf
 
-    path = Path(body.path)
-    if not path.exists():
-        raise InputError(f"{path}: no such mesh file")
+    path = mesh_path(body)
     if body.kind == "tetmesh":
         from .mesh.readers import read_tet_mesh
         verts, tets = read_tet_mesh(path)
@@ -252,13 +262,20 @@ def check_base_quality(body, verts, tets, render_v, render_f, min_dihedral=MIN_D
     return verts, tets, report
 
 
-def build_tree(config: SceneConfig, progress=True, min_dihedral=None, repair_slivers=False):
+def warn_on_stderr(message):
+    """Print a build warning on stderr, one line (the default ``warn`` of :func:`build_tree`)."""
+    print(f"tet-adaptive: warning: {message}", file=sys.stderr, flush=True)
+
+
+def build_tree(config: SceneConfig, progress=True, min_dihedral=None, repair_slivers=False, warn=warn_on_stderr):
     """Run the offline pipeline on a validated scene. Returns ``(TetTree, summary dict)``.
 
     The summary holds tets per level, quality per level, estimation and total seconds, vertex
-    counts; ``save`` (or :func:`build_and_save`) adds the file size. Base tets with a dihedral
-    angle below ``min_dihedral`` degrees (default :data:`MIN_DIHEDRAL_DEG`) are refused, or with
-    ``repair_slivers`` rebuilt from the boundary (:func:`check_base_quality`).
+    counts, the warnings given; ``save`` (or :func:`build_and_save`) adds the file size. Base tets
+    with a dihedral angle below ``min_dihedral`` degrees (default :data:`MIN_DIHEDRAL_DEG`) are
+    refused, or with ``repair_slivers`` rebuilt from the boundary (:func:`check_base_quality`).
+    ``warn(message)`` takes each warning as it arises (a voxelised body far bigger than its mesh),
+    before the long estimation.
     """
     from .embedding import embed_hierarchy
 
@@ -276,6 +293,16 @@ def build_tree(config: SceneConfig, progress=True, min_dihedral=None, repair_sli
     if quality["slivers_repaired"]:  # the voxelised mesh has its own count
         check_build(len(base_t), config.levels, getattr(config, "max_leaves", None),
                     where=str(config.source or config.name))
+    warnings = []
+    if quality["slivers_repaired"] or not (isinstance(config.body, BoxBody) or config.body.kind == "tetmesh"):
+        from .mesh.voxel import cover_warning, enclosed_volume
+        from .schema.scene import MAX_CELLS_ALONG
+        text = cover_warning(render_v, float(tet_volumes(base_v, base_t).sum()), enclosed_volume(render_v, render_f),
+                             config.body.cells_along_longest, MAX_CELLS_ALONG)
+        if text:
+            warnings.append(f"{getattr(config.body, 'path', None) or config.name}: {text}")
+            if warn is not None:
+                warn(warnings[-1])
     stiffness = resolve_stiffness(config.stiffness, base_v, base_dir=config.base_dir)
     t_base = time.perf_counter()
 
@@ -322,6 +349,7 @@ def build_tree(config: SceneConfig, progress=True, min_dihedral=None, repair_sli
         "max_fit_residual": est_stats["max_fit_residual"],
         "embed_seconds": t_embed - t_est,
         "total_seconds": time.perf_counter() - t_start,
+        "warnings": warnings,
     })
     return tree, summary
 
@@ -332,6 +360,9 @@ def tree_summary(tree: TetTree, path=None):
     counts = [int(tree.level_offsets[i + 1] - tree.level_offsets[i]) for i in range(levels)]
     stiff = tree.stiffness_description()
     lo, hi = tree.rest_positions.min(axis=0), tree.rest_positions.max(axis=0)
+    from .mesh.voxel import enclosed_volume
+    volume = float(tree.rest_volumes()[tree.level_range(0)].sum())
+    surface = enclosed_volume(tree.render_positions, tree.render_faces)
     out = {
         "levels": levels,
         "tets_per_level": counts,
@@ -342,7 +373,11 @@ def tree_summary(tree: TetTree, path=None):
         "render_faces": int(len(tree.render_faces)),
         "quality": quality_report(tree),
         "bounds": [lo.tolist(), hi.tolist()],
-        "volume_m3": float(tree.rest_volumes()[tree.level_range(0)].sum()),
+        "volume_m3": volume,
+        # the body against the render surface it was built from: over 1 for a voxel cover
+        # (mesh.voxel.COVER_WARN_RATIO), 1 for a box or a tet mesh (their surface is their boundary)
+        "surface_volume_m3": surface,
+        "cover_ratio": volume / surface if surface > 0 else None,
         "youngs_range_pa": [float(tree.youngs.min()), float(tree.youngs.max())],
         "stiffness_kind": stiff.get("kind"),
         "bounds_gap": bounds_gap_report(tree),
@@ -390,7 +425,7 @@ def build_and_save(config: SceneConfig, out, progress=True, min_dihedral=None, r
     try:
         save_tree(tree, out)
     except OSError as exc:
-        raise InputError(f"cannot write tree file {out}: {exc}") from None
+        raise InputError(f"cannot write the tree file {out}: {exc.strerror or exc}") from None
     size = out.stat().st_size
     summary["save_seconds"] = time.perf_counter() - t0
     summary["total_seconds"] += summary["save_seconds"]

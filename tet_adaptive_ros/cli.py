@@ -18,15 +18,17 @@ file 3, simulation 4); Ctrl-C exits 130. No tracebacks for user errors.
 from __future__ import annotations
 
 import argparse
+import errno
 import json
 import math
+import os
 import sys
 import time
 from pathlib import Path
 
 from . import __version__
-from .errors import InputError, TetAdaptiveError
-from .schema.files import same_file
+from .errors import InputError, TetAdaptiveError, exc_text
+from .schema.files import check_regular_output, json_text, naming, same_file, write_atomic
 
 PROG = "tet-adaptive"
 
@@ -34,16 +36,18 @@ PROG = "tet-adaptive"
 # ------------------------------------------------------------------ inputs and outputs
 
 def check_outputs(outputs, inputs=()):
-    """Refuse, before any work, an output that names an input file or another output.
+    """Refuse, before any work, an output that names an input file or another output, or is no regular file.
 
     ``outputs``: ``(option, path)`` pairs (``path`` None or empty for an option not given);
     ``inputs``: ``(what, path)`` pairs, the files the command reads. Raises
     :class:`~tet_adaptive_ros.errors.InputError` (one line, exit 2), so that an output option
-    given the input's name never replaces the input.
+    given the input's name never replaces the input, and an existing device node, FIFO, socket
+    or folder is never replaced by (or blocks) the output written there.
     """
     outs = [(flag, p) for flag, p in outputs if p]
     ins = [(what, p) for what, p in inputs if p]
     for i, (flag, out) in enumerate(outs):
+        check_regular_output(out, flag)
         for what, inp in ins:
             if same_file(out, inp):
                 raise InputError(f"{flag} needs a new output file, not the {what} itself ({out})")
@@ -222,7 +226,9 @@ def format_summary(s):
                      f"{q['max_aspect']:>11.3f} {q['mean_aspect']:>12.3f}")
     lo, hi = s["bounds"]
     ext = [high - low for low, high in zip(lo, hi)]
-    lines.append(f"  extent {ext[0]:.4g} x {ext[1]:.4g} x {ext[2]:.4g} m, volume {s['volume_m3']:.4g} m^3, "
+    ratio = s.get("cover_ratio")
+    cover = f" ({ratio:.2f}x the render surface's {s['surface_volume_m3']:.4g})" if ratio and ratio > 1.005 else ""
+    lines.append(f"  extent {ext[0]:.4g} x {ext[1]:.4g} x {ext[2]:.4g} m, volume {s['volume_m3']:.4g} m^3{cover}, "
                  f"E {s['youngs_range_pa'][0]:.4g}..{s['youngs_range_pa'][1]:.4g} Pa ({s['stiffness_kind']})")
     if "base_min_dihedral_deg" in s:
         fixed = (f"; repaired: the tet mesh's {s['slivers']} slivers (smallest {s['base_min_dihedral_deg']:.2f}\u00b0) "
@@ -257,7 +263,7 @@ def cmd_build(args):
     _tree, summary = build_and_save(cfg, args.out, progress=not args.no_progress, min_dihedral=args.min_dihedral,
                                     repair_slivers=args.repair_slivers)
     if args.json:
-        print(json.dumps(summary, indent=2, default=str))
+        print(json_text(summary, indent=2, default=str))
     else:
         print(format_summary(summary))
     return 0
@@ -306,7 +312,7 @@ def cmd_info(args):
     summary = tree_summary(tree, path=args.file)
     summary["stiffness"] = tree.stiffness_description()
     if args.json:
-        print(json.dumps(summary, indent=2, default=str))
+        print(json_text(summary, indent=2, default=str))
     else:
         print(format_summary(summary))
         print(f"  stiffness {json.dumps(summary['stiffness'], sort_keys=True)}")
@@ -432,17 +438,16 @@ class RunProgress:
 
 
 def write_json(path, data):
-    """Write ``data`` as JSON to ``path``; a Ctrl-C during the write waits until the file is whole."""
+    """Write ``data`` as strict JSON to ``path``, whole or not at all; a Ctrl-C during the write waits for it."""
     import signal
     import threading
 
-    text = json.dumps(data, indent=1)
+    text = json_text(data, indent=1)
     caught = []
     main = threading.current_thread() is threading.main_thread()
     old = signal.signal(signal.SIGINT, lambda *_: caught.append(1)) if main else None
     try:
-        with open(path, "w") as fh:
-            fh.write(text)
+        write_atomic(path, lambda fh: fh.write(text), mode="w")
     finally:
         if main:
             signal.signal(signal.SIGINT, old)
@@ -480,12 +485,12 @@ def cmd_run(args):
     outputs = [("--json", args.json), ("--record", getattr(args, "record", None))]
     is_scene = Path(args.source).suffix.lower() in SCENE_SUFFIXES
     source_what = "scene file" if is_scene else "tree file"
-    check_outputs(outputs, [(source_what, args.source), ("mesh file", args.mesh),
-                            ("commands file", getattr(args, "commands", None))])
-    if args.json:
+    if args.json:  # first: these name the output as the user knows it (JSON file, recording)
         check_output_file(args.json, "JSON file")
     if getattr(args, "record", None):
         check_output_file(args.record, "recording")
+    check_outputs(outputs, [(source_what, args.source), ("mesh file", args.mesh),
+                            ("commands file", getattr(args, "commands", None))])
     from .session_cli import check_session_args, run_session_cli, wants_session
     script = check_session_args(args)  # a bad --commands file or --mesh-rate: said before the build
     if args.mode:
@@ -611,20 +616,78 @@ def main(argv=None):
     if argv[:1] == ["node"] and "--ros-args" in argv:
         i = argv.index("--ros-args")
         argv, ros_args = argv[:i], argv[i:]
+    stdout, sys.stdout = sys.stdout, _NamedStdout(sys.stdout)
     try:
         args = parser.parse_args(argv)
         if ros_args:
             args.ros_args = ros_args
         apply_max_leaves(args)  # --max-leaves of build/run/info, before any scene or tree is read
-        return int(args._run(args) or 0)
+        status = int(args._run(args) or 0)
+        sys.stdout.flush()  # here, not at exit, where a full disk would give a traceback
+        return status
     except TetAdaptiveError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return exc.exit_code
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted", file=sys.stderr)
         return 130
-    except BrokenPipeError:
+    except BrokenPipeError:  # stdout piped into head: quiet, as other tools are
+        _drop_stdout()
         return 141
+    except OSError as exc:  # a full disk, an output folder gone: one line, whichever command wrote
+        print(f"{PROG}: error: {os_error_text(exc)}", file=sys.stderr)
+        return 1
+    finally:
+        sys.stdout = stdout
+
+
+#: errno values that mean a write failed for lack of room or rights (said "cannot write ...")
+_WRITE_ERRNOS = {getattr(errno, name) for name in ("ENOSPC", "EFBIG", "EDQUOT", "EROFS") if hasattr(errno, name)}
+
+
+def _drop_stdout():
+    """Point stdout at /dev/null, so that its unwritable buffer fails no second time at exit."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    except (OSError, ValueError, AttributeError):  # stdout closed or replaced (tests): nothing to flush to
+        pass
+
+
+class _NamedStdout:
+    """``sys.stdout`` while :func:`main` runs: a failed write or flush names the standard output.
+
+    A print to a full disk raises an OSError naming no file; through here it names stdout, and
+    main says so on one line. Everything else is the wrapped stream's.
+    """
+
+    def __init__(self, stream):
+        self._stream = stream
+
+    def write(self, text):
+        """Write ``text``; an OSError names the standard output."""
+        with naming("the standard output"):
+            return self._stream.write(text)
+
+    def flush(self):
+        """Flush; an OSError names the standard output."""
+        with naming("the standard output"):
+            self._stream.flush()
+
+    def __getattr__(self, name):
+        return getattr(self._stream, name)
+
+
+def os_error_text(exc):
+    """Return the one-line text of an OSError that reached :func:`main`: the file it names, and why."""
+    name = exc.filename
+    if name == "the standard output":  # what it held cannot be written at exit either
+        _drop_stdout()
+    why = exc.strerror or exc_text(exc) or type(exc).__name__
+    if name is None:
+        return f"cannot write an output: {why}" if exc.errno in _WRITE_ERRNOS else why
+    return f"cannot write {name}: {why}" if exc.errno in _WRITE_ERRNOS else f"{name}: {why}"
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -298,11 +298,25 @@ class CommandScript:
 
 
 def _three(value, where):
-    try:
-        arr = np.asarray(value, dtype=np.float64).reshape(3)
-    except (TypeError, ValueError):
-        raise InputError(f"{where} must be three numbers, got {value!r}") from None
-    return tuple(float(x) for x in arr)
+    """Return three numbers; ``true`` or ``"1"`` is refused, as the scene schema refuses them.
+
+    A NaN or infinite component passes: the command is then rejected (``not_finite``) when it
+    acts, as the node rejects one, and the command log records it.
+    """
+    from .schema.types import is_number, show
+
+    if not isinstance(value, (list, tuple)) or len(value) != 3 or not all(is_number(x) for x in value):
+        raise InputError(f"{where} must be three numbers, got {show(value)}")
+    return tuple(float(x) for x in value)
+
+
+def _at_type():
+    from .schema.types import real
+    return real(ge=0, unit="s")
+
+
+#: a command's ``at``: a number >= 0 s, as the schema checks a scene's numbers
+_AT = _at_type()
 
 
 def parse_commands(data, where="commands file"):
@@ -327,12 +341,10 @@ def parse_commands(data, where="commands file"):
         unknown = set(entry) - {"at", "wrench", "poke"}
         if unknown or len(kinds) != 1:
             raise InputError(f"{w} needs 'at' and exactly one of 'wrench' or 'poke' (got keys {sorted(entry)})")
-        try:
-            t = float(entry.get("at"))
-        except (TypeError, ValueError):
-            raise InputError(f"{w}.at must be a time in s, got {entry.get('at')!r}") from None
-        if not (math.isfinite(t) and t >= 0):
-            raise InputError(f"{w}.at must be a time >= 0 s, got {t}")
+        try:  # the scene schema's number: a bool or text is no time
+            t = _AT.validate(entry.get("at"))
+        except (TypeError, ValueError) as exc:
+            raise InputError(f"{w}.at {exc}") from None
         body = entry[kinds[0]]
         if not isinstance(body, dict):
             raise InputError(f"{w}.{kinds[0]} must be a mapping, got {body!r}")

@@ -70,6 +70,16 @@ class RunSummary:
     startup_seconds: float = 0.0
 
 
+def _peak(values):
+    """Return the largest value that is not NaN; NaN when all are (frames a guard event left without a strain).
+
+    ``np.nanmax`` gives the same but warns (``All-NaN slice encountered``) on stderr.
+    """
+    a = np.asarray(values, dtype=float)
+    a = a[~np.isnan(a)]
+    return float(a.max()) if a.size else float("nan")
+
+
 def aggregate_second(frames):
     """Aggregate a simulated second's ``FrameStats.as_dict()`` list (frames, substeps, switches, peaks)."""
     return {
@@ -81,7 +91,7 @@ def aggregate_second(frames):
         "refinements": int(sum(f["refinements"] for f in frames)),
         "coarsenings": int(sum(f["coarsenings"] for f in frames)),
         "hanging": frames[-1]["hanging"],
-        "max_strain": float(np.nanmax([f["max_strain"] for f in frames])) if frames else 0.0,
+        "max_strain": _peak([f["max_strain"] for f in frames]) if frames else 0.0,
         "guard_events": int(sum(f["guard_events"] for f in frames)),
     }
 

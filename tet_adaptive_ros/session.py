@@ -153,6 +153,7 @@ class SessionSummary:
     wall_seconds: float = 0.0
     commands: dict = field(default_factory=dict)
     events: list = field(default_factory=list)
+    not_applied: list = field(default_factory=list)  # scripted commands timed after the last frame boundary
 
 
 def run_session(sim, duration, script=None, recorder=None, settings: CommandSettings | None = None,
@@ -203,6 +204,7 @@ def run_session(sim, duration, script=None, recorder=None, settings: CommandSett
             on_frame(stats)
     summary.wall_seconds = time.perf_counter() - t0
     summary.commands = dict(proc.counts)
+    summary.not_applied = pending  # neither accepted nor rejected: the run ended first
     return summary
 
 

@@ -6,11 +6,11 @@
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 
 from .errors import InputError
+from .schema.files import json_text
 
 PROG = "tet-adaptive"
 
@@ -50,6 +50,32 @@ def _tree_bytes(source, tree):
         return Path(tmp).read_bytes()
     finally:
         os.unlink(tmp)
+
+
+def say_recorded(stats, path):
+    """Print what a recorder wrote (``stats``: its ``close()``; None: no recording); return False if it failed.
+
+    After a write failure (a full disk) the count of messages handed to the writer is not what
+    the file holds, and the file has no summary: say it is incomplete and how to recover it.
+    """
+    if stats is None:
+        return True
+    if stats.error:
+        print(f"{PROG}: error: cannot write the recording {stats.error}; recording stopped, {path} is "
+              f"incomplete: run `{PROG} recover {path} FIXED.mcap` to keep its complete chunks", file=sys.stderr)
+        return False
+    print(f"recorded {stats.message_count} messages, {stats.bytes / 1e6:.2f} MB: {path}")
+    return True
+
+
+def warn_not_applied(summary, duration, what="--duration"):
+    """Warn on stderr when scripted commands came after the run's end (never applied nor counted)."""
+    late = summary.not_applied
+    if late:
+        n = len(late)
+        print(f"{PROG}: warning: {n} scripted command{'s' if n != 1 else ''} (from t={late[0].time:g} s) "
+              f"{'come' if n != 1 else 'comes'} after the run's end at {duration:g} s and {'were' if n != 1 else 'was'}"
+              f" not applied: a longer {what} runs {'them' if n != 1 else 'it'}", file=sys.stderr)
 
 
 def check_session_args(args):
@@ -105,8 +131,10 @@ def run_session_cli(args, tree, simulation, sim, startup, script=None):
         finally:
             stats = recorder.close() if recorder is not None else None
     except KeyboardInterrupt:  # the recording is closed (readable); the JSON holds the frames so far
-        if stats is not None:
+        if stats is not None and not stats.error:
             print(f"{PROG}: recording closed: {stats.message_count} messages: {args.record}", file=sys.stderr)
+        else:
+            say_recorded(stats, args.record)
         if args.json:
             write_interrupted_json(args.json, progress, startup)
         raise
@@ -120,10 +148,8 @@ def run_session_cli(args, tree, simulation, sim, startup, script=None):
     for ev in summary.events:
         if not ev.accepted:
             print(f"  rejected {ev.kind} at t={ev.time_ns * 1e-9:.3f} s: {ev.message}", file=sys.stderr)
-    if stats is not None:
-        if stats.error:
-            print(f"{PROG}: warning: recording stopped: {stats.error}", file=sys.stderr)
-        print(f"recorded {stats.message_count} messages, {stats.bytes / 1e6:.2f} MB: {args.record}")
+    warn_not_applied(summary, args.duration)
+    say_recorded(stats, args.record)
     if args.json:
         from .cli import write_json
         write_json(args.json, {"interrupted": False, "simulated_seconds": sim_s, "duration": args.duration,
@@ -161,11 +187,11 @@ def cmd_replay(args):
         compare_out = check_output_dir(Path(args.out) if args.out else Path(args.recording).with_suffix("").parent / (
             Path(args.recording).stem + f"_compare_{args.compare.replace(':', '_')}"), "figure folder")
     figures = dir_outputs("--out" if args.out else "--compare", compare_out, COMPARE_FILES)
-    check_outputs([("--record", args.record)] + figures,
-                  [("input recording", args.recording), ("tree file", args.tree)])
     if args.record:
         from .schema.files import check_output_file
         check_output_file(args.record, "recording")
+    check_outputs([("--record", args.record)] + figures,
+                  [("input recording", args.recording), ("tree file", args.tree)])
     source = load_replay_source(args.recording, tree_path=args.tree)
     if source.n_frames == 0 and not source.stock:  # ~/record on and off at once, or recovered before a frame
         print(f"{PROG}: warning: {args.recording} holds no frame: nothing to replay or check", file=sys.stderr)
@@ -205,8 +231,8 @@ def cmd_replay(args):
         else:
             print(f"check: outputs differ after {c.compared} compared ({c.mode}): first at {c.first_difference}")
             status = 1
-    if rstats is not None:
-        print(f"recorded {rstats.message_count} messages, {rstats.bytes / 1e6:.2f} MB: {args.record}")
+    if not say_recorded(rstats, args.record):
+        status = 2
     if args.compare:
         from .analysis.report import compare_figures
 
@@ -268,7 +294,7 @@ def cmd_report(args):
     rec = open_recording(args.recording, allow_incomplete=args.allow_incomplete)
     summary, paths = report(rec, out)
     if args.json:
-        print(json.dumps(summary, indent=2))
+        print(json_text(summary, indent=2))
     else:
         print(format_summary(summary))
         print("figures: " + ", ".join(str(p) for p in paths))
@@ -286,6 +312,9 @@ def cmd_recover(args):
     from .cli import check_outputs
     from .record.reader import recover
 
+    from .schema.files import check_output_file
+
+    check_output_file(args.output, "recovered recording")  # its folder, and never a device or FIFO
     check_outputs([("recover", args.output)], [("input recording", args.input)])
     kept, whole = recover(args.input, args.output)
     if kept == 0 and not whole:  # an empty output would read as a success
@@ -368,9 +397,15 @@ def cmd_demo(args):
         summary = run_session(sim, args.duration, script, recorder, settings, frame_rate=rate)
     finally:
         stats = recorder.close()
+    if stats.error:  # the recording has no summary: nothing to report
+        say_recorded(stats, mcap)
+        return 2
     sim_s = summary.frames[-1]["time"]
     print(f"simulated {sim_s:.2f} s in {summary.wall_seconds:.2f} s wall "
           f"({sim_s / summary.wall_seconds:.2f}x real time) with the script {script_path}")
+    # the script is the demo's fixed one (written out to be edited and reused), not scaled to the
+    # duration: a short demo says which of its pushes it did not get to
+    warn_not_applied(summary, args.duration)
     rep, paths = report(open_recording(mcap), out / "report")
     print(format_summary(rep))
     print(f"\nrecording: {mcap.resolve()} ({stats.bytes / 1e6:.2f} MB, {stats.message_count} messages)")

@@ -18,6 +18,7 @@ import numpy as np
 
 from .errors import TreeFileError, exc_text
 from .mesh.topology import TET_FACES, tet_volumes
+from .schema.files import check_regular_output, write_atomic
 
 FORMAT_NAME = "tet_adaptive_tree"
 FORMAT_VERSION = 2
@@ -305,14 +306,9 @@ def save_tree(tree: TetTree, path) -> str:
     arrays["stiffness"] = np.array(tree.stiffness)
     arrays["simulation"] = np.array(tree.simulation)
     path = Path(path)
-    tmp = path.with_name(path.name + ".part")
-    try:  # write then rename so a crash never leaves a truncated file
-        with open(tmp, "wb") as fh:
-            np.savez_compressed(fh, **arrays)
-        tmp.replace(path)
-    except BaseException:  # a full disk, a file size limit, Ctrl-C: no half-written .part left behind
-        tmp.unlink(missing_ok=True)
-        raise
+    check_regular_output(path, "the tree file")  # the rename would replace a device node or FIFO
+    # written beside and renamed: a crash, a full disk or Ctrl-C never leaves a truncated file or a .part
+    write_atomic(path, lambda fh: np.savez_compressed(fh, **arrays))
     return tree.content_hash
 
 

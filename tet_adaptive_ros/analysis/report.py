@@ -15,7 +15,6 @@ the sum of the segments' spans and the plots run along a continuous session time
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +22,7 @@ import numpy as np
 from .. import topics
 from ..commands import event_from_status
 from ..msgs import decode_diagnostic_array, decode_front_stats
+from ..schema.files import json_text, write_atomic
 from .timeline import Timeline
 
 
@@ -240,6 +240,16 @@ def _command_lines(ax, commands):
                        lw=0.6, ls="--" if kind == "poke" else ":")
 
 
+def _save_figure(fig, path):
+    """Write ``fig`` as a PNG at ``path``, whole or not at all (a full disk leaves no truncated image)."""
+    write_atomic(path, lambda fh: fig.savefig(fh, dpi=100, format="png"))
+
+
+def _save_json(data, path):
+    """Write ``data`` as strict JSON at ``path``, whole or not at all."""
+    write_atomic(path, lambda fh: fh.write(json_text(data, indent=2)), mode="w")
+
+
 def report(rec, out_dir):
     """Plot a recording's statistics into ``out_dir`` (``report.png``, ``summary.json``).
 
@@ -253,10 +263,10 @@ def report(rec, out_dir):
     summary = summarize(rec, s)
     fig = report_figure(s, _frame_period(s, rec), Path(rec.path).name)
     png = out_dir / "report.png"
-    fig.savefig(png, dpi=100)
+    _save_figure(fig, png)
     plt.close(fig)
     js = out_dir / "summary.json"
-    js.write_text(json.dumps(summary, indent=2))
+    _save_json(summary, js)
     return summary, [png, js]
 
 
@@ -337,7 +347,7 @@ def compare_figures(label_a, run_a, label_b, run_b, frame_dt, out_dir, commands=
     _reset_lines(ax, timeline)
     fig.tight_layout()
     paths.append(out_dir / "tets_per_level.png")
-    fig.savefig(paths[-1], dpi=100)
+    _save_figure(fig, paths[-1])
     plt.close(fig)
 
     fig, ax = plt.subplots(figsize=(8, 4.5))
@@ -354,7 +364,7 @@ def compare_figures(label_a, run_a, label_b, run_b, frame_dt, out_dir, commands=
     ax.legend(fontsize=8)
     fig.tight_layout()
     paths.append(out_dir / "frame_time.png")
-    fig.savefig(paths[-1], dpi=100)
+    _save_figure(fig, paths[-1])
     plt.close(fig)
 
     d = [np.linalg.norm(a - b, axis=1) for a, b in zip(run_a.positions[:n], run_b.positions[:n])]
@@ -371,7 +381,7 @@ def compare_figures(label_a, run_a, label_b, run_b, frame_dt, out_dir, commands=
     _reset_lines(ax, timeline)
     fig.tight_layout()
     paths.append(out_dir / "error.png")
-    fig.savefig(paths[-1], dpi=100)
+    _save_figure(fig, paths[-1])
     plt.close(fig)
 
     summary = {
@@ -384,5 +394,5 @@ def compare_figures(label_a, run_a, label_b, run_b, frame_dt, out_dir, commands=
         "error_max_m": float(max_err.max()) if n else 0.0,
     }
     paths.append(out_dir / "compare.json")
-    paths[-1].write_text(json.dumps(summary, indent=2))
+    _save_json(summary, paths[-1])
     return summary, paths

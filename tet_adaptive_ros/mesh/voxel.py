@@ -153,3 +153,45 @@ def voxelize_surface(vertices, faces, cells_along_longest=8, tets_per_cell=6):
                           cells // (dims[0] * dims[1])], axis=1)
     lattice_tets = grid_cell_tets(cells_ijk, dims, tets_per_cell)
     return lattice_mesh(lattice_tets, dims, origin, np.full(3, h))
+
+
+#: a voxelised body more than this many times the surface's own volume is warned about. Every
+#: cell the surface crosses is kept whole, a skin of about half a cell all round: a compact body
+#: at the default 8 cells along its longest extent comes out 1.4-2.5x (a cube 1.4x, a sphere 1.6x,
+#: the bunny 2.2x, the liver 2.5x), as this coarse voxeliser is meant to; the shipped armadillo
+#: scene, thin limbs at 10 cells, 3.2x (4.1x at 8). Past 4x the skin is thicker than the body: it
+#: is thin against the cell (a 4 mm plate 7.9x, a 1 cm rod 57x), and its mass, stiffness and shape
+#: are the grid's, not the mesh's.
+COVER_WARN_RATIO = 4.0
+#: the cells across the thinnest extent that :func:`cover_warning` suggests
+CELLS_ACROSS_THINNEST = 3
+
+
+def enclosed_volume(vertices, faces):
+    """Return the volume m^3 a closed, consistently wound triangle surface encloses (as trimesh's ``volume``)."""
+    tri = np.asarray(vertices, dtype=np.float64)[np.asarray(faces)]
+    return abs(float(np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum()) / 6.0)
+
+
+def cover_warning(vertices, cover_volume, surface_volume, cells_along_longest, max_cells=1024):
+    """Return the warning for a voxel cover over :data:`COVER_WARN_RATIO` times the surface's volume, or None.
+
+    ``vertices`` (N, 3): the surface's; ``cover_volume``: the voxelised body's, m^3. The text names
+    both volumes, the thinnest extent against the cell size and the ``--cells`` that puts
+    :data:`CELLS_ACROSS_THINNEST` cells across it (at most ``max_cells``, the schema's bound).
+    """
+    if not surface_volume > 0 or cover_volume <= COVER_WARN_RATIO * surface_volume:
+        return None
+    extent = np.ptp(np.asarray(vertices, dtype=np.float64), axis=0)
+    cell = float(extent.max()) / int(cells_along_longest)
+    thinnest = float(extent.min())
+    n = max(int(np.ceil(CELLS_ACROSS_THINNEST * extent.max() / max(thinnest, 1e-300) - 1e-9)),  # 150, not 151
+            2 * int(cells_along_longest))
+    fix = (f"use --cells {n} (body.cells_along_longest) so that it spans at least {CELLS_ACROSS_THINNEST} cells"
+           if n <= max_cells else
+           f"even --cells {max_cells} (the most) gives it {max_cells * thinnest / extent.max():.2g} cells: "
+           "give a tet mesh (--tetmesh) of the body instead")
+    return (f"the voxelised body is {cover_volume / surface_volume:.1f}x the mesh's volume "
+            f"({cover_volume:.3g} m^3 built, {surface_volume:.3g} m^3 enclosed by the mesh): its thinnest "
+            f"extent {thinnest:.3g} m is {thinnest / cell:.2g} of a voxel cell ({cell:.3g} m, --cells "
+            f"{int(cells_along_longest)}); {fix}")

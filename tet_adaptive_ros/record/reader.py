@@ -9,7 +9,6 @@ short (with the number of messages :func:`recover` would keep). Stock ``ros2 bag
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -20,7 +19,7 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, IndexType, Writer
 
 from ..errors import RecordingError, exc_text
-from ..schema.files import same_file
+from ..schema.files import check_regular_output, same_file, write_atomic
 from .writer import META_NAME, TREE_ATTACHMENT, rosbag2_metadata
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
@@ -258,19 +257,14 @@ def recover(in_path, out_path):
     out_path = Path(out_path)
     if same_file(out_path, in_path):  # as the CLI's output check: symlinks and hard links too
         raise RecordingError("recover needs a new output file, not the input itself")
+    check_regular_output(out_path, "the recovered recording", RecordingError)  # the rename would replace a device
     # written beside the output and renamed when whole: a failure leaves no half (or empty) output
-    part = out_path.with_name(f".{out_path.name}.part")
+    result = []
     try:
-        fh = open(part, "wb")
-    except OSError as exc:
+        write_atomic(out_path, lambda fh: result.extend(_recover_into(fh, in_path, out_path)))
+    except OSError as exc:  # a full disk: one line naming the output
         raise RecordingError(f"cannot write {out_path}: {exc.strerror or exc}") from None
-    try:
-        kept, footer = _recover_into(fh, in_path, out_path)
-    except BaseException:
-        fh.close()
-        part.unlink(missing_ok=True)
-        raise
-    os.replace(part, out_path)
+    kept, footer = result
     return kept, footer
 
 

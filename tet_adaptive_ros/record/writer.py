@@ -39,6 +39,7 @@ from mcap.writer import CompressionType, IndexType, Writer
 
 from .. import __version__
 from ..errors import RecordingError, RecordingExistsError
+from ..schema.files import check_regular_output
 from ..msgs import schema_data
 from ..msgs.schema import type_hash
 from ..topics import NODE_NAME, RECORDED, TopicSpec, offered_qos_profiles_yaml
@@ -179,6 +180,7 @@ class SessionRecorder:
                     tree_bytes = Path(tree).read_bytes()
                 except OSError as exc:
                     raise RecordingError(f"cannot read the tree file to attach: {exc}") from None
+        check_regular_output(self.path, "the recording", RecordingError)  # a FIFO would block, a device be lost
         try:
             if self.path.parent and not self.path.parent.exists():
                 raise FileNotFoundError(f"no such directory: {self.path.parent}")

@@ -73,6 +73,8 @@ def check_file(path, mesh=None):
             c = scene.body.cells
             size = estimate_build(6 * c[0] * c[1] * c[2], scene.levels).text()
         else:
+            from ..build import mesh_path
+            mesh_path(scene.body)  # as build says it: a scene whose mesh is missing is not valid
             plural = "s" if scene.levels != 1 else ""
             size = f"{scene.body.kind} body {scene.body.path.name}, {scene.levels} level{plural}"
         return f"{path}: valid scene '{scene.name}' ({size})"

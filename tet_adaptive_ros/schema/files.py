@@ -7,9 +7,12 @@
   recursive alias is an error, not a hang), and every problem reported on one line.
 """
 
+import json
+import math
 import os
 import re
 import stat
+from contextlib import contextmanager
 from pathlib import Path
 
 import yaml
@@ -74,21 +77,99 @@ def same_file(a, b):
         return False
 
 
+def check_regular_output(path, label, error=InputError):
+    """Refuse an output ``path`` that exists and is not a regular file (a folder, FIFO, device, socket).
+
+    An output is written beside itself and renamed over it, or opened for writing: either would
+    replace a device node (``/dev/null`` as root) with a file, or block on a FIFO. ``label`` names
+    the output in the one-line ``error`` (``"the tree file"``, ``"--out"``).
+    """
+    try:
+        mode = os.stat(Path(path).expanduser()).st_mode  # a symlink counts as what it points to
+    except (OSError, ValueError):  # absent (the usual case), or unreadable: the write says why
+        return
+    if not stat.S_ISREG(mode):
+        kind = next((name for test, name in _KINDS if test(mode)), "not a regular file")
+        raise error(f"cannot write {label} {path}: it is {kind}"
+                    + ("" if stat.S_ISDIR(mode) else ", not a regular file"))
+
+
 def check_output_file(path, what="output file", error=InputError):
     """Refuse, before any work, an output ``path`` that cannot be written; returns it as a ``Path``.
 
-    Its folder must exist and be writable, and the path must not be a folder itself (one-line
-    ``error`` otherwise), so that a long run does not end in a traceback with nothing saved.
+    Its folder must exist and be writable, and the path must not be a folder, a device, a FIFO
+    or a socket (one-line ``error`` otherwise), so that a long run does not end in a traceback
+    with nothing saved, and a device node is never replaced by a file.
     """
     out = Path(path).expanduser()
     folder = out.parent if str(out.parent) else Path(".")
-    if out.is_dir():
-        raise error(f"cannot write the {what} {path}: it is a directory")
+    check_regular_output(out, f"the {what}", error)
     if not folder.is_dir():
         raise error(f"cannot write the {what} {path}: the folder {folder} does not exist")
     if not os.access(folder, os.W_OK | os.X_OK) or (out.exists() and not os.access(out, os.W_OK)):
         raise error(f"cannot write the {what} {path}: permission denied")
     return out
+
+
+@contextmanager
+def naming(path):
+    """Name ``path`` in an OSError raised inside the block that names no file (a write to an open file).
+
+    The CLI's one error handler (``cli.main``) then says which output failed, on one line
+    (``cannot write PATH: No space left on device``), without each writer catching it.
+    """
+    try:
+        yield
+    except OSError as exc:
+        if exc.filename is not None or exc.errno is None:
+            raise
+        raise OSError(exc.errno, exc.strerror or str(exc), os.fspath(path)) from None
+
+
+def write_atomic(path, write, mode="wb"):
+    """Write ``path`` through ``write(fh)`` into ``PATH.part`` beside it, renamed over ``path`` when whole.
+
+    A failure (a full disk, a file size limit, Ctrl-C) removes the ``.part`` and keeps what was at
+    ``path``: no half-written output is left looking valid. An existing ``path`` that is not a
+    regular file is refused first (the rename would replace a device node). OSErrors name ``path``.
+    """
+    path = Path(path).expanduser()
+    check_regular_output(path, "the output")
+    tmp = path.with_name(path.name + ".part")
+    try:
+        with naming(path):
+            with open(tmp, mode) as fh:
+                write(fh)
+            os.replace(tmp, path)
+    except BaseException:
+        try:
+            tmp.unlink()
+        except OSError:  # never made, or already renamed
+            pass
+        raise
+    return path
+
+
+def _strict(obj):
+    """Return ``obj`` with every NaN or infinite float as None and numpy scalars and arrays as Python's."""
+    if isinstance(obj, dict):
+        return {k: _strict(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_strict(v) for v in obj]
+    if hasattr(obj, "tolist") and not isinstance(obj, (str, bytes)):  # numpy arrays and scalars
+        return _strict(obj.tolist())
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def json_text(data, indent=1, default=None, sort_keys=False):
+    """Return ``data`` as JSON that strict parsers accept: NaN and infinities written as null.
+
+    Python's ``json`` writes ``NaN``/``Infinity`` by default, which JSON does not have (a guard
+    event can leave a frame's max strain NaN); every JSON the CLI writes goes through here.
+    """
+    return json.dumps(_strict(data), indent=indent, default=default, sort_keys=sort_keys, allow_nan=False)
 
 
 def check_output_dir(path, what="output folder", error=InputError):

@@ -134,7 +134,7 @@ class Real(Leaf):
 
     @classmethod
     def validate(cls, value):
-        if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
+        if not is_number(value):
             raise TypeError(f"must be {cls._what()}, got {show(value)}")
         try:
             x = float(value)
@@ -143,6 +143,11 @@ class Real(Leaf):
         if not math.isfinite(x) or _outside(x, cls.gt, cls.ge, cls.lt, cls.le):
             raise ValueError(f"must be {cls._what()}, got {show(value)}")
         return x
+
+
+def is_number(value):
+    """Return True for a YAML int or float: not a bool (YAML ``true`` is a bool), not text."""
+    return isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_))
 
 
 def real(*, gt=None, ge=None, lt=None, le=None, unit=""):
