@@ -111,8 +111,15 @@ def _mutate(data, doc):
     return doc
 
 
+#: the mesh the mesh scenes' bases name (``m.obj`` beside the scene): schema --check needs it to exist
+_CUBE_OBJ = ("".join(f"v {x} {y} {z}\n" for x in (0, 1) for y in (0, 1) for z in (0, 1))
+             + "f 1 3 4 2\nf 5 6 8 7\nf 1 2 6 5\nf 3 7 8 4\nf 1 5 7 3\nf 2 4 8 6\n")
+
+
 def _write(d, text):
     path = d / "scene.yaml"
+    if not (d / "m.obj").exists():
+        (d / "m.obj").write_text(_CUBE_OBJ)
     path.write_bytes(text if isinstance(text, bytes) else text.encode("utf-8", "surrogatepass"))
     return path
 

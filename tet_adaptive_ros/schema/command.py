@@ -59,6 +59,7 @@ def check_file(path, mesh=None):
     A ``mesh`` the file does not use is warned about on stderr (``cli.warn_unused_mesh``).
     """
     from ..cli import warn_unused_mesh
+    from ..errors import InputError
 
     path = Path(path)
     if path.suffix.lower() in (".yaml", ".yml"):
@@ -74,7 +75,10 @@ def check_file(path, mesh=None):
             size = estimate_build(6 * c[0] * c[1] * c[2], scene.levels).text()
         else:
             from ..build import mesh_path
-            mesh_path(scene.body)  # as build says it: a scene whose mesh is missing is not valid
+            try:  # as build says it: a scene whose mesh is missing is not valid
+                mesh_path(scene.body)
+            except InputError as exc:  # named after the scene, as every other fault of it
+                raise InputError(f"{path}: body.path: {exc}") from None
             plural = "s" if scene.levels != 1 else ""
             size = f"{scene.body.kind} body {scene.body.path.name}, {scene.levels} level{plural}"
         return f"{path}: valid scene '{scene.name}' ({size})"
