@@ -319,3 +319,9 @@ def test_add_handle_refuses_fractional_vertex_ids(tree_l1):
     with pytest.raises(InputError, match="vertex ids must be integers"):  # 1.7 became vertex 1
         sim.add_handle("poke", vertices=[1.7])
     sim.add_handle("poke", vertices=np.array([1, 2], dtype=np.int32))
+
+
+def test_quadratic_elements_on_a_one_level_tree_say_why_not():
+    # it said "the tree's levels 0..-1 do"
+    with pytest.raises(InputError, match="a tree of one level has none: build it with levels: 1 or more"):
+        Simulator(box_tree(cells=(2, 1, 1), levels=0), {"mode": "level", "level": 0, "element": "quadratic"})

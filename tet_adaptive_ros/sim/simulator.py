@@ -71,6 +71,13 @@ MAX_CALL_SUBSTEPS = 1 << 16
 STIFF_FRAME_SUBSTEPS = 20000
 
 
+def _levels_with_finer_vertices(n_levels):
+    """Say which levels of a tree of ``n_levels`` have finer vertices (the quadratic elements' edge midpoints)."""
+    if n_levels < 2:  # "levels 0..-1" it said
+        return "a tree of one level has none: build it with levels: 1 or more"
+    return f"the tree's levels 0..{n_levels - 2} do"
+
+
 def _read_only(a):
     """Return a read-only view of ``a``: what a property hands out of state the simulator owns."""
     view = a.view()
@@ -100,7 +107,7 @@ class Simulator:
                              "use mode level or adaptive")
         if cfg.element == "quadratic" and cfg.level >= L - 1:
             raise InputError(f"simulation.element quadratic: level {cfg.level} has no finer vertices for its edge "
-                             f"midpoints (the tree's levels 0..{L - 2} do)")
+                             f"midpoints ({_levels_with_finer_vertices(L)})")
         # quadratic elements (sim/quadratic.py) over their children's layout, None for linear tets,
         # gathered from per-level rows built on first use
         self._elements = None
