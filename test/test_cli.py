@@ -270,6 +270,29 @@ def test_run_scene_in_pinned_mode(tet_adaptive_exe, tmp_path):
     assert "adaptive front, 24 quadratic tets" in proc.stderr
 
 
+def test_run_takes_the_scenes_duration(tet_adaptive_exe, tmp_path):
+    # simulation.duration was accepted and kept, but run simulated its own 2 s whatever it said
+    scene = tmp_path / "timed.yaml"
+    scene.write_text("body: {kind: box, size: [0.2, 0.05, 0.05], cells: [2, 1, 1]}\nlevels: 0\n"
+                     "simulation:\n  duration: 0.25\n  frame_rate: 20\n"
+                     "  fixed: [{box: {min: [-1, -1, -1], max: [1.0e-6, 1, 1]}}]\n")
+    tree = tmp_path / "timed.npz"
+    assert run(tet_adaptive_exe, "build", scene, "--out", tree).returncode == 0
+    for source in (scene, tree):  # the tree file keeps the scene's simulation block
+        out = tmp_path / "timed.json"
+        proc = run(tet_adaptive_exe, "run", source, "--json", out, "--no-progress")
+        assert proc.returncode == 0, proc.stderr
+        data = json.loads(out.read_text())
+        assert data["duration"] == 0.25 and len(data["frames"]) == 5
+        assert data["frames"][-1]["time"] == pytest.approx(0.25)
+    proc = run(tet_adaptive_exe, "run", tree, "--duration", 0.1, "--json", out, "--no-progress")
+    assert proc.returncode == 0 and len(json.loads(out.read_text())["frames"]) == 2
+    # a scene duration shorter than a frame is said as the scene's
+    scene.write_text(scene.read_text().replace("duration: 0.25", "duration: 0.01"))
+    assert_clean_error(run(tet_adaptive_exe, "run", scene, "--no-progress"), 2,
+                       "the scene's simulation.duration 0.01 s is shorter than one frame at 20 Hz")
+
+
 @pytest.mark.parametrize("args, code, fragment", [
     (["run", "/nonexistent/tree.npz"], 3, "no such tree file"),
     (["run", "{tree}", "--duration", "-1"], 2, "duration"),

@@ -324,13 +324,16 @@ def cmd_info(args):
 
 def add_run_args(p):
     p.add_argument("source", help="scene YAML (built first) or tree file (.npz) from tet-adaptive build")
-    p.add_argument("--duration", type=float, default=2.0, help="simulated seconds, in (0, 1e7] (default 2)")
+    p.add_argument("--duration", type=float,
+                   help=f"simulated seconds, in (0, 1e7] (default: the scene's simulation.duration, else "
+                        f"{DEFAULT_RUN_DURATION_S:g})")
     p.add_argument("--mesh", metavar="PATH", help="fills ${mesh} in a scene file")
     p.add_argument("--mode", choices=["adaptive", "finest", "level"], help="front selection (default: the scene's)")
     p.add_argument("--level", type=int, help="the pinned level for --mode level, or the initial front (adaptive: held "
                                              "min_dwell frames before it may coarsen)")
     p.add_argument("--element", choices=["linear", "quadratic"],
-                   help="the tets of --mode level: linear, or quadratic (10-node, bend without locking)")
+                   help="the front's tets (modes level and adaptive): linear, or quadratic (10-node, bend "
+                        "without locking; default: the scene's)")
     p.add_argument("--T3", type=float, help="refinement threshold of the strain-jump indicator")
     p.add_argument("--frame-rate", type=float, help="frames per second (default: the scene's, else 60)")
     p.add_argument("--json", metavar="OUT.json", help="write per-frame and per-second statistics here")
@@ -341,6 +344,28 @@ def add_run_args(p):
     add_session_run_args(p)
     from .schema.command import add_max_leaves_arg
     add_max_leaves_arg(p)
+
+
+#: simulated seconds of a ``run`` when neither ``--duration`` nor the scene's ``simulation.duration`` says
+DEFAULT_RUN_DURATION_S = 2.0
+
+
+def run_duration(requested, scene_duration, frame_rate):
+    """Return a run's simulated seconds: ``requested`` (``--duration``), else the scene's, else the default.
+
+    ``scene_duration`` is ``simulation.duration`` [s] (None when unset); ``frame_rate`` [Hz]. A
+    duration shorter than half a frame is refused (InputError naming where it came from).
+    """
+    if requested is not None:
+        duration, what = float(requested), "--duration"
+    elif scene_duration is not None:
+        duration, what = float(scene_duration), "the scene's simulation.duration"
+    else:
+        duration, what = DEFAULT_RUN_DURATION_S, "the default duration"
+    if duration * frame_rate < 0.5:
+        raise InputError(f"{what} {duration:g} s is shorter than one frame at {frame_rate:g} Hz "
+                         f"({1.0 / frame_rate:g} s)")
+    return duration
 
 
 def format_second(s):
@@ -468,7 +493,8 @@ def write_interrupted_json(path, progress, startup, **extra):
 def cmd_run(args):
     from .runner import SCENE_SUFFIXES, check_duration, load_simulation_source, make_simulator, run_headless
 
-    check_duration(args.duration, "--duration")
+    if args.duration is not None:
+        check_duration(args.duration, "--duration")
     overrides = {}
     if args.frame_rate is not None:
         from .sim import sim_config_from_dict
@@ -477,9 +503,8 @@ def cmd_run(args):
             sim_config_from_dict({"frame_rate": args.frame_rate})
         except InputError as exc:
             raise InputError(f"--frame-rate: {exc}") from None
-        if args.duration * args.frame_rate < 0.5:
-            raise InputError(f"--duration {args.duration:g} s is shorter than one frame at --frame-rate "
-                             f"{args.frame_rate:g} Hz ({1.0 / args.frame_rate:g} s)")
+        if args.duration is not None:
+            run_duration(args.duration, None, args.frame_rate)
         overrides["frame_rate"] = args.frame_rate
     from .schema.files import check_output_file
     outputs = [("--json", args.json), ("--record", getattr(args, "record", None))]
@@ -510,6 +535,7 @@ def cmd_run(args):
     tree, simulation = load_simulation_source(args.source, variables=variables, sim_overrides=overrides,
                                               progress=not args.no_progress)
     sim = make_simulator(tree, simulation)
+    args.duration = run_duration(args.duration, sim.config.duration, float(args.frame_rate or sim.config.frame_rate))
     # loads (or compiles) the kernels now, so start-up is measured apart
     sim.warm_up(log=lambda m: print(f"{PROG}: {m}", file=sys.stderr),
                 warn=lambda m: print(f"{PROG}: warning: {m}", file=sys.stderr))
