@@ -248,8 +248,8 @@ class Simulation(Strict):
                               "vertices)")
     frame_rate: real(ge=1.0e-3, le=1.0e4, unit=U.Hz) = Field(60.0, description="frames per second (CLI, node)")
     duration: Optional[real(gt=0.0, le=1.0e7, unit=U.s)] = Field(
-        None, description="the run length of `tet-adaptive run` without --duration (else 2 s; the simulator "
-                     "and the node do not use it)")
+        None, description=("the run length of `tet-adaptive run` without --duration (else 2 s; the simulator "
+                           "and the node do not use it)"))
     gravity: vec3(ge=-1.0e4, le=1.0e4, unit=U.m_per_s2) = Field((0.0, 0.0, -9.81), description="[x, y, z]")
     damping: Damping = Field(Damping(), description="damping")
     cfl: real(ge=1.0e-3, le=2.0) = Field(
