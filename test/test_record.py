@@ -885,6 +885,34 @@ def test_report_names_its_speed_figure_headroom_computed_once(monkeypatch):
     assert len(calls) == 2   # once for the summary, once for the figure: one helper
 
 
+def test_report_follows_a_frame_rate_changed_during_the_session():
+    """A node's ``sim_rate_hz`` set at run time: the frame period was the recording's first rate throughout."""
+    from tet_adaptive_ros.analysis.report import frame_periods, report_figure, summarize
+    # 1 s at 60 Hz, sim_rate_hz -> 20 Hz for 1 s, a reset, 1 s more at 20 Hz
+    times = np.concatenate([np.arange(1, 61) / 60, 1.0 + np.arange(1, 21) / 20, np.arange(1, 21) / 20])
+    series = synthetic_series(times)
+    series["substeps"] = np.concatenate([np.full(60, 4), np.full(40, 12)])   # dt 1/240 throughout
+    series["wall_time"] = np.full(100, 0.01)
+    periods = frame_periods(series, fake_recording())
+    assert periods[:60] == pytest.approx(1 / 60) and periods[60:] == pytest.approx(1 / 20)
+    s = summarize(fake_recording(), series)
+    assert s["resets"] == 1 and s["simulated_s"] == pytest.approx(3.0)
+    assert s["segment_spans_s"] == [pytest.approx([0.0, 2.0]), pytest.approx([0.0, 1.0])]
+    assert s["headroom_mean"] == pytest.approx(3.0 / 1.0) and s["headroom_min"] == pytest.approx(1.667, rel=1e-3)
+    fig = report_figure(series, periods, "x.mcap")
+    try:
+        period_line = [ln for ln in fig.axes[2].get_lines() if ln.get_label() == "frame period (real time)"]
+        y = np.asarray(period_line[0].get_ydata(), dtype=float)
+        assert set(np.round(y[~np.isnan(y)], 3)) == {16.667, 50.0}
+        x = np.asarray(data_lines(fig.axes[0])[0].get_xdata(), dtype=float)
+        assert np.nanmax(x) == pytest.approx(3.0)   # the session axis goes on across the reset
+    finally:
+        fig.clf()
+    # a recording without per-frame steps (another tool's) falls back to its frame rate
+    series["dt"] = np.zeros(100)
+    assert frame_periods(series, fake_recording()) == pytest.approx(np.full(100, 1 / 60))
+
+
 def test_timeline_computes_segments_and_session_time_once():
     """``segment`` and ``session`` were properties recomputed (a Python loop over segments) on every access."""
     from tet_adaptive_ros.analysis.timeline import Timeline

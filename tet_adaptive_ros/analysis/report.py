@@ -102,7 +102,7 @@ def _num(text):
             return text
 
 
-def _frame_period(series, rec):
+def _recording_period(series, rec):
     rate = rec.frame_rate
     if rate:
         return 1.0 / rate
@@ -112,8 +112,25 @@ def _frame_period(series, rec):
     return float(np.median(d)) if len(d) else 1.0 / 60.0
 
 
+def frame_periods(series, rec):
+    """Return each frame's period [s], (n,): its substeps times its step, where the frame says both.
+
+    A node's ``sim_rate_hz`` can change during a session, so the recording's starting frame rate
+    is only the fallback (for frames without ``substeps``/``dt``, e.g. another tool's recording).
+    """
+    fallback = _recording_period(series, rec)
+    substeps = np.asarray(series.get("substeps", ()), dtype=float)
+    dt = np.asarray(series.get("dt", ()), dtype=float)
+    if substeps.shape != dt.shape:
+        return np.full(len(series["time"]), fallback)
+    own = substeps * dt
+    return np.where(np.isfinite(own) & (own > 0), own, fallback)
+
+
 def headroom(wall_time, period):
     """Return ``(per frame, overall)``: the frame ``period`` over the frames' compute ``wall_time`` [s].
+
+    ``period`` [s] is one number or (n,) per frame (:func:`frame_periods`).
 
     This is headroom, how many times faster than real time the frames were computed (below 1: a
     frame took longer than its period), not the rate achieved: a recording's log times are
@@ -124,9 +141,10 @@ def headroom(wall_time, period):
     wall = np.asarray(wall_time, dtype=float)
     measured = wall > 0
     per_frame = np.full(len(wall), np.nan)
-    per_frame[measured] = period / wall[measured]
+    periods = np.broadcast_to(np.asarray(period, dtype=float), wall.shape)
+    per_frame[measured] = periods[measured] / wall[measured]
     total = float(wall.sum())
-    return per_frame, (float(period * len(wall) / total) if total > 0 else 0.0)
+    return per_frame, (float(periods.sum() / total) if total > 0 else 0.0)
 
 
 def timeline_summary(timeline):
@@ -143,7 +161,7 @@ def summarize(rec, series):
     (the simulated time the recording started at).
     """
     n = len(series["time"])
-    period = _frame_period(series, rec)
+    period = frame_periods(series, rec)
     timeline = Timeline.of(series["time"], period)
     wall = series["wall_time"]
     per_frame, overall = headroom(wall, period)
@@ -216,7 +234,7 @@ def command_session_times(series, timeline):
     own = np.array([c[0] for c in commands], dtype=float)
     placed = timeline.place(own, timeline.segment[j])
     stock = np.asarray(series.get("command_stock", np.zeros(len(commands), dtype=bool)), dtype=bool)
-    placed = np.where(stock, timeline.session[j] - timeline.period, placed)
+    placed = np.where(stock, timeline.session[j] - timeline.periods[j], placed)
     return [(float(t), *c[1:]) for t, c in zip(placed, commands)]
 
 
@@ -261,7 +279,7 @@ def report(rec, out_dir):
     out_dir.mkdir(parents=True, exist_ok=True)
     s = recording_series(rec)
     summary = summarize(rec, s)
-    fig = report_figure(s, _frame_period(s, rec), Path(rec.path).name)
+    fig = report_figure(s, frame_periods(s, rec), Path(rec.path).name)
     png = out_dir / "report.png"
     _save_figure(fig, png)
     plt.close(fig)
@@ -271,7 +289,7 @@ def report(rec, out_dir):
 
 
 def report_figure(s, period, name):
-    """Return the figure of :func:`report` for a :func:`recording_series` ``s`` (frame ``period`` s).
+    """Return the figure of :func:`report` for a :func:`recording_series` ``s`` (frame ``period`` s, one or (n,)).
 
     Four panels on one session-time axis (simulated time, continued across resets, each reset a
     solid red vertical line where the plotted lines break): front tets per level, substeps per
@@ -295,7 +313,12 @@ def report_figure(s, period, name):
     axes[1].plot(*lines(s["substeps"]), color="tab:purple")
     axes[1].set_ylabel("substeps per frame")
     axes[2].plot(*lines(1e3 * s["wall_time"]), color="tab:orange", label="frame wall time")
-    axes[2].axhline(1e3 * period, color="k", lw=0.8, ls="--", label="frame period (real time)")
+    periods = np.broadcast_to(np.asarray(period, dtype=float), np.shape(s["wall_time"]))
+    if len(t) and np.ptp(periods) > 1e-9 * periods.max():   # the frame rate changed: the period as a line
+        axes[2].plot(*lines(1e3 * periods), color="k", lw=0.8, ls="--", label="frame period (real time)")
+    else:
+        first = float(np.asarray(period, dtype=float).flat[0]) if np.size(period) else 1.0 / 60.0
+        axes[2].axhline(1e3 * first, color="k", lw=0.8, ls="--", label="frame period (real time)")
     axes[2].set_ylabel("ms")
     if len(t):
         axes[2].legend(fontsize=8)

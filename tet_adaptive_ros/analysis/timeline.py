@@ -36,21 +36,26 @@ class Timeline:
     """The segments of a run of frames and their continuous session time (see the module docstring)."""
 
     time: np.ndarray       # (n,) s, the frames' own simulated times
-    period: float          # s, the frame period: the time a segment's first frame covered
+    periods: np.ndarray    # (n,) s, each frame's period: the simulated time it covered
     starts: np.ndarray     # (segments,) index of each segment's first frame
     shifts: np.ndarray     # (segments,) s added to a segment's own times to give session time
 
     @classmethod
     def of(cls, times, period):
-        """Return the Timeline of frames with end times ``times`` [s] stepped ``period`` s apart."""
+        """Return the Timeline of frames with end times ``times`` [s] and frame ``period`` [s].
+
+        ``period`` is one number, or (n,) per frame where the frame rate changed during the run
+        (a node's ``sim_rate_hz``): a segment's first frame covers its own period before its time.
+        """
         t = np.asarray(times, dtype=float).reshape(-1)
+        periods = np.broadcast_to(np.asarray(period, dtype=float), t.shape).astype(float)
         starts = segment_starts(t)
         ends = np.append(starts[1:], len(t)) - 1
         shifts = np.zeros(len(starts))
         for k in range(1, len(starts)):
-            end_before = t[ends[k - 1]] + shifts[k - 1]          # session time the segment before ended at
-            shifts[k] = end_before - (t[starts[k]] - period)      # this one starts there
-        return cls(time=t, period=float(period), starts=starts, shifts=shifts)
+            end_before = t[ends[k - 1]] + shifts[k - 1]                  # session time the segment before ended at
+            shifts[k] = end_before - (t[starts[k]] - periods[starts[k]])  # this one starts there
+        return cls(time=t, periods=periods, starts=starts, shifts=shifts)
 
     @property
     def n_segments(self):
@@ -80,7 +85,7 @@ class Timeline:
     def spans(self):
         """Return ``[(first s, last s)]`` of each segment in its own time (one period before its first frame)."""
         ends = np.append(self.starts[1:], len(self.time)) - 1
-        return [(float(self.time[i] - self.period), float(self.time[j])) for i, j in zip(self.starts, ends)]
+        return [(float(self.time[i] - self.periods[i]), float(self.time[j])) for i, j in zip(self.starts, ends)]
 
     @property
     def simulated_s(self):
@@ -90,12 +95,12 @@ class Timeline:
     @property
     def start_s(self):
         """Return the simulated time the run started at [s] (0 unless started mid-session)."""
-        return float(self.time[0] - self.period) if len(self.time) else 0.0
+        return float(self.time[0] - self.periods[0]) if len(self.time) else 0.0
 
     @property
     def reset_times(self):
         """Return the session time of each reset [s]: where each later segment starts."""
-        return [float(self.time[i] - self.period + self.shifts[k]) for k, i in enumerate(self.starts) if k]
+        return [float(self.time[i] - self.periods[i] + self.shifts[k]) for k, i in enumerate(self.starts) if k]
 
     def lines(self, values, x=None):
         """Return ``(x, y)`` to plot ``values`` (n,) against session time (or ``x``), NaN between segments."""
