@@ -221,3 +221,24 @@ def test_a_thin_mesh_voxelised_far_bigger_than_itself_is_warned_about(tmp_path):
     _, summary = build_tree(scene_from_dict({"body": {"kind": "mesh", "path": str(cube)}, "levels": 0}),
                             progress=False, warn=said.append)
     assert said == [] and summary["warnings"] == [] and 1.0 <= summary["cover_ratio"] < 1.6
+
+
+def test_a_voxel_stiffness_grid_that_covers_part_of_the_body_is_warned_about(tmp_path):
+    """Vertices beyond the grid took its edge cells' modulus without a word (material._voxel_lookup)."""
+    np.save(tmp_path / "grid.npy", np.full((4, 2, 2), 5e4))
+    body = {"kind": "box", "size": [0.2, 0.05, 0.05], "cells": [4, 1, 1]}   # from the origin
+
+    def build(bounds):
+        said = []
+        scene = scene_from_dict({"body": body, "levels": 0, "stiffness": {
+            "kind": "voxel", "file": str(tmp_path / "grid.npy"), "bounds": bounds}})
+        _, summary = build_tree(scene, progress=False, warn=said.append)
+        assert summary["warnings"] == said
+        return said
+
+    said = build([[0, 0, 0], [0.1, 0.05, 0.05]])   # half the box
+    assert len(said) == 1 and "the voxel stiffness grid covers [0, 0, 0] .. [0.1, 0.05, 0.05] m" in said[0]
+    assert "but the body spans [0, 0, 0] .. [0.2, 0.05, 0.05] m" in said[0]
+    assert "8 of 20 vertices (40 %) lie more than half a cell outside it" in said[0], said[0]
+    assert build([[0, 0, 0], [0.2, 0.05, 0.05]]) == []                 # the body's own bounds
+    assert build([[0.01, 0.005, 0.005], [0.19, 0.045, 0.045]]) == []   # within half a cell of its edges

@@ -317,6 +317,11 @@ def build_tree(config: SceneConfig, progress=True, min_dihedral=None, repair_sli
     density = np.full(T, stiffness.density)
     C[leaf_lo:], youngs[leaf_lo:], _ = leaf_material(stiffness, pos, tets[leaf_lo:])
     t_leaf = time.perf_counter()
+    text = stiffness.coverage_warning(pos)
+    if text:
+        warnings.append(f"{config.source or config.name}: {text}")
+        if warn is not None:
+            warn(warnings[-1])
 
     volumes = tet_volumes(pos, tets)
     valid, est_stats = estimate_all(topo, C, volumes, density, youngs, config.estimation, progress)

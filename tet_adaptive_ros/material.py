@@ -198,6 +198,30 @@ class StiffnessFunction:
             return self._voxel_lookup(p), s["poisson"]
         raise AssertionError(self.kind)
 
+    def coverage_warning(self, points):
+        """Return a warning if a voxel grid leaves part of the body at ``points`` (N, 3) [m] uncovered, else None.
+
+        Outside its ``bounds`` a voxel grid is extended from its edge cells: a body that reaches
+        more than half a cell past them takes moduli the grid does not hold. Other kinds cover all space.
+        """
+        if self.kind != "voxel" or not len(points):
+            return None
+        p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        lo, hi = self._bounds
+        half_cell = 0.5 * (hi - lo) / np.array(self._grid.shape)
+        outside = np.any((p < lo - half_cell) | (p > hi + half_cell), axis=1)
+        if not outside.any():
+            return None
+        p_lo, p_hi = p.min(axis=0), p.max(axis=0)
+
+        def box(a, b):
+            return "[" + ", ".join(f"{x:.4g}" for x in a) + "] .. [" + ", ".join(f"{x:.4g}" for x in b) + "]"
+
+        return (f"the voxel stiffness grid covers {box(lo, hi)} m but the body spans {box(p_lo, p_hi)} m: "
+                f"{int(outside.sum())} of {len(p)} vertices ({100 * outside.mean():.0f} %) lie more than half a "
+                f"cell outside it and take the modulus of the nearest edge cell (set stiffness.bounds to "
+                f"span the body)")
+
     def _voxel_lookup(self, p):
         grid = self._grid
         lo, hi = self._bounds
