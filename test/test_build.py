@@ -242,3 +242,55 @@ def test_a_voxel_stiffness_grid_that_covers_part_of_the_body_is_warned_about(tmp
     assert "8 of 20 vertices (40 %) lie more than half a cell outside it" in said[0], said[0]
     assert build([[0, 0, 0], [0.2, 0.05, 0.05]]) == []                 # the body's own bounds
     assert build([[0.01, 0.005, 0.005], [0.19, 0.045, 0.045]]) == []   # within half a cell of its edges
+
+
+def test_a_build_says_when_it_compiles_the_estimation_kernels(monkeypatch, capsys):
+    """A first build compiled the estimation kernels (about 40 s here) without a word."""
+    from tet_adaptive_ros import build as B
+    scene = scene_from_dict({"body": {"kind": "box", "size": [0.1, 0.1, 0.1], "cells": [1, 1, 1]}, "levels": 1})
+    for warm, said in ((False, True), (True, False), (None, False)):
+        monkeypatch.setattr(B, "estimation_cache_is_warm", lambda warm=warm: warm)
+        build_tree(scene, progress=True)
+        assert (B.ESTIMATION_COMPILE_NOTICE in capsys.readouterr().err) is said
+    monkeypatch.setattr(B, "estimation_cache_is_warm", lambda: False)
+    build_tree(scene, progress=False)   # --no-progress: quiet
+    assert capsys.readouterr().err == ""
+
+
+def test_a_build_on_a_terminal_names_every_phase(tmp_path):
+    """On a terminal the bar showed only the estimation; the seconds before and after it were silent."""
+    import os
+    import pty
+    import select
+    import subprocess
+    import sys
+    out = tmp_path / "t.npz"
+    env = {k: v for k, v in os.environ.items() if k != "CI"}
+    import fcntl
+    import struct
+    import termios
+    primary, secondary = pty.openpty()
+    fcntl.ioctl(secondary, termios.TIOCSWINSZ, struct.pack("HHHH", 40, 160, 0, 0))   # a terminal's size
+    proc = subprocess.Popen([sys.executable, "-m", "tet_adaptive_ros.cli", "build", "--box", "--box-cells", "2", "1",
+                             "1", "--levels", "2", "--out", str(out)], stdin=subprocess.DEVNULL,
+                            stdout=subprocess.DEVNULL, stderr=secondary, env=env)
+    os.close(secondary)
+    seen = b""
+    while True:
+        ready, _, _ = select.select([primary], [], [], 120)
+        if not ready:
+            break
+        try:
+            chunk = os.read(primary, 65536)
+        except OSError:   # the child closed the terminal
+            break
+        if not chunk:
+            break
+        seen += chunk
+    os.close(primary)
+    assert proc.wait(timeout=120) == 0 and out.is_file()
+    text = seen.decode(errors="replace")
+    for phase in ("subdividing 12 base tets to level 2", "sampling the stiffness of 768 leaves",
+                  "estimating C, level 1", "estimating C, level 0", "embedding the surface",
+                  "Voigt-Reuss gap", "hashing, quality per level", "saving t.npz"):
+        assert phase in text, (phase, text[-2000:])

@@ -141,42 +141,78 @@ def leaf_material(stiffness, positions, leaf_tets):
     return C, E.mean(axis=1), nu.mean(axis=1)
 
 
-class _Progress:
-    """tqdm bar over all parents of all levels (stderr; off when not a tty or not wanted)."""
+class BuildProgress:
+    """One tqdm bar over a build on stderr (off when not a tty, under CI or not wanted).
 
-    def __init__(self, total, enabled):
+    Its count is the parents estimated (:meth:`set_total`, then the estimation's calls), its text
+    the phase (:meth:`phase`): the steps before and after the estimation (subdividing, sampling
+    the leaves, the Voigt-Reuss gap, embedding, quality, saving) take seconds each on a big tree
+    and are named too, not left silent.
+    """
+
+    def __init__(self, enabled, total=None):
+        self.enabled = bool(enabled)
         self.bar = None
-        self.base = 0
         self.last = 0
-        if enabled and total > 0 and sys.stderr.isatty() and not os.environ.get("CI"):
+        if self.enabled and sys.stderr.isatty() and not os.environ.get("CI"):
             try:
                 from tqdm import tqdm
-                self.bar = tqdm(total=total, file=sys.stderr, unit="tet", desc="estimating C",
-                                leave=False, dynamic_ncols=True)
+                # until the number of parents is known, the phase alone (tqdm's count of an unknown total is noise)
+                self.bar = tqdm(total=total, file=sys.stderr, unit="tet", desc="building", leave=False,
+                                dynamic_ncols=True, bar_format=None if total is not None else "{desc}")
             except Exception:  # pragma: no cover - tqdm missing or broken terminal
                 self.bar = None
 
-    def start_level(self, level, n):
+    def phase(self, text):
+        """Show ``text`` as what the build does now."""
         if self.bar is not None:
-            self.bar.set_description(f"estimating C, level {level}")
+            self.bar.set_description(text, refresh=True)
+
+    def set_total(self, total):
+        """Set the number of parents the estimation will go through."""
+        if self.bar is not None:
+            self.bar.total = int(total)
+            self.bar.bar_format = None
+            self.bar.refresh()
+
+    def start_level(self, level, n):
+        """Start estimating the ``n`` parents of ``level``."""
+        self.phase(f"estimating C, level {level}")
         self.last = 0
 
     def __call__(self, n_done, n_total):
+        """Take the estimation's progress within a level: ``n_done`` of ``n_total`` parents."""
         if self.bar is not None and n_done > self.last:
             self.bar.update(n_done - self.last)
         self.last = n_done
 
     def end_level(self, n):
+        """Finish a level of ``n`` parents."""
         self(n, n)
 
     def close(self):
+        """Remove the bar."""
         if self.bar is not None:
             self.bar.close()
+            self.bar = None
+
+
+#: what a build says before numba compiles the estimation kernels (a cold cache: about 40 s here)
+ESTIMATION_COMPILE_NOTICE = ("compiling the estimation kernels: the first build after an install or upgrade "
+                             "takes about a minute more, later builds load them from numba's cache")
+
+
+def estimation_cache_is_warm():
+    """Return True when numba's cache holds the estimation kernels, False when not, None if unknown."""
+    from .estimate import _estimate_chunk
+    from .sim.kernels import cached_in_index
+    return cached_in_index((_estimate_chunk,))
 
 
 def estimate_all(tree_fields, C, volumes, density, youngs, estimation, progress=True):
     """Fill ``C``, ``valid_range``, density and youngs of every non-leaf tet, finest first.
 
+    ``progress``: a bool, or the :class:`BuildProgress` of the build this is part of (left open).
     Returns ``(valid_range (T, 6, 2), stats dict)``.
     """
     from .estimate import estimate_level
@@ -191,7 +227,10 @@ def estimate_all(tree_fields, C, volumes, density, youngs, estimation, progress=
     if estimation.alphas is not None:
         kwargs["alphas"] = np.asarray(estimation.alphas, dtype=np.float64)
     n_parents = int(offs[L - 1]) if L > 1 else 0
-    bar = _Progress(n_parents, progress)
+    own_bar = not isinstance(progress, BuildProgress)
+    bar = BuildProgress(progress, n_parents) if own_bar else progress
+    if not own_bar:
+        bar.set_total(n_parents)
     stats = {"newton_failures": 0, "max_fit_residual": 0.0, "per_level_seconds": []}
     pos = tree_fields["rest_positions"]
     try:
@@ -218,7 +257,8 @@ def estimate_all(tree_fields, C, volumes, density, youngs, estimation, progress=
                 a[lo:hi] = np.clip(np.sum(w * a[kids], axis=1) / np.sum(w, axis=1), a[kids].min(axis=1),
                                    a[kids].max(axis=1))
     finally:
-        bar.close()
+        if own_bar:
+            bar.close()
     return valid, stats
 
 
@@ -275,14 +315,27 @@ def build_tree(config: SceneConfig, progress=True, min_dihedral=None, repair_sli
     with a dihedral angle below ``min_dihedral`` degrees (default :data:`MIN_DIHEDRAL_DEG`) are
     refused, or with ``repair_slivers`` rebuilt from the boundary (:func:`check_base_quality`).
     ``warn(message)`` takes each warning as it arises (a voxelised body far bigger than its mesh),
-    before the long estimation.
+    before the long estimation. ``progress``: a bool (a bar on a terminal's stderr, and the
+    notice that the estimation kernels compile on a cold cache), or a :class:`BuildProgress`
+    that the caller goes on with (:func:`build_and_save` saves under it) and closes.
     """
+    own_bar = not isinstance(progress, BuildProgress)
+    bar = BuildProgress(progress) if own_bar else progress
+    try:
+        return _build_tree(config, bar, min_dihedral, repair_slivers, warn)
+    finally:
+        if own_bar:
+            bar.close()
+
+
+def _build_tree(config, bar, min_dihedral, repair_slivers, warn):
     from .embedding import embed_hierarchy
 
     from .sim.config import sim_config_from_dict
 
     sim_config_from_dict(config.simulation)  # a bad simulation block fails now, not after the build
     t_start = time.perf_counter()
+    bar.phase("reading the mesh" if isinstance(getattr(config.body, "path", None), str) else "meshing the body")
     base_v, base_t, render_v, render_f = base_mesh(config.body)
     from .schema.limits import check_build
     check_build(len(base_t), config.levels, getattr(config, "max_leaves", None),
@@ -290,6 +343,7 @@ def build_tree(config: SceneConfig, progress=True, min_dihedral=None, repair_sli
     base_v, base_t, quality = check_base_quality(
         config.body, base_v, base_t, render_v, render_f,
         MIN_DIHEDRAL_DEG if min_dihedral is None else float(min_dihedral), repair_slivers)
+    bar.set_total(len(base_t) * sum(8 ** level for level in range(config.levels)))   # the parents to estimate
     if quality["slivers_repaired"]:  # the voxelised mesh has its own count
         check_build(len(base_t), config.levels, getattr(config, "max_leaves", None),
                     where=str(config.source or config.name))
@@ -306,6 +360,7 @@ def build_tree(config: SceneConfig, progress=True, min_dihedral=None, repair_sli
     stiffness = resolve_stiffness(config.stiffness, base_v, base_dir=config.base_dir)
     t_base = time.perf_counter()
 
+    bar.phase(f"subdividing {len(base_t)} base tets to level {config.levels}")
     topo = subdivide(base_v, base_t, config.levels)
     pos, tets, offs = topo["rest_positions"], topo["tets"], topo["level_offsets"]
     T = len(tets)
@@ -315,6 +370,7 @@ def build_tree(config: SceneConfig, progress=True, min_dihedral=None, repair_sli
     C = np.empty((T, 6, 6))
     youngs = np.empty(T)
     density = np.full(T, stiffness.density)
+    bar.phase(f"sampling the stiffness of {T - leaf_lo} leaves")
     C[leaf_lo:], youngs[leaf_lo:], _ = leaf_material(stiffness, pos, tets[leaf_lo:])
     t_leaf = time.perf_counter()
     text = stiffness.coverage_warning(pos)
@@ -324,13 +380,18 @@ def build_tree(config: SceneConfig, progress=True, min_dihedral=None, repair_sli
             warn(warnings[-1])
 
     volumes = tet_volumes(pos, tets)
-    valid, est_stats = estimate_all(topo, C, volumes, density, youngs, config.estimation, progress)
+    if bar.enabled and config.levels > 0 and estimation_cache_is_warm() is False:
+        print(f"tet-adaptive: {ESTIMATION_COMPILE_NOTICE}", file=sys.stderr, flush=True)
+        bar.phase("compiling the estimation kernels")
+    valid, est_stats = estimate_all(topo, C, volumes, density, youngs, config.estimation, bar)
     t_est = time.perf_counter()
 
+    bar.phase("embedding the surface")
     render_tet, render_bary = embed_hierarchy(render_v, pos, tets, offs, topo["tet_children"])
     t_embed = time.perf_counter()
 
     from .estimate import bounds_gap
+    bar.phase("Voigt-Reuss gap of every tet")
     gap = bounds_gap(offs, topo["tet_parent"], tets, C, volumes)
     tree = TetTree(**topo, C=C, valid_range=valid, density=density, youngs=youngs, C_bounds_gap=gap,
                    render_positions=np.ascontiguousarray(render_v, dtype=np.float64),
@@ -339,6 +400,7 @@ def build_tree(config: SceneConfig, progress=True, min_dihedral=None, repair_sli
                    render_bary=np.ascontiguousarray(render_bary, dtype=np.float64),
                    stiffness=stiffness.to_json(),
                    simulation=json.dumps(config.simulation or {}, sort_keys=True))
+    bar.phase("hashing, quality per level")
     tree.content_hash = tree.compute_hash()
     summary = tree_summary(tree)
     summary.update({
@@ -425,12 +487,16 @@ def build_and_save(config: SceneConfig, out, progress=True, min_dihedral=None, r
     ``min_dihedral`` and ``repair_slivers`` as in :func:`build_tree`.
     """
     out = check_output_file(out, "tree file")  # say so before spending the build's time
-    tree, summary = build_tree(config, progress=progress, min_dihedral=min_dihedral, repair_slivers=repair_slivers)
-    t0 = time.perf_counter()
+    bar = BuildProgress(progress)
     try:
+        tree, summary = build_tree(config, progress=bar, min_dihedral=min_dihedral, repair_slivers=repair_slivers)
+        t0 = time.perf_counter()
+        bar.phase(f"saving {out.name}")
         save_tree(tree, out)
     except OSError as exc:
         raise InputError(f"cannot write the tree file {out}: {exc.strerror or exc}") from None
+    finally:
+        bar.close()
     size = out.stat().st_size
     summary["save_seconds"] = time.perf_counter() - t0
     summary["total_seconds"] += summary["save_seconds"]
