@@ -1,6 +1,8 @@
 """The tetrahedra tree: conformity, volumes, midpoints, links, and the tree file's validation."""
 
 import json
+import os
+import stat
 import zipfile
 
 import numpy as np
@@ -220,8 +222,29 @@ def test_modified_contents_fail_hash(tree_file, tmp_path):
 def test_write_is_atomic(tree, tmp_path):
     path = tmp_path / "t.npz"
     save_tree(tree, path)
-    assert not (tmp_path / "t.npz.part").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["t.npz"]   # no temporary file left
     assert zipfile.is_zipfile(path)
+    # the mode a plain open() gives, not mkstemp's 0600 (a cached tree another user's node reads)
+    umask = os.umask(0o022)
+    os.umask(umask)
+    assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~umask
+
+
+def test_two_writers_of_one_path_do_not_share_a_temporary_file(tree, tmp_path, monkeypatch):
+    """Two nodes caching one body wrote the same PATH.part: one's rename could publish the other's half file."""
+    from tet_adaptive_ros.schema import files
+    path = tmp_path / "t.npz"
+    names = []
+
+    def slow_write(fh):
+        names.append(sorted(p.name for p in tmp_path.iterdir() if p.name.endswith(".part")))
+        if len(names) == 1:   # the second writer starts while the first is still writing
+            files.write_atomic(path, slow_write)
+        fh.write(b"whole")
+
+    files.write_atomic(path, slow_write)
+    assert len(names[0]) == 1 and len(names[1]) == 2 and names[1][0].startswith(".t.npz.")
+    assert path.read_bytes() == b"whole" and sorted(p.name for p in tmp_path.iterdir()) == ["t.npz"]
 
 
 def test_failed_write_leaves_nothing_behind(tree, tmp_path, monkeypatch):

@@ -15,7 +15,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -121,11 +120,7 @@ def resolve_body(tree_file="", scene_file="", mesh="", cache=None, log=None, pro
     tree, _summary = build_tree(config, progress=progress)
     try:
         folder.mkdir(parents=True, exist_ok=True)
-        # write then rename: a crash or a second node never leaves half a file under the key
-        fd, tmp = tempfile.mkstemp(dir=folder, suffix=".tmp.npz")
-        os.close(fd)
-        save_tree(tree, tmp)
-        os.replace(tmp, cached)
+        save_tree(tree, cached)   # atomic, through a temporary file of its own: a second node never shares it
     except OSError as exc:
         log(f"could not cache the tree in {folder} ({exc}); it will be built again next time")
     seconds = time.perf_counter() - t0

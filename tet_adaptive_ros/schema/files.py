@@ -126,26 +126,52 @@ def naming(path):
         raise OSError(exc.errno, exc.strerror or str(exc), os.fspath(path)) from None
 
 
-def write_atomic(path, write, mode="wb"):
-    """Write ``path`` through ``write(fh)`` into ``PATH.part`` beside it, renamed over ``path`` when whole.
+def _umask():
+    """Return the process's umask without setting it (``os.umask`` sets it: a race with other threads)."""
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    mask = os.umask(0o022)  # no /proc (not Linux, or older than 4.7): read it by setting it back at once
+    os.umask(mask)
+    return mask
 
-    A failure (a full disk, a file size limit, Ctrl-C) removes the ``.part`` and keeps what was at
-    ``path``: no half-written output is left looking valid. An existing ``path`` that is not a
-    regular file is refused first (the rename would replace a device node). OSErrors name ``path``.
+
+def write_atomic(path, write, mode="wb"):
+    """Write ``path`` through ``write(fh)`` into a temporary file beside it, renamed over ``path`` when whole.
+
+    The temporary file is ``.NAME.XXXXXXXX.part``, a name of its own (two writers of one path,
+    such as two nodes caching the same body, never share it), with the mode a plain ``open``
+    would give (0666 less the umask). A failure (a full disk, a file size limit, Ctrl-C) removes
+    it and keeps what was at ``path``: no half-written output is left looking valid. An existing
+    ``path`` that is not a regular file is refused first (the rename would replace a device
+    node). OSErrors name ``path``.
     """
+    import tempfile
+
     path = Path(path).expanduser()
     check_regular_output(path, "the output")
-    tmp = path.with_name(path.name + ".part")
+    tmp = None
     try:
         with naming(path):
-            with open(tmp, mode) as fh:
+            fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".part")
+            try:
+                os.fchmod(fd, 0o666 & ~_umask())   # mkstemp makes it 0600
+            except BaseException:
+                os.close(fd)
+                raise
+            with os.fdopen(fd, mode) as fh:
                 write(fh)
             os.replace(tmp, path)
     except BaseException:
-        try:
-            tmp.unlink()
-        except OSError:  # never made, or already renamed
-            pass
+        if tmp is not None:
+            try:
+                os.unlink(tmp)
+            except OSError:  # already renamed
+                pass
         raise
     return path
 
