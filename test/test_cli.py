@@ -522,28 +522,84 @@ def _special_outputs(tmp_path):
 
 
 @pytest.mark.parametrize("args", [
-    ["build", "--box", "--box-cells", 2, 1, 1, "--levels", 0, "--no-progress", "--out", "{out}"],
     ["recover", "{rec}", "{out}"],
-    ["run", "{tree}", "--duration", 0.1, "--json", "{out}"],
     ["run", "{tree}", "--duration", 0.1, "--record", "{out}"],
-    ["report", "{rec}", "--out", "{dir}"],
 ])
-def test_an_output_that_is_a_fifo_or_a_device_is_refused(tet_adaptive_exe, box_tree, recording, tmp_path, args):
-    """An existing device node or FIFO is never replaced by a regular file (as root: /dev/null)."""
+def test_a_recording_into_a_fifo_or_a_device_is_refused(tet_adaptive_exe, box_tree, recording, tmp_path, args):
+    """An MCAP recording is written at offsets it seeks back to: a FIFO or device cannot hold it, nor replace it."""
+    for kind, special in _special_outputs(tmp_path).items():
+        subs = {"{out}": special, "{rec}": recording, "{tree}": box_tree[0]}
+        proc = subprocess.run([tet_adaptive_exe, *(str(subs.get(a, a)) for a in args)], capture_output=True,
+                              text=True, timeout=60)
+        assert_clean_error(proc, 2, f"{special}: it is a {kind}, not a regular file")
+        assert len(proc.stderr.splitlines()) == 1, proc.stderr
+        assert not __import__("stat").S_ISREG(os.stat(special).st_mode)  # still the FIFO or the device node
+        assert not list(special.parent.glob("*.part")) and not list(special.parent.glob(".*.part"))
+
+
+def _drain(fifo):
+    """Start reading ``fifo`` in a thread; return a function that gives what was read (b"" if nothing came)."""
+    got = []
+    reader = threading.Thread(target=lambda: got.append(Path(fifo).read_bytes()), daemon=True)
+    reader.start()
+
+    def result():
+        reader.join(timeout=60)
+        if reader.is_alive():   # nobody opened it for writing: open it ourselves so that the reader ends
+            os.close(os.open(fifo, os.O_WRONLY | os.O_NONBLOCK))
+            reader.join(timeout=10)
+        return got[0] if got else b""
+    return result
+
+
+@pytest.mark.parametrize("args, check", [
+    (["build", "--box", "--box-cells", 2, 1, 1, "--levels", 0, "--no-progress", "--out", "{out}"], "tree"),
+    (["run", "{tree}", "--duration", 0.1, "--no-progress", "--json", "{out}"], "json"),
+    (["report", "{rec}", "--out", "{dir}"], "png"),
+])
+def test_an_output_that_is_a_fifo_or_a_device_is_written_into(tet_adaptive_exe, box_tree, recording, tmp_path, args,
+                                                              check):
+    """``--json /dev/stdout``, ``--out /dev/null``, a pipe: written into as a stream, never replaced by a file.
+
+    They were refused (a rename over them would have replaced the device node, as root /dev/null).
+    """
+    import stat
     for kind, special in _special_outputs(tmp_path).items():
         folder = tmp_path / f"rep_{special.name}"
         folder.mkdir()
         if "{dir}" in args:  # report writes report.png into its folder: that one is the FIFO or device
             os.rename(special, folder / "report.png")
             special = folder / "report.png"
+        read = _drain(special) if stat.S_ISFIFO(os.stat(special).st_mode) else (lambda: None)
         subs = {"{out}": special, "{rec}": recording, "{tree}": box_tree[0], "{dir}": folder}
         proc = subprocess.run([tet_adaptive_exe, *(str(subs.get(a, a)) for a in args)], capture_output=True,
-                              text=True, timeout=60)
-        assert_clean_error(proc, 2, f"{special}: it is a {kind}, not a regular file")
-        assert len(proc.stderr.splitlines()) == 1, proc.stderr
-        mode = os.stat(special).st_mode
-        assert not __import__("stat").S_ISREG(mode)  # still the FIFO or the device node
+                              text=True, timeout=120)
+        data = read()
+        assert proc.returncode == 0, proc.stderr
+        assert not stat.S_ISREG(os.stat(special).st_mode)   # still the FIFO or the device node
         assert not list(special.parent.glob("*.part")) and not list(special.parent.glob(".*.part"))
+        if data is None:   # a device: what went in is gone
+            continue
+        if check == "tree":
+            np.load(io.BytesIO(data))["meta"]   # a whole .npz, streamed (zip data descriptors)
+            assert "written as a stream" in proc.stdout
+        elif check == "json":
+            assert json.loads(data)["simulated_seconds"] == pytest.approx(0.1)
+        else:
+            assert data.startswith(b"\x89PNG")
+
+
+def test_json_into_a_redirected_dev_stdout_goes_after_what_was_printed(tet_adaptive_exe, box_tree, tmp_path):
+    """``run --json /dev/stdout > out.txt``: the JSON goes on after the run's lines, not over them."""
+    out = tmp_path / "out.txt"
+    with open(out, "w") as fh:
+        proc = subprocess.run([tet_adaptive_exe, "run", str(box_tree[0]), "--duration", "0.1", "--no-progress",
+                               "--json", "/dev/stdout"], stdout=fh, stderr=subprocess.PIPE, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    text = out.read_text()
+    head, _, body = text.partition("\n{")
+    assert head.startswith("t=") and "real time" in head
+    assert json.loads("{" + body)["simulated_seconds"] == pytest.approx(0.1)
 
 
 # ------------------------------------------------------------------- a full disk

@@ -29,7 +29,7 @@ from .errors import InputError
 from .mesh.topology import tet_volumes
 from .material import isotropic_C, stiffness_from_dict
 from .scene import BoxBody, SceneConfig
-from .schema.files import check_output_file
+from .schema.files import check_output_file, is_stream
 from .tree import CHILD_LOCAL, TetTree, quality_report, save_tree, subdivide
 
 #: barycentric sample points per leaf: centroid + Keast's 4-point rule (a, b, b, b)
@@ -486,7 +486,7 @@ def build_and_save(config: SceneConfig, out, progress=True, min_dihedral=None, r
 
     ``min_dihedral`` and ``repair_slivers`` as in :func:`build_tree`.
     """
-    out = check_output_file(out, "tree file")  # say so before spending the build's time
+    out = check_output_file(out, "tree file", streams=True)  # say so before spending the build's time
     bar = BuildProgress(progress)
     try:
         tree, summary = build_tree(config, progress=bar, min_dihedral=min_dihedral, repair_slivers=repair_slivers)
@@ -497,10 +497,13 @@ def build_and_save(config: SceneConfig, out, progress=True, min_dihedral=None, r
         raise InputError(f"cannot write the tree file {out}: {exc.strerror or exc}") from None
     finally:
         bar.close()
-    size = out.stat().st_size
     summary["save_seconds"] = time.perf_counter() - t0
     summary["total_seconds"] += summary["save_seconds"]
     summary["file"] = str(out)
+    if is_stream(out):   # /dev/null, a pipe: no file to measure
+        summary["file_bytes"] = summary["bytes_per_leaf"] = None
+        return tree, summary
+    size = out.stat().st_size
     summary["file_bytes"] = int(size)
     summary["bytes_per_leaf"] = size / max(summary["leaves"], 1)
     return tree, summary

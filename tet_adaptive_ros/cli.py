@@ -35,19 +35,25 @@ PROG = "tet-adaptive"
 
 # ------------------------------------------------------------------ inputs and outputs
 
+#: the output options that write an MCAP recording: a regular file only (it is written at offsets it seeks
+#: back to); every other output may also be a FIFO or character device, written into as a stream
+RECORDING_OUTPUTS = ("--record", "recover")
+
+
 def check_outputs(outputs, inputs=()):
     """Refuse, before any work, an output that names an input file or another output, or is no regular file.
 
     ``outputs``: ``(option, path)`` pairs (``path`` None or empty for an option not given);
     ``inputs``: ``(what, path)`` pairs, the files the command reads. Raises
     :class:`~tet_adaptive_ros.errors.InputError` (one line, exit 2), so that an output option
-    given the input's name never replaces the input, and an existing device node, FIFO, socket
-    or folder is never replaced by (or blocks) the output written there.
+    given the input's name never replaces the input, and an existing device node, socket or
+    folder is never replaced by the output written there (a FIFO or character device is written
+    into, except by the :data:`RECORDING_OUTPUTS`).
     """
     outs = [(flag, p) for flag, p in outputs if p]
     ins = [(what, p) for what, p in inputs if p]
     for i, (flag, out) in enumerate(outs):
-        check_regular_output(out, flag)
+        check_regular_output(out, flag, streams=flag not in RECORDING_OUTPUTS)
         for what, inp in ins:
             if same_file(out, inp):
                 raise InputError(f"{flag} needs a new output file, not the {what} itself ({out})")
@@ -243,7 +249,9 @@ def format_summary(s):
     if "estimation_seconds" in s:
         lines.append(f"  estimation {s['estimation_seconds']:.2f} s "
                      f"(Newton failures {s['newton_failures']}), total {s['total_seconds']:.2f} s")
-    if "file_bytes" in s:
+    if s.get("file_bytes") is None and s.get("file"):
+        lines.append(f"  file {s['file']}: written as a stream")
+    elif "file_bytes" in s:
         lines.append(f"  file {s.get('file')}: {_fmt_bytes(s['file_bytes'])}, "
                      f"{s['bytes_per_leaf']:.0f} bytes per leaf")
     return "\n".join(lines)
@@ -511,7 +519,7 @@ def cmd_run(args):
     is_scene = Path(args.source).suffix.lower() in SCENE_SUFFIXES
     source_what = "scene file" if is_scene else "tree file"
     if args.json:  # first: these name the output as the user knows it (JSON file, recording)
-        check_output_file(args.json, "JSON file")
+        check_output_file(args.json, "JSON file", streams=True)
     if getattr(args, "record", None):
         check_output_file(args.record, "recording")
     check_outputs(outputs, [(source_what, args.source), ("mesh file", args.mesh),

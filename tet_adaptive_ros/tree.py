@@ -306,7 +306,7 @@ def save_tree(tree: TetTree, path) -> str:
     arrays["stiffness"] = np.array(tree.stiffness)
     arrays["simulation"] = np.array(tree.simulation)
     path = Path(path)
-    check_regular_output(path, "the tree file")  # the rename would replace a device node or FIFO
+    check_regular_output(path, "the tree file", streams=True)  # a FIFO or /dev/null is written into, not replaced
     # written beside and renamed: a crash, a full disk or Ctrl-C never leaves a truncated file or a .part
     write_atomic(path, lambda fh: np.savez_compressed(fh, **arrays))
     return tree.content_hash

@@ -7,11 +7,13 @@
   recursive alias is an error, not a hang), and every problem reported on one line.
 """
 
+import errno
 import json
 import math
 import os
 import re
 import stat
+import sys
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -77,16 +79,38 @@ def same_file(a, b):
         return False
 
 
-def check_regular_output(path, label, error=InputError):
+def is_stream(path):
+    """Return True if ``path`` is an existing FIFO or character device (``/dev/stdout``, ``/dev/null``, a pipe).
+
+    Such an output is written straight into (:func:`write_atomic`), not replaced by a file. So
+    are the process's own streams by name (``/dev/stdout``, ``/dev/fd/1``), whatever they are
+    open on: a shell redirection to a file is written through, not replaced beside it.
+    """
+    text = os.fspath(path)
+    if text in ("/dev/stdout", "/dev/stderr") or text.startswith(("/dev/fd/", "/proc/self/fd/")):
+        return True
+    try:
+        mode = os.stat(Path(path).expanduser()).st_mode  # a symlink counts as what it points to
+    except (OSError, ValueError):
+        return False
+    return stat.S_ISFIFO(mode) or stat.S_ISCHR(mode)
+
+
+def check_regular_output(path, label, error=InputError, streams=False):
     """Refuse an output ``path`` that exists and is not a regular file (a folder, FIFO, device, socket).
 
-    An output is written beside itself and renamed over it, or opened for writing: either would
-    replace a device node (``/dev/null`` as root) with a file, or block on a FIFO. ``label`` names
-    the output in the one-line ``error`` (``"the tree file"``, ``"--out"``).
+    A file output is written beside itself and renamed over it: that would replace a device node
+    (``/dev/null`` as root) with a file. With ``streams`` a FIFO or character device is taken
+    (:func:`write_atomic` writes into it; a FIFO waits for its reader, as a shell redirection
+    does); without, as for an MCAP recording, which is written at offsets it seeks back to
+    (its summary and index), it is refused. ``label`` names the output in the one-line ``error``
+    (``"the tree file"``, ``"--out"``).
     """
     try:
         mode = os.stat(Path(path).expanduser()).st_mode  # a symlink counts as what it points to
     except (OSError, ValueError):  # absent (the usual case), or unreadable: the write says why
+        return
+    if streams and (stat.S_ISFIFO(mode) or stat.S_ISCHR(mode) or is_stream(path)):
         return
     if not stat.S_ISREG(mode):
         kind = next((name for test, name in _KINDS if test(mode)), "not a regular file")
@@ -94,16 +118,17 @@ def check_regular_output(path, label, error=InputError):
                     + ("" if stat.S_ISDIR(mode) else ", not a regular file"))
 
 
-def check_output_file(path, what="output file", error=InputError):
+def check_output_file(path, what="output file", error=InputError, streams=False):
     """Refuse, before any work, an output ``path`` that cannot be written; returns it as a ``Path``.
 
-    Its folder must exist and be writable, and the path must not be a folder, a device, a FIFO
-    or a socket (one-line ``error`` otherwise), so that a long run does not end in a traceback
-    with nothing saved, and a device node is never replaced by a file.
+    Its folder must exist and be writable, and the path must not be a folder, a block device or
+    a socket, nor a FIFO or character device unless ``streams`` (:func:`check_regular_output`;
+    one-line ``error`` otherwise), so that a long run does not end in a traceback with nothing
+    saved, and a device node is never replaced by a file.
     """
     out = Path(path).expanduser()
     folder = out.parent if str(out.parent) else Path(".")
-    check_regular_output(out, f"the {what}", error)
+    check_regular_output(out, f"the {what}", error, streams=streams)
     if not folder.is_dir():
         raise error(f"cannot write the {what} {path}: the folder {folder} does not exist")
     if not os.access(folder, os.W_OK | os.X_OK) or (out.exists() and not os.access(out, os.W_OK)):
@@ -147,13 +172,22 @@ def write_atomic(path, write, mode="wb"):
     such as two nodes caching the same body, never share it), with the mode a plain ``open``
     would give (0666 less the umask). A failure (a full disk, a file size limit, Ctrl-C) removes
     it and keeps what was at ``path``: no half-written output is left looking valid. An existing
-    ``path`` that is not a regular file is refused first (the rename would replace a device
-    node). OSErrors name ``path``.
+    ``path`` that is a FIFO or a character device (``/dev/stdout``, ``/dev/null``) is written
+    straight into, as a stream; any other that is not a regular file is refused (the rename would
+    replace it). OSErrors name ``path``. Returns the number of bytes written.
     """
     import tempfile
 
     path = Path(path).expanduser()
-    check_regular_output(path, "the output")
+    check_regular_output(path, "the output", streams=True)
+    if is_stream(path):
+        sys.stdout.flush()   # a redirected /dev/stdout goes on after what was printed, not over it
+        sys.stderr.flush()
+        with naming(path):
+            with open(path, mode.replace("w", "a")) as fh:
+                counted = _Stream(fh)
+                write(counted)
+        return counted.written
     tmp = None
     try:
         with naming(path):
@@ -165,6 +199,7 @@ def write_atomic(path, write, mode="wb"):
                 raise
             with os.fdopen(fd, mode) as fh:
                 write(fh)
+            written = os.stat(tmp).st_size   # the writer may have closed fh itself (mcap's does)
             os.replace(tmp, path)
     except BaseException:
         if tmp is not None:
@@ -173,7 +208,38 @@ def write_atomic(path, write, mode="wb"):
             except OSError:  # already renamed
                 pass
         raise
-    return path
+    return written
+
+
+class _Stream:
+    """A write-only file object over ``fh`` that counts what goes through and cannot seek.
+
+    A FIFO cannot seek and ``/dev/null`` pretends to: either way the writer (zipfile) then
+    streams, and the count is the bytes the stream got.
+    """
+
+    def __init__(self, fh):
+        self._fh = fh
+        self.written = 0
+
+    def write(self, data):
+        """Write ``data`` and count it."""
+        n = self._fh.write(data)
+        self.written += len(data) if n is None else n
+        return n
+
+    def seekable(self):
+        """Return False: a stream goes forward only."""
+        return False
+
+    def tell(self):
+        """Raise OSError (ESPIPE), as a pipe does."""
+        raise OSError(errno.ESPIPE, "Illegal seek")
+
+    seek = tell
+
+    def __getattr__(self, name):
+        return getattr(self._fh, name)
 
 
 def _strict(obj):
