@@ -70,3 +70,29 @@ def test_region_inside_test_matches_per_cell(models_dir):
     slow[ids] = winding_numbers(origin + (ijk + 0.5) * h, sv, sf) > 0.5
     assert fast.any()
     np.testing.assert_array_equal(fast, slow)
+
+
+@pytest.mark.parametrize("shift", [(0.0, 0.0, 0.0), (5000.0, 0.0, 0.0), (0.0, 0.0, 0.003)])
+@pytest.mark.parametrize("cells, ratio", [(4, 1.875), (8, 1.40625)])
+def test_a_flat_top_on_a_cell_boundary_keeps_no_layer_above_it(shift, cells, ratio):
+    """A box whose height is a whole number of cells kept a layer of cells above it (1.76x instead of 1.41x at 8).
+
+    Samples on its top face and on the side faces' top edges lay exactly on the plane between two
+    cells and fell in the one above; moved 5 km along x, rounding put them below.
+    """
+    m = trimesh.creation.box(extents=(0.1, 0.05, 0.05))
+    m.apply_translation(shift)
+    tv, tt = voxelize_surface(m.vertices, m.faces, cells_along_longest=cells)
+    assert tv[:, 2].max() == pytest.approx(m.vertices[:, 2].max(), abs=1e-12)   # no cells above the top
+    assert tet_volumes(tv, tt).sum() / m.volume == pytest.approx(ratio, rel=1e-9)
+    tid, bary = locate_points(m.vertices, tv, tt)   # every surface vertex still inside, on the cover's top face
+    assert bary.min() >= -1e-9
+
+
+def test_enclosed_volume_far_from_the_origin():
+    """Triple products about the origin cancelled away: the bunny 1e5 m out came out 770x its volume."""
+    from tet_adaptive_ros.mesh.voxel import enclosed_volume
+    m = trimesh.creation.icosphere(subdivisions=3, radius=0.05)
+    for offset in (0.0, 1e4, 1e5, 1e6):
+        assert enclosed_volume(m.vertices + offset, m.faces) == pytest.approx(m.volume, rel=1e-6)
+    assert enclosed_volume(np.zeros((0, 3)), np.zeros((0, 3), dtype=int)) == 0.0

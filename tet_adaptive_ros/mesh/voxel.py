@@ -35,12 +35,30 @@ def winding_numbers(points, vertices, faces):
     return out
 
 
-def _surface_samples(v, f, spacing):
-    """Vertices plus points on every face on a barycentric lattice finer than ``spacing``."""
+def _surface_samples(v, f, spacing, inward=0.0):
+    """Vertices plus points on every face on a barycentric lattice finer than ``spacing``.
+
+    Each sample is moved ``inward`` (m) against its face's outward normal and as far towards
+    its face's centroid (a vertex: against the area-weighted normal of its faces), so that a
+    sample on a plane between two cells falls in the cell on the body's side: a flat top on a
+    cell boundary kept a whole layer of cells above the body (the top edges of the side faces
+    lie on that plane too).
+    """
     tri = v[f]
     longest = np.max(np.linalg.norm(tri - tri[:, [1, 2, 0]], axis=-1), axis=1)
     k = np.maximum(1, np.ceil(longest / spacing)).astype(np.int64)
-    samples = [v, tri.mean(axis=1)]
+    area_normal = 0.5 * np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])      # (F, 3)
+    vertex_normal = np.zeros_like(v)
+    for c in range(3):
+        np.add.at(vertex_normal, f[:, c], area_normal)
+
+    def unit(a):
+        n = np.linalg.norm(a, axis=1, keepdims=True)
+        return np.divide(a, n, out=np.zeros_like(a), where=n > 0)
+
+    face_normal = unit(area_normal)
+    centroid = tri.mean(axis=1)
+    samples = [v - inward * unit(vertex_normal), centroid - inward * face_normal]
     for kk in np.unique(k):
         if kk == 1:
             continue                      # corners and centroid already cover small faces
@@ -48,7 +66,10 @@ def _surface_samples(v, f, spacing):
         keep = i + j <= kk
         w1, w2 = i[keep] / kk, j[keep] / kk
         w = np.stack([1 - w1 - w2, w1, w2], axis=1)                        # (S, 3)
-        samples.append(np.einsum("sk,fkd->fsd", w, tri[k == kk]).reshape(-1, 3))
+        on = np.einsum("sk,fkd->fsd", w, tri[k == kk])
+        to_centre = centroid[k == kk][:, None, :] - on
+        on += inward * unit(to_centre.reshape(-1, 3)).reshape(on.shape) - inward * face_normal[k == kk][:, None, :]
+        samples.append(on.reshape(-1, 3))
     return np.concatenate(samples)
 
 
@@ -141,7 +162,8 @@ def voxelize_surface(vertices, faces, cells_along_longest=8, tets_per_cell=6):
     dims[2] = int(np.ceil(extent[2] / h + 0.25))
     origin[2] = lo[2]
 
-    samples = _surface_samples(v, f.astype(np.int64), h / 4)
+    # a millionth of a cell inward: only samples that close to a cell boundary change cells
+    samples = _surface_samples(v, f.astype(np.int64), h / 4, inward=1e-6 * h)
     ijk = np.clip(np.floor((samples - origin) / h).astype(np.int64), 0, dims - 1)
     flat = ijk[:, 0] + dims[0] * (ijk[:, 1] + dims[1] * ijk[:, 2])
     keep = np.zeros(int(np.prod(dims)), dtype=bool)
@@ -168,8 +190,15 @@ CELLS_ACROSS_THINNEST = 3
 
 
 def enclosed_volume(vertices, faces):
-    """Return the volume m^3 a closed, consistently wound triangle surface encloses (as trimesh's ``volume``)."""
-    tri = np.asarray(vertices, dtype=np.float64)[np.asarray(faces)]
+    """Return the volume m^3 a closed, consistently wound triangle surface encloses (as trimesh's ``volume``).
+
+    The triple products are taken about the vertices' mean: about the origin they cancel to
+    noise for a body far from it (a scan in site coordinates 1e5 m away came out 770x its volume).
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    if not len(v):
+        return 0.0
+    tri = (v - v.mean(axis=0))[np.asarray(faces)]
     return abs(float(np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum()) / 6.0)
 
 
