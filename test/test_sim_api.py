@@ -325,3 +325,64 @@ def test_quadratic_elements_on_a_one_level_tree_say_why_not():
     # it said "the tree's levels 0..-1 do"
     with pytest.raises(InputError, match="a tree of one level has none: build it with levels: 1 or more"):
         Simulator(box_tree(cells=(2, 1, 1), levels=0), {"mode": "level", "level": 0, "element": "quadratic"})
+
+
+def test_a_handle_on_a_line_carries_the_torque_across_it_and_refuses_the_rest(tree_l1):
+    """A collinear handle's J is singular: the whole torque was dropped, even the part a lever carries."""
+    from tet_adaptive_ros.sim.loads import handle_forces, torque_axes
+    X = tree_l1.rest_positions
+    tip = np.flatnonzero(X[:, 0] > 0.4 - 1e-9)
+    edge = np.flatnonzero((np.abs(X[:, 1] - X[:, 1].max()) < 1e-9) & (np.abs(X[:, 2] - X[:, 2].max()) < 1e-9)
+                          & (X[:, 0] > 0.2))   # the top back edge, along x
+    assert len(edge) >= 3
+    w = np.ones(len(edge))
+    axes = torque_axes(X[edge], w)
+    assert axes.shape == (1, 3) and abs(abs(axes[0, 0]) - 1.0) < 1e-12
+    assert torque_axes(X[edge[:1]], w[:1]).shape == (3, 3)
+    assert torque_axes(X[tip], np.ones(len(tip))).shape == (0, 3)
+    # the kernel's loads: across the line its moment is the torque, along it nothing, the force sum zero
+    tau = np.array([0.0, 0.5, -0.2])
+    out = np.zeros((len(X), 3))
+    handle_forces(X, edge, w, np.zeros(3), tau, out)
+    r = X[edge] - X[edge].mean(axis=0)
+    np.testing.assert_allclose(np.cross(r, out[edge]).sum(axis=0), tau, atol=1e-12)
+    np.testing.assert_allclose(out[edge].sum(axis=0), 0.0, atol=1e-12)
+    # the simulator: the part across moves the body, a part along the line is refused, nothing made
+    sim = _sim(tree_l1, handles=[])
+    sim.add_handle("edge", vertices=edge, torque=[0.0, 0.05, 0.0])
+    for _ in range(5):
+        sim.step(1 / 60)
+    assert np.abs(sim.positions[edge] - X[edge]).max() > 1e-6
+    with pytest.raises(InputError, match=r"handle 'edge'.torque: the handle's \d+ vertices lie on a line along "
+                                         r"\[-?1, -?0, -?0\].*0.05 N m along it cannot act"):
+        sim.set_handle_force("edge", torque=[0.05, 0.05, 0.0])
+    with pytest.raises(InputError, match="lie on a line"):
+        sim.add_handle("edge2", vertices=edge, torque=[0.05, 0.0, 0.0])
+    assert "edge2" not in sim.handle_names
+    sim.add_handle("point", vertices=edge[:1])
+    sim.set_handle_force("point", force=[0, 0, -1.0])   # a force, yes
+    with pytest.raises(InputError, match="holds a single point .* takes a force but no torque"):
+        sim.set_handle_force("point", torque=[0, 0, 0.1])
+
+
+def test_handle_names_are_text_and_wrenches_numbers(tree_l1):
+    """add_handle(7) made '7', which set_handle_force(7) could not find; '1' and True were taken as numbers."""
+    sim = _sim(tree_l1)
+    ids = sim.handle_vertices("tip")
+    for name in (7, None, 1.5):
+        with pytest.raises(InputError, match="a handle's name must be text"):
+            sim.add_handle(name, vertices=ids)
+    assert sim.handle_names == ["tip"]
+    for bad in (["1", "2", "3"], [True, False, True], "123", np.array([True, True, True]), [1, 2, "3"]):
+        with pytest.raises(InputError, match=r"handle 'tip'.force: must be three numbers"):
+            sim.set_handle_force("tip", force=bad)
+    sim.set_handle_force("tip", force=np.array([0, 0, -1], dtype=np.float32), torque=(0, 0, 0))   # numbers all
+    sim.set_handle_force("tip", force=[np.float64(0.0), 0, -1])
+
+
+def test_a_scene_handle_with_a_torque_it_cannot_carry_is_refused(tree_l1):
+    corner = int(np.argmax(tree_l1.rest_positions.sum(axis=1)))
+    with pytest.raises(InputError, match=r"simulation.handles\[0\]: handle 'p'.torque: the handle holds a single "
+                                         r"point"):
+        _sim(tree_l1, handles=[{"name": "p", "vertices": [corner], "torque": [0, 0, 0.1]}])
+    _sim(tree_l1, handles=[{"name": "p", "vertices": [corner], "force": [0, 0, -0.1]}])   # a force it takes

@@ -21,7 +21,7 @@ from ..errors import InputError
 from ..material import Region
 from ..schema import simulation as S
 from ..schema.geometry import geometry_params
-from ..schema.types import Flag, Strict, check_field, parse, show
+from ..schema.types import Flag, Strict, check_field, is_number, parse, show
 
 MODES = S.Simulation.__fields__["mode"].type_.values
 
@@ -267,6 +267,8 @@ def check_wrench(force, torque=(0.0, 0.0, 0.0), max_force=None, where="handle"):
     """
     out = []
     for name, value in (("force", force), ("torque", torque)):
+        if not _numbers(value):  # ["1", "2", "3"] and [True, False, True] were taken as numbers
+            raise InputError(f"{where}.{name}: must be three numbers, got {show(value)}")
         try:
             arr = np.asarray(value, dtype=np.float64)
         except (TypeError, ValueError):
@@ -278,3 +280,16 @@ def check_wrench(force, torque=(0.0, 0.0, 0.0), max_force=None, where="handle"):
                              f"{float(max_force):g}")
         out.append(arr.copy())
     return out[0], out[1]
+
+
+def _numbers(value):
+    """Return True if ``value`` holds only numbers: no text, no bools (a numpy array: of a numeric dtype)."""
+    if isinstance(value, np.ndarray):
+        return value.dtype.kind in "fiu"
+    if isinstance(value, (str, bytes)):
+        return False
+    try:
+        items = list(value)
+    except TypeError:
+        return is_number(value)
+    return all(_numbers(v) if isinstance(v, (list, tuple, np.ndarray)) else is_number(v) for v in items)

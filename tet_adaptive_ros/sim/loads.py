@@ -93,8 +93,10 @@ def handle_forces(x, nodes, weights, force, torque, out):
     x (n, 3) compact positions; nodes (m,) compact ids with weights (m,) [kg]. Node i gets
     ``w_i (F / W + alpha x r_i)`` with ``r_i`` its offset from the weighted centre and
     ``alpha = J^-1 tau`` for the weighted inertia tensor ``J``, so the forces sum to ``F`` and
-    their moment about the centre is ``tau``. Forces on hanging nodes are handed on to their
-    edge ends by the kernel; forces on fixed nodes are taken by the support.
+    their moment about the centre is ``tau``. A handle whose nodes lie on a line has a singular
+    ``J``: it carries the part of ``tau`` across its line (the least-squares ``alpha``), none
+    along it (:func:`torque_axes` says which part before it is applied). Forces on hanging nodes
+    are handed on to their edge ends by the kernel; forces on fixed nodes are taken by the support.
     """
     if len(nodes) == 0:
         return
@@ -110,5 +112,26 @@ def handle_forces(x, nodes, weights, force, torque, out):
         J = np.eye(3) * np.sum(w * np.sum(r * r, axis=1)) - (w[:, None] * r).T @ r
         if np.linalg.cond(J) < 1e12:
             alpha = np.linalg.solve(J, torque)
-            f += w[:, None] * np.cross(alpha, r)
+        else:  # on a line (or one point): the torque across it; all of it was dropped
+            alpha = np.linalg.lstsq(J, torque, rcond=1e-12)[0]
+        f += w[:, None] * np.cross(alpha, r)
     np.add.at(out, nodes, f)
+
+
+def torque_axes(points, weights):
+    """Return the unit axes (k, 3) about which forces on ``points`` (n, 3) [m] can give no moment.
+
+    ``weights`` (n,) [kg]. None (k = 0) for points that span a plane or more; the line's direction
+    for collinear points (k = 1); all three axes for a single point or coincident points (k = 3).
+    A torque along such an axis cannot be carried by the handle (:func:`handle_forces`).
+    """
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    w = np.asarray(weights, dtype=np.float64).reshape(-1)
+    W = w.sum()
+    if len(p) == 0 or W <= 0:
+        return np.eye(3)
+    r = p - (w[:, None] * p).sum(axis=0) / W
+    J = np.eye(3) * np.sum(w * np.sum(r * r, axis=1)) - (w[:, None] * r).T @ r
+    lam, vec = np.linalg.eigh(J)
+    null = lam <= 1e-12 * max(float(lam[-1]), 0.0)
+    return np.ascontiguousarray(vec[:, null].T)

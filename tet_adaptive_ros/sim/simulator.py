@@ -25,7 +25,7 @@ from .config import RegionSpec
 from .front import (SwitchResult, build_layout, descend_to_trusted, front_index, front_owner, layout_strain,
                     load_switching_kernels, mark_refined, place_at_midpoints, rate_classes, stable_steps, tet_strain,
                     trusted_tets, update_front, vertex_changes)
-from .loads import fixed_mask, handle_forces, handle_node_weights
+from .loads import fixed_mask, handle_forces, handle_node_weights, torque_axes
 from .model import SimModel, build_model
 from .threads import ThreadPolicy
 
@@ -136,6 +136,11 @@ class Simulator:
         self.time = 0.0
         self.frame = 0
         self.handle_commands = {h.name: (h.force.copy(), h.torque.copy()) for h in cfg.handles}
+        for i, h in enumerate(cfg.handles):
+            try:
+                self._check_torque(h.name, self.handle_masks[h.name], h.torque)
+            except InputError as exc:
+                raise InputError(f"simulation.handles[{i}]: {exc}") from None
         self._pending = _Pending()
         self.thread_policy = ThreadPolicy(frame_rate=cfg.frame_rate)  # see set_threads (explicit only)
         # implicit integrator: counts (implicit.STAT_*) of the last frame and of the run
@@ -281,11 +286,41 @@ class Simulator:
 
     # ------------------------------------------------------------------ commands
     def set_handle_force(self, name, force=(0.0, 0.0, 0.0), torque=(0.0, 0.0, 0.0)):
-        """Queue a force (3,) [N] and torque (3,) [N m] on a handle, applied from the next frame on."""
+        """Queue a force (3,) [N] and torque (3,) [N m] on a handle, applied from the next frame on.
+
+        InputError for a torque the handle cannot carry: any torque on a handle of one point, the
+        component along the line of a handle whose vertices are collinear (forces on a line
+        give no moment about it; such a torque was dropped without a word).
+        """
         if name not in self.handle_masks:
             raise InputError(f"no handle named {name!r}; handles: {sorted(self.handle_masks)}")
         f, t = check_wrench(force, torque, where=f"handle {name!r}")  # three finite numbers each (copies)
+        self._check_torque(name, self.handle_masks[name], t)
         self._pending.handle_forces[name] = (f, t)
+
+    def _check_torque(self, name, mask, torque):
+        """Refuse (InputError) a ``torque`` (3,) [N m] with a part the handle on ``mask`` cannot carry.
+
+        :func:`loads.torque_axes` of its rest vertices: one point carries none, a line none along it.
+        """
+        if not np.any(torque != 0.0):
+            return
+        ids = np.flatnonzero(mask)
+        axes = torque_axes(self.model.rest_positions[ids], self.model.vertex_leaf_mass[ids])
+        along = axes @ torque
+        if not np.any(np.abs(along) > 1e-9 * np.linalg.norm(torque)):
+            return
+        if len(axes) == 3:
+            raise InputError(f"handle {name!r}.torque: the handle holds a single point ({len(ids)} vertex"
+                             f"{'es' if len(ids) != 1 else ''}), which takes a force but no torque; a torque needs "
+                             f"vertices across a plane")
+        if len(axes) == 1:
+            axis = ", ".join(f"{a:.3g}" for a in axes[0])
+            raise InputError(f"handle {name!r}.torque: the handle's {len(ids)} vertices lie on a line along "
+                             f"[{axis}], and forces on a line give no moment about it: the torque's "
+                             f"{abs(float(along[0])):.4g} N m along it cannot act (give the part across the "
+                             f"line only, or a handle of vertices across a plane)")
+        raise InputError(f"handle {name!r}.torque: the handle cannot carry this torque")  # pragma: no cover
 
     def set_T3(self, value):
         """Change the refinement threshold ``switching.T3`` from the next front update on.
@@ -312,7 +347,8 @@ class Simulator:
         torque (3,) [N m] act from the next frame on. Takes effect at once for the outputs; the
         handle is part of :meth:`snapshot`. Raises InputError for a taken name or an empty set.
         """
-        name = str(name)
+        if not isinstance(name, str):  # add_handle(7) made '7', which set_handle_force(7) could not find
+            raise InputError(f"a handle's name must be text, got {type(name).__name__} {name!r}")
         if not name:
             raise InputError("a handle needs a name")
         if name in self.handle_masks:
@@ -327,6 +363,8 @@ class Simulator:
         mask = RegionSpec(name=name, region=region, vertices=vertices).select(self.model.rest_positions)
         if not mask.any():
             raise InputError(f"handle {name!r} holds no vertex of the body")
+        _, t = check_wrench(force, torque, where=f"handle {name!r}")   # refused before the handle exists
+        self._check_torque(name, mask, t)
         self.handle_masks[name] = mask
         self._handle_local[name] = self._handle_nodes(mask)
         self.handle_commands[name] = (np.zeros(3), np.zeros(3))
