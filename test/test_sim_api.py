@@ -386,3 +386,33 @@ def test_a_scene_handle_with_a_torque_it_cannot_carry_is_refused(tree_l1):
                                          r"point"):
         _sim(tree_l1, handles=[{"name": "p", "vertices": [corner], "torque": [0, 0, 0.1]}])
     _sim(tree_l1, handles=[{"name": "p", "vertices": [corner], "force": [0, 0, -0.1]}])   # a force it takes
+
+
+def test_settings_read_at_construction_cannot_be_assigned_on_a_running_simulator(tree_l1):
+    """``sim.config.mode = "finest"`` was validated, accepted and ignored (the front froze); level 3 on a 2-level tree too."""
+    import copy
+    from tet_adaptive_ros.sim import sim_config_from_dict
+    from tet_adaptive_ros.sim.config import FIXED_AT_CONSTRUCTION
+    sim = _sim(tree_l1)
+    sim.step(1 / 60)
+    for name, value in (("mode", "finest"), ("level", 1), ("element", "quadratic"), ("handles", []), ("fixed", []),
+                        ("integrator", "implicit"), ("indicator", "traction")):
+        assert name in FIXED_AT_CONSTRUCTION
+        before = copy.deepcopy(getattr(sim.config, name))
+        with pytest.raises(InputError, match=r"^simulation\.[a-z_.]+: fixed when the Simulator was made"):
+            setattr(sim.config, name, value)
+        after = getattr(sim.config, name)
+        assert (after == before) if not isinstance(before, list) else len(after) == len(before)
+    with pytest.raises(InputError, match="Simulator.set_front changes a running one's front"):
+        sim.config.mode = "level"
+    sim.config.T3 = 2.0              # the live settings stay assignable
+    sim.config.gravity = [0, 0, -1.0]
+    sim.set_T3(3.0)
+    sim.step(1 / 60)
+    # the caller's config is not fixed by the Simulator made from it, nor is a copy
+    cfg = sim_config_from_dict({"mode": "adaptive", "fixed": WALL})
+    Simulator(tree_l1, cfg)
+    cfg.mode = "finest"
+    variant = copy.deepcopy(sim.config)
+    variant.mode = "finest"
+    assert Simulator(tree_l1, variant).config.mode == "finest"

@@ -102,6 +102,12 @@ class RegionSpec:
         return out
 
 
+#: SimConfig attributes a Simulator reads when it is made (its front, elements, regions, integrator,
+#: thread budget and trust rule): fixed on the Simulator's config from then on (SimConfig.fix)
+FIXED_AT_CONSTRUCTION = ("mode", "level", "element", "fixed", "handles", "integrator", "frame_rate",
+                         "ground_z", "max_bounds_gap", "indicator")
+
+
 @dataclass
 class SimConfig:
     """Validated simulator settings (see the schema: ``tet-adaptive schema simulation``).
@@ -149,7 +155,30 @@ class SimConfig:
     duration: float | None = None
 
     def __setattr__(self, name, value):
+        if name in self.__dict__.get("_fixed", ()):
+            _, _, path = FLAT_FIELDS.get(name, (None, None, (name,)))
+            raise InputError(f"simulation.{'.'.join(path)}: fixed when the Simulator was made (it keeps "
+                             f"{show(getattr(self, name))}); make a new Simulator with the new setting"
+                             + ("; Simulator.set_front changes a running one's front" if name in ("mode", "level")
+                                else ""))
         object.__setattr__(self, name, _check_attr(name, value))
+
+    def fix(self, names=FIXED_AT_CONSTRUCTION):
+        """Refuse, from now on, assignments to ``names``: settings a Simulator read when it was made.
+
+        Assigning them later was validated and then ignored (``mode = "finest"`` left the front as
+        it was). The Simulator calls this on its own copy of the config.
+        """
+        object.__setattr__(self, "_fixed", frozenset(names))
+
+    def __deepcopy__(self, memo):
+        """Return a copy whose every setting can be assigned again (a copy is a new Simulator's to fix)."""
+        import copy
+        new = SimConfig.__new__(SimConfig)
+        for key, value in self.__dict__.items():
+            if key != "_fixed":
+                object.__setattr__(new, key, copy.deepcopy(value, memo))
+        return new
 
     def to_dict(self):
         """Return the settings as a ``simulation:`` block (it validates back into an equal SimConfig)."""

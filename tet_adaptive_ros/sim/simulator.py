@@ -11,6 +11,7 @@ dynamic state.
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 from dataclasses import asdict, dataclass, field
@@ -96,7 +97,8 @@ class Simulator:
 
     def __init__(self, tree, config=None):
         self.model = tree if isinstance(tree, SimModel) else build_model(tree)
-        self.config = config if isinstance(config, SimConfig) else sim_config_from_dict(config)
+        # its own copy: its construction settings are fixed on it at the end (SimConfig.fix), not on the caller's
+        self.config = copy.deepcopy(config) if isinstance(config, SimConfig) else sim_config_from_dict(config)
         m = self.model
         cfg = self.config
         L = m.n_levels
@@ -169,6 +171,7 @@ class Simulator:
         self._set_front(self._initial_front())
         self.last_stats = None
         self._initial_state = self.snapshot()
+        self.config.fix()
 
     # ------------------------------------------------------------------ front bookkeeping
     def _initial_front(self):
