@@ -389,7 +389,7 @@ def test_a_scene_handle_with_a_torque_it_cannot_carry_is_refused(tree_l1):
 
 
 def test_settings_read_at_construction_cannot_be_assigned_on_a_running_simulator(tree_l1):
-    """``sim.config.mode = "finest"`` was validated, accepted and ignored (the front froze); level 3 on a 2-level tree too."""
+    """``sim.config.mode = "finest"`` was validated, accepted and ignored (the front froze); so was level 3 of 2."""
     import copy
     from tet_adaptive_ros.sim import sim_config_from_dict
     from tet_adaptive_ros.sim.config import FIXED_AT_CONSTRUCTION
