@@ -87,3 +87,33 @@ def test_a_mesh_placeholder_with_a_default_still_takes_the_mesh(tmp_path):
     with pytest.raises(InputError, match="garbage.obj"):
         resolve_body(scene_file=str(scene), mesh=str(mesh), cache=tmp_path / "c", log=lines.append)
     assert not any("not used" in line for line in lines), lines
+
+
+def test_a_recording_given_as_tree_file_is_named_so(tmp_path):
+    """``-p tree_file:=REC.mcap`` said 'corrupt or truncated: File is not a zip file'; info named it a recording."""
+    from tet_adaptive_ros.errors import TreeFileError
+    from tet_adaptive_ros.record.writer import SessionRecorder
+    rec = tmp_path / "session.mcap"
+    SessionRecorder(rec, fsync=False).close()
+    with pytest.raises(TreeFileError) as err:
+        resolve_body(tree_file=str(rec), cache=tmp_path / "c")
+    assert str(err.value).startswith(f"{rec} is an MCAP recording, not a tree file: summarise it with "
+                                     f"`tet-adaptive report {rec}`")
+
+
+def test_a_scene_needing_a_mesh_names_the_node_parameter(tmp_path):
+    """The bunny scene without a mesh said '(pass --mesh PATH)', the CLI's flag: the node takes ``-p mesh:=PATH``."""
+    with pytest.raises(InputError) as err:
+        resolve_body(scene_file=str(SCENES / "bunny.yaml"), cache=tmp_path / "c")
+    assert str(err.value).endswith("needs a value for ${mesh} (set the node's mesh parameter: -p mesh:=PATH)")
+    assert "--mesh" not in str(err.value)
+
+
+def test_an_unused_mesh_goes_to_warn(tmp_path):
+    """'mesh ... is not used' went to the node's INFO log with a 'warning:' text prefix: it goes to ``warn``."""
+    mesh = tmp_path / "unused.obj"
+    mesh.write_text("v 0 0 0\n")
+    lines, warnings = [], []
+    resolve_body(mesh=str(mesh), cache=tmp_path / "c", log=lines.append, warn=warnings.append)
+    assert len(warnings) == 1 and warnings[0].startswith(f"mesh {mesh} is not used") and "warning" not in warnings[0]
+    assert not any("not used" in line for line in lines), lines

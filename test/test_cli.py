@@ -91,6 +91,19 @@ def test_info_of_a_scene_or_a_recording_says_what_it_got(tet_adaptive_exe, tmp_p
     assert len(proc.stderr.splitlines()) == 1
 
 
+def test_run_of_a_recording_says_what_info_says(tmp_path, capsys):
+    """``run REC.mcap`` said 'not a readable tree file (corrupt or truncated: File is not a zip file)'."""
+    from tet_adaptive_ros import cli
+    from tet_adaptive_ros.record.writer import SessionRecorder
+    rec = tmp_path / "session.mcap"
+    SessionRecorder(rec, fsync=False).close()
+    assert cli.main(["run", str(rec), "--duration", "0.1", "--no-progress"]) == 3
+    err = capsys.readouterr().err
+    assert err.startswith(f"tet-adaptive: error: {rec} is an MCAP recording, not a tree file: summarise it with "
+                          f"`tet-adaptive report {rec}`") and len(err.splitlines()) == 1, err
+    assert "zip" not in err and "corrupt" not in err
+
+
 def test_a_mesh_the_scene_does_not_use_is_warned_about(tet_adaptive_exe, box_tree, tmp_path):
     """Warn in run and schema --check about a --mesh their scene has no ${mesh} for (they passed it silently)."""
     from tet_adaptive_ros.scene import unused_mesh

@@ -72,3 +72,29 @@ def test_commands_after_the_run_end_are_warned_about(body, capsys):
     warn_not_applied(summary, 0.2)
     assert capsys.readouterr().err == ("tet-adaptive: warning: 2 scripted commands (from t=0.5 s) come after the "
                                        "run's end at 0.2 s and were not applied: a longer --duration runs them\n")
+
+
+def test_commands_file_is_read_as_a_scene_file_is(tmp_path):
+    """``--commands`` was read by ``yaml.safe_load``: ``5e-1`` a string, duplicate keys taken, a FIFO waited on."""
+    import os
+
+    from tet_adaptive_ros.commands import load_commands_file
+    from tet_adaptive_ros.errors import InputError
+
+    path = tmp_path / "exp.yaml"
+    path.write_text("commands:\n  - at: 5e-1\n    wrench: {handle: tip, force: [0, 1.0e9, -3.0e0]}\n")
+    [cmd] = load_commands_file(path).commands
+    assert cmd.time == 0.5 and cmd.force == (0.0, 1e9, -3.0)
+    dup = tmp_path / "dup.yaml"
+    dup.write_text("commands:\n  - at: 0.5\n    at: 5.0\n    wrench: {handle: tip, force: [0, 0, -3]}\n")
+    with pytest.raises(InputError, match=r"dup\.yaml: refused: line 3: duplicate key 'at' \(first on line 2\)"):
+        load_commands_file(dup)
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    with pytest.raises(InputError, match=r"fifo: is a FIFO \(named pipe\), not a regular commands file"):
+        load_commands_file(fifo)
+    with pytest.raises(InputError, match=r"missing\.yaml: no such commands file"):
+        load_commands_file(tmp_path / "missing.yaml")
+    empty = tmp_path / "empty.yaml"
+    empty.write_text("")
+    assert load_commands_file(empty).commands == []

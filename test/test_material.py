@@ -126,14 +126,27 @@ def test_bad_stiffness_is_input_error(spec, fragment):
         stiffness_from_dict(spec)
 
 
-@pytest.mark.parametrize("value", [np.nan, -1.0, 0.0])
-def test_voxel_with_bad_cells_is_input_error(tmp_path, value):
+@pytest.mark.parametrize("value, how", [(np.nan, "1 NaN"), (-1.0, "1 negative or zero"), (0.0, "1 negative or zero"),
+                                        (np.inf, "1 infinite"), (1e13, "1 above 1e+12 Pa"), (1e-3, "1 below 1 Pa")])
+def test_voxel_with_bad_cells_is_input_error(tmp_path, value, how):
+    """A cell outside the tree's range [1, 1e12] Pa: build wrote a tree that load_tree refused; inf was 'NaN'."""
     grid = np.full((3, 3, 3), 1e4)
     grid[1, 2, 0] = value
     np.save(tmp_path / "bad.npy", grid)
-    with pytest.raises(InputError, match="negative, zero or NaN"):
+    with pytest.raises(InputError) as err:
         stiffness_from_dict({"kind": "voxel", "file": str(tmp_path / "bad.npy"),
                              "bounds": [[0, 0, 0], [1, 1, 1]]})
+    assert str(err.value) == (f"voxel stiffness file {tmp_path / 'bad.npy'}: 1 of 27 cells are outside the Young's "
+                              f"modulus range [1, 1e+12] Pa ({how})")
+
+
+def test_voxel_grid_at_the_range_ends_is_accepted(tmp_path):
+    grid = np.full((2, 1, 1), 1.0)
+    grid[1] = 1e12
+    np.save(tmp_path / "ends.npy", grid.astype(np.float32))
+    fn = stiffness_from_dict({"kind": "voxel", "file": "ends.npy", "bounds": [[0, 0, 0], [2, 1, 1]]},
+                             base_dir=tmp_path)
+    assert fn(np.array([[0.5, 0.5, 0.5], [1.5, 0.5, 0.5]]))[0] == pytest.approx([1.0, 1e12])
 
 
 def test_voxel_missing_file_is_input_error(tmp_path):

@@ -388,6 +388,82 @@ def test_stock_ros2_bag_replays_with_tree(tree_file, tmp_path):
     assert len(result.frames) == source.n_frames == 13
 
 
+def foreign_recording(path, messages):
+    """Write ``messages`` [(topic, type, dict)] as another tool does (mcap_ros2's writer), 10 ms apart."""
+    from mcap_ros2.writer import Writer as Ros2Writer
+    t0 = 1_700_000_000_000_000_000
+    with open(path, "wb") as f:
+        w = Ros2Writer(f)
+        schemas = {}
+        for i, (topic, type_, msg) in enumerate(messages):
+            if type_ not in schemas:
+                schemas[type_] = w.register_msgdef(type_, schema_text(type_))
+            w.write_message(topic, schemas[type_], msg, log_time=t0 + i * 10_000_000, publish_time=t0 + i * 10_000_000)
+        w.finish()
+    return open_recording(path)
+
+
+def test_report_skips_front_stats_it_cannot_read_and_says_so(tmp_path):
+    """Another publisher's ``~/front_stats`` (no status; values not numbers) was an IndexError or ValueError."""
+    from tet_adaptive_ros.analysis.report import format_summary, report
+    diag, topic = "diagnostic_msgs/msg/DiagnosticArray", topics.FRONT_STATS.resolved()
+
+    def status(values):
+        return {"header": {"frame_id": ""}, "status": [{"level": 0, "name": "x", "message": "", "hardware_id": "",
+                                                        "values": [{"key": k, "value": v} for k, v in values]}]}
+    good = status([("time", "0.1"), ("front_tets", "8"), ("tets_per_level", "5 3"), ("substeps", "4"),
+                   ("wall_time", "0.002"), ("dt", "0.004"), ("mode", "adaptive")])
+    rec = foreign_recording(tmp_path / "diag.mcap", [
+        (topic, diag, {"header": {"frame_id": ""}, "status": []}),
+        (topic, diag, status([("time", "soon"), ("front_tets", "n/a")])),
+        (topic, diag, status([("time", "0.05"), ("tets_per_level", "five")])),
+        (topic, diag, good)])
+    summary, paths = report(rec, tmp_path / "rep")
+    assert summary["frames"] == 1 and summary["front_tets_max"] == 8 and summary["tets_per_level_last"] == [5, 3]
+    assert summary["unreadable_messages"] == {topic: 3}
+    assert f"  3 {topic} messages could not be read (skipped)" in format_summary(summary).splitlines()
+    assert json.loads(paths[1].read_text())["unreadable_messages"] == {topic: 3}
+
+
+def test_report_counts_only_the_node_command_topics_as_received_not_accepted(tmp_path):
+    """A stock bag's ``/ft_sensor/wrench`` was 10 accepted commands; stock commands are received, not judged.
+
+    Any topic ending in ``/wrench`` was taken for the node's, and a stock command, which nothing
+    judged, was counted as accepted.
+    """
+    from tet_adaptive_ros.analysis.report import format_summary, recording_series, summarize
+    wrench, point = "geometry_msgs/msg/WrenchStamped", "geometry_msgs/msg/PointStamped"
+    w = {"header": {"frame_id": "tip"}, "wrench": {"force": {"x": 0.0, "y": 0.0, "z": -2.0},
+                                                   "torque": {"x": 0.0, "y": 0.0, "z": 0.0}}}
+    ft = foreign_recording(tmp_path / "ft.mcap", [("/ft_sensor/wrench", wrench, w)] * 10)
+    s = summarize(ft, recording_series(ft))
+    assert s["commands_accepted"] == 0 and s["commands_rejected"] == 0 and s["commands_received"] == 0
+    stock = foreign_recording(tmp_path / "stock.mcap", [("/ft_sensor/wrench", wrench, w)] * 5
+                              + [(topics.WRENCH.resolved(), wrench, w)] * 3
+                              + [("/clicked_point", point, {"header": {"frame_id": "world"},
+                                                            "point": {"x": 0.1, "y": 0.0, "z": 0.0}})])
+    series = recording_series(stock)
+    assert [c[1:3] for c in series["commands"]] == [("wrench", None)] * 3 + [("poke", None)]
+    s = summarize(stock, series)
+    assert (s["commands_received"], s["commands_accepted"], s["commands_rejected"]) == (4, 0, 0)
+    assert s["commands_judged"] is False
+    assert re.search(r"\n  commands \(received, not judged\) +4 \(a stock bag", format_summary(s)), format_summary(s)
+
+
+def test_replay_of_a_stock_bag_takes_only_the_node_command_topics(tree_file, tmp_path):
+    """A force-torque sensor's ``/ft_sensor/wrench`` was replayed as commands on the body."""
+    wrench = "geometry_msgs/msg/WrenchStamped"
+    w = {"header": {"frame_id": "tip"}, "wrench": {"force": {"x": 0.0, "y": 0.0, "z": -2.0},
+                                                   "torque": {"x": 0.0, "y": 0.0, "z": 0.0}}}
+    sensor_only = foreign_recording(tmp_path / "ft.mcap", [("/ft_sensor/wrench", wrench, w)] * 4)
+    with pytest.raises(RecordingError, match="no command topics"):
+        load_replay_source(sensor_only.path, tree_path=tree_file)
+    both = foreign_recording(tmp_path / "both.mcap", [("/ft_sensor/wrench", wrench, w)] * 4
+                             + [(topics.WRENCH.resolved(), wrench, w)])
+    source = load_replay_source(both.path, tree_path=tree_file)
+    assert sum(len(v) for v in source.events.values()) == 1
+
+
 # --- crash safety, recover, bad files ---------------------------------------------------------------
 
 KILLED_RECORDER = r"""

@@ -262,3 +262,62 @@ def test_failed_write_leaves_nothing_behind(tree, tmp_path, monkeypatch):
         save_tree(tree, path)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["t.npz"]
     assert path.read_bytes() == before
+
+
+# ------------------------------------------------------------------------- save_tree writes what load_tree reads
+
+def test_save_casts_exactly_to_the_file_dtypes_on_the_copy_written(tree, tmp_path):
+    """``save_tree`` wrote int64 tets as given and stamped a hash: ``load_tree`` then refused the file."""
+    import dataclasses
+    given = dataclasses.replace(tree, tets=tree.tets.astype(np.int64), tet_level=tree.tet_level.astype(np.int64),
+                                density=tree.density.astype(np.float32), content_hash="given")
+    path = tmp_path / "cast.npz"
+    written = save_tree(given, path)
+    back = load_tree(path)
+    assert back.content_hash == written == tree.content_hash
+    assert back.tets.dtype == np.int32 and back.tet_level.dtype == np.int8 and back.density.dtype == np.float64
+    assert np.array_equal(back.tets, tree.tets) and np.array_equal(back.density, tree.density)
+    # the caller's object is left as it was: its content (int64 tets) does not have the hash written
+    assert given.tets.dtype == np.int64 and given.density.dtype == np.float32 and given.content_hash == "given"
+
+
+def _int64_beyond_int32(a):
+    out = a.astype(np.int64)
+    out[-1] = 2 ** 40
+    return out
+
+
+@pytest.mark.parametrize("member, value, fragments", [
+    ("simulation", lambda t: json.dumps({"frame_rate": -30}),
+     ["'simulation': simulation.frame_rate: must be a number in [0.001, 10000] (Hz), got -30"]),
+    ("tets", lambda t: t.tets.astype(np.float64), ["'tets': has dtype float64, expected int32"]),
+    ("tet_parent", lambda t: _int64_beyond_int32(t.tet_parent), ["'tet_parent': has dtype int64, expected int32"]),
+    ("rest_positions", lambda t: t.rest_positions.astype(np.float32),
+     ["'rest_positions'[", "(after casting rest_positions from float32 to float64)"]),
+], ids=["simulation", "float64-tets", "int64-beyond-int32", "float32-positions"])
+def test_save_refuses_what_load_would_refuse(tree, tmp_path, member, value, fragments):
+    """A tree the loader refuses (an invalid simulation block, a dtype no exact cast gives) is not written."""
+    import dataclasses
+    bad = dataclasses.replace(tree, **{member: value(tree)}, content_hash="given")
+    path = tmp_path / "bad.npz"
+    with pytest.raises(TreeFileError) as err:
+        save_tree(bad, path)
+    text = str(err.value)
+    assert text.startswith(f"cannot save {path}: ") and "\n" not in text
+    assert all(f in text for f in fragments), text
+    assert list(tmp_path.iterdir()) == [] and bad.content_hash == "given"
+
+
+def test_a_recording_given_as_a_tree_file_is_named_so(tmp_path):
+    """A recording given to run or to the node's tree_file said 'corrupt or truncated: File is not a zip file'."""
+    from tet_adaptive_ros.record.writer import SessionRecorder
+    rec = tmp_path / "session.mcap"
+    SessionRecorder(rec, fsync=False).close()
+    with pytest.raises(TreeFileError) as err:
+        load_tree(rec)
+    assert str(err.value) == (f"{rec} is an MCAP recording, not a tree file: summarise it with "
+                              f"`tet-adaptive report {rec}`; a tree file is the .npz tet-adaptive build writes")
+    junk = tmp_path / "junk.npz"
+    junk.write_bytes(b"neither zip nor MCAP")
+    with pytest.raises(TreeFileError, match="not a readable tree file .corrupt or truncated"):
+        load_tree(junk)

@@ -64,19 +64,27 @@ def _regular_file(path, what):
     return path
 
 
-def resolve_body(tree_file="", scene_file="", mesh="", cache=None, log=None, progress=False):
+#: how the node fills a scene's ``${mesh}`` (said when a scene needs one and the ``mesh`` parameter is empty)
+NODE_MESH_HINT = "set the node's mesh parameter: -p mesh:=PATH"
+
+
+def resolve_body(tree_file="", scene_file="", mesh="", cache=None, log=None, progress=False, warn=None):
     """Load or build the body the parameters name; returns a :class:`Body`.
 
     ``tree_file`` (a tree .npz) wins; else ``scene_file`` (a scene YAML; ``mesh`` fills its
     ``${mesh}``; a scene given as ``tree_file`` is taken as ``scene_file``); else the default
     scene. ``cache`` overrides :func:`cache_dir`; ``log(str)``
-    receives one line saying what was built or loaded and how long it took.
+    receives one line saying what was built or loaded and how long it took, ``warn(str)`` what
+    is wrong but not fatal (a ``mesh`` the scene does not use; default: ``log`` with a
+    ``warning:`` prefix). The parameters are the node's, and errors name them (a scene needing
+    a ``${mesh}`` says ``-p mesh:=PATH``).
     """
     from .runner import SCENE_SUFFIXES, load_simulation_source
     from .scene import unused_mesh
     from .tree import load_tree
 
     log = log or (lambda msg: None)
+    warn = warn or (lambda msg: log(f"warning: {msg}"))
     if tree_file and scene_file:
         raise InputError("give tree_file or scene_file, not both")
     t0 = time.perf_counter()
@@ -95,7 +103,7 @@ def resolve_body(tree_file="", scene_file="", mesh="", cache=None, log=None, pro
     unused = unused_mesh(scene, mesh_path) if mesh_path is not None else None
     if unused:
         # said, and kept out of the cache key: an unused mesh would only rebuild the same body
-        log(f"warning: {unused} (give scene_file a scene whose body.path is ${{mesh}})")
+        warn(f"{unused} (give scene_file a scene whose body.path is ${{mesh}})")
         mesh_path = None
     variables = {"mesh": str(mesh_path.resolve()), "tetmesh": str(mesh_path.resolve())} if mesh_path else None
     folder = Path(cache) if cache else cache_dir()
@@ -116,7 +124,7 @@ def resolve_body(tree_file="", scene_file="", mesh="", cache=None, log=None, pro
     from .tree import save_tree
 
     log(f"building {scene} (first use; cached as {cached}) ...")
-    config = load_scene(scene, variables=variables)
+    config = load_scene(scene, variables=variables, mesh_hint=NODE_MESH_HINT)
     tree, _summary = build_tree(config, progress=progress)
     try:
         folder.mkdir(parents=True, exist_ok=True)

@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
-from pathlib import Path
 
 import numpy as np
 
@@ -366,14 +365,13 @@ def parse_commands(data, where="commands file"):
 
 
 def load_commands_file(path):
-    """Read and check a commands file (YAML); InputError names the problem."""
-    import yaml
+    """Read and check a commands file (YAML); InputError names the problem.
 
-    path = Path(path)
-    try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise InputError(f"{path}: cannot read the commands file: {exc.strerror or exc}") from None
-    except yaml.YAMLError as exc:
-        raise InputError(f"{path}: not valid YAML: {exc}") from None
+    Read as a scene file is (:func:`~tet_adaptive_ros.schema.files.load_yaml_file`): a regular
+    file only (a FIFO is refused, never waited on), of bounded size, with YAML-1.2 numbers
+    (``5e-1`` is a float), duplicate keys refused and aliases and nesting bounded.
+    """
+    from .schema.files import load_yaml_file
+
+    data = load_yaml_file(path, "commands file")
     return parse_commands(data if data is not None else {"commands": []}, where=str(path))

@@ -164,8 +164,8 @@ class StiffnessFunction:
             i = int(np.flatnonzero(bad)[0])
             raise InputError(
                 f"stiffness '{self.kind}' gives a Young's modulus of {E[i]!r} Pa at "
-                f"{p[i].tolist()} ({int(bad.sum())} of {len(E)} sample points are negative, zero "
-                f"or NaN); every sample must be positive and finite")
+                f"{p[i].tolist()} ({int(bad.sum())} of {len(E)} sample points are negative, zero, "
+                f"infinite or NaN); every sample must be positive and finite")
         badnu = ~np.isfinite(nu) | (nu <= -1.0) | (nu >= 0.5)
         if np.any(badnu):
             i = int(np.flatnonzero(badnu)[0])
@@ -257,9 +257,33 @@ def _read_voxel_grid(path):
             raise InputError(f"voxel stiffness file {path} has {n} cells; 1..{MAX_VOXEL_CELLS} are read")
         fh.seek(0)
         try:
-            return np.lib.format.read_array(fh, allow_pickle=False)
+            grid = np.lib.format.read_array(fh, allow_pickle=False)
         except Exception as exc:  # noqa: BLE001 - a truncated or damaged file
             raise InputError(f"cannot read voxel stiffness file {path}: {exc_text(exc, 120)}") from None
+    _check_voxel_values(grid, path)
+    return grid
+
+
+def _check_voxel_values(grid, path):
+    """Refuse a grid with a cell outside the tree's Young's modulus range (what ``load_tree`` accepts).
+
+    One line naming the file, the range and how many cells are out of it, and how (NaN, infinite,
+    negative or zero, below or above the range).
+    """
+    from .schema.geometry import YOUNGS_MAX_PA, YOUNGS_MIN_PA
+
+    g = np.asarray(grid, dtype=np.float64)
+    bad = ~((g >= YOUNGS_MIN_PA) & (g <= YOUNGS_MAX_PA))   # NaN too
+    n_bad = int(np.count_nonzero(bad))
+    if not n_bad:
+        return
+    finite = np.isfinite(g)
+    kinds = (("NaN", np.isnan(g)), ("infinite", np.isinf(g)), ("negative or zero", finite & (g <= 0)),
+             (f"below {YOUNGS_MIN_PA:g} Pa", finite & (g > 0) & (g < YOUNGS_MIN_PA)),
+             (f"above {YOUNGS_MAX_PA:g} Pa", finite & (g > YOUNGS_MAX_PA)))
+    how = ", ".join(f"{int(np.count_nonzero(m))} {name}" for name, m in kinds if m.any())
+    raise InputError(f"voxel stiffness file {path}: {n_bad} of {g.size} cells are outside the Young's modulus "
+                     f"range [{YOUNGS_MIN_PA:g}, {YOUNGS_MAX_PA:g}] Pa ({how})")
 
 
 def stiffness_from_dict(spec, base_dir=None, where="stiffness"):
@@ -326,9 +350,7 @@ def stiffness_from_dict(spec, base_dir=None, where="stiffness"):
                        for r in clean["regions"]]
     if kind == "voxel":
         fn._grid = np.asarray(grid, dtype=np.float64)
-        fn._bounds = (bounds[0], bounds[1])
-        if not np.all(np.isfinite(fn._grid)) or np.any(fn._grid <= 0):
-            raise InputError(f"voxel stiffness file {path} holds values that are negative, zero or NaN")
+        fn._bounds = (bounds[0], bounds[1])   # the cells' values were checked when read (_read_voxel_grid)
     return fn
 
 

@@ -168,15 +168,21 @@ def unused_mesh(scene_path, mesh):
     return f"mesh {mesh} is not used: the scene {scene_path} has no ${{mesh}}"
 
 
-def _substitute(obj, variables, where="scene", key=""):
+#: how a CLI command fills a mesh placeholder (``mesh_hint`` of :func:`load_scene`); ``{name}`` is the placeholder
+CLI_MESH_HINT = "pass --{name} PATH"
+
+
+def _substitute(obj, variables, where="scene", key="", mesh_hint=CLI_MESH_HINT):
     """Replace ``${name}`` / ``${name:-default}`` in every string of a loaded YAML tree.
 
-    ``where`` names the document in errors, ``key`` the path of ``obj`` in it (``body.path``).
+    ``where`` names the document in errors, ``key`` the path of ``obj`` in it (``body.path``),
+    ``mesh_hint`` how the caller fills a missing ``${mesh}`` (``{name}``: the placeholder's name).
     """
     if isinstance(obj, dict):
-        return {k: _substitute(v, variables, where, f"{key}.{k}" if key else str(k)) for k, v in obj.items()}
+        return {k: _substitute(v, variables, where, f"{key}.{k}" if key else str(k), mesh_hint)
+                for k, v in obj.items()}
     if isinstance(obj, list):
-        return [_substitute(v, variables, where, f"{key}[{i}]") for i, v in enumerate(obj)]
+        return [_substitute(v, variables, where, f"{key}[{i}]", mesh_hint) for i, v in enumerate(obj)]
     if isinstance(obj, str):
         def repl(m):
             name, default = m.group(1), m.group(2)
@@ -184,7 +190,7 @@ def _substitute(obj, variables, where="scene", key=""):
                 return str(variables[name])
             if default is not None:
                 return default
-            hint = f" (pass --{name} PATH)" if name in ("mesh", "tetmesh") else ""
+            hint = f" ({mesh_hint.format(name=name)})" if name in MESH_PLACEHOLDERS and mesh_hint else ""
             raise InputError(f"{where}: {key or 'the document'} needs a value for ${{{name}}}{hint}")
         return _PLACEHOLDER.sub(repl, obj)
     return obj
@@ -256,17 +262,20 @@ def parse_estimation(d, where="estimation"):
     return _estimation_from_model(parse(Estimation, d, where))
 
 
-def scene_from_dict(raw, base_dir=None, name=None, source=None, variables=None, max_leaves=None):
+def scene_from_dict(raw, base_dir=None, name=None, source=None, variables=None, max_leaves=None,
+                    mesh_hint=CLI_MESH_HINT):
     """Validate a loaded scene mapping into a :class:`SceneConfig` (InputError naming bad keys).
 
     The whole document, the ``simulation:`` block included, is validated by
     :class:`~tet_adaptive_ros.schema.scene.Scene`; the leaf limit (``max_leaves``, default
-    from ``schema.limits``) is checked before anything is built.
+    from ``schema.limits``) is checked before anything is built. ``mesh_hint``: how the caller
+    fills a ``${mesh}`` that ``variables`` leave empty, said in the error (default the CLI's
+    ``--mesh PATH``; the node names its ``mesh`` parameter).
     """
     base_dir = Path(base_dir) if base_dir is not None else Path.cwd()
     if not isinstance(raw, dict):
         raise InputError(f"{source or 'scene'}: a scene must be a mapping of keys, got {type(raw).__name__}")
-    raw = _substitute(raw, dict(variables or {}), str(source) if source else "scene")
+    raw = _substitute(raw, dict(variables or {}), str(source) if source else "scene", mesh_hint=mesh_hint)
     model = parse(Scene, raw, source=source)
     stiffness = check_stiffness(raw.get("stiffness"), base_dir)
     cfg = SceneConfig(
@@ -284,14 +293,17 @@ def scene_from_dict(raw, base_dir=None, name=None, source=None, variables=None, 
     return cfg
 
 
-def load_scene(path, variables=None, max_leaves=None):
-    """Read and validate a scene YAML file. ``variables`` fill ``${name}`` placeholders."""
+def load_scene(path, variables=None, max_leaves=None, mesh_hint=CLI_MESH_HINT):
+    """Read and validate a scene YAML file. ``variables`` fill ``${name}`` placeholders.
+
+    ``mesh_hint`` as in :func:`scene_from_dict`.
+    """
     path = Path(path)
     raw = _files.load_yaml_file(path, "scene file")
     if raw is None:
         raise InputError(f"{path}: the scene file is empty")
     return scene_from_dict(raw, base_dir=path.resolve().parent, name=path.stem.split(".")[0],
-                           source=path, variables=variables, max_leaves=max_leaves)
+                           source=path, variables=variables, max_leaves=max_leaves, mesh_hint=mesh_hint)
 
 
 def default_box_scene():

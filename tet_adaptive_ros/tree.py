@@ -295,21 +295,79 @@ def member_rows():
 
 
 def save_tree(tree: TetTree, path) -> str:
-    """Write ``tree`` to ``path`` (.npz, compressed). Returns the content hash written."""
-    tree.content_hash = tree.compute_hash()
+    """Write ``tree`` to ``path`` (.npz, compressed). Returns the content hash written.
+
+    What is written is what :func:`load_tree` reads back: arrays of another dtype are cast to the
+    file's (:data:`MEMBERS`) where the cast is exact (``int64`` tets within int32's range,
+    ``float32`` arrays widened), ``C`` is stored as its upper triangle, and the result is checked
+    with :func:`validate_tree` first, so a tree the loader would refuse (an invalid simulation
+    block, a dtype no exact cast gives, ``float32`` positions whose midpoints are off) is refused
+    here with one line (:class:`TreeFileError`) naming the member, and nothing is written. Only
+    ``C_bounds_gap`` is not recomputed here (the costly part; the loader checks it).
+
+    The casts are made on the copy written, never on ``tree``; its ``content_hash`` is set to the
+    hash written when that is the hash of its own content (nothing had to be cast), else left as is.
+    """
+    saved, casts = _canonical_copy(tree)
+    path = Path(path)
+    try:
+        validate_tree(saved, where=f"cannot save {path}", derived=False)   # load_tree recomputes the gap
+    except TreeFileError as exc:
+        cast = [f"{name} from {a} to {b}" for name, (a, b) in casts.items() if a != b]
+        if not cast:
+            raise
+        raise TreeFileError(f"{exc} (after casting {', '.join(cast)})") from None
+    saved.content_hash = saved.compute_hash()
     arrays = {}
     for name in _ARRAYS:
-        arrays[name] = np.ascontiguousarray(getattr(tree, name))
+        arrays[name] = np.ascontiguousarray(getattr(saved, name))
     arrays["C"] = arrays["C"][:, _TRIU[0], _TRIU[1]]
-    meta = {"format": FORMAT_NAME, "version": FORMAT_VERSION, "content_hash": tree.content_hash}
+    meta = {"format": FORMAT_NAME, "version": FORMAT_VERSION, "content_hash": saved.content_hash}
     arrays["meta"] = np.array(json.dumps(meta))
-    arrays["stiffness"] = np.array(tree.stiffness)
-    arrays["simulation"] = np.array(tree.simulation)
-    path = Path(path)
+    arrays["stiffness"] = np.array(saved.stiffness)
+    arrays["simulation"] = np.array(saved.simulation)
     check_regular_output(path, "the tree file", streams=True)  # a FIFO or /dev/null is written into, not replaced
     # written beside and renamed: a crash, a full disk or Ctrl-C never leaves a truncated file or a .part
     write_atomic(path, lambda fh: np.savez_compressed(fh, **arrays))
-    return tree.content_hash
+    if not casts:
+        tree.content_hash = saved.content_hash
+    return saved.content_hash
+
+
+def _canonical_copy(tree):
+    """Return ``(copy, casts)``: ``tree`` as :func:`load_tree` will read it back from a file.
+
+    Each array of another dtype than the file's is cast where no value changes (a safe cast, or
+    integers within the file dtype's range); others are kept for :func:`validate_tree` to refuse.
+    ``C`` is rebuilt from its upper triangle (what the file stores). ``casts``: the arrays of the
+    copy that differ from ``tree``'s, name -> (dtype before, dtype after; the same for a ``C``
+    made symmetric), so ``tree``'s own hash is the copy's only when it is empty.
+    """
+    from dataclasses import replace
+
+    changes, casts = {}, {}
+    for name in _ARRAYS:
+        a = getattr(tree, name)
+        want = np.dtype(MEMBERS[name][0])
+        if not isinstance(a, np.ndarray) or a.dtype == want or a.dtype.kind not in "iuf":
+            continue
+        exact = np.can_cast(a.dtype, want, "safe")
+        if not exact and a.dtype.kind in "iu" and want.kind in "iu":
+            info = np.iinfo(want)
+            exact = a.size == 0 or (int(a.min()) >= info.min and int(a.max()) <= info.max)
+        if exact:
+            changes[name] = a.astype(want)
+            casts[name] = (str(a.dtype), str(want))
+    C = changes.get("C", tree.C)
+    if isinstance(C, np.ndarray) and C.ndim == 3 and C.shape[1:] == (6, 6) and C.dtype == np.float64:
+        packed = C[:, _TRIU[0], _TRIU[1]]
+        sym = np.empty_like(C)
+        sym[:, _TRIU[0], _TRIU[1]] = packed
+        sym[:, _TRIU[1], _TRIU[0]] = packed
+        if not np.array_equal(sym, C, equal_nan=True):
+            changes["C"] = sym
+            casts.setdefault("C", ("float64", "float64"))
+    return replace(tree, **changes), casts
 
 
 def _fail(where, member, index, msg):
@@ -459,12 +517,30 @@ def load_tree(path, validate=True, max_leaves=None) -> TetTree:
             zf = zipfile.ZipFile(fh)
             infos = zf.infolist()
         except (zipfile.BadZipFile, zipfile.LargeZipFile, EOFError, OSError, ValueError, NotImplementedError) as exc:
-            raise TreeFileError(f"{where}: not a readable tree file (corrupt or truncated: "
-                                f"{exc_text(exc, 120)})") from None
+            other = _other_file_kind(fh, where)
+            raise TreeFileError(other or f"{where}: not a readable tree file (corrupt or truncated: "
+                                         f"{exc_text(exc, 120)})") from None
         with zf:
             return _load_zip(zf, infos, where, validate, max_leaves)
     finally:
         fh.close()
+
+
+def _other_file_kind(fh, where):
+    """Say what the file open in ``fh`` is when it is a known kind that is no tree file (an MCAP recording), else None.
+
+    The words ``tet-adaptive info`` uses, so ``info``, ``run`` and the node's ``tree_file`` say the same.
+    """
+    from .record.reader import MCAP_MAGIC
+    try:
+        fh.seek(0)
+        head = fh.read(len(MCAP_MAGIC))
+    except (OSError, ValueError):
+        return None
+    if head == MCAP_MAGIC:
+        return (f"{where} is an MCAP recording, not a tree file: summarise it with `tet-adaptive report {where}`; "
+                f"a tree file is the .npz tet-adaptive build writes")
+    return None
 
 
 def _load_zip(zf, infos, where, validate, max_leaves):
@@ -539,7 +615,7 @@ def tree_bounds_gap(tree: TetTree) -> np.ndarray:
     return bounds_gap(tree.level_offsets, tree.tet_parent, tree.tets, tree.C, tree.rest_volumes())
 
 
-def validate_tree(tree: TetTree, where="tree", derive=()) -> None:
+def validate_tree(tree: TetTree, where="tree", derive=(), derived=True) -> None:
     """Check every array of a tree completely; raises :class:`TreeFileError` naming member and index.
 
     - dtypes and shapes exactly as :data:`MEMBERS` says, the members' sizes consistent;
@@ -558,7 +634,9 @@ def validate_tree(tree: TetTree, where="tree", derive=()) -> None:
       description gives, the parents' density and Young's modulus the volume averages of their
       children's, the leaves' valid ranges unbounded;
     - ``C_bounds_gap`` what :func:`tree_bounds_gap` gives from the checked ``C`` (names in
-      ``derive``, the members an older file lacks, are filled in with it instead of compared).
+      ``derive``, the members an older file lacks, are filled in with it instead of compared);
+      ``derived=False`` skips that recomputation (:func:`save_tree`: it is two thirds of the
+      check's time on a big tree, and ``load_tree`` makes it).
     """
     from .schema.geometry import C_MAX_PA, COORD_MAX_M, DENSITY_MAX, DENSITY_MIN, YOUNGS_MAX_PA, YOUNGS_MIN_PA
 
@@ -834,6 +912,8 @@ def validate_tree(tree: TetTree, where="tree", derive=()) -> None:
     _check_material(tree, json.loads(tree.stiffness), described["stiffness"], vols, is_leaf, fail, first)
 
     # ---- what the run time derives from C, recomputed (same arithmetic on the same arrays)
+    if not derived and "C_bounds_gap" not in derive:
+        return
     gap = tree_bounds_gap(tree)
     if "C_bounds_gap" in derive:
         tree.C_bounds_gap = gap

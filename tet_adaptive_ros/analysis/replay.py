@@ -106,8 +106,8 @@ def load_replay_source(path, tree_path=None, allow_incomplete=False):
                 events.setdefault(ev.step, []).append(ev)
         stock = False
     else:
-        wrench = rec.topic("wrench")
-        clicked = rec.topic("clicked_point")
+        wrench = rec.node_topic(topics.WRENCH)            # the node's own: not a sensor's /ft_sensor/wrench
+        clicked = rec.node_topic(topics.CLICKED_POINT)
         if wrench is None and clicked is None:
             raise RecordingError(f"{rec.path}: no command topics (…/wrench, /clicked_point) to replay; "
                                  f"topics: {sorted(rec.channels)}")

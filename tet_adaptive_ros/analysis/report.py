@@ -43,6 +43,13 @@ def recording_series(rec):
     messages' log times) (n,), ``commands``: list of (time s, kind, accepted, reason) in recorded
     order, and ``command_log_time_ns`` (their messages' log times) and ``command_stock`` (True: a
     stock command topic, its time the receive time after the recording's start) beside them.
+    A stock command was received, not judged: its ``accepted`` is None. The stock command topics
+    are the node's own (:meth:`~tet_adaptive_ros.record.reader.Recording.node_topic`: its
+    ``~/wrench`` and ``/clicked_point``), not any topic whose name ends the same.
+
+    A statistics or command-log message that cannot be read (another tool's: a DiagnosticArray
+    without a status, values that are not numbers, bytes that do not decode) is skipped and
+    counted in ``unreadable`` (topic -> messages skipped).
     """
     meta = rec.metadata
     node = meta.get("node_name", topics.NODE_NAME)
@@ -51,28 +58,43 @@ def recording_series(rec):
     diag = rec.topic(topics.FRONT_STATS.resolved(node, ns)) or rec.topic("front_stats")
     rows = []
     log_times = []
+    unreadable = {}
+
+    def skip(topic):
+        unreadable[topic] = unreadable.get(topic, 0) + 1
+
     if typed:
         for m in rec.messages([typed]):
-            rows.append(decode_front_stats(m.data)[2])
+            try:
+                row = decode_front_stats(m.data)[2]
+            except Exception:  # noqa: BLE001 (struct, index and text errors of bytes another tool wrote)
+                skip(typed)
+                continue
+            rows.append(row)
             log_times.append(m.log_time)
     elif diag:
         for m in rec.messages([diag]):
+            row = _diagnostic_row(m.data)
+            if row is None:
+                skip(diag)
+                continue
+            rows.append(row)
             log_times.append(m.log_time)
-            vals = dict(decode_diagnostic_array(m.data)[2][0]["values"]) if m.data else {}
-            rows.append({k: ([int(x) for x in v.split()] if k in ("tets_per_level", "tets_per_rate") else
-                             _num(v)) for k, v in vals.items()})
     commands = []
     log = rec.topic(topics.COMMAND_LOG.resolved(node, ns)) or rec.topic("command_log")
     if log:
         for m in rec.messages([log]):
-            for st in decode_diagnostic_array(m.data)[2]:
-                ev = event_from_status(st)
-                commands.append((m.log_time, False, (ev.time_ns * 1e-9, ev.kind, ev.accepted, ev.reason)))
+            try:
+                events = [event_from_status(st) for st in decode_diagnostic_array(m.data)[2]]
+            except Exception:  # noqa: BLE001 (a status without the command log's keys, or bytes that do not decode)
+                skip(log)
+                continue
+            commands += [(m.log_time, False, (ev.time_ns * 1e-9, ev.kind, ev.accepted, ev.reason)) for ev in events]
     else:
-        for t in (rec.topic("wrench"), rec.topic("clicked_point")):
-            if t:
-                kind = "wrench" if t.endswith("wrench") else "poke"
-                commands += [(m.log_time, True, ((m.log_time - rec.start_ns) * 1e-9, kind, True, ""))
+        for spec, kind in ((topics.WRENCH, "wrench"), (topics.CLICKED_POINT, "poke")):
+            t = rec.node_topic(spec)
+            if t:   # received, not judged: no command log says what the node made of it
+                commands += [(m.log_time, True, ((m.log_time - rec.start_ns) * 1e-9, kind, None, ""))
                              for m in rec.messages([t])]
     commands.sort(key=lambda c: c[0])   # recorded order (a command log's times restart at a reset)
     n_levels = max((len(r.get("tets_per_level", [])) for r in rows), default=0)
@@ -89,7 +111,46 @@ def recording_series(rec):
             "tet_updates": col("tet_updates", np.int64), "guard_events": col("guard_events", np.int64),
             "log_time_ns": np.array(log_times, dtype=np.int64), "commands": [c[2] for c in commands],
             "command_log_time_ns": np.array([c[0] for c in commands], dtype=np.int64),
-            "command_stock": np.array([c[1] for c in commands], dtype=bool)}
+            "command_stock": np.array([c[1] for c in commands], dtype=bool), "unreadable": unreadable}
+
+
+#: the ``~/front_stats`` values a report reads, and their types (integers as such: counts and levels)
+_DIAGNOSTIC_FIELDS = {"time": float, "wall_time": float, "dt": float, "front_tets": int, "substeps": int,
+                      "tet_updates": int, "guard_events": int}
+
+
+def _diagnostic_row(data):
+    """Return a frame's values from a ``~/front_stats`` DiagnosticArray's CDR ``data``, or None if it holds none.
+
+    None for bytes that do not decode, an array without a status, a status without ``time``,
+    or a value the report reads (:data:`_DIAGNOSTIC_FIELDS`, ``tets_per_level``) that is not a
+    finite number (a whole one for a count); other values are kept as numbers where they are
+    ones, else as text.
+    """
+    try:
+        statuses = decode_diagnostic_array(data)[2] if data else []
+    except Exception:  # noqa: BLE001 (struct, index and text errors of bytes another tool wrote)
+        return None
+    if not statuses:
+        return None
+    vals = dict(statuses[0]["values"])
+    if "time" not in vals:
+        return None
+    row = {}
+    for k, v in vals.items():
+        if k in ("tets_per_level", "tets_per_rate"):
+            try:
+                row[k] = [int(x) for x in v.split()]
+            except ValueError:
+                return None
+        elif k in _DIAGNOSTIC_FIELDS:
+            x = _num(v)
+            if isinstance(x, str) or not np.isfinite(x) or (_DIAGNOSTIC_FIELDS[k] is int and x != int(x)):
+                return None
+            row[k] = _DIAGNOSTIC_FIELDS[k](x)
+        else:
+            row[k] = _num(v)
+    return row
 
 
 def _num(text):
@@ -159,6 +220,12 @@ def summarize(rec, series):
     ``simulated_s`` is the sum of the segments' spans (:mod:`~tet_adaptive_ros.analysis.timeline`),
     with ``resets``, ``segments``, ``segment_spans_s`` (each segment's own times) and ``start_s``
     (the simulated time the recording started at).
+
+    Commands: ``commands_received`` counts the wrenches and pokes recorded; ``commands_accepted``
+    and ``commands_rejected`` what a command log says the node made of them, and
+    ``commands_judged`` whether one did (False for a stock bag's command topics, whose commands
+    were received but not judged: none of them counts as accepted). ``unreadable_messages``:
+    topic -> statistics or command-log messages skipped as unreadable (another tool's).
     """
     n = len(series["time"])
     period = frame_periods(series, rec)
@@ -181,8 +248,11 @@ def summarize(rec, series):
         "headroom_mean": overall,
         "headroom_min": float(measured.min()) if len(measured) else 0.0,
         "guard_events": int(series["guard_events"].sum()) if n else 0,
-        "commands_accepted": sum(1 for c in cmds if c[2] and c[1] in ("wrench", "poke")),
-        "commands_rejected": sum(1 for c in cmds if not c[2]),
+        "commands_received": sum(1 for c in cmds if c[1] in ("wrench", "poke")),
+        "commands_judged": not any(c[2] is None for c in cmds),
+        "commands_accepted": sum(1 for c in cmds if c[2] is not None and c[2] and c[1] in ("wrench", "poke")),
+        "commands_rejected": sum(1 for c in cmds if c[2] is not None and not c[2]),
+        "unreadable_messages": dict(series.get("unreadable", {})),
     }
 
 
@@ -198,9 +268,14 @@ def format_summary(s):
             ("headroom (period / compute, mean / worst)",
              f"{s['headroom_mean']:.2f}x / {s['headroom_min']:.2f}x"),
             ("guard events", str(s["guard_events"])),
-            ("commands (accepted / rejected)", f"{s['commands_accepted']} / {s['commands_rejected']}")]
+            ("commands (accepted / rejected)", f"{s['commands_accepted']} / {s['commands_rejected']}")
+            if s.get("commands_judged", True) else
+            ("commands (received, not judged)", f"{s['commands_received']} (a stock bag: no command log says "
+                                                f"what the node made of them)")]
     width = max(len(k) for k, _ in rows)
     lines += [f"  {k:<{width}}  {v}" for k, v in rows]
+    lines += [f"  {count} {topic} message{'s' if count > 1 else ''} could not be read (skipped)"
+              for topic, count in s.get("unreadable_messages", {}).items()]
     lines.append("  topics: " + ", ".join(f"{t} {c}" for t, c in s["topics"].items()))
     return "\n".join(lines)
 
@@ -252,10 +327,10 @@ def sequential_command_times(commands, timeline):
 
 
 def _command_lines(ax, commands):
-    for t, kind, accepted, _ in commands:
+    for t, kind, accepted, _ in commands:   # accepted None: received, not judged (a stock bag)
         if kind in ("wrench", "poke"):
-            ax.axvline(t, color="tab:red" if not accepted else ("tab:green" if kind == "poke" else "0.5"),
-                       lw=0.6, ls="--" if kind == "poke" else ":")
+            ax.axvline(t, color="tab:red" if accepted is not None and not accepted else
+                       ("tab:green" if kind == "poke" else "0.5"), lw=0.6, ls="--" if kind == "poke" else ":")
 
 
 def _save_figure(fig, path):

@@ -18,6 +18,7 @@ from mcap.records import Attachment, Channel, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, IndexType, Writer
 
+from .. import topics as _topics
 from ..errors import RecordingError, exc_text
 from ..schema.files import check_regular_output, same_file, write_atomic
 from .writer import META_NAME, TREE_ATTACHMENT, rosbag2_metadata
@@ -76,6 +77,31 @@ class Recording:
         for name in self.channels:
             if name == suffix or name.endswith("/" + suffix.lstrip("/")):
                 return name
+        return None
+
+    def node_topic(self, spec):
+        """Return the recorded name of the node's topic ``spec`` (a ``topics.TopicSpec``), or None.
+
+        The name ``spec`` resolves to for the node the recording names (its metadata's
+        ``node_name`` and ``namespace``; for a stock bag the default node at the root), or, for a
+        private topic, that node's name in another namespace (``/ns/tet_adaptive_sim/wrench``).
+        A channel of another type is not it; unlike :meth:`topic`, another node's topic of the
+        same last name (a force-torque sensor's ``/ft_sensor/wrench``) never is.
+        """
+        node = self.metadata.get("node_name", _topics.NODE_NAME)
+        exact = spec.resolved(node, self.metadata.get("namespace", "/"))
+
+        def fits(name):
+            kind = self.channels[name].get("type", "")
+            return not kind or kind == spec.type
+
+        if exact in self.channels and fits(exact):
+            return exact
+        if spec.name.startswith("~/"):
+            tail = f"/{node}/{spec.name[2:]}"
+            for name in sorted(self.channels):
+                if name.endswith(tail) and fits(name):
+                    return name
         return None
 
     def messages(self, topics=None):

@@ -125,7 +125,7 @@ class SimNode(Node):
         self._rejection_log = {}  # (kind, reason) -> (monotonic s of its last log line, rejections held since)
         log = self.get_logger()
         body = resolve_body(self.params["tree_file"], self.params["scene_file"], self.params["mesh"],
-                            log=log.info)
+                            log=log.info, warn=log.warning)
         self.body = body
         self.sim = Simulator(body.tree, sim_config_from_dict(body.simulation))
         self.body_T3 = self.sim.config.T3
