@@ -217,3 +217,15 @@ def test_mesh_time_is_the_time_of_the_state_the_mesh_shows(body):
     # asked once: every frame makes it (the output's mesh is of its own frame)
     assert out.mesh_time == out.time
     np.testing.assert_array_equal(out.mesh[0], runner.mesh_builder.from_simulator(sim)[0])
+
+
+def test_a_guard_reset_names_the_loads_and_the_limit_that_let_them_through():
+    """The node said the body stopped, not why: a 100 N push on a 0.2 MPa body is the usual cause."""
+    from tet_adaptive_ros.realtime import guard_reset_message
+    text = guard_reset_message(1.25, 1.0, {"tip": (np.array([0, 0, -100.0]), np.zeros(3)),
+                                           "idle": (np.zeros(3), np.zeros(3)),
+                                           "poke": (np.array([3.0, 4.0, 0]), np.array([0, 0, 0.5]))}, 100.0)
+    assert text.startswith("guard reset at t = 1.250 s: the body could not be stepped within strain_limit 1 ")
+    assert text.endswith("; the loads on it then: 'poke' 5 N 0.5 N m, 'tip' 100 N: more than this body bears "
+                         "(max_force_n 100 lets them through: lower it)")
+    assert "loads" not in guard_reset_message(0.5, 1.0, {"tip": (np.zeros(3), np.zeros(3))}, 100.0)

@@ -355,6 +355,27 @@ class RealTimeRunner:
             raise
 
 
+def guard_reset_message(time_s, strain_limit, handle_commands, max_force=None):
+    """Return the node's log line for a guard reset at simulated ``time_s`` [s], naming the loads then.
+
+    ``handle_commands``: handle name -> (force (3,) [N], torque (3,) [N m]) as they acted
+    (``Simulator.handle_commands``); ``max_force`` the node's ``max_force_n`` [N, N m]. The
+    loads are named because a load the body cannot bear is the usual cause, and the limit that
+    lets them through is the user's to lower.
+    """
+    loads = []
+    for name, (force, torque) in sorted(handle_commands.items()):
+        f, t = float(np.linalg.norm(force)), float(np.linalg.norm(torque))
+        if f or t:
+            loads.append(f"{name!r} {f:.3g} N" + (f" {t:.3g} N m" if t else ""))
+    text = (f"guard reset at t = {time_s:.3f} s: the body could not be stepped within strain_limit "
+            f"{strain_limit:g} and was stopped (its last good state, at rest); call ~/reset")
+    if loads:
+        text += (f"; the loads on it then: {', '.join(loads)}: more than this body bears"
+                 + (f" (max_force_n {max_force:g} lets them through: lower it)" if max_force is not None else ""))
+    return text
+
+
 def node_status(publish_rate, wanted_rate, real_time_factor, guard_resets, paused, alive=True, error=None):
     """Return ``(level, message)`` of the node's /diagnostics status.
 

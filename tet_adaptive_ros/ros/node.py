@@ -53,7 +53,7 @@ from ..msgs import MarkerEncoder, encode_clock, encode_diagnostic_array, time_to
 from ..msgs.cdr import LINE_LIST, TRIANGLE_LIST, format_value
 from ..node_params import BY_NAME, PARAMETERS, check_change
 from ..node_params import check as check_parameters
-from ..realtime import SWITCH_INTERVAL_S, RateMeter, RealTimeRunner, node_status
+from ..realtime import SWITCH_INTERVAL_S, RateMeter, RealTimeRunner, guard_reset_message, node_status
 from ..session import front_stats_statuses
 from ..sim import Simulator, sim_config_from_dict
 
@@ -255,9 +255,8 @@ class SimNode(Node):
             rec.after_frame(stats, events)
         if stats.guard_resets:  # the body stopped: say so where people look first, not only on /diagnostics
             self.get_logger().error(
-                f"guard reset at t = {stats.time:.3f} s: the body could not be stepped within strain_limit "
-                f"{self.sim.config.strain_limit:g} and was stopped (its last good state, at rest); call ~/reset",
-                throttle_duration_sec=5.0)
+                guard_reset_message(stats.time, self.sim.config.strain_limit, dict(self.sim.handle_commands),
+                                    self.params["max_force_n"]), throttle_duration_sec=5.0)
 
     def _on_events(self, events):
         log = self.get_logger()
