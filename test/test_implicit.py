@@ -340,6 +340,71 @@ def test_ground_contact_is_projected(tree_l1):
     assert abs(sim.momentum()[2]) < 0.05 * sim.layout.mass.sum() * 9.81 * 0.5
 
 
+def _resting_block():
+    """Return a soft 0.2 x 0.05 x 0.05 m block (E 1e5 Pa) and its scene: on the ground at z = 0, level 1 pinned."""
+    from tet_adaptive_ros.build import build_tree
+    from tet_adaptive_ros.scene import scene_from_dict
+    tree, _ = build_tree(scene_from_dict({"body": {"kind": "box", "size": [0.2, 0.05, 0.05], "cells": [4, 1, 1]},
+                                          "levels": 1, "stiffness": {"kind": "constant", "youngs": 1e5,
+                                                                     "poisson": 0.3}}), progress=False)
+    return tree, {"ground": {"z": 0.0, "friction": 0.5}, "damping": {"mass": 5.0}, "mode": "level", "level": 1}
+
+
+def test_a_block_on_the_ground_rests_at_the_explicit_height_whatever_the_step():
+    """Contact projected after the solve let the block's upper vertices fall g h^2 a step: it rested squashed.
+
+    At one step a frame it stood 42.6 mm of 50 with a peak strain of 0.31 (explicit: 49.91 mm,
+    0.0035), at four 49.50 mm: the rest state depended on the step.
+    """
+    tree, cfg = _resting_block()
+    explicit = Simulator(tree, cfg)
+    for _ in range(120):
+        explicit.step(1 / 60)
+    top = explicit.vertex_positions()[:, 2].max()
+    assert 0.0499 < top < 0.05
+    for steps in (1, 4):
+        sim = Simulator(tree, {**cfg, "integrator": {"type": "implicit", "steps_per_frame": steps}})
+        for _ in range(120):
+            st = sim.step(1 / 60)
+        x = sim.vertex_positions()
+        assert x[:, 2].min() >= -1e-12
+        assert abs(x[:, 2].max() - top) < 2e-5, (steps, x[:, 2].max(), top)   # 7 mm off before
+        assert st.max_strain < 0.01 and st.guard_events == 0
+        assert sim.energy()["kinetic"] < 1e-9
+
+
+def test_the_ground_lets_go_of_a_lifted_block_and_holds_a_gently_pushed_one():
+    """A contact the ground would have to pull is released; friction holds below mu m g, slides above it.
+
+    With the contact projected after the solve, half the push friction bears made the block
+    creep 88 mm in 0.5 s at one step a frame (explicit: 0.05 mm).
+    """
+    tree, cfg = _resting_block()
+    cfg = {**cfg, "damping": {"mass": 0.0}}
+    weight = float(Simulator(tree, cfg).layout.mass.sum()) * 9.81
+    everything = [{"name": "all", "box": {"min": [-1, -1, -1], "max": [1, 1, 1]}}]
+    moved = {}
+    for name, integ in (("explicit", {}), ("implicit", {"integrator": {"type": "implicit"}}),
+                        ("implicit 8", {"integrator": {"type": "implicit", "steps_per_frame": 8}})):
+        for case, force in (("lift", [0, 0, 2 * weight]), ("hold", [0.5 * 0.5 * weight, 0, 0]),
+                            ("slide", [2 * 0.5 * weight, 0, 0])):
+            sim = Simulator(tree, {**cfg, **integ, "handles": everything})
+            for _ in range(30):   # settle
+                sim.step(1 / 60)
+            before = sim.vertex_positions().copy()
+            sim.set_handle_force("all", force=force)
+            for _ in range(30):
+                sim.step(1 / 60)
+            moved[(name, case)] = (sim.vertex_positions() - before).mean(axis=0)
+    coulomb = 0.5 * (9.81 - 0.5 * 9.81) * 0.5 ** 2   # 0.5 s at the push less friction, from rest
+    for name in ("explicit", "implicit", "implicit 8"):
+        assert moved[(name, "lift")][2] == pytest.approx(0.5 * 9.81 * 0.25, rel=0.1)   # 0.5 s at g up
+        assert abs(moved[(name, "hold")][0]) < 2e-3, (name, moved[(name, "hold")])
+        assert moved[(name, "slide")][0] > 0.6 * coulomb
+    assert moved[("explicit", "slide")][0] == pytest.approx(coulomb, rel=0.02)
+    assert moved[("implicit 8", "slide")][0] == pytest.approx(coulomb, rel=0.02)
+
+
 def test_scene_key_is_validated():
     assert SimConfig().integrator == "explicit" and sim_config_from_dict({}).integrator == "explicit"
     cfg = sim_config_from_dict({"integrator": "implicit"})

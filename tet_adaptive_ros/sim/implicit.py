@@ -40,10 +40,23 @@ elimination (a hanging vertex's diagonal handed half to each end: an SPD approxi
 rows are zero). CG starts from the previous step's ``dv`` (kept per compact vertex, reset on
 a front change); when that start is worse than zero it starts from zero.
 
-Ground contact is a projection after the solve, the same as the explicit path's: a free
-vertex whose new position ``x0_z + h v1_z`` would go below the plane gets the normal
-velocity that lands it on the plane and Coulomb friction from that impulse; then
-``x1 = x0 + h v1`` and hanging vertices are placed on their edges.
+Ground contact is part of the solve, with Coulomb friction: a free vertex on the plane, or
+one that gravity alone would take to it within the step, has its height held there (its ``z``
+velocity change is the one that lands it on the plane) and, with friction, its place too (it
+sticks); held axes are no unknowns of the solve, and what is left of their residual is the
+ground's impulse. After a solve (ended, with contacts, by one more force evaluation, so that
+the impulses are the step result's), a vertex the ground would have to pull down is let go,
+and one it would have to hold with more than ``friction`` times its normal impulse slides;
+then the step is solved again (at most :data:`MAX_CONTACT_PASSES` solves; contacts are only
+released within a step, so the passes end). A sliding vertex is left to the projection after
+the solve (the explicit path's contact: landing impulse and Coulomb friction from it), as is
+any other vertex the step takes below the plane; on a frictionless ground every contact is
+held in height only. Before, all contact was that projection: every vertex above the bottom
+fell and slid freely in each step, and a 50 mm block (E 1e5 Pa, friction 0.5) rested 42.6 mm
+tall at one step a frame and crept 88 mm in 0.5 s under half the push friction bears. Now
+(``test_implicit.py``) it rests at the explicit path's height, holds under that push, and,
+undamped, slides within 1 % of Coulomb's distance at 8 steps a frame, 4 % beyond it at one;
+then ``x1 = x0 + h v1`` and hanging vertices are placed on their edges.
 
 Multi-rate classes do not apply: every front tet takes every implicit step. Forces go into
 ``N_CHUNKS`` private buffers reduced in chunk order and every dot product is a serial sum,
@@ -409,28 +422,33 @@ def _strains(local_tets, B, x, strain, threads):
 
 @njit(nogil=True, cache=True)
 def _dot(a, b, free):
+    """Return the sum of ``a . b`` over the unknowns: ``free`` (n, 3) bool, per vertex and axis."""
     s = 0.0
     for i in range(a.shape[0]):
-        if free[i]:
+        if free[i, 0] and free[i, 1] and free[i, 2]:  # the usual case, one sum as it was
             s += a[i, 0] * b[i, 0] + a[i, 1] * b[i, 1] + a[i, 2] * b[i, 2]
+        elif free[i, 0] or free[i, 1] or free[i, 2]:  # a vertex on the ground: its height held
+            for d in range(3):
+                if free[i, d]:
+                    s += a[i, d] * b[i, d]
     return s
 
 
 @njit(nogil=True, cache=True)
 def _apply(local_tets, tet_mat, B, vol, C, Ciso, iso, Fs, Sg, p, h, beta, mdiag, free, hang, hang_a, hang_b,
            fbuf, vlo, vhi, out, threads):
-    """Set out to J p on the free entries (zero elsewhere): ``M (1 + h c) p + h T^T K T p``."""
+    """Set out to J p on the unknowns (``free`` (n, 3); zero elsewhere): ``M (1 + h c) p + h T^T K T p``."""
     reduced_tangent(local_tets, tet_mat, B, vol, C, Ciso, iso, Fs, Sg, p, h, h + beta, hang, hang_a, hang_b,
                     fbuf, vlo, vhi, out, threads)
     for i in range(out.shape[0]):
         for d in range(3):
-            out[i, d] = mdiag[i] * p[i, d] + h * out[i, d] if free[i] else 0.0
+            out[i, d] = mdiag[i] * p[i, d] + h * out[i, d] if free[i, d] else 0.0
 
 
 @njit(nogil=True, cache=True)
 def _cg(local_tets, tet_mat, B, vol, C, Ciso, iso, Fs, Sg, h, beta, mdiag, free, hang, hang_a, hang_b,
         fbuf, vlo, vhi, b, x, diag, tol, max_iter, threads, stats):
-    """Jacobi-preconditioned CG for J x = b on the free entries; x (n, 3) holds the start and the result."""
+    """Jacobi-preconditioned CG for J x = b on the unknowns ``free`` (n, 3); x (n, 3) holds the start and result."""
     n = b.shape[0]
     r = np.zeros((n, 3))
     z = np.zeros((n, 3))
@@ -442,7 +460,7 @@ def _cg(local_tets, tet_mat, B, vol, C, Ciso, iso, Fs, Sg, h, beta, mdiag, free,
         return
     for i in range(n):
         for d in range(3):
-            x[i, d] = x[i, d] if free[i] else 0.0
+            x[i, d] = x[i, d] if free[i, d] else 0.0
     _apply(local_tets, tet_mat, B, vol, C, Ciso, iso, Fs, Sg, x.copy(), h, beta, mdiag, free, hang, hang_a, hang_b,
            fbuf, vlo, vhi, Ap, threads)
     stats[STAT_PRODUCTS] += 1
@@ -459,7 +477,7 @@ def _cg(local_tets, tet_mat, B, vol, C, Ciso, iso, Fs, Sg, h, beta, mdiag, free,
         return
     for i in range(n):
         for d in range(3):
-            z[i, d] = r[i, d] / diag[i, d] if free[i] else 0.0
+            z[i, d] = r[i, d] / diag[i, d] if free[i, d] else 0.0
             p[i, d] = z[i, d]
     rz = _dot(r, z, free)
     for k in range(max_iter):
@@ -485,7 +503,7 @@ def _cg(local_tets, tet_mat, B, vol, C, Ciso, iso, Fs, Sg, h, beta, mdiag, free,
             return
         for i in range(n):
             for d in range(3):
-                z[i, d] = r[i, d] / diag[i, d] if free[i] else 0.0
+                z[i, d] = r[i, d] / diag[i, d] if free[i, d] else 0.0
         rz_new = _dot(r, z, free)
         ratio = rz_new / rz
         rz = rz_new
@@ -493,6 +511,11 @@ def _cg(local_tets, tet_mat, B, vol, C, Ciso, iso, Fs, Sg, h, beta, mdiag, free,
             for d in range(3):
                 p[i, d] = z[i, d] + ratio * p[i, d]
     stats[STAT_CG_UNCONVERGED] += 1
+
+
+#: most solves of one step with ground contact: after each, a vertex held on the plane that the ground would
+#: have to pull down is let go, one it would have to hold beyond friction slides, and the step is solved again
+MAX_CONTACT_PASSES = 4
 
 
 @njit(nogil=True, cache=True)
@@ -541,56 +564,98 @@ def implicit_advance(n_steps, h, local_tets, tet_mat, B, vol, C, Ciso, iso, beta
         for d in range(3):
             fconst[i, d] += mass[i] * gravity[d]
     peak = 0.0
+    unk = np.empty((n, 3), dtype=np.bool_)   # the unknowns: free vertices' axes, less those the ground holds
+    contact = np.zeros(n, dtype=np.bool_)
+    stick = np.zeros(n, dtype=np.bool_)      # a contact held in place too (static friction; not without friction)
+    react = np.zeros((n, 3))                 # the ground's impulse on a held axis [N s]
     for s in range(n_steps):
         for i in range(n):
-            for d in range(3):
-                dv[i, d] = 0.0
-        r0 = 0.0
-        for it in range(newton_iters):
+            # on the plane, or reaching it within the step under gravity alone: its height is held there
+            contact[i] = use_ground and free[i] and x[i, 2] + h * (v[i, 2] + h * gravity[2]) < ground_z
+            stick[i] = contact[i] and friction > 0.0
+        for contact_pass in range(MAX_CONTACT_PASSES):
             for i in range(n):
                 for d in range(3):
-                    v1[i, d] = v[i, d] + dv[i, d]
-            _prolong(v1, hang, hang_a, hang_b)
+                    unk[i, d] = free[i] and not (contact[i] and (d == 2 or stick[i]))
+                    dv[i, d] = 0.0
+                if contact[i]:  # lands on the plane at the end of the step
+                    dv[i, 2] = (ground_z - x[i, 2]) / h - v[i, 2]
+                if stick[i]:    # and stays where it touches
+                    dv[i, 0] = -v[i, 0]
+                    dv[i, 1] = -v[i, 1]
+            r0 = 0.0
+            held = 0
             for i in range(n):
-                for d in range(3):
-                    xt[i, d] = x[i, d] + h * v1[i, d]
-            reduced_forces(local_tets, tet_mat, B, vol, C, Ciso, iso, beta, xt, v1, hang, hang_a, hang_b, fbuf,
-                           vlo, vhi, Fs, Sg, strain_out, fint, threads, True)
-            stats[STAT_FORCES] += 1
+                held += contact[i]
+            # with contacts, one more evaluation after the last solve: Coulomb's conditions below are judged on
+            # the impulses of the step's result (with one Newton iteration, those of its start made a resting
+            # body go round a two-step cycle of sticking and sliding)
+            for it in range(newton_iters + (1 if held else 0)):
+                for i in range(n):
+                    for d in range(3):
+                        v1[i, d] = v[i, d] + dv[i, d]
+                _prolong(v1, hang, hang_a, hang_b)
+                for i in range(n):
+                    for d in range(3):
+                        xt[i, d] = x[i, d] + h * v1[i, d]
+                reduced_forces(local_tets, tet_mat, B, vol, C, Ciso, iso, beta, xt, v1, hang, hang_a, hang_b, fbuf,
+                               vlo, vhi, Fs, Sg, strain_out, fint, threads, True)
+                stats[STAT_FORCES] += 1
+                for i in range(n):
+                    for d in range(3):
+                        if free[i]:
+                            R[i, d] = (mass[i] * dv[i, d] - h * (fint[i, d] + fconst[i, d])
+                                       + h * mass_damping * mass[i] * v1[i, d])
+                        else:
+                            R[i, d] = 0.0
+                    if contact[i]:  # M dv = h f + J: what is left on a held axis is the impulse the ground gives
+                        for d in range(3):
+                            if not unk[i, d]:
+                                react[i, d] = R[i, d]
+                                R[i, d] = 0.0
+                rn = np.sqrt(_dot(R, R, unk))
+                if it == 0:
+                    r0 = rn
+                elif rn <= newton_tol * r0 or it == newton_iters:
+                    break
+                stats[STAT_NEWTON] += 1
+                reduced_diagonal(local_tets, tet_mat, B, vol, C, Ciso, iso, Fs, Sg, h, h + beta, hang, hang_a, hang_b,
+                                 fbuf, vlo, vhi, diag, threads)
+                stats[STAT_DIAGONALS] += 1
+                for i in range(n):
+                    for d in range(3):
+                        diag[i, d] = mdiag[i] + h * diag[i, d]
+                        rhs[i, d] = -R[i, d]
+                        # the first solve starts from the last step's velocity change (the whole dv)
+                        delta[i, d] = dv_prev[i, d] if it == 0 else 0.0
+                _cg(local_tets, tet_mat, B, vol, C, Ciso, iso, Fs, Sg, h, beta, mdiag, unk, hang, hang_a, hang_b,
+                    fbuf, vlo, vhi, rhs, delta, diag, cg_tol, cg_max, threads, stats)
+                for i in range(n):
+                    for d in range(3):
+                        dv[i, d] += delta[i, d] if unk[i, d] else 0.0
+            # Coulomb's conditions on what the ground gave: a vertex it would have to pull down is let go, and
+            # so is one it would have to hold with more than friction * its normal impulse (it slides: the
+            # projection after the solve gives its friction). Contacts are only released, so this ends.
+            changed = False
             for i in range(n):
-                for d in range(3):
-                    if free[i]:
-                        R[i, d] = (mass[i] * dv[i, d] - h * (fint[i, d] + fconst[i, d])
-                                   + h * mass_damping * mass[i] * v1[i, d])
-                    else:
-                        R[i, d] = 0.0
-            rn = np.sqrt(_dot(R, R, free))
-            if it == 0:
-                r0 = rn
-            elif rn <= newton_tol * r0:
+                if not contact[i]:
+                    continue
+                normal = react[i, 2]
+                if normal < 0.0:
+                    contact[i] = stick[i] = False
+                    changed = True
+                elif stick[i] and np.sqrt(react[i, 0] ** 2 + react[i, 1] ** 2) > friction * normal:
+                    contact[i] = stick[i] = False   # sliding: the projection after the solve, friction and all
+                    changed = True
+            if not changed:
                 break
-            stats[STAT_NEWTON] += 1
-            reduced_diagonal(local_tets, tet_mat, B, vol, C, Ciso, iso, Fs, Sg, h, h + beta, hang, hang_a, hang_b,
-                             fbuf, vlo, vhi, diag, threads)
-            stats[STAT_DIAGONALS] += 1
-            for i in range(n):
-                for d in range(3):
-                    diag[i, d] = mdiag[i] + h * diag[i, d]
-                    rhs[i, d] = -R[i, d]
-                    # the first solve starts from the last step's velocity change (the whole dv)
-                    delta[i, d] = dv_prev[i, d] if it == 0 else 0.0
-            _cg(local_tets, tet_mat, B, vol, C, Ciso, iso, Fs, Sg, h, beta, mdiag, free, hang, hang_a, hang_b,
-                fbuf, vlo, vhi, rhs, delta, diag, cg_tol, cg_max, threads, stats)
-            for i in range(n):
-                for d in range(3):
-                    dv[i, d] += delta[i, d] if free[i] else 0.0
         for i in range(n):
             for d in range(3):
                 dv_prev[i, d] = dv[i, d]
                 v1[i, d] = v[i, d] + dv[i, d] if free[i] else 0.0
-        if use_ground:  # post-solve projection, as on the explicit path
-            for i in range(n):
-                if free[i]:
+        if use_ground:
+            for i in range(n):  # as on the explicit path: a vertex the step takes below the plane lands on it
+                if free[i] and not contact[i]:
                     v1[i, 0], v1[i, 1], v1[i, 2] = ground_contact(x[i, 2], v1[i, 0], v1[i, 1], v1[i, 2], h, ground_z,
                                                                   friction)
         for i in range(n):
