@@ -695,3 +695,28 @@ def test_an_all_nan_second_aggregates_without_a_numpy_warning():
         agg = aggregate_second(frames)
     assert np.isnan(agg["max_strain"])
     assert aggregate_second([_frame(0.1), dict(_frame(0.2), max_strain=float("nan"))])["max_strain"] == 0.01
+
+
+def test_run_warns_about_settings_without_effect(tet_adaptive_exe, tmp_path):
+    """integrator.steps_per_frame under explicit and level with mode finest ran without a word."""
+    from tet_adaptive_ros.sim.config import ineffective_settings
+
+    scene = tmp_path / "explicit.yaml"
+    scene.write_text("body: {kind: box, size: [0.2, 0.05, 0.05], cells: [2, 1, 1]}\nlevels: 1\n"
+                     "simulation:\n  fixed: [{box: {min: [-1, -1, -1], max: [1.0e-6, 1, 1]}}]\n"
+                     "  integrator: {type: explicit, steps_per_frame: 4}\n  mode: finest\n  level: 1\n")
+    proc = run(tet_adaptive_exe, "run", scene, "--duration", 0.05, "--no-progress")
+    assert proc.returncode == 0, proc.stderr
+    warnings = [line for line in proc.stderr.splitlines() if line.startswith("tet-adaptive: warning: ")]
+    assert warnings == ["tet-adaptive: warning: " + t for t in ineffective_settings(
+        {"integrator": {"type": "explicit", "steps_per_frame": 4}, "mode": "finest", "level": 1})], proc.stderr
+    assert len(warnings) == 2 and "simulated" in proc.stdout
+    # before the run: ahead of the start-up line
+    assert proc.stderr.index("steps_per_frame") < proc.stderr.index("start-up")
+    # a tree file carries its scene's block: the same warnings; --mode level gives level its effect
+    tree = tmp_path / "explicit.npz"
+    assert run(tet_adaptive_exe, "build", scene, "--out", tree, "--no-progress").returncode == 0
+    proc = run(tet_adaptive_exe, "run", tree, "--duration", 0.05, "--no-progress", "--mode", "level")
+    assert proc.returncode == 0, proc.stderr
+    assert "simulation.integrator.steps_per_frame: has no effect" in proc.stderr and "simulation.level" not in \
+        proc.stderr, proc.stderr

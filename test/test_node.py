@@ -769,3 +769,24 @@ def test_node_recording_replays_within_tolerance(ros_env, sim_node_exe, tet_adap
     r = subprocess.run([tet_adaptive_exe, "replay", str(out), "--check"], capture_output=True, text=True,
                        timeout=600)
     assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_settings_without_effect_are_warned_at_start_up(ros_env, sim_node_exe, tmp_path):
+    """integrator.steps_per_frame under explicit, level with mode finest: the node took them without a word."""
+    from tet_adaptive_ros.sim.config import ineffective_settings
+
+    scene = tmp_path / "explicit.yaml"
+    scene.write_text("body: {kind: box, size: [0.2, 0.05, 0.05], cells: [2, 1, 1]}\nlevels: 1\n"
+                     "simulation: {integrator: {type: explicit, steps_per_frame: 4}, mode: finest, level: 1,\n"
+                     "  fixed: [{box: {min: [-1, -1, -1], max: [1.0e-6, 1, 1]}}]}\n")
+    proc = start_node(sim_node_exe, dict(ros_env, ROS_DOMAIN_ID=str(int(DOMAIN) + 5)), tmp_path / "node.log",
+                      f"scene_file:={scene}")
+    t0 = time.monotonic()
+    while "start-up" not in proc.log.read_text() and proc.poll() is None and time.monotonic() - t0 < 60:
+        time.sleep(0.05)
+    code, _, out = stop_node(proc)
+    assert code == 0 and "start-up" in out, out
+    warned = [line.split("]: ", 1)[1] for line in out.splitlines() if line.startswith("[WARN]")]
+    assert warned == ineffective_settings({"integrator": {"type": "explicit", "steps_per_frame": 4},
+                                           "mode": "finest", "level": 1}), out
+    assert len(warned) == 2

@@ -365,9 +365,8 @@ def test_compare_full_writes_the_figures(session, tmp_path):
     assert parse_compare("level:1", source.tree) == {"mode": "level", "level": 1}
 
 
-def test_stock_ros2_bag_replays_with_tree(tree_file, tmp_path):
-    """A bag as ``ros2 bag record /tet_adaptive_sim/wrench`` writes it: wall log times, no tree."""
-    path = tmp_path / "stock.mcap"
+def write_stock_bag(path):
+    """Write a bag as ``ros2 bag record /tet_adaptive_sim/wrench`` does: wall log times, no tree, 3 wrenches."""
     with open(path, "wb") as f:
         w = Writer(f)
         w.start(profile="ros2", library="libmcap 1.1.0")
@@ -380,6 +379,12 @@ def test_stock_ros2_bag_replays_with_tree(tree_file, tmp_path):
             t = t0 + k * 100_000_000
             w.add_message(cid, t, encode_wrench_stamped(t, "tip", [0, 0, fz], [0, 0, 0]), t)
         w.finish()
+    return path
+
+
+def test_stock_ros2_bag_replays_with_tree(tree_file, tmp_path):
+    """A bag as ``ros2 bag record /tet_adaptive_sim/wrench`` writes it: wall log times, no tree."""
+    path = write_stock_bag(tmp_path / "stock.mcap")
     with pytest.raises(RecordingError, match="--tree"):
         load_replay_source(path)
     source = load_replay_source(path, tree_path=tree_file)
@@ -1041,3 +1046,144 @@ def test_cli_demo_runs_a_whole_session(tet_adaptive_exe, tmp_path):
     assert (tmp_path / "demo" / "session.mcap").is_file() and (tmp_path / "demo" / "report" / "report.png").is_file()
     assert "Foxglove" in p.stdout and "ros2 bag play" in p.stdout
     assert replay(load_replay_source(tmp_path / "demo" / "session.mcap"), check=True).check.ok
+
+
+def node_like_recording(tree_file, path, mid_session):
+    """Record 12 frames of a node-like session pushing on ``tip``: from t = 0 (``record:=true``) or mid-session.
+
+    Mid-session: the body was pushed 20 frames before ``~/record``, so the recorded front is refined.
+    """
+    from types import SimpleNamespace
+
+    from tet_adaptive_ros.commands import CommandProcessor
+    from tet_adaptive_ros.record.node_session import NodeRecording
+    from tet_adaptive_ros.tree import load_tree
+
+    tree = load_tree(tree_file)
+    sim = Simulator(tree, sim_config_from_dict(SIM))
+    dt = 1.0 / 60.0
+    proc = CommandProcessor(sim, CommandSettings())
+    runner = SimpleNamespace(frame_dt=dt, mesh_builder=SimpleNamespace(color_by="youngs"), commands=proc)
+    if mid_session:
+        proc.wrench("tip", (0.0, 0.0, -3.0))
+        for _ in range(20):
+            sim.step(dt)
+    rec = NodeRecording(path, SimpleNamespace(tree=tree, simulation=SIM, tree_path=tree_file), sim, runner,
+                        {"record_mesh_rate_hz": 10.0, "frame_id": "world"})
+    if not mid_session:
+        rec.start()   # as the node does with record:=true: before the first frame
+    for i in range(12):
+        events = proc.before_frame()
+        if i == 1 and not mid_session:
+            events.append(proc.wrench("tip", (0.0, 0.0, -3.0)))
+        rec.after_frame(sim.step(dt), events)
+    assert rec.close().error is None
+    return tree
+
+
+@pytest.mark.parametrize("mid_session", [False, True], ids=["record_at_start", "record_mid_session"])
+def test_compare_of_a_node_recording_runs_its_own_front(tree_file, tmp_path, mid_session):
+    """The recorded starting front was restored over the compared mode: full ran level 0, or the recorded front."""
+    path = tmp_path / "node.mcap"
+    tree = node_like_recording(tree_file, path, mid_session)
+    source = load_replay_source(path)
+    assert source.initial_state is not None
+    recorded = replay(source, keep_positions=True)
+    if mid_session:   # the recorded front is refined: neither all level 0 nor the leaves
+        assert 0 < recorded.frames[0]["tets_per_level"][0] < tree.level_offsets[1]
+    n_levels = tree.n_levels
+    for spec, level in [("full", n_levels - 1)] + [(f"level:{k}", k) for k in range(n_levels - 1)]:
+        run = replay(source, overrides=parse_compare(spec, tree), keep_positions=True)
+        size = int(tree.level_offsets[level + 1] - tree.level_offsets[level])
+        want = [size if k == level else 0 for k in range(n_levels)]
+        assert all(f["tets_per_level"] == want for f in run.frames), (spec, run.frames[0]["tets_per_level"])
+        # the recorded state mapped onto that front: the first frame starts where the recording was
+        err = np.linalg.norm(run.positions[0] - recorded.positions[0], axis=1).max()
+        sag = np.linalg.norm(recorded.positions[0] - tree.render_positions, axis=1).max()
+        assert not mid_session or err < 0.5 * sag, (spec, err, sag)
+    # an adaptive compare goes on from the recorded front
+    t3 = replay(source, overrides=parse_compare("T3:0.5"), keep_positions=True)
+    assert t3.frames[0]["time"] == pytest.approx(recorded.frames[0]["time"])
+
+
+@pytest.mark.parametrize("tolerance", ["-1", "nan", "inf", "-inf"])
+def test_replay_tolerance_must_be_a_finite_number_at_least_zero(tree_file, tmp_path, capsys, tolerance):
+    """-1 failed the check with a wrong reason ("marker bytes differ"), nan and inf let any difference through."""
+    from tet_adaptive_ros.cli import main
+
+    path = tmp_path / "node.mcap"
+    node_like_recording(tree_file, path, mid_session=False)
+    assert main(["replay", str(path), "--check", f"--tolerance={tolerance}"]) == 2
+    out, err = capsys.readouterr()
+    want = f"--tolerance must be a finite number >= 0 (metres), got {float(tolerance)}"
+    assert err.strip() == f"tet-adaptive: error: {want}"
+    assert "replayed" not in out and "check:" not in out
+    with pytest.raises(InputError, match="tolerance must be a finite number >= 0"):
+        replay(load_replay_source(path), check=True, tolerance=float(tolerance))
+    assert main(["replay", str(path), "--check", "--tolerance", "0"]) == 0   # 0 is a tolerance (points equal)
+
+
+def test_replay_refuses_options_that_cannot_apply(tree_file, tmp_path, capsys):
+    """--tolerance without --check and --out without --compare were ignored; --check of a stock bag 'differed'."""
+    from tet_adaptive_ros.cli import main
+
+    path = tmp_path / "node.mcap"
+    node_like_recording(tree_file, path, mid_session=False)
+    stock = write_stock_bag(tmp_path / "stock.mcap")
+    for args, message in (
+            ([path, "--tolerance", "1e-3"], "--tolerance needs --check: it is the mesh point tolerance of the check"),
+            ([path, "--out", tmp_path / "figs"], "--out needs --compare: it is the folder of --compare's figures"),
+            ([stock, "--tree", tree_file, "--check"], f"--check: {stock} is a stock ros2 bag, not a tet_adaptive_ros "
+             f"session recording: it holds the commands sent to the node, none of its outputs, so there is nothing "
+             f"to check (replay it without --check)"),
+            ([stock, "--check"], "nothing to check")):   # said before the tree it lacks is asked for
+        assert main(["replay", *map(str, args)]) == 2, args
+        out, err = capsys.readouterr()
+        assert err.startswith("tet-adaptive: error: ") and message in err and len(err.splitlines()) == 1, err
+        assert "replayed" not in out, out
+    assert not (tmp_path / "figs").exists()
+    assert main(["replay", str(stock), "--tree", str(tree_file)]) == 0   # without --check it replays
+    assert main(["replay", str(path), "--check", "--tolerance", "1e-3"]) == 0
+
+
+def test_compare_frame_time_follows_a_recorded_frame_rate_change(tree_file, tmp_path, monkeypatch, capsys):
+    """frame_time.png drew the first frame period throughout; run A was labelled 'recorded' with the replay's times."""
+    from types import SimpleNamespace
+
+    from tet_adaptive_ros.analysis import report as rp
+    from tet_adaptive_ros.cli import main
+    from tet_adaptive_ros.record.node_session import NodeRecording
+    from tet_adaptive_ros.tree import load_tree
+
+    tree = load_tree(tree_file)
+    sim = Simulator(tree, sim_config_from_dict(SIM))
+    runner = SimpleNamespace(frame_dt=1 / 60, mesh_builder=SimpleNamespace(color_by="youngs"),
+                             commands=SimpleNamespace(settings=CommandSettings()))
+    path = tmp_path / "rate.mcap"
+    rec = NodeRecording(path, SimpleNamespace(tree=tree, simulation=SIM, tree_path=tree_file), sim, runner,
+                        {"record_mesh_rate_hz": 10.0, "frame_id": "world"})
+    rec.start()
+    for i in range(24):   # sim_rate_hz 60 -> 120 after 12 frames
+        if i == 12:
+            runner.frame_dt = 1 / 120
+        rec.after_frame(sim.step(runner.frame_dt))
+    assert rec.close().error is None
+    source = load_replay_source(path)
+    a = replay(source, keep_positions=True)
+    assert a.frame_periods == pytest.approx([1 / 60] * 12 + [1 / 120] * 12)
+    assert a.simulated_s == pytest.approx(12 / 60 + 12 / 120)
+    drawn = {}
+
+    def keep_lines(fig, out):
+        drawn[Path(out).name] = {ln.get_label(): np.asarray(ln.get_ydata(), dtype=float)
+                                 for ln in fig.axes[0].get_lines()}
+
+    monkeypatch.setattr(rp, "_save_figure", keep_lines)
+    assert main(["replay", str(path), "--compare", "level:0", "--out", str(tmp_path / "cmp")]) == 0
+    out = capsys.readouterr().out
+    period = drawn["frame_time.png"]["frame period"]
+    assert period.tolist() == pytest.approx([1e3 / 60] * 12 + [1e3 / 120] * 12)
+    # run A's wall times are this replay's, measured as run B's: not the recorded ones
+    assert "compare replayed (adaptive) vs level:0" in out, out
+    assert any(k.startswith("replayed (adaptive) (mean") for k in drawn["frame_time.png"])
+    assert json.loads((tmp_path / "cmp" / "compare.json").read_text())["a"] == "replayed (adaptive)"

@@ -662,3 +662,55 @@ def test_check_of_a_scene_whose_mesh_does_not_exist_is_an_error_as_build_gives(t
         code, out, err = cli(*args)
         assert_one_line_error(code, err, 2, f"{missing}: no such mesh file")
         assert out == ""
+
+
+def test_settings_without_effect_are_named_only_where_set():
+    """Implicit-only keys under explicit, level with mode finest, ...: valid, ignored, and said by no one."""
+    from tet_adaptive_ros.sim.config import ineffective_settings
+
+    implicit_keys = {"steps_per_frame": 4, "newton_iterations": 7, "newton_tolerance": 1e-4, "cg_tolerance": 1e-4,
+                     "cg_max_iterations": 50}
+    found = ineffective_settings({"integrator": {"type": "explicit", **implicit_keys}, "mode": "finest", "level": 1})
+    assert [t.split(":")[0] for t in found] == [f"simulation.integrator.{k}" for k in implicit_keys] + [
+        "simulation.level"]
+    assert found[0] == ("simulation.integrator.steps_per_frame: has no effect with integrator.type explicit "
+                        "(the implicit integrator's setting)")
+    assert "mode finest" in found[-1]
+    assert ineffective_settings({"integrator": {"steps_per_frame": 4}})[0].startswith(
+        "simulation.integrator.steps_per_frame: ")   # explicit by default
+    # the same keys where they act, and defaults never
+    for doc in ({}, None, {"integrator": {"type": "implicit", **implicit_keys}}, {"mode": "level", "level": 1},
+                {"mode": "adaptive", "level": 1}, {"mode": "finest"}, {"integrator": "implicit", "multirate": False},
+                {"switching": {"indicator": "residual", "residual_tol": 1e-3}}, {"ground": {"z": 0.0}},
+                {"ground": False}, {"mode": "finest", "switching": {"max_bounds_gap": 0.2, "stress_offset": False}}):
+        assert ineffective_settings(doc) == [], doc
+    assert ineffective_settings({"integrator": "implicit", "multirate": {"max_ratio": 4}}) == [
+        "simulation.multirate.max_ratio: has no effect with integrator.type implicit (every tet takes every step)"]
+    assert ineffective_settings({"mode": "level", "switching": {"T3": 0.2, "min_dwell": 3}}) == [
+        f"simulation.switching.{k}: has no effect with mode level (the front is pinned; switching acts in mode "
+        f"adaptive)" for k in ("T3", "min_dwell")]
+    assert ineffective_settings({"switching": {"residual_tol": 1e-3}})[0].startswith(
+        "simulation.switching.residual_tol: has no effect with switching.indicator strain")
+    assert ineffective_settings({"ground": {"enabled": False, "friction": 0.2}}) == [
+        "simulation.ground.friction: has no effect with ground.enabled false (there is no ground plane)"]
+    with pytest.raises(InputError, match="simulation.level"):
+        ineffective_settings({"level": -1})
+
+
+def test_schema_check_warns_about_settings_without_effect(tmp_path):
+    from tet_adaptive_ros.sim.config import ineffective_settings
+
+    scene = tmp_path / "explicit.yaml"
+    scene.write_text("body: {kind: box, size: [0.2, 0.05, 0.05], cells: [4, 1, 1]}\nlevels: 1\n"
+                     "simulation:\n  integrator: {type: explicit, steps_per_frame: 4, newton_iterations: 7}\n"
+                     "  mode: finest\n  level: 1\n")
+    code, out, err = cli("schema", "--check", scene)
+    assert code == 0 and "valid scene" in out, err
+    assert err.splitlines() == ["tet-adaptive: warning: " + t for t in ineffective_settings(
+        {"integrator": {"type": "explicit", "steps_per_frame": 4, "newton_iterations": 7}, "mode": "finest",
+         "level": 1})], err
+    assert len(err.splitlines()) == 3
+    scene.write_text("body: {kind: box, size: [0.2, 0.05, 0.05], cells: [4, 1, 1]}\nlevels: 1\n"
+                     "simulation: {integrator: {type: implicit, steps_per_frame: 4}, mode: level, level: 1}\n")
+    code, out, err = cli("schema", "--check", scene)
+    assert code == 0 and err == "", err

@@ -96,6 +96,14 @@ def warn_unused_mesh(source, mesh):
         print(f"{PROG}: warning: {unused} ({MESH_HINT})", file=sys.stderr)
 
 
+def warn_ineffective(simulation):
+    """Warn on stderr, one line each, about the settings of a ``simulation:`` block that have no effect."""
+    from .sim.config import ineffective_settings
+
+    for text in ineffective_settings(simulation):
+        print(f"{PROG}: warning: {text}", file=sys.stderr)
+
+
 def dir_outputs(flag, folder, names):
     """Return ``(option, path)`` pairs of the files ``names`` a command writes into ``folder``."""
     return [(flag, Path(folder) / name) for name in names] if folder else []
@@ -543,6 +551,7 @@ def cmd_run(args):
     tree, simulation = load_simulation_source(args.source, variables=variables, sim_overrides=overrides,
                                               progress=not args.no_progress)
     sim = make_simulator(tree, simulation)
+    warn_ineffective(simulation)
     args.duration = run_duration(args.duration, sim.config.duration, float(args.frame_rate or sim.config.frame_rate))
     # loads (or compiles) the kernels now, so start-up is measured apart
     sim.warm_up(log=lambda m: print(f"{PROG}: {m}", file=sys.stderr),

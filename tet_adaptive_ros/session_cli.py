@@ -172,6 +172,22 @@ def add_replay_args(p):
     p.add_argument("--record", metavar="OUT.mcap", help="record the replayed session")
 
 
+def check_replay_args(args):
+    """Refuse ``replay`` options that cannot apply (one line, exit 2), before the recording is read.
+
+    ``--tolerance`` is the tolerance of ``--check`` (a finite number >= 0 of metres), ``--out``
+    the folder of ``--compare``'s figures: without those they would be ignored.
+    """
+    import math
+
+    if args.tolerance is not None and not (args.tolerance >= 0 and math.isfinite(args.tolerance)):
+        raise InputError(f"--tolerance must be a finite number >= 0 (metres), got {args.tolerance}")
+    if args.tolerance is not None and not args.check:
+        raise InputError("--tolerance needs --check: it is the mesh point tolerance of the check")
+    if args.out is not None and not args.compare:
+        raise InputError("--out needs --compare: it is the folder of --compare's figures")
+
+
 def cmd_replay(args):
     from .analysis.replay import NODE_TOLERANCE_M, load_replay_source, parse_compare, replay
     from .record.writer import SessionRecorder
@@ -179,6 +195,7 @@ def cmd_replay(args):
 
     from .cli import check_outputs, dir_outputs
 
+    check_replay_args(args)
     overrides_b = parse_compare(args.compare) if args.compare else None
     compare_out = None
     if args.compare:  # an --out that cannot be written: said now, not after both replays
@@ -192,7 +209,7 @@ def cmd_replay(args):
         check_output_file(args.record, "recording")
     check_outputs([("--record", args.record)] + figures,
                   [("input recording", args.recording), ("tree file", args.tree)])
-    source = load_replay_source(args.recording, tree_path=args.tree)
+    source = load_replay_source(args.recording, tree_path=args.tree, check=args.check)
     if source.n_frames == 0 and not source.stock:  # ~/record on and off at once, or recovered before a frame
         print(f"{PROG}: warning: {args.recording} holds no frame: nothing to replay or check", file=sys.stderr)
         return 1
@@ -238,7 +255,8 @@ def cmd_replay(args):
 
         run_b = replay(source, overrides=overrides_b, keep_positions=True)
         out = compare_out
-        label_a = f"recorded ({source.settings.get('mode', 'adaptive')})"
+        # run A is this replay of the recorded settings: its wall times were measured here, as run B's
+        label_a = f"replayed ({source.settings.get('mode', 'adaptive')})"
         commands = [(ev.time_ns * 1e-9, ev.kind, ev.accepted, ev.reason)
                     for evs in source.events.values() for ev in evs]
         summary, paths = compare_figures(label_a, result, args.compare, run_b, 1.0 / source.frame_rate, out,

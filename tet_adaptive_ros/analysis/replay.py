@@ -33,7 +33,7 @@ import numpy as np
 from .. import topics
 from ..commands import (
     POKE, POKE_END, RESET, SET, TIMEOUT, WRENCH, CommandEvent, CommandProcessor, CommandSettings, event_from_status)
-from ..errors import RecordingError
+from ..errors import InputError, RecordingError
 from ..msgs import decode_diagnostic_array, decode_front_stats, decode_marker_arrays, decode_point_stamped
 from ..msgs import decode_wrench_stamped, time_to_ns
 from ..record.reader import open_recording
@@ -86,9 +86,17 @@ def _load_tree(rec, tree_path):
         os.unlink(tmp)
 
 
-def load_replay_source(path, tree_path=None, allow_incomplete=False):
-    """Build a :class:`ReplaySource` from a recording (see the module docstring)."""
+def load_replay_source(path, tree_path=None, allow_incomplete=False, check=False):
+    """Build a :class:`ReplaySource` from a recording (see the module docstring).
+
+    ``check``: the source is for ``--check``; a stock ros2 bag, which holds the commands sent to
+    the node and none of its outputs, is then a RecordingError before anything else is read.
+    """
     rec = open_recording(path, allow_incomplete=allow_incomplete)
+    if check and not rec.is_session:
+        raise RecordingError(f"--check: {rec.path} is a stock ros2 bag, not a tet_adaptive_ros session recording: "
+                             f"it holds the commands sent to the node, none of its outputs, so there is nothing "
+                             f"to check (replay it without --check)")
     tree = _load_tree(rec, tree_path)
     meta = rec.metadata
     settings = rec.settings if rec.is_session else json.loads(tree.simulation or "{}")
@@ -245,14 +253,22 @@ class ReplayResult:
     check: CheckResult | None = None
     recorded: object = None
     positions: list = field(default_factory=list)   # render positions per frame (compare runs only)
-    frame_period: float = 1.0 / 60.0                 # s, the recording's frame period
+    frame_period: float = 1.0 / 60.0                 # s, the recording's (starting) frame period
+    periods: list = field(default_factory=list)     # s, each frame's own period (a recorded frame_rate change)
+
+    @property
+    def frame_periods(self):
+        """Return each frame's period [s], (n,): the one it was stepped with, else ``frame_period``."""
+        if len(self.periods) == len(self.frames):
+            return np.asarray(self.periods, dtype=float)
+        return np.full(len(self.frames), self.frame_period)
 
     @property
     def timeline(self):
         """Return the :class:`~tet_adaptive_ros.analysis.timeline.Timeline` of the frames (segments, resets)."""
         from .timeline import Timeline
 
-        return Timeline.of([f["time"] for f in self.frames], self.frame_period)
+        return Timeline.of([f["time"] for f in self.frames], self.frame_periods)
 
     @property
     def simulated_s(self):
@@ -363,6 +379,25 @@ def first_stats_difference(a, b, bitwise=True):
     return None
 
 
+def restore_initial_state(sim, snapshot):
+    """Restore a recording's starting ``snapshot`` on ``sim``, on the front of ``sim``'s own mode.
+
+    The snapshot (a node recording's ``initial_state``) holds the front the recorded session had
+    then: an ``adaptive`` simulator goes on from it (switching adapts it from the next frame), a
+    pinned one (``finest``: the leaves, ``level``: its level) gets its own front back, the recorded
+    positions and velocities mapped onto it (:meth:`Simulator.set_front`: joining vertices take
+    their edge midpoints' state), so that ``--compare full`` or ``level:N`` runs that front from
+    the first frame, not the recorded one until a reset.
+    """
+    own = np.asarray(sim.layout.front_tets).copy()   # a fresh simulator's front: its mode's
+    sim.restore(snapshot)
+    if sim.config.mode == "adaptive" or np.array_equal(sim.layout.front_tets, own):
+        return
+    if sim.config.element == "quadratic":   # the layout holds the elements' children; set_front takes elements
+        own = np.unique(sim.model.tree.tet_parent[own])
+    sim.set_front(own)
+
+
 def replay(source: ReplaySource, overrides=None, check=False, recorder=None, tolerance=NODE_TOLERANCE_M,
            keep_positions=False, on_frame=None):
     """Re-run ``source`` with settings ``overrides`` (e.g. ``{"mode": "finest"}``); see the module docstring.
@@ -372,9 +407,11 @@ def replay(source: ReplaySource, overrides=None, check=False, recorder=None, tol
     """
     import time
 
+    if check and not (tolerance >= 0 and math.isfinite(tolerance)):
+        raise InputError(f"tolerance must be a finite number >= 0 (metres), got {tolerance}")
     sim, _settings = make_simulator(source, overrides)
     if source.initial_state is not None:
-        sim.restore(source.initial_state)
+        restore_initial_state(sim, source.initial_state)
     outputs = SessionOutputs(sim, frame_id=source.command_settings.frame_id, node_name=source.node_name,
                              color_by=source.color_by, mesh_rate_hz=source.mesh_rate_hz)
     driver = _Driver(sim, source, outputs)
@@ -398,6 +435,7 @@ def replay(source: ReplaySource, overrides=None, check=False, recorder=None, tol
                 recorder.write(key, stamp_ns + driver.log_offset_ns, data)
         stats = sim.step(driver.dt)
         result.frames.append(stats.as_dict())
+        result.periods.append(driver.dt)
         emit(outputs.after_frame(stats))
         if keep_positions:
             result.positions.append(sim.render_positions())
@@ -417,7 +455,6 @@ def parse_compare(spec, tree=None):
     ``tree``: when given, a level must be one of its levels. The values are checked against the
     simulation schema here, before anything is replayed.
     """
-    from ..errors import InputError
     from ..sim import sim_config_from_dict
 
     spec = str(spec).strip()

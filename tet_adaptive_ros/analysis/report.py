@@ -363,6 +363,16 @@ def report(rec, out_dir):
     return summary, [png, js]
 
 
+def _period_line(ax, timeline, period, label):
+    """Draw the frame ``period`` [s] (one, or (n,) per frame) in ms: a line that follows it where it changed."""
+    periods = np.broadcast_to(np.asarray(period, dtype=float), np.shape(timeline.time))
+    if len(periods) and np.ptp(periods) > 1e-9 * periods.max():   # the frame rate changed: the period as a line
+        ax.plot(*timeline.lines(1e3 * periods), color="k", lw=0.8, ls="--", label=label)
+    else:
+        first = float(np.asarray(period, dtype=float).flat[0]) if np.size(period) else 1.0 / 60.0
+        ax.axhline(1e3 * first, color="k", lw=0.8, ls="--", label=label)
+
+
 def report_figure(s, period, name):
     """Return the figure of :func:`report` for a :func:`recording_series` ``s`` (frame ``period`` s, one or (n,)).
 
@@ -388,12 +398,7 @@ def report_figure(s, period, name):
     axes[1].plot(*lines(s["substeps"]), color="tab:purple")
     axes[1].set_ylabel("substeps per frame")
     axes[2].plot(*lines(1e3 * s["wall_time"]), color="tab:orange", label="frame wall time")
-    periods = np.broadcast_to(np.asarray(period, dtype=float), np.shape(s["wall_time"]))
-    if len(t) and np.ptp(periods) > 1e-9 * periods.max():   # the frame rate changed: the period as a line
-        axes[2].plot(*lines(1e3 * periods), color="k", lw=0.8, ls="--", label="frame period (real time)")
-    else:
-        first = float(np.asarray(period, dtype=float).flat[0]) if np.size(period) else 1.0 / 60.0
-        axes[2].axhline(1e3 * first, color="k", lw=0.8, ls="--", label="frame period (real time)")
+    _period_line(axes[2], timeline, period, "frame period (real time)")
     axes[2].set_ylabel("ms")
     if len(t):
         axes[2].legend(fontsize=8)
@@ -410,20 +415,35 @@ def report_figure(s, period, name):
     return fig
 
 
+def run_periods(run, frame_dt):
+    """Return each frame's period [s] of a replayed ``run``, (n,): the one it was stepped with.
+
+    A ReplayResult holds them (``frame_periods``: a recorded ``frame_rate`` change, the node's
+    ``sim_rate_hz``, is replayed); a run without them has the one period ``frame_dt`` throughout.
+    """
+    own = getattr(run, "periods", None)
+    if own is not None and len(own) == len(run.frames):
+        return np.asarray(own, dtype=float)
+    return np.full(len(run.frames), float(frame_dt))
+
+
 def compare_figures(label_a, run_a, label_b, run_b, frame_dt, out_dir, commands=()):
     """Write the paper's comparison figures of two runs of the same commands into ``out_dir``.
 
-    ``tets_per_level.png``, ``frame_time.png``, ``error.png`` (mean and max distance of the
-    render vertices of run A from run B, the reference) and ``compare.json``. ``run_a``/``run_b``
-    are ReplayResults with positions; ``commands``: (time s, kind, accepted, reason) in recorded
-    order, each ``reset`` among them starting the next segment. Plotted against session time,
-    as :func:`report`. Returns ``(summary dict, [paths])``.
+    ``tets_per_level.png``, ``frame_time.png`` (each run's wall time per frame, and the frame
+    period each frame had: :func:`run_periods`, ``frame_dt`` for a run without them),
+    ``error.png`` (mean and max distance of the render vertices of run A from run B, the
+    reference) and ``compare.json``. ``run_a``/``run_b`` are ReplayResults with positions;
+    ``commands``: (time s, kind, accepted, reason) in recorded order, each ``reset`` among them
+    starting the next segment. Plotted against session time, as :func:`report`. Returns
+    ``(summary dict, [paths])``.
     """
     plt = _plt()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     n = min(len(run_a.frames), len(run_b.frames))
-    timeline = Timeline.of([f["time"] for f in run_a.frames[:n]], frame_dt)
+    periods = run_periods(run_a, frame_dt)[:n]
+    timeline = Timeline.of([f["time"] for f in run_a.frames[:n]], periods)
     lines = timeline.lines
     xlabel = "simulated time [s]" + (", continued across resets" if timeline.resets else "")
     commands = sequential_command_times(commands, timeline)
@@ -454,7 +474,7 @@ def compare_figures(label_a, run_a, label_b, run_b, frame_dt, out_dir, commands=
         w = np.array([f["wall_time"] for f in run.frames[:n]])
         wall[label] = w
         ax.plot(*lines(1e3 * w), label=f"{label} (mean {1e3 * w.mean():.2f} ms)")
-    ax.axhline(1e3 * frame_dt, color="k", lw=0.8, ls="--", label="frame period")
+    _period_line(ax, timeline, periods if n else frame_dt, "frame period")
     _reset_lines(ax, timeline)
     ax.set_xlabel(xlabel)
     ax.set_ylabel("wall time per frame [ms]")

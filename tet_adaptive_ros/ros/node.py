@@ -56,6 +56,7 @@ from ..node_params import check as check_parameters
 from ..realtime import SWITCH_INTERVAL_S, RateMeter, RealTimeRunner, guard_reset_message, node_status
 from ..session import front_stats_statuses
 from ..sim import Simulator, sim_config_from_dict
+from ..sim.config import ineffective_settings
 
 _TYPES = {"bool": ParameterType.PARAMETER_BOOL, "int": ParameterType.PARAMETER_INTEGER,
           "double": ParameterType.PARAMETER_DOUBLE, "string": ParameterType.PARAMETER_STRING}
@@ -128,6 +129,8 @@ class SimNode(Node):
                             log=log.info, warn=log.warning)
         self.body = body
         self.sim = Simulator(body.tree, sim_config_from_dict(body.simulation))
+        for text in ineffective_settings(body.simulation):   # set, valid, and without effect: said, not ignored
+            log.warning(text)
         self.body_T3 = self.sim.config.T3
         if self.params["T3"] >= 0:
             self.sim.set_T3(self.params["T3"])

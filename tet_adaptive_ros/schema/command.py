@@ -9,6 +9,7 @@ Usage::
     tet-adaptive schema --check box.tree.npz               # validate a tree file completely
 """
 
+import json
 import sys
 from pathlib import Path
 
@@ -56,9 +57,10 @@ def readme_section():
 def check_file(path, mesh=None):
     """Validate a scene or tree file; returns a one-line summary (raises the package's errors).
 
-    A ``mesh`` the file does not use is warned about on stderr (``cli.warn_unused_mesh``).
+    A ``mesh`` the file does not use is warned about on stderr (``cli.warn_unused_mesh``), and
+    so is each setting of its ``simulation:`` block that has no effect (``cli.warn_ineffective``).
     """
-    from ..cli import warn_unused_mesh
+    from ..cli import warn_ineffective, warn_unused_mesh
     from ..errors import InputError
 
     path = Path(path)
@@ -70,6 +72,7 @@ def check_file(path, mesh=None):
         scene = load_scene(path, variables=variables)
         warn_unused_mesh(path, mesh)
         sim_config_from_dict(scene.simulation)
+        warn_ineffective(scene.simulation)
         if isinstance(scene.body, BoxBody):
             c = scene.body.cells
             size = estimate_build(6 * c[0] * c[1] * c[2], scene.levels).text()
@@ -85,6 +88,7 @@ def check_file(path, mesh=None):
     from ..tree import load_tree
     tree = load_tree(path)
     warn_unused_mesh(path, mesh)
+    warn_ineffective(json.loads(tree.simulation or "{}"))
     plural = "s" if tree.n_levels != 1 else ""
     return (f"{path}: valid tree file ({tree.n_levels} level{plural}, {len(tree.tets)} tets, "
             f"{len(tree.rest_positions)} vertices, render mesh {len(tree.render_positions)} vertices)")

@@ -265,6 +265,47 @@ def sim_config_from_dict(d: dict | None) -> SimConfig:
     return cfg
 
 
+#: the integrator keys only the implicit integrator reads
+IMPLICIT_ONLY = ("steps_per_frame", "newton_iterations", "newton_tolerance", "cg_tolerance", "cg_max_iterations")
+#: the switching keys that act only where the front switches (mode adaptive)
+FRONT_UPDATE_KEYS = ("T3", "strain_floor", "size_exponent", "coarsen_hysteresis", "coarsen_indicator",
+                     "coarsen_midpoint_tol", "indicator", "residual_tol", "coarsen_batch", "update_every", "min_dwell")
+
+
+def ineffective_settings(simulation: dict | None) -> list[str]:
+    """Return one line per setting of a ``simulation:`` block that was set and has no effect, naming its path.
+
+    Only keys the block sets count, never defaults: implicit-only ``integrator`` keys under
+    ``type: explicit``; ``multirate`` under the implicit integrator (every tet takes every
+    step); ``level`` with ``mode: finest``; the front-update keys of ``switching`` with a pinned
+    front (mode finest or level), ``switching.residual_tol`` with another indicator;
+    ``ground.z``/``friction`` with ``ground.enabled: false``. Raises InputError for an invalid block.
+    """
+    m = parse(S.Simulation, {} if simulation is None else simulation, "simulation")
+    out = []
+    integrator = m.integrator.type
+    if integrator == "explicit":
+        out += [f"simulation.integrator.{key}: has no effect with integrator.type explicit (the implicit "
+                f"integrator's setting)" for key in IMPLICIT_ONLY if key in m.integrator.__fields_set__]
+    else:
+        out += [f"simulation.multirate.{key}: has no effect with integrator.type {integrator} (every tet "
+                f"takes every step)" for key in ("enabled", "max_ratio") if key in m.multirate.__fields_set__
+                and not (key == "enabled" and not m.multirate.enabled)]   # enabled: false says what it does
+    if m.mode == "finest" and "level" in m.__fields_set__:
+        out.append("simulation.level: has no effect with mode finest (its front is the leaves; level is the "
+                   "pinned level of mode level or the initial front of mode adaptive)")
+    if m.mode != "adaptive":
+        out += [f"simulation.switching.{key}: has no effect with mode {m.mode} (the front is pinned; switching "
+                f"acts in mode adaptive)" for key in FRONT_UPDATE_KEYS if key in m.switching.__fields_set__]
+    elif m.switching.indicator != "residual" and "residual_tol" in m.switching.__fields_set__:
+        out.append(f"simulation.switching.residual_tol: has no effect with switching.indicator "
+                   f"{m.switching.indicator} (the residual indicator's threshold)")
+    if m.ground.enabled is False:
+        out += [f"simulation.ground.{key}: has no effect with ground.enabled false (there is no ground plane)"
+                for key in ("z", "friction") if key in m.ground.__fields_set__]
+    return out
+
+
 def _merge(base, changes):
     out = dict(base)
     for key, value in changes.items():
