@@ -49,7 +49,10 @@ def cache_dir():
 
 
 def _digest(paths):
-    h = hashlib.sha256(f"tet_adaptive_ros {__version__}\n".encode())
+    from .mesh.voxel import COVER_REVISION
+
+    # the voxel cover's revision too: a cover fixed within a version is rebuilt, not loaded from the cache
+    h = hashlib.sha256(f"tet_adaptive_ros {__version__} cover {COVER_REVISION}\n".encode())
     for p in paths:
         h.update(b"\0" if p is None else Path(p).read_bytes())
     return h.hexdigest()

@@ -111,8 +111,8 @@ def _inside_cells(hit, dims, origin, h, v, f, reps=8):
 
 
 #: changes whenever the same surface and settings give another cover (caches of built trees key on it):
-#: 2 = the grid's bottom at the surface's lowest point
-COVER_REVISION = 2
+#: 2 = the grid's bottom at the surface's lowest point; 3 = samples on a cell boundary in the cell on the body's side
+COVER_REVISION = 3
 
 
 def voxelize_surface(vertices, faces, cells_along_longest=8, tets_per_cell=6):
