@@ -64,7 +64,8 @@ def _check(path):
     if code == 2:
         assert err.count("\n") == 1 and err.startswith(f"tet-adaptive: error: {path}"), err
         return None
-    assert err == "", err
+    # a valid scene is quiet but for warnings (settings that have no effect: sim.config.ineffective_settings)
+    assert all(line.startswith("tet-adaptive: warning: ") for line in err.splitlines()), err
     scene = load_scene(path)
     cfg = sim_config_from_dict(scene.simulation)
     again = sim_config_from_dict(cfg.to_dict())
