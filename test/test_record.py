@@ -1144,6 +1144,15 @@ def test_replay_refuses_options_that_cannot_apply(tree_file, tmp_path, capsys):
     assert not (tmp_path / "figs").exists()
     assert main(["replay", str(stock), "--tree", str(tree_file)]) == 0   # without --check it replays
     assert main(["replay", str(path), "--check", "--tolerance", "1e-3"]) == 0
+    assert "--tolerance does not apply" not in capsys.readouterr().err   # a node recording: within it
+
+
+def test_replay_says_a_tolerance_does_not_apply_to_a_headless_recording(session, capsys):
+    """A headless recording is checked bitwise: a --tolerance given with it was ignored without a word."""
+    from tet_adaptive_ros.cli import main
+    assert main(["replay", str(session[0]), "--check", "--tolerance", "1e-3"]) == 0
+    err = capsys.readouterr().err
+    assert f"warning: --tolerance does not apply: {session[0]} is a headless recording, checked bitwise" in err
 
 
 def test_compare_frame_time_follows_a_recorded_frame_rate_change(tree_file, tmp_path, monkeypatch, capsys):

@@ -215,6 +215,9 @@ def cmd_replay(args):
         return 1
     if args.compare:  # a level the tree lacks: said now, not after the replay
         parse_compare(args.compare, source.tree)
+    if args.tolerance is not None and source.deterministic:
+        print(f"{PROG}: warning: --tolerance does not apply: {args.recording} is a headless recording, checked "
+              f"bitwise", file=sys.stderr)
     rec = source.recording
     recorder = None
     if args.record:
