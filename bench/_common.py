@@ -37,6 +37,17 @@ def parse_bench_args(ap, argv=None):
     """
     args = ap.parse_args(argv)
     try:
+        if getattr(args, "duration", None) is not None:   # 0 or -1 ran into a ZeroDivisionError or an empty stack
+            from tet_adaptive_ros.runner import check_duration
+            check_duration(args.duration, "--duration")
+        if getattr(args, "switching", None) is not None and isinstance(args.switching, str):
+            try:
+                if not isinstance(json.loads(args.switching), dict):
+                    raise ValueError("not a mapping")
+            except ValueError as exc:
+                raise InputError(f"--switching must be a JSON mapping such as '{{\"T3\": 0.05}}' ({exc})") from None
+        if getattr(args, "replot", None) and not Path(args.replot).is_file():
+            raise InputError(f"--replot {args.replot}: no such results file")
         if getattr(args, "json", None):
             check_output_file(args.json, "results file")
         if getattr(args, "png", None):
@@ -49,6 +60,23 @@ def parse_bench_args(ap, argv=None):
     except InputError as exc:
         ap.error(str(exc))
     return args
+
+
+def bench_main(main):
+    """Run a bench's ``main()`` and return its exit code; an input error is one line on stderr, exit 2.
+
+    A bad value that the library refuses (``--cells 0``, ``--levels 9``, a results file that is
+    not one) ends there with the library's message, not a traceback.
+    """
+    from tet_adaptive_ros.errors import TetAdaptiveError
+    try:
+        return main()
+    except TetAdaptiveError as exc:
+        print(f"{Path(sys.argv[0]).name}: error: {exc}", file=sys.stderr)
+        return 2
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:   # --replot given a file that is no results JSON
+        print(f"{Path(sys.argv[0]).name}: error: not a results file ({exc})", file=sys.stderr)
+        return 2
 
 
 def write_results(results, path, echo=True):

@@ -113,4 +113,6 @@ def plot(outdir, results, reference=()):
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from _common import bench_main
+
+    raise SystemExit(bench_main(main))

@@ -108,6 +108,10 @@ def main(argv=None):
         return 0
 
     switching = json.loads(args.switching)
+    unknown = sorted(set(args.only or ()) - set(bodies(args.cells, args.levels)))
+    if unknown:   # --only bogus printed [] and exited 0
+        known = ", ".join(bodies(args.cells, args.levels))
+        ap.error(f"--only: no body named {', '.join(unknown)}; the bodies: {known}")
     results = []
     for name, stiffness in bodies(args.cells, args.levels).items():
         if args.only and name not in args.only:
@@ -171,4 +175,6 @@ def plot(outdir, results):
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from _common import bench_main
+
+    raise SystemExit(bench_main(main))

@@ -227,4 +227,6 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    from _common import bench_main
+
+    raise SystemExit(bench_main(main))

@@ -196,4 +196,6 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    from _common import bench_main
+
+    raise SystemExit(bench_main(main))

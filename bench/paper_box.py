@@ -19,7 +19,6 @@ elements (``adaptive_quadratic``: the default's switching with ``element: quadra
 
 import argparse
 import json
-import sys
 
 from _common import (build_model, cached_tree, compare, finest_vertices, paired_runs, parse_bench_args, plots, public,
                      write_results)
@@ -101,4 +100,6 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from _common import bench_main
+
+    raise SystemExit(bench_main(main))

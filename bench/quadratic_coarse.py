@@ -38,7 +38,6 @@ Not a timed benchmark: it prints figures.
 from __future__ import annotations
 
 import argparse
-import sys
 
 import numpy as np
 
@@ -134,4 +133,6 @@ def plot(outdir, results):
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from _common import bench_main
+
+    raise SystemExit(bench_main(main))

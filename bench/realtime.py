@@ -266,4 +266,6 @@ def _min_dihedral(tree):
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from _common import bench_main
+
+    raise SystemExit(bench_main(main))

@@ -142,4 +142,6 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from _common import bench_main
+
+    raise SystemExit(bench_main(main))

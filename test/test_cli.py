@@ -187,11 +187,33 @@ def test_inverted_tets(tet_adaptive_exe, tmp_path):
 
 @pytest.mark.parametrize("spec, fragment", [("constant:-1e5", "youngs"), ("constant:nan", "youngs"),
                                             ("gradient:x:1e5:-1e4", "youngs_end"),
-                                            ("constant", "cannot parse")])
+                                            ("constant", "cannot parse"),
+                                            # extra fields were dropped, '' gave the default modulus
+                                            ("constant:1e6,0.3,5", "cannot parse --stiffness 'constant:1e6,0.3,5'"),
+                                            ("gradient:x:1e5:1e6:0:1:7", "cannot parse"),
+                                            ("", "cannot parse --stiffness ''"),
+                                            ("{dir}/empty.yaml", "the stiffness file {dir}/empty.yaml is empty")])
 def test_bad_stiffness_flag(tet_adaptive_exe, tmp_path, spec, fragment):
+    (tmp_path / "empty.yaml").write_text("")
+    spec, fragment = spec.replace("{dir}", str(tmp_path)), fragment.replace("{dir}", str(tmp_path))
     assert_clean_error(run(tet_adaptive_exe, "build", "--box", "--stiffness", spec, "--out", tmp_path / "x.npz"),
                        2, fragment)
     assert not (tmp_path / "x.npz").exists()
+
+
+def test_build_checks_the_leaf_limit_on_the_body_its_flags_make(tet_adaptive_exe, tmp_path):
+    """--box-cells 2 1 1 --levels 0 --max-leaves 100 was refused for the default box's 98304 leaves."""
+    out = tmp_path / "x.npz"
+    proc = run(tet_adaptive_exe, "build", "--box", "--box-cells", 2, 1, 1, "--levels", 1, "--max-leaves", 96,
+               "--no-progress", "--out", out)
+    assert proc.returncode == 0 and out.is_file(), proc.stderr
+    assert_clean_error(run(tet_adaptive_exe, "build", "--box", "--box-cells", 2, 1, 1, "--levels", 1, "--max-leaves",
+                           95, "--no-progress", "--out", tmp_path / "y.npz"),
+                       2, "12 base tets x 8^1 = 96 leaves", "above the limit of 95 leaves")
+    scene = tmp_path / "big.yaml"   # a scene file's own size is not what is built once --levels lowers it
+    scene.write_text("body: {kind: box, cells: [16, 4, 4]}\nlevels: 2\n")
+    proc = run(tet_adaptive_exe, "build", scene, "--levels", 0, "--max-leaves", 1536, "--no-progress", "--out", out)
+    assert proc.returncode == 0, proc.stderr
 
 
 def test_nan_somewhere_in_voxel_stiffness(tet_adaptive_exe, tmp_path):

@@ -454,10 +454,15 @@ def test_missing_duplicate_and_pickled_members(tree_file, tmp_path):
 
 
 def test_tree_larger_than_the_leaf_limit_is_refused_from_the_headers(tree_file):
-    with pytest.raises(TreeFileError, match=r"'tets': holds 108 tets; a tree file may hold 1..20"):
+    """The leaves are counted against the limit: tets were, against twice it (108 tets passed --max-leaves 54)."""
+    with pytest.raises(TreeFileError, match=r"'tets': holds 108 tets over 2 levels, 96 of them leaves; the leaf "
+                                            r"limit is 10 \(--max-leaves N"):
         load_tree(tree_file, max_leaves=10)
     code, _, err = cli("info", tree_file, "--max-leaves", 10)
-    assert code == 3 and "holds 108 tets" in err
+    assert code == 3 and "96 of them leaves" in err
+    with pytest.raises(TreeFileError, match="96 of them leaves; the leaf limit is 95"):
+        load_tree(tree_file, max_leaves=95)
+    assert len(load_tree(tree_file, max_leaves=96).tets) == 108
 
 
 def test_corrupted_files_simulate_nothing(tree_file, tmp_path):

@@ -146,6 +146,8 @@ def _stiffness_from_flag(text):
     if path.suffix.lower() in (".yaml", ".yml", ".json") or path.is_file():
         from .schema.files import load_yaml_file
         spec = load_yaml_file(path, "stiffness file")  # a regular file, bounded, safe YAML
+        if spec is None:  # it gave the default modulus without a word
+            raise InputError(f"--stiffness: the stiffness file {path} is empty")
         if isinstance(spec, dict) and "stiffness" in spec and isinstance(spec["stiffness"], dict):
             spec = spec["stiffness"]
         return spec, path.resolve().parent
@@ -164,13 +166,16 @@ def scene_from_args(args):
     if args.box and mesh_arg:
         raise InputError("give --box or a mesh, not both")
     mesh_path = str(Path(mesh_arg).expanduser().resolve()) if mesh_arg else None
+    # the leaf limit is checked on the scene the flags make (with_overrides below), not on the one they start
+    # from: --box-cells 2 1 1 --levels 0 --max-leaves 100 was refused for the default box's 98304 leaves
     if args.scene:
-        cfg = sc.load_scene(args.scene, variables={"mesh": mesh_path, "tetmesh": mesh_path})
+        cfg = sc.load_scene(args.scene, variables={"mesh": mesh_path, "tetmesh": mesh_path}, check_limits=False)
     elif mesh_arg:
         cfg = sc.scene_from_dict({"name": Path(mesh_arg).stem, "levels": 1,
-                                  "body": {"kind": sc.body_kind_for_path(mesh_arg), "path": mesh_path}})
+                                  "body": {"kind": sc.body_kind_for_path(mesh_arg), "path": mesh_path}},
+                                 check_limits=False)
     else:
-        cfg = sc.default_box_scene()
+        cfg = sc.default_box_scene(check_limits=False)
 
     body = cfg.body
     if args.box:
@@ -213,7 +218,7 @@ def scene_from_args(args):
     changes = {"body": body}
     if args.levels is not None:
         changes["levels"] = args.levels
-    if args.stiffness:
+    if args.stiffness is not None:  # --stiffness '' is refused, not the default
         spec, base = _stiffness_from_flag(args.stiffness)
         changes["stiffness"] = sc.check_stiffness(spec, base or cfg.base_dir, where="--stiffness")
         if base is not None:

@@ -364,9 +364,13 @@ def parse_stiffness_flag(text):
     try:
         if parts[0] == "constant":
             vals = parts[1].split(",")
+            if len(parts) != 2 or len(vals) > 2:  # constant:1e6,0.3,5 dropped the 5 without a word
+                raise IndexError
             return {"kind": "constant", "youngs": float(vals[0]),
                     "poisson": float(vals[1]) if len(vals) > 1 else 0.3}
         if parts[0] == "gradient":
+            if len(parts) > 6:
+                raise IndexError
             d = {"kind": "gradient", "axis": parts[1], "youngs_start": float(parts[2]),
                  "youngs_end": float(parts[3]), "poisson": 0.3,
                  "start": float(parts[4]) if len(parts) > 4 else None,

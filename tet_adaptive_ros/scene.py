@@ -263,14 +263,15 @@ def parse_estimation(d, where="estimation"):
 
 
 def scene_from_dict(raw, base_dir=None, name=None, source=None, variables=None, max_leaves=None,
-                    mesh_hint=CLI_MESH_HINT):
+                    mesh_hint=CLI_MESH_HINT, check_limits=True):
     """Validate a loaded scene mapping into a :class:`SceneConfig` (InputError naming bad keys).
 
     The whole document, the ``simulation:`` block included, is validated by
     :class:`~tet_adaptive_ros.schema.scene.Scene`; the leaf limit (``max_leaves``, default
     from ``schema.limits``) is checked before anything is built. ``mesh_hint``: how the caller
     fills a ``${mesh}`` that ``variables`` leave empty, said in the error (default the CLI's
-    ``--mesh PATH``; the node names its ``mesh`` parameter).
+    ``--mesh PATH``; the node names its ``mesh`` parameter). ``check_limits=False`` leaves the leaf
+    limit to the caller (the CLI checks the scene its flags make, not the one they start from).
     """
     base_dir = Path(base_dir) if base_dir is not None else Path.cwd()
     if not isinstance(raw, dict):
@@ -289,25 +290,30 @@ def scene_from_dict(raw, base_dir=None, name=None, source=None, variables=None, 
         source=Path(source) if source else None,
         max_leaves=max_leaves,
     )
-    check_scene_limits(cfg, where=str(source) if source else "scene")
+    if check_limits:
+        check_scene_limits(cfg, where=str(source) if source else "scene")
     return cfg
 
 
-def load_scene(path, variables=None, max_leaves=None, mesh_hint=CLI_MESH_HINT):
+def load_scene(path, variables=None, max_leaves=None, mesh_hint=CLI_MESH_HINT, check_limits=True):
     """Read and validate a scene YAML file. ``variables`` fill ``${name}`` placeholders.
 
-    ``mesh_hint`` as in :func:`scene_from_dict`.
+    ``mesh_hint`` and ``check_limits`` as in :func:`scene_from_dict`.
     """
     path = Path(path)
     raw = _files.load_yaml_file(path, "scene file")
     if raw is None:
         raise InputError(f"{path}: the scene file is empty")
     return scene_from_dict(raw, base_dir=path.resolve().parent, name=path.stem.split(".")[0],
-                           source=path, variables=variables, max_leaves=max_leaves, mesh_hint=mesh_hint)
+                           source=path, variables=variables, max_leaves=max_leaves, mesh_hint=mesh_hint,
+                           check_limits=check_limits)
 
 
-def default_box_scene():
-    """Return the paper's cantilever (0.4 x 0.1 x 0.1 m, 16 x 4 x 4 cells, 2 levels, E = 1 MPa)."""
+def default_box_scene(check_limits=True):
+    """Return the paper's cantilever (0.4 x 0.1 x 0.1 m, 16 x 4 x 4 cells, 2 levels, E = 1 MPa).
+
+    ``check_limits`` as in :func:`scene_from_dict`.
+    """
     return scene_from_dict({
         "name": "box",
         "body": {"kind": "box"},
@@ -316,7 +322,7 @@ def default_box_scene():
         "simulation": {"gravity": [0.0, 0.0, -9.81],
                        "fixed": [{"name": "wall", "box": {"min": [-1.0, -1.0, -1.0],
                                                           "max": [1e-6, 1.0, 1.0]}}]},
-    })
+    }, check_limits=check_limits)
 
 
 def mesh_body(path, kind=None, up="z", scale=1.0, fit_size=None, on_ground=False,

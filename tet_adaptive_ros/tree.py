@@ -408,7 +408,7 @@ def _expected_dtype(name):
 
 def _check_headers(members, where, max_leaves):
     """Shapes, dtypes and sizes of every member from the headers alone; returns the dimensions."""
-    from .schema.limits import default_max_leaves
+    from .schema.limits import MAX_LEAVES_ENV, default_max_leaves
     for name, m in members.items():
         expected = _expected_dtype(name)
         if m.dtype.hasobject:
@@ -448,9 +448,11 @@ def _check_headers(members, where, max_leaves):
     from .scene import MAX_LEVELS
     if not 1 <= L <= MAX_LEVELS + 1:
         _fail(where, "level_offsets", None, f"says {L} levels; a tree has 1..{MAX_LEVELS + 1}")
-    if T < 1 or T > 2 * limit:
-        _fail(where, "tets", None, f"holds {T} tets; a tree file may hold 1..{2 * limit} "
-                                   f"(twice the leaf limit; --max-leaves raises it)")
+    # 8-subdivision: T = base (8^L - 1) / 7 tets over L levels, base 8^(L-1) of them leaves (checked in full later)
+    leaves = -(-T * 7 * 8 ** (L - 1) // (8 ** L - 1))
+    if T < 1 or leaves > limit:
+        _fail(where, "tets", None, f"holds {T} tets over {L} levels, {leaves} of them leaves; the leaf limit is "
+                                   f"{limit} (--max-leaves N or ${MAX_LEAVES_ENV} raises it)")
     if V < 4 or V > 4 * T + 4:
         _fail(where, "rest_positions", None, f"holds {V} vertices for {T} tets")
     if R < 3 or F < 1:
