@@ -124,7 +124,7 @@ class SceneConfig:
             parse_body(d, new.base_dir, where="body")
         if "estimation" in changes and isinstance(new.estimation, EstimationConfig):
             parse_estimation(asdict(new.estimation))
-        check_scene_limits(new)
+        check_scene_limits(new, where=str(new.source) if new.source else "scene")   # named as scene_from_dict does
         return new
 
 
