@@ -104,12 +104,9 @@ def handle_forces(x, nodes, weights, force, torque, out):
     W = w.sum()
     if W <= 0:
         return
-    p = x[nodes]
-    centre = (w[:, None] * p).sum(axis=0) / W
-    r = p - centre
+    r, J = _moment_tensor(x[nodes], w, W)
     f = np.outer(w / W, force)
     if np.any(torque != 0.0):
-        J = np.eye(3) * np.sum(w * np.sum(r * r, axis=1)) - (w[:, None] * r).T @ r
         if np.linalg.cond(J) < 1e12:
             alpha = np.linalg.solve(J, torque)
         else:  # on a line (or one point): the torque across it; all of it was dropped
@@ -118,10 +115,19 @@ def handle_forces(x, nodes, weights, force, torque, out):
     np.add.at(out, nodes, f)
 
 
+def _moment_tensor(points, weights, total):
+    """Return ``(r (n, 3) [m], J (3, 3) [kg m^2])``: offsets from the weighted centre and the weighted inertia tensor.
+
+    ``points`` (n, 3) [m], ``weights`` (n,) [kg] summing to ``total`` > 0.
+    """
+    r = points - (weights[:, None] * points).sum(axis=0) / total
+    return r, np.eye(3) * np.sum(weights * np.sum(r * r, axis=1)) - (weights[:, None] * r).T @ r
+
+
 def torque_axes(points, weights):
     """Return the unit axes (k, 3) about which forces on ``points`` (n, 3) [m] can give no moment.
 
-    ``weights`` (n,) [kg]. None (k = 0) for points that span a plane or more; the line's direction
+    ``weights`` (n,) [kg]. None (k = 0, a (0, 3) array) for points that span a plane or more; the line's direction
     for collinear points (k = 1); all three axes for a single point or coincident points (k = 3).
     A torque along such an axis cannot be carried by the handle (:func:`handle_forces`).
     """
@@ -130,8 +136,7 @@ def torque_axes(points, weights):
     W = w.sum()
     if len(p) == 0 or W <= 0:
         return np.eye(3)
-    r = p - (w[:, None] * p).sum(axis=0) / W
-    J = np.eye(3) * np.sum(w * np.sum(r * r, axis=1)) - (w[:, None] * r).T @ r
+    _, J = _moment_tensor(p, w, W)
     lam, vec = np.linalg.eigh(J)
     null = lam <= 1e-12 * max(float(lam[-1]), 0.0)
     return np.ascontiguousarray(vec[:, null].T)
