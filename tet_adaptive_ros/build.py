@@ -335,7 +335,7 @@ def _build_tree(config, bar, min_dihedral, repair_slivers, warn):
 
     sim_config_from_dict(config.simulation)  # a bad simulation block fails now, not after the build
     t_start = time.perf_counter()
-    bar.phase("reading the mesh" if isinstance(getattr(config.body, "path", None), str) else "meshing the body")
+    bar.phase("meshing the body" if getattr(config.body, "path", None) is None else "reading the mesh")
     base_v, base_t, render_v, render_f = base_mesh(config.body)
     from .schema.limits import check_build
     check_build(len(base_t), config.levels, getattr(config, "max_leaves", None),

@@ -110,7 +110,7 @@ def check_regular_output(path, label, error=InputError, streams=False):
         mode = os.stat(Path(path).expanduser()).st_mode  # a symlink counts as what it points to
     except (OSError, ValueError):  # absent (the usual case), or unreadable: the write says why
         return
-    if streams and (stat.S_ISFIFO(mode) or stat.S_ISCHR(mode) or is_stream(path)):
+    if streams and is_stream(path):
         return
     if not stat.S_ISREG(mode):
         kind = next((name for test, name in _KINDS if test(mode)), "not a regular file")
